@@ -1,0 +1,622 @@
+"""Validated, frozen models of an experiment, and ``load(path)``.
+
+Every section rejects unknown keys, NaN and infinity. Angles are radians inside; a YAML value may
+be written as a string with a unit, ``"2 deg"``, ``"0.5 deg/s"`` or ``"0.03 rad"``, and is
+converted on load. Errors raise :class:`~dancempc.errors.ConfigError` naming the dotted key path,
+the value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from dancempc.errors import ConfigError
+
+__all__ = [
+    "AdmittanceConfig",
+    "ControlConfig",
+    "CorrectorConfig",
+    "DeadbandConfig",
+    "DriveConfig",
+    "EstimatorConfig",
+    "ExperimentConfig",
+    "ForceMapConfig",
+    "GateConfig",
+    "HumanConfig",
+    "ForceWindow",
+    "ImuConfig",
+    "IntentConfig",
+    "LeadingPartnerConfig",
+    "LinearPlantConfig",
+    "MpcConfig",
+    "OsqpSettings",
+    "PaperConfig",
+    "PinocchioPlantConfig",
+    "PlantConfig",
+    "ReferenceConfig",
+    "SafetyConfig",
+    "SolverConfig",
+    "StepSpec",
+    "dump",
+    "load",
+    "load_dict",
+    "REPO_ROOT",
+]
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+_UNIT_RE = re.compile(r"^\s*([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*([a-zA-Z/^0-9]+)\s*$")
+_ANGLE_UNITS = {"rad": 1.0, "deg": math.pi / 180.0}
+_RATE_UNITS = {
+    "rad/s": 1.0,
+    "deg/s": math.pi / 180.0,
+}
+
+
+def _parse_unit(value: Any, units: dict[str, float], what: str) -> Any:
+    if isinstance(value, str):
+        match = _UNIT_RE.match(value)
+        if not match or match.group(2) not in units:
+            raise ValueError(
+                f"{what} must be a number in SI units or a string such as "
+                f"'2 {list(units)[-1]}' with a unit in {sorted(units)}"
+            )
+        return float(match.group(1)) * units[match.group(2)]
+    return value
+
+
+def _angle(value: Any) -> Any:
+    return _parse_unit(value, _ANGLE_UNITS, "an angle")
+
+
+def _rate(value: Any) -> Any:
+    return _parse_unit(value, _RATE_UNITS, "an angular rate")
+
+
+Angle = Annotated[float, BeforeValidator(_angle)]
+"""An angle in [rad]; YAML may say ``"2 deg"``."""
+AngularRate = Annotated[float, BeforeValidator(_rate)]
+"""An angular rate in [rad/s]; YAML may say ``"0.5 deg/s"``."""
+PosFloat = Annotated[float, Field(gt=0.0)]
+NonNegFloat = Annotated[float, Field(ge=0.0)]
+Vec3 = tuple[float, float, float]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+# ---------------------------------------------------------------------------- reference, human
+
+
+class StepSpec(_Model):
+    """One figure of a routine: its name in the step library and its timing.
+
+    The timing is ``beats`` at the routine's tempo, or ``duration_s`` if given.
+    """
+
+    step: str = Field(description="name in the step library, e.g. CCL, CCR")
+    beats: PosFloat | None = Field(None, description="beats of music the step takes")
+    duration_s: PosFloat | None = Field(None, description="duration [s]; overrides beats")
+    scale: PosFloat = Field(1.0, description="geometric scale of the step's waypoints [-]")
+
+
+class ReferenceConfig(_Model):
+    """The music-timed desired path: a routine of steps and its tempo."""
+
+    routine: list[StepSpec] = Field(min_length=1)
+    tempo_bpm: PosFloat = Field(30.0, description="tempo [beats/min]")
+    beats_per_step: PosFloat = Field(3.0, description="default beats of one step [-]")
+    start_pose: Vec3 = Field((0.0, 0.0, 0.0), description="x [m], y [m], theta [rad]")
+
+
+class ForceWindow(_Model):
+    """A window of scripted handle force: trapezoid in time, fixed direction in the body frame."""
+
+    start_s: NonNegFloat
+    duration_s: PosFloat
+    ramp_s: NonNegFloat = 0.0
+    magnitude_n: NonNegFloat = 0.0
+    direction: tuple[float, float] = Field((1.0, 0.0), description="body-frame x, y; normalised")
+    torque_nm: float = Field(0.0, description="torque about body z at the handle [N m]")
+
+    @model_validator(mode="after")
+    def _check(self) -> ForceWindow:
+        if 2.0 * self.ramp_s > self.duration_s + 1e-12:
+            raise ValueError("ramp_s must be at most half of duration_s")
+        if self.magnitude_n > 0.0 and math.hypot(*self.direction) == 0.0:
+            raise ValueError("direction must be non-zero when magnitude_n > 0")
+        return self
+
+
+class LeadingPartnerConfig(_Model):
+    """A reactive human who leads along their own path through an impedance at the handle."""
+
+    stiffness_n_per_m: PosFloat = 150.0
+    damping_ns_per_m: NonNegFloat = 40.0
+    force_limit_n: PosFloat = 80.0
+    offset_m: tuple[float, float] = Field((0.0, 0.0), description="their path vs robot's [m]")
+    time_shift_s: float = Field(0.0, description="how far ahead of the music they lead [s]")
+    scale: PosFloat = Field(1.0, description="their path = the reference scaled about its start")
+
+
+class HumanConfig(_Model):
+    """The person: scripted force windows, or a leading partner (who may also add windows)."""
+
+    kind: Literal["scripted", "leading"] = "scripted"
+    windows: list[ForceWindow] = Field(default_factory=list)
+    leading: LeadingPartnerConfig | None = None
+    handle_height_m: PosFloat = Field(1.0, description="height of the handle above the waist [m]")
+
+    @model_validator(mode="after")
+    def _check(self) -> HumanConfig:
+        if self.kind == "leading" and self.leading is None:
+            raise ValueError("kind 'leading' needs a 'leading' section")
+        return self
+
+
+# ---------------------------------------------------------------------------------- robot
+
+
+class DriveConfig(_Model):
+    """Wheel drive geometry, limits and motor response."""
+
+    kind: Literal["omni3", "mecanum4", "differential"] = "omni3"
+    wheel_radius_m: PosFloat = 0.05
+    base_radius_m: PosFloat = Field(0.20, description="omni3: wheel distance from the centre")
+    half_length_m: PosFloat = Field(0.20, description="mecanum4: half wheelbase")
+    half_width_m: PosFloat = Field(0.20, description="mecanum4/differential: half track")
+    wheel_speed_limit_radps: PosFloat = 12.0
+    wheel_accel_limit_radps2: PosFloat = 25.0
+    motor_time_constant_s: NonNegFloat = 0.03
+
+
+class LinearPlantConfig(_Model):
+    """Parameters of the fast linear plant (per torso axis: I th'' + D th' + (K - m g l) th)."""
+
+    base_time_constant_s: PosFloat = 0.08
+    torso_mass_kg: PosFloat = 20.0
+    com_height_m: PosFloat = Field(0.35, description="torso CoM above the waist joint [m]")
+    inertia_kgm2: Vec3 = Field((3.2, 3.2, 0.6), description="about roll, pitch, twist [kg m^2]")
+    stiffness_nm_per_rad: Vec3 = Field((600.0, 600.0, 80.0))
+    damping_nms_per_rad: Vec3 = Field((40.0, 40.0, 6.0))
+    imu_height_m: PosFloat = Field(0.30, description="IMU above the waist joint [m]")
+
+    @field_validator("inertia_kgm2", "stiffness_nm_per_rad")
+    @classmethod
+    def _positive(cls, value: Vec3) -> Vec3:
+        if min(value) <= 0.0:
+            raise ValueError("every component must be > 0")
+        return value
+
+    @field_validator("damping_nms_per_rad")
+    @classmethod
+    def _nonneg(cls, value: Vec3) -> Vec3:
+        if min(value) < 0.0:
+            raise ValueError("every component must be >= 0")
+        return value
+
+
+class PinocchioPlantConfig(_Model):
+    """The Pinocchio plant: URDF and parameter file (relative to the experiment or repo)."""
+
+    urdf: str = "models/dancer.urdf"
+    params: str = "models/dancer.yaml"
+    integrator: Literal["semi_implicit", "rk4"] = "semi_implicit"
+
+
+class PlantConfig(_Model):
+    """Which plant simulates the robot, and at what rate."""
+
+    kind: Literal["pinocchio", "linear"] = "pinocchio"
+    rate_hz: PosFloat = 1000.0
+    linear: LinearPlantConfig = LinearPlantConfig()
+    pinocchio: PinocchioPlantConfig = PinocchioPlantConfig()
+
+
+class ImuConfig(_Model):
+    """The IMU sensor model. Noise densities are per-sample standard deviations."""
+
+    rate_hz: PosFloat = 200.0
+    gyro_noise_radps: NonNegFloat = 0.002
+    acc_noise_mps2: NonNegFloat = 0.02
+    gyro_bias_radps: Vec3 = (0.003, -0.002, 0.001)
+    acc_bias_mps2: Vec3 = (0.0, 0.0, 0.0)
+    gyro_bias_walk_radps_per_sqrt_s: NonNegFloat = 0.0
+    gyro_range_radps: PosFloat = Field(2000.0 * math.pi / 180.0, description="saturation [rad/s]")
+    acc_range_mps2: PosFloat = Field(16.0 * 9.80665, description="saturation [m/s^2]")
+    gyro_lsb_radps: NonNegFloat = Field(0.0, description="quantisation step, 0 = none")
+    acc_lsb_mps2: NonNegFloat = Field(0.0, description="quantisation step, 0 = none")
+    dropout_probability: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
+    timestamp_jitter_s: NonNegFloat = 0.0
+    nan_probability: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
+
+    @field_validator("gyro_range_radps", mode="before")
+    @classmethod
+    def _rate_unit(cls, value: Any) -> Any:
+        return _rate(value)
+
+
+# -------------------------------------------------------------------------- estimation, intent
+
+
+class DeadbandConfig(_Model):
+    """Jitter thresholds p, q, m of eq. (11) for roll, pitch, twist [rad]."""
+
+    roll_rad: Annotated[Angle, Field(ge=0.0)] = 0.004
+    pitch_rad: Annotated[Angle, Field(ge=0.0)] = 0.004
+    twist_rad: Annotated[Angle, Field(ge=0.0)] = 0.006
+    mode: Literal["zero", "shrink"] = "zero"
+
+
+class EstimatorConfig(_Model):
+    """The paper's per-axis Kalman filter (eqs. 1-7), calibration (10) and dead-band (11)."""
+
+    kind: Literal["paper", "robust"] = "paper"
+    q_angle: PosFloat = Field(1e-6, description="process noise of the angle [rad^2] per sample")
+    q_gyro_bias: PosFloat = Field(3e-9, description="process noise of the bias [(rad/s)^2]")
+    r_angle: PosFloat = Field(3e-4, description="accelerometer angle noise [rad^2]")
+    twist_leak_time_constant_s: PosFloat = Field(1.0, description="twist channel leak [s]")
+    calibration_samples: Annotated[int, Field(ge=1)] = Field(200, description="N1 of eq. (10)")
+    self_motion_compensation: bool = False
+    deadband: DeadbandConfig = DeadbandConfig()
+
+
+class ForceMapConfig(_Model):
+    """Eq. (12): F = F_max (1 - exp(-|th| / th_c)) sign(th), |th| clipped to th_max."""
+
+    force_max_n: PosFloat = Field(60.0, description="F_max of the x and y force [N]")
+    torque_max_nm: PosFloat = Field(8.0, description="F_max of the twist torque [N m]")
+    theta_c_rad: Annotated[Angle, Field(gt=0.0)] = 0.05
+    theta_c_twist_rad: Annotated[Angle, Field(gt=0.0)] = 0.08
+    theta_max_rad: Annotated[Angle, Field(gt=0.0)] = 0.2
+
+
+class GateConfig(_Model):
+    """State judgement: dwell times and hysteresis before a force is accepted."""
+
+    on_force_n: PosFloat = Field(4.0, description="force that starts a dwell [N]")
+    off_force_n: NonNegFloat = Field(2.0, description="force below which a force is released [N]")
+    on_torque_nm: PosFloat = 0.8
+    off_torque_nm: NonNegFloat = 0.4
+    dwell_static_s: NonNegFloat = Field(0.35, description="dwell at rest before moving [s]")
+    dwell_moving_s: NonNegFloat = Field(0.10, description="dwell for x/y while stepping [s]")
+    dwell_twist_s: NonNegFloat = Field(0.60, description="dwell for twist while stepping [s]")
+    static_speed_mps: PosFloat = Field(0.02, description="desired speed below which 'static'")
+
+    @model_validator(mode="after")
+    def _hysteresis(self) -> GateConfig:
+        if self.off_force_n > self.on_force_n:
+            raise ValueError("off_force_n must be <= on_force_n (hysteresis)")
+        if self.off_torque_nm > self.on_torque_nm:
+            raise ValueError("off_torque_nm must be <= on_torque_nm (hysteresis)")
+        return self
+
+
+class AdmittanceConfig(_Model):
+    """Eq. (13): F = M q'' + D q' per axis (x, y, twist)."""
+
+    mass_kg: PosFloat = 20.0
+    damping_ns_per_m: PosFloat = 150.0
+    inertia_kgm2: PosFloat = 2.0
+    damping_nms_per_rad: PosFloat = 20.0
+
+
+class IntentConfig(_Model):
+    """Force map, state judgement and admittance."""
+
+    force_map: ForceMapConfig = ForceMapConfig()
+    gate: GateConfig = GateConfig()
+    admittance: AdmittanceConfig = AdmittanceConfig()
+
+
+# -------------------------------------------------------------------------------- correctors
+
+
+class PaperConfig(_Model):
+    """The paper's corrector: eq. (8) blending, (14) integration, (15) cumulative offset."""
+
+    k1: Annotated[float, Field(ge=0.0, le=1.0)] = 0.6
+
+
+class MpcConfig(_Model):
+    """Receding-horizon tracker weights, limits and recovery."""
+
+    k1: Annotated[float, Field(ge=0.0, le=1.0)] = 0.6
+    horizon: Annotated[int, Field(ge=2, le=200)] = 25
+    w_position: NonNegFloat = 40.0
+    w_heading: NonNegFloat = 10.0
+    w_velocity: NonNegFloat = 4.0
+    w_accel: NonNegFloat = 0.05
+    w_jerk: NonNegFloat = 0.01
+    w_tilt: NonNegFloat = 0.0
+    w_terminal: NonNegFloat = 80.0
+    w_slack: PosFloat = 1000.0
+    speed_limit_mps: PosFloat = Field(0.8, description="normal body speed limit [m/s]")
+    reduced_speed_mps: PosFloat = Field(0.25, description="reduced speed near a person [m/s]")
+    yaw_rate_limit_radps: PosFloat = 2.0
+    use_reduced_speed: bool = False
+    floor: tuple[float, float, float, float] | None = Field(
+        None, description="dance-floor rectangle x_min, x_max, y_min, y_max [m]"
+    )
+    recovery_time_constant_s: NonNegFloat = Field(0.6, description="0 = keep offset for ever")
+    torso_model: bool = False
+    max_fallback_ticks: Annotated[int, Field(ge=0)] = 3
+
+    @field_validator("floor")
+    @classmethod
+    def _floor(
+        cls, value: tuple[float, float, float, float] | None
+    ) -> tuple[float, float, float, float] | None:
+        if value is not None and (value[0] >= value[1] or value[2] >= value[3]):
+            raise ValueError("floor must be x_min < x_max, y_min < y_max")
+        return value
+
+
+class CorrectorConfig(_Model):
+    """Which corrector runs, and each one's parameters."""
+
+    mode: Literal["paper", "mpc"] = "paper"
+    paper: PaperConfig = PaperConfig()
+    mpc: MpcConfig = MpcConfig()
+
+
+class OsqpSettings(_Model):
+    """OSQP settings passed to ``osqp.OSQP.setup`` (unknown keys are rejected)."""
+
+    eps_abs: PosFloat = 1e-6
+    eps_rel: PosFloat = 1e-6
+    max_iter: Annotated[int, Field(ge=1)] = 4000
+    time_limit: NonNegFloat = Field(0.0, description="[s]; 0 = none")
+    rho: PosFloat = 0.1
+    adaptive_rho: bool = True
+    polish: bool = True
+    warm_start: bool = True
+    scaling: Annotated[int, Field(ge=0)] = 10
+    check_termination: Annotated[int, Field(ge=0)] = 5
+
+
+class SolverConfig(_Model):
+    """The QP backend and its settings."""
+
+    backend: Literal["osqp", "daqp", "casadi-osqp", "casadi-qpoases", "casadi-hpipm"] = "osqp"
+    osqp: OsqpSettings = OsqpSettings()
+    time_budget_s: PosFloat = Field(0.015, description="a solve slower than this is late [s]")
+
+
+class SafetyConfig(_Model):
+    """The safety supervisor. Force limits from ISO/TS 15066 Annex A (hand/chest, 140 N)."""
+
+    enabled: bool = True
+    quasi_static_force_n: PosFloat = Field(140.0, description="ISO/TS 15066 Annex A, hand")
+    quasi_static_fraction: PosFloat = Field(0.8, description="stop above this x 140 N ...")
+    quasi_static_time_s: PosFloat = Field(0.5, description="... held for this long [s]")
+    transient_force_n: PosFloat = Field(280.0, description="2 x quasi-static: stop at once")
+    watchdog_ticks: Annotated[int, Field(ge=1)] = 5
+    fault_stop_s: PosFloat = Field(1.0, description="estimator fault this long -> stop [s]")
+    startup_reduced_s: NonNegFloat = Field(0.0, description="reduced speed after start [s]")
+
+
+class ControlConfig(_Model):
+    """Control loop rate."""
+
+    rate_hz: PosFloat = 50.0
+
+
+# -------------------------------------------------------------------------------- experiment
+
+
+class ExperimentConfig(_Model):
+    """One experiment: robot, routine, human, sensor, estimator, corrector and solver."""
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    description: str = ""
+    seed: Annotated[int, Field(ge=0)] = 0
+    duration_s: PosFloat | None = Field(None, description="default: the routine's length [s]")
+    control: ControlConfig = ControlConfig()
+    plant: PlantConfig = PlantConfig()
+    drive: DriveConfig = DriveConfig()
+    imu: ImuConfig = ImuConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
+    intent: IntentConfig = IntentConfig()
+    reference: ReferenceConfig
+    human: HumanConfig = HumanConfig()
+    corrector: CorrectorConfig = CorrectorConfig()
+    solver: SolverConfig = SolverConfig()
+    safety: SafetyConfig = SafetyConfig()
+    expect: dict[str, Any] = Field(
+        default_factory=dict, description="what must hold (checked by tests), free-form"
+    )
+    base_dir: str | None = Field(None, description="set on load: the YAML file's folder")
+
+    @model_validator(mode="after")
+    def _rates(self) -> ExperimentConfig:
+        ratio_plant = self.plant.rate_hz / self.control.rate_hz
+        ratio_imu = self.imu.rate_hz / self.control.rate_hz
+        if abs(ratio_plant - round(ratio_plant)) > 1e-9 or round(ratio_plant) < 1:
+            raise ValueError(
+                "plant.rate_hz must be an integer multiple of control.rate_hz "
+                f"(got {self.plant.rate_hz} and {self.control.rate_hz})"
+            )
+        if abs(ratio_imu - round(ratio_imu)) > 1e-9 or round(ratio_imu) < 1:
+            raise ValueError(
+                "imu.rate_hz must be an integer multiple of control.rate_hz "
+                f"(got {self.imu.rate_hz} and {self.control.rate_hz})"
+            )
+        ratio = self.plant.rate_hz / self.imu.rate_hz
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError("plant.rate_hz must be an integer multiple of imu.rate_hz")
+        return self
+
+    @property
+    def dt_s(self) -> float:
+        """Control period [s]."""
+        return 1.0 / self.control.rate_hz
+
+    def resolve_path(self, path: str) -> Path:
+        """Resolve a file path given in the config: absolute, next to the YAML, or in the repo."""
+        candidate = Path(path)
+        if candidate.is_absolute():
+            return candidate
+        bases = [Path(self.base_dir)] if self.base_dir else []
+        bases += [Path.cwd(), REPO_ROOT]
+        for base in bases:
+            if (base / candidate).exists():
+                return (base / candidate).resolve()
+        return (bases[0] / candidate).resolve()
+
+    def with_updates(self, updates: dict[str, Any]) -> ExperimentConfig:
+        """Return a validated copy with dotted-key updates applied, e.g. ``{"corrector.mode": "mpc"}``."""
+        data = self.model_dump(mode="python")
+        for key, value in updates.items():
+            set_path(data, key, value)
+        return load_dict(data, source=f"{self.name} (updated)")
+
+
+# ------------------------------------------------------------------------------------ loading
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """A SafeLoader that rejects duplicate mapping keys."""
+
+
+def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
+    seen: set[Any] = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r}", key_node.start_mark
+            )
+        seen.add(key)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(
+    yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
+    _construct_mapping,  # type: ignore[arg-type]
+)
+
+
+def set_path(data: dict[str, Any], key: str, value: Any) -> None:
+    """Set ``data[a][b][c] = value`` for ``key = "a.b.c"``; list items by index (``routine.0``).
+
+    Raises
+    ------
+    ConfigError
+        If a part of the path does not exist in ``data``.
+    """
+    parts = key.split(".")
+    node: Any = data
+    for i, part in enumerate(parts[:-1]):
+        node = _child(node, part, ".".join(parts[: i + 1]))
+    last = parts[-1]
+    if isinstance(node, list):
+        index = _index(node, last, key)
+        node[index] = value
+    elif isinstance(node, dict) and last in node:
+        node[last] = value
+    else:
+        raise ConfigError([(key, value, "no such key in the experiment configuration")])
+
+
+def get_path(data: dict[str, Any], key: str) -> Any:
+    """Return ``data[a][b][c]`` for ``key = "a.b.c"``; raise ConfigError naming a missing key."""
+    node: Any = data
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        node = _child(node, part, ".".join(parts[: i + 1]))
+    return node
+
+
+def _child(node: Any, part: str, so_far: str) -> Any:
+    if isinstance(node, list):
+        return node[_index(node, part, so_far)]
+    if isinstance(node, dict) and part in node:
+        child = node[part]
+        if child is None:
+            raise ConfigError([(so_far, None, "section is not set in this experiment")])
+        return child
+    raise ConfigError([(so_far, None, "no such key in the experiment configuration")])
+
+
+def _index(node: list[Any], part: str, key: str) -> int:
+    try:
+        index = int(part)
+    except ValueError:
+        raise ConfigError([(key, part, "a list index (integer)")]) from None
+    if not -len(node) <= index < len(node):
+        raise ConfigError([(key, index, f"a list index in [0, {len(node) - 1}]")])
+    return index
+
+
+def _problems(error: ValidationError) -> list[tuple[str, Any, str]]:
+    problems = []
+    for item in error.errors():
+        key = ".".join(str(p) for p in item["loc"]) or "(top level)"
+        message = item["msg"]
+        if item["type"] == "extra_forbidden":
+            message = "unknown key (not part of the schema; check the spelling)"
+        elif item["type"] == "finite_number":
+            message = "must be a finite number (NaN and infinity are not allowed)"
+        problems.append((key, item.get("input"), message))
+    return problems
+
+
+def load_dict(data: Any, source: str | None = None, base_dir: str | None = None) -> ExperimentConfig:
+    """Validate a mapping into an :class:`ExperimentConfig`.
+
+    Raises
+    ------
+    ConfigError
+        Naming each bad key path, its value and what is allowed.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError([("(top level)", type(data).__name__, "a mapping of sections")], source)
+    if base_dir is not None:
+        data = {**data, "base_dir": base_dir}
+    try:
+        return ExperimentConfig.model_validate(data)
+    except ValidationError as error:
+        raise ConfigError(_problems(error), source) from None
+
+
+def read_yaml(path: str | Path) -> Any:
+    """Read a YAML file, rejecting duplicate keys; errors become ConfigError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError([("(file)", str(path), "an existing YAML file")], str(path))
+    try:
+        with path.open() as handle:
+            return yaml.load(handle, Loader=_UniqueKeyLoader)  # noqa: S506 - safe loader subclass
+    except yaml.YAMLError as error:
+        raise ConfigError([("(yaml)", str(path), f"valid YAML: {error}")], str(path)) from None
+
+
+def load(path: str | Path) -> ExperimentConfig:
+    """Load and validate an experiment YAML file.
+
+    Relative file paths inside it (URDF, parameters) resolve against the file's folder first.
+    """
+    path = Path(path)
+    return load_dict(read_yaml(path), source=str(path), base_dir=str(path.resolve().parent))
+
+
+def dump(config: ExperimentConfig) -> str:
+    """Serialise a config to YAML that :func:`load` accepts unchanged."""
+    data = config.model_dump(mode="json", exclude={"base_dir"})
+    return yaml.safe_dump(data, sort_keys=False)

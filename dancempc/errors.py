@@ -1,0 +1,63 @@
+"""The package's exceptions and warnings: one base class, subclasses that carry the bad value."""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = [
+    "ConfigError",
+    "DanceMpcError",
+    "DanceMpcWarning",
+    "LogFormatError",
+    "SolverError",
+]
+
+
+class DanceMpcError(Exception):
+    """Base class of every error raised by dancempc."""
+
+
+class ConfigError(DanceMpcError, ValueError):
+    """An experiment configuration is invalid.
+
+    Parameters
+    ----------
+    problems
+        One ``(key_path, value, allowed)`` triple per problem: the dotted key path, the offending
+        value and a sentence saying what is allowed.
+    source
+        Where the configuration came from (a file path), for the message.
+    """
+
+    def __init__(self, problems: list[tuple[str, Any, str]], source: str | None = None) -> None:
+        self.problems = list(problems)
+        self.source = source
+        where = f" in {source}" if source else ""
+        lines = [f"invalid experiment configuration{where}:"]
+        for key, value, allowed in self.problems:
+            lines.append(f"  {key} = {value!r}: {allowed}")
+        super().__init__("\n".join(lines))
+
+    @property
+    def keys(self) -> list[str]:
+        """Dotted key paths of every problem."""
+        return [key for key, _, _ in self.problems]
+
+
+class LogFormatError(DanceMpcError, ValueError):
+    """A recorded IMU log cannot be read; the message names the file and line."""
+
+    def __init__(self, path: str, line: int | None, reason: str) -> None:
+        self.path = path
+        self.line = line
+        self.reason = reason
+        at = f", line {line}" if line is not None else ""
+        super().__init__(f"{path}{at}: {reason}")
+
+
+class SolverError(DanceMpcError, RuntimeError):
+    """A QP backend is missing or failed in a way the caller must handle."""
+
+
+class DanceMpcWarning(UserWarning):
+    """Warnings issued by dancempc."""

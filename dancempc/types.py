@@ -1,0 +1,35 @@
+"""Small value types shared by the sensor, estimator and plant (no behaviour)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["ImuSample"]
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """One IMU sample in the IMU frame (x forward, y left, z up on the torso disk).
+
+    Attributes
+    ----------
+    t_s
+        Timestamp [s] (may carry jitter).
+    gyro_radps
+        Angular rate (3,) [rad/s].
+    acc_mps2
+        Specific force (3,) [m/s^2]; +g along z at rest.
+    base_yaw_rate_radps
+        The base's own yaw rate from odometry [rad/s], for the twist channel.
+    base_accel_body_mps2
+        The base's commanded/known acceleration in the body frame (3,) [m/s^2], for optional
+        self-motion compensation; zeros if unknown.
+    """
+
+    t_s: float
+    gyro_radps: np.ndarray
+    acc_mps2: np.ndarray
+    base_yaw_rate_radps: float = 0.0
+    base_accel_body_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
