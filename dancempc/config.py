@@ -160,7 +160,6 @@ class HumanConfig(_Model):
     kind: Literal["scripted", "leading"] = "scripted"
     windows: list[ForceWindow] = Field(default_factory=list)
     leading: LeadingPartnerConfig | None = None
-    handle_height_m: PosFloat = Field(1.0, description="height of the handle above the waist [m]")
 
     @model_validator(mode="after")
     def _check(self) -> HumanConfig:
@@ -195,6 +194,7 @@ class LinearPlantConfig(_Model):
     stiffness_nm_per_rad: Vec3 = Field((600.0, 600.0, 80.0))
     damping_nms_per_rad: Vec3 = Field((40.0, 40.0, 6.0))
     imu_height_m: PosFloat = Field(0.30, description="IMU above the waist joint [m]")
+    handle_height_m: PosFloat = Field(0.45, description="handle above the waist joint [m]")
 
     @field_validator("inertia_kgm2", "stiffness_nm_per_rad")
     @classmethod
