@@ -187,7 +187,6 @@ class DriveConfig(_Model):
 class LinearPlantConfig(_Model):
     """Parameters of the fast linear plant (per torso axis: I th'' + D th' + (K - m g l) th)."""
 
-    base_time_constant_s: PosFloat = 0.08
     torso_mass_kg: PosFloat = 20.0
     com_height_m: PosFloat = Field(0.35, description="torso CoM above the waist joint [m]")
     inertia_kgm2: Vec3 = Field((3.2, 3.2, 0.6), description="about roll, pitch, twist [kg m^2]")

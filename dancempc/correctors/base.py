@@ -7,7 +7,7 @@ from typing import Protocol
 
 import numpy as np
 
-__all__ = ["Corrector", "CorrectorInput", "CorrectorOutput"]
+__all__ = ["Corrector", "CorrectorInput", "CorrectorOutput", "blend_velocity"]
 
 
 @dataclass(frozen=True)
@@ -71,3 +71,24 @@ class Corrector(Protocol):
 
     def step(self, inp: CorrectorInput) -> CorrectorOutput:
         """Return the velocity command and the corrected reference for this tick."""
+
+
+def blend_velocity(
+    q_desire: np.ndarray,
+    q_human: np.ndarray,
+    active_body: np.ndarray,
+    k1: float,
+    theta_rad: float,
+) -> np.ndarray:
+    """Eq. (8) per body axis: ``(1 - k1) q_d + k1 q_h`` where active, ``q_d`` elsewhere.
+
+    ``q_desire`` and ``q_human`` are world-frame (vx, vy, omega); ``active_body`` flags the body
+    axes (x, y, twist) whose human force is accepted. The blend is done in the body frame at heading
+    ``theta_rad`` and rotated back, so a flag means the same at any heading. Returns world frame.
+    """
+    c, s = np.cos(theta_rad), np.sin(theta_rad)
+    to_body = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    qd_b = to_body @ np.asarray(q_desire, dtype=float)
+    qh_b = to_body @ np.asarray(q_human, dtype=float)
+    blended = np.where(active_body, (1.0 - k1) * qd_b + k1 * qh_b, qd_b)
+    return to_body.T @ blended

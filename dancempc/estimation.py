@@ -1,0 +1,564 @@
+"""The paper's attitude estimator: per-axis Kalman filter, calibration and dead-band.
+
+Axis conventions (used everywhere in dancempc)
+----------------------------------------------
+- Body (IMU) frame: x forward, y left, z up; the accelerometer reads +g along z at rest.
+- Roll is the rotation about x, pitch about y, twist about z.
+- A push from behind tilts the torso forward: that is a *positive* pitch, and the accelerometer
+  then reads ``acc_x = -g sin(pitch)``.
+- Angles measured from the accelerometer: ``roll = atan2(acc_y, acc_z)``,
+  ``pitch = atan2(-acc_x, hypot(acc_y, acc_z))`` (consistent with intrinsic Z-Y'-X'' Euler angles,
+  ``R = Rz(twist) Ry(pitch) Rx(roll)``).
+- Angles are radians, rates rad/s, times s, specific force m/s^2.
+
+The filter (DESIGN section 3, eqs. 1-7)
+---------------------------------------
+Per axis the state is ``X = [angle, gyro bias]``, with ``A = [[1, -dt], [0, 1]]``,
+``B = [dt, 0]^T``, ``H = [1, 0]``, ``Q = diag(q_angle, q_bias)`` and ``R = r_angle``:
+
+- predict: ``X = A X + B u``, ``P = A P A^T + Q``;
+- correct: ``K = P H^T (H P H^T + R)^-1``, ``X = X + K (V - H X)``, ``P = (I - K H) P``.
+
+``Q`` is given per nominal sample; a predict step over a different interval ``dt`` uses
+``Q dt / dt_nominal`` (so dropped samples and jitter are handled consistently). Roll and pitch each
+run one :class:`AxisKalman` driven by the gyro x / y rate and corrected by the accelerometer angle.
+Twist cannot be measured by the accelerometer: it integrates ``gyro_z - base_yaw_rate`` with a leak
+to zero (the torsion spring returns to zero at rest), discretised exactly for a rate held over dt.
+
+Faults (issue 7)
+----------------
+Each sample gets :class:`EstimateFlag` bits:
+
+- ``NAN``: a non-finite gyro or accelerometer value; the sample is predicted only, with the last
+  finite rate of that axis, and not corrected.
+- ``DROPPED``: the interval since the last integrated sample is ``<= 0`` or more than
+  ``config.max_dt_factor`` times the nominal period: the gyro is not integrated over it. (``dt <= 0``
+  skips the sample altogether; a long gap still lets the accelerometer correct.) It is also set when
+  ``dt`` exceeds 1.5 nominal periods (samples were lost), in which case the true ``dt`` is used.
+- ``SATURATED``: an axis at or beyond the configured range; the accelerometer correction is
+  skipped for that sample.
+- ``RESET``: a covariance was not finite symmetric positive definite and was reset to its prior.
+- ``GATED``: the accelerometer was rejected by a gate (used by the robust estimator).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from enum import IntFlag
+
+import numpy as np
+import scipy.linalg
+
+from dancempc.config import EstimatorConfig
+from dancempc.errors import DanceMpcError
+from dancempc.types import ImuSample
+
+__all__ = [
+    "AttitudeEstimator",
+    "AxisKalman",
+    "Calibration",
+    "EstimateFlag",
+    "accelerometer_angles",
+    "deadband",
+    "steady_state_gain",
+]
+
+logger = logging.getLogger(__name__)
+
+
+class EstimateFlag(IntFlag):
+    """What happened to one IMU sample inside an estimator (bits can combine)."""
+
+    NONE = 0
+    DROPPED = 1
+    """Samples were lost before this one, or its interval was not integrated (dt <= 0 or long)."""
+    NAN = 2
+    """A gyro or accelerometer value was NaN or infinite: predicted only."""
+    SATURATED = 4
+    """An axis was at or beyond its range: no accelerometer correction."""
+    GATED = 8
+    """The accelerometer was rejected (or down-weighted) as disturbed by linear acceleration."""
+    RESET = 16
+    """A covariance lost symmetric positive definiteness and was reset."""
+
+
+def accelerometer_angles(acc_mps2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Roll and pitch [rad] measured from specific force ``(..., 3)`` [m/s^2].
+
+    ``roll = atan2(acc_y, acc_z)``, ``pitch = atan2(-acc_x, hypot(acc_y, acc_z))``.
+    """
+    acc = np.asarray(acc_mps2, dtype=float)
+    roll = np.arctan2(acc[..., 1], acc[..., 2])
+    pitch = np.arctan2(-acc[..., 0], np.hypot(acc[..., 1], acc[..., 2]))
+    return roll, pitch
+
+
+class AxisKalman:
+    """Angle + gyro-bias Kalman filter of one attitude axis, eqs. (1)-(7).
+
+    Parameters
+    ----------
+    dt_s
+        Nominal sample period [s]; ``Q`` is per nominal period.
+    q_angle
+        Process noise of the angle per nominal sample [rad^2].
+    q_bias
+        Process noise of the gyro bias per nominal sample [(rad/s)^2].
+    r_angle
+        Variance of the measured (accelerometer) angle [rad^2].
+    angle0_rad
+        Initial angle [rad].
+    bias0_radps
+        Initial gyro bias [rad/s].
+    p0
+        Initial covariance (2, 2); default ``diag(r_angle, 1e-4)``.
+    """
+
+    def __init__(
+        self,
+        dt_s: float,
+        q_angle: float,
+        q_bias: float,
+        r_angle: float,
+        angle0_rad: float = 0.0,
+        bias0_radps: float = 0.0,
+        p0: np.ndarray | None = None,
+    ) -> None:
+        for name, value in (("dt_s", dt_s), ("q_angle", q_angle), ("q_bias", q_bias),
+                            ("r_angle", r_angle)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise DanceMpcError(f"AxisKalman: {name} must be finite and > 0, got {value!r}")
+        self.dt_s = float(dt_s)
+        self.q_angle = float(q_angle)
+        self.q_bias = float(q_bias)
+        self.r_angle = float(r_angle)
+        p0 = np.diag([r_angle, 1e-4]) if p0 is None else np.asarray(p0, dtype=float)
+        if p0.shape != (2, 2) or not _is_spd(p0[0, 0], 0.5 * (p0[0, 1] + p0[1, 0]), p0[1, 1]):
+            raise DanceMpcError(f"AxisKalman: p0 must be a 2x2 SPD matrix, got {p0!r}")
+        self._p0 = (float(p0[0, 0]), float(0.5 * (p0[0, 1] + p0[1, 0])), float(p0[1, 1]))
+        self._angle = float(angle0_rad)
+        self._bias = float(bias0_radps)
+        # Covariance stored as its three distinct entries (symmetric by construction).
+        self._p00, self._p01, self._p11 = self._p0
+        self._k0 = 0.0
+        self._k1 = 0.0
+
+    # ------------------------------------------------------------------ state (read-only)
+    @property
+    def angle_rad(self) -> float:
+        """Current angle estimate [rad]."""
+        return self._angle
+
+    @property
+    def bias_radps(self) -> float:
+        """Current gyro bias estimate [rad/s]."""
+        return self._bias
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """A copy of the state covariance (2, 2) [rad^2, rad^2/s; rad^2/s, rad^2/s^2]."""
+        return np.array([[self._p00, self._p01], [self._p01, self._p11]])
+
+    @property
+    def gain(self) -> np.ndarray:
+        """The Kalman gain K (2,) of the last correction."""
+        return np.array([self._k0, self._k1])
+
+    @property
+    def healthy(self) -> bool:
+        """True if the state is finite and the covariance symmetric positive definite."""
+        return (
+            math.isfinite(self._angle)
+            and math.isfinite(self._bias)
+            and _is_spd(self._p00, self._p01, self._p11)
+        )
+
+    # ------------------------------------------------------------------------- filter
+    def predict(self, rate_radps: float, dt_s: float | None = None) -> None:
+        """Eqs. (3)-(4): propagate with gyro rate ``rate_radps`` [rad/s] over ``dt_s`` [s]."""
+        dt = self.dt_s if dt_s is None else dt_s
+        scale = dt / self.dt_s
+        self._angle += (rate_radps - self._bias) * dt
+        p00, p01, p11 = self._p00, self._p01, self._p11
+        # P = A P A^T + Q with A = [[1, -dt], [0, 1]]
+        self._p00 = p00 - 2.0 * dt * p01 + dt * dt * p11 + self.q_angle * scale
+        self._p01 = p01 - dt * p11
+        self._p11 = p11 + self.q_bias * scale
+
+    def correct(self, measured_angle_rad: float) -> None:
+        """Eqs. (5)-(7): correct with a measured angle [rad]."""
+        p00, p01, p11 = self._p00, self._p01, self._p11
+        s = p00 + self.r_angle
+        k0 = p00 / s
+        k1 = p01 / s
+        innovation = measured_angle_rad - self._angle
+        self._angle += k0 * innovation
+        self._bias += k1 * innovation
+        # P = (I - K H) P
+        self._p00 = p00 - k0 * p00
+        self._p01 = p01 - k0 * p01
+        self._p11 = p11 - k1 * p01
+        self._k0, self._k1 = k0, k1
+
+    def update(
+        self, rate_radps: float, measured_angle_rad: float, dt_s: float | None = None
+    ) -> float:
+        """Predict with the rate, correct with the measured angle; return the angle [rad]."""
+        self.predict(rate_radps, dt_s)
+        self.correct(measured_angle_rad)
+        return self._angle
+
+    def set_angle(self, angle_rad: float) -> None:
+        """Overwrite the angle estimate [rad] (initialisation from a first measurement)."""
+        self._angle = float(angle_rad)
+
+    def reset_covariance(self) -> None:
+        """Reset the covariance to its initial value (and a non-finite state to zero)."""
+        self._p00, self._p01, self._p11 = self._p0
+        if not math.isfinite(self._angle):
+            self._angle = 0.0
+        if not math.isfinite(self._bias):
+            self._bias = 0.0
+
+
+def _is_spd(p00: float, p01: float, p11: float) -> bool:
+    return (
+        math.isfinite(p00)
+        and math.isfinite(p01)
+        and math.isfinite(p11)
+        and p00 > 0.0
+        and p11 > 0.0
+        and p00 * p11 - p01 * p01 > 0.0
+    )
+
+
+def steady_state_gain(dt_s: float, q_angle: float, q_bias: float, r_angle: float) -> np.ndarray:
+    """Steady-state Kalman gain K (2,) of :class:`AxisKalman` at the nominal period.
+
+    Solves the filter's discrete algebraic Riccati equation for the prior covariance ``P`` with
+    :func:`scipy.linalg.solve_discrete_are` and returns ``K = P H^T (H P H^T + R)^-1``, the gain
+    that :meth:`AxisKalman.correct` converges to.
+    """
+    A = np.array([[1.0, -dt_s], [0.0, 1.0]])
+    H = np.array([[1.0, 0.0]])
+    Q = np.diag([q_angle, q_bias])
+    R = np.array([[r_angle]])
+    P = scipy.linalg.solve_discrete_are(A.T, H.T, Q, R)
+    return (P @ H.T / (H @ P @ H.T + R)).ravel()
+
+
+class AttitudeEstimator:
+    """Roll, pitch (per-axis Kalman) and twist (leaky gyro integral) from IMU samples.
+
+    Parameters
+    ----------
+    config
+        The ``estimator`` section.
+    dt_s
+        Nominal IMU sample period [s].
+    """
+
+    def __init__(self, config: EstimatorConfig, dt_s: float) -> None:
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise DanceMpcError(f"AttitudeEstimator: dt_s must be finite and > 0, got {dt_s!r}")
+        self.config = config
+        self.dt_s = float(dt_s)
+        self._max_dt_s = config.max_dt_factor * self.dt_s
+        self._gyro_limit = config.saturation_gyro_radps
+        self._acc_limit = config.saturation_acc_mps2
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all state: back to the initial estimate and covariance."""
+        cfg = self.config
+        p0 = np.diag([cfg.r_angle, cfg.initial_bias_std_radps**2])
+        self._roll = AxisKalman(self.dt_s, cfg.q_angle, cfg.q_gyro_bias, cfg.r_angle, p0=p0)
+        self._pitch = AxisKalman(self.dt_s, cfg.q_angle, cfg.q_gyro_bias, cfg.r_angle, p0=p0)
+        self._twist = 0.0
+        self._t_last: float | None = None
+        self._initialised = False
+        self._last_rate = [0.0, 0.0, 0.0]
+        self._flags = EstimateFlag.NONE
+        self._count = 0
+
+    # ---------------------------------------------------------------------------- state
+    @property
+    def roll_filter(self) -> AxisKalman:
+        """The roll channel's filter."""
+        return self._roll
+
+    @property
+    def pitch_filter(self) -> AxisKalman:
+        """The pitch channel's filter."""
+        return self._pitch
+
+    @property
+    def angles_rad(self) -> np.ndarray:
+        """Current (roll, pitch, twist) [rad]."""
+        return np.array([self._roll.angle_rad, self._pitch.angle_rad, self._twist])
+
+    @property
+    def bias_radps(self) -> np.ndarray:
+        """Current gyro bias estimates of roll and pitch (x, y) [rad/s]."""
+        return np.array([self._roll.bias_radps, self._pitch.bias_radps])
+
+    @property
+    def last_flags(self) -> EstimateFlag:
+        """The flags of the last sample passed to :meth:`update`."""
+        return self._flags
+
+    @property
+    def healthy(self) -> bool:
+        """True if both filters have a finite state and a symmetric positive definite covariance."""
+        return self._roll.healthy and self._pitch.healthy and math.isfinite(self._twist)
+
+    # ---------------------------------------------------------------------------- update
+    def update(self, sample: ImuSample) -> np.ndarray:
+        """Process one sample; return (roll, pitch, twist) [rad]."""
+        g = sample.gyro_radps
+        a = sample.acc_mps2
+        self._flags = self._step(
+            float(sample.t_s),
+            float(g[0]), float(g[1]), float(g[2]),
+            float(a[0]), float(a[1]), float(a[2]),
+            float(sample.base_yaw_rate_radps),
+        )
+        return self.angles_rad
+
+    def estimate(
+        self,
+        t_s: np.ndarray,
+        gyro_radps: np.ndarray,
+        acc_mps2: np.ndarray,
+        base_yaw_rate_radps: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Process a batch; return (N, 3) roll, pitch, twist [rad], identical to :meth:`update`.
+
+        Parameters
+        ----------
+        t_s
+            Timestamps (N,) [s].
+        gyro_radps
+            Angular rates (N, 3) [rad/s].
+        acc_mps2
+            Specific force (N, 3) [m/s^2].
+        base_yaw_rate_radps
+            The base's yaw rate (N,) [rad/s]; zeros if None.
+        """
+        return self.estimate_flagged(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)[0]
+
+    def estimate_flagged(
+        self,
+        t_s: np.ndarray,
+        gyro_radps: np.ndarray,
+        acc_mps2: np.ndarray,
+        base_yaw_rate_radps: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Like :meth:`estimate`, also returning the per-sample flags (N,) as integers."""
+        t, gyro, acc, yaw = _check_batch(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)
+        n = t.shape[0]
+        out = np.empty((n, 3))
+        flags = np.zeros(n, dtype=np.int64)
+        step = self._step
+        roll, pitch = self._roll, self._pitch
+        for i, (ti, g, a, w) in enumerate(zip(t.tolist(), gyro.tolist(), acc.tolist(),
+                                             yaw.tolist(), strict=True)):
+            flags[i] = step(ti, g[0], g[1], g[2], a[0], a[1], a[2], w)
+            out[i, 0] = roll._angle
+            out[i, 1] = pitch._angle
+            out[i, 2] = self._twist
+        if n:
+            self._flags = EstimateFlag(int(flags[-1]))
+        return out, flags
+
+    def _step(
+        self, t: float, gx: float, gy: float, gz: float, ax: float, ay: float, az: float,
+        yaw_rate: float,
+    ) -> EstimateFlag:
+        """One sample of the estimator, shared by :meth:`update` and :meth:`estimate`."""
+        flags = EstimateFlag.NONE
+        self._count += 1
+        # ---- interval
+        if self._t_last is None:
+            dt = self.dt_s
+        else:
+            dt = t - self._t_last
+        if not math.isfinite(dt) or dt <= 0.0:
+            # a repeated, backwards or unreadable timestamp: nothing can be integrated
+            logger.debug("sample %d: dt %r <= 0 or not finite, skipped", self._count, dt)
+            return EstimateFlag.DROPPED
+        integrate = True
+        if dt > self._max_dt_s:
+            integrate = False
+            flags |= EstimateFlag.DROPPED
+            logger.debug("sample %d: dt %.6g s > %.6g s, not integrated", self._count, dt,
+                         self._max_dt_s)
+        elif dt > 1.5 * self.dt_s:
+            flags |= EstimateFlag.DROPPED
+        self._t_last = t
+        # ---- non-finite values: predict with the last finite rate, no correction
+        rates = [gx, gy, gz]
+        finite = True
+        for k in range(3):
+            if math.isfinite(rates[k]):
+                self._last_rate[k] = rates[k]
+            else:
+                rates[k] = self._last_rate[k]
+                finite = False
+        if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)):
+            finite = False
+        if not finite:
+            flags |= EstimateFlag.NAN
+        if not math.isfinite(yaw_rate):
+            yaw_rate = 0.0
+            flags |= EstimateFlag.NAN
+        correct = finite
+        lim_g, lim_a = self._gyro_limit, self._acc_limit
+        if (abs(rates[0]) >= lim_g or abs(rates[1]) >= lim_g or abs(rates[2]) >= lim_g
+                or abs(ax) >= lim_a or abs(ay) >= lim_a or abs(az) >= lim_a):
+            flags |= EstimateFlag.SATURATED
+            correct = False
+        # ---- first usable sample: start from the accelerometer's angles
+        roll_meas = pitch_meas = 0.0
+        if correct:
+            roll_meas = math.atan2(ay, az)
+            pitch_meas = math.atan2(-ax, math.hypot(ay, az))
+            if not self._initialised:
+                self._roll.set_angle(roll_meas)
+                self._pitch.set_angle(pitch_meas)
+                self._initialised = True
+        # ---- roll, pitch: eqs. (1)-(7)
+        roll, pitch = self._roll, self._pitch
+        if integrate:
+            roll.predict(rates[0], dt)
+            pitch.predict(rates[1], dt)
+        if correct:
+            roll.correct(roll_meas)
+            pitch.correct(pitch_meas)
+        if not (_is_spd(roll._p00, roll._p01, roll._p11)
+                and _is_spd(pitch._p00, pitch._p01, pitch._p11)):
+            roll.reset_covariance()
+            pitch.reset_covariance()
+            flags |= EstimateFlag.RESET
+            logger.warning("sample %d: estimator covariance not SPD, reset", self._count)
+        # ---- twist: d(twist)/dt = (gz - yaw_rate) - twist / tau, exact for a rate held over dt
+        if integrate:
+            tau = self.config.twist_leak_time_constant_s
+            decay = math.exp(-dt / tau)
+            self._twist = decay * self._twist + tau * (1.0 - decay) * (rates[2] - yaw_rate)
+        return flags
+
+
+def _check_batch(
+    t_s: np.ndarray,
+    gyro_radps: np.ndarray,
+    acc_mps2: np.ndarray,
+    base_yaw_rate_radps: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Validate and convert batch inputs to float arrays of shapes (N,), (N,3), (N,3), (N,)."""
+    t = np.asarray(t_s, dtype=float).reshape(-1)
+    gyro = np.asarray(gyro_radps, dtype=float)
+    acc = np.asarray(acc_mps2, dtype=float)
+    n = t.shape[0]
+    if gyro.shape != (n, 3) or acc.shape != (n, 3):
+        raise DanceMpcError(
+            f"estimate: expected t_s (N,), gyro (N, 3), acc (N, 3); got {t.shape}, "
+            f"{gyro.shape}, {acc.shape}"
+        )
+    if base_yaw_rate_radps is None:
+        yaw = np.zeros(n)
+    else:
+        yaw = np.asarray(base_yaw_rate_radps, dtype=float).reshape(-1)
+        if yaw.shape != (n,):
+            raise DanceMpcError(f"estimate: base_yaw_rate_radps must be ({n},), got {yaw.shape}")
+    return t, gyro, acc, yaw
+
+
+class Calibration:
+    """Eq. (10): the baseline is the mean of the first ``n_samples`` angle triples at rest.
+
+    Parameters
+    ----------
+    n_samples
+        N1, the number of still samples averaged.
+    """
+
+    def __init__(self, n_samples: int) -> None:
+        if int(n_samples) < 1:
+            raise DanceMpcError(f"Calibration: n_samples must be >= 1, got {n_samples!r}")
+        self.n_samples = int(n_samples)
+        self._sum = np.zeros(3)
+        self._count = 0
+        self._baseline: np.ndarray | None = None
+
+    def add(self, angles: np.ndarray) -> bool:
+        """Add one (roll, pitch, twist) triple [rad] (ignored once done); return :attr:`done`.
+
+        Non-finite triples are not counted.
+        """
+        if self._baseline is not None:
+            return True
+        angles = np.asarray(angles, dtype=float).reshape(3)
+        if not np.all(np.isfinite(angles)):
+            logger.debug("calibration: non-finite angles ignored")
+            return False
+        self._sum += angles
+        self._count += 1
+        if self._count >= self.n_samples:
+            self._baseline = self._sum / self._count
+        return self._baseline is not None
+
+    @property
+    def done(self) -> bool:
+        """True once ``n_samples`` triples have been averaged."""
+        return self._baseline is not None
+
+    @property
+    def count(self) -> int:
+        """Number of triples averaged so far."""
+        return self._count
+
+    @property
+    def baseline(self) -> np.ndarray:
+        """The baseline (roll0, pitch0, twist0) [rad].
+
+        Raises
+        ------
+        DanceMpcError
+            If calibration is not complete.
+        """
+        if self._baseline is None:
+            raise DanceMpcError(
+                f"calibration not complete: {self._count} of {self.n_samples} samples"
+            )
+        return self._baseline.copy()
+
+    def relative(self, angles: np.ndarray) -> np.ndarray:
+        """Angles relative to the baseline, ``angles - baseline`` [rad] (any shape (..., 3))."""
+        return np.asarray(angles, dtype=float) - self.baseline
+
+
+def deadband(relative_rad: np.ndarray, thresholds_rad: np.ndarray, mode: str = "zero") -> np.ndarray:
+    """Eq. (11): zero the components whose magnitude is within the jitter threshold.
+
+    Parameters
+    ----------
+    relative_rad
+        Relative angles (..., 3) [rad].
+    thresholds_rad
+        Thresholds p, q, m (3,) or broadcastable [rad], >= 0.
+    mode
+        ``"zero"``: ``x`` if ``|x| > p`` else 0 (the paper). ``"shrink"``: ``sign(x) (|x| - p)``
+        where ``|x| > p`` else 0 (continuous).
+    """
+    x = np.asarray(relative_rad, dtype=float)
+    p = np.asarray(thresholds_rad, dtype=float)
+    if np.any(p < 0.0):
+        raise DanceMpcError(f"deadband: thresholds must be >= 0, got {p!r}")
+    outside = np.abs(x) > p
+    if mode == "zero":
+        return np.where(outside, x, 0.0)
+    if mode == "shrink":
+        return np.where(outside, np.sign(x) * (np.abs(x) - p), 0.0)
+    raise DanceMpcError(f"deadband: mode must be 'zero' or 'shrink', got {mode!r}")

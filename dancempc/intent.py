@@ -1,0 +1,161 @@
+"""From relative torso angles to the human's force and the velocity they ask for.
+
+- :class:`ForceMap` -- eq. (12), the saturating angle-to-force map. Pitch maps to a force along
+  body x, roll to body y (a positive roll tilts the top toward -y, so ``fy = -map(roll)``), twist to
+  a torque about z.
+- :class:`IntentGate` -- the paper's state judgement as a small state machine per axis
+  (idle -> dwell -> active, with hysteresis): a sudden, short force does not start a robot at rest,
+  and a transient twist does not rotate it while it steps.
+- :class:`Admittance` -- eq. (13), ``F = M q'' + D q'`` per axis, discretised exactly at the control
+  period (zero-order hold on the force).
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import numpy as np
+
+from dancempc.config import AdmittanceConfig, ForceMapConfig, GateConfig
+
+__all__ = ["Admittance", "AxisState", "ForceMap", "IntentGate"]
+
+
+class ForceMap:
+    """Eq. (12): ``F = F_max (1 - exp(-|th| / th_c)) sign(th)``, ``|th|`` clipped to ``th_max``."""
+
+    def __init__(self, config: ForceMapConfig) -> None:
+        self.config = config
+        self._f_max = np.array([config.force_max_n, config.force_max_n, config.torque_max_nm])
+        self._theta_c = np.array([config.theta_c_rad, config.theta_c_rad, config.theta_c_twist_rad])
+
+    def force_body(self, relative_rad: np.ndarray) -> np.ndarray:
+        """Map (roll, pitch, twist) [rad] to (fx [N], fy [N], tz [N m]) in the body frame."""
+        roll, pitch, twist = np.asarray(relative_rad, dtype=float)
+        per_axis = self.axis_force(np.array([pitch, -roll, twist]))
+        return per_axis
+
+    def axis_force(self, theta_rad: np.ndarray) -> np.ndarray:
+        """Apply eq. (12) to the angles driving (fx, fy, tz)."""
+        magnitude = np.minimum(np.abs(theta_rad), self.config.theta_max_rad)
+        return self._f_max * -np.expm1(-magnitude / self._theta_c) * np.sign(theta_rad)
+
+
+class AxisState(IntEnum):
+    """State of one axis of the gate."""
+
+    IDLE = 0
+    DWELL = 1
+    ACTIVE = 2
+
+
+class IntentGate:
+    """State judgement: a force is accepted only after it has lasted a dwell time.
+
+    Per axis (x, y, twist): IDLE until ``|F|`` reaches the on-threshold, then DWELL; ACTIVE once the
+    force has stayed above the on-threshold for the dwell time; back to IDLE when it falls below the
+    off-threshold (hysteresis). The dwell is ``dwell_static_s`` when the robot is static (desired
+    speed below ``static_speed_mps`` and no axis active), else ``dwell_moving_s`` for x and y and
+    ``dwell_twist_s`` for twist.
+    """
+
+    def __init__(self, config: GateConfig) -> None:
+        self.config = config
+        self._on = np.array([config.on_force_n, config.on_force_n, config.on_torque_nm])
+        self._off = np.array([config.off_force_n, config.off_force_n, config.off_torque_nm])
+        self.reset()
+
+    def reset(self) -> None:
+        """All axes idle."""
+        self._state = np.full(3, AxisState.IDLE, dtype=int)
+        self._dwell_s = np.zeros(3)
+
+    @property
+    def states(self) -> np.ndarray:
+        """Per-axis :class:`AxisState` values."""
+        return self._state.copy()
+
+    @property
+    def active(self) -> np.ndarray:
+        """Per-axis boolean: force accepted."""
+        return self._state == AxisState.ACTIVE
+
+    def update(
+        self, force_body: np.ndarray, desired_speed_mps: float, dt_s: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Advance one tick; return (accepted force, active flags).
+
+        Parameters
+        ----------
+        force_body
+            Estimated (fx [N], fy [N], tz [N m]).
+        desired_speed_mps
+            Speed of the music-timed reference now [m/s].
+        dt_s
+            Control period [s].
+        """
+        cfg = self.config
+        magnitude = np.abs(np.asarray(force_body, dtype=float))
+        static = desired_speed_mps < cfg.static_speed_mps and not np.any(self.active)
+        dwell = (
+            np.full(3, cfg.dwell_static_s)
+            if static
+            else np.array([cfg.dwell_moving_s, cfg.dwell_moving_s, cfg.dwell_twist_s])
+        )
+        for axis in range(3):
+            state = self._state[axis]
+            if state == AxisState.ACTIVE:
+                if magnitude[axis] < self._off[axis]:
+                    self._state[axis] = AxisState.IDLE
+            elif magnitude[axis] >= self._on[axis]:
+                if state == AxisState.IDLE:
+                    self._state[axis] = AxisState.DWELL
+                    self._dwell_s[axis] = 0.0
+                self._dwell_s[axis] += dt_s
+                if self._dwell_s[axis] >= dwell[axis] - 1e-12:
+                    self._state[axis] = AxisState.ACTIVE
+            else:
+                self._state[axis] = AxisState.IDLE
+                self._dwell_s[axis] = 0.0
+        active = self.active
+        return np.where(active, force_body, 0.0), active
+
+
+class Admittance:
+    """Eq. (13) per axis: ``F = M q'' + D q'``; state is the human velocity ``q_h'``.
+
+    Exact discretisation at period dt for a force held constant over the period::
+
+        v+ = a v + (1 - a) F / D,   a = exp(-D dt / M)
+    """
+
+    def __init__(self, config: AdmittanceConfig, dt_s: float) -> None:
+        self.config = config
+        self.dt_s = dt_s
+        mass = np.array([config.mass_kg, config.mass_kg, config.inertia_kgm2])
+        self.damping = np.array(
+            [config.damping_ns_per_m, config.damping_ns_per_m, config.damping_nms_per_rad]
+        )
+        self.time_constant_s = mass / self.damping
+        self._a = np.exp(-dt_s / self.time_constant_s)
+        self._velocity = np.zeros(3)
+
+    def reset(self) -> None:
+        """Human velocity back to zero."""
+        self._velocity = np.zeros(3)
+
+    @property
+    def velocity_body(self) -> np.ndarray:
+        """Current human velocity (vx [m/s], vy [m/s], omega [rad/s]), body frame."""
+        return self._velocity.copy()
+
+    def step(self, force_body: np.ndarray) -> np.ndarray:
+        """Advance one period under ``force_body``; return the new human velocity."""
+        force = np.asarray(force_body, dtype=float)
+        self._velocity = self._a * self._velocity + (1.0 - self._a) * force / self.damping
+        return self._velocity.copy()
+
+    def steady_velocity(self, force_body: np.ndarray) -> np.ndarray:
+        """Velocity the admittance settles at under a constant force: F / D."""
+        return np.asarray(force_body, dtype=float) / self.damping
+

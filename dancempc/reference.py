@@ -1,0 +1,185 @@
+"""The music-timed desired path: a step library, routine timing from the tempo, and a spline.
+
+A step is a list of waypoints ``(x [m], y [m], theta [rad])`` in the step's own frame (x forward,
+y left, starting at the origin facing +x). A routine chains steps: each one starts at the pose where
+the previous ended, rotated into its heading. The waypoints of a step are evenly spaced in time over
+its duration (``beats * 60 / tempo_bpm`` or ``duration_s``), and x(t), y(t), theta(t) are each one
+cubic spline through all waypoints (eq. 9; parametrising by time gives the timing law directly),
+clamped to zero velocity at the start and the end of the routine.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from dancempc.config import ReferenceConfig
+from dancempc.errors import ConfigError
+
+__all__ = ["STEP_LIBRARY", "Reference", "build_reference"]
+
+log = logging.getLogger(__name__)
+
+_CCL = np.array(
+    [
+        [0.00, 0.00, 0.0],
+        [0.30, 0.04, 0.0],
+        [0.60, 0.22, 0.0],
+        [0.76, 0.48, 0.0],
+        [0.80, 0.60, 0.0],
+    ]
+)
+_NATURAL_TURN = np.array(
+    [
+        [0.00, 0.00, 0.0],
+        [0.30, -0.05, -0.35],
+        [0.50, -0.25, -0.95],
+        [0.55, -0.45, -1.571],
+    ]
+)
+_WHISK = np.array([[0.0, 0.0, 0.0], [0.15, 0.20, 0.0], [0.25, 0.35, 0.0]])
+_CHASSE = np.array([[0.0, 0.0, 0.0], [0.10, -0.20, 0.0], [0.20, -0.45, 0.0]])
+_BACK = np.array([[0.0, 0.0, 0.0], [-0.25, 0.05, 0.0], [-0.45, 0.0, 0.0]])
+
+
+def _mirror(points: np.ndarray) -> np.ndarray:
+    out = points.copy()
+    out[:, 1] *= -1.0
+    out[:, 2] *= -1.0
+    return out
+
+
+STEP_LIBRARY: dict[str, np.ndarray] = {
+    "CCL": _CCL,
+    "CCR": _mirror(_CCL),
+    "NT": _NATURAL_TURN,
+    "RT": _mirror(_NATURAL_TURN),
+    "WHISK": _WHISK,
+    "CHASSE": _CHASSE,
+    "BACK": _BACK,
+}
+"""Waypoints of each figure in its own frame: closed changes left/right (about 0.8 m forward,
+0.6 m sideways, the paper's Fig. 4), natural and reverse quarter turns, whisk, chasse, back step."""
+
+
+def _compose(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    out = np.empty_like(local)
+    out[:, 0] = pose[0] + c * local[:, 0] - s * local[:, 1]
+    out[:, 1] = pose[1] + s * local[:, 0] + c * local[:, 1]
+    out[:, 2] = pose[2] + local[:, 2]
+    return out
+
+
+class Reference:
+    """A cubic-spline reference through timed waypoints.
+
+    Parameters
+    ----------
+    waypoints
+        (M, 3) poses x [m], y [m], theta [rad] (theta unwrapped).
+    times_s
+        (M,) strictly increasing times [s], starting at 0.
+    step_end_times_s
+        Times at which each step ends (on a beat) [s].
+    beat_period_s
+        Period of one beat [s].
+    """
+
+    def __init__(
+        self,
+        waypoints: np.ndarray,
+        times_s: np.ndarray,
+        step_end_times_s: np.ndarray,
+        beat_period_s: float,
+    ) -> None:
+        self.waypoints = np.asarray(waypoints, dtype=float)
+        self.waypoint_times_s = np.asarray(times_s, dtype=float)
+        self.step_end_times_s = np.asarray(step_end_times_s, dtype=float)
+        self.beat_period_s = float(beat_period_s)
+        self._spline = CubicSpline(self.waypoint_times_s, self.waypoints, axis=0, bc_type="clamped")
+        self._d1 = self._spline.derivative(1)
+        self._d2 = self._spline.derivative(2)
+        self.duration_s = float(self.waypoint_times_s[-1])
+
+    @property
+    def start_pose(self) -> np.ndarray:
+        """Pose at t = 0."""
+        return self.waypoints[0].copy()
+
+    @property
+    def end_pose(self) -> np.ndarray:
+        """Pose at the end of the routine."""
+        return self.waypoints[-1].copy()
+
+    def _clip(self, t_s: float | np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(t_s, dtype=float), 0.0, self.duration_s)
+
+    def _inside(self, t_s: float | np.ndarray) -> np.ndarray:
+        t = np.asarray(t_s, dtype=float)
+        return (t >= 0.0) & (t <= self.duration_s)
+
+    def pose(self, t_s: float | np.ndarray) -> np.ndarray:
+        """Desired pose at time(s) t [s]: (3,) or (N, 3); held at the ends outside the routine."""
+        return np.asarray(self._spline(self._clip(t_s)))
+
+    def velocity(self, t_s: float | np.ndarray) -> np.ndarray:
+        """Desired world-frame velocity (vx, vy, omega); zero outside the routine."""
+        v = np.asarray(self._d1(self._clip(t_s)))
+        inside = self._inside(t_s)
+        return v * (inside[..., None] if v.ndim > 1 else inside)
+
+    def acceleration(self, t_s: float | np.ndarray) -> np.ndarray:
+        """Desired world-frame acceleration; zero outside the routine."""
+        a = np.asarray(self._d2(self._clip(t_s)))
+        inside = self._inside(t_s)
+        return a * (inside[..., None] if a.ndim > 1 else inside)
+
+    def mean_velocity(self, t0_s: float, t1_s: float) -> np.ndarray:
+        """Exact mean velocity over [t0, t1]: (pose(t1) - pose(t0)) / (t1 - t0)."""
+        return (self.pose(t1_s) - self.pose(t0_s)) / (t1_s - t0_s)
+
+    def waypoint_index(self, t_s: float) -> int:
+        """Index of the last waypoint reached at time t."""
+        return int(np.searchsorted(self.waypoint_times_s, t_s, side="right") - 1)
+
+
+def build_reference(config: ReferenceConfig) -> Reference:
+    """Build the routine's reference from the step library and the tempo.
+
+    Raises
+    ------
+    ConfigError
+        If a step is not in :data:`STEP_LIBRARY`.
+    """
+    beat_s = 60.0 / config.tempo_bpm
+    pose = np.array(config.start_pose, dtype=float)
+    points = [pose[None, :]]
+    times = [np.zeros(1)]
+    ends = []
+    t0 = 0.0
+    for i, spec in enumerate(config.routine):
+        name = spec.step.upper()
+        if name not in STEP_LIBRARY:
+            raise ConfigError(
+                [(f"reference.routine.{i}.step", spec.step, f"one of {sorted(STEP_LIBRARY)}")]
+            )
+        local = STEP_LIBRARY[name] * np.array([spec.scale, spec.scale, 1.0])
+        duration = (
+            spec.duration_s
+            if spec.duration_s is not None
+            else (spec.beats or config.beats_per_step) * beat_s
+        )
+        world = _compose(pose, local)
+        n = len(local) - 1
+        points.append(world[1:])
+        times.append(t0 + duration * np.arange(1, n + 1) / n)
+        t0 += duration
+        ends.append(t0)
+        pose = world[-1].copy()
+    reference = Reference(np.vstack(points), np.concatenate(times), np.array(ends), beat_s)
+    log.debug("reference: %d waypoints over %.2f s", len(reference.waypoints), t0)
+    return reference
