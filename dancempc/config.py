@@ -266,13 +266,21 @@ class EstimatorConfig(_Model):
     """The paper's per-axis Kalman filter (eqs. 1-7), calibration (10) and dead-band (11)."""
 
     kind: Literal["paper", "robust"] = "paper"
-    q_angle: PosFloat = Field(1e-6, description="process noise of the angle [rad^2] per sample")
+    q_angle: PosFloat = Field(1e-7, description="process noise of the angle [rad^2] per sample")
     q_gyro_bias: PosFloat = Field(3e-9, description="process noise of the bias [(rad/s)^2]")
     r_angle: PosFloat = Field(3e-4, description="accelerometer angle noise [rad^2]")
     twist_leak_time_constant_s: PosFloat = Field(1.0, description="twist channel leak [s]")
     calibration_samples: Annotated[int, Field(ge=1)] = Field(200, description="N1 of eq. (10)")
     self_motion_compensation: bool = False
     deadband: DeadbandConfig = DeadbandConfig()
+    initial_bias_std_radps: PosFloat = Field(0.01, description="prior std of the gyro bias")
+    max_dt_factor: PosFloat = Field(5.0, description="dt above this x nominal: not integrated")
+    saturation_gyro_radps: PosFloat = Field(
+        0.999 * 2000.0 * math.pi / 180.0, description="|gyro| at or above: saturated [rad/s]"
+    )
+    saturation_acc_mps2: PosFloat = Field(
+        0.999 * 16.0 * 9.80665, description="|acc| at or above: saturated [m/s^2]"
+    )
 
 
 class ForceMapConfig(_Model):

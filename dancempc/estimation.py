@@ -11,6 +11,10 @@ Axis conventions (used everywhere in dancempc)
   ``R = Rz(twist) Ry(pitch) Rx(roll)``).
 - Angles are radians, rates rad/s, times s, specific force m/s^2.
 
+With ``config.self_motion_compensation`` the base's known acceleration in the body frame
+(``ImuSample.base_accel_body_mps2``) is subtracted from the specific force before the accelerometer
+angles are computed: without it, a base acceleration of 0.04 m/s^2 already reads as 0.004 rad.
+
 The filter (DESIGN section 3, eqs. 1-7)
 ---------------------------------------
 Per axis the state is ``X = [angle, gyro bias]``, with ``A = [[1, -dt], [0, 1]]``,
@@ -32,9 +36,10 @@ Each sample gets :class:`EstimateFlag` bits:
 - ``NAN``: a non-finite gyro or accelerometer value; the sample is predicted only, with the last
   finite rate of that axis, and not corrected.
 - ``DROPPED``: the interval since the last integrated sample is ``<= 0`` or more than
-  ``config.max_dt_factor`` times the nominal period: the gyro is not integrated over it. (``dt <= 0``
-  skips the sample altogether; a long gap still lets the accelerometer correct.) It is also set when
-  ``dt`` exceeds 1.5 nominal periods (samples were lost), in which case the true ``dt`` is used.
+  ``config.max_dt_factor`` times the nominal period: the gyro is not integrated over it
+  (``dt <= 0`` skips the sample altogether; after a long gap the accelerometer still corrects).
+  It is also set when ``dt`` exceeds 1.5 nominal periods (samples were lost); the true ``dt`` is
+  then used.
 - ``SATURATED``: an axis at or beyond the configured range; the accelerometer correction is
   skipped for that sample.
 - ``RESET``: a covariance was not finite symmetric positive definite and was reset to its prior.
@@ -125,8 +130,12 @@ class AxisKalman:
         bias0_radps: float = 0.0,
         p0: np.ndarray | None = None,
     ) -> None:
-        for name, value in (("dt_s", dt_s), ("q_angle", q_angle), ("q_bias", q_bias),
-                            ("r_angle", r_angle)):
+        for name, value in (
+            ("dt_s", dt_s),
+            ("q_angle", q_angle),
+            ("q_bias", q_bias),
+            ("r_angle", r_angle),
+        ):
             if not (math.isfinite(value) and value > 0.0):
                 raise DanceMpcError(f"AxisKalman: {name} must be finite and > 0, got {value!r}")
         self.dt_s = float(dt_s)
@@ -318,10 +327,16 @@ class AttitudeEstimator:
         """Process one sample; return (roll, pitch, twist) [rad]."""
         g = sample.gyro_radps
         a = sample.acc_mps2
+        if self.config.self_motion_compensation:
+            a = np.asarray(a, dtype=float) - sample.base_accel_body_mps2
         self._flags = self._step(
             float(sample.t_s),
-            float(g[0]), float(g[1]), float(g[2]),
-            float(a[0]), float(a[1]), float(a[2]),
+            float(g[0]),
+            float(g[1]),
+            float(g[2]),
+            float(a[0]),
+            float(a[1]),
+            float(a[2]),
             float(sample.base_yaw_rate_radps),
         )
         return self.angles_rad
@@ -354,16 +369,24 @@ class AttitudeEstimator:
         gyro_radps: np.ndarray,
         acc_mps2: np.ndarray,
         base_yaw_rate_radps: np.ndarray | None = None,
+        base_accel_body_mps2: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Like :meth:`estimate`, also returning the per-sample flags (N,) as integers."""
+        """Like :meth:`estimate`, also returning the per-sample flags (N,) as integers.
+
+        ``base_accel_body_mps2`` (N, 3) [m/s^2] is subtracted from the specific force when
+        ``config.self_motion_compensation`` is set (as :meth:`update` does with the sample's).
+        """
         t, gyro, acc, yaw = _check_batch(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)
+        if base_accel_body_mps2 is not None and self.config.self_motion_compensation:
+            acc = acc - np.asarray(base_accel_body_mps2, dtype=float).reshape(acc.shape)
         n = t.shape[0]
         out = np.empty((n, 3))
         flags = np.zeros(n, dtype=np.int64)
         step = self._step
         roll, pitch = self._roll, self._pitch
-        for i, (ti, g, a, w) in enumerate(zip(t.tolist(), gyro.tolist(), acc.tolist(),
-                                             yaw.tolist(), strict=True)):
+        for i, (ti, g, a, w) in enumerate(
+            zip(t.tolist(), gyro.tolist(), acc.tolist(), yaw.tolist(), strict=True)
+        ):
             flags[i] = step(ti, g[0], g[1], g[2], a[0], a[1], a[2], w)
             out[i, 0] = roll._angle
             out[i, 1] = pitch._angle
@@ -373,7 +396,14 @@ class AttitudeEstimator:
         return out, flags
 
     def _step(
-        self, t: float, gx: float, gy: float, gz: float, ax: float, ay: float, az: float,
+        self,
+        t: float,
+        gx: float,
+        gy: float,
+        gz: float,
+        ax: float,
+        ay: float,
+        az: float,
         yaw_rate: float,
     ) -> EstimateFlag:
         """One sample of the estimator, shared by :meth:`update` and :meth:`estimate`."""
@@ -392,8 +422,9 @@ class AttitudeEstimator:
         if dt > self._max_dt_s:
             integrate = False
             flags |= EstimateFlag.DROPPED
-            logger.debug("sample %d: dt %.6g s > %.6g s, not integrated", self._count, dt,
-                         self._max_dt_s)
+            logger.debug(
+                "sample %d: dt %.6g s > %.6g s, not integrated", self._count, dt, self._max_dt_s
+            )
         elif dt > 1.5 * self.dt_s:
             flags |= EstimateFlag.DROPPED
         self._t_last = t
@@ -415,8 +446,14 @@ class AttitudeEstimator:
             flags |= EstimateFlag.NAN
         correct = finite
         lim_g, lim_a = self._gyro_limit, self._acc_limit
-        if (abs(rates[0]) >= lim_g or abs(rates[1]) >= lim_g or abs(rates[2]) >= lim_g
-                or abs(ax) >= lim_a or abs(ay) >= lim_a or abs(az) >= lim_a):
+        if (
+            abs(rates[0]) >= lim_g
+            or abs(rates[1]) >= lim_g
+            or abs(rates[2]) >= lim_g
+            or abs(ax) >= lim_a
+            or abs(ay) >= lim_a
+            or abs(az) >= lim_a
+        ):
             flags |= EstimateFlag.SATURATED
             correct = False
         # ---- first usable sample: start from the accelerometer's angles
@@ -436,8 +473,9 @@ class AttitudeEstimator:
         if correct:
             roll.correct(roll_meas)
             pitch.correct(pitch_meas)
-        if not (_is_spd(roll._p00, roll._p01, roll._p11)
-                and _is_spd(pitch._p00, pitch._p01, pitch._p11)):
+        if not (
+            _is_spd(roll._p00, roll._p01, roll._p11) and _is_spd(pitch._p00, pitch._p01, pitch._p11)
+        ):
             roll.reset_covariance()
             pitch.reset_covariance()
             flags |= EstimateFlag.RESET
@@ -539,7 +577,9 @@ class Calibration:
         return np.asarray(angles, dtype=float) - self.baseline
 
 
-def deadband(relative_rad: np.ndarray, thresholds_rad: np.ndarray, mode: str = "zero") -> np.ndarray:
+def deadband(
+    relative_rad: np.ndarray, thresholds_rad: np.ndarray, mode: str = "zero"
+) -> np.ndarray:
     """Eq. (11): zero the components whose magnitude is within the jitter threshold.
 
     Parameters
