@@ -352,7 +352,10 @@ class MpcConfig(_Model):
     w_jerk: NonNegFloat = 0.01
     w_tilt: NonNegFloat = 0.0
     w_terminal: NonNegFloat = 80.0
-    w_slack: PosFloat = 1000.0
+    w_slack: PosFloat = Field(1000.0, description="L1 weight of the soft-constraint slacks")
+    w_slack_quadratic: PosFloat = Field(
+        1.0, description="small quadratic slack weight: every backend sees a strictly convex QP"
+    )
     speed_limit_mps: PosFloat = Field(0.8, description="normal body speed limit [m/s]")
     reduced_speed_mps: PosFloat = Field(0.25, description="reduced speed near a person [m/s]")
     yaw_rate_limit_radps: PosFloat = 2.0
@@ -362,7 +365,20 @@ class MpcConfig(_Model):
     )
     recovery_time_constant_s: NonNegFloat = Field(0.6, description="0 = keep offset for ever")
     torso_model: bool = False
-    max_fallback_ticks: Annotated[int, Field(ge=0)] = 3
+    max_fallback_ticks: Annotated[int, Field(ge=0)] = Field(
+        3, description="ticks on the shifted previous plan before braking"
+    )
+    heading_linearisation: Literal["auto", "plan", "reference", "frozen"] = Field(
+        "auto",
+        description="heading at which the wheel rows of stages 1..N-1 are linearised: the "
+        "previous plan, the shifted reference, or the current heading (constant QP matrices); "
+        "auto = frozen for daqp (its matrix update costs ~1 ms), plan otherwise",
+    )
+    velocity_state: Literal["command", "measured"] = Field(
+        "command",
+        description="initial velocity of the prediction: the previous command (the base is "
+        "velocity controlled) or the measured velocity",
+    )
 
     @field_validator("floor")
     @classmethod
@@ -403,6 +419,9 @@ class SolverConfig(_Model):
     backend: Literal["osqp", "daqp", "casadi-osqp", "casadi-qpoases", "casadi-hpipm"] = "osqp"
     osqp: OsqpSettings = OsqpSettings()
     time_budget_s: PosFloat = Field(0.015, description="a solve slower than this is late [s]")
+    daqp_iter_limit: Annotated[int, Field(ge=1)] = Field(
+        1000, description="DAQP active-set iteration limit"
+    )
 
 
 class SafetyConfig(_Model):
@@ -487,7 +506,7 @@ class ExperimentConfig(_Model):
         return (bases[0] / candidate).resolve()
 
     def with_updates(self, updates: dict[str, Any]) -> ExperimentConfig:
-        """Return a validated copy with dotted-key updates applied, e.g. ``{"corrector.mode": "mpc"}``."""
+        """Return a validated copy with dotted-key updates, e.g. ``{"corrector.mode": "mpc"}``."""
         data = self.model_dump(mode="python")
         for key, value in updates.items():
             set_path(data, key, value)
@@ -584,7 +603,9 @@ def _problems(error: ValidationError) -> list[tuple[str, Any, str]]:
     return problems
 
 
-def load_dict(data: Any, source: str | None = None, base_dir: str | None = None) -> ExperimentConfig:
+def load_dict(
+    data: Any, source: str | None = None, base_dir: str | None = None
+) -> ExperimentConfig:
     """Validate a mapping into an :class:`ExperimentConfig`.
 
     Raises

@@ -37,9 +37,7 @@ class ScriptedHuman:
         self._directions = []
         for w in self.windows:
             norm = math.hypot(*w.direction)
-            self._directions.append(
-                np.array(w.direction) / norm if norm > 0.0 else np.zeros(2)
-            )
+            self._directions.append(np.array(w.direction) / norm if norm > 0.0 else np.zeros(2))
 
     def force_body(self, t_s: float, state: PlantState) -> np.ndarray:
         """Handle force (fx, fy, tz) at time t."""

@@ -158,4 +158,3 @@ class Admittance:
     def steady_velocity(self, force_body: np.ndarray) -> np.ndarray:
         """Velocity the admittance settles at under a constant force: F / D."""
         return np.asarray(force_body, dtype=float) / self.damping
-

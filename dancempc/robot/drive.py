@@ -112,6 +112,12 @@ class Drive:
 class MotorModel:
     """Wheel motors: first-order response to a wheel-speed command, with speed and accel limits.
 
+    Each step the command is saturated to the speed limit (the whole vector scaled, so the
+    direction of motion is kept; NaN or infinite commands count as 0), the first-order lag
+    ``tau dw/dt = w_cmd - w`` is solved exactly over the step, the change is scaled so no wheel
+    accelerates faster than the limit, and the result is saturated again. So, whatever the command,
+    ``|w| <= wheel_speed_limit_radps`` and ``|dw/dt| <= wheel_accel_limit_radps2`` hold exactly.
+
     Parameters
     ----------
     drive
@@ -120,46 +126,79 @@ class MotorModel:
 
     def __init__(self, drive: Drive) -> None:
         self.drive = drive
-        self._speeds = np.zeros(drive.n_wheels)
-        self._accels = np.zeros(drive.n_wheels)
+        self._speeds = [0.0] * drive.n_wheels
+        self._accels = [0.0] * drive.n_wheels
+        self._speed_limit = float(drive.wheel_speed_limit_radps)
+        self._accel_limit = float(drive.wheel_accel_limit_radps2)
+        self._tau = float(drive.config.motor_time_constant_s)
+        self._gain_dt = -1.0
+        self._gain = 1.0
 
     @property
     def speeds_radps(self) -> np.ndarray:
         """Current wheel speeds [rad/s]."""
-        return self._speeds.copy()
+        return np.array(self._speeds)
 
     @property
     def accels_radps2(self) -> np.ndarray:
         """Wheel accelerations over the last step [rad/s^2]."""
-        return self._accels.copy()
+        return np.array(self._accels)
 
     def reset(self, speeds_radps: np.ndarray | None = None) -> None:
         """Set the wheel speeds (default: at rest), saturated to the limit."""
-        self._speeds = (
-            np.zeros(self.drive.n_wheels)
-            if speeds_radps is None
-            else self.saturate_speed(np.asarray(speeds_radps, dtype=float))
-        )
-        self._accels = np.zeros(self.drive.n_wheels)
+        n = self.drive.n_wheels
+        if speeds_radps is None:
+            self._speeds = [0.0] * n
+        else:
+            self._speeds = self.saturate_speed(np.asarray(speeds_radps, dtype=float)).tolist()
+        self._accels = [0.0] * n
 
     def saturate_speed(self, speeds_radps: np.ndarray) -> np.ndarray:
         """Scale a wheel-speed vector so no wheel exceeds the limit; NaN/inf become 0."""
         speeds = np.where(np.isfinite(speeds_radps), speeds_radps, 0.0)
         peak = float(np.max(np.abs(speeds))) if speeds.size else 0.0
-        limit = self.drive.wheel_speed_limit_radps
+        limit = self._speed_limit
         return speeds * (limit / peak) if peak > limit else speeds
 
     def step(self, cmd_speeds_radps: np.ndarray, dt_s: float) -> np.ndarray:
-        """Advance the motors by ``dt_s`` [s] toward a command; return the new wheel speeds."""
-        target = self.saturate_speed(np.asarray(cmd_speeds_radps, dtype=float))
-        tau = self.drive.config.motor_time_constant_s
-        gain = 1.0 if tau <= 0.0 else -math.expm1(-dt_s / tau)
-        delta = gain * (target - self._speeds)
-        a_max = self.drive.wheel_accel_limit_radps2 * dt_s
-        peak = float(np.max(np.abs(delta)))
+        """Advance the motors by ``dt_s`` [s] toward a command; return the new wheel speeds.
+
+        Raises
+        ------
+        ValueError
+            If ``dt_s`` is not a positive finite number.
+        """
+        return np.array(self.step_list(np.asarray(cmd_speeds_radps, dtype=float).tolist(), dt_s))
+
+    def step_list(self, cmd_speeds_radps: list[float], dt_s: float) -> list[float]:
+        """:meth:`step` on plain lists (the plant's inner loop: no numpy temporaries)."""
+        if dt_s != self._gain_dt:
+            if not (dt_s > 0.0 and math.isfinite(dt_s)):
+                raise ValueError(f"dt_s must be a positive finite time step [s], got {dt_s!r}")
+            self._gain = 1.0 if self._tau <= 0.0 else -math.expm1(-dt_s / self._tau)
+            self._gain_dt = dt_s
+        limit = self._speed_limit
+        cmd = cmd_speeds_radps
+        if not math.isfinite(sum(cmd)):
+            cmd = [c if math.isfinite(c) else 0.0 for c in cmd]
+        peak = max(map(abs, cmd))
+        if peak > limit:
+            scale = limit / peak
+            cmd = [c * scale for c in cmd]
+        old = self._speeds
+        gain = self._gain
+        delta = [gain * (c - w) for c, w in zip(cmd, old)]  # noqa: B905 - same length
+        peak = max(map(abs, delta))
+        a_max = self._accel_limit * dt_s
         if peak > a_max:
-            delta *= a_max / peak
-        new = self.saturate_speed(self._speeds + delta)
-        self._accels = (new - self._speeds) / dt_s
+            scale = a_max / peak
+            delta = [x * scale for x in delta]
+        new = [w + x for w, x in zip(old, delta)]  # noqa: B905 - same length
+        peak = max(map(abs, new))
+        if peak > limit:
+            scale = limit / peak
+            new = [w * scale for w in new]
+        inv_dt = 1.0 / dt_s
+        self._accels = [(w - w0) * inv_dt for w, w0 in zip(new, old)]  # noqa: B905
         self._speeds = new
-        return new.copy()
+        return new

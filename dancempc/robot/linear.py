@@ -61,8 +61,11 @@ class LinearPlant:
         mgl = p.torso_mass_kg * GRAVITY_MPS2 * p.com_height_m
         ml = p.torso_mass_kg * p.com_height_m
         self.effective_stiffness = np.array(
-            [p.stiffness_nm_per_rad[0] - mgl, p.stiffness_nm_per_rad[1] - mgl,
-             p.stiffness_nm_per_rad[2]]
+            [
+                p.stiffness_nm_per_rad[0] - mgl,
+                p.stiffness_nm_per_rad[1] - mgl,
+                p.stiffness_nm_per_rad[2],
+            ]
         )
         if np.any(self.effective_stiffness <= 0.0):
             raise ValueError(
@@ -78,8 +81,13 @@ class LinearPlant:
         )
         for axis in range(3):
             a_c = np.array(
-                [[0.0, 1.0], [-self.effective_stiffness[axis] / inertia[axis],
-                              -p.damping_nms_per_rad[axis] / inertia[axis]]]
+                [
+                    [0.0, 1.0],
+                    [
+                        -self.effective_stiffness[axis] / inertia[axis],
+                        -p.damping_nms_per_rad[axis] / inertia[axis],
+                    ],
+                ]
             )
             b_c = np.array([[0.0], [1.0 / inertia[axis]]])
             ad, bd = _zoh(a_c, b_c, self.dt_s)
@@ -88,6 +96,30 @@ class LinearPlant:
         self._inertia = inertia
         self._params = p
         self.reset(np.zeros(3))
+
+    def linearize(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Continuous-time torso model ``x' = A x + B_accel a + B_force f`` about upright.
+
+        States: (roll, pitch, twist) [rad] and their rates [rad/s]. Inputs: the base's body-frame
+        acceleration (ax [m/s^2], ay [m/s^2], alpha [rad/s^2]) and the handle force (fx [N],
+        fy [N], tz [N m]).
+        """
+        p = self._params
+        inv_i = 1.0 / self._inertia
+        a = np.zeros((6, 6))
+        a[:3, 3:] = np.eye(3)
+        a[3:, :3] = np.diag(-self.effective_stiffness * inv_i)
+        a[3:, 3:] = np.diag(-np.array(p.damping_nms_per_rad) * inv_i)
+        ml = p.torso_mass_kg * p.com_height_m
+        b_accel = np.zeros((6, 3))
+        b_accel[3, 1] = ml * inv_i[0]  # roll <- +m l ay
+        b_accel[4, 0] = -ml * inv_i[1]  # pitch <- -m l ax
+        b_accel[5, 2] = -self._inertia[2] * inv_i[2]  # twist <- -I alpha
+        b_force = np.zeros((6, 3))
+        b_force[3, 1] = -p.handle_height_m * inv_i[0]  # roll <- -h fy
+        b_force[4, 0] = p.handle_height_m * inv_i[1]  # pitch <- +h fx
+        b_force[5, 2] = inv_i[2]
+        return a, b_accel, b_force
 
     # ------------------------------------------------------------------ Plant protocol
 
@@ -173,14 +205,11 @@ class LinearPlant:
         h = p.imu_height_m
         # Acceleration of the IMU point in the base's level frame, plus gravity (specific force).
         f_level = np.array(
-            [acc_body[0] + h * self._tilt_acc[1], acc_body[1] - h * self._tilt_acc[0],
-             GRAVITY_MPS2]
+            [acc_body[0] + h * self._tilt_acc[1], acc_body[1] - h * self._tilt_acc[0], GRAVITY_MPS2]
         )
         cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
         # Torso orientation in the level frame: Ry(pitch) @ Rx(roll); the IMU sees R^T f.
-        rot = np.array(
-            [[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]]
-        )
+        rot = np.array([[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]])
         acc_imu = rot.T @ f_level
         gyro = np.array([roll_rate, pitch_rate, self._vel[2] + twist_rate])
         return self.imu.measure(

@@ -1,0 +1,238 @@
+"""Command line: ``dancempc run | compare | tune | estimate | plot``.
+
+Exit codes: 0 success, 2 bad input (config, path, arguments), 1 an unexpected failure.
+Only this module prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from dancempc.errors import DanceMpcError
+
+__all__ = ["main"]
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_BAD_INPUT = 2
+
+SUMMARY_KEYS = (
+    "force_rms_n",
+    "force_peak_n",
+    "impulse_ns",
+    "effort_j",
+    "track_rms_m",
+    "track_final_m",
+    "compliance_m_per_ns",
+    "wheel_speed_ratio_max",
+    "accel_ratio_max",
+    "limit_violation_ticks",
+    "jerk_rms_mps3",
+    "beat_lag_s",
+    "solve_time_median_s",
+    "solve_time_p99_s",
+    "fallbacks",
+)
+
+
+def _fail(message: str) -> int:
+    print(f"dancempc: error: {message}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def _progress_bar(desc: str) -> tuple[Callable[[int, int], None], Callable[[], None]]:
+    from tqdm import tqdm
+
+    bar: dict[str, Any] = {}
+
+    def update(done: int, total: int) -> None:
+        if "bar" not in bar:
+            bar["bar"] = tqdm(total=total, desc=desc, unit="tick", leave=False, file=sys.stderr)
+        bar["bar"].n = done
+        bar["bar"].refresh()
+
+    def close() -> None:
+        if "bar" in bar:
+            bar["bar"].close()
+
+    return update, close
+
+
+def _format_value(value: Any) -> str:
+    if isinstance(value, bool) or value is None:
+        return str(value)
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def format_table(columns: dict[str, dict[str, Any]], keys: Sequence[str] = SUMMARY_KEYS) -> str:
+    """An aligned text table: one row per metric, one column per mode."""
+    names = list(columns)
+    width = max(len(k) for k in keys)
+    cells = {n: [_format_value(columns[n].get(k)) for k in keys] for n in names}
+    col_w = {n: max(len(n), *(len(c) for c in cells[n])) for n in names}
+    lines = ["metric".ljust(width) + "  " + "  ".join(n.rjust(col_w[n]) for n in names)]
+    lines.append("-" * len(lines[0]))
+    for i, key in enumerate(keys):
+        lines.append(
+            key.ljust(width) + "  " + "  ".join(cells[n][i].rjust(col_w[n]) for n in names)
+        )
+    return "\n".join(lines)
+
+
+def _load_config(path: str, mode: str | None, seed: int | None) -> Any:
+    from dancempc import config as cfg
+
+    experiment = cfg.load(path)
+    updates: dict[str, Any] = {}
+    if mode is not None:
+        updates["corrector.mode"] = mode
+    if seed is not None:
+        updates["seed"] = seed
+    return experiment.with_updates(updates) if updates else experiment
+
+
+def run_one(experiment: Any, out_dir: Path, progress_desc: str | None = None) -> dict[str, Any]:
+    """Simulate one experiment and write its run directory; return its metrics."""
+    from dancempc import metrics, plots, rundir, simulate
+
+    update, close = _progress_bar(progress_desc or experiment.name)
+    try:
+        result = simulate.run(experiment, progress=update)
+    finally:
+        close()
+    values = metrics.compute(result)
+    rundir.write_run(result, values, out_dir, figures=plots.run_figures)
+    return values
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``dancempc run EXPERIMENT.yaml [--mode paper|mpc] [--out DIR] [--seed N]``."""
+    from dancempc import rundir
+
+    experiment = _load_config(args.experiment, args.mode, args.seed)
+    out = (
+        Path(args.out)
+        if args.out
+        else rundir.default_run_dir(experiment.name, experiment.corrector.mode)
+    )
+    values = run_one(experiment, out, f"{experiment.name} [{experiment.corrector.mode}]")
+    print(format_table({experiment.corrector.mode: values}))
+    print(f"\nrun directory: {out}")
+    return EXIT_OK
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """``dancempc compare EXPERIMENT.yaml [--out DIR] [--seed N]``: paper vs MPC, same scenario."""
+    from dancempc import metrics, plots, rundir, simulate
+
+    base = _load_config(args.experiment, None, args.seed)
+    out = Path(args.out) if args.out else rundir.default_run_dir(base.name, "compare")
+    results = {}
+    values = {}
+    with rundir.atomic_directory(out) as tmp:
+        for mode in ("paper", "mpc"):
+            experiment = base.with_updates({"corrector.mode": mode})
+            update, close = _progress_bar(f"{base.name} [{mode}]")
+            try:
+                results[mode] = simulate.run(experiment, progress=update)
+            finally:
+                close()
+            values[mode] = metrics.compute(results[mode])
+            rundir.write_run(results[mode], values[mode], tmp / mode, figures=plots.run_figures)
+        comparison = tmp / "comparison"
+        comparison.mkdir()
+        rundir.write_json(comparison / "comparison.json", values)
+        figures = plots.comparison_figures(results, comparison)
+        (comparison / "table.txt").write_text(format_table(values) + "\n")
+    print(format_table(values))
+    print(f"\nrun directories: {out / 'paper'}  {out / 'mpc'}")
+    print(f"figures: {', '.join(str(out / 'comparison' / f.name) for f in figures)}")
+    return EXIT_OK
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    """``dancempc plot RUN_DIR``: print the metrics of a run directory and list its figures."""
+    path = Path(args.run_dir)
+    metrics_file = path / "metrics.json"
+    if not metrics_file.is_file():
+        return _fail(f"{path} is not a run directory (no metrics.json)")
+    print(format_table({path.name: json.loads(metrics_file.read_text())}))
+    for png in sorted(path.glob("*.png")):
+        print(png)
+    return EXIT_OK
+
+
+SUBCOMMAND_MODULES = ("dancempc.estimate", "dancempc.tune")
+"""Modules that register their own subcommand with ``add_parser(subparsers)``."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="dancempc", description="Trajectory correction for a dance-partner robot."
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="run one experiment")
+    p.add_argument("experiment", help="experiment YAML")
+    p.add_argument("--mode", choices=["paper", "mpc"], default=None, help="override the mode")
+    p.add_argument("--out", default=None, help="run directory (default runs/<name>-<mode>-<ts>)")
+    p.add_argument("--seed", type=int, default=None, help="override the seed")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("compare", help="paper vs MPC on the same scenario")
+    p.add_argument("experiment", help="experiment YAML")
+    p.add_argument("--out", default=None, help="output directory")
+    p.add_argument("--seed", type=int, default=None, help="override the seed")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("plot", help="show a run directory's metrics and figures")
+    p.add_argument("run_dir")
+    p.set_defaults(func=cmd_show)
+
+    import importlib
+
+    for name in SUBCOMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as error:
+            if error.name != name:
+                raise
+            continue
+        if hasattr(module, "add_parser"):
+            module.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``dancempc`` command."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(args.func(args))
+    except DanceMpcError as error:
+        return _fail(str(error))
+    except FileExistsError as error:
+        return _fail(str(error))
+    except KeyboardInterrupt:
+        print("dancempc: interrupted; no partial output was kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

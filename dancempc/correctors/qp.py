@@ -1,0 +1,515 @@
+"""The MPC tracking QP, written once with CasADi symbols and turned into fixed-sparsity matrices.
+
+Frame
+-----
+Every tick the problem is posed in the *heading frame*: the world frame translated to the current
+base position and rotated by the current heading ``theta0`` (x forward, y left). Positions,
+velocities and accelerations of the QP are in that frame; the heading state is ``theta - theta0``.
+The cost is invariant under that change of frame, so the Hessian never changes; the wheel rows are
+``J_body @ R(theta_k - theta0)`` and are constant when the heading linearisation is ``frozen``.
+
+Model
+-----
+A planar double integrator per axis, exact at the control period ``dt``:
+state ``x = (px, py, th, vx, vy, w)``, input ``u = (ax, ay, alpha)``,
+``p+ = p + dt v + dt^2/2 u``, ``v+ = v + dt u``. The command issued at stage ``k`` is the velocity
+``v_{k+1} = v_k + dt u_k`` and it is applied at heading ``theta_k``.
+
+Decision variables
+------------------
+- sparse form (OSQP, CasADi OSQP): ``z = [x_0, u_0, s_0, x_1, u_1, s_1, ..., x_N]`` with ``x_0``
+  pinned to the measured state by an equality row, and ``s_k`` the slacks of stage ``k`` (one
+  dimensionless slack for the velocity constraints, one in metres for the floor if configured);
+- condensed form (DAQP, qpOASES, HPIPM): ``z = [u_0, s_0, ..., u_{N-1}, s_{N-1}]``, the states
+  being the roll-out of the inputs.
+
+Both forms are built from one function of the same symbols, so they are the same problem.
+
+Cost (summed over stages; ``e`` = error)
+----------------------------------------
+``w_position |e_p,k|^2 + w_heading e_th,k^2 + w_velocity |v_k - v_tgt,k|^2`` for ``k = 1..N``,
+``w_accel |u_k|^2 + w_jerk |u_k - u_{k-1}|^2`` for ``k = 0..N-1`` (``u_{-1}`` is the input applied
+at the previous tick), ``w_terminal (|e_p,N|^2 + e_th,N^2)`` and ``w_slack s + w_slack_quadratic
+s^2`` for every slack. The velocity target is eq. (8) with the human velocity as a symbol:
+``v_tgt = (1 - kappa) v_des + kappa v_human``, ``kappa = k1`` on the axes the person drives, else 0.
+
+Constraints (per stage ``k = 0..N-1``)
+--------------------------------------
+- wheel speed (soft): ``|J R(th_k) v_{k+1}| <= w_max (1 + s_k)``;
+- wheel acceleration (hard): ``|J R(th_k) v_{k+1} - J R(th_{k-1}) v_k| <= a_max dt``, with the
+  wheel speeds of the previous command as ``J R(th_{-1}) v_0``;
+- body speed (soft): an octagon inscribed in ``|v_xy| <= v_lim`` (``v_lim`` is a parameter:
+  the normal or the reduced limit);
+- yaw rate (soft): ``|w_{k+1}| <= w_lim (1 + s_k)``;
+- differential drive (soft): zero lateral body velocity;
+- dance floor (soft, optional): the predicted world position inside the rectangle;
+- slacks ``s >= 0``.
+The headings ``th_k`` of stage ``k >= 1`` are parameters (the linearisation point), ``th_0 = 0``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from dancempc.config import MpcConfig
+from dancempc.robot.drive import Drive
+
+__all__ = ["MpcQp", "QpParams", "NX", "NU"]
+
+NX = 6
+NU = 3
+_INF = np.inf
+_OCTAGON = tuple(k * math.pi / 4.0 for k in range(4))
+
+
+@dataclass
+class QpParams:
+    """The numeric parameters of one tick, heading frame (see the module docstring).
+
+    Attributes
+    ----------
+    x0
+        (6,) current state: (0, 0, 0, vx, vy, w) [m, rad, m/s, rad/s].
+    pose_ref
+        (N, 3) shifted reference pose at stages 1..N [m, rad].
+    v_des
+        (N, 3) desired velocity at stages 1..N (with the recovery rate of the offset) [m/s, rad/s].
+    v_human
+        (N, 3) predicted human velocity at stages 1..N [m/s, rad/s].
+    kappa
+        (3,) blend factor per axis: k1 where the person is active, else 0.
+    theta_lin
+        (N,) heading linearisation point of stage k relative to theta0 [rad] (entry 0 unused).
+    wheel_prev
+        (n_wheels,) wheel speeds of the previous command [rad/s].
+    u_prev
+        (3,) input applied at the previous tick [m/s^2, rad/s^2].
+    speed_limit
+        Body speed limit this tick [m/s].
+    floor_frame
+        (4,) world position of the heading frame's origin and cos, sin of theta0.
+    """
+
+    x0: np.ndarray
+    pose_ref: np.ndarray
+    v_des: np.ndarray
+    v_human: np.ndarray
+    kappa: np.ndarray
+    theta_lin: np.ndarray
+    wheel_prev: np.ndarray
+    u_prev: np.ndarray
+    speed_limit: float
+    floor_frame: np.ndarray
+
+
+def _rot(theta: ca.SX) -> ca.SX:
+    """World-to-body rotation of a (vx, vy, w) twist, symbolic."""
+    c, s = ca.cos(theta), ca.sin(theta)
+    return ca.vertcat(ca.horzcat(c, s, 0), ca.horzcat(-s, c, 0), ca.horzcat(0, 0, 1))
+
+
+class _Rows:
+    """Accumulates constraint rows ``lb <= g <= ub`` in stage order."""
+
+    def __init__(self) -> None:
+        self.g: list[ca.SX] = []
+        self.lb: list[float] = []
+        self.ub: list[float] = []
+        self.stage: list[int] = []
+
+    def add(self, expr: ca.SX, lb: float, ub: float, stage: int) -> None:
+        for i in range(expr.numel()):
+            self.g.append(expr[i])
+            self.lb.append(lb)
+            self.ub.append(ub)
+            self.stage.append(stage)
+
+
+class MpcQp:
+    """The MPC QP for one configuration: symbols, both forms, and fast numeric evaluators.
+
+    Parameters
+    ----------
+    config
+        MPC weights, horizon and limits.
+    drive
+        Wheel kinematics and limits.
+    dt_s
+        Control period [s].
+    heading
+        ``"frozen"`` (all stages at the current heading: constant matrices) or ``"plan"`` (the
+        headings of stages 1..N-1 are parameters).
+    """
+
+    def __init__(self, config: MpcConfig, drive: Drive, dt_s: float, heading: str) -> None:
+        if heading not in ("frozen", "plan"):
+            raise ValueError(f"heading must be 'frozen' or 'plan', got {heading!r}")
+        self.config = config
+        self.drive = drive
+        self.dt_s = float(dt_s)
+        self.heading = heading
+        self.N = N = int(config.horizon)
+        self.n_wheels = drive.n_wheels
+        self.has_floor = config.floor is not None
+        self.ns = 2 if self.has_floor else 1
+        self._build_params()
+        self._build_forms()
+
+    # ----------------------------------------------------------------------------- symbols
+    def _build_params(self) -> None:
+        N, nw = self.N, self.n_wheels
+        sym = ca.SX.sym
+        self.p_x0 = sym("x0", NX)
+        self.p_pose_ref = sym("pose_ref", 3, N)
+        self.p_v_des = sym("v_des", 3, N)
+        self.p_v_human = sym("v_human", 3, N)
+        self.p_kappa = sym("kappa", 3)
+        self.p_theta = sym("theta_lin", N) if self.heading == "plan" else ca.SX.zeros(N)
+        self.p_wheel_prev = sym("wheel_prev", nw)
+        self.p_u_prev = sym("u_prev", NU)
+        self.p_speed = sym("speed_limit", 1)
+        self.p_floor = sym("floor_frame", 4) if self.has_floor else ca.SX.zeros(4)
+        parts = [
+            self.p_x0,
+            ca.vec(self.p_pose_ref),
+            ca.vec(self.p_v_des),
+            ca.vec(self.p_v_human),
+            self.p_kappa,
+        ]
+        if self.heading == "plan":
+            parts.append(self.p_theta)
+        parts += [self.p_wheel_prev, self.p_u_prev, self.p_speed]
+        if self.has_floor:
+            parts.append(self.p_floor)
+        self.P = ca.vertcat(*parts)
+        self.n_p = int(self.P.numel())
+
+    def pack(self, prm: QpParams) -> np.ndarray:
+        """Flatten numeric parameters in the order of the symbol vector."""
+        # casadi vec() stacks columns: column k = stage k (x, y, th) = row k of an (N, 3) array
+        parts = [
+            prm.x0,
+            prm.pose_ref.ravel(),
+            prm.v_des.ravel(),
+            prm.v_human.ravel(),
+            prm.kappa,
+        ]
+        if self.heading == "plan":
+            parts.append(prm.theta_lin)
+        parts += [prm.wheel_prev, prm.u_prev, np.atleast_1d(prm.speed_limit)]
+        if self.has_floor:
+            parts.append(prm.floor_frame)
+        return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+
+    # ------------------------------------------------------------------------- formulation
+    def _problem(
+        self, xs: list[ca.SX], us: list[ca.SX], ss: list[ca.SX]
+    ) -> tuple[ca.SX, _Rows]:
+        """Cost and stage constraints of states x_0..x_N, inputs and slacks (any form)."""
+        cfg, N, dt = self.config, self.N, self.dt_s
+        J_body = ca.DM(self.drive.jacobian_body)
+        w_max = self.drive.wheel_speed_limit_radps
+        a_max = self.drive.wheel_accel_limit_radps2
+        speed_scale = cfg.speed_limit_mps
+        rows = _Rows()
+        cost = ca.SX(0)
+        kappa = self.p_kappa
+        u_last = self.p_u_prev
+        wheel_last = self.p_wheel_prev
+        for k in range(N):
+            x, u, s = xs[k], us[k], ss[k]
+            v_next = x[3:6] + dt * u
+            p_next = x[0:2] + dt * x[3:5] + 0.5 * dt * dt * u[0:2]
+            theta_k = self.p_theta[k] if k > 0 else ca.SX(0)
+            body = ca.mtimes(_rot(theta_k), v_next)
+            wheel = ca.mtimes(J_body, body)
+            sv = s[0]
+            # wheel speed (soft), normalised by its limit
+            rows.add(wheel / w_max - sv, -_INF, 1.0, k)
+            rows.add(wheel / w_max + sv, -1.0, _INF, k)
+            # wheel acceleration (hard) against the previous command's wheel speeds
+            rows.add((wheel - wheel_last) / (a_max * dt), -1.0, 1.0, k)
+            # body speed (soft): octagon inscribed in the circle of radius speed_limit
+            shrink = math.cos(math.pi / 8.0)
+            for phi in _OCTAGON:
+                d = math.cos(phi) * v_next[0] + math.sin(phi) * v_next[1]
+                bound = self.p_speed * shrink / speed_scale
+                rows.add(d / speed_scale - sv - bound, -_INF, 0.0, k)
+                rows.add(d / speed_scale + sv + bound, 0.0, _INF, k)
+            # yaw rate (soft)
+            rows.add(v_next[2] / cfg.yaw_rate_limit_radps - sv, -_INF, 1.0, k)
+            rows.add(v_next[2] / cfg.yaw_rate_limit_radps + sv, -1.0, _INF, k)
+            lateral = self.drive.lateral_constraint_body
+            if lateral is not None:
+                lat = ca.dot(ca.DM(lateral), body) / (w_max * self.drive.config.wheel_radius_m)
+                rows.add(lat - sv, -_INF, 0.0, k)
+                rows.add(lat + sv, 0.0, _INF, k)
+            if self.has_floor:
+                x_min, x_max, y_min, y_max = cfg.floor  # type: ignore[misc]
+                f = self.p_floor
+                pw_x = f[0] + f[2] * p_next[0] - f[3] * p_next[1]
+                pw_y = f[1] + f[3] * p_next[0] + f[2] * p_next[1]
+                sf = s[1]
+                rows.add(pw_x - sf, -_INF, x_max, k)
+                rows.add(pw_x + sf, x_min, _INF, k)
+                rows.add(pw_y - sf, -_INF, y_max, k)
+                rows.add(pw_y + sf, y_min, _INF, k)
+            # cost of this stage: input effort and rate, slack
+            cost += cfg.w_accel * ca.sumsqr(u) + cfg.w_jerk * ca.sumsqr(u - u_last)
+            cost += cfg.w_slack * ca.sum1(s) + cfg.w_slack_quadratic * ca.sumsqr(s)
+            # cost of the state it leads to (stage k + 1)
+            x1 = xs[k + 1]
+            e_p = x1[0:2] - self.p_pose_ref[0:2, k]
+            e_th = x1[2] - self.p_pose_ref[2, k]
+            v_tgt = (1 - kappa) * self.p_v_des[:, k] + kappa * self.p_v_human[:, k]
+            cost += cfg.w_position * ca.sumsqr(e_p) + cfg.w_heading * e_th**2
+            cost += cfg.w_velocity * ca.sumsqr(x1[3:6] - v_tgt)
+            if k == N - 1:
+                cost += cfg.w_terminal * (ca.sumsqr(e_p) + e_th**2)
+            u_last = u
+            wheel_last = wheel
+        return cost, rows
+
+    def _dynamics(self, x: ca.SX, u: ca.SX) -> ca.SX:
+        dt = self.dt_s
+        p = x[0:3] + dt * x[3:6] + 0.5 * dt * dt * u
+        v = x[3:6] + dt * u
+        return ca.vertcat(p, v)
+
+    def _build_forms(self) -> None:
+        N, ns = self.N, self.ns
+        # ---- sparse form: z = [x0, u0, s0, x1, u1, s1, ..., xN]
+        xs = [ca.SX.sym(f"x{k}", NX) for k in range(N + 1)]
+        us = [ca.SX.sym(f"u{k}", NU) for k in range(N)]
+        ss = [ca.SX.sym(f"s{k}", ns) for k in range(N)]
+        z_parts: list[ca.SX] = []
+        for k in range(N):
+            z_parts += [xs[k], us[k], ss[k]]
+        z_parts.append(xs[N])
+        z = ca.vertcat(*z_parts)
+        cost, rows = self._problem(xs, us, ss)
+        # HPIPM-style ordering of rows: [x0 pin] then per stage [gap_k, lincon_k]
+        g_all: list[ca.SX] = [xs[0] - self.p_x0]
+        lb_all = [0.0] * NX
+        ub_all = [0.0] * NX
+        stage_all = [-1] * NX
+        stage_rows = np.asarray(rows.stage)
+        for k in range(N):
+            gap = self._dynamics(xs[k], us[k]) - xs[k + 1]
+            g_all.append(gap)
+            lb_all += [0.0] * NX
+            ub_all += [0.0] * NX
+            stage_all += [k] * NX
+            idx = np.flatnonzero(stage_rows == k)
+            g_all += [rows.g[i] for i in idx]
+            lb_all += [rows.lb[i] for i in idx]
+            ub_all += [rows.ub[i] for i in idx]
+            stage_all += [k] * len(idx)
+        g = ca.vertcat(*g_all)
+        lbz = np.full(z.numel(), -_INF)
+        ubz = np.full(z.numel(), _INF)
+        stride = NX + NU + ns
+        for k in range(N):
+            lbz[k * stride + NX + NU : (k + 1) * stride] = 0.0
+        self.sparse = _QpForm.build("sparse", z, cost, g, np.array(lb_all), np.array(ub_all),
+                                    lbz, ubz, self.P)
+        self.sparse_row_stage = np.array(stage_all)
+        self.sparse_stride = stride
+        self._sparse_z = z
+        self._sparse_cost = cost
+        self._sparse_g = g
+
+        # ---- condensed form: z = [u0, s0, ..., u_{N-1}, s_{N-1}]
+        uc = [ca.SX.sym(f"u{k}", NU) for k in range(N)]
+        sc = [ca.SX.sym(f"s{k}", ns) for k in range(N)]
+        xc = [self.p_x0]
+        for k in range(N):
+            xc.append(self._dynamics(xc[-1], uc[k]))
+        zc_parts: list[ca.SX] = []
+        for k in range(N):
+            zc_parts += [uc[k], sc[k]]
+        zc = ca.vertcat(*zc_parts)
+        cost_c, rows_c = self._problem(xc, uc, sc)
+        lbzc = np.full(zc.numel(), -_INF)
+        ubzc = np.full(zc.numel(), _INF)
+        stride_c = NU + ns
+        for k in range(N):
+            lbzc[k * stride_c + NU : (k + 1) * stride_c] = 0.0
+        self.dense = _QpForm.build("dense", zc, cost_c, ca.vertcat(*rows_c.g),
+                                   np.array(rows_c.lb), np.array(rows_c.ub), lbzc, ubzc, self.P)
+        self.dense_row_stage = np.array(rows_c.stage)
+        self.dense_stride = stride_c
+
+    # ---------------------------------------------------------------------------- decoding
+    def sparse_inputs(self, z: np.ndarray) -> np.ndarray:
+        """(N, 3) inputs from a sparse-form solution."""
+        s = self.sparse_stride
+        idx = np.arange(self.N)[:, None] * s + NX + np.arange(NU)[None, :]
+        return z[idx]
+
+    def dense_inputs(self, z: np.ndarray) -> np.ndarray:
+        """(N, 3) inputs from a condensed-form solution."""
+        return z.reshape(self.N, self.dense_stride)[:, :NU]
+
+    def rollout(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """(N + 1, 6) states from x0 under the inputs (heading frame)."""
+        dt = self.dt_s
+        x = np.empty((self.N + 1, NX))
+        x[0] = x0
+        for k in range(self.N):
+            x[k + 1, 0:3] = x[k, 0:3] + dt * x[k, 3:6] + 0.5 * dt * dt * inputs[k]
+            x[k + 1, 3:6] = x[k, 3:6] + dt * inputs[k]
+        return x
+
+    def shift_sparse(self, z: np.ndarray) -> np.ndarray:
+        """Shift a sparse-form primal solution by one stage (the last stage repeated)."""
+        s = self.sparse_stride
+        out = np.empty_like(z)
+        body = z[: self.N * s]
+        out[: (self.N - 1) * s] = body[s:]
+        out[(self.N - 1) * s : self.N * s] = body[(self.N - 1) * s :]
+        out[self.N * s :] = z[self.N * s :]
+        return out
+
+    def shift_dense(self, z: np.ndarray) -> np.ndarray:
+        """Shift a condensed-form solution by one stage (the last stage repeated)."""
+        s = self.dense_stride
+        out = np.empty_like(z)
+        out[:-s] = z[s:]
+        out[-s:] = z[-s:]
+        return out
+
+    def row_shift(self, stages: np.ndarray) -> np.ndarray:
+        """Index map that shifts row-wise duals by one stage (rows of stage k <- stage k+1)."""
+        idx = np.arange(stages.size)
+        out = idx.copy()
+        for k in range(self.N - 1):
+            src = idx[stages == k + 1]
+            dst = idx[stages == k]
+            if src.size == dst.size:
+                out[dst] = src
+        return out
+
+    # ----------------------------------------------------------------------- exact reference
+    def ipopt_solver(self, **options: float) -> ca.Function:
+        """CasADi + IPOPT on the same symbolic (sparse) problem, tight tolerances."""
+        opts = {
+            "ipopt.print_level": 0,
+            "print_time": False,
+            "ipopt.tol": 1e-10,
+            "ipopt.acceptable_tol": 1e-10,
+            "ipopt.hessian_constant": "yes",
+            "ipopt.jac_c_constant": "yes",
+            "ipopt.jac_d_constant": "yes",
+            "ipopt.sb": "yes",
+            "ipopt.max_iter": 500,
+        }
+        opts.update({f"ipopt.{k}": v for k, v in options.items()})
+        nlp = {"x": self._sparse_z, "p": self.P, "f": self._sparse_cost, "g": self._sparse_g}
+        return ca.nlpsol("mpc_ipopt", "ipopt", nlp, opts)
+
+    def ipopt_inputs(self, solver: ca.Function, p: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Solve with IPOPT; return the (N, 3) inputs and whether IPOPT succeeded."""
+        f = self.sparse
+        res = solver(p=p, lbx=f.lbz, ubx=f.ubz, lbg=f.lb, ubg=f.ub)
+        ok = bool(solver.stats()["success"])
+        return self.sparse_inputs(np.asarray(res["x"]).ravel()), ok
+
+
+class _QpForm:
+    """One form of the QP: ``min 0.5 z'Hz + q'z  s.t.  l <= A z <= u,  lbz <= z <= ubz``.
+
+    ``H`` is constant; ``q``, ``l``, ``u`` and (if ``A_varies``) the nonzeros of ``A`` are
+    evaluated from the parameter vector each tick by a CasADi function through a buffer (a few
+    microseconds), into preallocated arrays.
+    """
+
+    def __init__(self) -> None:
+        self.name = ""
+        self.n = 0
+        self.m = 0
+
+    @classmethod
+    def build(
+        cls,
+        name: str,
+        z: ca.SX,
+        cost: ca.SX,
+        g: ca.SX,
+        lb: np.ndarray,
+        ub: np.ndarray,
+        lbz: np.ndarray,
+        ubz: np.ndarray,
+        P: ca.SX,
+    ) -> _QpForm:
+        self = cls()
+        self.name = name
+        self.n = int(z.numel())
+        self.m = int(g.numel())
+        self.lbz = lbz
+        self.ubz = ubz
+        H_sym, grad = ca.hessian(cost, z)
+        zero = ca.DM.zeros(self.n)
+        q_sym = ca.substitute(grad, z, zero)
+        A_sym = ca.jacobian(g, z)
+        g0 = ca.substitute(g, z, zero)
+        H_fun = ca.Function("H", [P], [H_sym])
+        if ca.depends_on(H_sym, P):
+            raise RuntimeError("the MPC Hessian must not depend on the parameters")
+        self.H = _to_csc(H_fun(ca.DM.zeros(P.numel())))
+        self.A_varies = bool(ca.depends_on(A_sym, P))
+        self.A_sparsity = A_sym.sparsity()
+        A_nz = A_sym.nonzeros()
+        A_vals = ca.vertcat(*A_nz) if A_nz else ca.SX.zeros(0)
+        # bounds of A z: l = lb - g0, u = ub - g0 (infinite stay infinite)
+        self.lb_const = lb
+        self.ub_const = ub
+        self._fun = ca.Function(f"qp_{name}", [P], [q_sym, g0, A_vals])
+        self._buf, self._eval = self._fun.buffer()
+        self.q = np.zeros(self.n)
+        self.g0 = np.zeros(self.m)
+        self.A_nz = np.zeros(int(A_vals.numel()))
+        self.p = np.zeros(int(P.numel()))
+        self._buf.set_arg(0, memoryview(self.p))
+        self._buf.set_res(0, memoryview(self.q))
+        self._buf.set_res(1, memoryview(self.g0))
+        self._buf.set_res(2, memoryview(self.A_nz))
+        self.l = np.zeros(self.m)
+        self.u = np.zeros(self.m)
+        # A in CSC with CasADi's column-major nonzero order (same as scipy CSC)
+        rows, cols = self.A_sparsity.get_triplet()
+        self._A_rows = np.asarray(rows)
+        self._A_cols = np.asarray(cols)
+        self.evaluate(np.zeros(int(P.numel())))
+        return self
+
+    def evaluate(self, p: np.ndarray) -> None:
+        """Evaluate q, l, u and the nonzeros of A for a parameter vector."""
+        self.p[:] = p
+        self._eval()
+        np.subtract(self.lb_const, self.g0, out=self.l)
+        np.subtract(self.ub_const, self.g0, out=self.u)
+
+    def A_csc(self) -> sp.csc_matrix:
+        """A at the last evaluated parameters, CSC (CasADi's nonzero order)."""
+        colind = np.asarray(self.A_sparsity.colind())
+        row = np.asarray(self.A_sparsity.row())
+        return sp.csc_matrix((self.A_nz.copy(), row, colind), shape=(self.m, self.n))
+
+    def A_dense(self) -> np.ndarray:
+        """A at the last evaluated parameters, dense."""
+        out = np.zeros((self.m, self.n))
+        out[self._A_rows, self._A_cols] = self.A_nz
+        return out
+
+
+def _to_csc(M: ca.DM) -> sp.csc_matrix:
+    sparsity = M.sparsity()
+    colind = np.asarray(sparsity.colind())
+    row = np.asarray(sparsity.row())
+    return sp.csc_matrix((np.asarray(M.nonzeros()), row, colind), shape=M.shape)

@@ -1,0 +1,214 @@
+"""The comparison metrics (DESIGN section 7), one function each, and ``compute(run)``.
+
+Every function takes plain arrays (one entry per control tick, period ``dt_s``) so it can be tested
+on a hand-computed case. Forces are the true applied handle force (the interaction force), in the
+body frame unless named ``_world``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from dancempc.simulate import Run
+
+__all__ = [
+    "FORCE_CONTACT_N",
+    "LIMIT_TOLERANCE",
+    "beat_lags",
+    "compliance",
+    "compute",
+    "effort",
+    "force_peak",
+    "force_rms",
+    "impulse",
+    "jerk_rms",
+    "limit_violation_ticks",
+    "solve_time_stats",
+    "track_final",
+    "track_rms",
+]
+
+FORCE_CONTACT_N = 1.0
+"""A handle force above this [N] counts as touched."""
+LIMIT_TOLERANCE = 1e-6
+"""A ratio to limit above ``1 + LIMIT_TOLERANCE`` is a violation."""
+
+
+def _norm2(fx: np.ndarray, fy: np.ndarray) -> np.ndarray:
+    return np.hypot(np.asarray(fx, dtype=float), np.asarray(fy, dtype=float))
+
+
+def force_rms(fx: np.ndarray, fy: np.ndarray) -> float:
+    """RMS of the planar handle force magnitude [N]."""
+    f = _norm2(fx, fy)
+    return float(np.sqrt(np.mean(f**2))) if f.size else 0.0
+
+
+def force_peak(fx: np.ndarray, fy: np.ndarray) -> float:
+    """Peak planar handle force magnitude [N]."""
+    f = _norm2(fx, fy)
+    return float(np.max(f)) if f.size else 0.0
+
+
+def impulse(fx: np.ndarray, fy: np.ndarray, dt_s: float) -> float:
+    """Impulse of the handle force magnitude, sum |F| dt [N s]."""
+    return float(np.sum(_norm2(fx, fy)) * dt_s)
+
+
+def effort(
+    fx_world: np.ndarray,
+    fy_world: np.ndarray,
+    vx: np.ndarray,
+    vy: np.ndarray,
+    dt_s: float,
+) -> float:
+    """Human effort: sum |F . v_handle| dt [J], with the handle moving with the base."""
+    power = np.asarray(fx_world) * np.asarray(vx) + np.asarray(fy_world) * np.asarray(vy)
+    return float(np.sum(np.abs(power)) * dt_s)
+
+
+def track_rms(
+    x: np.ndarray,
+    y: np.ndarray,
+    x_des: np.ndarray,
+    y_des: np.ndarray,
+    mask: np.ndarray | None = None,
+) -> float:
+    """RMS distance to the desired path [m], over the ticks in ``mask`` (default: all)."""
+    d = _norm2(np.asarray(x) - np.asarray(x_des), np.asarray(y) - np.asarray(y_des))
+    if mask is not None:
+        d = d[np.asarray(mask, dtype=bool)]
+    return float(np.sqrt(np.mean(d**2))) if d.size else 0.0
+
+
+def track_final(x: np.ndarray, y: np.ndarray, x_des: np.ndarray, y_des: np.ndarray) -> float:
+    """Distance to the desired path at the last tick [m]."""
+    if len(x) == 0:
+        return 0.0
+    return float(np.hypot(x[-1] - x_des[-1], y[-1] - y_des[-1]))
+
+
+def compliance(
+    dev_x: np.ndarray, dev_y: np.ndarray, fx_world: np.ndarray, fy_world: np.ndarray, dt_s: float
+) -> float:
+    """Displacement yielded along the force per unit impulse [m / (N s)].
+
+    ``dev`` is the deviation from the desired path (actual - desired). Each tick where the force
+    exceeds :data:`FORCE_CONTACT_N` contributes the change of deviation over the next tick projected
+    on the force direction; the sum is divided by the impulse of those ticks.
+    """
+    dev = np.column_stack([dev_x, dev_y]).astype(float)
+    f = np.column_stack([fx_world, fy_world]).astype(float)
+    if len(dev) < 2:
+        return 0.0
+    mag = np.hypot(f[:-1, 0], f[:-1, 1])
+    touched = mag > FORCE_CONTACT_N
+    if not np.any(touched):
+        return 0.0
+    step = np.diff(dev, axis=0)
+    along = np.sum(step[touched] * f[:-1][touched], axis=1) / mag[touched]
+    return float(np.sum(along) / (np.sum(mag[touched]) * dt_s))
+
+
+def limit_violation_ticks(*ratios: np.ndarray) -> int:
+    """Number of ticks where any ratio to its limit exceeds ``1 + LIMIT_TOLERANCE``."""
+    over = np.zeros(len(ratios[0]), dtype=bool)
+    for r in ratios:
+        over |= np.asarray(r, dtype=float) > 1.0 + LIMIT_TOLERANCE
+    return int(np.sum(over))
+
+
+def jerk_rms(vx: np.ndarray, vy: np.ndarray, dt_s: float) -> float:
+    """RMS of the base's planar jerk, from second differences of its velocity [m/s^3]."""
+    if len(vx) < 3:
+        return 0.0
+    jx = np.diff(np.asarray(vx, dtype=float), 2) / dt_s**2
+    jy = np.diff(np.asarray(vy, dtype=float), 2) / dt_s**2
+    return float(np.sqrt(np.mean(jx**2 + jy**2)))
+
+
+def beat_lags(
+    t_s: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    x_des: np.ndarray,
+    y_des: np.ndarray,
+    step_end_times_s: np.ndarray,
+    step_mean_speed_mps: np.ndarray,
+) -> np.ndarray:
+    """Time lag to the beat at the end of each step [s].
+
+    At the beat that ends a step, the robot's distance to where the music wants it, divided by that
+    step's mean speed: the time the robot needs at dance speed to make the gap up. Steps that end
+    after the run are skipped.
+    """
+    lags = []
+    t = np.asarray(t_s, dtype=float)
+    for t_end, speed in zip(step_end_times_s, step_mean_speed_mps, strict=True):
+        if len(t) == 0 or t_end > t[-1] + 0.5 * (t[1] - t[0] if len(t) > 1 else 0.0):
+            continue
+        k = int(np.argmin(np.abs(t - t_end)))
+        gap = float(np.hypot(x[k] - x_des[k], y[k] - y_des[k]))
+        lags.append(gap / max(float(speed), 1e-3))
+    return np.asarray(lags)
+
+
+def solve_time_stats(solve_time_s: np.ndarray) -> tuple[float, float, float]:
+    """Median, 99th percentile and max of the per-tick solve time [s]."""
+    s = np.asarray(solve_time_s, dtype=float)
+    if s.size == 0:
+        return 0.0, 0.0, 0.0
+    return float(np.median(s)), float(np.percentile(s, 99)), float(np.max(s))
+
+
+def compute(run: Run) -> dict[str, Any]:
+    """All metrics of one run, keyed as in ``metrics.json``."""
+    d = run.data
+    dt = run.config.dt_s
+    theta = d["theta_rad"]
+    c, s = np.cos(theta), np.sin(theta)
+    fxb, fyb = d["human_force_x_n"], d["human_force_y_n"]
+    fxw, fyw = c * fxb - s * fyb, s * fxb + c * fyb
+    untouched = _norm2(fxb, fyb) <= FORCE_CONTACT_N
+    ref = run.reference
+    starts = np.concatenate([[0.0], ref.step_end_times_s[:-1]])
+    lengths = [
+        float(np.hypot(*(ref.pose(t1)[:2] - ref.pose(t0)[:2])))
+        for t0, t1 in zip(starts, ref.step_end_times_s, strict=True)
+    ]
+    speeds = np.asarray(lengths) / (ref.step_end_times_s - starts)
+    lags = beat_lags(
+        d["t_s"], d["x_m"], d["y_m"], d["x_des_m"], d["y_des_m"], ref.step_end_times_s, speeds
+    )
+    median, p99, worst = solve_time_stats(d["solve_time_s"])
+    fallbacks = int(np.sum(np.asarray([bool(f) for f in d["fallback"]], dtype=bool)))
+    return {
+        "force_rms_n": force_rms(fxb, fyb),
+        "force_peak_n": force_peak(fxb, fyb),
+        "impulse_ns": impulse(fxb, fyb, dt),
+        "effort_j": effort(fxw, fyw, d["vx_mps"], d["vy_mps"], dt),
+        "track_rms_m": track_rms(d["x_m"], d["y_m"], d["x_des_m"], d["y_des_m"]),
+        "track_rms_untouched_m": track_rms(
+            d["x_m"], d["y_m"], d["x_des_m"], d["y_des_m"], untouched
+        ),
+        "track_final_m": track_final(d["x_m"], d["y_m"], d["x_des_m"], d["y_des_m"]),
+        "compliance_m_per_ns": compliance(
+            d["x_m"] - d["x_des_m"], d["y_m"] - d["y_des_m"], fxw, fyw, dt
+        ),
+        "wheel_speed_ratio_max": float(np.max(d["wheel_speed_ratio_max"], initial=0.0)),
+        "accel_ratio_max": float(np.max(d["wheel_accel_ratio_max"], initial=0.0)),
+        "limit_violation_ticks": limit_violation_ticks(
+            d["wheel_speed_ratio_max"], d["wheel_accel_ratio_max"]
+        ),
+        "jerk_rms_mps3": jerk_rms(d["vx_mps"], d["vy_mps"], dt),
+        "beat_lag_s": float(lags[-1]) if lags.size else 0.0,
+        "beat_lag_max_s": float(np.max(lags)) if lags.size else 0.0,
+        "solve_time_median_s": median,
+        "solve_time_p99_s": p99,
+        "solve_time_max_s": worst,
+        "fallbacks": fallbacks,
+        "wall_time_s": run.wall_time_s,
+    }
