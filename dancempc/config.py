@@ -274,6 +274,9 @@ class EstimatorConfig(_Model):
     self_motion_compensation: bool = False
     deadband: DeadbandConfig = DeadbandConfig()
     initial_bias_std_radps: PosFloat = Field(0.01, description="prior std of the gyro bias")
+    euler_rates: bool = Field(
+        False, description="paper: False (gyro x/y rates); True: Euler-angle rates from the gyro"
+    )
     max_dt_factor: PosFloat = Field(5.0, description="dt above this x nominal: not integrated")
     saturation_gyro_radps: PosFloat = Field(
         0.999 * 2000.0 * math.pi / 180.0, description="|gyro| at or above: saturated [rad/s]"
@@ -411,6 +414,9 @@ class OsqpSettings(_Model):
     warm_start: bool = True
     scaling: Annotated[int, Field(ge=0)] = 10
     check_termination: Annotated[int, Field(ge=0)] = 5
+    polish_refine_iter: Annotated[int, Field(ge=0)] = Field(3, description="polish refinements")
+    sigma: PosFloat = Field(1e-6, description="ADMM regularisation")
+    alpha: Annotated[float, Field(gt=0.0, lt=2.0)] = Field(1.6, description="ADMM relaxation")
 
 
 class SolverConfig(_Model):

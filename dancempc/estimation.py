@@ -276,6 +276,7 @@ class AttitudeEstimator:
         self._max_dt_s = config.max_dt_factor * self.dt_s
         self._gyro_limit = config.saturation_gyro_radps
         self._acc_limit = config.saturation_acc_mps2
+        self._euler_rates = config.euler_rates
         self.reset()
 
     def reset(self) -> None:
@@ -468,8 +469,16 @@ class AttitudeEstimator:
         # ---- roll, pitch: eqs. (1)-(7)
         roll, pitch = self._roll, self._pitch
         if integrate:
-            roll.predict(rates[0], dt)
-            pitch.predict(rates[1], dt)
+            if self._euler_rates:
+                # Euler-angle kinematics of Z-Y'-X'': the rates of roll and pitch, not of the axes
+                phi, theta = roll._angle, pitch._angle
+                s_phi, c_phi = math.sin(phi), math.cos(phi)
+                wy_wz = rates[1] * s_phi + rates[2] * c_phi
+                roll.predict(rates[0] + wy_wz * math.tan(theta), dt)
+                pitch.predict(rates[1] * c_phi - rates[2] * s_phi, dt)
+            else:
+                roll.predict(rates[0], dt)
+                pitch.predict(rates[1], dt)
         if correct:
             roll.correct(roll_meas)
             pitch.correct(pitch_meas)
