@@ -1,0 +1,97 @@
+"""The CLI end to end in a temporary folder."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from dancempc.cli import main
+from dancempc.simulate import COLUMNS
+from tests.conftest import EXPERIMENTS
+
+REQUIRED = [
+    "t_s", "x_m", "y_m", "theta_rad", "x_des_m", "y_des_m", "theta_des_rad",
+    "x_ref_m", "y_ref_m", "theta_ref_rad", "vx_cmd_mps", "vy_cmd_mps", "omega_cmd_radps",
+    "roll_rad", "pitch_rad", "twist_rad", "roll_rel_rad", "pitch_rel_rad", "twist_rel_rad",
+    "force_x_n", "force_y_n", "torque_z_nm", "human_force_x_n", "human_force_y_n",
+    "solve_time_s", "solver_status", "fallback", "wheel_speed_ratio_max",
+]  # fmt: skip
+
+
+def _short_experiment(tmp_path, **changes):
+    data = yaml.safe_load((EXPERIMENTS / "ccl_push.yaml").read_text())
+    data["plant"] = {"kind": "linear"}
+    data["duration_s"] = 2.0
+    for key, value in changes.items():
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    path = tmp_path / "exp.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_run_writes_a_complete_directory(tmp_path, capsys):
+    """`dancempc run` writes config.yaml, timeseries.csv, metrics.json and three PNGs."""
+    exp = _short_experiment(tmp_path)
+    out = tmp_path / "out"
+    assert main(["run", str(exp), "--mode", "paper", "--out", str(out), "--seed", "3"]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"config.yaml", "timeseries.csv", "metrics.json"} <= names
+    assert len([n for n in names if n.endswith(".png")]) == 3
+    with (out / "timeseries.csv").open() as handle:
+        rows = list(csv.reader(handle))
+    assert set(REQUIRED) <= set(rows[0])
+    assert rows[0] == list(COLUMNS)
+    assert len(rows) - 1 == 100  # 2 s at 50 Hz
+    values = json.loads((out / "metrics.json").read_text())
+    for key in ("track_rms_m", "track_final_m", "force_rms_n", "force_peak_n"):
+        assert key in values
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["seed"] == 3
+    assert "track_rms_m" in capsys.readouterr().out
+    # The saved config runs again unchanged.
+    assert main(["run", str(out / "config.yaml"), "--out", str(tmp_path / "again")]) == 0
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "named"),
+    [
+        ("corrector.paper.k9", 0.1, "corrector.paper.k9"),
+        ("intent.admittance.mass_kg", float("nan"), "intent.admittance.mass_kg"),
+        ("corrector.paper.k1", 1.5, "corrector.paper.k1"),
+    ],
+)
+def test_bad_config_exits_2_and_writes_nothing(tmp_path, capsys, key, value, named):
+    """Unknown key, NaN, k1 = 1.5: exit 2, the key is named, no run directory."""
+    exp = _short_experiment(tmp_path, **{key: value})
+    out = tmp_path / "out"
+    assert main(["run", str(exp), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert named in err
+    assert not out.exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["exp.yaml"]
+
+
+def test_bad_path_exits_2(tmp_path, capsys):
+    """A missing experiment file: exit 2 with a message naming it."""
+    assert main(["run", str(tmp_path / "nope.yaml"), "--out", str(tmp_path / "o")]) == 2
+    assert "nope.yaml" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_console_script(tmp_path):
+    """The installed `dancempc` entry point runs as a subprocess."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "dancempc.cli", "run", str(tmp_path / "missing.yaml")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert proc.returncode == 2
+    assert "missing.yaml" in proc.stderr

@@ -1,0 +1,105 @@
+import math
+
+import pytest
+
+from dancempc import config as cfg
+from dancempc.errors import ConfigError
+from tests.conftest import EXPERIMENTS
+
+
+def _base() -> dict:
+    return cfg.read_yaml(EXPERIMENTS / "ccl_push.yaml")
+
+
+def test_experiments_load():
+    """Every experiment YAML in experiments/ validates."""
+    for path in sorted(EXPERIMENTS.glob("*.yaml")):
+        data = cfg.read_yaml(path)
+        if "name" not in data:  # tuning specs
+            continue
+        cfg.load(path)
+
+
+def test_unknown_key_names_the_path():
+    """An unknown nested key is rejected with its dotted path."""
+    data = _base()
+    data["corrector"]["paper"]["k2"] = 0.3
+    with pytest.raises(ConfigError) as info:
+        cfg.load_dict(data)
+    assert "corrector.paper.k2" in info.value.keys
+    assert "unknown key" in str(info.value)
+
+
+def test_nan_rejected():
+    """NaN and infinity are rejected naming the key."""
+    data = _base()
+    data["intent"] = {"admittance": {"mass_kg": float("nan")}}
+    with pytest.raises(ConfigError) as info:
+        cfg.load_dict(data)
+    assert "intent.admittance.mass_kg" in info.value.keys
+    data["intent"] = {"admittance": {"mass_kg": math.inf}}
+    with pytest.raises(ConfigError):
+        cfg.load_dict(data)
+
+
+@pytest.mark.parametrize("k1", [1.5, -0.1])
+def test_k1_range(k1):
+    """k1 outside [0, 1] is rejected, and the message says what is allowed."""
+    data = _base()
+    data["corrector"]["paper"]["k1"] = k1
+    with pytest.raises(ConfigError) as info:
+        cfg.load_dict(data)
+    assert info.value.keys == ["corrector.paper.k1"]
+    assert "equal to" in info.value.problems[0][2]
+
+
+def test_duplicate_yaml_key(tmp_path):
+    """A YAML mapping with a repeated key is rejected."""
+    path = tmp_path / "dup.yaml"
+    path.write_text("name: a\nname: b\nreference: {routine: [{step: CCL}]}\n")
+    with pytest.raises(ConfigError, match="duplicate key"):
+        cfg.load(path)
+
+
+def test_rates_must_be_consistent():
+    """The IMU and plant rates must be integer multiples of the control rate."""
+    data = _base()
+    data["imu"] = {"rate_hz": 130.0}
+    with pytest.raises(ConfigError, match="imu.rate_hz"):
+        cfg.load_dict(data)
+
+
+def test_stiffness_positive():
+    """Spring stiffness must be > 0."""
+    data = _base()
+    data["plant"]["linear"] = {"stiffness_nm_per_rad": [600.0, 0.0, 80.0]}
+    with pytest.raises(ConfigError) as info:
+        cfg.load_dict(data)
+    assert "plant.linear.stiffness_nm_per_rad" in info.value.keys
+
+
+def test_degrees_are_converted():
+    """An angle may be given as '0.5 deg' and is stored in radians."""
+    data = _base()
+    data["estimator"]["deadband"] = {"pitch_rad": "0.5 deg"}
+    config = cfg.load_dict(data)
+    assert config.estimator.deadband.pitch_rad == pytest.approx(math.radians(0.5), rel=1e-12)
+    data["estimator"]["deadband"] = {"pitch_rad": "0.5 furlong"}
+    with pytest.raises(ConfigError, match="estimator.deadband.pitch_rad"):
+        cfg.load_dict(data)
+
+
+def test_dump_round_trip():
+    """dump() produces YAML that loads back to an equal config."""
+    config = cfg.load(EXPERIMENTS / "ccl_push.yaml")
+    again = cfg.load_dict(cfg.yaml.safe_load(cfg.dump(config)))
+    assert again.model_dump(exclude={"base_dir"}) == config.model_dump(exclude={"base_dir"})
+
+
+def test_with_updates_rejects_missing_key():
+    """with_updates() names a key path that does not exist."""
+    config = cfg.load(EXPERIMENTS / "ccl_push.yaml")
+    with pytest.raises(ConfigError) as info:
+        config.with_updates({"corrector.mpc.w_nonexistent": 1.0})
+    assert info.value.keys == ["corrector.mpc.w_nonexistent"]
+    assert config.with_updates({"corrector.mode": "mpc"}).corrector.mode == "mpc"

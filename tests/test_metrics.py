@@ -1,0 +1,72 @@
+"""Each metric on a hand-computed case."""
+
+import numpy as np
+import pytest
+
+from dancempc import metrics as m
+
+
+def test_force_rms_peak_impulse():
+    fx = np.array([3.0, 0.0, 0.0, 0.0])
+    fy = np.array([4.0, 0.0, 2.0, 0.0])
+    assert m.force_rms(fx, fy) == pytest.approx(np.sqrt((25 + 4) / 4))
+    assert m.force_peak(fx, fy) == pytest.approx(5.0)
+    assert m.impulse(fx, fy, 0.5) == pytest.approx(3.5)
+
+
+def test_effort():
+    # F = (10, 0) N, v = (0.2, 1.0) m/s: power 2 W for 3 ticks of 0.1 s
+    f = np.full(3, 10.0)
+    assert m.effort(f, np.zeros(3), np.full(3, 0.2), np.ones(3), 0.1) == pytest.approx(0.6)
+    # opposite sign power still counts as effort
+    assert m.effort(-f, np.zeros(3), np.full(3, 0.2), np.ones(3), 0.1) == pytest.approx(0.6)
+
+
+def test_tracking():
+    x = np.array([0.0, 1.0, 2.0])
+    y = np.array([0.0, 0.0, 0.0])
+    xd = np.array([0.0, 1.0, 2.0])
+    yd = np.array([0.0, 0.3, 0.4])
+    assert m.track_rms(x, y, xd, yd) == pytest.approx(np.sqrt((0.09 + 0.16) / 3))
+    assert m.track_rms(x, y, xd, yd, np.array([True, False, False])) == 0.0
+    assert m.track_final(x, y, xd, yd) == pytest.approx(0.4)
+
+
+def test_compliance():
+    # 1 N s of impulse along +x; the robot yields 0.02 m along +x
+    dev_x = np.array([0.0, 0.01, 0.02, 0.02])
+    f = np.array([10.0, 10.0, 0.0, 0.0])
+    value = m.compliance(dev_x, np.zeros(4), f, np.zeros(4), 0.05)
+    assert value == pytest.approx(0.02 / 1.0)
+
+
+def test_limit_violation_ticks():
+    speed = np.array([0.5, 1.0, 1.0 + 1e-7, 1.2])
+    acc = np.array([2.0, 0.1, 0.1, 0.1])
+    assert m.limit_violation_ticks(speed, acc) == 2
+
+
+def test_jerk():
+    dt = 0.1
+    t = np.arange(10) * dt
+    vx = 0.5 * 3.0 * t**2  # a = 3 t, jerk = 3
+    assert m.jerk_rms(vx, np.zeros(10), dt) == pytest.approx(3.0)
+
+
+def test_beat_lags():
+    t = np.arange(0, 4.01, 0.5)
+    x = np.zeros_like(t)
+    xd = np.zeros_like(t)
+    x[t == 2.0] = -0.1  # 10 cm behind at the first beat, on time at the second
+    lags = m.beat_lags(
+        t, x, np.zeros_like(t), xd, np.zeros_like(t), np.array([2.0, 4.0]), np.array([0.2, 0.2])
+    )
+    np.testing.assert_allclose(lags, [0.5, 0.0])
+
+
+def test_solve_time_stats():
+    s = np.arange(1, 101) * 1e-6
+    med, p99, worst = m.solve_time_stats(s)
+    assert med == pytest.approx(50.5e-6)
+    assert p99 == pytest.approx(np.percentile(s, 99))
+    assert worst == pytest.approx(100e-6)

@@ -1,0 +1,67 @@
+import numpy as np
+import pytest
+
+from dancempc.config import ReferenceConfig
+from dancempc.errors import ConfigError
+from dancempc.reference import STEP_LIBRARY, build_reference
+
+
+def _ref(**kw):
+    return build_reference(ReferenceConfig.model_validate(kw))
+
+
+def test_ccl_shape_and_timing():
+    """CCL goes about 0.8 m forward and 0.6 m left in 6 s, from rest to rest."""
+    ref = _ref(routine=[{"step": "CCL", "duration_s": 6.0}])
+    assert ref.duration_s == pytest.approx(6.0)
+    np.testing.assert_allclose(ref.pose(6.0)[:2], [0.8, 0.6], atol=1e-12)
+    np.testing.assert_allclose(ref.velocity(0.0), 0.0, atol=1e-12)
+    np.testing.assert_allclose(ref.velocity(6.0), 0.0, atol=1e-12)
+    np.testing.assert_allclose(ref.pose(ref.waypoint_times_s), ref.waypoints, atol=1e-12)
+
+
+def test_ccr_mirrors_ccl():
+    """CCR is CCL mirrored about the x axis."""
+    left = _ref(routine=[{"step": "CCL", "duration_s": 6.0}])
+    right = _ref(routine=[{"step": "CCR", "duration_s": 6.0}])
+    t = np.linspace(0, 6, 31)
+    np.testing.assert_allclose(right.pose(t)[:, 0], left.pose(t)[:, 0], atol=1e-12)
+    np.testing.assert_allclose(right.pose(t)[:, 1], -left.pose(t)[:, 1], atol=1e-12)
+
+
+def test_tempo_timing():
+    """A step's duration is beats * 60 / tempo."""
+    ref = _ref(routine=[{"step": "CCL"}, {"step": "CCR", "beats": 6}], tempo_bpm=90.0)
+    np.testing.assert_allclose(ref.step_end_times_s, [2.0, 6.0], atol=1e-12)
+
+
+def test_velocity_is_derivative_of_pose():
+    """The spline velocity matches a central finite difference of the pose (1e-6)."""
+    ref = _ref(routine=[{"step": "CCL"}, {"step": "NT"}, {"step": "CCR"}], tempo_bpm=87.0)
+    t = np.linspace(0.1, ref.duration_s - 0.1, 40)
+    h = 1e-5
+    fd = (ref.pose(t + h) - ref.pose(t - h)) / (2 * h)
+    np.testing.assert_allclose(ref.velocity(t), fd, atol=1e-6)
+
+
+def test_routine_chains_steps_in_heading():
+    """A step after a quarter turn is rotated into the new heading."""
+    ref = _ref(routine=[{"step": "NT", "duration_s": 2}, {"step": "BACK", "duration_s": 2}])
+    end_nt = ref.pose(2.0)
+    delta = ref.pose(4.0)[:2] - end_nt[:2]
+    heading = end_nt[2]
+    back = STEP_LIBRARY["BACK"][-1]
+    expected = np.array(
+        [
+            np.cos(heading) * back[0] - np.sin(heading) * back[1],
+            np.sin(heading) * back[0] + np.cos(heading) * back[1],
+        ]
+    )
+    np.testing.assert_allclose(delta, expected, atol=1e-12)
+
+
+def test_unknown_step():
+    """An unknown step name raises ConfigError naming the routine entry."""
+    with pytest.raises(ConfigError) as info:
+        _ref(routine=[{"step": "CCL"}, {"step": "TANGO"}])
+    assert info.value.keys == ["reference.routine.1.step"]

@@ -1,0 +1,72 @@
+"""Paper mode end to end on the linear plant (the paper's qualitative results)."""
+
+import numpy as np
+import pytest
+
+from dancempc import metrics, simulate
+from tests.conftest import cached_run, experiment
+
+LINEAR = (("plant.kind", "linear"),)
+
+
+def _window(run, t0, t1):
+    t = run["t_s"]
+    return (t >= t0) & (t < t1)
+
+
+def test_untouched_robot_reads_zero_and_tracks_desired():
+    """No person: relative angles exactly zero all run; corrected reference == desired (1 mm)."""
+    run = simulate.run(experiment("ccl_push", **dict(LINEAR), **{"human.windows": []}))
+    for axis in ("roll", "pitch", "twist"):
+        assert np.all(run[f"{axis}_rel_rad"] == 0.0), axis
+    for a, u in (("x", "m"), ("y", "m"), ("theta", "rad")):
+        np.testing.assert_allclose(run[f"{a}_ref_{u}"], run[f"{a}_des_{u}"], atol=1e-3)
+
+
+@pytest.mark.parametrize(("name", "sign"), [("ccl_push", +1.0), ("ccr_pull", -1.0)])
+def test_paper_behaviour(name, sign):
+    """Pitch responds with the force's sign; roll and twist stay near zero; the offset is kept."""
+    run = cached_run(name, LINEAR)
+    win = run.config.human.windows[0]
+    push = _window(run, win.start_s + 0.5, win.start_s + win.duration_s - 0.2)
+    pitch = run["pitch_rel_rad"][push]
+    assert np.mean(np.sign(pitch) == sign) > 0.95
+    assert np.min(np.abs(pitch)) > np.deg2rad(0.3)
+    assert np.max(np.abs(run["roll_rel_rad"])) < np.deg2rad(0.3)
+    assert np.max(np.abs(run["twist_rel_rad"])) < np.deg2rad(0.3)
+    assert np.all(run["active_x"][push] == 1.0)
+    # The robot deviates from the desired path during the push ...
+    dev = np.hypot(run["x_ref_m"] - run["x_des_m"], run["y_ref_m"] - run["y_des_m"])
+    before = _window(run, 0.0, win.start_s)
+    assert np.max(dev[before]) < 1e-3
+    end_push = win.start_s + win.duration_s + 0.5
+    after = _window(run, end_push, 10.0)
+    assert dev[after][0] > 0.01
+    # ... lags it along the direction of motion ...
+    vdes = np.column_stack([np.gradient(run["x_des_m"]), np.gradient(run["y_des_m"])])
+    along = (run["x_ref_m"] - run["x_des_m"]) * vdes[:, 0] + (
+        run["y_ref_m"] - run["y_des_m"]
+    ) * vdes[:, 1]
+    assert np.mean(along[push] < 0) > 0.9
+    # ... and keeps the offset afterwards (the paper has no recovery): constant to 1 mm.
+    assert np.ptp(dev[after]) < 1e-3
+    # The actual robot follows the corrected reference.
+    err = np.hypot(run["x_m"] - run["x_ref_m"], run["y_m"] - run["y_ref_m"])
+    assert np.max(err) < 0.02
+
+
+def test_same_seed_same_noise():
+    """Two runs with the same seed produce identical data; another seed differs."""
+    a = simulate.run(experiment("ccl_push", **dict(LINEAR), duration_s=1.0))
+    b = simulate.run(experiment("ccl_push", **dict(LINEAR), duration_s=1.0))
+    c = simulate.run(experiment("ccl_push", **dict(LINEAR), duration_s=1.0, seed=99))
+    np.testing.assert_array_equal(a["pitch_rad"], b["pitch_rad"])
+    assert not np.array_equal(a["pitch_rad"], c["pitch_rad"])
+
+
+def test_metrics_keys():
+    """metrics.json holds at least the tracking and force metrics."""
+    values = metrics.compute(cached_run("ccl_push", LINEAR))
+    for key in ("track_rms_m", "track_final_m", "force_rms_n", "force_peak_n"):
+        assert np.isfinite(values[key])
+    assert values["force_peak_n"] == pytest.approx(30.0, rel=1e-9)
