@@ -266,12 +266,20 @@ class EstimatorConfig(_Model):
     """The paper's per-axis Kalman filter (eqs. 1-7), calibration (10) and dead-band (11)."""
 
     kind: Literal["paper", "robust"] = "paper"
-    q_angle: PosFloat = Field(1e-7, description="process noise of the angle [rad^2] per sample")
+    q_angle: PosFloat = Field(1e-8, description="process noise of the angle [rad^2] per sample")
     q_gyro_bias: PosFloat = Field(3e-9, description="process noise of the bias [(rad/s)^2]")
-    r_angle: PosFloat = Field(3e-4, description="accelerometer angle noise [rad^2]")
+    r_angle: PosFloat = Field(
+        0.03,
+        description="accelerometer angle noise [rad^2]; large because the base's own "
+        "accelerations disturb the accelerometer (slow correction, time constant ~3 s)",
+    )
     twist_leak_time_constant_s: PosFloat = Field(1.0, description="twist channel leak [s]")
     calibration_samples: Annotated[int, Field(ge=1)] = Field(200, description="N1 of eq. (10)")
-    self_motion_compensation: bool = False
+    self_motion_compensation: bool = Field(
+        True,
+        description="subtract the base's known acceleration from the accelerometer and the "
+        "torso tilt it predicts (linearised plant) from the relative angles",
+    )
     deadband: DeadbandConfig = DeadbandConfig()
     initial_bias_std_radps: PosFloat = Field(0.01, description="prior std of the gyro bias")
     euler_rates: bool = Field(

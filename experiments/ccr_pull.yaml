@@ -5,10 +5,6 @@ description: Pull from the front during CCR (Liu et al. 2016, Fig. 2-4, "pull").
 seed: 2
 plant:
   kind: linear
-estimator:
-  q_angle: 1.0e-8
-  r_angle: 0.03
-  self_motion_compensation: true
 reference:
   routine:
     - {step: CCR, duration_s: 6.0}
