@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 import re
+import types
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -662,3 +664,77 @@ def dump(config: ExperimentConfig) -> str:
     """Serialise a config to YAML that :func:`load` accepts unchanged."""
     data = config.model_dump(mode="json", exclude={"base_dir"})
     return yaml.safe_dump(data, sort_keys=False)
+
+
+def _type_name(annotation: Any) -> str:
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin is Literal:
+        return " or ".join(repr(a) for a in args)
+    if origin is Annotated:
+        return _type_name(args[0])
+    if origin in (types.UnionType, typing.Union):
+        return " or ".join(_type_name(a) for a in args)
+    if origin in (list, tuple):
+        inner = ", ".join(_type_name(a) for a in args if a is not Ellipsis)
+        return f"{origin.__name__}[{inner}]"
+    if annotation is type(None):
+        return "null"
+    return getattr(annotation, "__name__", str(annotation))
+
+
+def _models_in(annotation: Any) -> list[tuple[type[BaseModel], str]]:
+    """Pydantic models reachable in an annotation, with a key suffix ('' or '[]')."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [(annotation, "")]
+    origin = typing.get_origin(annotation)
+    found: list[tuple[type[BaseModel], str]] = []
+    for arg in typing.get_args(annotation):
+        for model, suffix in _models_in(arg):
+            found.append((model, "[]" if origin is list else suffix))
+    return found
+
+
+def config_reference() -> str:
+    """A markdown table of every configuration key: dotted path, type, default, description."""
+    rows = ["| key | type | default | description |", "|---|---|---|---|"]
+
+    def walk(model: type[BaseModel], prefix: str) -> None:
+        for name, info in model.model_fields.items():
+            if name == "base_dir":
+                continue
+            key = f"{prefix}{name}"
+            nested = _models_in(info.annotation)
+            if nested:
+                sub, suffix = nested[0]
+                if suffix or info.is_required() or info.default is None:
+                    if info.is_required():
+                        shown = "(required)"
+                    elif info.default_factory is not None:
+                        shown = f"`{info.default_factory()!r}`"  # type: ignore[call-arg]
+                    else:
+                        shown = "`None`"
+                    nullable = "" if info.is_required() or suffix else " or null"
+                    rows.append(
+                        f"| `{key}` | {'list of ' if suffix else ''}{sub.__name__}{nullable} | "
+                        f"{shown} | "
+                        f"{(info.description or sub.__doc__ or '').splitlines()[0]} |"
+                    )
+                walk(sub, f"{key}{suffix}.")
+                continue
+            if info.is_required():
+                default = "(required)"
+            elif info.default_factory is not None:
+                default = repr(info.default_factory())  # type: ignore[call-arg]
+            else:
+                default = repr(info.default)
+            description = (info.description or "").replace("|", "\\|")
+            type_name = _type_name(info.annotation).replace("|", "\\|")
+            rows.append(f"| `{key}` | {type_name} | `{default}` | {description} |")
+
+    walk(ExperimentConfig, "")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":  # pragma: no cover - documentation helper
+    print(config_reference())  # noqa: T201

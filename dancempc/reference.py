@@ -43,6 +43,7 @@ _NATURAL_TURN = np.array(
 _WHISK = np.array([[0.0, 0.0, 0.0], [0.15, 0.20, 0.0], [0.25, 0.35, 0.0]])
 _CHASSE = np.array([[0.0, 0.0, 0.0], [0.10, -0.20, 0.0], [0.20, -0.45, 0.0]])
 _BACK = np.array([[0.0, 0.0, 0.0], [-0.25, 0.05, 0.0], [-0.45, 0.0, 0.0]])
+_REST = np.zeros((2, 3))
 
 
 def _mirror(points: np.ndarray) -> np.ndarray:
@@ -60,9 +61,11 @@ STEP_LIBRARY: dict[str, np.ndarray] = {
     "WHISK": _WHISK,
     "CHASSE": _CHASSE,
     "BACK": _BACK,
+    "REST": _REST,
 }
 """Waypoints of each figure in its own frame: closed changes left/right (about 0.8 m forward,
-0.6 m sideways, the paper's Fig. 4), natural and reverse quarter turns, whisk, chasse, back step."""
+0.6 m sideways, the paper's Fig. 4), natural and reverse quarter turns, whisk, chasse, back step,
+and standing still (REST)."""
 
 
 def _compose(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
