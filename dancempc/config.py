@@ -736,5 +736,26 @@ def config_reference() -> str:
     return "\n".join(rows)
 
 
+README_START = "<!-- config-reference:start -->"
+README_END = "<!-- config-reference:end -->"
+
+
+def update_readme(path: str | Path) -> bool:
+    """Rewrite the configuration reference between the README's markers; True if it changed."""
+    path = Path(path)
+    text = path.read_text()
+    head, rest = text.split(README_START, 1)
+    _, tail = rest.split(README_END, 1)
+    new = f"{head}{README_START}\n{config_reference()}\n{README_END}{tail}"
+    if new != text:
+        path.write_text(new)
+    return new != text
+
+
 if __name__ == "__main__":  # pragma: no cover - documentation helper
-    print(config_reference())  # noqa: T201
+    import sys
+
+    if len(sys.argv) > 2 and sys.argv[1] == "--readme":
+        update_readme(sys.argv[2])
+    else:
+        sys.stdout.write(config_reference() + "\n")

@@ -103,3 +103,11 @@ def test_with_updates_rejects_missing_key():
         config.with_updates({"corrector.mpc.w_nonexistent": 1.0})
     assert info.value.keys == ["corrector.mpc.w_nonexistent"]
     assert config.with_updates({"corrector.mode": "mpc"}).corrector.mode == "mpc"
+
+
+def test_readme_config_reference_is_current(repo):
+    """The README's configuration reference matches the schema (run `python -m dancempc.config
+    --readme README.md` to refresh it)."""
+    text = (repo / "README.md").read_text()
+    block = text.split(cfg.README_START, 1)[1].split(cfg.README_END, 1)[0]
+    assert block.strip() == cfg.config_reference().strip()
