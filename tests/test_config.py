@@ -81,10 +81,10 @@ def test_stiffness_positive():
 def test_degrees_are_converted():
     """An angle may be given as '0.5 deg' and is stored in radians."""
     data = _base()
-    data["estimator"]["deadband"] = {"pitch_rad": "0.5 deg"}
+    data["estimator"] = {"deadband": {"pitch_rad": "0.5 deg"}}
     config = cfg.load_dict(data)
     assert config.estimator.deadband.pitch_rad == pytest.approx(math.radians(0.5), rel=1e-12)
-    data["estimator"]["deadband"] = {"pitch_rad": "0.5 furlong"}
+    data["estimator"] = {"deadband": {"pitch_rad": "0.5 furlong"}}
     with pytest.raises(ConfigError, match="estimator.deadband.pitch_rad"):
         cfg.load_dict(data)
 
