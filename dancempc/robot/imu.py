@@ -33,15 +33,16 @@ class ImuModel:
         self.config = config
         self._rng = rng
         self.dt_s = 1.0 / config.rate_hz
-        self._gyro_bias = np.array(config.gyro_bias_radps, dtype=float)
-        self._acc_bias = np.array(config.acc_bias_mps2, dtype=float)
+        self._gyro_bias = [float(x) for x in config.gyro_bias_radps]
+        self._acc_bias = [float(x) for x in config.acc_bias_mps2]
+        self._walk_step = config.gyro_bias_walk_radps_per_sqrt_s * math.sqrt(self.dt_s)
         self.extra_gyro_bias_radps = np.zeros(3)
         """An additional bias a fault scenario may set (e.g. a bias step) [rad/s]."""
 
     @property
     def gyro_bias_radps(self) -> np.ndarray:
         """The current total gyro bias [rad/s]."""
-        return self._gyro_bias + self.extra_gyro_bias_radps
+        return np.array(self._gyro_bias) + self.extra_gyro_bias_radps
 
     def measure(
         self,
@@ -51,39 +52,75 @@ class ImuModel:
         base_yaw_rate_radps: float = 0.0,
         base_accel_body_mps2: np.ndarray | None = None,
     ) -> ImuSample | None:
-        """Return the sample the IMU reports at ``t_s`` [s], or None if it is dropped."""
+        """Return the sample the IMU reports at ``t_s`` [s], or None if it is dropped.
+
+        Parameters
+        ----------
+        t_s
+            The nominal sample time [s].
+        gyro_true_radps
+            True angular velocity of the IMU frame, in that frame (3,) [rad/s].
+        acc_true_mps2
+            True specific force (classical acceleration minus gravity) in the IMU frame (3,)
+            [m/s^2].
+        base_yaw_rate_radps, base_accel_body_mps2
+            Odometry passed through to the sample (not corrupted).
+        """
         cfg = self.config
-        rng = self._rng
-        # Draw every random number each call, so the stream does not depend on which samples
-        # are later dropped (both modes of a comparison see the same noise).
-        gyro_noise = rng.standard_normal(3)
-        acc_noise = rng.standard_normal(3)
-        walk = rng.standard_normal(3)
-        u_drop, u_nan, jitter = rng.random(), rng.random(), rng.uniform(-1.0, 1.0)
-        if cfg.gyro_bias_walk_radps_per_sqrt_s > 0.0:
-            self._gyro_bias = (
-                self._gyro_bias + cfg.gyro_bias_walk_radps_per_sqrt_s * math.sqrt(self.dt_s) * walk
-            )
-        gyro = gyro_true_radps + self.gyro_bias_radps + cfg.gyro_noise_radps * gyro_noise
-        acc = acc_true_mps2 + self._acc_bias + cfg.acc_noise_mps2 * acc_noise
-        gyro = np.clip(gyro, -cfg.gyro_range_radps, cfg.gyro_range_radps)
-        acc = np.clip(acc, -cfg.acc_range_mps2, cfg.acc_range_mps2)
-        if cfg.gyro_lsb_radps > 0.0:
-            gyro = np.round(gyro / cfg.gyro_lsb_radps) * cfg.gyro_lsb_radps
-        if cfg.acc_lsb_mps2 > 0.0:
-            acc = np.round(acc / cfg.acc_lsb_mps2) * cfg.acc_lsb_mps2
+        # Draw every random number each call (9 normals, 3 uniforms), so the stream does not
+        # depend on which samples are later dropped (both modes of a comparison see the same
+        # noise). The order matches three standard_normal(3) calls then random(), random(),
+        # uniform(-1, 1).
+        normal = self._rng.standard_normal(9).tolist()
+        u_drop, u_nan, u_jitter = self._rng.random(3).tolist()
+        bias = self._gyro_bias
+        if self._walk_step > 0.0:
+            w = self._walk_step
+            bias = [bias[0] + w * normal[6], bias[1] + w * normal[7], bias[2] + w * normal[8]]
+            self._gyro_bias = bias
+        extra = self.extra_gyro_bias_radps
+        g_sigma, a_sigma = cfg.gyro_noise_radps, cfg.acc_noise_mps2
+        g_range, a_range = cfg.gyro_range_radps, cfg.acc_range_mps2
+        g_lsb, a_lsb = cfg.gyro_lsb_radps, cfg.acc_lsb_mps2
+        gyro_true = gyro_true_radps.tolist() if isinstance(gyro_true_radps, np.ndarray) else list(
+            gyro_true_radps
+        )
+        acc_true = acc_true_mps2.tolist() if isinstance(acc_true_mps2, np.ndarray) else list(
+            acc_true_mps2
+        )
+        gyro = [
+            _adc(gyro_true[i] + bias[i] + float(extra[i]) + g_sigma * normal[i], g_range, g_lsb)
+            for i in range(3)
+        ]
+        acc = [
+            _adc(acc_true[i] + self._acc_bias[i] + a_sigma * normal[3 + i], a_range, a_lsb)
+            for i in range(3)
+        ]
         if u_drop < cfg.dropout_probability:
             return None
         if u_nan < cfg.nan_probability:
-            gyro = np.full(3, np.nan)
-            acc = np.full(3, np.nan)
-        stamp = t_s + cfg.timestamp_jitter_s * jitter
+            gyro = [math.nan] * 3
+            acc = [math.nan] * 3
+        stamp = t_s + cfg.timestamp_jitter_s * (2.0 * u_jitter - 1.0)
         return ImuSample(
             t_s=float(stamp),
-            gyro_radps=gyro,
-            acc_mps2=acc,
+            gyro_radps=np.array(gyro),
+            acc_mps2=np.array(acc),
             base_yaw_rate_radps=float(base_yaw_rate_radps),
             base_accel_body_mps2=(
-                np.zeros(3) if base_accel_body_mps2 is None else np.asarray(base_accel_body_mps2)
+                np.zeros(3)
+                if base_accel_body_mps2 is None
+                else np.array(base_accel_body_mps2, dtype=float)
             ),
         )
+
+
+def _adc(value: float, full_scale: float, lsb: float) -> float:
+    """Saturate to +-full_scale, then round to the nearest multiple of lsb (0 = no rounding)."""
+    if value > full_scale:
+        value = full_scale
+    elif value < -full_scale:
+        value = -full_scale
+    if lsb > 0.0:
+        value = round(value / lsb) * lsb
+    return value
