@@ -661,7 +661,30 @@ class PinocchioPlant:
         self._jac_rows = [tuple(float(x) for x in row) for row in self.drive.jacobian_body]
         pinv = np.linalg.pinv(self.drive.jacobian_body)
         self._pinv_rows = [tuple(float(x) for x in row) for row in pinv]
+        self._torso = self.model.torso_parameters()
+        self._linearization = self.model.linearize()
         self.reset(np.zeros(3))
+
+    # ------------------------------------------------------------------ torso model
+
+    def linearize(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Continuous-time torso model ``x' = A x + B_accel a + B_force f`` about upright.
+
+        States: (roll, pitch, twist) [rad] and their rates [rad/s]. Inputs: the base's body-frame
+        acceleration (ax [m/s^2], ay [m/s^2], alpha [rad/s^2]) and the handle force (fx [N],
+        fy [N], tz [N m]). From Pinocchio's RNEA derivatives (:meth:`DancerModel.linearize`).
+        """
+        lin = self._linearization
+        return lin.a.copy(), lin.b_accel.copy(), lin.b_force.copy()
+
+    def torso_parameters(self) -> TorsoParameters:
+        """Effective per-axis inertia, K - m g l, handle height (:class:`TorsoParameters`)."""
+        return self._torso
+
+    @property
+    def effective_stiffness(self) -> np.ndarray:
+        """K - m g l per axis (roll, pitch, twist) [N m/rad]."""
+        return self._torso.effective_stiffness_nm_per_rad.copy()
 
     # ------------------------------------------------------------------ Plant protocol
 
