@@ -188,9 +188,33 @@ class MpcQp:
             parts.append(self.p_floor)
         self.P = ca.vertcat(*parts)
         self.n_p = int(self.P.numel())
+        # the QP itself sees the blended velocity target (eq. 8) as one symbol: its data are then
+        # affine in the reduced parameters R, which makes the per-tick update a few matvecs
+        self.p_v_tgt = sym("v_tgt", 3, N)
+        self.v_tgt_of_P = (1 - self.p_kappa) * self.p_v_des + self.p_kappa * self.p_v_human
+        r_parts = [self.p_x0, ca.vec(self.p_pose_ref), ca.vec(self.p_v_tgt)]
+        if self.heading == "plan":
+            r_parts.append(self.p_theta)
+        r_parts += [self.p_wheel_prev, self.p_u_prev, self.p_speed]
+        if self.has_floor:
+            r_parts.append(self.p_floor)
+        self.R = ca.vertcat(*r_parts)
+        self.n_r = int(self.R.numel())
 
     def pack(self, prm: QpParams) -> np.ndarray:
-        """Flatten numeric parameters in the order of the symbol vector."""
+        """Reduced parameter vector R of the QP forms (the blend of eq. 8 done here)."""
+        kappa = np.asarray(prm.kappa, dtype=float)
+        v_tgt = (1.0 - kappa) * prm.v_des + kappa * prm.v_human
+        parts = [prm.x0, prm.pose_ref.ravel(), v_tgt.ravel()]
+        if self.heading == "plan":
+            parts.append(prm.theta_lin)
+        parts += [prm.wheel_prev, prm.u_prev, np.atleast_1d(prm.speed_limit)]
+        if self.has_floor:
+            parts.append(prm.floor_frame)
+        return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+
+    def pack_full(self, prm: QpParams) -> np.ndarray:
+        """Full parameter vector P (human velocity and blend factors as separate symbols)."""
         # casadi vec() stacks columns: column k = stage k (x, y, th) = row k of an (N, 3) array
         parts = [
             prm.x0,
@@ -218,7 +242,6 @@ class MpcQp:
         speed_scale = cfg.speed_limit_mps
         rows = _Rows()
         cost = ca.SX(0)
-        kappa = self.p_kappa
         u_last = self.p_u_prev
         wheel_last = self.p_wheel_prev
         for k in range(N):
@@ -266,7 +289,7 @@ class MpcQp:
             x1 = xs[k + 1]
             e_p = x1[0:2] - self.p_pose_ref[0:2, k]
             e_th = x1[2] - self.p_pose_ref[2, k]
-            v_tgt = (1 - kappa) * self.p_v_des[:, k] + kappa * self.p_v_human[:, k]
+            v_tgt = self.p_v_tgt[:, k]
             cost += cfg.w_position * ca.sumsqr(e_p) + cfg.w_heading * e_th**2
             cost += cfg.w_velocity * ca.sumsqr(x1[3:6] - v_tgt)
             if k == N - 1:
@@ -317,7 +340,7 @@ class MpcQp:
         for k in range(N):
             lbz[k * stride + NX + NU : (k + 1) * stride] = 0.0
         self.sparse = _QpForm.build("sparse", z, cost, g, np.array(lb_all), np.array(ub_all),
-                                    lbz, ubz, self.P)
+                                    lbz, ubz, self.R)
         self.sparse_row_stage = np.array(stage_all)
         self.sparse_stride = stride
         self._sparse_z = z
@@ -341,7 +364,7 @@ class MpcQp:
         for k in range(N):
             lbzc[k * stride_c + NU : (k + 1) * stride_c] = 0.0
         self.dense = _QpForm.build("dense", zc, cost_c, ca.vertcat(*rows_c.g),
-                                   np.array(rows_c.lb), np.array(rows_c.ub), lbzc, ubzc, self.P)
+                                   np.array(rows_c.lb), np.array(rows_c.ub), lbzc, ubzc, self.R)
         self.dense_row_stage = np.array(rows_c.stage)
         self.dense_stride = stride_c
 
@@ -410,13 +433,15 @@ class MpcQp:
             "ipopt.max_iter": 500,
         }
         opts.update({f"ipopt.{k}": v for k, v in options.items()})
-        nlp = {"x": self._sparse_z, "p": self.P, "f": self._sparse_cost, "g": self._sparse_g}
+        cost = ca.substitute(self._sparse_cost, ca.vec(self.p_v_tgt), ca.vec(self.v_tgt_of_P))
+        g = self._sparse_g
+        nlp = {"x": self._sparse_z, "p": self.P, "f": cost, "g": g}
         return ca.nlpsol("mpc_ipopt", "ipopt", nlp, opts)
 
     def ipopt_inputs(self, solver: ca.Function, p: np.ndarray) -> tuple[np.ndarray, bool]:
-        """Solve with IPOPT; return the (N, 3) inputs and whether IPOPT succeeded."""
+        """Solve with IPOPT for a full parameter vector (:meth:`pack_full`); (N, 3) inputs, ok."""
         f = self.sparse
-        res = solver(p=p, lbx=f.lbz, ubx=f.ubz, lbg=f.lb, ubg=f.ub)
+        res = solver(p=p, lbx=f.lbz, ubx=f.ubz, lbg=f.lb_const, ubg=f.ub_const)
         ok = bool(solver.stats()["success"])
         return self.sparse_inputs(np.asarray(res["x"]).ravel()), ok
 
@@ -424,15 +449,11 @@ class MpcQp:
 class _QpForm:
     """One form of the QP: ``min 0.5 z'Hz + q'z  s.t.  l <= A z <= u,  lbz <= z <= ubz``.
 
-    ``H`` is constant; ``q``, ``l``, ``u`` and (if ``A_varies``) the nonzeros of ``A`` are
-    evaluated from the parameter vector each tick by a CasADi function through a buffer (a few
-    microseconds), into preallocated arrays.
+    ``H`` is constant. ``q``, ``l``, ``u`` and the nonzeros of ``A`` are functions of the reduced
+    parameters ``R``; each one that is affine in ``R`` (checked symbolically) is evaluated as a
+    dense matrix-vector product over the columns it depends on, the others by a CasADi function
+    through a buffer (no DM conversion), into preallocated arrays.
     """
-
-    def __init__(self) -> None:
-        self.name = ""
-        self.n = 0
-        self.m = 0
 
     @classmethod
     def build(
@@ -445,7 +466,7 @@ class _QpForm:
         ub: np.ndarray,
         lbz: np.ndarray,
         ubz: np.ndarray,
-        P: ca.SX,
+        R: ca.SX,
     ) -> _QpForm:
         self = cls()
         self.name = name
@@ -453,45 +474,69 @@ class _QpForm:
         self.m = int(g.numel())
         self.lbz = lbz
         self.ubz = ubz
+        n_r = int(R.numel())
         H_sym, grad = ca.hessian(cost, z)
+        if ca.depends_on(H_sym, R):
+            raise RuntimeError("the MPC Hessian must not depend on the parameters")
+        self.H = _to_csc(ca.Function("H", [R], [H_sym])(ca.DM.zeros(n_r)))
         zero = ca.DM.zeros(self.n)
         q_sym = ca.substitute(grad, z, zero)
         A_sym = ca.jacobian(g, z)
-        g0 = ca.substitute(g, z, zero)
-        H_fun = ca.Function("H", [P], [H_sym])
-        if ca.depends_on(H_sym, P):
-            raise RuntimeError("the MPC Hessian must not depend on the parameters")
-        self.H = _to_csc(H_fun(ca.DM.zeros(P.numel())))
-        self.A_varies = bool(ca.depends_on(A_sym, P))
+        g0_sym = ca.substitute(g, z, zero)
         self.A_sparsity = A_sym.sparsity()
         A_nz = A_sym.nonzeros()
         A_vals = ca.vertcat(*A_nz) if A_nz else ca.SX.zeros(0)
-        # bounds of A z: l = lb - g0, u = ub - g0 (infinite stay infinite)
+        self.A_varies = bool(ca.depends_on(A_vals, R))
         self.lb_const = lb
         self.ub_const = ub
-        self._fun = ca.Function(f"qp_{name}", [P], [q_sym, g0, A_vals])
-        self._buf, self._eval = self._fun.buffer()
+        self.r = np.zeros(n_r)
         self.q = np.zeros(self.n)
         self.g0 = np.zeros(self.m)
         self.A_nz = np.zeros(int(A_vals.numel()))
-        self.p = np.zeros(int(P.numel()))
-        self._buf.set_arg(0, memoryview(self.p))
-        self._buf.set_res(0, memoryview(self.q))
-        self._buf.set_res(1, memoryview(self.g0))
-        self._buf.set_res(2, memoryview(self.A_nz))
         self.l = np.zeros(self.m)
         self.u = np.zeros(self.m)
-        # A in CSC with CasADi's column-major nonzero order (same as scipy CSC)
-        rows, cols = self.A_sparsity.get_triplet()
+        self._affine: list[tuple[np.ndarray, slice, np.ndarray, np.ndarray]] = []
+        buffered: list[tuple[ca.SX, np.ndarray]] = []
+        for expr, out in ((q_sym, self.q), (g0_sym, self.g0), (A_vals, self.A_nz)):
+            if expr.numel() == 0:
+                continue
+            jac = ca.jacobian(expr, R)
+            if ca.depends_on(jac, R):
+                buffered.append((expr, out))
+                continue
+            fun = ca.Function("aff", [R], [jac, expr])
+            jac_num, const = fun(ca.DM.zeros(n_r))
+            jac_num = np.asarray(ca.DM(jac_num).full())
+            cols = np.flatnonzero(np.any(jac_num != 0.0, axis=0))
+            if cols.size == 0:  # constant: evaluate once
+                out[:] = np.asarray(ca.DM(const).full()).ravel()
+                continue
+            cols = slice(int(cols[0]), int(cols[-1]) + 1)  # a view, no gather
+            self._affine.append(
+                (np.ascontiguousarray(jac_num[:, cols]), cols,
+                 np.asarray(ca.DM(const).full()).ravel(), out)
+            )
+        self._buf = None
+        if buffered:
+            fun = ca.Function(f"qp_{name}", [R], [e for e, _ in buffered])
+            self._buf, self._eval = fun.buffer()
+            self._buf.set_arg(0, memoryview(self.r))
+            for i, (_, out) in enumerate(buffered):
+                self._buf.set_res(i, memoryview(out))
+        rows, cols_ = self.A_sparsity.get_triplet()
         self._A_rows = np.asarray(rows)
-        self._A_cols = np.asarray(cols)
-        self.evaluate(np.zeros(int(P.numel())))
+        self._A_cols = np.asarray(cols_)
+        self.evaluate(np.zeros(n_r))
         return self
 
-    def evaluate(self, p: np.ndarray) -> None:
-        """Evaluate q, l, u and the nonzeros of A for a parameter vector."""
-        self.p[:] = p
-        self._eval()
+    def evaluate(self, r: np.ndarray) -> None:
+        """Evaluate q, l, u and the nonzeros of A for a reduced parameter vector."""
+        self.r[:] = r
+        for jac, cols, const, out in self._affine:
+            np.dot(jac, self.r[cols], out=out)
+            out += const
+        if self._buf is not None:
+            self._eval()
         np.subtract(self.lb_const, self.g0, out=self.l)
         np.subtract(self.ub_const, self.g0, out=self.u)
 

@@ -1,0 +1,482 @@
+"""The MPC corrector: a receding-horizon tracker of the music-timed path under the wheels' limits.
+
+It replaces the paper's cumulative waypoint offset (eq. 15) by a QP solved every control tick
+(formulation in :mod:`dancempc.correctors.qp`, solvers in :mod:`dancempc.correctors.backends`).
+
+Human input and the accepted offset
+-----------------------------------
+On the axes (x, y, twist) where state judgement accepts the person's force, the velocity target is
+eq. (8), ``(1 - k1) v_desire + k1 v_human``, and the *accepted offset* integrates the blended minus
+the desired velocity, ``k1 (v_human - v_desire)``. On a released axis the offset decays as
+``exp(-t / recovery_time_constant_s)`` (0 keeps it for ever, like the paper), and the velocity
+target is the derivative of the shifted reference, ``v_desire - offset / tau``, so that the
+velocity and the position terms of the cost agree. ``pose_ref`` is the reference pose plus the
+offset; untouched, it is the reference pose exactly. Over the horizon the human velocity is held
+at its current value (a zero-order hold: the admittance's own time constant, M/D ~ 0.13 s, is
+short against the horizon, and holding is the prediction that never invents a push); the offset
+is predicted with the same rules.
+
+Command and limits
+------------------
+The command of a tick is the world-frame velocity ``v_1 = v_0 + dt u_0``. ``v_0`` is the previous
+command (``velocity_state: command``, the base being velocity controlled) or the measured
+velocity. The wheel-speed and wheel-acceleration constraints of stage 0 are exact (current
+heading, previous commanded wheel speeds), so an exact solution's command is within the limits.
+Every command then passes a guard in wheel space: the speed is scaled to its limit and the change
+of wheel speeds to the acceleration limit (acceleration first: it is what the motors can do).
+
+Fallback
+--------
+A tick whose solve is not ``solved`` (or ``solved_inaccurate`` with a finite result that passes
+the stage-0 feasibility check), or is over ``solver.time_budget_s``, uses the previous plan
+shifted by the ticks since it was made, for at most ``max_fallback_ticks`` ticks; after that the
+commanded wheel speeds are scaled down at the maximum deceleration to a stop. A command is never
+non-finite. ``fallback_counts`` counts the ticks of each kind.
+
+Fault injection (for the safety layer's tests): ``fault_injector(tick, solution)`` may return a
+replacement :class:`~dancempc.correctors.backends.QpSolution`; :func:`force_failure` builds one
+that fails given ticks.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from dancempc.config import MpcConfig, SolverConfig
+from dancempc.correctors.backends import QpSolution, make_backend
+from dancempc.correctors.base import CorrectorInput, CorrectorOutput
+from dancempc.correctors.qp import NX, MpcQp, QpParams
+from dancempc.robot.drive import Drive, rotation_world_to_body
+
+__all__ = [
+    "FaultInjector",
+    "MpcCorrector",
+    "MpcPlan",
+    "MpcStepResult",
+    "force_failure",
+    "resolve_heading",
+]
+
+logger = logging.getLogger(__name__)
+
+FaultInjector = Callable[[int, QpSolution], "QpSolution | None"]
+"""``(tick, solution) -> replacement or None``; ticks count from 0 after ``reset``."""
+
+_FEASIBILITY_TOL = 1e-3
+"""Relative stage-0 violation up to which a ``solved_inaccurate`` result is still used."""
+
+
+def force_failure(ticks: Iterable[int], status: str = "forced_failure") -> FaultInjector:
+    """A fault injector that makes the solve of the given ticks fail with ``status``."""
+    bad = frozenset(int(t) for t in ticks)
+
+    def inject(tick: int, solution: QpSolution) -> QpSolution | None:
+        if tick not in bad:
+            return None
+        return replace(
+            solution,
+            found=False,
+            z=np.full_like(solution.z, np.nan),
+            inputs=np.full_like(solution.inputs, np.nan),
+            status=status,
+        )
+
+    return inject
+
+
+def resolve_heading(config: MpcConfig, solver: SolverConfig) -> str:
+    """The heading linearisation actually used: ``auto`` is ``frozen`` for daqp, else ``plan``."""
+    mode = config.heading_linearisation
+    if mode == "auto":
+        return "frozen" if solver.backend == "daqp" else "plan"
+    return mode
+
+
+@dataclass(frozen=True)
+class MpcPlan:
+    """The predicted trajectory of one solve, world frame.
+
+    Attributes
+    ----------
+    t_s
+        Music time of the tick that made it [s].
+    states
+        (N + 1, 6) x [m], y [m], theta [rad], vx [m/s], vy [m/s], omega [rad/s].
+    inputs
+        (N, 3) accelerations [m/s^2, rad/s^2].
+    pose_ref
+        (N, 3) shifted reference of stages 1..N.
+    """
+
+    t_s: float
+    states: np.ndarray
+    inputs: np.ndarray
+    pose_ref: np.ndarray
+
+    @property
+    def commands(self) -> np.ndarray:
+        """(N, 3) velocity commands of stages 0..N-1 (the states' velocities 1..N)."""
+        return self.states[1:, 3:6]
+
+
+@dataclass(frozen=True)
+class MpcStepResult:
+    """What one tick decided (STYLE habit 2).
+
+    Attributes
+    ----------
+    found
+        The solve was used.
+    u
+        Applied acceleration this tick, world frame [m/s^2, rad/s^2].
+    cmd
+        Velocity command, world frame.
+    x_pred
+        (N + 1, 6) predicted states of the plan in use (None before the first good solve).
+    status, solve_time_s, iterations, fallback
+        Solver bookkeeping; fallback is "", "shifted_plan" or "brake".
+    clipped
+        The wheel-space guard changed the command.
+    wheel_speed_ratio_max
+        Largest |commanded wheel speed| / limit.
+    wheel_accel_ratio_max
+        Largest |commanded wheel speed change| / (limit dt).
+    """
+
+    found: bool
+    u: np.ndarray
+    cmd: np.ndarray
+    x_pred: np.ndarray | None
+    status: str
+    solve_time_s: float
+    iterations: int
+    fallback: str
+    clipped: bool
+    wheel_speed_ratio_max: float
+    wheel_accel_ratio_max: float
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+class MpcCorrector:
+    """Receding-horizon corrector (implements :class:`~dancempc.correctors.base.Corrector`).
+
+    Parameters
+    ----------
+    config
+        MPC weights, horizon, limits, recovery.
+    solver
+        QP backend and its settings.
+    reference
+        Music-timed path: ``pose(t)``, ``velocity(t)`` (float or (N,) array of times [s]).
+    drive
+        Wheel kinematics and limits.
+    dt_s
+        Control period [s].
+    fault_injector
+        Optional ``(tick, solution) -> replacement | None`` (see :func:`force_failure`).
+    """
+
+    def __init__(
+        self,
+        config: MpcConfig,
+        solver: SolverConfig,
+        reference: Any,
+        drive: Drive,
+        dt_s: float,
+        fault_injector: FaultInjector | None = None,
+    ) -> None:
+        if not dt_s > 0.0 or not math.isfinite(dt_s):
+            raise ValueError(f"dt_s must be a positive finite period [s], got {dt_s!r}")
+        self.config = config
+        self.solver_config = solver
+        self.reference = reference
+        self.drive = drive
+        self.dt_s = float(dt_s)
+        self.heading = resolve_heading(config, solver)
+        self.qp = MpcQp(config, drive, dt_s, "plan" if self.heading != "frozen" else "frozen")
+        self.backend = make_backend(self.qp, solver)
+        self.fault_injector = fault_injector
+        self.reduced_speed = bool(config.use_reduced_speed)
+        self._J = drive.jacobian_body
+        self._J_pinv = np.linalg.pinv(self._J)
+        N = config.horizon
+        self._stage_times = self.dt_s * np.arange(1, N + 1)
+        self.reset(np.zeros(3))
+
+    # ------------------------------------------------------------------------------- state
+    def reset(self, pose0: np.ndarray, velocity0: np.ndarray | None = None) -> None:
+        """Start over at pose ``pose0`` (x, y, theta), at rest unless ``velocity0`` is given."""
+        pose0 = np.asarray(pose0, dtype=float)
+        self.tick = 0
+        self.offset = np.zeros(3)
+        self.cmd_prev = np.zeros(3) if velocity0 is None else np.asarray(velocity0, float).copy()
+        self.wheel_prev = self._J @ rotation_world_to_body(float(pose0[2])) @ self.cmd_prev
+        self.u_prev = np.zeros(3)
+        self.last_plan: MpcPlan | None = None
+        self.last_result: MpcStepResult | None = None
+        self._plan_age = 0
+        self.consecutive_failures = 0
+        self.fallback_counts = {"shifted_plan": 0, "brake": 0}
+        self.n_solver_failures = 0
+        self.backend.reset()
+
+    @property
+    def n_fallbacks(self) -> int:
+        """Ticks that did not use a fresh solve."""
+        return sum(self.fallback_counts.values())
+
+    @property
+    def speed_limit_mps(self) -> float:
+        """Body speed limit in force [m/s]."""
+        cfg = self.config
+        return cfg.reduced_speed_mps if self.reduced_speed else cfg.speed_limit_mps
+
+    # ----------------------------------------------------------------------- human offset
+    def _update_offset(self, kappa: np.ndarray, q_human: np.ndarray, v_des: np.ndarray) -> None:
+        active = kappa > 0.0
+        tau = self.config.recovery_time_constant_s
+        self.offset = np.where(active, self.offset + self.dt_s * kappa * (q_human - v_des),
+                               self.offset)
+        if tau > 0.0:
+            self.offset = np.where(active, self.offset, self.offset * math.exp(-self.dt_s / tau))
+
+    def _predict_offsets(
+        self, kappa: np.ndarray, q_human: np.ndarray, v_des_now: np.ndarray, v_des: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) offsets at stages 1..N and the recovery velocity they add on released axes."""
+        dt, tau = self.dt_s, self.config.recovery_time_constant_s
+        active = kappa > 0.0
+        v_prev = np.vstack([v_des_now[None, :], v_des[:-1]])
+        integrated = self.offset + np.cumsum(dt * kappa * (q_human - v_prev), axis=0)
+        if tau > 0.0:
+            decayed = self.offset * np.exp(-self._stage_times / tau)[:, None]
+            rate = -decayed / tau
+        else:
+            decayed = np.broadcast_to(self.offset, integrated.shape)
+            rate = np.zeros_like(integrated)
+        offsets = np.where(active, integrated, decayed)
+        return offsets, np.where(active, 0.0, rate)
+
+    # -------------------------------------------------------------------------------- step
+    def step(self, inp: CorrectorInput) -> CorrectorOutput:
+        """One control tick: update the offset, solve the QP, fall back if needed."""
+        cfg, dt = self.config, self.dt_s
+        t = float(inp.t_s)
+        pose = np.asarray(inp.pose, dtype=float)
+        q_human = np.asarray(inp.q_human, dtype=float)
+        active = np.asarray(inp.human_active, dtype=bool)
+        if not np.all(np.isfinite(q_human)):
+            q_human = np.zeros(3)
+            active = np.zeros(3, dtype=bool)
+        kappa = np.where(active, cfg.k1, 0.0)
+        v_des_now = np.asarray(self.reference.velocity(t), dtype=float)
+        self._update_offset(kappa, q_human, v_des_now)
+        pose_ref_now = np.asarray(self.reference.pose(t), dtype=float) + self.offset
+        measured_ok = bool(np.all(np.isfinite(pose))) and (
+            cfg.velocity_state == "command" or bool(np.all(np.isfinite(inp.velocity)))
+        )
+        theta0 = float(pose[2]) if measured_ok else 0.0
+        rot = rotation_world_to_body(theta0)
+        if measured_ok:
+            sol, prm = self._solve(t, pose, inp, kappa, q_human, v_des_now, rot)
+        else:
+            sol, prm = None, None
+        if self.fault_injector is not None and sol is not None:
+            forced = self.fault_injector(self.tick, sol)
+            if forced is not None:
+                sol = forced
+        accepted = sol is not None and prm is not None and self._acceptable(sol, prm)
+        extras: dict[str, Any] = {}
+        if accepted:
+            assert sol is not None and prm is not None
+            u0 = sol.inputs[0]
+            cmd_h = prm.x0[3:6] + dt * u0
+            cmd = rot.T @ cmd_h
+            self._store_plan(t, pose, prm, sol, rot)
+            self._plan_age = 0
+            self.consecutive_failures = 0
+            fallback = ""
+        else:
+            self.n_solver_failures += 1
+            self.consecutive_failures += 1
+            self._plan_age += 1
+            if (
+                self.last_plan is not None
+                and self.consecutive_failures <= cfg.max_fallback_ticks
+                and self._plan_age < cfg.horizon
+                and measured_ok
+            ):
+                cmd = self.last_plan.commands[self._plan_age].copy()
+                fallback = "shifted_plan"
+            else:
+                cmd = None
+                fallback = "brake"
+            self.fallback_counts[fallback] += 1
+            if sol is not None:
+                logger.debug("MPC tick %d: status %s, fallback %s", self.tick, sol.status,
+                             fallback)
+        wheel, clipped = self._guard(cmd, theta0)
+        cmd_out = rot.T @ (self._J_pinv @ wheel)
+        if not np.all(np.isfinite(cmd_out)):  # cannot happen; never send a NaN
+            cmd_out = np.zeros(3)
+            wheel = np.zeros_like(wheel)
+        u_applied = (cmd_out - self.cmd_prev) / dt
+        w_max = self.drive.wheel_speed_limit_radps
+        a_max = self.drive.wheel_accel_limit_radps2
+        speed_ratio = float(np.max(np.abs(wheel))) / w_max
+        accel_ratio = float(np.max(np.abs(wheel - self.wheel_prev))) / (a_max * dt)
+        status = "invalid_input" if sol is None else sol.status
+        self.last_result = MpcStepResult(
+            found=accepted,
+            u=u_applied,
+            cmd=cmd_out.copy(),
+            x_pred=None if self.last_plan is None else self.last_plan.states,
+            status=status,
+            solve_time_s=0.0 if sol is None else sol.solve_time_s,
+            iterations=0 if sol is None else sol.iterations,
+            fallback=fallback,
+            clipped=clipped,
+            wheel_speed_ratio_max=speed_ratio,
+            wheel_accel_ratio_max=accel_ratio,
+            extras=extras,
+        )
+        self.u_prev = u_applied
+        self.cmd_prev = cmd_out.copy()
+        self.wheel_prev = wheel.copy()
+        self.tick += 1
+        return CorrectorOutput(
+            cmd=cmd_out,
+            pose_ref=pose_ref_now,
+            solve_time_s=self.last_result.solve_time_s,
+            status=status,
+            iterations=self.last_result.iterations,
+            fallback=fallback,
+        )
+
+    # ----------------------------------------------------------------------------- pieces
+    def _params(
+        self,
+        t: float,
+        pose: np.ndarray,
+        inp: CorrectorInput,
+        kappa: np.ndarray,
+        q_human: np.ndarray,
+        v_des_now: np.ndarray,
+        rot: np.ndarray,
+    ) -> QpParams:
+        """The QP parameters of this tick, heading frame."""
+        cfg, N = self.config, self.config.horizon
+        times = t + self._stage_times
+        ref_pose = np.asarray(self.reference.pose(times), dtype=float).reshape(N, 3)
+        ref_vel = np.asarray(self.reference.velocity(times), dtype=float).reshape(N, 3)
+        offsets, recovery_rate = self._predict_offsets(kappa, q_human, v_des_now, ref_vel)
+        pose_ref = ref_pose + offsets
+        v_des = ref_vel + recovery_rate
+        theta0 = float(pose[2])
+        r2 = rot[:2, :2]
+        pose_ref_h = np.empty((N, 3))
+        pose_ref_h[:, :2] = (pose_ref[:, :2] - pose[:2]) @ r2.T
+        dth = pose_ref[:, 2] - theta0
+        dth -= 2.0 * math.pi * round(dth[0] / (2.0 * math.pi))
+        pose_ref_h[:, 2] = dth
+        v0 = self.cmd_prev if cfg.velocity_state == "command" else np.asarray(inp.velocity, float)
+        x0 = np.zeros(NX)
+        x0[3:6] = rot @ v0
+        theta_lin = np.zeros(N)
+        if self.heading == "plan" and self.last_plan is not None:
+            idx = np.minimum(np.arange(N) + self._plan_age + 1, N)
+            theta_lin = self.last_plan.states[idx, 2] - theta0
+            theta_lin -= 2.0 * math.pi * np.round(theta_lin / (2.0 * math.pi))
+        elif self.heading in ("plan", "reference"):
+            theta_lin[1:] = dth[:-1]
+        theta_lin[0] = 0.0
+        return QpParams(
+            x0=x0,
+            pose_ref=pose_ref_h,
+            v_des=v_des @ rot.T,
+            v_human=np.broadcast_to(rot @ q_human, (N, 3)),
+            kappa=kappa,
+            theta_lin=theta_lin,
+            wheel_prev=self.wheel_prev,
+            u_prev=rot @ self.u_prev,
+            speed_limit=self.speed_limit_mps,
+            floor_frame=np.array([pose[0], pose[1], rot[0, 0], rot[0, 1]]),
+        )
+
+    def _solve(
+        self,
+        t: float,
+        pose: np.ndarray,
+        inp: CorrectorInput,
+        kappa: np.ndarray,
+        q_human: np.ndarray,
+        v_des_now: np.ndarray,
+        rot: np.ndarray,
+    ) -> tuple[QpSolution, QpParams]:
+        prm = self._params(t, pose, inp, kappa, q_human, v_des_now, rot)
+        try:
+            sol = self.backend.solve(self.qp.pack(prm))
+        except Exception as error:  # a backend crash is a failed tick, not a crashed robot
+            logger.warning("MPC backend %s raised %r", self.backend.name, error)
+            n = self.qp.N
+            sol = QpSolution(False, np.full(1, np.nan), np.full((n, 3), np.nan), "error", 0, 0.0,
+                             raw_status=repr(error))
+        return sol, prm
+
+    def _acceptable(self, sol: QpSolution, prm: QpParams) -> bool:
+        if not sol.found or sol.status not in ("solved", "solved_inaccurate"):
+            return False
+        if not np.all(np.isfinite(sol.inputs)):
+            return False
+        if sol.solve_time_s > self.solver_config.time_budget_s:
+            return False
+        if sol.status == "solved_inaccurate":
+            cmd_h = prm.x0[3:6] + self.dt_s * sol.inputs[0]
+            wheel = self._J @ cmd_h
+            a_lim = self.drive.wheel_accel_limit_radps2 * self.dt_s
+            if np.max(np.abs(wheel - self.wheel_prev)) > a_lim * (1.0 + _FEASIBILITY_TOL):
+                return False
+        return True
+
+    def _store_plan(
+        self, t: float, pose: np.ndarray, prm: QpParams, sol: QpSolution, rot: np.ndarray
+    ) -> None:
+        states_h = self.qp.rollout(prm.x0, sol.inputs)
+        states = np.empty_like(states_h)
+        states[:, :2] = pose[:2] + states_h[:, :2] @ rot[:2, :2]
+        states[:, 2] = pose[2] + states_h[:, 2]
+        states[:, 3:6] = states_h[:, 3:6] @ rot
+        pose_ref = np.empty_like(prm.pose_ref)
+        pose_ref[:, :2] = pose[:2] + prm.pose_ref[:, :2] @ rot[:2, :2]
+        pose_ref[:, 2] = pose[2] + prm.pose_ref[:, 2]
+        self.last_plan = MpcPlan(t_s=t, states=states, inputs=sol.inputs @ rot,
+                                 pose_ref=pose_ref)
+
+    def _guard(self, cmd: np.ndarray | None, theta0: float) -> tuple[np.ndarray, bool]:
+        """Wheel speeds of a command after the limit guard (None = brake); and if it acted."""
+        dt = self.dt_s
+        w_max = self.drive.wheel_speed_limit_radps
+        a_step = self.drive.wheel_accel_limit_radps2 * dt
+        prev = self.wheel_prev
+        if cmd is None or not np.all(np.isfinite(cmd)):
+            peak = float(np.max(np.abs(prev)))
+            scale = max(0.0, 1.0 - a_step / peak) if peak > 0.0 else 0.0
+            return prev * scale, False
+        wheel = self._J @ (rotation_world_to_body(theta0) @ cmd)
+        clipped = False
+        peak = float(np.max(np.abs(wheel)))
+        if peak > w_max * (1.0 + 1e-12):
+            wheel = wheel * (w_max / peak)
+            clipped = True
+        delta = wheel - prev
+        peak = float(np.max(np.abs(delta)))
+        if peak > a_step * (1.0 + 1e-12):
+            wheel = prev + delta * (a_step / peak)
+            clipped = True
+        return wheel, clipped
