@@ -32,6 +32,7 @@ __all__ = [
     "AdmittanceConfig",
     "ControlConfig",
     "CorrectorConfig",
+    "CorrectorFaultConfig",
     "DeadbandConfig",
     "DriveConfig",
     "EstimatorConfig",
@@ -245,6 +246,25 @@ class ImuConfig(_Model):
     dropout_probability: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
     timestamp_jitter_s: NonNegFloat = 0.0
     nan_probability: Annotated[float, Field(ge=0.0, lt=1.0)] = 0.0
+    # Fault injection (issue 8; applied by dancempc.faults after calibration, music time).
+    fault_bias_step_radps: Vec3 = Field(
+        (0.0, 0.0, 0.0), description="fault: gyro bias step added from fault_bias_step_s [rad/s]"
+    )
+    fault_bias_step_s: NonNegFloat = Field(0.0, description="fault: music time of the step [s]")
+    fault_burst_fraction: Annotated[float, Field(ge=0.0, lt=1.0)] = Field(
+        0.0, description="fault: share of samples lost in bursts of fault_burst_samples"
+    )
+    fault_burst_samples: Annotated[int, Field(ge=1)] = Field(8, description="fault: burst length")
+    fault_burst_kind: Literal["nan", "drop"] = Field("nan", description="fault: NaN or missing")
+    fault_garbage_fraction: Annotated[float, Field(ge=0.0, lt=1.0)] = Field(
+        0.0, description="fault: share of samples replaced by NaN, +-inf or huge values"
+    )
+    fault_saturation_start_s: NonNegFloat | None = Field(
+        None, description="fault: music time the IMU is driven to full scale (a hard shove) [s]"
+    )
+    fault_saturation_duration_s: NonNegFloat = Field(
+        0.2, description="fault: how long every axis reads +-full scale [s]"
+    )
 
     @field_validator("gyro_range_radps", mode="before")
     @classmethod
@@ -440,17 +460,80 @@ class SolverConfig(_Model):
     )
 
 
-class SafetyConfig(_Model):
-    """The safety supervisor. Force limits from ISO/TS 15066 Annex A (hand/chest, 140 N)."""
+class CorrectorFaultConfig(_Model):
+    """A corrector fault forced over a window of music time (fault scenarios, issue 8).
 
-    enabled: bool = True
-    quasi_static_force_n: PosFloat = Field(140.0, description="ISO/TS 15066 Annex A, hand")
-    quasi_static_fraction: PosFloat = Field(0.8, description="stop above this x 140 N ...")
-    quasi_static_time_s: PosFloat = Field(0.5, description="... held for this long [s]")
-    transient_force_n: PosFloat = Field(280.0, description="2 x quasi-static: stop at once")
-    watchdog_ticks: Annotated[int, Field(ge=1)] = 5
+    In MPC mode the QP solution of each tick in the window is replaced through the corrector's
+    ``fault_injector`` hook (so the corrector's own fallback runs); in paper mode, which has no
+    solver, the corrector's output is replaced by the failed result (non-finite command).
+    """
+
+    status: Literal[
+        "primal_infeasible", "dual_infeasible", "max_iter", "time_limit", "nonfinite", "late"
+    ] = Field(description="OSQP failure forced; nonfinite = 'solved' with a NaN result")
+    start_s: NonNegFloat = Field(description="music time of the first failed tick [s]")
+    duration_s: PosFloat = Field(description="length of the failure window [s]")
+    late_by_s: PosFloat = Field(0.01, description="late: solve time beyond the budget [s]")
+
+
+class SafetyConfig(_Model):
+    """The safety supervisor between every corrector and the wheels (issue 8).
+
+    Sources: ISO/TS 15066:2016 Annex A, Table A.2 (maximum permissible quasi-static contact force,
+    hands/fingers and chest: 140 N; transient contact: twice that, A.3.3); ISO 10218-1:2011 5.6
+    (reduced speed: at most 250 mm/s). The other values are design choices of dancempc, stated so.
+    """
+
+    enabled: bool = Field(True, description="False: commands pass unchanged (measurements only)")
+    quasi_static_force_n: PosFloat = Field(
+        140.0, description="ISO/TS 15066 Annex A Table A.2, hands/fingers and chest [N]"
+    )
+    quasi_static_fraction: PosFloat = Field(
+        0.8, description="stop when the estimated force exceeds this x quasi_static_force_n ..."
+    )
+    quasi_static_time_s: PosFloat = Field(0.5, description="... for more than this long [s]")
+    transient_force_n: PosFloat = Field(
+        280.0, description="ISO/TS 15066 A.3.3: transient = 2 x quasi-static; stop at once [N]"
+    )
+    release_force_n: NonNegFloat = Field(
+        20.0, description="design: a force stop releases below this estimated force [N] ..."
+    )
+    restart_hold_s: NonNegFloat = Field(
+        1.0, description="design: ... held (and no fault, fresh commands) this long [s]"
+    )
+    speed_limit_mps: PosFloat = Field(
+        0.8, description="design: normal body speed limit near a person [m/s]"
+    )
+    yaw_rate_limit_radps: PosFloat = Field(2.0, description="design: normal yaw-rate limit")
+    reduced_speed_mps: PosFloat = Field(
+        0.25, description="ISO 10218-1:2011 5.6 reduced speed, <= 250 mm/s [m/s]"
+    )
+    reduced_yaw_rate_radps: PosFloat = Field(
+        1.0, description="design: reduced yaw rate (0.25 m/s at a 0.25 m handle radius) [rad/s]"
+    )
+    startup_reduced_s: NonNegFloat = Field(1.0, description="reduced speed after start [s]")
+    reduced_after_stop_s: NonNegFloat = Field(
+        2.0, description="reduced speed after a stop is released [s]"
+    )
+    watchdog_ticks: Annotated[int, Field(ge=1)] = Field(
+        5, description="no fresh finite command for this many ticks (100 ms at 50 Hz) -> brake"
+    )
+    solver_fault_ticks: Annotated[int, Field(ge=0)] = Field(
+        3, description="ticks a failed solve's fallback may drive before the brake"
+    )
+    sample_timeout_s: PosFloat = Field(
+        0.1, description="no usable IMU sample (finite, unsaturated) this long -> fault [s]"
+    )
+    max_gyro_bias_radps: PosFloat = Field(
+        0.05, description="design: |estimated gyro bias| above this is implausible -> fault"
+    )
+    fault_hold_s: NonNegFloat = Field(
+        0.5, description="a fault stays active this long after its last sign [s]"
+    )
     fault_stop_s: PosFloat = Field(1.0, description="estimator fault this long -> stop [s]")
-    startup_reduced_s: NonNegFloat = Field(0.0, description="reduced speed after start [s]")
+    inject: CorrectorFaultConfig | None = Field(
+        None, description="fault scenarios: force a solver failure (see CorrectorFaultConfig)"
+    )
 
 
 class ControlConfig(_Model):
