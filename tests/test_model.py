@@ -1,0 +1,373 @@
+"""The Pinocchio plant: torso dynamics, IMU kinematics, linearisation, closed-loop behaviour."""
+
+from __future__ import annotations
+
+import math
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+from dancempc.config import ExperimentConfig, load_dict
+from dancempc.errors import ConfigError
+from dancempc.robot.linear import LinearPlant
+from dancempc.robot.model import DancerModel, PinocchioPlant, load_params
+
+REPO = Path(__file__).resolve().parents[1]
+URDF = REPO / "models" / "dancer.urdf"
+PARAMS = REPO / "models" / "dancer.yaml"
+G = 9.80665
+QUIET_IMU = {
+    "gyro_noise_radps": 0.0,
+    "acc_noise_mps2": 0.0,
+    "gyro_bias_radps": (0.0, 0.0, 0.0),
+}
+
+
+def _config(**sections) -> ExperimentConfig:
+    data = {"name": "model_test", "reference": {"routine": [{"step": "CCL"}]}}
+    data.update(sections)
+    return load_dict(data)
+
+
+@cache
+def _model(damping: tuple[float, float, float] | None = None) -> DancerModel:
+    return DancerModel(URDF, PARAMS, damping_nms_per_rad=damping)
+
+
+def _plant(damping=None, integrator="semi_implicit", imu=None, seed=0) -> PinocchioPlant:
+    config = _config(
+        plant={"kind": "pinocchio", "pinocchio": {"integrator": integrator}},
+        imu=imu or QUIET_IMU,
+    )
+    return PinocchioPlant(config, np.random.default_rng(seed), model=_model(damping))
+
+
+def _run(plant, seconds, cmd=(0.0, 0.0, 0.0), force=(0.0, 0.0, 0.0), every_s=0.02):
+    """Step ``plant`` for ``seconds``; return times, torso angles (N, 3) and the IMU samples."""
+    n = round(seconds / every_s)
+    t, angles, samples = [], [], []
+    for _ in range(n):
+        samples += plant.step(np.array(cmd), np.array(force), every_s)
+        state = plant.state
+        t.append(state.t_s)
+        angles.append(state.torso_rad)
+    return np.array(t), np.array(angles), samples
+
+
+ZERO_DAMPING = (0.0, 0.0, 0.0)
+
+
+# ------------------------------------------------------------------------ model parameters
+
+
+def test_parameters_from_crba_and_com_are_plausible_and_match_linear_defaults():
+    """K - m g l, I and the handle height from CRBA/CoM agree with the linear plant's defaults."""
+    torso = _model().torso_parameters()
+    lin = _config().plant.linear
+    mgl = lin.torso_mass_kg * G * lin.com_height_m
+    np.testing.assert_allclose(torso.inertia_kgm2, lin.inertia_kgm2, rtol=0.01)
+    np.testing.assert_allclose(
+        torso.effective_stiffness_nm_per_rad,
+        [lin.stiffness_nm_per_rad[0] - mgl, lin.stiffness_nm_per_rad[1] - mgl,
+         lin.stiffness_nm_per_rad[2]],
+        rtol=0.01,
+    )  # fmt: skip
+    assert torso.handle_height_m == pytest.approx(lin.handle_height_m, abs=1e-9)
+    assert torso.imu_height_m == pytest.approx(lin.imu_height_m, abs=1e-9)
+    assert np.all(torso.effective_stiffness_nm_per_rad > 0.0)
+    assert np.all((torso.natural_frequency_hz > 1.0) & (torso.natural_frequency_hz < 4.0))
+
+
+def test_urdf_check_rejects_a_stale_parameter_file(tmp_path):
+    """A parameter file whose documented URDF values disagree with the URDF is refused."""
+    text = PARAMS.read_text().replace("torso_mass_kg: 19.2", "torso_mass_kg: 25.0")
+    bad = tmp_path / "dancer.yaml"
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match="urdf_check.torso_mass_kg"):
+        DancerModel(URDF, bad)
+    assert load_params(PARAMS).urdf_check is not None
+
+
+def test_unknown_parameter_key_is_rejected(tmp_path):
+    bad = tmp_path / "dancer.yaml"
+    bad.write_text(PARAMS.read_text() + "\nstifness: 3\n")
+    with pytest.raises(ConfigError, match="stifness"):
+        DancerModel(URDF, bad)
+
+
+# ------------------------------------------------------------------------ dynamics
+
+
+def _frequency_hz(t, x):
+    """Frequency from the interpolated upward zero crossings of ``x(t)``."""
+    idx = np.nonzero((x[:-1] < 0.0) & (x[1:] >= 0.0))[0]
+    crossings = t[idx] - x[idx] * (t[idx + 1] - t[idx]) / (x[idx + 1] - x[idx])
+    return (len(crossings) - 1) / (crossings[-1] - crossings[0])
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_free_oscillation_frequency(axis):
+    """Undamped small oscillation has frequency sqrt((K - m g l) / I) / 2 pi within 2 %."""
+    plant = _plant(damping=ZERO_DAMPING)
+    torso = plant.torso_parameters()
+    k = torso.stiffness_nm_per_rad[axis] - torso.gravity_stiffness_nm_per_rad[axis]
+    expected = math.sqrt(k / torso.inertia_kgm2[axis]) / (2.0 * math.pi)
+    tilt = np.zeros(3)
+    tilt[axis] = 0.01
+    plant.set_torso_state(tilt, np.zeros(3))
+    t, angles, _ = _run(plant, 3.0, every_s=0.001)
+    assert _frequency_hz(t, angles[:, axis]) == pytest.approx(expected, rel=0.02)
+    # The other axes stay still (decoupled at upright).
+    others = [i for i in range(3) if i != axis]
+    assert np.max(np.abs(angles[:, others])) < 1e-3 * 0.01
+
+
+def test_static_tilt_under_handle_force():
+    """A constant force F at height h tilts by F h / (K - m g l) (roll: by -F h / ...) within 2 %."""
+    plant = _plant()
+    torso = plant.torso_parameters()
+    h = torso.handle_height_m
+    k_eff = torso.effective_stiffness_nm_per_rad
+    force = np.array([20.0, 15.0, 2.0])
+    _, angles, _ = _run(plant, 3.0, force=force)
+    expected = np.array([-force[1] * h / k_eff[0], force[0] * h / k_eff[1], force[2] / k_eff[2]])
+    np.testing.assert_allclose(angles[-1], expected, rtol=0.02)
+    assert angles[-1, 1] > 0.0  # a push from behind tilts the torso forward: positive pitch
+
+
+def test_handle_force_is_in_the_body_frame_whatever_the_heading():
+    """The same body-frame push tilts the torso alike at any heading."""
+    a, b = _plant(), _plant()
+    a.reset(np.array([0.0, 0.0, 0.0]))
+    b.reset(np.array([1.0, -2.0, 2.5]))
+    _, angles_a, _ = _run(a, 1.0, force=(20.0, 0.0, 0.0))
+    _, angles_b, _ = _run(b, 1.0, force=(20.0, 0.0, 0.0))
+    np.testing.assert_allclose(angles_a, angles_b, atol=1e-12)
+
+
+def test_base_acceleration_tilts_the_torso_the_other_way():
+    """A constant forward base acceleration a tilts the torso back by m l a / (K - m g l).
+
+    The linear model (``linearize``: steady state ``-A^-1 B_accel a``) predicts the same, within 2 %.
+    """
+    plant = _plant()
+    accel = 0.3  # [m/s^2], well inside the wheel limits for 1.5 s
+    angles = []
+    for k in range(1500):
+        plant.step(np.array([accel * k * 1e-3, 0.0, 0.0]), np.zeros(3), 1e-3)
+        angles.append(plant.state.torso_rad)
+    pitch = np.mean(np.array(angles)[-300:, 1])
+    a_mat, b_accel, _ = plant.linearize()
+    predicted = -np.linalg.solve(a_mat, b_accel @ np.array([accel, 0.0, 0.0]))
+    torso = plant.torso_parameters()
+    ml = torso.sprung_mass_kg[1] * torso.com_height_m[1]
+    assert pitch < 0.0
+    assert pitch == pytest.approx(predicted[1], rel=0.02)
+    assert pitch == pytest.approx(-ml * accel / torso.effective_stiffness_nm_per_rad[1], rel=0.02)
+
+
+@pytest.mark.parametrize(("integrator", "seconds"), [("semi_implicit", 10.0), ("rk4", 2.0)])
+def test_energy_is_conserved_without_damping(integrator, seconds):
+    """With zero damping and no input the torso's energy drifts by < 0.5 % (10 s at 1 kHz)."""
+    plant = _plant(damping=ZERO_DAMPING, integrator=integrator)
+    q0 = np.array([0.03, -0.04, 0.05])
+    plant.set_torso_state(q0, np.zeros(3))
+    model = plant.model
+    e0 = model.torso_energy_j(q0, np.zeros(3))
+    energies = []
+    for _ in range(round(seconds / 0.02)):
+        plant.step(np.zeros(3), np.zeros(3), 0.02)
+        s = plant.state
+        energies.append(model.torso_energy_j(s.torso_rad, s.torso_rate_radps))
+    assert np.max(np.abs(np.array(energies) - e0)) / e0 < 0.005
+
+
+# ------------------------------------------------------------------------ linearisation
+
+
+def _fd_jacobian(f, x0, eps):
+    cols = []
+    for i in range(len(x0)):
+        dx = np.zeros(len(x0))
+        dx[i] = eps
+        cols.append((f(x0 + dx) - f(x0 - dx)) / (2.0 * eps))
+    return np.column_stack(cols)
+
+
+def test_linearisation_matches_finite_differences():
+    """A, B_accel, B_force from RNEA derivatives equal central differences of the dynamics."""
+    model = DancerModel(URDF, PARAMS)
+    lin = model.linearize()
+    zero = np.zeros(3)
+
+    def accel(q=zero, v=zero, a_b=zero, force=zero):
+        model.set_handle_force(force)
+        out = model.torso_acceleration(q, v, zero, a_b)
+        model.set_handle_force(None)
+        return out
+
+    np.testing.assert_allclose(lin.a[3:, :3], _fd_jacobian(lambda q: accel(q=q), zero, 1e-6),
+                               rtol=1e-6, atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(lin.a[3:, 3:], _fd_jacobian(lambda v: accel(v=v), zero, 1e-6),
+                               rtol=1e-6, atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(lin.b_accel[3:], _fd_jacobian(lambda a: accel(a_b=a), zero, 1e-4),
+                               rtol=1e-6, atol=1e-8)  # fmt: skip
+    np.testing.assert_allclose(lin.b_force[3:], _fd_jacobian(lambda f: accel(force=f), zero, 1e-3),
+                               rtol=1e-6, atol=1e-8)  # fmt: skip
+    np.testing.assert_array_equal(lin.a[:3, 3:], np.eye(3))
+
+
+def test_linearised_step_response_matches_nonlinear():
+    """For tilts under 3 deg, the linear model's step response is within 3 % of the simulation."""
+    plant = _plant()
+    torso = plant.torso_parameters()
+    h, k_eff = torso.handle_height_m, torso.effective_stiffness_nm_per_rad
+    target = np.deg2rad(2.5)  # static tilt of each axis
+    force = np.array([target * k_eff[1] / h, -target * k_eff[0] / h, target * k_eff[2]])
+    dt = 1e-3
+    t, angles, _ = _run(plant, 2.0, force=force, every_s=dt)
+    assert np.max(np.abs(angles)) < np.deg2rad(3.0) * 1.2  # the overshoot stays small
+    a_mat, _, b_force = plant.linearize()
+    n = a_mat.shape[0]
+    big = np.zeros((n + 3, n + 3))
+    big[:n, :n], big[:n, n:] = a_mat, b_force
+    e = expm(big * dt)
+    ad, bd = e[:n, :n], e[:n, n:]
+    x = np.zeros(n)
+    lin = []
+    for _ in range(len(t)):
+        x = ad @ x + bd @ force
+        lin.append(x[:3].copy())
+    lin = np.array(lin)
+    for axis in range(3):
+        err = np.max(np.abs(lin[:, axis] - angles[:, axis]))
+        assert err / np.max(np.abs(angles[:, axis])) < 0.03, axis
+
+
+# ------------------------------------------------------------------------ IMU
+
+
+def test_imu_at_rest_reads_gravity_and_bias():
+    """At rest: accelerometer +g along the IMU z within noise; gyro reads its bias."""
+    imu = {"gyro_noise_radps": 0.002, "acc_noise_mps2": 0.02,
+           "gyro_bias_radps": (0.003, -0.002, 0.001)}  # fmt: skip
+    plant = _plant(imu=imu)
+    _, _, samples = _run(plant, 2.0)
+    assert len(samples) == 400
+    acc = np.array([s.acc_mps2 for s in samples])
+    gyro = np.array([s.gyro_radps for s in samples])
+    tol_acc = 5.0 * 0.02 / math.sqrt(len(samples))
+    tol_gyro = 5.0 * 0.002 / math.sqrt(len(samples))
+    np.testing.assert_allclose(acc.mean(axis=0), [0.0, 0.0, G], atol=tol_acc)
+    np.testing.assert_allclose(gyro.mean(axis=0), imu["gyro_bias_radps"], atol=tol_gyro)
+    assert 0.5 * 0.02 < acc[:, 2].std() < 2.0 * 0.02
+
+
+def test_imu_sees_tilt_and_rotation():
+    """Tilted forward by p: the accelerometer reads (-g sin p, 0, g cos p); spinning: gyro z."""
+    plant = _plant()
+    _, angles, samples = _run(plant, 3.0, force=(30.0, 0.0, 0.0))
+    pitch = angles[-1, 1]
+    np.testing.assert_allclose(samples[-1].acc_mps2, [-G * math.sin(pitch), 0.0,
+                                                      G * math.cos(pitch)], atol=1e-6)  # fmt: skip
+    spin = _plant()
+    _, _, samples = _run(spin, 1.0, cmd=(0.0, 0.0, 0.8))
+    state = spin.state
+    # The gyro sees the base's yaw rate plus the torso's own twist rate (still ringing a little).
+    assert samples[-1].gyro_radps[2] == pytest.approx(
+        state.velocity[2] + state.torso_rate_radps[2], rel=1e-6
+    )
+    assert samples[-1].base_yaw_rate_radps == pytest.approx(0.8, rel=1e-6)
+
+
+def test_imu_agrees_with_the_linear_plant():
+    """Both plants report the same IMU readings under the same push (within 2 % of the signal)."""
+    cfg = _config(plant={"kind": "linear"}, imu=QUIET_IMU)
+    lin = LinearPlant(cfg, np.random.default_rng(0))
+    pin_plant = _plant()
+    force = np.array([25.0, -10.0, 1.0])
+    _, a_lin, s_lin = _run(lin, 1.5, force=force)
+    _, a_pin, s_pin = _run(pin_plant, 1.5, force=force)
+    np.testing.assert_allclose(a_pin, a_lin, atol=0.02 * np.max(np.abs(a_lin)))
+    acc_lin = np.array([s.acc_mps2 for s in s_lin])
+    acc_pin = np.array([s.acc_mps2 for s in s_pin])
+    np.testing.assert_allclose(acc_pin[:, :2], acc_lin[:, :2],
+                               atol=0.02 * np.max(np.abs(acc_lin[:, :2])))  # fmt: skip
+
+
+# ------------------------------------------------------------------------ base and protocol
+
+
+def test_base_follows_command_through_the_drive_limits():
+    """The base reaches a feasible command; an infeasible one is scaled to the wheel limit."""
+    plant = _plant()
+    _run(plant, 1.0, cmd=(0.3, 0.2, 0.0))
+    np.testing.assert_allclose(plant.state.velocity, [0.3, 0.2, 0.0], atol=1e-6)
+    plant.reset(np.zeros(3))
+    for _ in range(100):
+        plant.step(np.array([5.0, 0.0, 3.0]), np.zeros(3), 0.02)
+        state = plant.state
+        assert np.max(np.abs(state.wheel_speeds_radps)) <= plant.drive.wheel_speed_limit_radps
+        assert np.max(np.abs(state.wheel_accels_radps2)) <= (
+            plant.drive.wheel_accel_limit_radps2 * (1 + 1e-9)
+        )
+    assert np.max(np.abs(plant.state.wheel_speeds_radps)) == pytest.approx(
+        plant.drive.wheel_speed_limit_radps
+    )
+
+
+def test_protocol_reset_step_and_durations():
+    """reset() puts the robot at rest at pose0; step() returns IMU samples at the IMU rate."""
+    plant = _plant()
+    state = plant.reset(np.array([1.0, 2.0, 0.5]))
+    np.testing.assert_array_equal(state.pose, [1.0, 2.0, 0.5])
+    assert state.t_s == 0.0 and not np.any(state.torso_rad)
+    samples = plant.step(np.zeros(3), np.zeros(3), 0.02)
+    assert [s.t_s for s in samples] == pytest.approx([0.005, 0.010, 0.015, 0.020])
+    assert plant.state.t_s == pytest.approx(0.02)
+    with pytest.raises(ValueError, match="multiple of the plant step"):
+        plant.step(np.zeros(3), np.zeros(3), 0.0105)
+    with pytest.raises(ValueError, match="finite"):
+        plant.step(np.zeros(3), np.array([np.nan, 0.0, 0.0]), 0.02)
+
+
+# ------------------------------------------------------------------------ closed loop
+
+
+def _window(run, t0, t1):
+    t = run["t_s"]
+    return (t >= t0) & (t < t1)
+
+
+@pytest.mark.parametrize(("name", "sign"), [("ccl_push", +1.0), ("ccr_pull", -1.0)])
+def test_paper_behaviour_on_the_pinocchio_plant(name, sign):
+    """ccl_push / ccr_pull on this plant: pitch follows the force, the offset is kept (paper)."""
+    from tests.conftest import cached_run
+
+    run = cached_run(name, (("plant.kind", "pinocchio"),))
+    assert run.config.plant.kind == "pinocchio"
+    win = run.config.human.windows[0]
+    push = _window(run, win.start_s + 0.5, win.start_s + win.duration_s - 0.2)
+    pitch = run["pitch_rel_rad"][push]
+    assert np.mean(np.sign(pitch) == sign) > 0.95
+    assert np.min(np.abs(pitch)) > np.deg2rad(0.3)
+    assert np.max(np.abs(run["roll_rel_rad"])) < np.deg2rad(0.3)
+    assert np.max(np.abs(run["twist_rel_rad"])) < np.deg2rad(0.3)
+    assert np.all(run["active_x"][push] == 1.0)
+    dev = np.hypot(run["x_ref_m"] - run["x_des_m"], run["y_ref_m"] - run["y_des_m"])
+    before = _window(run, 0.0, win.start_s)
+    assert np.max(dev[before]) < 1e-3
+    end_push = win.start_s + win.duration_s + 0.5
+    after = _window(run, end_push, 10.0)
+    assert dev[after][0] > 0.01
+    vdes = np.column_stack([np.gradient(run["x_des_m"]), np.gradient(run["y_des_m"])])
+    along = (run["x_ref_m"] - run["x_des_m"]) * vdes[:, 0] + (
+        run["y_ref_m"] - run["y_des_m"]
+    ) * vdes[:, 1]
+    assert np.mean(along[push] < 0) > 0.9
+    assert np.ptp(dev[after]) < 1e-3
+    err = np.hypot(run["x_m"] - run["x_ref_m"], run["y_m"] - run["y_ref_m"])
+    assert np.max(err) < 0.02
