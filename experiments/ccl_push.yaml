@@ -3,8 +3,6 @@
 name: ccl_push
 description: Push from behind during CCL (Liu et al. 2016, Fig. 2-4, "push").
 seed: 1
-plant:
-  kind: linear
 reference:
   routine:
     - {step: CCL, duration_s: 6.0}

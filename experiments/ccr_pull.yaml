@@ -3,8 +3,6 @@
 name: ccr_pull
 description: Pull from the front during CCR (Liu et al. 2016, Fig. 2-4, "pull").
 seed: 2
-plant:
-  kind: linear
 reference:
   routine:
     - {step: CCR, duration_s: 6.0}
