@@ -54,8 +54,7 @@ def _progress_bar(desc: str) -> tuple[Callable[[int, int], None], Callable[[], N
     def update(done: int, total: int) -> None:
         if "bar" not in bar:
             bar["bar"] = tqdm(total=total, desc=desc, unit="tick", leave=False, file=sys.stderr)
-        bar["bar"].n = done
-        bar["bar"].refresh()
+        bar["bar"].update(done - bar["bar"].n)
 
     def close() -> None:
         if "bar" in bar:

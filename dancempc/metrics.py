@@ -148,7 +148,7 @@ def beat_lags(
     lags = []
     t = np.asarray(t_s, dtype=float)
     for t_end, speed in zip(step_end_times_s, step_mean_speed_mps, strict=True):
-        if len(t) == 0 or t_end > t[-1] + 0.5 * (t[1] - t[0] if len(t) > 1 else 0.0):
+        if len(t) == 0 or t_end > t[-1] + (t[1] - t[0] if len(t) > 1 else 0.0) + 1e-9:
             continue
         k = int(np.argmin(np.abs(t - t_end)))
         gap = float(np.hypot(x[k] - x_des[k], y[k] - y_des[k]))
