@@ -1,0 +1,97 @@
+"""Plant throughput: plant steps per second of wall time (median of 5 runs).
+
+Each run simulates a 6 s experiment at the plant rate (1 kHz) the way the closed-loop runner
+drives it: one ``plant.step`` per control tick (50 Hz) with a moving world-frame command (a
+dance-like curve, heading turning) and a 30 N push from behind for 2 s, IMU at 200 Hz.
+
+    .venv/bin/python benchmarks/plant_throughput.py                 # pinocchio, semi-implicit
+    .venv/bin/python benchmarks/plant_throughput.py --plant all     # + rk4 and the linear plant
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import numpy as np
+
+from dancempc.config import load_dict
+
+TARGET_STEPS_PER_S = 20_000
+
+
+def _config(kind: str, integrator: str):
+    return load_dict(
+        {
+            "name": "plant_throughput",
+            "reference": {"routine": [{"step": "CCL", "duration_s": 6.0}]},
+            "plant": {"kind": kind, "pinocchio": {"integrator": integrator}},
+        }
+    )
+
+
+def _make(kind: str, integrator: str, seed: int):
+    config = _config(kind, integrator)
+    rng = np.random.default_rng(seed)
+    if kind == "linear":
+        from dancempc.robot.linear import LinearPlant
+
+        return config, LinearPlant(config, rng)
+    from dancempc.robot.model import PinocchioPlant
+
+    return config, PinocchioPlant(config, rng)
+
+
+def one_run(kind: str, integrator: str, seconds: float, seed: int) -> tuple[float, int]:
+    """Simulate ``seconds``; return (wall time [s], plant steps)."""
+    config, plant = _make(kind, integrator, seed)
+    dt = config.dt_s
+    ticks = round(seconds / dt)
+    plant.reset(np.zeros(3))
+    zero = np.zeros(3)
+    push = np.array([30.0, 0.0, 0.0])
+    t0 = time.perf_counter()
+    for k in range(ticks):
+        t = k * dt
+        cmd = np.array([0.25 * math.sin(0.8 * t), 0.2 * math.sin(0.5 * t), 0.4 * math.sin(1.1 * t)])
+        plant.step(cmd, push if 1.5 <= t < 3.5 else zero, dt)
+    wall = time.perf_counter() - t0
+    return wall, round(ticks * dt * config.plant.rate_hz)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--plant", choices=["pinocchio", "rk4", "linear", "all"],
+                        default="pinocchio")  # fmt: skip
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--seconds", type=float, default=6.0, help="simulated time per run [s]")
+    args = parser.parse_args()
+    cases = {
+        "pinocchio": [("pinocchio", "semi_implicit")],
+        "rk4": [("pinocchio", "rk4")],
+        "linear": [("linear", "semi_implicit")],
+        "all": [("pinocchio", "semi_implicit"), ("pinocchio", "rk4"), ("linear", "semi_implicit")],
+    }[args.plant]
+    for kind, integrator in cases:
+        one_run(kind, integrator, 0.2, 0)  # warm-up (imports, first calls)
+        rates, walls = [], []
+        for run in range(args.runs):
+            wall, steps = one_run(kind, integrator, args.seconds, run)
+            rates.append(steps / wall)
+            walls.append(wall)
+        label = kind if kind == "linear" else f"{kind} ({integrator})"
+        median = statistics.median(rates)
+        print(
+            f"{label:28s} {median:10,.0f} plant steps/s (median of {args.runs}; "
+            f"min {min(rates):,.0f}, max {max(rates):,.0f}); "
+            f"{args.seconds:g} s at 1 kHz in {statistics.median(walls):.3f} s"
+            + ("" if kind == "linear" else
+               f"  [target >= {TARGET_STEPS_PER_S:,}: "
+               f"{'met' if median >= TARGET_STEPS_PER_S else 'NOT met'}]")
+        )  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
