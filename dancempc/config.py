@@ -307,6 +307,33 @@ class EstimatorConfig(_Model):
     euler_rates: bool = Field(
         False, description="paper: False (gyro x/y rates); True: Euler-angle rates from the gyro"
     )
+    robust_block_s: PosFloat = Field(1.0, description="robust: bias/rest/gate update period [s]")
+    robust_tau_acc_s: PosFloat = Field(1.5, description="robust: each low-pass stage [s]")
+    robust_gravity_mps2: PosFloat = Field(9.81, description="robust: |g| for the norm gate")
+    robust_gate_acc_norm_mps2: PosFloat = Field(
+        1.0, description="robust: scale s_a of the weight 1/(1+((|a|-g)/s_a)^2) [m/s^2]"
+    )
+    robust_gate_innovation_rad: Annotated[Angle, Field(gt=0.0)] = Field(
+        0.35, description="robust: scale of the innovation-angle weight [rad]"
+    )
+    robust_bias_gain_per_s: NonNegFloat = Field(
+        0.05, description="robust: integral gain k_i of the in-motion bias estimate [1/s]"
+    )
+    robust_rest_bias_gain: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
+        0.5, description="robust: fraction of the rest-bias error corrected per block"
+    )
+    robust_rest_gyro_std_radps: NonNegFloat = Field(
+        0.5 * math.pi / 180.0, description="robust: rest if the gyro std per axis is below"
+    )
+    robust_rest_gyro_max_radps: NonNegFloat = Field(
+        2.0 * math.pi / 180.0, description="robust: rest if |mean gyro| per axis is below"
+    )
+    robust_rest_acc_std_mps2: NonNegFloat = Field(
+        0.2, description="robust: rest if the accelerometer std per axis is below"
+    )
+    robust_bias_max_radps: PosFloat = Field(
+        10.0 * math.pi / 180.0, description="robust: the bias estimate is clipped to +-this"
+    )
     max_dt_factor: PosFloat = Field(5.0, description="dt above this x nominal: not integrated")
     saturation_gyro_radps: PosFloat = Field(
         0.999 * 2000.0 * math.pi / 180.0, description="|gyro| at or above: saturated [rad/s]"
@@ -434,8 +461,8 @@ class CorrectorConfig(_Model):
 class OsqpSettings(_Model):
     """OSQP settings passed to ``osqp.OSQP.setup`` (unknown keys are rejected)."""
 
-    eps_abs: PosFloat = 1e-6
-    eps_rel: PosFloat = 1e-6
+    eps_abs: PosFloat = Field(1e-4, description="tuned with polish: exact active set")
+    eps_rel: PosFloat = 1e-4
     max_iter: Annotated[int, Field(ge=1)] = 4000
     time_limit: NonNegFloat = Field(0.0, description="[s]; 0 = none")
     rho: PosFloat = 0.1
@@ -443,7 +470,9 @@ class OsqpSettings(_Model):
     polish: bool = True
     warm_start: bool = True
     scaling: Annotated[int, Field(ge=0)] = 10
-    check_termination: Annotated[int, Field(ge=0)] = 5
+    check_termination: Annotated[int, Field(ge=0)] = Field(
+        25, description="iterations between termination checks (and polish attempts)"
+    )
     polish_refine_iter: Annotated[int, Field(ge=0)] = Field(3, description="polish refinements")
     sigma: PosFloat = Field(1e-6, description="ADMM regularisation")
     alpha: Annotated[float, Field(gt=0.0, lt=2.0)] = Field(1.6, description="ADMM relaxation")
@@ -526,6 +555,10 @@ class SafetyConfig(_Model):
     )
     max_gyro_bias_radps: PosFloat = Field(
         0.05, description="design: |estimated gyro bias| above this is implausible -> fault"
+    )
+    max_tilt_rad: Annotated[Angle, Field(gt=0.0)] = Field(
+        0.35, description="design: |estimated relative torso angle| above this (20 deg, beyond "
+        "the springs' travel under 2 x 140 N) is implausible -> fault [rad]"
     )
     fault_hold_s: NonNegFloat = Field(
         0.5, description="a fault stays active this long after its last sign [s]"

@@ -218,8 +218,10 @@ class MpcCorrector:
         self.cmd_prev = np.zeros(3) if velocity0 is None else np.asarray(velocity0, float).copy()
         self.wheel_prev = self._J @ rotation_world_to_body(float(pose0[2])) @ self.cmd_prev
         self.u_prev = np.zeros(3)
+        self._theta_prev = float(pose0[2])
         self.last_plan: MpcPlan | None = None
         self.last_result: MpcStepResult | None = None
+        self.last_params: QpParams | None = None
         self._plan_age = 0
         self.consecutive_failures = 0
         self.fallback_counts = {"shifted_plan": 0, "brake": 0}
@@ -281,7 +283,7 @@ class MpcCorrector:
         measured_ok = bool(np.all(np.isfinite(pose))) and (
             cfg.velocity_state == "command" or bool(np.all(np.isfinite(inp.velocity)))
         )
-        theta0 = float(pose[2]) if measured_ok else 0.0
+        theta0 = float(pose[2]) if measured_ok else self._theta_prev
         rot = rotation_world_to_body(theta0)
         if measured_ok:
             sol, prm = self._solve(t, pose, inp, kappa, q_human, v_des_now, rot)
@@ -347,6 +349,7 @@ class MpcCorrector:
             extras=extras,
         )
         self.u_prev = u_applied
+        self._theta_prev = theta0
         self.cmd_prev = cmd_out.copy()
         self.wheel_prev = wheel.copy()
         self.tick += 1
@@ -420,6 +423,7 @@ class MpcCorrector:
         rot: np.ndarray,
     ) -> tuple[QpSolution, QpParams]:
         prm = self._params(t, pose, inp, kappa, q_human, v_des_now, rot)
+        self.last_params = prm
         try:
             sol = self.backend.solve(self.qp.pack(prm))
         except Exception as error:  # a backend crash is a failed tick, not a crashed robot

@@ -122,7 +122,7 @@ class OsqpBackend:
             self._solver.warm_start(
                 x=self.qp.shift_sparse(self._z), y=self._y[self._row_shift]
             )
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)
         elapsed = time.perf_counter() - t0
         status = _STATUS.get(int(res.info.status_val), "error")
         z = np.asarray(res.x, dtype=float)

@@ -1,0 +1,154 @@
+"""Time the MPC tick (update + solve, as the corrector runs it) for every backend and horizon.
+
+Each (backend, N) runs its own closed loop: a circle reference with a human push, a base that
+follows the command with a 30 ms lag. At every tick the same QP (same parameter vector) is also
+solved by CasADi + IPOPT (``nlpsol`` on the same symbolic problem, tol 1e-10), timed, and its
+first input taken as the exact answer.
+
+    .venv/bin/python benchmarks/mpc_step.py                # table
+    .venv/bin/python benchmarks/mpc_step.py --json         # {"backend": {"N": {...}}}
+    .venv/bin/python benchmarks/mpc_step.py --horizons 25 --backends daqp,osqp --ticks 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from dancempc.config import DriveConfig, MpcConfig, OsqpSettings, SolverConfig
+from dancempc.correctors.base import CorrectorInput
+from dancempc.correctors.mpc import MpcCorrector
+from dancempc.robot.drive import Drive
+
+BACKENDS = ("daqp", "osqp", "casadi-osqp", "casadi-qpoases", "casadi-hpipm")
+
+
+class Circle:
+    """A circle of radius r [m] driven at angular rate w [rad/s], heading along the tangent."""
+
+    def __init__(self, radius_m: float = 0.6, rate_radps: float = 0.6) -> None:
+        self.r, self.w, self.duration_s = radius_m, rate_radps, 1e3
+
+    def pose(self, t: Any) -> np.ndarray:
+        a = self.w * np.asarray(t, dtype=float)
+        return np.stack([self.r * np.sin(a), self.r * (1.0 - np.cos(a)), a], axis=-1)
+
+    def velocity(self, t: Any) -> np.ndarray:
+        a = self.w * np.asarray(t, dtype=float)
+        rw = self.r * self.w
+        return np.stack([rw * np.cos(a), rw * np.sin(a), self.w + 0.0 * a], axis=-1)
+
+
+class Recorder:
+    """Wraps a backend; keeps each tick's parameter vector and solution."""
+
+    def __init__(self, backend: Any) -> None:
+        self.backend = backend
+        self.name = backend.name
+        self.calls: list[tuple[np.ndarray, Any]] = []
+
+    def reset(self) -> None:
+        self.backend.reset()
+
+    def solve(self, p: np.ndarray) -> Any:
+        sol = self.backend.solve(p)
+        self.calls.append((p.copy(), sol))
+        return sol
+
+
+def closed_loop(corrector: MpcCorrector, ticks: int, dt: float) -> None:
+    """Run the corrector against a lagged base with a push from 1 s to 2.5 s."""
+    pose = np.zeros(3)
+    vel = np.zeros(3)
+    corrector.reset(pose)
+    gain = -math.expm1(-dt / 0.03)
+    for k in range(ticks):
+        t = k * dt
+        push = 1.0 <= t < 2.5
+        q_h = np.array([0.5, 0.3, 0.4]) if push else np.zeros(3)
+        out = corrector.step(
+            CorrectorInput(t_s=t, pose=pose.copy(), velocity=vel.copy(), q_human=q_h,
+                           human_active=np.array([push, push, push]))
+        )
+        vel = vel + gain * (out.cmd - vel)
+        pose = pose + dt * vel
+
+
+def measure(backend: str, horizon: int, ticks: int, osqp: OsqpSettings) -> dict[str, float]:
+    dt = 0.02
+    drive = Drive(DriveConfig())
+    config = MpcConfig(horizon=horizon)
+    solver = SolverConfig(backend=backend, osqp=osqp, time_budget_s=1.0)  # type: ignore[arg-type]
+    corrector = MpcCorrector(config, solver, Circle(), drive, dt)
+    recorder = Recorder(corrector.backend)
+    corrector.backend = recorder  # type: ignore[assignment]
+    closed_loop(corrector, ticks, dt)
+    qp = corrector.qp
+    ipopt = qp.ipopt_solver()
+    n_p = qp.n_p
+    times, ipopt_times, du = [], [], []
+    for r, sol in recorder.calls:
+        p_full = _full_from_reduced(qp, r, n_p)
+        t0 = time.perf_counter()
+        u_exact, ok = qp.ipopt_inputs(ipopt, p_full)
+        ipopt_times.append(time.perf_counter() - t0)
+        times.append(sol.solve_time_s)
+        if sol.found and ok:
+            du.append(float(np.max(np.abs(sol.inputs[0] - u_exact[0]))))
+        else:
+            du.append(math.inf)
+    t = np.asarray(times) * 1e6
+    ti = np.asarray(ipopt_times) * 1e6
+    return {
+        "median_us": float(np.median(t)),
+        "p99_us": float(np.percentile(t, 99)),
+        "du_max": float(np.max(du)),
+        "ipopt_median_us": float(np.median(ti)),
+        "ratio": float(np.median(ti) / np.median(t)),
+        "fallbacks": float(corrector.n_fallbacks),
+        "heading": corrector.heading,  # type: ignore[dict-item]
+    }
+
+
+def _full_from_reduced(qp: Any, r: np.ndarray, n_p: int) -> np.ndarray:
+    """The full parameter vector P with kappa = 1 and v_human = v_tgt (the same QP)."""
+    N = qp.N
+    x0 = r[:6]
+    pose_ref = r[6 : 6 + 3 * N]
+    v_tgt = r[6 + 3 * N : 6 + 6 * N]
+    rest = r[6 + 6 * N :]
+    return np.concatenate([x0, pose_ref, np.zeros(3 * N), v_tgt, np.ones(3), rest])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--backends", default=",".join(BACKENDS))
+    parser.add_argument("--horizons", default="10,25,50")
+    parser.add_argument("--ticks", type=int, default=250)
+    parser.add_argument("--json", action="store_true", help="print JSON only")
+    args = parser.parse_args()
+    osqp = OsqpSettings()
+    results: dict[str, dict[str, dict[str, float]]] = {}
+    for backend in args.backends.split(","):
+        for horizon in (int(h) for h in args.horizons.split(",")):
+            res = measure(backend, horizon, args.ticks, osqp)
+            results.setdefault(backend, {})[str(horizon)] = res
+            if not args.json:
+                print(
+                    f"{backend:15s} N={horizon:3d} [{res['heading']}] median {res['median_us']:9.1f} us"
+                    f"  p99 {res['p99_us']:9.1f} us  du_max {res['du_max']:.1e}"
+                    f"  ipopt {res['ipopt_median_us']:9.1f} us  ratio {res['ratio']:6.1f}"
+                    f"  fallbacks {int(res['fallbacks'])}",
+                    flush=True,
+                )
+    if args.json:
+        print(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,294 @@
+"""MPC corrector: the QP against an independent solver, the limits in closed loop, recovery,
+soft constraints, and the fallback path."""
+
+from __future__ import annotations
+
+import math
+from functools import cache
+
+import numpy as np
+import pytest
+
+from dancempc.config import DriveConfig, MpcConfig, OsqpSettings, SolverConfig
+from dancempc.correctors.backends import make_backend
+from dancempc.correctors.base import CorrectorInput
+from dancempc.correctors.mpc import MpcCorrector, force_failure
+from dancempc.robot.drive import Drive
+
+DT = 0.02
+DRIVE = Drive(DriveConfig())
+W_MAX = DRIVE.wheel_speed_limit_radps
+A_MAX = DRIVE.wheel_accel_limit_radps2
+LIMIT_TOL = 1e-6
+
+
+class Line:
+    """Straight line along x at ``speed`` [m/s] starting at ``t0`` (at rest before)."""
+
+    duration_s = 60.0
+
+    def __init__(self, speed: float = 0.3, t0: float = 0.0) -> None:
+        self.speed, self.t0 = speed, t0
+
+    def pose(self, t: float | np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        x = self.speed * np.maximum(t - self.t0, 0.0)
+        return np.stack([x, 0.0 * x, 0.0 * x], axis=-1)
+
+    def velocity(self, t: float | np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        v = np.where(t >= self.t0, self.speed, 0.0)
+        return np.stack([v, 0.0 * v, 0.0 * v], axis=-1)
+
+
+class Circle:
+    """Circle of radius r [m] at rate w [rad/s], heading along the tangent."""
+
+    duration_s = 60.0
+
+    def __init__(self, radius_m: float = 0.6, rate_radps: float = 0.6) -> None:
+        self.r, self.w = radius_m, rate_radps
+
+    def pose(self, t: float | np.ndarray) -> np.ndarray:
+        a = self.w * np.asarray(t, dtype=float)
+        return np.stack([self.r * np.sin(a), self.r * (1 - np.cos(a)), a], axis=-1)
+
+    def velocity(self, t: float | np.ndarray) -> np.ndarray:
+        a = self.w * np.asarray(t, dtype=float)
+        rw = self.r * self.w
+        return np.stack([rw * np.cos(a), rw * np.sin(a), self.w + 0.0 * a], axis=-1)
+
+
+def corrector(backend: str = "osqp", reference=None, **mpc) -> MpcCorrector:
+    solver = SolverConfig(backend=backend, time_budget_s=1.0)  # no wall-clock fallbacks in CI
+    return MpcCorrector(MpcConfig(**mpc), solver, reference or Circle(), DRIVE, DT)
+
+
+def closed_loop(c: MpcCorrector, ticks: int, push=None, pose0=None, lag_s: float = 0.03):
+    """Kinematic stand-in plant: the base velocity follows the command with a first-order lag.
+
+    ``push(t) -> (q_human, active)``. Returns per-tick arrays of poses, commands, outputs.
+    """
+    pose = np.zeros(3) if pose0 is None else np.asarray(pose0, float).copy()
+    vel = np.zeros(3)
+    c.reset(pose)
+    gain = -math.expm1(-DT / lag_s)
+    poses, cmds, outs = [], [], []
+    for k in range(ticks):
+        t = k * DT
+        q_h, active = push(t) if push else (np.zeros(3), np.zeros(3, bool))
+        out = c.step(CorrectorInput(t_s=t, pose=pose.copy(), velocity=vel.copy(),
+                                    q_human=np.asarray(q_h, float),
+                                    human_active=np.asarray(active, bool)))
+        poses.append(pose.copy())
+        cmds.append(out.cmd.copy())
+        outs.append(out)
+        vel = vel + gain * (out.cmd - vel)
+        pose = pose + DT * vel
+    return np.array(poses), np.array(cmds), outs
+
+
+def commanded_wheels(poses: np.ndarray, cmds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Wheel speeds of each command at the heading it was issued, and their rate of change."""
+    wheels = np.array([DRIVE.jacobian_world(p[2]) @ c for p, c in zip(poses, cmds)])
+    accels = np.diff(np.vstack([np.zeros(DRIVE.n_wheels), wheels]), axis=0) / DT
+    return wheels, accels
+
+
+def strong_push(t: float):
+    on = 1.0 <= t < 2.5
+    return (np.array([0.6, 0.4, 0.8]) if on else np.zeros(3)), np.array([on, on, on])
+
+
+@cache
+def pushed_tick() -> tuple:
+    """A corrector mid-push on a fast circle, with its QP parameters of the last tick."""
+    c = corrector("daqp", Circle(0.5, 1.0), heading_linearisation="plan")
+    closed_loop(c, 70, strong_push)
+    return c, c.last_params
+
+
+# ----------------------------------------------------------------------- QP vs IPOPT
+
+
+@cache
+def ipopt_solution() -> np.ndarray:
+    c, prm = pushed_tick()
+    u, ok = c.qp.ipopt_inputs(c.qp.ipopt_solver(), c.qp.pack_full(prm))
+    assert ok
+    return u
+
+
+def test_pushed_tick_is_constrained():
+    """The tick used for the cross-checks has wheel limits active (else it would prove little)."""
+    c, prm = pushed_tick()
+    u = ipopt_solution()
+    x = c.qp.rollout(prm.x0, u)
+    wheel_ratio = np.abs(x[1:, 3:6] @ DRIVE.jacobian_body.T).max() / W_MAX
+    accel_ratio = np.abs(u @ DRIVE.jacobian_body.T).max() / A_MAX
+    assert wheel_ratio > 0.95 or accel_ratio > 0.95
+
+
+@pytest.mark.parametrize(
+    ("backend", "tol"),
+    [
+        ("osqp", 1e-4),
+        ("daqp", 1e-6),
+        ("casadi-osqp", 1e-4),
+        ("casadi-qpoases", 1e-6),
+        ("casadi-hpipm", 1e-6),
+    ],
+)
+def test_backend_matches_ipopt(backend, tol):
+    """For one tick, each backend's input sequence equals CasADi + IPOPT on the same problem."""
+    c, prm = pushed_tick()
+    solver = SolverConfig(backend=backend, osqp=OsqpSettings(eps_abs=1e-6, eps_rel=1e-6))
+    sol = make_backend(c.qp, solver).solve(c.qp.pack(prm))
+    assert sol.found, sol.status
+    np.testing.assert_allclose(sol.inputs, ipopt_solution(), rtol=0, atol=tol)
+
+
+def test_default_osqp_settings_accurate_on_pushed_tick():
+    """OSQP at its tuned default settings gives the applied input within 1e-3 of the exact one."""
+    c, prm = pushed_tick()
+    sol = make_backend(c.qp, SolverConfig(backend="osqp")).solve(c.qp.pack(prm))
+    assert sol.found
+    np.testing.assert_allclose(sol.inputs[0], ipopt_solution()[0], rtol=0, atol=1e-3)
+
+
+def test_frozen_heading_daqp_equals_osqp():
+    """With the frozen heading (constant matrices) DAQP and OSQP solve the same QP."""
+    c = corrector("daqp", Circle(0.5, 1.0), heading_linearisation="frozen")
+    closed_loop(c, 70, strong_push)
+    prm = c.last_params
+    u, ok = c.qp.ipopt_inputs(c.qp.ipopt_solver(), c.qp.pack_full(prm))
+    assert ok and not c.qp.dense.A_varies and not c.qp.sparse.A_varies
+    for backend, tol in (("daqp", 1e-6), ("osqp", 1e-4)):
+        solver = SolverConfig(backend=backend, osqp=OsqpSettings(eps_abs=1e-6, eps_rel=1e-6))
+        sol = make_backend(c.qp, solver).solve(c.qp.pack(prm))
+        np.testing.assert_allclose(sol.inputs, u, rtol=0, atol=tol)
+
+
+# ----------------------------------------------------------------------- closed loop
+
+
+@pytest.mark.parametrize("backend", ["osqp", "daqp"])
+def test_limits_hold_in_closed_loop(backend):
+    """Under a fast circle and a strong push every commanded wheel speed/accel is within limit."""
+    c = corrector(backend, Circle(0.5, 1.0))
+    poses, cmds, outs = closed_loop(c, 200, strong_push)
+    wheels, accels = commanded_wheels(poses, cmds)
+    assert np.all(np.isfinite(cmds))
+    assert np.abs(wheels).max() <= W_MAX + LIMIT_TOL
+    assert np.abs(accels).max() <= A_MAX + LIMIT_TOL
+    # the limits were really in play: the wheels reached their speed limit
+    assert np.abs(wheels).max() >= 0.99 * W_MAX
+    # and the unconstrained blend of eq. (8) would have asked for more than the wheels can give
+    ref = Circle(0.5, 1.0)
+    t = 2.0
+    blend = 0.4 * ref.velocity(t) + 0.6 * strong_push(t)[0]
+    assert np.abs(DRIVE.jacobian_world(ref.pose(t)[2]) @ blend).max() > W_MAX
+    assert c.n_fallbacks == 0
+
+
+def test_untouched_tracks_reference_exactly():
+    """Untouched, pose_ref is the reference pose and the robot converges onto it."""
+    ref = Circle()
+    c = corrector("osqp", ref)
+    poses, _cmds, outs = closed_loop(c, 150)
+    for k, out in enumerate(outs):
+        np.testing.assert_array_equal(out.pose_ref, ref.pose(k * DT))
+    err = np.linalg.norm(poses[-50:, :2] - ref.pose(DT * np.arange(100, 150))[:, :2], axis=1)
+    assert err.max() < 0.01
+
+
+def _push_then_release(t: float):
+    on = 0.5 <= t < 1.5
+    return (np.array([0.3, 0.2, 0.0]) if on else np.zeros(3)), np.array([on, on, False])
+
+
+def test_recovery_rejoins_path_within_two_seconds():
+    """With recovery on, the robot is within 2 cm of the music-timed path 2 s after release."""
+    ref = Line(0.2)
+    c = corrector("osqp", ref, recovery_time_constant_s=0.4)
+    poses, _cmds, outs = closed_loop(c, 200, _push_then_release)
+    assert max(np.linalg.norm(o.pose_ref[:2] - ref.pose(k * DT)[:2])
+               for k, o in enumerate(outs)) > 0.05  # the push moved the path
+    k_back = int(round(3.5 / DT))
+    dist = np.linalg.norm(poses[k_back:, :2] - ref.pose(DT * np.arange(k_back, 200))[:, :2],
+                          axis=1)
+    assert dist.max() <= 0.02
+
+
+def test_time_constant_zero_keeps_offset():
+    """With recovery time constant 0 the accepted offset is kept for ever, like the paper."""
+    ref = Line(0.2)
+    c = corrector("osqp", ref, recovery_time_constant_s=0.0)
+    poses, _cmds, outs = closed_loop(c, 200, _push_then_release)
+    offsets = np.array([o.pose_ref - ref.pose(k * DT) for k, o in enumerate(outs)])
+    after = offsets[int(1.5 / DT) + 1 :]
+    assert np.linalg.norm(after[0, :2]) > 0.05
+    np.testing.assert_allclose(after, np.broadcast_to(after[0], after.shape), atol=1e-12)
+    final = poses[-1, :2] - ref.pose(199 * DT)[:2]
+    np.testing.assert_allclose(final, after[0, :2], atol=0.01)
+
+
+def test_start_above_speed_limit_is_solved():
+    """Starting above the wheel and body speed limits, the soft-constrained QP is still solved
+    and the command slows down at the maximum wheel deceleration."""
+    c = corrector("osqp", Line(0.0), recovery_time_constant_s=0.0)
+    pose = np.zeros(3)
+    v0 = np.array([1.0, 0.0, 0.0])  # wheels would need 1.0 / 0.6 = 1.7 x their speed limit
+    c.reset(pose, velocity0=v0)
+    wheels_prev = DRIVE.jacobian_world(0.0) @ v0
+    for k in range(5):
+        out = c.step(CorrectorInput(t_s=k * DT, pose=pose, velocity=v0, q_human=np.zeros(3),
+                                    human_active=np.zeros(3, bool)))
+        assert out.status == "solved" and out.fallback == ""
+        wheels = DRIVE.jacobian_world(0.0) @ out.cmd
+        np.testing.assert_allclose(np.abs(wheels - wheels_prev).max(), A_MAX * DT, rtol=1e-4)
+        assert np.abs(wheels).max() < np.abs(wheels_prev).max()
+        wheels_prev = wheels
+
+
+def test_max_iter_one_takes_fallback_and_stays_within_limits():
+    """With max_iter = 1 the solver never finishes: the fallback runs, finite and within limits."""
+    solver = SolverConfig(backend="osqp", osqp=OsqpSettings(max_iter=1), time_budget_s=1.0)
+    c = MpcCorrector(MpcConfig(), solver, Circle(), DRIVE, DT)
+    poses, cmds, outs = closed_loop(c, 60, strong_push)
+    assert all(o.status == "max_iter" and o.fallback in ("shifted_plan", "brake") for o in outs)
+    assert c.fallback_counts["brake"] == 60
+    wheels, accels = commanded_wheels(poses, cmds)
+    assert np.all(np.isfinite(cmds))
+    assert np.abs(wheels).max() <= W_MAX + LIMIT_TOL
+    assert np.abs(accels).max() <= A_MAX + LIMIT_TOL
+
+
+def test_forced_failure_uses_plan_then_brakes_at_max_decel():
+    """A forced failure: bounded shifted-plan commands for 3 ticks, then braking at max decel."""
+    c = corrector("daqp", Line(0.4))
+    first = 60
+    c.fault_injector = force_failure(range(first, 200))
+    poses, cmds, outs = closed_loop(c, 100)
+    wheels, accels = commanded_wheels(poses, cmds)
+    assert [o.fallback for o in outs[first : first + 4]] == ["shifted_plan"] * 3 + ["brake"]
+    assert all(o.status == "forced_failure" for o in outs[first:])
+    assert np.abs(wheels).max() <= W_MAX + LIMIT_TOL
+    assert np.abs(accels).max() <= A_MAX + LIMIT_TOL
+    peaks = np.abs(wheels).max(axis=1)
+    assert peaks[first - 1] > 0.5 * W_MAX * 0.4 / 0.6
+    braking = peaks[first + 3 :]
+    expected = np.maximum(peaks[first + 2] - A_MAX * DT * np.arange(1, braking.size + 1), 0.0)
+    np.testing.assert_allclose(braking, expected, atol=1e-9)
+    assert braking[-1] == 0.0
+    assert c.fallback_counts == {"shifted_plan": 3, "brake": 100 - first - 3}
+
+
+def test_non_finite_measurement_never_gives_non_finite_command():
+    """A NaN pose makes the corrector brake; the command stays finite."""
+    c = corrector("daqp", Line(0.3))
+    closed_loop(c, 30)
+    out = c.step(CorrectorInput(t_s=0.6, pose=np.array([np.nan, 0.0, 0.0]),
+                                velocity=np.zeros(3), q_human=np.zeros(3),
+                                human_active=np.zeros(3, bool)))
+    assert np.all(np.isfinite(out.cmd)) and out.fallback in ("shifted_plan", "brake")
