@@ -1,0 +1,113 @@
+"""Paper vs MPC on the same scenario (issue 5): the scenario library and `dancempc compare`."""
+
+import json
+
+import numpy as np
+import pytest
+
+from dancempc import metrics
+from dancempc.cli import main
+from dancempc.robot import imu as imu_module
+from tests.conftest import EXPERIMENTS, cached_run, experiment
+
+
+def _both(name, *items):
+    return {mode: cached_run(name, (("corrector.mode", mode), *items)) for mode in ("paper", "mpc")}
+
+
+def test_modes_see_identical_noise_and_human(monkeypatch):
+    """Both modes draw bit-identical IMU noise and get the identical scripted human force."""
+    states: dict[str, list] = {"paper": [], "mpc": []}
+    current = {"mode": "paper"}
+    original = imu_module.ImuModel.measure
+
+    def spy(self, *args, **kwargs):
+        states[current["mode"]].append(self._rng.bit_generator.state["state"]["state"])
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(imu_module.ImuModel, "measure", spy)
+    from dancempc import simulate
+
+    runs = {}
+    for mode in ("paper", "mpc"):
+        current["mode"] = mode
+        runs[mode] = simulate.run(experiment("ccl_push", **{"corrector.mode": mode}))
+    assert len(states["paper"]) == len(states["mpc"]) > 1000
+    assert states["paper"] == states["mpc"]
+    for column in ("human_force_x_n", "human_force_y_n", "human_torque_z_nm"):
+        np.testing.assert_array_equal(runs["paper"][column], runs["mpc"][column])
+    # The modes really differ in what the robot did.
+    assert not np.array_equal(runs["paper"]["vx_cmd_mps"], runs["mpc"]["vx_cmd_mps"])
+
+
+@pytest.mark.parametrize("name", ["ccl_push", "leading_partner"])
+def test_mpc_force_not_worse_and_within_limits(name):
+    """MPC's RMS interaction force is lower than paper's or within 5%; no limit violations."""
+    runs = _both(name)
+    m = {mode: metrics.compute(r) for mode, r in runs.items()}
+    assert m["mpc"]["force_rms_n"] <= 1.05 * m["paper"]["force_rms_n"]
+    assert m["mpc"]["limit_violation_ticks"] == 0
+
+
+def test_impulse_tap_ignored():
+    """A 0.1 s tap at rest moves the robot less than 5 mm in either mode."""
+    limit = experiment("impulse_tap").expect["max_displacement_m"]
+    for mode, run in _both("impulse_tap").items():
+        disp = np.hypot(run["x_m"] - run["x_m"][0], run["y_m"] - run["y_m"][0])
+        assert np.max(disp) < limit, mode
+        assert np.all(run["active_x"] == 0.0), mode
+
+
+def test_twist_transient_does_not_rotate():
+    """A short twist during a step keeps the heading within 2 degrees of the desired."""
+    for mode, run in _both("twist_transient").items():
+        err = np.abs(run["theta_rad"] - run["theta_des_rad"])
+        assert np.max(err) < np.deg2rad(2.0), mode
+        assert np.all(run["active_z"] == 0.0), mode
+
+
+@pytest.mark.slow
+def test_long_routine_finishes_on_the_beat():
+    """30 s of waltz: both modes run to the end; MPC has no fallback and ends within 0.1 s."""
+    expect = experiment("long_routine").expect
+    runs = _both("long_routine")
+    for mode, run in runs.items():
+        assert run["t_s"][-1] == pytest.approx(30.0 - 0.02), mode
+    m = metrics.compute(runs["mpc"])
+    assert m["fallbacks"] == expect["mpc_fallbacks"]
+    assert m["beat_lag_s"] <= expect["mpc_beat_lag_s"]
+    assert m["limit_violation_ticks"] == 0
+
+
+def test_compare_cli(tmp_path, capsys):
+    """`dancempc compare` writes both run directories, comparison.json, the table and figures."""
+    import yaml
+
+    data = yaml.safe_load((EXPERIMENTS / "ccl_push.yaml").read_text())
+    data["duration_s"] = 2.0
+    path = tmp_path / "short.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "cmp"
+    assert main(["compare", str(path), "--out", str(out), "--seed", "7"]) == 0
+    comparison = json.loads((out / "comparison" / "comparison.json").read_text())
+    assert set(comparison) == {"paper", "mpc"}
+    for mode in ("paper", "mpc"):
+        assert (out / mode / "timeseries.csv").is_file()
+        assert comparison[mode]["force_rms_n"] == pytest.approx(
+            json.loads((out / mode / "metrics.json").read_text())["force_rms_n"]
+        )
+        for key in metrics_keys():
+            assert key in comparison[mode]
+    for fig in ("top_view.png", "velocity_wheels.png", "force_pitch_solve.png"):
+        assert (out / "comparison" / fig).stat().st_size > 10_000
+    printed = capsys.readouterr().out
+    assert "force_rms_n" in printed and "paper" in printed and "mpc" in printed
+
+
+def metrics_keys():
+    return [
+        "force_rms_n", "force_peak_n", "impulse_ns", "effort_j", "track_rms_m", "track_final_m",
+        "compliance_m_per_ns", "wheel_speed_ratio_max", "accel_ratio_max",
+        "limit_violation_ticks", "jerk_rms_mps3", "beat_lag_s", "solve_time_median_s",
+        "solve_time_p99_s", "fallbacks",
+    ]  # fmt: skip
