@@ -540,7 +540,9 @@ class SafetyConfig(_Model):
     reduced_yaw_rate_radps: PosFloat = Field(
         1.0, description="design: reduced yaw rate (0.25 m/s at a 0.25 m handle radius) [rad/s]"
     )
-    startup_reduced_s: NonNegFloat = Field(1.0, description="reduced speed after start [s]")
+    startup_reduced_s: NonNegFloat = Field(
+        0.5, description="reduced speed for this long after the start (robot at rest) [s]"
+    )
     reduced_after_stop_s: NonNegFloat = Field(
         2.0, description="reduced speed after a stop is released [s]"
     )

@@ -11,6 +11,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from dancempc import safety
+
 if TYPE_CHECKING:
     from dancempc.simulate import Run
 
@@ -210,5 +212,7 @@ def compute(run: Run) -> dict[str, Any]:
         "solve_time_p99_s": p99,
         "solve_time_max_s": worst,
         "fallbacks": fallbacks,
+        "safety_stops": safety.stop_count(d.get("safety_state", ())),
+        "safety_interventions": safety.intervention_count(d.get("safety_state", ())),
         "wall_time_s": run.wall_time_s,
     }

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from dancempc import faults
 from dancempc.config import ExperimentConfig
 from dancempc.correctors.base import Corrector, CorrectorInput
 from dancempc.correctors.paper import PaperCorrector
@@ -34,6 +35,7 @@ from dancempc.intent import Admittance, ForceMap, IntentGate
 from dancempc.reference import Reference, build_reference
 from dancempc.robot.base import Plant
 from dancempc.robot.drive import Drive, rotation_world_to_body
+from dancempc.safety import SafetySupervisor
 from dancempc.selfmotion import SelfMotionModel
 from dancempc.types import ImuSample
 
@@ -58,6 +60,7 @@ COLUMNS: tuple[str, ...] = (
     "active_x", "active_y", "active_z",
     "wheel_speed_ratio_max", "wheel_accel_ratio_max",
     "solve_time_s", "solver_status", "iterations", "fallback",
+    "safety_state",
 )  # fmt: skip
 """Columns of ``timeseries.csv``; the suffix of each name is its unit."""
 
@@ -182,6 +185,7 @@ def run(
     admittance = Admittance(config.intent.admittance, dt)
     if corrector is None:
         corrector = make_corrector(config, reference, drive)
+    corrector = faults.install_corrector_fault(corrector, config)  # safety.inject (issue 8)
     pose0 = reference.start_pose
     state = plant.reset(pose0)
     self_motion = (
@@ -209,6 +213,8 @@ def run(
     if not calibration.done:
         raise DanceMpcError("calibration did not complete: the IMU delivered too few samples")
     plant_t0 = plant.state.t_s
+    faults.install_sensor_faults(plant, config, plant_t0)  # imu.fault_* (issue 8)
+    supervisor = SafetySupervisor(config.safety, drive, dt)
 
     data: dict[str, list[Any]] = {name: [] for name in COLUMNS}
     prev_wheel_cmd = np.zeros(drive.n_wheels)
@@ -238,7 +244,11 @@ def run(
                 torso_rad=relative,
             )
         )
-        cmd = np.asarray(out.cmd, dtype=float)
+        safety = supervisor.step(
+            t, theta, out.cmd, out.status, out.fallback, force_est,
+            estimator.healthy, estimator.bias_radps, relative,
+        )  # fmt: skip
+        cmd = safety.cmd_world
         wheel_cmd = drive.jacobian_world(theta) @ cmd
         wheel_acc = (wheel_cmd - prev_wheel_cmd) / dt
         prev_wheel_cmd = wheel_cmd
@@ -250,11 +260,13 @@ def run(
             float(np.max(np.abs(wheel_cmd))) / drive.wheel_speed_limit_radps,
             float(np.max(np.abs(wheel_acc))) / drive.wheel_accel_limit_radps2,
             out.solve_time_s, out.status, out.iterations, out.fallback,
+            safety.state,
         )  # fmt: skip
         for name, value in zip(COLUMNS, row, strict=True):
             data[name].append(value)
         for sample in plant.step(cmd, true_force, dt):
             angles = estimator.update(gyro_zero.apply(sample))
+            supervisor.observe_sample(estimator.last_flags)
         if self_motion is not None:
             after = plant.state
             self_motion.step(rotation_world_to_body(float(after.pose[2])) @ after.accel)
@@ -262,7 +274,7 @@ def run(
             progress(k + 1, n_ticks)
 
     arrays = {
-        name: np.asarray(values, dtype=object if name in ("solver_status", "fallback") else float)
+        name: np.asarray(values, dtype=object if name in ("solver_status", "fallback", "safety_state") else float)
         for name, values in data.items()
     }
     # Eq. (15): waypoint i shifted by the deviation accumulated before it is reached.
@@ -284,5 +296,9 @@ def run(
         reference=reference,
         waypoints_corrected=waypoints,
         wall_time_s=wall,
-        extras={"plant_time_at_start_s": plant_t0, "n_ticks": n_ticks},
+        extras={
+            "plant_time_at_start_s": plant_t0,
+            "n_ticks": n_ticks,
+            "safety_events": list(supervisor.events),
+        },
     )

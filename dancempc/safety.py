@@ -1,0 +1,536 @@
+"""The safety supervisor: every command passes through it between the corrector and the wheels.
+
+Rules, applied each control tick in this order (values in :class:`~dancempc.config.SafetyConfig`,
+with their sources there and in ``docs/safety.md``):
+
+1. **Command watchdog.** A command is *fresh* when it is finite, the corrector's status is a
+   success (``none`` for the paper corrector, ``solved`` / ``solved_inaccurate`` for the MPC) and
+   the corrector did not fall back. A stale tick drives the corrector's own finite fallback
+   command (e.g. the MPC's shifted previous plan after a late solve), or else holds the last
+   wheel speeds sent. A *solver failure* is a failure status or a non-finite result. After
+   ``solver_fault_ticks`` consecutive ticks of solver failure, or ``watchdog_ticks`` consecutive
+   stale ticks for any reason, the base brakes to a stop at the maximum deceleration. A
+   non-finite value never reaches the drive.
+2. **Force limits** (ISO/TS 15066 Annex A) on the *estimated* planar human force
+   ``hypot(fx, fy)``: above ``transient_force_n`` at any tick, or above
+   ``quasi_static_fraction x quasi_static_force_n`` for more than ``quasi_static_time_s``, the
+   robot stops (latched). The stop releases once the estimate has stayed below
+   ``release_force_n``, with no estimator fault and fresh commands, for ``restart_hold_s``.
+3. **Estimator health.** Signs of a fault: the filter not finite / not positive definite, a
+   covariance reset or a saturated sample in the tick, no usable (finite, unsaturated) sample for
+   ``sample_timeout_s``, a non-finite force estimate, an implausible gyro bias estimate
+   (``> max_gyro_bias_radps``) or torso angle estimate (``> max_tilt_rad``). A fault stays active ``fault_hold_s`` after its last sign; while
+   active the speed is reduced, and a fault active for ``fault_stop_s`` stops the robot (latched
+   like a force stop).
+4. **Speed limits.** Reduced speed (``reduced_speed_mps``, ``reduced_yaw_rate_radps``) for
+   ``startup_reduced_s`` after the start, ``reduced_after_stop_s`` after a stop ends, and while a
+   fault is active; otherwise the normal body limits. The whole twist is scaled, so the path's
+   direction and curvature are kept.
+5. **Wheel limits** of the drive, on the wheel-speed vector that reaches it: the vector is scaled
+   to the speed limit (direction kept), then its change since the last tick is scaled to the
+   acceleration limit. Braking scales the last wheel-speed vector down by exactly the
+   acceleration limit per tick, so "maximum deceleration" itself respects the limit.
+
+Each tick yields a :class:`SafetyDecision` whose :attr:`~SafetyDecision.state` string is logged in
+the ``safety_state`` column: ``<mode>`` or ``<mode>:<reason>+<reason>...``, with mode one of
+``normal``, ``reduced``, ``stop`` (``disabled`` when the supervisor is off) and the reasons listed
+in :data:`REASONS`. The first tick of every intervention episode is logged once, with its reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dancempc.config import SafetyConfig
+from dancempc.robot.drive import Drive, rotation_world_to_body
+
+__all__ = [
+    "MODES",
+    "OK_STATUSES",
+    "REASONS",
+    "STOP_REASONS",
+    "SafetyDecision",
+    "SafetyEvent",
+    "SafetySupervisor",
+    "intervention_count",
+    "parse_state",
+    "stop_count",
+]
+
+log = logging.getLogger(__name__)
+
+MODES = ("normal", "reduced", "stop", "disabled")
+"""Modes of the supervisor, the part of ``safety_state`` before the colon."""
+
+STOP_REASONS = (
+    "force_transient",
+    "force_quasi_static",
+    "estimator_stop",
+    "solver_fault",
+    "watchdog",
+)
+"""Reasons that stop the robot (brake at the maximum deceleration, then hold zero)."""
+
+REASONS = (
+    *STOP_REASONS,
+    "estimator_fault",
+    "startup",
+    "after_stop",
+    "stale_command",
+    "nonfinite_command",
+    "body_speed",
+    "yaw_rate",
+    "wheel_speed",
+    "wheel_accel",
+)
+"""Every reason that may appear in ``safety_state``.
+
+- ``stale_command``: this tick's command is not fresh (held or the corrector's fallback).
+- ``nonfinite_command``: the corrector returned a non-finite value (replaced).
+- ``startup`` / ``after_stop`` / ``estimator_fault``: why the speed is reduced.
+- ``body_speed`` / ``yaw_rate`` / ``wheel_speed`` / ``wheel_accel``: the limit that changed the
+  command this tick.
+"""
+
+OK_STATUSES = frozenset({"none", "solved", "solved_inaccurate", "optimal", "ok"})
+"""Corrector statuses that mean a fresh, successful decision."""
+
+_NOT_COUNTED = frozenset({"startup"})
+"""Reasons that are part of normal operation, not counted as interventions."""
+
+_FLAG_SATURATED = 4
+_FLAG_NAN = 2
+_FLAG_RESET = 16
+_MARGIN = 1.0 - 1e-9
+"""Limits are applied with this factor, so rounding never lands a value above its limit."""
+
+
+@dataclass(frozen=True)
+class SafetyDecision:
+    """The supervisor's output for one tick.
+
+    Attributes
+    ----------
+    cmd_world
+        The bounded velocity command (vx [m/s], vy [m/s], omega [rad/s]), world frame; finite.
+    wheel_cmd_radps
+        The wheel speeds it commands at this tick's heading [rad/s].
+    mode
+        ``normal``, ``reduced``, ``stop`` or ``disabled``.
+    reasons
+        The active reasons (see :data:`REASONS`), sorted as in :data:`REASONS`.
+    """
+
+    cmd_world: np.ndarray
+    wheel_cmd_radps: np.ndarray
+    mode: str
+    reasons: tuple[str, ...] = ()
+
+    @property
+    def state(self) -> str:
+        """``mode`` or ``mode:reason+reason`` (the ``safety_state`` column)."""
+        return self.mode if not self.reasons else f"{self.mode}:{'+'.join(self.reasons)}"
+
+
+@dataclass(frozen=True)
+class SafetyEvent:
+    """The first tick of an intervention episode.
+
+    Attributes
+    ----------
+    t_s
+        Music time [s].
+    reason
+        One of :data:`REASONS`.
+    detail
+        A sentence with the measured value that caused it.
+    """
+
+    t_s: float
+    reason: str
+    detail: str = ""
+
+
+@dataclass
+class _Health:
+    n_samples: int = 0
+    n_usable: int = 0
+    flags: int = 0
+
+
+@dataclass
+class _Latch:
+    reason: str = ""
+    clear_s: float = 0.0
+    details: dict[str, str] = field(default_factory=dict)
+
+
+class SafetySupervisor:
+    """Bounds every command before it reaches the drive (rules in the module docstring).
+
+    Parameters
+    ----------
+    config
+        The ``safety`` section.
+    drive
+        The drive whose wheel-speed and wheel-acceleration limits apply.
+    dt_s
+        Control period [s].
+    """
+
+    def __init__(self, config: SafetyConfig, drive: Drive, dt_s: float) -> None:
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise ValueError(f"dt_s must be a positive finite control period [s], got {dt_s!r}")
+        self.config = config
+        self.drive = drive
+        self.dt_s = float(dt_s)
+        self._jac = drive.jacobian_body
+        self._pinv = np.linalg.pinv(self._jac)
+        self._w_max = drive.wheel_speed_limit_radps * _MARGIN
+        self._a_step = drive.wheel_accel_limit_radps2 * self.dt_s * _MARGIN
+        self._qs_ticks = int(math.floor(config.quasi_static_time_s / self.dt_s + 1e-9))
+        self.reset()
+
+    # ------------------------------------------------------------------------------ state
+    def reset(self, wheel_speeds_radps: np.ndarray | None = None) -> None:
+        """Start over at rest (or at the given wheel speeds), before music time 0."""
+        n = self.drive.n_wheels
+        self._wheel_prev = (
+            np.zeros(n) if wheel_speeds_radps is None else np.asarray(wheel_speeds_radps, float)
+        )
+        self._health = _Health()
+        self._since_usable_s = 0.0
+        self._fault_last_sign_s: float | None = None
+        self._fault_since_s: float | None = None
+        self._over_ticks = 0
+        self._stale_ticks = 0
+        self._solver_fault_ticks = 0
+        self._latch: _Latch | None = None
+        self._release_since_s: float | None = None
+        self._reduced_until_s = -math.inf
+        self._previous_reasons: frozenset[str] = frozenset()
+        self._previous_mode = "normal"
+        self.events: list[SafetyEvent] = []
+        """The first tick of every intervention episode."""
+        self.stops = 0
+        """Number of stop episodes so far."""
+
+    @property
+    def wheel_prev_radps(self) -> np.ndarray:
+        """The wheel speeds sent at the last tick [rad/s]."""
+        return self._wheel_prev.copy()
+
+    @property
+    def stopped(self) -> bool:
+        """True while a latched stop (force or estimator) holds."""
+        return self._latch is not None
+
+    # ---------------------------------------------------------------------------- inputs
+    def observe_sample(self, flags: int) -> None:
+        """Record one IMU sample the estimator processed, with its flags (``EstimateFlag``)."""
+        h = self._health
+        h.n_samples += 1
+        h.flags |= int(flags)
+        if not int(flags) & (_FLAG_NAN | _FLAG_SATURATED):
+            h.n_usable += 1
+
+    def step(
+        self,
+        t_s: float,
+        theta_rad: float,
+        cmd_world: Any,
+        status: str = "none",
+        fallback: str = "",
+        force_body: Any = (0.0, 0.0, 0.0),
+        estimator_healthy: bool = True,
+        bias_radps: Any = None,
+        torso_rad: Any = None,
+    ) -> SafetyDecision:
+        """Bound one command.
+
+        Parameters
+        ----------
+        t_s
+            Music time [s].
+        theta_rad
+            The base heading the command will be applied at [rad].
+        cmd_world
+            The corrector's velocity command (vx, vy, omega), world frame (anything: it is
+            checked).
+        status, fallback
+            The corrector's status and fallback (:class:`~dancempc.correctors.base.
+            CorrectorOutput`).
+        force_body
+            The estimated human force (fx [N], fy [N], tz [N m]), body frame.
+        estimator_healthy
+            ``AttitudeEstimator.healthy`` after the samples observed since the last tick.
+        bias_radps
+            The estimator's gyro bias estimates [rad/s] (plausibility check), or None.
+        torso_rad
+            The estimated relative torso angles (roll, pitch, twist) [rad] (plausibility
+            check), or None.
+        """
+        cfg = self.config
+        dt = self.dt_s
+        t = float(t_s)
+        theta = float(theta_rad) if math.isfinite(float(theta_rad)) else 0.0
+        j_world = self._jac @ rotation_world_to_body(theta)
+        reasons: set[str] = set()
+        details: dict[str, str] = {}
+
+        # ---- 1. the command: fresh, stale, non-finite
+        cmd = _as_vec3(cmd_world)
+        finite = cmd is not None and bool(np.all(np.isfinite(cmd)))
+        status_ok = str(status).strip().lower().replace(" ", "_") in OK_STATUSES
+        fresh = finite and status_ok and not fallback
+        if not finite:
+            reasons.add("nonfinite_command")
+        if fresh:
+            self._stale_ticks = 0
+        else:
+            self._stale_ticks += 1
+            reasons.add("stale_command")
+        solver_failed = not (status_ok and finite)  # a failure status, or a non-finite result
+        self._solver_fault_ticks = self._solver_fault_ticks + 1 if solver_failed else 0
+        brake_reason = ""
+        if solver_failed and self._solver_fault_ticks > cfg.solver_fault_ticks:
+            brake_reason = "solver_fault"
+            details[brake_reason] = (
+                f"{self._solver_fault_ticks} ticks of solver failure (status {status!r}, "
+                f"fallback {fallback!r})"
+            )
+        elif self._stale_ticks > cfg.watchdog_ticks:
+            brake_reason = "watchdog"
+            details[brake_reason] = f"no fresh finite command for {self._stale_ticks} ticks"
+
+        # ---- 2. force limits on the estimated planar force
+        force = _as_vec3(force_body)
+        force_ok = force is not None and bool(np.all(np.isfinite(force)))
+        f_planar = float(math.hypot(force[0], force[1])) if force_ok and force is not None else 0.0
+        qs_limit = cfg.quasi_static_fraction * cfg.quasi_static_force_n
+        self._over_ticks = self._over_ticks + 1 if f_planar > qs_limit else 0
+        if f_planar > cfg.transient_force_n:
+            self._trip("force_transient", t, f"estimated force {f_planar:.1f} N > "
+                       f"{cfg.transient_force_n:.1f} N")
+        elif self._over_ticks > self._qs_ticks:
+            self._trip("force_quasi_static", t, f"estimated force {f_planar:.1f} N > "
+                       f"{qs_limit:.1f} N for {self._over_ticks * dt:.2f} s")
+
+        # ---- 3. estimator health
+        h = self._health
+        self._health = _Health()
+        self._since_usable_s = 0.0 if h.n_usable else self._since_usable_s + dt
+        signs = []
+        if not estimator_healthy:
+            signs.append("filter not finite / not positive definite")
+        if h.flags & _FLAG_RESET:
+            signs.append("covariance reset")
+        if h.flags & _FLAG_SATURATED:
+            signs.append("saturated sample")
+        if self._since_usable_s > cfg.sample_timeout_s + 1e-12:
+            signs.append(f"no usable IMU sample for {self._since_usable_s:.2f} s")
+        if not force_ok:
+            signs.append("non-finite force estimate")
+        if bias_radps is not None:
+            bias = np.asarray(bias_radps, dtype=float)
+            if bias.size and not (
+                np.all(np.isfinite(bias)) and float(np.max(np.abs(bias))) <= cfg.max_gyro_bias_radps
+            ):
+                signs.append(f"gyro bias estimate {np.array2string(bias, precision=3)} rad/s")
+        if torso_rad is not None:
+            tilt = np.asarray(torso_rad, dtype=float)
+            if tilt.size and not (
+                np.all(np.isfinite(tilt)) and float(np.max(np.abs(tilt))) <= cfg.max_tilt_rad
+            ):
+                signs.append(f"torso angle estimate {np.array2string(tilt, precision=3)} rad")
+        if signs:
+            self._fault_last_sign_s = t
+        fault_active = (
+            self._fault_last_sign_s is not None and t - self._fault_last_sign_s <= cfg.fault_hold_s
+        )
+        if fault_active:
+            if self._fault_since_s is None:
+                self._fault_since_s = t
+            reasons.add("estimator_fault")
+            if signs:
+                details["estimator_fault"] = "; ".join(signs)
+            if t - self._fault_since_s >= cfg.fault_stop_s - 1e-12:
+                self._trip("estimator_stop", t, f"estimator fault for "
+                           f"{t - self._fault_since_s:.2f} s ({'; '.join(signs) or 'held'})")
+        else:
+            self._fault_since_s = None
+
+        # ---- 4. latched stop: release when quiet for restart_hold_s
+        if self._latch is not None:
+            quiet = fresh and not fault_active and force_ok and f_planar < cfg.release_force_n
+            if quiet and t >= self._latch.clear_s:
+                if self._release_since_s is None:
+                    self._release_since_s = t
+                if t - self._release_since_s >= cfg.restart_hold_s - 1e-12:
+                    log.warning("safety: stop (%s) released at t=%.2f s", self._latch.reason, t)
+                    self._latch = None
+                    self._release_since_s = None
+            else:
+                self._release_since_s = None
+
+        # ---- mode
+        stop_reason = self._latch.reason if self._latch is not None else brake_reason
+        if not cfg.enabled:
+            wheel = j_world @ cmd if finite and cmd is not None else self._wheel_prev * 0.0
+            decision = SafetyDecision(
+                cmd_world=cmd if finite and cmd is not None else np.zeros(3),
+                wheel_cmd_radps=wheel,
+                mode="disabled",
+                reasons=_ordered(reasons & {"nonfinite_command", "stale_command"}),
+            )
+            self._wheel_prev = wheel
+            return decision
+        if stop_reason:
+            reasons.add(stop_reason)
+            if self._latch is not None and self._latch.details.get(stop_reason):
+                details.setdefault(stop_reason, self._latch.details[stop_reason])
+            wheel = self._brake()
+            if float(np.max(np.abs(self._wheel_prev), initial=0.0)) > float(
+                np.max(np.abs(wheel), initial=0.0)
+            ):
+                reasons.add("wheel_accel")
+            mode = "stop"
+            if self._previous_mode != "stop":
+                self.stops += 1
+        else:
+            if self._previous_mode == "stop":
+                self._reduced_until_s = t + cfg.reduced_after_stop_s
+            reduced = False
+            if t < cfg.startup_reduced_s:
+                reasons.add("startup")
+                reduced = True
+            if t < self._reduced_until_s:
+                reasons.add("after_stop")
+                reduced = True
+            if fault_active:
+                reduced = True
+            if finite and cmd is not None and (status_ok or fallback):
+                target = cmd  # fresh, or the corrector's own fallback (e.g. its shifted plan)
+            else:
+                target = rotation_world_to_body(theta).T @ (self._pinv @ self._wheel_prev)
+            v_lim = cfg.reduced_speed_mps if reduced else cfg.speed_limit_mps
+            w_lim = cfg.reduced_yaw_rate_radps if reduced else cfg.yaw_rate_limit_radps
+            target = self._limit_body(target, v_lim, w_lim, reasons)
+            wheel = self._limit_wheels(j_world @ target, reasons)
+            mode = "reduced" if reduced else "normal"
+        cmd_out = rotation_world_to_body(theta).T @ (self._pinv @ wheel)
+        if not np.all(np.isfinite(cmd_out)):  # cannot happen: every input was checked
+            wheel = self._brake()
+            cmd_out = rotation_world_to_body(theta).T @ (self._pinv @ wheel)
+        self._wheel_prev = wheel
+        self._previous_mode = mode
+        self._log_episodes(t, reasons, details)
+        return SafetyDecision(
+            cmd_world=cmd_out, wheel_cmd_radps=wheel, mode=mode, reasons=_ordered(reasons)
+        )
+
+    # --------------------------------------------------------------------------- pieces
+    def _trip(self, reason: str, t: float, detail: str) -> None:
+        """Latch a stop (the first reason is kept until it is released)."""
+        if self._latch is None:
+            self._latch = _Latch(reason=reason, clear_s=t, details={reason: detail})
+            self._release_since_s = None
+        else:
+            self._latch.details.setdefault(reason, detail)
+
+    def _brake(self) -> np.ndarray:
+        """The last wheel speeds scaled down by the acceleration limit (direction kept)."""
+        prev = self._wheel_prev
+        peak = float(np.max(np.abs(prev), initial=0.0))
+        if peak <= self._a_step:
+            return np.zeros_like(prev)
+        return prev * (1.0 - self._a_step / peak)
+
+    def _limit_body(
+        self, cmd: np.ndarray, v_lim: float, w_lim: float, reasons: set[str]
+    ) -> np.ndarray:
+        speed = math.hypot(cmd[0], cmd[1])
+        scale = 1.0
+        if speed > v_lim:
+            scale = v_lim / speed
+            reasons.add("body_speed")
+        if abs(cmd[2]) > w_lim:
+            scale = min(scale, w_lim / abs(cmd[2]))
+            reasons.add("yaw_rate")
+        return cmd * scale if scale < 1.0 else cmd
+
+    def _limit_wheels(self, wheel: np.ndarray, reasons: set[str]) -> np.ndarray:
+        peak = float(np.max(np.abs(wheel), initial=0.0))
+        if peak > self._w_max:
+            wheel = wheel * (self._w_max / peak)
+            reasons.add("wheel_speed")
+        delta = wheel - self._wheel_prev
+        peak = float(np.max(np.abs(delta), initial=0.0))
+        if peak > self._a_step:
+            wheel = self._wheel_prev + delta * (self._a_step / peak)
+            reasons.add("wheel_accel")
+        return wheel
+
+    def _log_episodes(self, t: float, reasons: set[str], details: dict[str, str]) -> None:
+        new = frozenset(reasons) - self._previous_reasons
+        for reason in _ordered(new):
+            detail = details.get(reason, "")
+            self.events.append(SafetyEvent(t_s=t, reason=reason, detail=detail))
+            level = logging.WARNING if reason in STOP_REASONS or reason in (
+                "estimator_fault", "nonfinite_command"
+            ) else logging.INFO
+            log.log(level, "safety: %s at t=%.2f s%s", reason, t, f": {detail}" if detail else "")
+        self._previous_reasons = frozenset(reasons)
+
+
+def _as_vec3(value: Any) -> np.ndarray | None:
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return None
+    return arr if arr.shape == (3,) else None
+
+
+def _ordered(reasons: Iterable[str]) -> tuple[str, ...]:
+    present = set(reasons)
+    return tuple(r for r in REASONS if r in present)
+
+
+# ------------------------------------------------------------------ reading safety_state
+
+
+def parse_state(state: str) -> tuple[str, tuple[str, ...]]:
+    """Split a ``safety_state`` string into its mode and its reasons."""
+    mode, _, rest = str(state).partition(":")
+    return mode, tuple(r for r in rest.split("+") if r)
+
+
+def stop_count(states: Iterable[str]) -> int:
+    """Number of stop episodes (ticks entering mode ``stop``) in a ``safety_state`` column."""
+    count, previous = 0, ""
+    for state in states:
+        mode = parse_state(state)[0]
+        if mode == "stop" and previous != "stop":
+            count += 1
+        previous = mode
+    return count
+
+
+def intervention_count(states: Iterable[str]) -> int:
+    """Number of intervention episodes: per reason, the ticks where it becomes active.
+
+    ``startup`` (reduced speed at the start, part of every run) is not counted.
+    """
+    count = 0
+    previous: set[str] = set()
+    for state in states:
+        reasons = set(parse_state(state)[1]) - _NOT_COUNTED
+        count += len(reasons - previous)
+        previous = reasons
+    return count
