@@ -44,8 +44,8 @@ def _make(kind: str, integrator: str, seed: int):
     return config, PinocchioPlant(config, rng)
 
 
-def one_run(kind: str, integrator: str, seconds: float, seed: int) -> tuple[float, int]:
-    """Simulate ``seconds``; return (wall time [s], plant steps)."""
+def one_run(kind: str, integrator: str, seconds: float, seed: int) -> tuple[float, float, int]:
+    """Simulate ``seconds``; return (wall time [s], process CPU time [s], plant steps)."""
     config, plant = _make(kind, integrator, seed)
     dt = config.dt_s
     ticks = round(seconds / dt)
@@ -53,12 +53,14 @@ def one_run(kind: str, integrator: str, seconds: float, seed: int) -> tuple[floa
     zero = np.zeros(3)
     push = np.array([30.0, 0.0, 0.0])
     t0 = time.perf_counter()
+    c0 = time.process_time()
     for k in range(ticks):
         t = k * dt
         cmd = np.array([0.25 * math.sin(0.8 * t), 0.2 * math.sin(0.5 * t), 0.4 * math.sin(1.1 * t)])
         plant.step(cmd, push if 1.5 <= t < 3.5 else zero, dt)
     wall = time.perf_counter() - t0
-    return wall, round(ticks * dt * config.plant.rate_hz)
+    cpu = time.process_time() - c0
+    return wall, cpu, round(ticks * dt * config.plant.rate_hz)
 
 
 def main() -> None:
@@ -76,22 +78,24 @@ def main() -> None:
     }[args.plant]
     for kind, integrator in cases:
         one_run(kind, integrator, 0.2, 0)  # warm-up (imports, first calls)
-        rates, walls = [], []
+        rates, cpu_rates, walls = [], [], []
         for run in range(args.runs):
-            wall, steps = one_run(kind, integrator, args.seconds, run)
+            wall, cpu, steps = one_run(kind, integrator, args.seconds, run)
             rates.append(steps / wall)
+            cpu_rates.append(steps / cpu)
             walls.append(wall)
         label = kind if kind == "linear" else f"{kind} ({integrator})"
         median = statistics.median(rates)
+        verdict = ""
+        if kind != "linear":
+            verdict = f"  [target >= {TARGET_STEPS_PER_S:,}: "
+            verdict += ("met" if median >= TARGET_STEPS_PER_S else "NOT met") + "]"
         print(
-            f"{label:28s} {median:10,.0f} plant steps/s (median of {args.runs}; "
-            f"min {min(rates):,.0f}, max {max(rates):,.0f}); "
-            f"{args.seconds:g} s at 1 kHz in {statistics.median(walls):.3f} s"
-            + ("" if kind == "linear" else
-               f"  [target >= {TARGET_STEPS_PER_S:,}: "
-               f"{'met' if median >= TARGET_STEPS_PER_S else 'NOT met'}]")
-        )  # fmt: skip
-
+            f"{label:26s} {median:8,.0f} plant steps/s wall (median of {args.runs}; "
+            f"min {min(rates):,.0f}, max {max(rates):,.0f}), "
+            f"{statistics.median(cpu_rates):,.0f} per CPU second; "
+            f"{args.seconds:g} s at 1 kHz in {statistics.median(walls):.3f} s{verdict}"
+        )
 
 if __name__ == "__main__":
     main()

@@ -17,6 +17,9 @@ from dancempc.types import ImuSample
 
 __all__ = ["ImuModel"]
 
+_BLOCK = 256
+"""Samples of random numbers drawn per generator call."""
+
 
 class ImuModel:
     """A 6-axis IMU with noise, bias, saturation, quantisation, dropouts and jitter.
@@ -36,8 +39,25 @@ class ImuModel:
         self._gyro_bias = [float(x) for x in config.gyro_bias_radps]
         self._acc_bias = [float(x) for x in config.acc_bias_mps2]
         self._walk_step = config.gyro_bias_walk_radps_per_sqrt_s * math.sqrt(self.dt_s)
+        self._normals: list[list[float]] = []
+        self._uniforms: list[list[float]] = []
+        self._next = 0
         self.extra_gyro_bias_radps = np.zeros(3)
         """An additional bias a fault scenario may set (e.g. a bias step) [rad/s]."""
+
+    def _draw(self) -> tuple[list[float], list[float]]:
+        """The next sample's 9 standard normals and 3 uniforms on [0, 1).
+
+        Drawn from the generator in blocks of ``_BLOCK`` samples (one generator call per block
+        instead of two per sample); the sequence depends only on the seed.
+        """
+        if self._next >= len(self._normals):
+            self._normals = self._rng.standard_normal((_BLOCK, 9)).tolist()
+            self._uniforms = self._rng.random((_BLOCK, 3)).tolist()
+            self._next = 0
+        i = self._next
+        self._next = i + 1
+        return self._normals[i], self._uniforms[i]
 
     @property
     def gyro_bias_radps(self) -> np.ndarray:
@@ -67,12 +87,10 @@ class ImuModel:
             Odometry passed through to the sample (not corrupted).
         """
         cfg = self.config
-        # Draw every random number each call (9 normals, 3 uniforms), so the stream does not
-        # depend on which samples are later dropped (both modes of a comparison see the same
-        # noise). The order matches three standard_normal(3) calls then random(), random(),
-        # uniform(-1, 1).
-        normal = self._rng.standard_normal(9).tolist()
-        u_drop, u_nan, u_jitter = self._rng.random(3).tolist()
+        # Every call consumes 9 normals and 3 uniforms, so the stream does not depend on which
+        # samples are later dropped (both modes of a comparison see the same noise).
+        normal, uniform = self._draw()
+        u_drop, u_nan, u_jitter = uniform
         bias = self._gyro_bias
         if self._walk_step > 0.0:
             w = self._walk_step
@@ -88,8 +106,9 @@ class ImuModel:
         acc_true = acc_true_mps2.tolist() if isinstance(acc_true_mps2, np.ndarray) else list(
             acc_true_mps2
         )
+        ex = extra.tolist()
         gyro = [
-            _adc(gyro_true[i] + bias[i] + float(extra[i]) + g_sigma * normal[i], g_range, g_lsb)
+            _adc(gyro_true[i] + bias[i] + ex[i] + g_sigma * normal[i], g_range, g_lsb)
             for i in range(3)
         ]
         acc = [

@@ -451,16 +451,14 @@ class DancerModel:
         self, q_t: list[float], v_t: list[float], v_b: list[float], a_b: list[float]
     ) -> list[float]:
         """:meth:`torso_acceleration` on plain lists (the plant's hot path)."""
-        q, v, a = self._q, self._v, self._a
-        q[4:7] = q_t
-        v[0:3] = v_b
-        v[3:6] = v_t
-        a[0:3] = a_b
+        self._q[4:7] = q_t
+        self._v[:] = v_b + v_t
+        self._a[0:3] = a_b
         # M_tt^-1 on the fixed-base torso model (whose mass matrix is the torso block).
         m_inv = pin.computeMinverse(self.torso_model, self.torso_data, self._q_torso_view)
         if self._force_active:
             self._update_handle_wrench()
-        tau = pin.rnea(self.model, self.data, q, v, a, self._fext).tolist()
+        tau = pin.rnea(self.model, self.data, self._q, self._v, self._a, self._fext).tolist()
         k, d = self._stiffness, self._damping
         r0 = -k[0] * q_t[0] - d[0] * v_t[0] - tau[3]
         r1 = -k[1] * q_t[1] - d[1] * v_t[1] - tau[4]
