@@ -219,6 +219,26 @@ class PinocchioPlantConfig(_Model):
     urdf: str = "models/dancer.urdf"
     params: str = "models/dancer.yaml"
     integrator: Literal["semi_implicit", "rk4"] = "semi_implicit"
+    stiffness_nm_per_rad: Vec3 | None = Field(
+        None, description="waist springs roll, pitch, twist [N m/rad]; None = the params file"
+    )
+    damping_nms_per_rad: Vec3 | None = Field(
+        None, description="waist dampers roll, pitch, twist [N m s/rad]; None = the params file"
+    )
+
+    @field_validator("stiffness_nm_per_rad")
+    @classmethod
+    def _stiffness(cls, value: Vec3 | None) -> Vec3 | None:
+        if value is not None and min(value) <= 0.0:
+            raise ValueError("every component must be > 0")
+        return value
+
+    @field_validator("damping_nms_per_rad")
+    @classmethod
+    def _damping(cls, value: Vec3 | None) -> Vec3 | None:
+        if value is not None and min(value) < 0.0:
+            raise ValueError("every component must be >= 0")
+        return value
 
 
 class PlantConfig(_Model):
