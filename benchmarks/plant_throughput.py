@@ -97,5 +97,6 @@ def main() -> None:
             f"{args.seconds:g} s at 1 kHz in {statistics.median(walls):.3f} s{verdict}"
         )
 
+
 if __name__ == "__main__":
     main()

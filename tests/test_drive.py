@@ -68,8 +68,9 @@ def test_world_jacobian_rotates_into_the_body_frame(theta, twist):
 @settings(max_examples=150, deadline=None)
 @given(
     kind=st.sampled_from(KINDS),
-    commands=st.lists(st.tuples(any_float, any_float, any_float, any_float), min_size=1,
-                      max_size=30),  # fmt: skip
+    commands=st.lists(
+        st.tuples(any_float, any_float, any_float, any_float), min_size=1, max_size=30
+    ),  # fmt: skip
     dt=st.floats(1e-4, 0.1),
     tau=st.floats(0.0, 0.2),
     speed_limit=st.floats(0.5, 50.0),
@@ -109,7 +110,9 @@ def test_plant_wheels_never_exceed_limits(kind, commands, theta):
         plant.step(np.array(command), np.zeros(3), 0.02)
         state = plant.state
         assert np.all(np.isfinite(state.pose))
-        assert np.max(np.abs(state.wheel_speeds_radps)) <= drive.wheel_speed_limit_radps * (1 + 1e-12)
+        assert np.max(np.abs(state.wheel_speeds_radps)) <= drive.wheel_speed_limit_radps * (
+            1 + 1e-12
+        )
         assert np.max(np.abs(state.wheel_accels_radps2)) <= drive.wheel_accel_limit_radps2 * (
             1 + 1e-9
         )

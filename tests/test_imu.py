@@ -105,7 +105,9 @@ def test_quantisation_rounds_to_the_lsb():
     sample = imu.measure(0.0, GYRO, ACC)
     np.testing.assert_allclose(sample.gyro_radps / lsb_g, np.round(sample.gyro_radps / lsb_g),
                                atol=1e-9)  # fmt: skip
-    np.testing.assert_allclose(sample.acc_mps2 / lsb_a, np.round(sample.acc_mps2 / lsb_a), atol=1e-9)
+    np.testing.assert_allclose(
+        sample.acc_mps2 / lsb_a, np.round(sample.acc_mps2 / lsb_a), atol=1e-9
+    )
     assert np.max(np.abs(sample.gyro_radps - GYRO)) <= lsb_g / 2 + 1e-15
     assert np.max(np.abs(sample.acc_mps2 - ACC)) <= lsb_a / 2 + 1e-15
 

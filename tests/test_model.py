@@ -126,7 +126,7 @@ def test_free_oscillation_frequency(axis):
 
 
 def test_static_tilt_under_handle_force():
-    """A constant force F at height h tilts by F h / (K - m g l) (roll: by -F h / ...) within 2 %."""
+    """A constant force F at height h tilts by F h / (K - m g l) (roll: -F h / ...), within 2 %."""
     plant = _plant()
     torso = plant.torso_parameters()
     h = torso.handle_height_m
@@ -151,7 +151,7 @@ def test_handle_force_is_in_the_body_frame_whatever_the_heading():
 def test_base_acceleration_tilts_the_torso_the_other_way():
     """A constant forward base acceleration a tilts the torso back by m l a / (K - m g l).
 
-    The linear model (``linearize``: steady state ``-A^-1 B_accel a``) predicts the same, within 2 %.
+    The linear model (``linearize``: steady state ``-A^-1 B_accel a``) agrees within 2 %.
     """
     plant = _plant()
     accel = 0.3  # [m/s^2], well inside the wheel limits for 1.5 s

@@ -100,11 +100,13 @@ class ImuModel:
         g_sigma, a_sigma = cfg.gyro_noise_radps, cfg.acc_noise_mps2
         g_range, a_range = cfg.gyro_range_radps, cfg.acc_range_mps2
         g_lsb, a_lsb = cfg.gyro_lsb_radps, cfg.acc_lsb_mps2
-        gyro_true = gyro_true_radps.tolist() if isinstance(gyro_true_radps, np.ndarray) else list(
-            gyro_true_radps
+        gyro_true = (
+            gyro_true_radps.tolist()
+            if isinstance(gyro_true_radps, np.ndarray)
+            else list(gyro_true_radps)
         )
-        acc_true = acc_true_mps2.tolist() if isinstance(acc_true_mps2, np.ndarray) else list(
-            acc_true_mps2
+        acc_true = (
+            acc_true_mps2.tolist() if isinstance(acc_true_mps2, np.ndarray) else list(acc_true_mps2)
         )
         ex = extra.tolist()
         gyro = [

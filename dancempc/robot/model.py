@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 import operator
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,6 +56,8 @@ __all__ = [
 ]
 
 Vec3 = tuple[float, float, float]
+FloatSeq = np.ndarray | Sequence[float]
+"""A vector given as an array or a plain sequence of floats."""
 
 
 # ---------------------------------------------------------------------------- parameter file
@@ -269,9 +272,7 @@ class DancerModel:
         self.handle_frame_id = self._frame_id(model, p.frames.handle, "frames.handle")
         handle = model.frames[self.handle_frame_id]
         self._handle_joint = int(handle.parentJoint)
-        self._handle_joint_torso = int(
-            self.torso_model.getJointId(model.names[self._handle_joint])
-        )
+        self._handle_joint_torso = int(self.torso_model.getJointId(model.names[self._handle_joint]))
         # The handle's position in its parent joint's frame [m].
         self._handle_in_joint = np.array(handle.placement.translation)
         # Preallocated buffers of the hot path.
@@ -318,8 +319,8 @@ class DancerModel:
         return cls(
             config.resolve_path(pc.urdf),
             config.resolve_path(pc.params),
-            stiffness_nm_per_rad=getattr(pc, "stiffness_nm_per_rad", None),
-            damping_nms_per_rad=getattr(pc, "damping_nms_per_rad", None),
+            stiffness_nm_per_rad=pc.stiffness_nm_per_rad,
+            damping_nms_per_rad=pc.damping_nms_per_rad,
         )
 
     # ------------------------------------------------------------------ checks
@@ -497,11 +498,11 @@ class DancerModel:
 
     def imu_kinematics(
         self,
-        q_t: np.ndarray,
-        v_t: np.ndarray,
-        a_t: np.ndarray,
-        base_velocity_body: np.ndarray,
-        base_accel_body: np.ndarray,
+        q_t: FloatSeq,
+        v_t: FloatSeq,
+        a_t: FloatSeq,
+        base_velocity_body: FloatSeq,
+        base_accel_body: FloatSeq,
     ) -> tuple[np.ndarray, np.ndarray]:
         """True gyro rate [rad/s] and specific force [m/s^2] of the ``imu`` frame, in that frame.
 
@@ -834,9 +835,7 @@ class PinocchioPlant:
         acc = self._acc_body
         gyro, specific = self.model.imu_kinematics(self._q_t, self._v_t, self._a_t, vel, acc)
         # The base's classical acceleration in its own frame (odometry-known), and its yaw rate.
-        base_accel_body = np.array(
-            [acc[0] - vel[2] * vel[1], acc[1] + vel[2] * vel[0], acc[2]]
-        )
+        base_accel_body = np.array([acc[0] - vel[2] * vel[1], acc[1] + vel[2] * vel[0], acc[2]])
         return self.imu.measure(
             self.t_s,
             gyro,
