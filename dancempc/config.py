@@ -331,10 +331,13 @@ class EstimatorConfig(_Model):
     robust_tau_acc_s: PosFloat = Field(1.5, description="robust: each low-pass stage [s]")
     robust_gravity_mps2: PosFloat = Field(9.81, description="robust: |g| for the norm gate")
     robust_gate_acc_norm_mps2: PosFloat = Field(
-        1.0, description="robust: scale s_a of the weight 1/(1+((|a|-g)/s_a)^2) [m/s^2]"
+        1.0, description="robust: scale s_a of the weight 1/(1+(d/s_a)^2), d = smoothed ||a|-g|"
+    )
+    robust_gate_time_constant_s: PosFloat = Field(
+        0.2, description="robust: smoothing of ||a|-g| for the weight [s]"
     )
     robust_gate_innovation_rad: Annotated[Angle, Field(gt=0.0)] = Field(
-        0.35, description="robust: scale of the innovation-angle weight [rad]"
+        1.0, description="robust: reject a sample this far from the gravity estimate [rad]"
     )
     robust_bias_gain_per_s: NonNegFloat = Field(
         0.05, description="robust: integral gain k_i of the in-motion bias estimate [1/s]"
@@ -481,8 +484,10 @@ class CorrectorConfig(_Model):
 class OsqpSettings(_Model):
     """OSQP settings passed to ``osqp.OSQP.setup`` (unknown keys are rejected)."""
 
-    eps_abs: PosFloat = Field(1e-4, description="tuned with polish: exact active set")
-    eps_rel: PosFloat = 1e-4
+    eps_abs: PosFloat = Field(
+        1e-3, description="with polish (and refine_unpolished) the result is the exact solution"
+    )
+    eps_rel: PosFloat = 1e-3
     max_iter: Annotated[int, Field(ge=1)] = 4000
     time_limit: NonNegFloat = Field(0.0, description="[s]; 0 = none")
     rho: PosFloat = 0.1
@@ -491,11 +496,14 @@ class OsqpSettings(_Model):
     warm_start: bool = True
     scaling: Annotated[int, Field(ge=0)] = 10
     check_termination: Annotated[int, Field(ge=0)] = Field(
-        25, description="iterations between termination checks (and polish attempts)"
+        5, description="iterations between termination checks"
     )
     polish_refine_iter: Annotated[int, Field(ge=0)] = Field(3, description="polish refinements")
     sigma: PosFloat = Field(1e-6, description="ADMM regularisation")
     alpha: Annotated[float, Field(gt=0.0, lt=2.0)] = Field(1.6, description="ADMM relaxation")
+    refine_unpolished: bool = Field(
+        True, description="if polish fails, iterate on at eps / 100 and polish again"
+    )
 
 
 class SolverConfig(_Model):
@@ -543,6 +551,10 @@ class SafetyConfig(_Model):
     quasi_static_time_s: PosFloat = Field(0.5, description="... for more than this long [s]")
     transient_force_n: PosFloat = Field(
         280.0, description="ISO/TS 15066 A.3.3: transient = 2 x quasi-static; stop at once [N]"
+    )
+    transient_lookahead_s: NonNegFloat = Field(
+        0.1, description="design: also stop when the estimated force extrapolated by its rate "
+        "over this horizon exceeds transient_force_n (the torso lags a shove) [s]; 0 = off"
     )
     release_force_n: NonNegFloat = Field(
         20.0, description="design: a force stop releases below this estimated force [N] ..."

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -59,7 +60,7 @@ import scipy.sparse as sp
 from dancempc.config import MpcConfig
 from dancempc.robot.drive import Drive
 
-__all__ = ["MpcQp", "QpParams", "NX", "NU"]
+__all__ = ["MpcQp", "QpParams", "NX", "NU", "speed_rows_implied"]
 
 NX = 6
 NU = 3
@@ -107,6 +108,32 @@ class QpParams:
     floor_frame: np.ndarray
 
 
+def speed_rows_implied(drive: Drive, config: MpcConfig, speed_limit_mps: float) -> bool:
+    """Whether the wheel and yaw-rate rows already imply the body-speed octagon.
+
+    For each octagon direction d an LP finds the largest ``d . v`` the wheel-speed and yaw-rate
+    limits allow (any yaw rate); the slack scales every soft row alike, so if that is within the
+    octagon's bound (and within the normal limit, which scales the slack of those rows) the rows
+    can never be active and are left out of the QP.
+    """
+    from scipy.optimize import linprog
+
+    J = drive.jacobian_body
+    w_max = drive.wheel_speed_limit_radps
+    A_ub = np.vstack([J, -J, [[0, 0, 1], [0, 0, -1]]])
+    b_ub = np.concatenate([np.full(2 * J.shape[0], w_max), [config.yaw_rate_limit_radps] * 2])
+    bound = min(speed_limit_mps * math.cos(math.pi / 8.0), config.speed_limit_mps)
+    if drive.lateral_constraint_body is not None:
+        return False
+    for phi in _OCTAGON:
+        for sign in (1.0, -1.0):
+            c = -sign * np.array([math.cos(phi), math.sin(phi), 0.0])
+            res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * 3, method="highs")
+            if res.status != 0 or -res.fun > bound * (1.0 - 1e-9):
+                return False
+    return True
+
+
 def _rot(theta: ca.SX) -> ca.SX:
     """World-to-body rotation of a (vx, vy, w) twist, symbolic."""
     c, s = ca.cos(theta), ca.sin(theta)
@@ -144,9 +171,13 @@ class MpcQp:
     heading
         ``"frozen"`` (all stages at the current heading: constant matrices) or ``"plan"`` (the
         headings of stages 1..N-1 are parameters).
+    speed_rows
+        Include the body-speed octagon (leave it out only when :func:`speed_rows_implied`).
     """
 
-    def __init__(self, config: MpcConfig, drive: Drive, dt_s: float, heading: str) -> None:
+    def __init__(
+        self, config: MpcConfig, drive: Drive, dt_s: float, heading: str, speed_rows: bool = True
+    ) -> None:
         if heading not in ("frozen", "plan"):
             raise ValueError(f"heading must be 'frozen' or 'plan', got {heading!r}")
         self.config = config
@@ -156,6 +187,7 @@ class MpcQp:
         self.N = N = int(config.horizon)
         self.n_wheels = drive.n_wheels
         self.has_floor = config.floor is not None
+        self.speed_rows = bool(speed_rows)
         self.ns = 2 if self.has_floor else 1
         self._build_params()
         self._build_forms()
@@ -259,7 +291,7 @@ class MpcQp:
             rows.add((wheel - wheel_last) / (a_max * dt), -1.0, 1.0, k)
             # body speed (soft): octagon inscribed in the circle of radius speed_limit
             shrink = math.cos(math.pi / 8.0)
-            for phi in _OCTAGON:
+            for phi in _OCTAGON if self.speed_rows else ():
                 d = math.cos(phi) * v_next[0] + math.sin(phi) * v_next[1]
                 bound = self.p_speed * shrink / speed_scale
                 rows.add(d / speed_scale - sv - bound, -_INF, 0.0, k)
@@ -495,7 +527,7 @@ class _QpForm:
         self.A_nz = np.zeros(int(A_vals.numel()))
         self.l = np.zeros(self.m)
         self.u = np.zeros(self.m)
-        self._affine: list[tuple[np.ndarray, slice, np.ndarray, np.ndarray]] = []
+        self._affine: list[tuple[Any, slice, np.ndarray, np.ndarray]] = []
         buffered: list[tuple[ca.SX, np.ndarray]] = []
         for expr, out in ((q_sym, self.q), (g0_sym, self.g0), (A_vals, self.A_nz)):
             if expr.numel() == 0:
@@ -512,10 +544,11 @@ class _QpForm:
                 out[:] = np.asarray(ca.DM(const).full()).ravel()
                 continue
             cols = slice(int(cols[0]), int(cols[-1]) + 1)  # a view, no gather
-            self._affine.append(
-                (np.ascontiguousarray(jac_num[:, cols]), cols,
-                 np.asarray(ca.DM(const).full()).ravel(), out)
-            )
+            block = jac_num[:, cols]
+            mat: Any = np.ascontiguousarray(block)
+            if np.count_nonzero(block) < 0.2 * block.size:
+                mat = sp.csr_matrix(block)
+            self._affine.append((mat, cols, np.asarray(ca.DM(const).full()).ravel(), out))
         self._buf = None
         if buffered:
             fun = ca.Function(f"qp_{name}", [R], [e for e, _ in buffered])
@@ -533,8 +566,11 @@ class _QpForm:
         """Evaluate q, l, u and the nonzeros of A for a reduced parameter vector."""
         self.r[:] = r
         for jac, cols, const, out in self._affine:
-            np.dot(jac, self.r[cols], out=out)
-            out += const
+            if isinstance(jac, np.ndarray):
+                np.dot(jac, self.r[cols], out=out)
+                out += const
+            else:
+                np.add(jac @ self.r[cols], const, out=out)
         if self._buf is not None:
             self._eval()
         np.subtract(self.lb_const, self.g0, out=self.l)

@@ -123,6 +123,23 @@ class OsqpBackend:
                 x=self.qp.shift_sparse(self._z), y=self._y[self._row_shift]
             )
         res = self._solver.solve(raise_error=False)
+        iterations = int(res.info.iter)
+        refined = 0.0
+        if (
+            self.settings.polish
+            and int(res.info.status_val) == 1
+            and int(res.info.status_polish) != 1
+            and self.settings.refine_unpolished
+        ):
+            # polish did not find the active set: iterate on from here at 1/100 of the
+            # tolerances (warm, no refactorisation), then polish again
+            eps_abs, eps_rel = self.settings.eps_abs, self.settings.eps_rel
+            self._solver.warm_start(x=res.x, y=res.y)
+            self._solver.update_settings(eps_abs=eps_abs * 1e-2, eps_rel=eps_rel * 1e-2)
+            res = self._solver.solve(raise_error=False)
+            self._solver.update_settings(eps_abs=eps_abs, eps_rel=eps_rel)
+            iterations += int(res.info.iter)
+            refined = 1.0
         elapsed = time.perf_counter() - t0
         status = _STATUS.get(int(res.info.status_val), "error")
         z = np.asarray(res.x, dtype=float)
@@ -137,8 +154,8 @@ class OsqpBackend:
             z=z,
             inputs=self.qp.sparse_inputs(z),
             status=status,
-            iterations=int(res.info.iter),
+            iterations=iterations,
             solve_time_s=elapsed,
             raw_status=str(res.info.status),
-            extras={"polish_status": float(res.info.status_polish)},
+            extras={"polish_status": float(res.info.status_polish), "refined": refined},
         )
