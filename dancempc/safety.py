@@ -7,12 +7,15 @@ with their sources there and in ``docs/safety.md``):
    success (``none`` for the paper corrector, ``solved`` / ``solved_inaccurate`` for the MPC) and
    the corrector did not fall back. A stale tick drives the corrector's own finite fallback
    command (e.g. the MPC's shifted previous plan after a late solve), or else holds the last
-   wheel speeds sent. A *solver failure* is a failure status or a non-finite result. After
-   ``solver_fault_ticks`` consecutive ticks of solver failure, or ``watchdog_ticks`` consecutive
-   stale ticks for any reason, the base brakes to a stop at the maximum deceleration. A
-   non-finite value never reaches the drive.
+   wheel speeds sent. A *solver failure* is a failure status, a non-finite result or a fallback
+   of the corrector (its solve failed or was late). After ``solver_fault_ticks`` consecutive
+   ticks of solver failure, or ``watchdog_ticks`` consecutive stale ticks for any reason (the
+   backstop for a command that is merely missing), the base brakes to a stop at the maximum
+   deceleration. A non-finite value never reaches the drive.
 2. **Force limits** (ISO/TS 15066 Annex A) on the *estimated* planar human force
-   ``hypot(fx, fy)``: above ``transient_force_n`` at any tick, or above
+   ``hypot(fx, fy)``: above ``transient_force_n`` at any tick (or about to be: the estimate
+   extrapolated by its rate over ``transient_lookahead_s`` above it, since the torso's tilt, and
+   so the estimate, lags a shove by ~0.2 s), or above
    ``quasi_static_fraction x quasi_static_force_n`` for more than ``quasi_static_time_s``, the
    robot stops (latched). The stop releases once the estimate has stayed below
    ``release_force_n``, with no estimator fault and fresh commands, for ``restart_hold_s``.
@@ -209,6 +212,7 @@ class SafetySupervisor:
         self._fault_last_sign_s: float | None = None
         self._fault_since_s: float | None = None
         self._over_ticks = 0
+        self._f_prev = 0.0
         self._stale_ticks = 0
         self._solver_fault_ticks = 0
         self._latch: _Latch | None = None
@@ -296,7 +300,8 @@ class SafetySupervisor:
         else:
             self._stale_ticks += 1
             reasons.add("stale_command")
-        solver_failed = not (status_ok and finite)  # a failure status, or a non-finite result
+        # a failure status, a non-finite result, or the corrector's own fallback (failed or late)
+        solver_failed = not (status_ok and finite) or bool(fallback)
         self._solver_fault_ticks = self._solver_fault_ticks + 1 if solver_failed else 0
         brake_reason = ""
         if solver_failed and self._solver_fault_ticks > cfg.solver_fault_ticks:
@@ -315,9 +320,16 @@ class SafetySupervisor:
         f_planar = float(math.hypot(force[0], force[1])) if force_ok and force is not None else 0.0
         qs_limit = cfg.quasi_static_fraction * cfg.quasi_static_force_n
         self._over_ticks = self._over_ticks + 1 if f_planar > qs_limit else 0
+        rate = (f_planar - self._f_prev) / dt if force_ok else 0.0
+        self._f_prev = f_planar
+        predicted = f_planar + max(rate, 0.0) * cfg.transient_lookahead_s
         if f_planar > cfg.transient_force_n:
             self._trip("force_transient", t, f"estimated force {f_planar:.1f} N > "
                        f"{cfg.transient_force_n:.1f} N")
+        elif predicted > cfg.transient_force_n:
+            self._trip("force_transient", t, f"estimated force {f_planar:.1f} N rising at "
+                       f"{rate:.0f} N/s: {predicted:.1f} N > {cfg.transient_force_n:.1f} N within "
+                       f"{cfg.transient_lookahead_s:.2f} s")
         elif self._over_ticks > self._qs_ticks:
             self._trip("force_quasi_static", t, f"estimated force {f_planar:.1f} N > "
                        f"{qs_limit:.1f} N for {self._over_ticks * dt:.2f} s")
@@ -393,6 +405,8 @@ class SafetySupervisor:
             return decision
         if stop_reason:
             reasons.add(stop_reason)
+            if self._latch is not None:
+                reasons.update(self._latch.details)
             if self._latch is not None and self._latch.details.get(stop_reason):
                 details.setdefault(stop_reason, self._latch.details[stop_reason])
             wheel = self._brake()
