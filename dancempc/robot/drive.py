@@ -127,7 +127,8 @@ class MotorModel:
     def __init__(self, drive: Drive) -> None:
         self.drive = drive
         self._speeds = [0.0] * drive.n_wheels
-        self._accels = [0.0] * drive.n_wheels
+        self._previous = [0.0] * drive.n_wheels  # speeds before the last step
+        self._last_dt = 1.0
         self._speed_limit = float(drive.wheel_speed_limit_radps)
         self._accel_limit = float(drive.wheel_accel_limit_radps2)
         self._tau = float(drive.config.motor_time_constant_s)
@@ -142,7 +143,7 @@ class MotorModel:
     @property
     def accels_radps2(self) -> np.ndarray:
         """Wheel accelerations over the last step [rad/s^2]."""
-        return np.array(self._accels)
+        return (np.array(self._speeds) - np.array(self._previous)) / self._last_dt
 
     def reset(self, speeds_radps: np.ndarray | None = None) -> None:
         """Set the wheel speeds (default: at rest), saturated to the limit."""
@@ -151,7 +152,7 @@ class MotorModel:
             self._speeds = [0.0] * n
         else:
             self._speeds = self.saturate_speed(np.asarray(speeds_radps, dtype=float)).tolist()
-        self._accels = [0.0] * n
+        self._previous = list(self._speeds)
 
     def saturate_speed(self, speeds_radps: np.ndarray) -> np.ndarray:
         """Scale a wheel-speed vector so no wheel exceeds the limit; NaN/inf become 0."""
@@ -198,7 +199,7 @@ class MotorModel:
         if peak > limit:
             scale = limit / peak
             new = [w * scale for w in new]
-        inv_dt = 1.0 / dt_s
-        self._accels = [(w - w0) * inv_dt for w, w0 in zip(new, old)]  # noqa: B905
+        self._previous = old
+        self._last_dt = dt_s
         self._speeds = new
         return new

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 import operator
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -660,6 +660,7 @@ class PinocchioPlant:
         self._jac_rows = [tuple(float(x) for x in row) for row in self.drive.jacobian_body]
         pinv = np.linalg.pinv(self.drive.jacobian_body)
         self._pinv_rows = [tuple(float(x) for x in row) for row in pinv]
+        self._twist_from_wheels = _linear_map(self._pinv_rows)
         self._torso = self.model.torso_parameters()
         self._linearization = self.model.linearize()
         self.reset(np.zeros(3))
@@ -776,7 +777,7 @@ class PinocchioPlant:
         wheel_cmd = [r0 * bx + r1 * by + r2 * bw for r0, r1, r2 in self._jac_rows]
         wheels = self.motors.step_list(wheel_cmd, dt)
         old = self._vel_body
-        new = [sum(map(operator.mul, row, wheels)) for row in self._pinv_rows]
+        new = self._twist_from_wheels(wheels)
         inv_dt = self._rate_hz
         acc = [(new[0] - old[0]) * inv_dt, (new[1] - old[1]) * inv_dt, (new[2] - old[2]) * inv_dt]
         if rk4:
@@ -843,3 +844,26 @@ class PinocchioPlant:
             base_yaw_rate_radps=vel[2],
             base_accel_body_mps2=base_accel_body,
         )
+
+
+def _linear_map(rows: list[tuple[float, ...]]) -> Callable[[list[float]], list[float]]:
+    """``x -> [row . x for row in rows]`` on plain lists, unrolled for 2 to 4 columns."""
+    n = len(rows[0])
+    if n == 2:
+        (a, b), (c, d), (e, f) = rows
+        return lambda x: [a * x[0] + b * x[1], c * x[0] + d * x[1], e * x[0] + f * x[1]]
+    if n == 3:
+        (a, b, c), (d, e, f), (g, h, i) = rows
+        return lambda x: [
+            a * x[0] + b * x[1] + c * x[2],
+            d * x[0] + e * x[1] + f * x[2],
+            g * x[0] + h * x[1] + i * x[2],
+        ]
+    if n == 4:
+        (a, b, c, d), (e, f, g, h), (i, j, k, m) = rows
+        return lambda x: [
+            a * x[0] + b * x[1] + c * x[2] + d * x[3],
+            e * x[0] + f * x[1] + g * x[2] + h * x[3],
+            i * x[0] + j * x[1] + k * x[2] + m * x[3],
+        ]
+    return lambda x: [sum(map(operator.mul, row, x)) for row in rows]
