@@ -292,3 +292,46 @@ def test_non_finite_measurement_never_gives_non_finite_command():
                                 velocity=np.zeros(3), q_human=np.zeros(3),
                                 human_active=np.zeros(3, bool)))
     assert np.all(np.isfinite(out.cmd)) and out.fallback in ("shifted_plan", "brake")
+
+
+# -------------------------------------------------------------------- full simulation
+
+
+def _sim(name: str, **updates):
+    from conftest import cached_run
+
+    return cached_run(name, tuple(sorted(updates.items()))).data
+
+
+def test_strong_push_mpc_within_wheel_limits_paper_not():
+    """On strong_push every commanded wheel speed and acceleration stays within its limit in MPC
+    mode at every tick, while the paper's corrector asks for more than the wheels can give."""
+    mpc = _sim("strong_push", **{"corrector.mode": "mpc"})
+    paper = _sim("strong_push", **{"corrector.mode": "paper"})
+    assert np.all(mpc["wheel_speed_ratio_max"] <= 1.0 + LIMIT_TOL)
+    assert np.all(mpc["wheel_accel_ratio_max"] <= 1.0 + LIMIT_TOL)
+    assert paper["wheel_speed_ratio_max"].max() > 1.1
+    assert paper["wheel_accel_ratio_max"].max() > 2.0
+    assert set(mpc["solver_status"]) <= {"solved", "solved_inaccurate", "max_iter", "time_limit"}
+
+
+def _path_distance(d) -> np.ndarray:
+    return np.hypot(d["x_m"] - d["x_des_m"], d["y_m"] - d["y_des_m"])
+
+
+def test_simulated_recovery_rejoins_music_timed_path():
+    """Full simulation of ccl_push (60 N) in MPC mode: back within 2 cm of the music-timed path no
+    later than 2 s after the push ends; with time constant 0 the offset is kept."""
+    push_end = 1.5 + 2.0
+    common = {"corrector.mode": "mpc", "solver.backend": "daqp",
+              "human.windows.0.magnitude_n": 60.0}
+    d = _sim("ccl_push", **common)
+    late = d["t_s"] >= push_end + 2.0
+    assert _path_distance(d)[d["t_s"] < push_end].max() > 0.05  # the push moved the robot
+    assert _path_distance(d)[late].max() <= 0.02
+    kept = _sim("ccl_push", **common, **{"corrector.mpc.recovery_time_constant_s": 0.0})
+    offset = np.column_stack([kept["x_ref_m"] - kept["x_des_m"], kept["y_ref_m"] - kept["y_des_m"]])
+    assert np.linalg.norm(offset[late], axis=1).min() > 0.05
+    np.testing.assert_allclose(offset[late], np.broadcast_to(offset[late][0], offset[late].shape),
+                               atol=1e-3)
+    assert _path_distance(kept)[late].min() > 0.05
