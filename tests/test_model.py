@@ -371,3 +371,12 @@ def test_paper_behaviour_on_the_pinocchio_plant(name, sign):
     assert np.ptp(dev[after]) < 1e-3
     err = np.hypot(run["x_m"] - run["x_ref_m"], run["y_m"] - run["y_ref_m"])
     assert np.max(err) < 0.02
+
+
+def test_integrators_agree():
+    """Semi-implicit (Verlet) and RK4 give the same trajectory under a push while turning."""
+    a, b = _plant(), _plant(integrator="rk4")
+    _, angles_a, _ = _run(a, 1.0, cmd=(0.2, 0.1, 0.6), force=(30.0, -10.0, 2.0))
+    _, angles_b, _ = _run(b, 1.0, cmd=(0.2, 0.1, 0.6), force=(30.0, -10.0, 2.0))
+    np.testing.assert_allclose(angles_a, angles_b, atol=1e-4 * np.max(np.abs(angles_b)))
+    np.testing.assert_allclose(a.state.pose, b.state.pose, atol=1e-12)

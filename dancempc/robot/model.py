@@ -622,8 +622,9 @@ class PinocchioPlant:
        derivative ``a_b = (v_b - v_b_prev) / dt``;
     2. the torso is integrated with the base's motion prescribed: ``semi_implicit`` is the
        drift-kick-drift Stormer-Verlet scheme (symplectic, second order, one dynamics evaluation
-       a step), ``rk4`` the classical Runge-Kutta scheme (four evaluations), both with ``v_b``
-       linear over the step;
+       a step; the mid-step rate in the damping and Coriolis terms is predicted from the last
+       acceleration), ``rk4`` the classical Runge-Kutta scheme (four evaluations), both with
+       ``v_b`` linear over the step;
     3. the base pose integrates the new body twist at the mid-step heading.
 
     Every ``plant.rate_hz / imu.rate_hz`` steps the IMU model samples the ``imu`` frame's true
@@ -727,6 +728,7 @@ class PinocchioPlant:
         """Place the torso at given joint angles [rad] and rates [rad/s] (tests, scenarios)."""
         self._q_t = np.array(torso_rad, dtype=float).reshape(3).tolist()
         self._v_t = np.array(torso_rate_radps, dtype=float).reshape(3).tolist()
+        self._a_t = [0.0, 0.0, 0.0]
 
     def step(
         self, cmd_world: np.ndarray, handle_force_body: np.ndarray, duration_s: float
@@ -807,7 +809,11 @@ class PinocchioPlant:
         ]
         q0, v0 = self._q_t, self._v_t
         q_half = [q0[0] + half * v0[0], q0[1] + half * v0[1], q0[2] + half * v0[2]]
-        a_t = self.model.torso_acceleration_list(q_half, v0, v_mid, a_b)
+        # Rate at mid-step for the velocity-dependent terms (damping, Coriolis), predicted with
+        # the last step's acceleration: keeps the damping second order at one evaluation a step.
+        a0 = self._a_t
+        v_pred = [v0[0] + half * a0[0], v0[1] + half * a0[1], v0[2] + half * a0[2]]
+        a_t = self.model.torso_acceleration_list(q_half, v_pred, v_mid, a_b)
         v1 = [v0[0] + dt * a_t[0], v0[1] + dt * a_t[1], v0[2] + dt * a_t[2]]
         self._q_t = [q_half[0] + half * v1[0], q_half[1] + half * v1[1], q_half[2] + half * v1[2]]
         self._v_t = v1
@@ -815,21 +821,20 @@ class PinocchioPlant:
 
     def _torso_rk4(self, v_b_old: list[float], v_b_new: list[float], a_b: list[float]) -> None:
         dt = self.dt_s
+        h2, h6 = 0.5 * dt, dt / 6.0
         accel = self.model.torso_acceleration_list
         v_mid = [0.5 * (a + b) for a, b in zip(v_b_old, v_b_new)]  # noqa: B905
-        q0 = np.array(self._q_t)
-        v0 = np.array(self._v_t)
-        k1q = v0
-        k1v = np.array(accel(self._q_t, self._v_t, v_b_old, a_b))
-        k2q = v0 + 0.5 * dt * k1v
-        k2v = np.array(accel((q0 + 0.5 * dt * k1q).tolist(), k2q.tolist(), v_mid, a_b))
-        k3q = v0 + 0.5 * dt * k2v
-        k3v = np.array(accel((q0 + 0.5 * dt * k2q).tolist(), k3q.tolist(), v_mid, a_b))
-        k4q = v0 + dt * k3v
-        k4v = np.array(accel((q0 + dt * k3q).tolist(), k4q.tolist(), v_b_new, a_b))
-        self._q_t = (q0 + (dt / 6.0) * (k1q + 2.0 * k2q + 2.0 * k3q + k4q)).tolist()
-        self._v_t = (v0 + (dt / 6.0) * (k1v + 2.0 * k2v + 2.0 * k3v + k4v)).tolist()
-        self._a_t = k4v.tolist()
+        q0, v0 = self._q_t, self._v_t
+        k1v = accel(q0, v0, v_b_old, a_b)
+        k2q = [v0[i] + h2 * k1v[i] for i in range(3)]
+        k2v = accel([q0[i] + h2 * v0[i] for i in range(3)], k2q, v_mid, a_b)
+        k3q = [v0[i] + h2 * k2v[i] for i in range(3)]
+        k3v = accel([q0[i] + h2 * k2q[i] for i in range(3)], k3q, v_mid, a_b)
+        k4q = [v0[i] + dt * k3v[i] for i in range(3)]
+        k4v = accel([q0[i] + dt * k3q[i] for i in range(3)], k4q, v_b_new, a_b)
+        self._q_t = [q0[i] + h6 * (v0[i] + 2.0 * k2q[i] + 2.0 * k3q[i] + k4q[i]) for i in range(3)]
+        self._v_t = [v0[i] + h6 * (k1v[i] + 2.0 * k2v[i] + 2.0 * k3v[i] + k4v[i]) for i in range(3)]
+        self._a_t = k4v
 
     def _measure(self) -> ImuSample | None:
         vel = self._vel_body
