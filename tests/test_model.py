@@ -225,11 +225,11 @@ def test_linearised_step_response_matches_nonlinear():
     plant = _plant()
     torso = plant.torso_parameters()
     h, k_eff = torso.handle_height_m, torso.effective_stiffness_nm_per_rad
-    target = np.deg2rad(2.5)  # static tilt of each axis
+    target = np.deg2rad(2.2)  # static tilt of each axis; the overshoot peaks below 3 deg
     force = np.array([target * k_eff[1] / h, -target * k_eff[0] / h, target * k_eff[2]])
     dt = 1e-3
     t, angles, _ = _run(plant, 2.0, force=force, every_s=dt)
-    assert np.max(np.abs(angles)) < np.deg2rad(3.0) * 1.2  # the overshoot stays small
+    assert np.max(np.abs(angles)) < np.deg2rad(3.0)
     a_mat, _, b_force = plant.linearize()
     n = a_mat.shape[0]
     big = np.zeros((n + 3, n + 3))
