@@ -407,8 +407,8 @@ class SafetySupervisor:
             reasons.add(stop_reason)
             if self._latch is not None:
                 reasons.update(self._latch.details)
-            if self._latch is not None and self._latch.details.get(stop_reason):
-                details.setdefault(stop_reason, self._latch.details[stop_reason])
+                for reason, detail in self._latch.details.items():
+                    details.setdefault(reason, detail)
             wheel = self._brake()
             if float(np.max(np.abs(self._wheel_prev), initial=0.0)) > float(
                 np.max(np.abs(wheel), initial=0.0)
