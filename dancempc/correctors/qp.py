@@ -65,6 +65,7 @@ __all__ = ["MpcQp", "QpParams", "NX", "NU", "speed_rows_implied"]
 NX = 6
 NU = 3
 _INF = np.inf
+_BIG = 1e30
 _OCTAGON = tuple(k * math.pi / 4.0 for k in range(4))
 
 
@@ -519,43 +520,56 @@ class _QpForm:
         A_nz = A_sym.nonzeros()
         A_vals = ca.vertcat(*A_nz) if A_nz else ca.SX.zeros(0)
         self.A_varies = bool(ca.depends_on(A_vals, R))
-        self.lb_const = lb
+        self.lb_const = lb  # with infinities, for IPOPT
         self.ub_const = ub
+        # infinite bounds as +-1e30 (OSQP's and DAQP's infinity): l = lb - g0 stays "infinite"
+        self._lb_big = np.where(np.isfinite(lb), lb, -_BIG)
+        self._ub_big = np.where(np.isfinite(ub), ub, _BIG)
         self.r = np.zeros(n_r)
-        self.q = np.zeros(self.n)
-        self.g0 = np.zeros(self.m)
-        self.A_nz = np.zeros(int(A_vals.numel()))
         self.l = np.zeros(self.m)
         self.u = np.zeros(self.m)
-        self._affine: list[tuple[Any, slice, np.ndarray, np.ndarray]] = []
-        buffered: list[tuple[ca.SX, np.ndarray]] = []
-        for expr, out in ((q_sym, self.q), (g0_sym, self.g0), (A_vals, self.A_nz)):
+        outputs = {"q": q_sym, "g0": g0_sym, "A_nz": A_vals}
+        affine: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        buffered: list[str] = []
+        for key, expr in outputs.items():
             if expr.numel() == 0:
+                affine[key] = (np.zeros((0, n_r)), np.zeros(0))
                 continue
             jac = ca.jacobian(expr, R)
             if ca.depends_on(jac, R):
-                buffered.append((expr, out))
+                buffered.append(key)
                 continue
-            fun = ca.Function("aff", [R], [jac, expr])
-            jac_num, const = fun(ca.DM.zeros(n_r))
-            jac_num = np.asarray(ca.DM(jac_num).full())
-            cols = np.flatnonzero(np.any(jac_num != 0.0, axis=0))
-            if cols.size == 0:  # constant: evaluate once
-                out[:] = np.asarray(ca.DM(const).full()).ravel()
+            jac_num, const = ca.Function("aff", [R], [jac, expr])(ca.DM.zeros(n_r))
+            affine[key] = (np.asarray(ca.DM(jac_num).full()), np.asarray(ca.DM(const).full()).ravel())
+        # one stacked sparse matvec for every affine output that is not constant
+        varying = [k for k, (jac, _) in affine.items() if np.any(jac != 0.0)]
+        sizes = {k: int(outputs[k].numel()) for k in outputs}
+        total = sum(sizes[k] for k in varying)
+        self._aff_out = np.zeros(total)
+        offset = 0
+        for key in varying:
+            setattr(self, key, self._aff_out[offset : offset + sizes[key]])
+            offset += sizes[key]
+        for key in outputs:
+            if key in varying:
                 continue
-            cols = slice(int(cols[0]), int(cols[-1]) + 1)  # a view, no gather
-            block = jac_num[:, cols]
-            mat: Any = np.ascontiguousarray(block)
-            if np.count_nonzero(block) < 0.2 * block.size:
-                mat = sp.csr_matrix(block)
-            self._affine.append((mat, cols, np.asarray(ca.DM(const).full()).ravel(), out))
+            arr = np.zeros(sizes[key])
+            if key in affine:
+                arr[:] = affine[key][1]  # constant: evaluated once
+            setattr(self, key, arr)
+        if varying:
+            self._aff_J = sp.csr_matrix(np.vstack([affine[k][0] for k in varying]))
+            self._aff_c = np.concatenate([affine[k][1] for k in varying])
+        else:
+            self._aff_J = None
+            self._aff_c = np.zeros(0)
         self._buf = None
         if buffered:
-            fun = ca.Function(f"qp_{name}", [R], [e for e, _ in buffered])
+            fun = ca.Function(f"qp_{name}", [R], [outputs[k] for k in buffered])
             self._buf, self._eval = fun.buffer()
             self._buf.set_arg(0, memoryview(self.r))
-            for i, (_, out) in enumerate(buffered):
-                self._buf.set_res(i, memoryview(out))
+            for i, key in enumerate(buffered):
+                self._buf.set_res(i, memoryview(getattr(self, key)))
         rows, cols_ = self.A_sparsity.get_triplet()
         self._A_rows = np.asarray(rows)
         self._A_cols = np.asarray(cols_)
@@ -565,16 +579,12 @@ class _QpForm:
     def evaluate(self, r: np.ndarray) -> None:
         """Evaluate q, l, u and the nonzeros of A for a reduced parameter vector."""
         self.r[:] = r
-        for jac, cols, const, out in self._affine:
-            if isinstance(jac, np.ndarray):
-                np.dot(jac, self.r[cols], out=out)
-                out += const
-            else:
-                np.add(jac @ self.r[cols], const, out=out)
+        if self._aff_J is not None:
+            np.add(self._aff_J @ self.r, self._aff_c, out=self._aff_out)
         if self._buf is not None:
             self._eval()
-        np.subtract(self.lb_const, self.g0, out=self.l)
-        np.subtract(self.ub_const, self.g0, out=self.u)
+        np.subtract(self._lb_big, self.g0, out=self.l)
+        np.subtract(self._ub_big, self.g0, out=self.u)
 
     def A_csc(self) -> sp.csc_matrix:
         """A at the last evaluated parameters, CSC (CasADi's nonzero order)."""

@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 
 from dancempc.config import SolverConfig
-from dancempc.correctors.backends.base import QpSolution
+from dancempc.correctors.backends.base import BIG, QpSolution
 from dancempc.correctors.qp import MpcQp
 
 __all__ = ["CasadiConicBackend"]
@@ -97,8 +97,8 @@ class CasadiConicBackend:
             "h": self._H,
             "g": f.q,
             "a": A,
-            "lba": f.l,
-            "uba": f.u,
+            "lba": np.where(f.l <= -BIG, -np.inf, f.l),
+            "uba": np.where(f.u >= BIG, np.inf, f.u),
             "lbx": self._lbz,
             "ubx": self._ubz,
         }

@@ -72,9 +72,7 @@ class DaqpBackend:
         f.evaluate(p)
         n = self._n
         self._bu[n:] = f.u
-        self._bl[n:] = f.l
-        np.clip(self._bu, -BIG, BIG, out=self._bu)
-        np.clip(self._bl, -BIG, BIG, out=self._bl)
+        self._bl[n:] = f.l  # infinite bounds arrive as +-1e30, DAQP's infinity
         if f.A_varies:
             self._A[f._A_rows, f._A_cols] = f.A_nz
             self._model.update(f=f.q, A=self._A, bupper=self._bu, blower=self._bl)

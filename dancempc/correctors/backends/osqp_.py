@@ -110,9 +110,7 @@ class OsqpBackend:
         f.evaluate(p)
         m = self._m_a
         self._l[:m] = f.l
-        self._u[:m] = f.u
-        self._clip(self._l)
-        self._clip(self._u)
+        self._u[:m] = f.u  # infinite bounds arrive as +-1e30, OSQP's infinity
         if f.A_varies:
             self._ax[self._ax_pos] = f.A_nz[self._ax_src]
             self._solver.update(q=f.q, l=self._l, u=self._u, Ax=self._ax)
