@@ -380,3 +380,15 @@ def test_integrators_agree():
     _, angles_b, _ = _run(b, 1.0, cmd=(0.2, 0.1, 0.6), force=(30.0, -10.0, 2.0))
     np.testing.assert_allclose(angles_a, angles_b, atol=1e-4 * np.max(np.abs(angles_b)))
     np.testing.assert_allclose(a.state.pose, b.state.pose, atol=1e-12)
+
+
+def test_copying_binding_fallback_matches_the_view_path():
+    """Without views into Pinocchio's storage, the slower path gives identical accelerations."""
+    fast, slow = DancerModel(URDF, PARAMS), DancerModel(URDF, PARAMS)
+    assert fast._views_ok
+    slow._views_ok = False
+    args = ([0.1, -0.05, 0.2], [0.3, 0.1, -0.2], [0.2, 0.1, 0.5], [0.3, -0.1, 0.2])
+    for force in ([20.0, 15.0, 2.0], [0.0, 0.0, 0.0], [-5.0, 0.0, 1.0]):
+        fast.set_handle_force(force)
+        slow.set_handle_force(force)
+        assert fast.torso_acceleration_list(*args) == slow.torso_acceleration_list(*args)

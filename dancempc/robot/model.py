@@ -464,11 +464,12 @@ class DancerModel:
         r0 = -k[0] * q_t[0] - d[0] * v_t[0] - tau[3]
         r1 = -k[1] * q_t[1] - d[1] * v_t[1] - tau[4]
         r2 = -k[2] * q_t[2] - d[2] * v_t[2] - tau[5]
-        m0, m1, m2 = m_inv.tolist()
+        # Upper triangle only (the C++ algorithm fills that; some bindings mirror it).
+        (m00, m01, m02), (_, m11, m12), (_, _, m22) = m_inv.tolist()
         return [
-            m0[0] * r0 + m0[1] * r1 + m0[2] * r2,
-            m1[0] * r0 + m1[1] * r1 + m1[2] * r2,
-            m2[0] * r0 + m2[1] * r1 + m2[2] * r2,
+            m00 * r0 + m01 * r1 + m02 * r2,
+            m01 * r0 + m11 * r1 + m12 * r2,
+            m02 * r0 + m12 * r1 + m22 * r2,
         ]
 
     def _update_handle_wrench(self) -> None:
@@ -480,7 +481,8 @@ class DancerModel:
         """
         if self._views_ok:
             rot = self._rotation_view.tolist()
-        else:
+        else:  # a binding that copies, or a computeMinverse that does not set oMi
+            pin.forwardKinematics(self.torso_model, self.torso_data, self._q_torso_view)
             rot = self.torso_data.oMi[self._handle_joint_torso].rotation.tolist()
         fx, fy, tz = self._force_base_list
         # Columns of R are the joint axes in the base frame: (R^T f)_i = R[0][i] fx + R[1][i] fy.
@@ -546,13 +548,19 @@ class DancerModel:
         data = model.createData()
         q = pin.neutral(model)
         mass_matrix = pin.crba(model, data, q)
-        pin.centerOfMass(model, data, q, True)
         pin.forwardKinematics(model, data, q)
         ids = [model.getJointId(n) for n in self.joint_names]
         inertia = np.array([mass_matrix[3 + k, 3 + k] for k in range(3)])
-        sprung = np.array([data.mass[j] for j in ids])
-        # data.com[j]: centre of mass of joint j's subtree, in joint j's local frame.
-        com_height = np.array([(data.oMi[j].rotation @ data.com[j])[2] for j in ids])
+        # Mass and centre of mass of each joint's subtree, in the world, from the bodies'
+        # inertias (the frame of Pinocchio's own data.com[j] differs between versions).
+        sprung, com_height = np.zeros(3), np.zeros(3)
+        for k, j in enumerate(ids):
+            bodies = list(model.subtrees[j])
+            masses = np.array([model.inertias[i].mass for i in bodies])
+            centres = np.array([data.oMi[i].act(model.inertias[i].lever) for i in bodies])
+            sprung[k] = masses.sum()
+            com = masses @ centres / sprung[k]
+            com_height[k] = com[2] - data.oMi[j].translation[2]
         gravity = self.gravity_mps2
         jacobians = pin.computeJointJacobians(model, data, q)
         axes = [jacobians[3:6, 3 + k] for k in range(3)]
