@@ -427,6 +427,8 @@ class TuneProblem:
     weights: list[float]
     experiments: list[ExperimentConfig]
     base_params: dict[str, Any]
+    sources: list[Any] = field(default_factory=list)
+    """The experiment files' own YAML data (what the fingerprint hashes)."""
 
     @property
     def distributions(self) -> dict[str, optuna.distributions.BaseDistribution]:
@@ -438,17 +440,22 @@ class TuneProblem:
         return [e.with_updates(params) for e in self.experiments]
 
     def fingerprint(self) -> str:
-        """A hash of what defines the study: experiments, search space, objective, constraints."""
+        """A hash of what defines the study: experiments, search space, objective, constraints.
+
+        It hashes the experiment files' own YAML and the spec's updates, not the resolved
+        configs, so a new config field with a default does not orphan a running study.
+        """
         payload = {
             "experiments": [
-                {"config": cfg.dump(e), "weight": w}
-                for e, w in zip(self.experiments, self.weights, strict=True)
+                {"yaml": data, "set": ref.set, "weight": ref.weight}
+                for data, ref in zip(self.sources, self.spec.experiments, strict=True)
             ],
+            "set": self.spec.set,
             "search": {k: p.model_dump(mode="json") for k, p in self.spec.search.items()},
             "objective": self.spec.objective.model_dump(mode="json"),
             "constraints": [str(c) for c in self.spec.constraints],
         }
-        text = json.dumps(payload, sort_keys=True)
+        text = json.dumps(payload, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -464,6 +471,7 @@ def prepare(spec: TuneSpec, source: str = "tuning spec") -> TuneProblem:
     base = Path(spec.base_dir) if spec.base_dir else Path.cwd()
     experiments: list[ExperimentConfig] = []
     names: list[str] = []
+    sources: list[Any] = []
     for i, ref in enumerate(spec.experiments):
         path = (Path(ref.path) if Path(ref.path).is_absolute() else base / ref.path).resolve()
         try:
@@ -472,6 +480,7 @@ def prepare(spec: TuneSpec, source: str = "tuning spec") -> TuneProblem:
             raise TuneSpecError(
                 [(f"experiments.{i}.path", ref.path, f"a valid experiment: {error}")], source
             ) from None
+        sources.append(cfg.read_yaml(path))
         updates = {**spec.set, **ref.set}
         data = experiment.model_dump(mode="python")
         for key in updates:
@@ -545,6 +554,7 @@ def prepare(spec: TuneSpec, source: str = "tuning spec") -> TuneProblem:
         weights=[ref.weight for ref in spec.experiments],
         experiments=experiments,
         base_params=base_params,
+        sources=sources,
     )
 
 
@@ -638,6 +648,7 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
     import optuna
     from optuna.storages import RDBStorage
 
+    url = _with_driver(url)
     engine_kwargs: dict[str, Any] = {}
     if url.startswith("sqlite"):
         engine_kwargs["connect_args"] = {"timeout": 120}
@@ -659,13 +670,15 @@ def open_storage(url: str) -> optuna.storages.RDBStorage:
 
 def _retry_callback() -> Callable[[optuna.Study, optuna.trial.FrozenTrial], None]:
     """Optuna's callback that re-enqueues a dead trial's parameters as a WAITING trial."""
-    try:
-        from optuna.storages import RetryHeartbeatStaleTrialCallback  # optuna >= 4.9
-    except ImportError:
-        from optuna.storages import RetryFailedTrialCallback
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # experimental in optuna 4.9+, deprecated alias before
+        try:
+            from optuna.storages import RetryHeartbeatStaleTrialCallback  # optuna >= 4.9
+        except ImportError:
+            from optuna.storages import RetryFailedTrialCallback
 
-        return RetryFailedTrialCallback(max_retry=MAX_RETRY)
-    return RetryHeartbeatStaleTrialCallback(max_retry=MAX_RETRY)
+            return RetryFailedTrialCallback(max_retry=MAX_RETRY)
+        return RetryHeartbeatStaleTrialCallback(max_retry=MAX_RETRY)
 
 
 def _stale_callback_kwargs() -> dict[str, Any]:
@@ -673,6 +686,17 @@ def _stale_callback_kwargs() -> dict[str, Any]:
     if type(callback).__name__ == "RetryHeartbeatStaleTrialCallback":
         return {"heartbeat_stale_trial_callback": callback}
     return {"failed_trial_callback": callback}
+
+
+def _with_driver(url: str) -> str:
+    """``postgresql://`` means psycopg 3 to SQLAlchemy 2.1; use psycopg2 when only it exists."""
+    if not url.startswith(("postgresql://", "postgres://")):
+        return url
+    import importlib.util
+
+    if importlib.util.find_spec("psycopg") is None and importlib.util.find_spec("psycopg2"):
+        return "postgresql+psycopg2://" + url.split("://", 1)[1]
+    return url
 
 
 def _redact(url: str) -> str:
@@ -1131,11 +1155,11 @@ def _trials_csv(study: optuna.Study, problem: TuneProblem) -> str:
             len(problem.spec.constraints) - len(constraints)
         )
         results = attrs.get("metrics", {})
-        note = (
-            attrs.get("error")
-            or attrs.get("interrupted")
-            or ("surplus" if attrs.get("surplus") else "")
-        )
+        note = attrs.get("error") or ""
+        if t.state.name == "FAIL":
+            note = note or attrs.get("interrupted") or ("surplus" if attrs.get("surplus") else "")
+        elif "failed_trial" in t.system_attrs:
+            note = note or f"retry of trial {t.system_attrs['failed_trial']}"
         duration = t.duration.total_seconds() if t.duration is not None else None
         row = [t.number, t.state.name, *values, attrs.get("feasible", ""), *constraints]
         row += [t.params.get(k, "") for k in keys]

@@ -1,0 +1,291 @@
+"""`dancempc tune`: search quality, resuming after a kill, parallel workers, PostgreSQL, bad specs.
+
+Every tune here runs the 1.2 s paper-mode scenario of ``tests/data/tune_small.yaml``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import glob
+import json
+import os
+import shutil
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+import yaml
+
+from dancempc import tune
+from dancempc.cli import main
+
+DATA = Path(__file__).resolve().parent / "data"
+SPEC = DATA / "tune_small.yaml"
+REPO = Path(__file__).resolve().parents[1]
+DETERMINISTIC = [m for m in tune.METRIC_NAMES if not m.startswith(("solve_time", "wall_time"))]
+
+
+def _spec(tmp_path: Path, **changes: object) -> Path:
+    """A copy of the small spec (experiment path made absolute) with top-level changes."""
+    data = yaml.safe_load(SPEC.read_text())
+    data["experiments"] = [{"path": str((DATA / "../../experiments/ccl_push.yaml").resolve())}]
+    data.update(changes)
+    path = tmp_path / f"spec-{uuid.uuid4().hex[:6]}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def _states(db: Path) -> dict[int, str]:
+    with contextlib.closing(sqlite3.connect(db, timeout=30)) as connection:
+        return dict(connection.execute("SELECT number, state FROM trials").fetchall())
+
+
+def _running_with_worker(db: Path) -> bool:
+    query = (
+        "SELECT COUNT(*) FROM trials JOIN trial_user_attributes USING (trial_id) "
+        "WHERE state = 'RUNNING' AND key = 'worker'"
+    )
+    with contextlib.suppress(sqlite3.Error), contextlib.closing(sqlite3.connect(db)) as c:
+        return bool(c.execute(query).fetchone()[0])
+    return False
+
+
+def _complete(storage: str, name: str = "tune_small") -> dict[int, tuple]:
+    import optuna
+
+    study = optuna.load_study(study_name=name, storage=tune.open_storage(storage))
+    return {
+        t.number: (tuple(t.values), tuple(sorted(t.params.items())))
+        for t in study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
+    }
+
+
+def test_small_tune_beats_the_base_and_its_best_yaml_reruns_to_the_same_metrics(tmp_path):
+    """10 TPE trials improve on the base; best.yaml runs with `dancempc run` to the same metrics."""
+    spec_path = _spec(tmp_path, n_trials=10, figures=True)
+    out = tmp_path / "tune"
+    assert main(["tune", str(spec_path), "--out", str(out)]) == 0
+
+    problem = tune.prepare(tune.load_spec(spec_path))
+    base = tune.evaluate(problem, {})  # the base experiment, run independently
+    summary = json.loads((out / "summary.json").read_text())
+    best_value = summary["best"]["values"][0]
+    assert summary["counts"]["COMPLETE"] == 10
+    assert best_value <= base.values[0]
+    assert best_value < 0.97 * base.values[0]  # k1 = 0.6 is not the best for tracking here
+    assert summary["base"]["values"][0] == pytest.approx(base.values[0], rel=1e-12)
+
+    for name in ("trials.csv", "best.yaml", "comparison.md", "history.png", "importances.png"):
+        assert (out / name).is_file(), name
+    assert len((out / "trials.csv").read_text().strip().splitlines()) == 1 + 10
+
+    run_dir = tmp_path / "rerun"
+    assert main(["run", str(out / "best.yaml"), "--out", str(run_dir)]) == 0
+    rerun = json.loads((run_dir / "metrics.json").read_text())
+    recorded = summary["best_metrics"]["ccl_push"]
+    for key in DETERMINISTIC:
+        assert rerun[key] == pytest.approx(recorded[key], rel=1e-9, abs=1e-12), key
+    assert tune.score(problem, {"ccl_push": rerun}).values[0] == pytest.approx(best_value, rel=1e-9)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_a_killed_tune_resumes_and_keeps_every_finished_trial(tmp_path, signum):
+    """Kill `dancempc tune` mid-trial; the same command completes the study, losing nothing."""
+    spec_path = _spec(tmp_path)
+    out = tmp_path / "tune"
+    db = out / "study.db"
+    command = [sys.executable, "-m", "dancempc.cli", "tune", str(spec_path), "--out", str(out)]
+    command += ["--trials", "5"]
+    process = subprocess.Popen(
+        command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
+    deadline = time.monotonic() + 90.0
+    states: dict[int, str] = {}
+    while time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.1)
+        with contextlib.suppress(sqlite3.Error):
+            states = _states(db) if db.exists() else {}
+        done = sum(s == "COMPLETE" for s in states.values())
+        if done >= 2 and _running_with_worker(db):  # mid-trial, after it recorded its process
+            break
+    assert process.poll() is None, process.stderr.read().decode() if process.stderr else ""
+    process.send_signal(signum)
+    code = process.wait(timeout=60)
+    assert code == (-9 if signum == signal.SIGKILL else 143)
+
+    storage = f"sqlite:///{db}"
+    before = _complete(storage)
+    assert len(before) >= 2
+    assert "RUNNING" in _states(db).values() or signum == signal.SIGTERM
+
+    assert main(["tune", str(spec_path), "--out", str(out), "--trials", "5"]) == 0
+    after = _complete(storage)
+    assert len(after) == 5
+    for number, record in before.items():  # every finished trial is kept, unchanged
+        assert after[number] == record
+    final = _states(db)
+    assert "RUNNING" not in final.values() and "WAITING" not in final.values()
+    assert sum(s == "FAIL" for s in final.values()) >= 1  # the interrupted one, not counted
+
+
+def test_two_workers_on_one_sqlite_storage_finish_exactly_the_requested_trials(tmp_path):
+    """--workers 2 runs 6 trials, no more and no fewer; re-running with 8 adds only 2."""
+    import optuna
+
+    spec_path = _spec(tmp_path)
+    out = tmp_path / "tune"
+    assert main(["tune", str(spec_path), "--out", str(out), "--workers", "2", "--trials", "6"]) == 0
+    storage = f"sqlite:///{out / 'study.db'}"
+    study = optuna.load_study(study_name="tune_small", storage=storage)
+    complete = study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
+    assert len(complete) == 6
+    assert len({t.user_attrs["worker"]["pid"] for t in complete}) == 2
+    assert {t.state.name for t in study.trials} <= {"COMPLETE", "FAIL"}
+
+    assert main(["tune", str(spec_path), "--out", str(out), "--workers", "2", "--trials", "8"]) == 0
+    assert len(_complete(storage)) == 8
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="session")
+def postgres_url():
+    """DANCEMPC_TEST_POSTGRES_URL (set by .ci/run), else a throwaway local server if installed."""
+    try:
+        import psycopg2  # noqa: F401
+    except ImportError:
+        pytest.skip("PostgreSQL test skipped: psycopg2 is not installed (pip install -e .[test])")
+    url = os.environ.get("DANCEMPC_TEST_POSTGRES_URL")
+    if url:
+        yield url
+        return
+    initdb = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb")) or [shutil.which("initdb")]
+    if not initdb[-1]:
+        pytest.skip(
+            "PostgreSQL test skipped: DANCEMPC_TEST_POSTGRES_URL is not set and no PostgreSQL "
+            "server is installed (.ci/run installs one; or apt-get install postgresql)"
+        )
+    bindir = Path(initdb[-1]).parent
+    folder = Path(tempfile.mkdtemp(prefix="dancempc-pg-test-"))
+    runas: list[str] = []
+    if os.geteuid() == 0:  # the server refuses to run as root
+        shutil.chown(folder, "postgres")
+        runas = ["runuser", "-u", "postgres", "--"]
+    port = _free_port()
+    data = folder / "data"
+    try:
+        subprocess.run(
+            [*runas, str(bindir / "initdb"), "-D", str(data), "-U", "dancempc", "--auth=trust"],
+            check=True,
+            capture_output=True,
+        )
+        options = f"-c listen_addresses=127.0.0.1 -p {port} -k {folder}"
+        subprocess.run(
+            [*runas, str(bindir / "pg_ctl"), "-D", str(data), "-l", str(folder / "log"), "-w"]
+            + ["-o", options, "start"],
+            check=True,
+            capture_output=True,
+        )
+    except (subprocess.CalledProcessError, OSError) as error:
+        shutil.rmtree(folder, ignore_errors=True)
+        pytest.skip(f"PostgreSQL test skipped: could not start a local server: {error}")
+    try:
+        subprocess.run(
+            [str(bindir / "createdb"), "-h", "127.0.0.1", "-p", str(port), "-U", "dancempc"]
+            + ["dancempc_test"],
+            check=True,
+            capture_output=True,
+        )
+        yield f"postgresql://dancempc@127.0.0.1:{port}/dancempc_test"
+    finally:
+        subprocess.run(
+            [*runas, str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "stop"],
+            capture_output=True,
+        )
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.mark.postgres
+def test_a_study_on_a_real_postgresql_server(tmp_path, postgres_url):
+    """Two workers share one study on PostgreSQL; the storage holds exactly the 3 trials."""
+    import optuna
+
+    name = f"tune_pg_{uuid.uuid4().hex[:8]}"
+    spec_path = _spec(tmp_path, name=name)
+    out = tmp_path / "tune"
+    command = ["tune", str(spec_path), "--out", str(out), "--storage", postgres_url]
+    assert main([*command, "--workers", "2", "--trials", "3"]) == 0
+    assert not (out / "study.db").exists()
+    assert len(_complete(postgres_url, name)) == 3
+    assert main([*command, "--trials", "4"]) == 0  # resumes from the server
+    assert len(_complete(postgres_url, name)) == 4
+    assert (out / "best.yaml").is_file()
+    optuna.delete_study(study_name=name, storage=tune.open_storage(postgres_url))
+
+
+def test_a_search_key_missing_from_the_experiment_fails_before_any_trial(tmp_path, capsys):
+    """A search key that is not in the experiment: exit code 2 naming it, and no study."""
+    data = yaml.safe_load(SPEC.read_text())
+    search = {**data["search"], "corrector.mpc.w_bogus": {"type": "float", "low": 0, "high": 1}}
+    spec_path = _spec(tmp_path, search=search)
+    out = tmp_path / "tune"
+    assert main(["tune", str(spec_path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "search.corrector.mpc.w_bogus" in err and "no such key" in err
+    assert not (out / "study.db").exists()
+
+    with pytest.raises(tune.TuneSpecError) as info:
+        tune.prepare(tune.load_spec(spec_path))
+    assert info.value.keys == ["search.corrector.mpc.w_bogus"]
+
+
+@pytest.mark.parametrize(
+    ("changes", "key"),
+    [
+        ({"objective": {"minimize": {"track_rms": 1.0}}}, "objective"),
+        ({"constraints": ["limit_violation_ticks = 0"]}, "constraints.0"),
+        ({"search": {"corrector.paper.k1": {"type": "float", "low": 0.0, "high": 2.0}}}, "k1"),
+        ({"samplr": "tpe"}, "samplr"),
+    ],
+)
+def test_bad_specs_are_rejected_with_exit_code_2(tmp_path, capsys, changes, key):
+    """Unknown metrics, malformed constraints, out-of-range ends and typos fail, naming the key."""
+    assert main(["tune", str(_spec(tmp_path, **changes)), "--out", str(tmp_path / "o")]) == 2
+    assert key in capsys.readouterr().err
+
+
+def test_constraints_and_pareto_objective_are_scored_per_experiment():
+    """Constraint values are the worst case over experiments; Pareto values are weighted means."""
+    spec = tune.TuneSpec.model_validate(
+        {
+            "name": "x",
+            "experiments": ["a.yaml"],
+            "search": {"corrector.paper.k1": {"type": "float", "low": 0, "high": 1}},
+            "objective": {"pareto": {"track_rms_m": "minimize", "effort_j": "minimize"}},
+            "constraints": ["limit_violation_ticks == 0", "solve_time_p99_s <= 0.005"],
+            "n_trials": 3,
+        }
+    )
+    problem = tune.TuneProblem(spec, "x", ["a", "b"], [1.0, 3.0], [], {})
+    keys = ("track_rms_m", "effort_j", "limit_violation_ticks", "solve_time_p99_s")
+    results = {
+        "a": dict(zip(keys, (0.1, 2.0, 0, 0.001), strict=True)),
+        "b": dict(zip(keys, (0.3, 1.0, 2, 0.004), strict=True)),
+    }
+    evaluation = tune.score(problem, results)
+    assert evaluation.values == pytest.approx([0.25, 1.25])
+    assert evaluation.constraints == pytest.approx([2.0, -0.001])
+    assert not evaluation.feasible
+    assert spec.objective.directions == ["minimize", "minimize"]
+    assert str(spec.constraints[1]) == "solve_time_p99_s <= 0.005"
