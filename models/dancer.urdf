@@ -16,6 +16,15 @@
       <mass value="35.0"/>
       <inertia ixx="2.02" ixy="0" ixz="0" iyy="2.02" iyz="0" izz="1.18"/>
     </inertial>
+    <!-- Visual only (the dynamics use the inertial values): skirt and wheel ring. -->
+    <visual>
+      <origin xyz="0 0 0.40" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.22" length="0.70"/></geometry>
+    </visual>
+    <visual>
+      <origin xyz="0 0 0.05" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.26" length="0.10"/></geometry>
+    </visual>
   </link>
 
   <!-- Waist gimbal: roll ring, then pitch ring (light aluminium rings, CoM on the joint). -->
@@ -63,6 +72,14 @@
       <mass value="19.2"/>
       <inertia ixx="0.64" ixy="0" ixz="0" iyy="0.64" iyz="0" izz="0.60"/>
     </inertial>
+    <visual>
+      <origin xyz="0 0 0.30" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.20" length="0.55"/></geometry>
+    </visual>
+    <visual>
+      <origin xyz="0 0 0.74" rpy="0 0 0"/>
+      <geometry><sphere radius="0.11"/></geometry>
+    </visual>
   </link>
 
   <!-- IMU on the torso disk, axes aligned with the torso. -->
