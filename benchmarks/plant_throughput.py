@@ -39,7 +39,7 @@ def _make(kind: str, integrator: str, seed: int):
         from dancempc.robot.linear import LinearPlant
 
         return config, LinearPlant(config, rng)
-    from dancempc.robot.model import PinocchioPlant
+    from dancempc.robot.pinocchio_plant import PinocchioPlant
 
     return config, PinocchioPlant(config, rng)
 

@@ -97,7 +97,7 @@ def test_motor_never_exceeds_limits(kind, commands, dt, tau, speed_limit, accel_
 )
 def test_plant_wheels_never_exceed_limits(kind, commands, theta):
     """The Pinocchio plant's wheels stay within their limits whatever the world command."""
-    from dancempc.robot.model import PinocchioPlant
+    from dancempc.robot.pinocchio_plant import PinocchioPlant
 
     config = load_dict(
         {"name": "drive_test", "reference": {"routine": [{"step": "CCL"}]},
@@ -123,7 +123,7 @@ _PLANTS: dict[str, object] = {}
 
 
 def _plant_cache(config):
-    from dancempc.robot.model import PinocchioPlant
+    from dancempc.robot.pinocchio_plant import PinocchioPlant
 
     key = config.drive.kind
     if key not in _PLANTS:

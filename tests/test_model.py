@@ -13,7 +13,8 @@ from scipy.linalg import expm
 from dancempc.config import ExperimentConfig, load_dict
 from dancempc.errors import ConfigError
 from dancempc.robot.linear import LinearPlant
-from dancempc.robot.model import DancerModel, PinocchioPlant, load_params
+from dancempc.robot.model import DancerModel, load_params
+from dancempc.robot.pinocchio_plant import PinocchioPlant
 
 REPO = Path(__file__).resolve().parents[1]
 URDF = REPO / "models" / "dancer.urdf"
