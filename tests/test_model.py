@@ -168,6 +168,12 @@ def test_base_acceleration_tilts_the_torso_the_other_way():
     assert pitch < 0.0
     assert pitch == pytest.approx(predicted[1], rel=0.02)
     assert pitch == pytest.approx(-ml * accel / torso.effective_stiffness_nm_per_rad[1], rel=0.02)
+    # ... and so does the fast linear plant's model, with its own (default) parameters.
+    lin = LinearPlant(_config(plant={"kind": "linear"}), np.random.default_rng(0))
+    a_lin, b_lin, _ = lin.linearize()
+    assert pitch == pytest.approx(
+        -np.linalg.solve(a_lin, b_lin @ np.array([accel, 0.0, 0.0]))[1], rel=0.02
+    )
 
 
 @pytest.mark.parametrize(("integrator", "seconds"), [("semi_implicit", 10.0), ("rk4", 2.0)])
