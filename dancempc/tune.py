@@ -738,8 +738,25 @@ def _make_sampler(
             seed=seed,
             n_startup_trials=spec.sampler.n_startup_trials,
             multivariate=spec.sampler.multivariate,
-            constraints_func=_constraints_of if spec.constraints else None,
+            constraints_func=_constraints_of
+            if spec.constraints and not _set_constraint()
+            else None,
         )
+
+
+def _set_constraint() -> bool:
+    """Optuna >= 5 records constraints per trial (``Trial.set_constraint``); before, a callback."""
+    import optuna
+
+    return hasattr(optuna.trial.Trial, "set_constraint")
+
+
+def _record_constraints(trial: optuna.Trial, problem: TuneProblem, values: list[float]) -> None:
+    """Store constraint values (<= 0 feasible) where this Optuna's samplers look for them."""
+    trial.set_user_attr("constraints", list(values) or [0.0])
+    if _set_constraint():
+        for constraint, value in zip(problem.spec.constraints, values, strict=True):
+            trial.set_constraint(str(constraint), value)
 
 
 def _constraints_of(trial: optuna.trial.FrozenTrial) -> Sequence[float]:
@@ -906,17 +923,17 @@ def _objective(
             evaluation = evaluate(problem, params)
         except ConfigError as error:
             trial.set_user_attr("error", str(error))
-            trial.set_user_attr("constraints", [1.0] * max(n_constraints, 1))
+            _record_constraints(trial, problem, [1.0] * n_constraints)
             raise optuna.TrialPruned(f"invalid configuration: {error}") from None
         except DanceMpcError as error:
             trial.set_user_attr("error", f"{type(error).__name__}: {error}")
-            trial.set_user_attr("constraints", [1.0] * max(n_constraints, 1))
+            _record_constraints(trial, problem, [1.0] * n_constraints)
             raise optuna.TrialPruned(f"simulation failed: {error}") from None
         except KeyboardInterrupt as error:
             trial.set_user_attr("interrupted", str(error) or "KeyboardInterrupt")
             raise
         trial.set_user_attr("metrics", evaluation.metrics)
-        trial.set_user_attr("constraints", evaluation.constraints or [0.0])
+        _record_constraints(trial, problem, evaluation.constraints)
         trial.set_user_attr("feasible", evaluation.feasible)
         bad = [v for v in evaluation.values if not math.isfinite(v)]
         if bad:
@@ -1265,7 +1282,9 @@ def _figures(
                 ax = ovm.plot_pareto_front(
                     study,
                     target_names=names,
-                    constraints_func=_constraints_of if problem.spec.constraints else None,
+                    constraints_func=_constraints_of
+                    if problem.spec.constraints and not _set_constraint()
+                    else None,
                 )
                 save(ax, "pareto.png")
             except Exception as error:
