@@ -12,6 +12,7 @@ from scipy.linalg import expm
 
 from dancempc.config import ExperimentConfig, load_dict
 from dancempc.errors import ConfigError
+from dancempc.robot.drive import rotation_world_to_body
 from dancempc.robot.linear import LinearPlant
 from dancempc.robot.model import DancerModel, load_params
 from dancempc.robot.pinocchio_plant import PinocchioPlant
@@ -399,3 +400,21 @@ def test_copying_binding_fallback_matches_the_view_path():
         fast.set_handle_force(force)
         slow.set_handle_force(force)
         assert fast.torso_acceleration_list(*args) == slow.torso_acceleration_list(*args)
+
+
+def test_planar_joint_integration_matches_pinocchio():
+    """The base pose follows pinocchio.integrate of the planar joint (x, y, cos, sin) exactly."""
+    import pinocchio as pin
+
+    plant = _plant()
+    plant.reset(np.array([0.5, -0.3, 2.0]))
+    _run(plant, 0.5, cmd=(0.2, 0.1, 1.0))
+    model = plant.model.model
+    q = plant.configuration()
+    assert q[2] ** 2 + q[3] ** 2 == pytest.approx(1.0, abs=1e-15)
+    plant.step(np.array([0.2, 0.1, 1.0]), np.zeros(3), 0.001)
+    v = np.zeros(model.nv)
+    v[:3] = rotation_world_to_body(plant.state.pose[2]) @ plant.state.velocity
+    expected = pin.integrate(model, q, v * 1e-3)
+    got = plant.configuration()
+    np.testing.assert_allclose(got[:4], expected[:4], atol=1e-12)

@@ -39,7 +39,7 @@ class PinocchioPlant:
        a step; the mid-step rate in the damping and Coriolis terms is predicted from the last
        acceleration), ``rk4`` the classical Runge-Kutta scheme (four evaluations), both with
        ``v_b`` linear over the step;
-    3. the base pose integrates the new body twist at the mid-step heading.
+    3. the base's planar joint integrates the new body twist exactly over the step.
 
     Every ``plant.rate_hz / imu.rate_hz`` steps the IMU model samples the ``imu`` frame's true
     angular velocity and specific force (Pinocchio frame kinematics).
@@ -135,6 +135,15 @@ class PinocchioPlant:
             wheel_accels_radps2=self.motors.accels_radps2,
         )
 
+    def configuration(self) -> np.ndarray:
+        """The full Pinocchio configuration ``(x, y, cos theta, sin theta, roll, pitch, twist)``.
+
+        For visualisation or any Pinocchio algorithm on :attr:`DancerModel.model` at the robot's
+        true world pose (the dynamics themselves run with the base at the origin).
+        """
+        x, y, theta = self._pose
+        return np.array([x, y, math.cos(theta), math.sin(theta), *self._q_t])
+
     def set_torso_state(self, torso_rad: np.ndarray, torso_rate_radps: np.ndarray) -> None:
         """Place the torso at given joint angles [rad] and rates [rad/s] (tests, scenarios)."""
         self._q_t = np.array(torso_rad, dtype=float).reshape(3).tolist()
@@ -197,16 +206,21 @@ class PinocchioPlant:
             self._torso_rk4(old, new, acc)
         else:
             self._torso_verlet(old, new, acc)
-        # Base pose: the new body twist at the mid-step heading (as the linear plant).
-        mid = theta + 0.5 * dt * new[2]
-        cm, sm = math.cos(mid), math.sin(mid)
-        vxw = cm * new[0] - sm * new[1]
-        vyw = sm * new[0] + cm * new[1]
+        # Base pose: the planar joint integrated exactly (SE(2) exponential, as pinocchio.integrate)
+        # under the new body twist held over the step.
+        turn = dt * new[2]
+        if abs(turn) > 1e-6:
+            sinc, cosc = math.sin(turn) / turn, (1.0 - math.cos(turn)) / turn
+        else:
+            sinc, cosc = 1.0 - turn * turn / 6.0, 0.5 * turn
+        fwd = dt * (sinc * new[0] - cosc * new[1])
+        left = dt * (cosc * new[0] + sinc * new[1])
         pose = self._pose
-        pose[0] += dt * vxw
-        pose[1] += dt * vyw
-        pose[2] += dt * new[2]
-        self._vel_world = [vxw, vyw, new[2]]
+        pose[0] += c * fwd - s * left
+        pose[1] += s * fwd + c * left
+        pose[2] = theta + turn
+        c1, s1 = math.cos(pose[2]), math.sin(pose[2])
+        self._vel_world = [c1 * new[0] - s1 * new[1], s1 * new[0] + c1 * new[1], new[2]]
         self._vel_body = new
         self._acc_body = acc
 
