@@ -327,11 +327,11 @@ class EstimatorConfig(_Model):
     euler_rates: bool = Field(
         False, description="paper: False (gyro x/y rates); True: Euler-angle rates from the gyro"
     )
-    robust_block_s: PosFloat = Field(1.0, description="robust: bias/rest/gate update period [s]")
+    robust_block_s: PosFloat = Field(2.0, description="robust: bias/rest/gate update period [s]")
     robust_tau_acc_s: PosFloat = Field(1.5, description="robust: each low-pass stage [s]")
     robust_gravity_mps2: PosFloat = Field(9.81, description="robust: |g| for the norm gate")
     robust_gate_acc_norm_mps2: PosFloat = Field(
-        1.0, description="robust: scale s_a of the weight 1/(1+(d/s_a)^2), d = smoothed ||a|-g|"
+        2.0, description="robust: scale s_a of the weight 1/(1+(d/s_a)^2), d = smoothed ||a|-g|"
     )
     robust_gate_time_constant_s: PosFloat = Field(
         0.2, description="robust: smoothing of ||a|-g| for the weight [s]"
@@ -340,7 +340,7 @@ class EstimatorConfig(_Model):
         1.0, description="robust: reject a sample this far from the gravity estimate [rad]"
     )
     robust_bias_gain_per_s: NonNegFloat = Field(
-        0.05, description="robust: integral gain k_i of the in-motion bias estimate [1/s]"
+        0.2, description="robust: integral gain k_i of the in-motion bias estimate [1/s]"
     )
     robust_rest_bias_gain: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
         0.5, description="robust: fraction of the rest-bias error corrected per block"

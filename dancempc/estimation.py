@@ -411,6 +411,9 @@ class AttitudeEstimator:
         flags = EstimateFlag.NONE
         self._count += 1
         # ---- interval
+        if not math.isfinite(t):
+            logger.debug("sample %d: timestamp %r not finite, skipped", self._count, t)
+            return EstimateFlag.DROPPED
         if self._t_last is None:
             dt = self.dt_s
         else:
