@@ -418,3 +418,29 @@ def test_planar_joint_integration_matches_pinocchio():
     expected = pin.integrate(model, q, v * 1e-3)
     got = plant.configuration()
     np.testing.assert_allclose(got[:4], expected[:4], atol=1e-12)
+
+
+def test_experiment_may_point_to_its_own_model_files(tmp_path):
+    """Relative URDF/parameter paths resolve next to the experiment; the files' values are used."""
+    from dancempc import config as cfg
+
+    (tmp_path / "robot").mkdir()
+    (tmp_path / "robot" / "mine.urdf").write_text(URDF.read_text())
+    params = PARAMS.read_text().replace("stiffness_nm_per_rad: [600.0, 600.0, 80.0]",
+                                        "stiffness_nm_per_rad: [900.0, 700.0, 50.0]")  # fmt: skip
+    (tmp_path / "robot" / "mine.yaml").write_text(params)
+    yaml_text = (
+        "name: own_model\n"
+        "reference: {routine: [{step: CCL}]}\n"
+        "plant: {kind: pinocchio, pinocchio: {urdf: robot/mine.urdf, params: robot/mine.yaml}}\n"
+    )
+    (tmp_path / "exp.yaml").write_text(yaml_text)
+    config = cfg.load(tmp_path / "exp.yaml")
+    plant = PinocchioPlant(config, np.random.default_rng(0))
+    np.testing.assert_array_equal(plant.torso_parameters().stiffness_nm_per_rad, [900, 700, 50])
+    missing = config.with_updates({"plant.pinocchio.urdf": "robot/none.urdf"})
+    with pytest.raises(ConfigError, match="plant.pinocchio.urdf"):
+        PinocchioPlant(missing, np.random.default_rng(0))
+    override = config.with_updates({"plant.pinocchio.damping_nms_per_rad": [1.0, 2.0, 3.0]})
+    plant = PinocchioPlant(override, np.random.default_rng(0))
+    np.testing.assert_array_equal(plant.torso_parameters().damping_nms_per_rad, [1, 2, 3])
