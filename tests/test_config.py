@@ -72,7 +72,7 @@ def test_rates_must_be_consistent():
 def test_stiffness_positive():
     """Spring stiffness must be > 0."""
     data = _base()
-    data["plant"]["linear"] = {"stiffness_nm_per_rad": [600.0, 0.0, 80.0]}
+    data["plant"] = {"linear": {"stiffness_nm_per_rad": [600.0, 0.0, 80.0]}}
     with pytest.raises(ConfigError) as info:
         cfg.load_dict(data)
     assert "plant.linear.stiffness_nm_per_rad" in info.value.keys
