@@ -79,10 +79,12 @@ def closed_loop(corrector: MpcCorrector, ticks: int, dt: float) -> None:
         pose = pose + dt * vel
 
 
-def measure(backend: str, horizon: int, ticks: int, osqp: OsqpSettings) -> dict[str, float]:
+def measure(
+    backend: str, horizon: int, ticks: int, osqp: OsqpSettings, heading: str = "auto"
+) -> dict[str, float]:
     dt = 0.02
     drive = Drive(DriveConfig())
-    config = MpcConfig(horizon=horizon)
+    config = MpcConfig(horizon=horizon, heading_linearisation=heading)  # type: ignore[arg-type]
     solver = SolverConfig(backend=backend, osqp=osqp, time_budget_s=1.0)  # type: ignore[arg-type]
     corrector = MpcCorrector(config, solver, Circle(), drive, dt)
     recorder = Recorder(corrector.backend)
@@ -115,6 +117,54 @@ def measure(backend: str, horizon: int, ticks: int, osqp: OsqpSettings) -> dict[
     }
 
 
+def calibration_us(ticks: int = 300) -> float:
+    """Median DAQP tick on the DESIGN section 8 problem class (32 us on its reference machine).
+
+    A planar double integrator (6 states, 3 inputs, dt = 0.02 s), N = 25, box limits on the
+    velocity (general rows of the condensed QP) and the acceleration (simple bounds), a moving
+    reference; ``daqp.Model`` set up once; timed: updating ``f`` and the bounds, and solving. It says how fast
+    this machine is against the one that measured section 8.
+    """
+    import daqp
+
+    N, dt, v_max, a_max = 25, 0.02, 0.6, 1.5
+    # per axis: p_k = p0 + k dt v0 + sum_j dt^2 (k - j - 1/2) u_j ;  v_k = v0 + dt sum_{j<k} u_j
+    k = np.arange(1, N + 1)[:, None]
+    j = np.arange(N)[None, :]
+    Gp = np.where(j < k, dt * dt * (k - j - 0.5), 0.0)
+    Gv = np.where(j < k, dt, 0.0)
+    wp, wv, wu = 40.0, 4.0, 0.05
+    H1 = 2 * (wp * Gp.T @ Gp + wv * Gv.T @ Gv + wu * np.eye(N))
+    H = np.kron(np.eye(3), H1)
+    A = np.kron(np.eye(3), Gv)
+    model = daqp.Model()
+    ref = Circle()
+    x = np.zeros(6)
+    bu = np.concatenate([np.full(3 * N, a_max), np.zeros(3 * N)])
+    bl = -bu.copy()
+    model.setup(H, np.zeros(3 * N), A, bu, bl)
+    times = []
+    for tick in range(ticks):
+        t = tick * dt
+        pr = ref.pose(t + dt * np.arange(1, N + 1))
+        vr = ref.velocity(t + dt * np.arange(1, N + 1))
+        f = np.empty(3 * N)
+        for ax in range(3):
+            p_free = x[ax] + dt * np.arange(1, N + 1) * x[3 + ax]
+            f[ax * N : (ax + 1) * N] = 2 * (wp * Gp.T @ (p_free - pr[:, ax])
+                                            + wv * Gv.T @ (x[3 + ax] - vr[:, ax]))
+            bu[3 * N + ax * N : 3 * N + (ax + 1) * N] = v_max - x[3 + ax]
+            bl[3 * N + ax * N : 3 * N + (ax + 1) * N] = -v_max - x[3 + ax]
+        t0 = time.perf_counter()
+        model.update(f=f, bupper=bu, blower=bl)
+        u, _, flag, _ = model.solve()
+        times.append(time.perf_counter() - t0)
+        u0 = np.array([u[0], u[N], u[2 * N]])
+        x[:3] += dt * x[3:] + 0.5 * dt * dt * u0
+        x[3:] += dt * u0
+    return float(np.median(times) * 1e6)
+
+
 def _full_from_reduced(qp: Any, r: np.ndarray, n_p: int) -> np.ndarray:
     """The full parameter vector P with kappa = 1 and v_human = v_tgt (the same QP)."""
     N = qp.N
@@ -130,13 +180,18 @@ def main() -> None:
     parser.add_argument("--backends", default=",".join(BACKENDS))
     parser.add_argument("--horizons", default="10,25,50")
     parser.add_argument("--ticks", type=int, default=250)
+    parser.add_argument("--heading", default="auto", choices=["auto", "plan", "frozen"],
+                        help="heading linearisation (auto: frozen for daqp, plan otherwise)")
     parser.add_argument("--json", action="store_true", help="print JSON only")
     args = parser.parse_args()
     osqp = OsqpSettings()
+    if not args.json:
+        print(f"calibration: the DESIGN section 8 DAQP problem takes {calibration_us():.1f} us "
+              "per tick here (32 us on the machine of section 8)", flush=True)
     results: dict[str, dict[str, dict[str, float]]] = {}
     for backend in args.backends.split(","):
         for horizon in (int(h) for h in args.horizons.split(",")):
-            res = measure(backend, horizon, args.ticks, osqp)
+            res = measure(backend, horizon, args.ticks, osqp, args.heading)
             results.setdefault(backend, {})[str(horizon)] = res
             if not args.json:
                 print(

@@ -162,7 +162,7 @@ def test_frozen_heading_daqp_equals_osqp():
     closed_loop(c, 70, strong_push)
     prm = c.last_params
     u, ok = c.qp.ipopt_inputs(c.qp.ipopt_solver(), c.qp.pack_full(prm))
-    assert ok and not c.qp.dense.A_varies and not c.qp.sparse.A_varies
+    assert ok and not c.qp.dense_soft.A_varies and not c.qp.sparse.A_varies
     for backend, tol in (("daqp", 1e-6), ("osqp", 1e-4)):
         solver = SolverConfig(backend=backend, osqp=OsqpSettings(eps_abs=1e-6, eps_rel=1e-6))
         sol = make_backend(c.qp, solver).solve(c.qp.pack(prm))

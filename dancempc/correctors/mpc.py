@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -52,6 +53,7 @@ from dancempc.config import MpcConfig, SolverConfig
 from dancempc.correctors.backends import QpSolution, make_backend
 from dancempc.correctors.base import CorrectorInput, CorrectorOutput
 from dancempc.correctors.qp import NX, MpcQp, QpParams
+from dancempc.errors import DanceMpcWarning
 from dancempc.robot.drive import Drive, rotation_world_to_body
 
 __all__ = [
@@ -202,6 +204,13 @@ class MpcCorrector:
         self.qp = MpcQp(config, drive, dt_s, "plan" if self.heading != "frozen" else "frozen")
         self.backend = make_backend(self.qp, solver)
         self.fault_injector = fault_injector
+        if config.torso_model or config.w_tilt > 0.0:
+            warnings.warn(
+                "corrector.mpc.torso_model / w_tilt are not implemented yet: the MPC has no torso "
+                "tilt states and ignores them",
+                DanceMpcWarning,
+                stacklevel=2,
+            )
         self.reduced_speed = bool(config.use_reduced_speed)
         self._J = drive.jacobian_body
         self._J_pinv = np.linalg.pinv(self._J)

@@ -60,7 +60,7 @@ import scipy.sparse as sp
 from dancempc.config import MpcConfig
 from dancempc.robot.drive import Drive
 
-__all__ = ["MpcQp", "QpParams", "NX", "NU", "speed_rows_implied"]
+__all__ = ["MpcQp", "QpParams", "NX", "NU"]
 
 NX = 6
 NU = 3
@@ -109,53 +109,10 @@ class QpParams:
     floor_frame: np.ndarray
 
 
-def speed_rows_implied(drive: Drive, config: MpcConfig, speed_limit_mps: float) -> bool:
-    """Whether the wheel and yaw-rate rows already imply the body-speed octagon.
-
-    For each octagon direction d an LP finds the largest ``d . v`` the wheel-speed and yaw-rate
-    limits allow (any yaw rate); the slack scales every soft row alike, so if that is within the
-    octagon's bound (and within the normal limit, which scales the slack of those rows) the rows
-    can never be active and are left out of the QP.
-    """
-    from scipy.optimize import linprog
-
-    J = drive.jacobian_body
-    w_max = drive.wheel_speed_limit_radps
-    A_ub = np.vstack([J, -J, [[0, 0, 1], [0, 0, -1]]])
-    b_ub = np.concatenate([np.full(2 * J.shape[0], w_max), [config.yaw_rate_limit_radps] * 2])
-    bound = min(speed_limit_mps * math.cos(math.pi / 8.0), config.speed_limit_mps)
-    if drive.lateral_constraint_body is not None:
-        return False
-    for phi in _OCTAGON:
-        for sign in (1.0, -1.0):
-            c = -sign * np.array([math.cos(phi), math.sin(phi), 0.0])
-            res = linprog(c, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * 3, method="highs")
-            if res.status != 0 or -res.fun > bound * (1.0 - 1e-9):
-                return False
-    return True
-
-
 def _rot(theta: ca.SX) -> ca.SX:
     """World-to-body rotation of a (vx, vy, w) twist, symbolic."""
     c, s = ca.cos(theta), ca.sin(theta)
     return ca.vertcat(ca.horzcat(c, s, 0), ca.horzcat(-s, c, 0), ca.horzcat(0, 0, 1))
-
-
-class _Rows:
-    """Accumulates constraint rows ``lb <= g <= ub`` in stage order."""
-
-    def __init__(self) -> None:
-        self.g: list[ca.SX] = []
-        self.lb: list[float] = []
-        self.ub: list[float] = []
-        self.stage: list[int] = []
-
-    def add(self, expr: ca.SX, lb: float, ub: float, stage: int) -> None:
-        for i in range(expr.numel()):
-            self.g.append(expr[i])
-            self.lb.append(lb)
-            self.ub.append(ub)
-            self.stage.append(stage)
 
 
 class MpcQp:
@@ -172,12 +129,10 @@ class MpcQp:
     heading
         ``"frozen"`` (all stages at the current heading: constant matrices) or ``"plan"`` (the
         headings of stages 1..N-1 are parameters).
-    speed_rows
-        Include the body-speed octagon (leave it out only when :func:`speed_rows_implied`).
     """
 
     def __init__(
-        self, config: MpcConfig, drive: Drive, dt_s: float, heading: str, speed_rows: bool = True
+        self, config: MpcConfig, drive: Drive, dt_s: float, heading: str
     ) -> None:
         if heading not in ("frozen", "plan"):
             raise ValueError(f"heading must be 'frozen' or 'plan', got {heading!r}")
@@ -188,10 +143,10 @@ class MpcQp:
         self.N = N = int(config.horizon)
         self.n_wheels = drive.n_wheels
         self.has_floor = config.floor is not None
-        self.speed_rows = bool(speed_rows)
-        self.ns = 2 if self.has_floor else 1
         self._build_params()
-        self._build_forms()
+        self._sparse: _QpForm | None = None
+        self._dense: _QpForm | None = None
+        self._dense_soft: _QpForm | None = None
 
     # ----------------------------------------------------------------------------- symbols
     def _build_params(self) -> None:
@@ -264,67 +219,51 @@ class MpcQp:
         return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
 
     # ------------------------------------------------------------------------- formulation
-    def _problem(
-        self, xs: list[ca.SX], us: list[ca.SX], ss: list[ca.SX]
-    ) -> tuple[ca.SX, _Rows]:
-        """Cost and stage constraints of states x_0..x_N, inputs and slacks (any form)."""
+    def _problem(self, xs: list[ca.SX], us: list[ca.SX]) -> tuple[ca.SX, _Rows]:
+        """Cost (without slacks) and stage rows of states x_0..x_N and inputs (any form)."""
         cfg, N, dt = self.config, self.N, self.dt_s
         J_body = ca.DM(self.drive.jacobian_body)
         w_max = self.drive.wheel_speed_limit_radps
         a_max = self.drive.wheel_accel_limit_radps2
         speed_scale = cfg.speed_limit_mps
+        shrink = math.cos(math.pi / 8.0)
+        lateral = self.drive.lateral_constraint_body
         rows = _Rows()
         cost = ca.SX(0)
         u_last = self.p_u_prev
         wheel_last = self.p_wheel_prev
         for k in range(N):
-            x, u, s = xs[k], us[k], ss[k]
+            x, u = xs[k], us[k]
             v_next = x[3:6] + dt * u
             p_next = x[0:2] + dt * x[3:5] + 0.5 * dt * dt * u[0:2]
             theta_k = self.p_theta[k] if k > 0 else ca.SX(0)
             body = ca.mtimes(_rot(theta_k), v_next)
             wheel = ca.mtimes(J_body, body)
-            sv = s[0]
-            # wheel speed (soft), normalised by its limit
-            rows.add(wheel / w_max - sv, -_INF, 1.0, k)
-            rows.add(wheel / w_max + sv, -1.0, _INF, k)
             # wheel acceleration (hard) against the previous command's wheel speeds
             rows.add((wheel - wheel_last) / (a_max * dt), -1.0, 1.0, k)
+            # wheel speed (soft), normalised by its limit
+            rows.add(wheel / w_max, -1.0, 1.0, k, soft=True)
             # body speed (soft): octagon inscribed in the circle of radius speed_limit
-            shrink = math.cos(math.pi / 8.0)
-            for phi in _OCTAGON if self.speed_rows else ():
+            bound = self.p_speed * (shrink / speed_scale)
+            for phi in _OCTAGON:
                 d = math.cos(phi) * v_next[0] + math.sin(phi) * v_next[1]
-                bound = self.p_speed * shrink / speed_scale
-                rows.add(d / speed_scale - sv - bound, -_INF, 0.0, k)
-                rows.add(d / speed_scale + sv + bound, 0.0, _INF, k)
+                rows.add(d / speed_scale, -bound, bound, k, soft=True)
             # yaw rate (soft)
-            rows.add(v_next[2] / cfg.yaw_rate_limit_radps - sv, -_INF, 1.0, k)
-            rows.add(v_next[2] / cfg.yaw_rate_limit_radps + sv, -1.0, _INF, k)
-            lateral = self.drive.lateral_constraint_body
-            if lateral is not None:
+            rows.add(v_next[2] / cfg.yaw_rate_limit_radps, -1.0, 1.0, k, soft=True)
+            if lateral is not None:  # differential drive: no sideways velocity (soft)
                 lat = ca.dot(ca.DM(lateral), body) / (w_max * self.drive.config.wheel_radius_m)
-                rows.add(lat - sv, -_INF, 0.0, k)
-                rows.add(lat + sv, 0.0, _INF, k)
-            if self.has_floor:
+                rows.add(lat, 0.0, 0.0, k, soft=True)
+            if self.has_floor:  # dance floor (soft), world position [m]
                 x_min, x_max, y_min, y_max = cfg.floor  # type: ignore[misc]
                 f = self.p_floor
-                pw_x = f[0] + f[2] * p_next[0] - f[3] * p_next[1]
-                pw_y = f[1] + f[3] * p_next[0] + f[2] * p_next[1]
-                sf = s[1]
-                rows.add(pw_x - sf, -_INF, x_max, k)
-                rows.add(pw_x + sf, x_min, _INF, k)
-                rows.add(pw_y - sf, -_INF, y_max, k)
-                rows.add(pw_y + sf, y_min, _INF, k)
-            # cost of this stage: input effort and rate, slack
+                rows.add(f[0] + f[2] * p_next[0] - f[3] * p_next[1], x_min, x_max, k, soft=True)
+                rows.add(f[1] + f[3] * p_next[0] + f[2] * p_next[1], y_min, y_max, k, soft=True)
             cost += cfg.w_accel * ca.sumsqr(u) + cfg.w_jerk * ca.sumsqr(u - u_last)
-            cost += cfg.w_slack * ca.sum1(s) + cfg.w_slack_quadratic * ca.sumsqr(s)
-            # cost of the state it leads to (stage k + 1)
             x1 = xs[k + 1]
             e_p = x1[0:2] - self.p_pose_ref[0:2, k]
             e_th = x1[2] - self.p_pose_ref[2, k]
-            v_tgt = self.p_v_tgt[:, k]
             cost += cfg.w_position * ca.sumsqr(e_p) + cfg.w_heading * e_th**2
-            cost += cfg.w_velocity * ca.sumsqr(x1[3:6] - v_tgt)
+            cost += cfg.w_velocity * ca.sumsqr(x1[3:6] - self.p_v_tgt[:, k])
             if k == N - 1:
                 cost += cfg.w_terminal * (ca.sumsqr(e_p) + e_th**2)
             u_last = u
@@ -337,81 +276,108 @@ class MpcQp:
         v = x[3:6] + dt * u
         return ca.vertcat(p, v)
 
-    def _build_forms(self) -> None:
-        N, ns = self.N, self.ns
-        # ---- sparse form: z = [x0, u0, s0, x1, u1, s1, ..., xN]
+    def _slack_cost(self, s: ca.SX) -> ca.SX:
+        cfg = self.config
+        return cfg.w_slack * ca.sum1(s) + cfg.w_slack_quadratic * ca.sumsqr(s)
+
+    @staticmethod
+    def _soften(rows: _Rows, idx: np.ndarray, s: ca.SX, out: _Rows, stage: int) -> None:
+        """Append soft rows ``idx`` as ``g - s <= ub`` and ``g + s >= lb`` with slacks ``s``."""
+        for j, i in enumerate(idx):
+            g, lb, ub = rows.g[i], rows.lb[i], rows.ub[i]
+            out.add(g - s[j], -_INF, ub, stage)
+            out.add(g + s[j], lb, _INF, stage)
+
+    @property
+    def sparse(self) -> _QpForm:
+        """Sparse form with explicit slacks, ``z = [x0, u0, s0, ..., x_{N-1}, u_{N-1}, s_{N-1}, xN]``."""
+        if self._sparse is None:
+            self._sparse = self._build_sparse()
+        return self._sparse
+
+    @property
+    def dense(self) -> _QpForm:
+        """Condensed form with explicit slacks, ``z = [u0, s0, ..., u_{N-1}, s_{N-1}]``."""
+        if self._dense is None:
+            self._dense = self._build_dense(explicit_slack=True)
+        return self._dense
+
+    @property
+    def dense_soft(self) -> _QpForm:
+        """Condensed form without slack variables, ``z = [u0, ..., u_{N-1}]``; the soft rows are
+        flagged (``soft``) for a solver that penalises their violation itself (DAQP) with
+        ``w_slack s + w_slack_quadratic s^2`` per row, which is the same QP."""
+        if self._dense_soft is None:
+            self._dense_soft = self._build_dense(explicit_slack=False)
+        return self._dense_soft
+
+    def _build_sparse(self) -> _QpForm:
+        N = self.N
         xs = [ca.SX.sym(f"x{k}", NX) for k in range(N + 1)]
         us = [ca.SX.sym(f"u{k}", NU) for k in range(N)]
+        cost, rows = self._problem(xs, us)
+        stages = np.asarray(rows.stage)
+        soft = np.asarray(rows.soft)
+        ns = int(np.count_nonzero(soft & (stages == 0)))
         ss = [ca.SX.sym(f"s{k}", ns) for k in range(N)]
         z_parts: list[ca.SX] = []
+        keys: list[tuple[str, int, int]] = []
         for k in range(N):
             z_parts += [xs[k], us[k], ss[k]]
+            keys += [("x", k, j) for j in range(NX)] + [("u", k, j) for j in range(NU)]
+            keys += [("s", k, j) for j in range(ns)]
         z_parts.append(xs[N])
+        keys += [("x", N, j) for j in range(NX)]
+        out = _Rows()
+        out.add(xs[0] - self.p_x0, 0.0, 0.0, -1)
+        for k in range(N):
+            out.add(self._dynamics(xs[k], us[k]) - xs[k + 1], 0.0, 0.0, k)
+            idx = np.flatnonzero(stages == k)
+            for i in idx[~soft[idx]]:
+                out.add(rows.g[i], rows.lb[i], rows.ub[i], k)
+            self._soften(rows, idx[soft[idx]], ss[k], out, k)
+            cost += self._slack_cost(ss[k])
         z = ca.vertcat(*z_parts)
-        cost, rows = self._problem(xs, us, ss)
-        # HPIPM-style ordering of rows: [x0 pin] then per stage [gap_k, lincon_k]
-        g_all: list[ca.SX] = [xs[0] - self.p_x0]
-        lb_all = [0.0] * NX
-        ub_all = [0.0] * NX
-        stage_all = [-1] * NX
-        stage_rows = np.asarray(rows.stage)
-        for k in range(N):
-            gap = self._dynamics(xs[k], us[k]) - xs[k + 1]
-            g_all.append(gap)
-            lb_all += [0.0] * NX
-            ub_all += [0.0] * NX
-            stage_all += [k] * NX
-            idx = np.flatnonzero(stage_rows == k)
-            g_all += [rows.g[i] for i in idx]
-            lb_all += [rows.lb[i] for i in idx]
-            ub_all += [rows.ub[i] for i in idx]
-            stage_all += [k] * len(idx)
-        g = ca.vertcat(*g_all)
-        lbz = np.full(z.numel(), -_INF)
-        ubz = np.full(z.numel(), _INF)
-        stride = NX + NU + ns
-        for k in range(N):
-            lbz[k * stride + NX + NU : (k + 1) * stride] = 0.0
-        self.sparse = _QpForm.build("sparse", z, cost, g, np.array(lb_all), np.array(ub_all),
-                                    lbz, ubz, self.R)
-        self.sparse_row_stage = np.array(stage_all)
-        self.sparse_stride = stride
-        self._sparse_z = z
-        self._sparse_cost = cost
-        self._sparse_g = g
+        lbz = np.array([0.0 if key[0] == "s" else -_INF for key in keys])
+        form = _QpForm.build("sparse", z, cost, out, lbz, np.full(z.numel(), _INF), self.R, keys)
+        self._sparse_nlp = (z, cost, out)
+        return form
 
-        # ---- condensed form: z = [u0, s0, ..., u_{N-1}, s_{N-1}]
-        uc = [ca.SX.sym(f"u{k}", NU) for k in range(N)]
-        sc = [ca.SX.sym(f"s{k}", ns) for k in range(N)]
-        xc = [self.p_x0]
+    def _build_dense(self, explicit_slack: bool) -> _QpForm:
+        N = self.N
+        us = [ca.SX.sym(f"u{k}", NU) for k in range(N)]
+        xs = [self.p_x0]
         for k in range(N):
-            xc.append(self._dynamics(xc[-1], uc[k]))
-        zc_parts: list[ca.SX] = []
+            xs.append(self._dynamics(xs[-1], us[k]))
+        cost, rows = self._problem(xs, us)
+        stages = np.asarray(rows.stage)
+        soft = np.asarray(rows.soft)
+        keys: list[tuple[str, int, int]] = []
+        z_parts: list[ca.SX] = []
+        if not explicit_slack:
+            for k in range(N):
+                z_parts.append(us[k])
+                keys += [("u", k, j) for j in range(NU)]
+            z = ca.vertcat(*z_parts)
+            n = int(z.numel())
+            return _QpForm.build("dense_soft", z, cost, rows, np.full(n, -_INF),
+                                 np.full(n, _INF), self.R, keys)
+        ns = int(np.count_nonzero(soft & (stages == 0)))
+        out = _Rows()
         for k in range(N):
-            zc_parts += [uc[k], sc[k]]
-        zc = ca.vertcat(*zc_parts)
-        cost_c, rows_c = self._problem(xc, uc, sc)
-        lbzc = np.full(zc.numel(), -_INF)
-        ubzc = np.full(zc.numel(), _INF)
-        stride_c = NU + ns
-        for k in range(N):
-            lbzc[k * stride_c + NU : (k + 1) * stride_c] = 0.0
-        self.dense = _QpForm.build("dense", zc, cost_c, ca.vertcat(*rows_c.g),
-                                   np.array(rows_c.lb), np.array(rows_c.ub), lbzc, ubzc, self.R)
-        self.dense_row_stage = np.array(rows_c.stage)
-        self.dense_stride = stride_c
+            s = ca.SX.sym(f"s{k}", ns)
+            z_parts += [us[k], s]
+            keys += [("u", k, j) for j in range(NU)] + [("s", k, j) for j in range(ns)]
+            idx = np.flatnonzero(stages == k)
+            for i in idx[~soft[idx]]:
+                out.add(rows.g[i], rows.lb[i], rows.ub[i], k)
+            self._soften(rows, idx[soft[idx]], s, out, k)
+            cost += self._slack_cost(s)
+        z = ca.vertcat(*z_parts)
+        lbz = np.array([0.0 if key[0] == "s" else -_INF for key in keys])
+        return _QpForm.build("dense", z, cost, out, lbz, np.full(z.numel(), _INF), self.R, keys)
 
     # ---------------------------------------------------------------------------- decoding
-    def sparse_inputs(self, z: np.ndarray) -> np.ndarray:
-        """(N, 3) inputs from a sparse-form solution."""
-        s = self.sparse_stride
-        idx = np.arange(self.N)[:, None] * s + NX + np.arange(NU)[None, :]
-        return z[idx]
-
-    def dense_inputs(self, z: np.ndarray) -> np.ndarray:
-        """(N, 3) inputs from a condensed-form solution."""
-        return z.reshape(self.N, self.dense_stride)[:, :NU]
-
     def rollout(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """(N + 1, 6) states from x0 under the inputs (heading frame)."""
         dt = self.dt_s
@@ -422,38 +388,13 @@ class MpcQp:
             x[k + 1, 3:6] = x[k, 3:6] + dt * inputs[k]
         return x
 
-    def shift_sparse(self, z: np.ndarray) -> np.ndarray:
-        """Shift a sparse-form primal solution by one stage (the last stage repeated)."""
-        s = self.sparse_stride
-        out = np.empty_like(z)
-        body = z[: self.N * s]
-        out[: (self.N - 1) * s] = body[s:]
-        out[(self.N - 1) * s : self.N * s] = body[(self.N - 1) * s :]
-        out[self.N * s :] = z[self.N * s :]
-        return out
-
-    def shift_dense(self, z: np.ndarray) -> np.ndarray:
-        """Shift a condensed-form solution by one stage (the last stage repeated)."""
-        s = self.dense_stride
-        out = np.empty_like(z)
-        out[:-s] = z[s:]
-        out[-s:] = z[-s:]
-        return out
-
-    def row_shift(self, stages: np.ndarray) -> np.ndarray:
-        """Index map that shifts row-wise duals by one stage (rows of stage k <- stage k+1)."""
-        idx = np.arange(stages.size)
-        out = idx.copy()
-        for k in range(self.N - 1):
-            src = idx[stages == k + 1]
-            dst = idx[stages == k]
-            if src.size == dst.size:
-                out[dst] = src
-        return out
-
     # ----------------------------------------------------------------------- exact reference
     def ipopt_solver(self, **options: float) -> ca.Function:
-        """CasADi + IPOPT on the same symbolic (sparse) problem, tight tolerances."""
+        """CasADi + IPOPT (``nlpsol``) on the same symbolic problem (sparse form), tol 1e-10.
+
+        Its parameter is the full vector of :meth:`pack_full`: the human velocity and the blend
+        factors are symbols here, the blend of eq. (8) is part of the problem.
+        """
         opts = {
             "ipopt.print_level": 0,
             "print_time": False,
@@ -466,26 +407,69 @@ class MpcQp:
             "ipopt.max_iter": 500,
         }
         opts.update({f"ipopt.{k}": v for k, v in options.items()})
-        cost = ca.substitute(self._sparse_cost, ca.vec(self.p_v_tgt), ca.vec(self.v_tgt_of_P))
-        g = self._sparse_g
-        nlp = {"x": self._sparse_z, "p": self.P, "f": cost, "g": g}
+        self.sparse  # noqa: B018 - builds the symbolic problem
+        z, cost, rows = self._sparse_nlp
+        blend = (ca.vec(self.p_v_tgt), ca.vec(self.v_tgt_of_P))
+        cost = ca.substitute(cost, *blend)
+        # constant bounds for nlpsol: move parameter-dependent bounds into the rows
+        g_parts, lbg, ubg = [], [], []
+        for g, lb, ub in zip(rows.g, rows.lb, rows.ub):
+            lb_num = isinstance(lb, float | int)
+            ub_num = isinstance(ub, float | int)
+            if lb_num and ub_num:
+                g_parts.append(g)
+                lbg.append(float(lb))
+                ubg.append(float(ub))
+                continue
+            if not (lb_num and math.isinf(float(lb))):
+                g_parts.append(g - lb)
+                lbg.append(0.0)
+                ubg.append(_INF)
+            if not (ub_num and math.isinf(float(ub))):
+                g_parts.append(g - ub)
+                lbg.append(-_INF)
+                ubg.append(0.0)
+        self._ipopt_bounds = (np.array(lbg), np.array(ubg))
+        nlp = {"x": z, "p": self.P, "f": cost, "g": ca.vertcat(*g_parts)}
         return ca.nlpsol("mpc_ipopt", "ipopt", nlp, opts)
 
     def ipopt_inputs(self, solver: ca.Function, p: np.ndarray) -> tuple[np.ndarray, bool]:
         """Solve with IPOPT for a full parameter vector (:meth:`pack_full`); (N, 3) inputs, ok."""
         f = self.sparse
-        res = solver(p=p, lbx=f.lbz, ubx=f.ubz, lbg=f.lb_const, ubg=f.ub_const)
+        lbg, ubg = self._ipopt_bounds
+        res = solver(p=p, lbx=f.lbz, ubx=f.ubz, lbg=lbg, ubg=ubg)
         ok = bool(solver.stats()["success"])
-        return self.sparse_inputs(np.asarray(res["x"]).ravel()), ok
+        return f.inputs(np.asarray(res["x"]).ravel()), ok
+
+
+class _Rows:
+    """Accumulates constraint rows ``lb <= g <= ub`` (bounds: numbers or parameter expressions)."""
+
+    def __init__(self) -> None:
+        self.g: list[ca.SX] = []
+        self.lb: list[Any] = []
+        self.ub: list[Any] = []
+        self.stage: list[int] = []
+        self.soft: list[bool] = []
+
+    def add(self, expr: ca.SX, lb: Any, ub: Any, stage: int, soft: bool = False) -> None:
+        for i in range(expr.numel()):
+            self.g.append(expr[i])
+            self.lb.append(lb)
+            self.ub.append(ub)
+            self.stage.append(stage)
+            self.soft.append(soft)
 
 
 class _QpForm:
     """One form of the QP: ``min 0.5 z'Hz + q'z  s.t.  l <= A z <= u,  lbz <= z <= ubz``.
 
     ``H`` is constant. ``q``, ``l``, ``u`` and the nonzeros of ``A`` are functions of the reduced
-    parameters ``R``; each one that is affine in ``R`` (checked symbolically) is evaluated as a
-    dense matrix-vector product over the columns it depends on, the others by a CasADi function
-    through a buffer (no DM conversion), into preallocated arrays.
+    parameters ``R``; those affine in ``R`` (checked symbolically) are evaluated by one stacked
+    sparse matrix-vector product, the others by a CasADi function through a buffer (no DM
+    conversion), into preallocated arrays. Infinite bounds are +-1e30 (OSQP's and DAQP's
+    infinity). ``soft`` flags rows whose violation the solver itself must penalise
+    (``dense_soft`` only).
     """
 
     @classmethod
@@ -494,19 +478,22 @@ class _QpForm:
         name: str,
         z: ca.SX,
         cost: ca.SX,
-        g: ca.SX,
-        lb: np.ndarray,
-        ub: np.ndarray,
+        rows: _Rows,
         lbz: np.ndarray,
         ubz: np.ndarray,
         R: ca.SX,
+        keys: list[tuple[str, int, int]],
     ) -> _QpForm:
         self = cls()
         self.name = name
+        g = ca.vertcat(*rows.g)
         self.n = int(z.numel())
         self.m = int(g.numel())
         self.lbz = lbz
         self.ubz = ubz
+        self.soft = np.asarray(rows.soft, dtype=bool)
+        self.row_stage = np.asarray(rows.stage)
+        self.keys = keys
         n_r = int(R.numel())
         H_sym, grad = ca.hessian(cost, z)
         if ca.depends_on(H_sym, R):
@@ -516,19 +503,20 @@ class _QpForm:
         q_sym = ca.substitute(grad, z, zero)
         A_sym = ca.jacobian(g, z)
         g0_sym = ca.substitute(g, z, zero)
+        l_parts, u_parts = [], []
+        for i, (lb, ub) in enumerate(zip(rows.lb, rows.ub)):
+            inf_l = isinstance(lb, float | int) and math.isinf(lb)
+            inf_u = isinstance(ub, float | int) and math.isinf(ub)
+            l_parts.append(ca.SX(-_BIG) if inf_l else lb - g0_sym[i])
+            u_parts.append(ca.SX(_BIG) if inf_u else ub - g0_sym[i])
+        l_sym = ca.vertcat(*l_parts)
+        u_sym = ca.vertcat(*u_parts)
         self.A_sparsity = A_sym.sparsity()
         A_nz = A_sym.nonzeros()
         A_vals = ca.vertcat(*A_nz) if A_nz else ca.SX.zeros(0)
         self.A_varies = bool(ca.depends_on(A_vals, R))
-        self.lb_const = lb  # with infinities, for IPOPT
-        self.ub_const = ub
-        # infinite bounds as +-1e30 (OSQP's and DAQP's infinity): l = lb - g0 stays "infinite"
-        self._lb_big = np.where(np.isfinite(lb), lb, -_BIG)
-        self._ub_big = np.where(np.isfinite(ub), ub, _BIG)
         self.r = np.zeros(n_r)
-        self.l = np.zeros(self.m)
-        self.u = np.zeros(self.m)
-        outputs = {"q": q_sym, "g0": g0_sym, "A_nz": A_vals}
+        outputs = {"q": q_sym, "l": l_sym, "u": u_sym, "A_nz": A_vals}
         affine: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         buffered: list[str] = []
         for key, expr in outputs.items():
@@ -540,12 +528,12 @@ class _QpForm:
                 buffered.append(key)
                 continue
             jac_num, const = ca.Function("aff", [R], [jac, expr])(ca.DM.zeros(n_r))
-            affine[key] = (np.asarray(ca.DM(jac_num).full()), np.asarray(ca.DM(const).full()).ravel())
+            affine[key] = (np.asarray(ca.DM(jac_num).full()),
+                           np.asarray(ca.DM(const).full()).ravel())
         # one stacked sparse matvec for every affine output that is not constant
         varying = [k for k, (jac, _) in affine.items() if np.any(jac != 0.0)]
         sizes = {k: int(outputs[k].numel()) for k in outputs}
-        total = sum(sizes[k] for k in varying)
-        self._aff_out = np.zeros(total)
+        self._aff_out = np.zeros(sum(sizes[k] for k in varying))
         offset = 0
         for key in varying:
             setattr(self, key, self._aff_out[offset : offset + sizes[key]])
@@ -557,12 +545,10 @@ class _QpForm:
             if key in affine:
                 arr[:] = affine[key][1]  # constant: evaluated once
             setattr(self, key, arr)
-        if varying:
-            self._aff_J = sp.csr_matrix(np.vstack([affine[k][0] for k in varying]))
-            self._aff_c = np.concatenate([affine[k][1] for k in varying])
-        else:
-            self._aff_J = None
-            self._aff_c = np.zeros(0)
+        self._aff_J = (
+            sp.csr_matrix(np.vstack([affine[k][0] for k in varying])) if varying else None
+        )
+        self._aff_c = np.concatenate([affine[k][1] for k in varying]) if varying else None
         self._buf = None
         if buffered:
             fun = ca.Function(f"qp_{name}", [R], [outputs[k] for k in buffered])
@@ -570,9 +556,25 @@ class _QpForm:
             self._buf.set_arg(0, memoryview(self.r))
             for i, key in enumerate(buffered):
                 self._buf.set_res(i, memoryview(getattr(self, key)))
-        rows, cols_ = self.A_sparsity.get_triplet()
-        self._A_rows = np.asarray(rows)
+        rows_, cols_ = self.A_sparsity.get_triplet()
+        self._A_rows = np.asarray(rows_)
         self._A_cols = np.asarray(cols_)
+        # decoding and warm-start shifts
+        index = {key: i for i, key in enumerate(keys)}
+        n_stage = 1 + max(k for _, k, _ in keys)
+        self.u_idx = np.array([[index[("u", k, j)] for j in range(NU)]
+                               for k in range(n_stage) if ("u", k, 0) in index])
+        self._shift = np.array([
+            index.get((kind, k + 1, j), i) for i, (kind, k, j) in enumerate(keys)
+        ])
+        stages = self.row_stage
+        row_shift = np.arange(self.m)
+        for k in range(int(stages.max(initial=-1))):
+            src = np.flatnonzero(stages == k + 1)
+            dst = np.flatnonzero(stages == k)
+            if src.size == dst.size:
+                row_shift[dst] = src
+        self.row_shift = row_shift
         self.evaluate(np.zeros(n_r))
         return self
 
@@ -583,8 +585,14 @@ class _QpForm:
             np.add(self._aff_J @ self.r, self._aff_c, out=self._aff_out)
         if self._buf is not None:
             self._eval()
-        np.subtract(self._lb_big, self.g0, out=self.l)
-        np.subtract(self._ub_big, self.g0, out=self.u)
+
+    def inputs(self, z: np.ndarray) -> np.ndarray:
+        """(N, 3) inputs of a solution ``z`` of this form."""
+        return z[self.u_idx]
+
+    def shift(self, z: np.ndarray) -> np.ndarray:
+        """A solution shifted by one stage (the last stage repeated), for warm starts."""
+        return z[self._shift]
 
     def A_csc(self) -> sp.csc_matrix:
         """A at the last evaluated parameters, CSC (CasADi's nonzero order)."""

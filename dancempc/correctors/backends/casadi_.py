@@ -80,12 +80,10 @@ class CasadiConicBackend:
         self._z = None
 
     def _shift(self, z: np.ndarray) -> np.ndarray:
-        return self.qp.shift_sparse(z) if self.form is self.qp.sparse else self.qp.shift_dense(z)
+        return self.form.shift(z)
 
     def _inputs(self, z: np.ndarray) -> np.ndarray:
-        if self.form is self.qp.sparse:
-            return self.qp.sparse_inputs(z)
-        return self.qp.dense_inputs(z)
+        return self.form.inputs(z)
 
     def solve(self, p: np.ndarray) -> QpSolution:
         """Evaluate the QP data at ``p`` and call the conic solver."""

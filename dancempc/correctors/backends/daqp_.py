@@ -8,14 +8,14 @@ import daqp
 import numpy as np
 
 from dancempc.config import SolverConfig
-from dancempc.correctors.backends.base import BIG, QpSolution
+from dancempc.correctors.backends.base import QpSolution
 from dancempc.correctors.qp import MpcQp
 
 __all__ = ["DaqpBackend"]
 
 _STATUS = {
     1: "solved",
-    2: "solved",  # optimal with soft constraints
+    2: "solved",  # optimal, some soft constraint violated
     -1: "infeasible",
     -2: "error",  # cycling
     -3: "infeasible",  # unbounded
@@ -25,40 +25,47 @@ _STATUS = {
     -7: "time_limit",
 }
 
+_SOFT = 8
+"""DAQP's sense flag of a soft constraint."""
+
 
 class DaqpBackend:
-    """The condensed QP: ``H`` factored once; per tick ``f`` and the bounds are updated.
+    """The condensed QP without slack variables: DAQP's own soft constraints carry them.
 
-    DAQP carries its active set over from one solve to the next (warm start). If ``A`` depends on
-    the parameters (heading ``plan`` or a floor) it is updated too, which costs DAQP a
+    For a soft row DAQP penalises the violation ``s`` by ``w s + s^2 / (2 rho)`` with per-row
+    weights (``Model.soft_weights``, in the problem's own units); with ``w = w_slack`` and
+    ``rho = 1 / (2 w_slack_quadratic)`` that is exactly the explicit-slack QP the other backends
+    solve, with a third of the rows and no slack variables. ``H`` is factored once; per tick only
+    ``f`` and the bounds are updated, and the active set carries over (warm start). If ``A``
+    depends on the parameters (heading ``plan`` or a floor) it is updated too, which costs DAQP a
     re-factorisation of its LDP form (about 1 ms at N = 25): use heading ``frozen`` for speed.
-    The variable bounds go first in DAQP's bound vectors (its simple bounds).
     """
 
     name = "daqp"
 
     def __init__(self, qp: MpcQp, solver: SolverConfig) -> None:
         self.qp = qp
-        self.form = f = qp.dense
+        self.form = f = qp.dense_soft
         self.iter_limit = solver.daqp_iter_limit
         self._H = np.ascontiguousarray(f.H.toarray())
         self._A = np.ascontiguousarray(f.A_dense())
-        n = f.n
-        self._bu = np.concatenate([f.ubz, f.u])
-        self._bl = np.concatenate([f.lbz, f.l])
-        np.clip(self._bu, -BIG, BIG, out=self._bu)
-        np.clip(self._bl, -BIG, BIG, out=self._bl)
-        self._n = n
+        self._sense = np.where(f.soft, _SOFT, 0).astype(np.intc)
+        m = f.m
+        cfg = qp.config
+        self._w = np.full(m, cfg.w_slack)
+        self._rho = np.full(m, 1.0 / (2.0 * cfg.w_slack_quadratic))
         self._setup()
 
     def _setup(self) -> None:
         f = self.form
         self._model = daqp.Model()
-        flag = self._model.setup(self._H, f.q.copy(), self._A, self._bu, self._bl)
+        flag = self._model.setup(self._H, f.q.copy(), self._A, f.u.copy(), f.l.copy(),
+                                 self._sense.copy())
         if isinstance(flag, tuple):
             flag = flag[0]
         if flag < 0:
             raise RuntimeError(f"DAQP setup failed with exit flag {flag}")
+        self._model.soft_weights(rho_l=self._rho, rho_u=self._rho, w_l=self._w, w_u=self._w)
         self._model.settings = {"iter_limit": int(self.iter_limit)}
 
     def reset(self) -> None:
@@ -69,15 +76,12 @@ class DaqpBackend:
         """Update ``f``, the bounds (and ``A`` if it varies) to parameters ``p``, solve."""
         t0 = time.perf_counter()
         f = self.form
-        f.evaluate(p)
-        n = self._n
-        self._bu[n:] = f.u
-        self._bl[n:] = f.l  # infinite bounds arrive as +-1e30, DAQP's infinity
+        f.evaluate(p)  # infinite bounds arrive as +-1e30, DAQP's infinity
         if f.A_varies:
             self._A[f._A_rows, f._A_cols] = f.A_nz
-            self._model.update(f=f.q, A=self._A, bupper=self._bu, blower=self._bl)
+            self._model.update(f=f.q, A=self._A, bupper=f.u, blower=f.l)
         else:
-            self._model.update(f=f.q, bupper=self._bu, blower=self._bl)
+            self._model.update(f=f.q, bupper=f.u, blower=f.l)
         x, _fval, exitflag, info = self._model.solve()
         elapsed = time.perf_counter() - t0
         status = _STATUS.get(int(exitflag), "error")
@@ -90,7 +94,7 @@ class DaqpBackend:
         return QpSolution(
             found=found,
             z=z,
-            inputs=self.qp.dense_inputs(z),
+            inputs=f.inputs(z),
             status=status,
             iterations=int(info.get("iterations", 0)),
             solve_time_s=elapsed,

@@ -89,8 +89,12 @@ class OsqpBackend:
             sp.triu(f.H, format="csc"), f.q.copy(), A_full, self._l, self._u,
             **osqp_settings(self.settings),
         )
-        stages = np.concatenate([qp.sparse_row_stage, bounded // qp.sparse_stride])
-        self._row_shift = qp.row_shift(stages)
+        position = {int(v): i for i, v in enumerate(bounded)}
+        bound_shift = np.array(
+            [f.m + position.get(int(f.shift(np.arange(f.n))[v]), i) for i, v in enumerate(bounded)],
+            dtype=int,
+        )
+        self._row_shift = np.concatenate([f.row_shift, bound_shift])
         self._z: np.ndarray | None = None
         self._y: np.ndarray | None = None
 
@@ -118,7 +122,7 @@ class OsqpBackend:
             self._solver.update(q=f.q, l=self._l, u=self._u)
         if self.settings.warm_start and self._z is not None and self._y is not None:
             self._solver.warm_start(
-                x=self.qp.shift_sparse(self._z), y=self._y[self._row_shift]
+                x=f.shift(self._z), y=self._y[self._row_shift]
             )
         res = self._solver.solve(raise_error=False)
         iterations = int(res.info.iter)
@@ -150,7 +154,7 @@ class OsqpBackend:
         return QpSolution(
             found=found,
             z=z,
-            inputs=self.qp.sparse_inputs(z),
+            inputs=f.inputs(z),
             status=status,
             iterations=iterations,
             solve_time_s=elapsed,
