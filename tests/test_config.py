@@ -13,11 +13,14 @@ def _base() -> dict:
 
 def test_experiments_load():
     """Every experiment YAML in experiments/ validates."""
-    for path in sorted(EXPERIMENTS.glob("*.yaml")):
+    loaded = 0
+    for path in sorted(EXPERIMENTS.rglob("*.yaml")):
         data = cfg.read_yaml(path)
-        if "name" not in data:  # tuning specs
+        if "reference" not in data:  # tuning specs
             continue
         cfg.load(path)
+        loaded += 1
+    assert loaded >= 7
 
 
 def test_unknown_key_names_the_path():
