@@ -1,0 +1,420 @@
+"""Attitude from a recorded IMU log: ``dancempc estimate LOG`` and BROAD's error metrics.
+
+:func:`run_estimate` streams a log (CSV or BROAD HDF5, see :mod:`dancempc.logs`) through the
+paper's estimator or the robust one in chunks (bounded memory), writes
+``t_s, roll_rad, pitch_rad, twist_rad, flags`` as CSV and a figure. ``flags`` is the integer value
+of :class:`~dancempc.estimation.EstimateFlag` (1 dropped, 2 NaN, 4 saturated, 8 gated, 16 reset).
+
+:func:`broad_errors_deg` implements the error metrics exactly as BROAD defines them (Laidig et
+al., Data 6(7):72, 2021): ``q_err = q_est (x) q_ref^-1`` in the earth frame; total error
+``2 acos(|w|)``, heading error ``2 atan(|z / w|)``, inclination error ``2 acos(sqrt(w^2 + z^2))``;
+RMSE over the ``movement`` samples, in degrees. The inclination error does not depend on the
+estimate's heading (a rotation about the earth's vertical), so no heading offset needs removing
+for it; :func:`broad_rmse_deg` also reports the heading and total errors after removing the
+mean heading offset (for a 6D estimator whose heading is arbitrary).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from dancempc.config import EstimatorConfig, read_yaml
+from dancempc.errors import ConfigError, DanceMpcError
+from dancempc.estimation import AttitudeEstimator, EstimateFlag
+from dancempc.logs import DEFAULT_CHUNK_SAMPLES, CsvColumns, open_log
+from dancempc.robust import RobustEstimator, quaternion_from_euler, quaternion_multiply
+
+__all__ = [
+    "EstimateResult",
+    "add_parser",
+    "broad_errors_deg",
+    "broad_rmse_deg",
+    "load_estimator_config",
+    "make_estimator",
+    "run_estimate",
+]
+
+logger = logging.getLogger(__name__)
+
+EstimatorKind = Literal["paper", "robust"]
+_FIGURE_POINTS = 20000
+
+
+@dataclass(frozen=True)
+class EstimateResult:
+    """What :func:`run_estimate` did.
+
+    Attributes
+    ----------
+    out_path
+        The angles CSV.
+    figure_path
+        The PNG figure, or None.
+    n_samples
+        Samples processed.
+    flag_counts
+        Number of samples with each flag set (by flag name).
+    estimate_s
+        Time spent in the estimator [s] (excluding reading and writing).
+    total_s
+        Wall time of the whole run [s].
+    """
+
+    out_path: Path
+    figure_path: Path | None
+    n_samples: int
+    flag_counts: dict[str, int] = field(default_factory=dict)
+    estimate_s: float = 0.0
+    total_s: float = 0.0
+
+    @property
+    def samples_per_s(self) -> float:
+        """Estimator throughput [samples/s]."""
+        return self.n_samples / self.estimate_s if self.estimate_s > 0.0 else math.inf
+
+
+def make_estimator(
+    kind: EstimatorKind, config: EstimatorConfig, dt_s: float
+) -> AttitudeEstimator | RobustEstimator:
+    """The paper's (``"paper"``) or the robust (``"robust"``) estimator; ``dt_s`` nominal [s]."""
+    if kind == "paper":
+        return AttitudeEstimator(config, dt_s)
+    if kind == "robust":
+        return RobustEstimator(config, dt_s)
+    raise DanceMpcError(f"estimator must be 'paper' or 'robust', got {kind!r}")
+
+
+def load_estimator_config(path: str | Path | None) -> EstimatorConfig:
+    """The ``estimator`` section from a YAML file: an experiment, or just that section.
+
+    Raises
+    ------
+    ConfigError
+        Naming the bad key, as :func:`dancempc.config.load` does.
+    """
+    if path is None:
+        return EstimatorConfig()
+    from pydantic import ValidationError
+
+    from dancempc import config as cfg
+
+    data = read_yaml(path)
+    if not isinstance(data, dict):
+        raise ConfigError([("(top level)", type(data).__name__, "a mapping")], str(path))
+    if "reference" in data:  # a whole experiment
+        return cfg.load(path).estimator
+    section = data.get("estimator", data)
+    prefix = "estimator." if "estimator" in data else ""
+    if "estimator" in data and set(data) != {"estimator"}:
+        extra = sorted(set(data) - {"estimator"})
+        raise ConfigError([(extra[0], data[extra[0]], "only an 'estimator' section")], str(path))
+    try:
+        return EstimatorConfig.model_validate(section or {})
+    except ValidationError as error:
+        problems = [(prefix + key, value, why) for key, value, why in cfg._problems(error)]
+        raise ConfigError(problems, str(path)) from None
+
+
+def run_estimate(
+    log_path: str | Path,
+    estimator: EstimatorKind = "paper",
+    config_path: str | Path | None = None,
+    out_path: str | Path | None = None,
+    *,
+    config: EstimatorConfig | None = None,
+    columns: CsvColumns | None = None,
+    figure: bool = True,
+    chunk_samples: int = DEFAULT_CHUNK_SAMPLES,
+    dt_s: float | None = None,
+) -> EstimateResult:
+    """Stream a log through an estimator; write the angles CSV and a figure.
+
+    Parameters
+    ----------
+    log_path
+        CSV or BROAD HDF5 log.
+    estimator
+        ``"paper"`` or ``"robust"``.
+    config_path
+        YAML with the estimator settings (an experiment file or an ``estimator`` section).
+    out_path
+        Angles CSV; default ``<log name>.angles.csv`` in the current folder. The figure is
+        written next to it with the suffix ``.png``.
+    config
+        Estimator settings (instead of ``config_path``).
+    columns
+        CSV column names and units.
+    figure
+        Write the PNG figure.
+    chunk_samples
+        Samples per chunk (memory is proportional to it).
+    dt_s
+        Nominal sample period [s]; default: from the file (BROAD) or the first timestamps.
+
+    Raises
+    ------
+    LogFormatError
+        If the log is malformed (the message names the line).
+    ConfigError
+        If the configuration is invalid.
+    """
+    start = time.perf_counter()
+    if config is not None and config_path is not None:
+        raise DanceMpcError("give either config or config_path, not both")
+    settings = config if config is not None else load_estimator_config(config_path)
+    log = open_log(log_path, columns)
+    period = log.nominal_period_s() if dt_s is None else float(dt_s)
+    est = make_estimator(estimator, settings, period)
+    name = Path(log_path).name
+    for suffix in (".gz", ".csv", ".hdf5", ".h5"):
+        name = name.removesuffix(suffix)
+    out = Path(out_path) if out_path is not None else Path.cwd() / f"{name}.angles.csv"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    counts = dict.fromkeys([f.name for f in EstimateFlag if f.value], 0)
+    keep = _Decimator(_FIGURE_POINTS)
+    n_total = 0
+    estimate_s = 0.0
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
+    try:
+        with os.fdopen(fd, "w", newline="") as handle:
+            handle.write("t_s,roll_rad,pitch_rad,twist_rad,flags\n")
+            for chunk in log.chunks(chunk_samples):
+                t0 = time.perf_counter()
+                angles, flags = est.estimate_flagged(chunk.t_s, chunk.gyro_radps, chunk.acc_mps2)
+                estimate_s += time.perf_counter() - t0
+                _write_rows(handle, chunk.t_s, angles, flags)
+                for flag in EstimateFlag:
+                    if flag.value:
+                        counts[flag.name or str(flag.value)] += int(
+                            np.count_nonzero(flags & flag.value)
+                        )
+                keep.add(chunk.t_s, angles, flags)
+                n_total += len(chunk)
+        os.replace(tmp_name, out)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    figure_path = None
+    if figure:
+        figure_path = out.with_suffix(".png")
+        _figure(figure_path, keep, f"{Path(log_path).name}: {estimator} estimator")
+    logger.info("estimated %d samples of %s in %.3f s", n_total, log_path, estimate_s)
+    return EstimateResult(
+        out, figure_path, n_total, counts, estimate_s, time.perf_counter() - start
+    )
+
+
+def _write_rows(handle: Any, t: np.ndarray, angles: np.ndarray, flags: np.ndarray) -> None:
+    if t.shape[0] == 0:
+        return
+    table = np.column_stack([t, angles, flags.astype(float)])
+    np.savetxt(handle, table, delimiter=",", fmt=["%.9g", "%.9g", "%.9g", "%.9g", "%d"])
+
+
+class _Decimator:
+    """Keeps at most about ``limit`` evenly spaced samples of a stream of unknown length."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.stride = 1
+        self._seen = 0
+        self.t: list[np.ndarray] = []
+        self.angles: list[np.ndarray] = []
+        self.flags: list[np.ndarray] = []
+        self._kept = 0
+
+    def add(self, t: np.ndarray, angles: np.ndarray, flags: np.ndarray) -> None:
+        first = (-self._seen) % self.stride
+        idx = np.arange(first, t.shape[0], self.stride)
+        self._seen += t.shape[0]
+        self.t.append(t[idx])
+        self.angles.append(angles[idx])
+        self.flags.append(flags[idx])
+        self._kept += idx.size
+        if self._kept > 2 * self.limit:
+            # halve: keep every other kept sample (still evenly spaced in the stream)
+            # the kept samples sit at stream indices 0, s, 2s, ...: keep 0, 2s, 4s, ...
+            t_all, a_all, f_all = self.arrays()
+            self.t, self.angles, self.flags = [t_all[::2]], [a_all[::2]], [f_all[::2]]
+            self._kept = self.t[0].shape[0]
+            self.stride *= 2
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if not self.t:
+            return np.empty(0), np.empty((0, 3)), np.empty(0, dtype=np.int64)
+        return np.concatenate(self.t), np.concatenate(self.angles), np.concatenate(self.flags)
+
+
+def _figure(path: Path, kept: _Decimator, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t, angles, flags = kept.arrays()
+    fig, (ax, ax_flags) = plt.subplots(
+        2, 1, figsize=(10, 6), sharex=True, gridspec_kw={"height_ratios": [4, 1]}
+    )
+    for k, label in enumerate(("roll", "pitch", "twist")):
+        ax.plot(t, np.degrees(angles[:, k]), lw=0.8, label=label)
+    ax.set_ylabel("angle [deg]")
+    ax.set_title(title)
+    ax.legend(loc="upper right")
+    ax.grid(True, alpha=0.3)
+    for bit, flag in enumerate(f for f in EstimateFlag if f.value):
+        mask = (flags & flag.value) != 0
+        ax_flags.plot(t[mask], np.full(mask.sum(), bit), "|", ms=6, label=flag.name)
+    ax_flags.set_yticks(range(5), [f.name or "" for f in EstimateFlag if f.value])
+    ax_flags.set_xlabel("time [s]")
+    ax_flags.set_ylim(-0.5, 4.5)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------- BROAD metric
+
+
+def broad_errors_deg(q_est_wxyz: np.ndarray, q_ref_wxyz: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-sample total, heading and inclination errors [deg] as BROAD defines them.
+
+    Both orientations map sensor to earth coordinates, scalar first ``[w, x, y, z]`` (N, 4).
+    ``q_err = q_est (x) q_ref^-1``; total ``2 acos(|w|)``, heading ``2 atan(|z / w|)``,
+    inclination ``2 acos(sqrt(w^2 + z^2))``.
+    """
+    q_ref_inv = np.asarray(q_ref_wxyz, dtype=float) * np.array([1.0, -1.0, -1.0, -1.0])
+    err = quaternion_multiply(np.asarray(q_est_wxyz, dtype=float), q_ref_inv)
+    w = np.abs(err[:, 0])
+    z = err[:, 3]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        total = 2.0 * np.arccos(np.clip(w, -1.0, 1.0))
+        heading = 2.0 * np.arctan(np.abs(z / w))
+        inclination = 2.0 * np.arccos(np.clip(np.sqrt(w * w + z * z), -1.0, 1.0))
+    return {
+        "total": np.degrees(total),
+        "heading": np.degrees(heading),
+        "inclination": np.degrees(inclination),
+    }
+
+
+def broad_rmse_deg(
+    roll_rad: np.ndarray,
+    pitch_rad: np.ndarray,
+    q_ref_wxyz: np.ndarray,
+    movement: np.ndarray,
+    yaw_rad: np.ndarray | None = None,
+) -> dict[str, float]:
+    """RMSE [deg] over ``movement`` samples of a roll/pitch(/yaw) estimate against BROAD's truth.
+
+    The estimate is ``R = Rz(yaw) Ry(pitch) Rx(roll)``. ``inclination`` is BROAD's inclination
+    RMSE (independent of the estimate's heading). ``heading`` and ``total`` are computed after
+    removing the mean heading offset over the movement samples (a 6D estimator's heading is
+    arbitrary).
+    """
+    q_est = quaternion_from_euler(roll_rad, pitch_rad, yaw_rad)
+    movement = np.asarray(movement, dtype=bool)
+    ref = np.asarray(q_ref_wxyz, dtype=float)
+    if np.any(~np.isfinite(ref[movement])):
+        raise DanceMpcError("reference orientation has NaN during movement")
+    err = quaternion_multiply(q_est, ref * np.array([1.0, -1.0, -1.0, -1.0]))
+    # heading offset: the mean of the error quaternions' heading, removed in the earth frame
+    psi = 2.0 * np.arctan2(err[movement, 3], err[movement, 0])
+    offset = math.atan2(float(np.mean(np.sin(psi))), float(np.mean(np.cos(psi))))
+    q_off = np.array([math.cos(offset / 2), 0.0, 0.0, -math.sin(offset / 2)])
+    corrected = quaternion_multiply(np.broadcast_to(q_off, q_est.shape), q_est)
+    errors = broad_errors_deg(corrected[movement], ref[movement])
+    return {key: float(np.sqrt(np.mean(value**2))) for key, value in errors.items()}
+
+
+# ------------------------------------------------------------------------------------ CLI
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``dancempc estimate LOG [--estimator] [--config] [--out]``."""
+    p = subparsers.add_parser(
+        "estimate",
+        help="attitude (roll, pitch, twist) from a recorded IMU log",
+        description="Stream a CSV or BROAD HDF5 IMU log through an estimator; write "
+        "t_s, roll_rad, pitch_rad, twist_rad, flags as CSV and a PNG figure.",
+    )
+    p.add_argument("log", help="CSV (header with t_s, gyr_x.., acc_x..) or BROAD .hdf5 log")
+    p.add_argument("--estimator", choices=["paper", "robust"], default="paper")
+    p.add_argument("--config", default=None, help="YAML: an experiment or an estimator section")
+    p.add_argument("--out", default=None, help="angles CSV (default <log>.angles.csv here)")
+    p.add_argument("--no-figure", action="store_true", help="do not write the PNG figure")
+    p.add_argument("--chunk-samples", type=int, default=DEFAULT_CHUNK_SAMPLES)
+    p.add_argument("--dt", type=float, default=None, help="nominal sample period [s]")
+    p.add_argument("--time-column", default="t_s")
+    p.add_argument("--gyro-columns", default="gyr_x,gyr_y,gyr_z", help="x,y,z names")
+    p.add_argument("--acc-columns", default="acc_x,acc_y,acc_z", help="x,y,z names")
+    p.add_argument("--time-unit", choices=["s", "ms", "us"], default="s")
+    p.add_argument("--gyro-unit", choices=["rad/s", "deg/s"], default="rad/s")
+    p.add_argument("--acc-unit", choices=["m/s^2", "g"], default="m/s^2")
+    p.set_defaults(func=cmd_estimate)
+    return p
+
+
+def cmd_estimate(args: argparse.Namespace) -> int:
+    """Handler of ``dancempc estimate``; returns the exit code (2 on bad input)."""
+    import sys
+
+    gyro_cols = tuple(c.strip() for c in args.gyro_columns.split(","))
+    acc_cols = tuple(c.strip() for c in args.acc_columns.split(","))
+    if len(gyro_cols) != 3 or len(acc_cols) != 3:
+        print(
+            "dancempc: error: --gyro-columns and --acc-columns need three comma-separated "
+            "names (x,y,z).",
+            file=sys.stderr,
+        )
+        return 2
+    if args.chunk_samples < 1 or (args.dt is not None and not args.dt > 0.0):
+        print("dancempc: error: --chunk-samples must be >= 1 and --dt > 0.", file=sys.stderr)
+        return 2
+    columns = CsvColumns(
+        t=args.time_column,
+        gyro=gyro_cols,  # type: ignore[arg-type]
+        acc=acc_cols,  # type: ignore[arg-type]
+        time_unit=args.time_unit,
+        gyro_unit=args.gyro_unit,
+        acc_unit=args.acc_unit,
+    )
+    try:
+        result = run_estimate(
+            args.log,
+            args.estimator,
+            args.config,
+            args.out,
+            columns=columns,
+            figure=not args.no_figure,
+            chunk_samples=args.chunk_samples,
+            dt_s=args.dt,
+        )
+    except (DanceMpcError, OSError) as error:
+        message = " ".join(str(error).split())
+        print(
+            f"dancempc: error: cannot estimate from {args.log}: {message}. Nothing was written.",
+            file=sys.stderr,
+        )
+        return 2
+    flagged = ", ".join(f"{k.lower()} {v}" for k, v in result.flag_counts.items() if v) or "none"
+    print(
+        f"{result.n_samples} samples, {args.estimator} estimator, "
+        f"{result.samples_per_s:,.0f} samples/s (estimator), {result.total_s:.2f} s total"
+    )
+    print(f"flagged samples: {flagged}")
+    print(f"angles: {result.out_path}")
+    if result.figure_path is not None:
+        print(f"figure: {result.figure_path}")
+    return 0
