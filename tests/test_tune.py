@@ -289,3 +289,46 @@ def test_constraints_and_pareto_objective_are_scored_per_experiment():
     assert not evaluation.feasible
     assert spec.objective.directions == ["minimize", "minimize"]
     assert str(spec.constraints[1]) == "solve_time_p99_s <= 0.005"
+
+
+def test_a_pareto_study_writes_a_non_dominated_front_and_its_figure(tmp_path):
+    """Two objectives: the front is non-dominated, feasible, and holds the chosen best trial."""
+    spec_path = _spec(
+        tmp_path,
+        objective={"pareto": {"track_rms_m": "minimize", "effort_j": "minimize"}},
+        constraints=["track_rms_m <= 0.04"],
+        sampler="random",
+        n_trials=5,
+        figures=True,
+    )
+    out = tmp_path / "tune"
+    assert main(["tune", str(spec_path), "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    front = summary["pareto_front"]
+    assert front and (out / "pareto.png").is_file() and (out / "history_effort_j.png").is_file()
+    values = [f["values"] for f in front]
+    for a in values:
+        assert a[0] <= 0.04
+        assert not any(b != a and b[0] <= a[0] and b[1] <= a[1] for b in values)
+    assert summary["best"]["number"] in {f["number"] for f in front}
+
+
+def test_grid_values_and_the_grid_sampler_spec():
+    """Grid points come from choices, int steps or float steps; a continuous one is refused."""
+    assert tune.ParamSpec(type="int", low=10, high=40, step=10).grid_values() == [10, 20, 30, 40]
+    assert tune.ParamSpec(type="float", low=0, high=1, step=0.5).grid_values() == [0, 0.5, 1]
+    assert tune.ParamSpec(type="categorical", choices=["osqp", "daqp"]).grid_values() == [
+        "osqp",
+        "daqp",
+    ]
+    with pytest.raises(ValueError, match="grid"):
+        tune.TuneSpec.model_validate(
+            {
+                "name": "g",
+                "experiments": ["a.yaml"],
+                "search": {"corrector.paper.k1": {"type": "float", "low": 0, "high": 1}},
+                "objective": {"minimize": {"track_rms_m": 1.0}},
+                "n_trials": 2,
+                "sampler": "grid",
+            }
+        )
