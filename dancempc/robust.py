@@ -154,6 +154,20 @@ def _rotate_components(
     )
 
 
+def _rotate_scalar(
+    w: float, ux: float, uy: float, uz: float, vx: float, vy: float, vz: float
+) -> tuple[float, float, float]:
+    """``R(q) v`` in plain floats."""
+    tx = 2.0 * (uy * vz - uz * vy)
+    ty = 2.0 * (uz * vx - ux * vz)
+    tz = 2.0 * (ux * vy - uy * vx)
+    return (
+        vx + w * tx + (uy * tz - uz * ty),
+        vy + w * ty + (uz * tx - ux * tz),
+        vz + w * tz + (ux * ty - uy * tx),
+    )
+
+
 def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``R(q) v`` for quaternions (n, 4) and vectors (n, 3)."""
     w = q[:, 0]
@@ -302,17 +316,22 @@ class RobustEstimator:
     # ---------------------------------------------------------------------- public update
     def update(self, sample: ImuSample) -> np.ndarray:
         """Process one sample; return (roll, pitch, twist) [rad]."""
-        acc = np.asarray(sample.acc_mps2, dtype=float)
+        g = sample.gyro_radps
+        a = sample.acc_mps2
         if self.config.self_motion_compensation:
-            acc = acc - np.asarray(sample.base_accel_body_mps2, dtype=float)
-        out, _ = self._run(
-            np.array([float(sample.t_s)]),
-            np.asarray(sample.gyro_radps, dtype=float).reshape(1, 3),
-            acc.reshape(1, 3),
-            np.array([float(sample.base_yaw_rate_radps)]),
-            sequential=True,
+            a = np.asarray(a, dtype=float) - np.asarray(sample.base_accel_body_mps2, dtype=float)
+        return np.array(
+            self._step(
+                float(sample.t_s),
+                float(g[0]),
+                float(g[1]),
+                float(g[2]),
+                float(a[0]),
+                float(a[1]),
+                float(a[2]),
+                float(sample.base_yaw_rate_radps),
+            )
         )
-        return out[0]
 
     def estimate(
         self,
@@ -354,7 +373,7 @@ class RobustEstimator:
         t, gyro, acc, yaw = _check_batch(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)
         if base_accel_body_mps2 is not None and self.config.self_motion_compensation:
             acc = acc - np.asarray(base_accel_body_mps2, dtype=float).reshape(acc.shape)
-        return self._run(t, gyro, acc, yaw, sequential=False)
+        return self._run(t, gyro, acc, yaw)
 
     # ------------------------------------------------------------------------- internals
     def _prepare(self, t: np.ndarray, gyro: np.ndarray, acc: np.ndarray, yaw: np.ndarray) -> _Batch:
@@ -424,7 +443,7 @@ class RobustEstimator:
         )
 
     def _run(
-        self, t: np.ndarray, gyro: np.ndarray, acc: np.ndarray, yaw: np.ndarray, sequential: bool
+        self, t: np.ndarray, gyro: np.ndarray, acc: np.ndarray, yaw: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """Pre-process a batch, then process it block by block."""
         n = t.shape[0]
@@ -432,11 +451,10 @@ class RobustEstimator:
             return np.empty((0, 3)), np.zeros(0, dtype=np.int64)
         b = self._prepare(t, gyro, acc, yaw)
         m = self.block_samples
-        block = self._block_sequential if sequential else self._block_vectorised
         start = 0
         while start < n:
             stop = min(n, start + (m - self._count % m))
-            block(b, start, stop)
+            self._block_vectorised(b, start, stop)
             self._count += stop - start
             if self._count % m == 0:
                 b.flags[stop - 1] |= self._end_block()
@@ -538,49 +556,142 @@ class RobustEstimator:
         self._y1 = y1[:, -1].copy()
         self._y2 = y2[:, -1].copy()
 
-    def _block_sequential(self, b: _Batch, start: int, stop: int) -> None:
-        """The same equations as :meth:`_block_vectorised`, one sample at a time."""
-        tau = self.config.twist_leak_time_constant_s
-        for k in range(start, stop):
-            g = b.gyro[:, k]
-            a = b.acc[:, k]
-            w = g - self._bias
-            wn = math.sqrt(float(w @ w))
-            hdt = float(b.half_dt[k])
-            half = hdt * wn
-            sinc = math.sin(half) / wn if half > 1e-12 else hdt
-            dq = np.array([math.cos(half), w[0] * sinc, w[1] * sinc, w[2] * sinc])
-            q = quaternion_multiply(self._q, dq)
-            x = _rotate(q[None, :], a[None, :])[0]
-            if b.correct[k]:
-                if not self._initialised:
-                    self._initialised = True
-                    self._g_ref = x / np.linalg.norm(x)
-                    self._y1 = x.copy()
-                    self._y2 = x.copy()
-                inside = float(self._g_ref @ x) >= self._cos_gate * math.sqrt(float(x @ x))
-                wgt = float(b.w_norm[k]) if inside else 0.0
-                if wgt < 0.5:
-                    b.flags[k] |= _F_GATED
-                alpha1 = wgt * b.e1[k]
-                self._y1 = (1.0 - alpha1) * self._y1 + alpha1 * x
-            if self._initialised:
-                e1 = b.e1[k]
-                self._y2 = (1.0 - e1) * self._y2 + e1 * self._y1
-            b2 = _rotate_inverse(q[None, :], self._y2[None, :])[0]
-            b.out[k, 0] = math.atan2(b2[1], b2[2])
-            b.out[k, 1] = math.atan2(-b2[0], math.hypot(b2[1], b2[2]))
-            dec = b.decay[k]
-            rate = g[2] - self._bias[2] - b.yaw[k]
-            self._twist = dec * self._twist + tau * (1.0 - dec) * rate
-            b.out[k, 2] = self._twist
-            b1 = _rotate_inverse(q[None, :], self._y1[None, :])[0]
-            scale = b.dt_c[k] / math.sqrt(float(b2 @ b2) * float(b1 @ b1))
-            self._sum_err = self._sum_err + np.cross(b2, b1) * scale
-            if b.rest_ok[k]:
-                self._rest_sum = self._rest_sum + np.concatenate([g, g * g, a, a * a])
-                self._rest_n += 1
-            self._q = q
+    def _step(
+        self,
+        t: float,
+        gx: float,
+        gy: float,
+        gz: float,
+        ax: float,
+        ay: float,
+        az: float,
+        yaw: float,
+    ) -> tuple[float, float, float]:
+        """One sample in plain floats, for the real-time loop.
+
+        The same equations as :meth:`_prepare` and :meth:`_block_vectorised` (tested against them).
+        """
+        cfg = self.config
+        isfinite = math.isfinite
+        flags = 0
+        # ---- interval
+        t_ok = isfinite(t)
+        if t_ok:
+            dt = self.dt_s if self._t_max == -math.inf else t - self._t_max
+            self._t_max = max(self._t_max, t)
+        else:
+            dt = math.nan
+        skip = not (t_ok and dt > 0.0)
+        if skip:
+            dt = 0.0
+        long_gap = dt > self._max_dt_s
+        if skip or long_gap or dt > 1.5 * self.dt_s:
+            flags |= _F_DROPPED
+        dt_int = 0.0 if long_gap else dt
+        dt_c = min(dt, self._max_dt_s)
+        # ---- faults
+        last = self._last_gyro
+        gyro_ok = isfinite(gx) and isfinite(gy) and isfinite(gz)
+        if not gyro_ok:
+            gx = gx if isfinite(gx) else float(last[0])
+            gy = gy if isfinite(gy) else float(last[1])
+            gz = gz if isfinite(gz) else float(last[2])
+        self._last_gyro = np.array([gx, gy, gz])
+        acc_ok = isfinite(ax) and isfinite(ay) and isfinite(az)
+        finite = gyro_ok and acc_ok
+        if not (finite and isfinite(yaw)):
+            flags |= _F_NAN
+        if not isfinite(yaw):
+            yaw = 0.0
+        if not acc_ok:
+            ax = ay = az = 0.0
+        lim_g, lim_a = cfg.saturation_gyro_radps, cfg.saturation_acc_mps2
+        if (
+            abs(gx) >= lim_g
+            or abs(gy) >= lim_g
+            or abs(gz) >= lim_g
+            or abs(ax) >= lim_a
+            or abs(ay) >= lim_a
+            or abs(az) >= lim_a
+        ):
+            flags |= _F_SATURATED
+            correct = False
+        else:
+            correct = finite and not skip
+        rest_ok = correct and dt > 0.0
+        dev = abs(math.sqrt(ax * ax + ay * ay + az * az) - cfg.robust_gravity_mps2)
+        a_dev = -math.expm1(-dt_c / cfg.robust_gate_time_constant_s) if correct else 0.0
+        self._dev_lp = (1.0 - a_dev) * self._dev_lp + a_dev * dev
+        ratio = self._dev_lp / cfg.robust_gate_acc_norm_mps2
+        w_norm = 1.0 / (1.0 + ratio * ratio)
+        e1 = -math.expm1(-dt_c / cfg.robust_tau_acc_s)
+        decay = math.exp(-dt_int / cfg.twist_leak_time_constant_s)
+        # ---- strapdown
+        bx, by, bz = (float(v) for v in self._bias)
+        wx, wy, wz = gx - bx, gy - by, gz - bz
+        wn = math.sqrt(wx * wx + wy * wy + wz * wz)
+        hdt = 0.5 * dt_int
+        half = hdt * wn
+        sinc = math.sin(half) / wn if half > 1e-12 else hdt
+        dw, dx, dy, dz = math.cos(half), wx * sinc, wy * sinc, wz * sinc
+        pw, px, py, pz = (float(v) for v in self._q)
+        qw = pw * dw - px * dx - py * dy - pz * dz
+        qx = pw * dx + px * dw + py * dz - pz * dy
+        qy = pw * dy - px * dz + py * dw + pz * dx
+        qz = pw * dz + px * dy - py * dx + pz * dw
+        xx, xy, xz = _rotate_scalar(qw, qx, qy, qz, ax, ay, az)
+        y1x, y1y, y1z = (float(v) for v in self._y1)
+        y2x, y2y, y2z = (float(v) for v in self._y2)
+        if correct:
+            if not self._initialised:
+                self._initialised = True
+                nx = math.sqrt(xx * xx + xy * xy + xz * xz)
+                self._g_ref = np.array([xx / nx, xy / nx, xz / nx])
+                y1x, y1y, y1z = xx, xy, xz
+                y2x, y2y, y2z = xx, xy, xz
+            gr = self._g_ref
+            proj = float(gr[0]) * xx + float(gr[1]) * xy + float(gr[2]) * xz
+            inside = proj >= self._cos_gate * math.sqrt(xx * xx + xy * xy + xz * xz)
+            wgt = w_norm if inside else 0.0
+            if wgt < 0.5:
+                flags |= _F_GATED
+            alpha1 = wgt * e1
+            c1 = 1.0 - alpha1
+            y1x, y1y, y1z = c1 * y1x + alpha1 * xx, c1 * y1y + alpha1 * xy, c1 * y1z + alpha1 * xz
+        if self._initialised:
+            c2 = 1.0 - e1
+            y2x, y2y, y2z = c2 * y2x + e1 * y1x, c2 * y2y + e1 * y1y, c2 * y2z + e1 * y1z
+        # ---- outputs
+        b2x, b2y, b2z = _rotate_scalar(qw, -qx, -qy, -qz, y2x, y2y, y2z)
+        roll = math.atan2(b2y, b2z)
+        pitch = math.atan2(-b2x, math.hypot(b2y, b2z))
+        tau = cfg.twist_leak_time_constant_s
+        self._twist = decay * self._twist + tau * (1.0 - decay) * (gz - bz - yaw)
+        # ---- bias error and rest statistics
+        b1x, b1y, b1z = _rotate_scalar(qw, -qx, -qy, -qz, y1x, y1y, y1z)
+        scale = dt_c / math.sqrt(
+            (b2x * b2x + b2y * b2y + b2z * b2z) * (b1x * b1x + b1y * b1y + b1z * b1z)
+        )
+        self._sum_err = self._sum_err + np.array(
+            [
+                (b2y * b1z - b2z * b1y) * scale,
+                (b2z * b1x - b2x * b1z) * scale,
+                (b2x * b1y - b2y * b1x) * scale,
+            ]
+        )
+        if rest_ok:
+            self._rest_sum = self._rest_sum + np.array(
+                [gx, gy, gz, gx * gx, gy * gy, gz * gz, ax, ay, az, ax * ax, ay * ay, az * az]
+            )
+            self._rest_n += 1
+        self._q = np.array([qw, qx, qy, qz])
+        self._y1 = np.array([y1x, y1y, y1z])
+        self._y2 = np.array([y2x, y2y, y2z])
+        self._count += 1
+        if self._count % self.block_samples == 0:
+            flags |= self._end_block()
+        self._flags = EstimateFlag(flags)
+        return roll, pitch, self._twist
 
     def _end_block(self) -> int:
         """Block boundary: update the bias, renormalise, move the innovation reference."""
