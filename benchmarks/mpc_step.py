@@ -122,8 +122,8 @@ def calibration_us(ticks: int = 300) -> float:
 
     A planar double integrator (6 states, 3 inputs, dt = 0.02 s), N = 25, box limits on the
     velocity (general rows of the condensed QP) and the acceleration (simple bounds), a moving
-    reference; ``daqp.Model`` set up once; timed: updating ``f`` and the bounds, and solving. It says how fast
-    this machine is against the one that measured section 8.
+    reference; ``daqp.Model`` set up once; timed: updating ``f`` and the bounds, and solving.
+    It says how fast this machine is against the one that measured section 8.
     """
     import daqp
 
@@ -195,7 +195,8 @@ def main() -> None:
             results.setdefault(backend, {})[str(horizon)] = res
             if not args.json:
                 print(
-                    f"{backend:15s} N={horizon:3d} [{res['heading']}] median {res['median_us']:9.1f} us"
+                    f"{backend:15s} N={horizon:3d} [{res['heading']}]"
+                    f" median {res['median_us']:9.1f} us"
                     f"  p99 {res['p99_us']:9.1f} us  du_max {res['du_max']:.1e}"
                     f"  ipopt {res['ipopt_median_us']:9.1f} us  ratio {res['ratio']:6.1f}"
                     f"  fallbacks {int(res['fallbacks'])}",

@@ -90,7 +90,7 @@ def closed_loop(c: MpcCorrector, ticks: int, push=None, pose0=None, lag_s: float
 
 def commanded_wheels(poses: np.ndarray, cmds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Wheel speeds of each command at the heading it was issued, and their rate of change."""
-    wheels = np.array([DRIVE.jacobian_world(p[2]) @ c for p, c in zip(poses, cmds)])
+    wheels = np.array([DRIVE.jacobian_world(p[2]) @ c for p, c in zip(poses, cmds, strict=True)])
     accels = np.diff(np.vstack([np.zeros(DRIVE.n_wheels), wheels]), axis=0) / DT
     return wheels, accels
 

@@ -15,35 +15,37 @@ state ``x = (px, py, th, vx, vy, w)``, input ``u = (ax, ay, alpha)``,
 ``p+ = p + dt v + dt^2/2 u``, ``v+ = v + dt u``. The command issued at stage ``k`` is the velocity
 ``v_{k+1} = v_k + dt u_k`` and it is applied at heading ``theta_k``.
 
-Decision variables
-------------------
-- sparse form (OSQP, CasADi OSQP): ``z = [x_0, u_0, s_0, x_1, u_1, s_1, ..., x_N]`` with ``x_0``
-  pinned to the measured state by an equality row, and ``s_k`` the slacks of stage ``k`` (one
-  dimensionless slack for the velocity constraints, one in metres for the floor if configured);
-- condensed form (DAQP, qpOASES, HPIPM): ``z = [u_0, s_0, ..., u_{N-1}, s_{N-1}]``, the states
-  being the roll-out of the inputs.
-
-Both forms are built from one function of the same symbols, so they are the same problem.
+Forms (built lazily, all from one function of the same symbols, so they are the same QP)
+-------------------------------------------------------------------------------------
+- ``sparse`` (OSQP, CasADi OSQP, the IPOPT reference):
+  ``z = [x_0, u_0, s_0, x_1, u_1, s_1, ..., x_N]``, ``x_0`` pinned to the measured state by an
+  equality row, ``s_k`` the slacks of the soft rows of stage ``k`` (one per row);
+- ``dense`` (qpOASES, HPIPM): ``z = [u_0, s_0, ..., u_{N-1}, s_{N-1}]``, the states being the
+  roll-out of the inputs;
+- ``dense_soft`` (DAQP): ``z = [u_0, ..., u_{N-1}]`` and the soft rows flagged, for a solver that
+  penalises their violation itself with the same ``w s + w_q s^2`` per row.
 
 Cost (summed over stages; ``e`` = error)
 ----------------------------------------
 ``w_position |e_p,k|^2 + w_heading e_th,k^2 + w_velocity |v_k - v_tgt,k|^2`` for ``k = 1..N``,
 ``w_accel |u_k|^2 + w_jerk |u_k - u_{k-1}|^2`` for ``k = 0..N-1`` (``u_{-1}`` is the input applied
 at the previous tick), ``w_terminal (|e_p,N|^2 + e_th,N^2)`` and ``w_slack s + w_slack_quadratic
-s^2`` for every slack. The velocity target is eq. (8) with the human velocity as a symbol:
-``v_tgt = (1 - kappa) v_des + kappa v_human``, ``kappa = k1`` on the axes the person drives, else 0.
+s^2`` for every slack (an exact L1 penalty: zero violation whenever the hard problem is feasible
+and the multipliers are below ``w_slack``). The velocity target is eq. (8) with the human velocity
+as a symbol: ``v_tgt = (1 - kappa) v_des + kappa v_human``, ``kappa = k1`` on the axes the person
+drives, else 0 (the forms see ``v_tgt`` itself, so their data are affine in the parameters).
 
 Constraints (per stage ``k = 0..N-1``)
 --------------------------------------
-- wheel speed (soft): ``|J R(th_k) v_{k+1}| <= w_max (1 + s_k)``;
 - wheel acceleration (hard): ``|J R(th_k) v_{k+1} - J R(th_{k-1}) v_k| <= a_max dt``, with the
-  wheel speeds of the previous command as ``J R(th_{-1}) v_0``;
+  wheel speeds of the previous command in place of ``J R(th_{-1}) v_0``;
+- wheel speed (soft): ``|J R(th_k) v_{k+1}| <= w_max``;
 - body speed (soft): an octagon inscribed in ``|v_xy| <= v_lim`` (``v_lim`` is a parameter:
   the normal or the reduced limit);
-- yaw rate (soft): ``|w_{k+1}| <= w_lim (1 + s_k)``;
+- yaw rate (soft): ``|w_{k+1}| <= w_lim``;
 - differential drive (soft): zero lateral body velocity;
-- dance floor (soft, optional): the predicted world position inside the rectangle;
-- slacks ``s >= 0``.
+- dance floor (soft, optional): the predicted world position inside the rectangle.
+Soft rows are normalised (by their limit), so their slacks are dimensionless (floor: metres).
 The headings ``th_k`` of stage ``k >= 1`` are parameters (the linearisation point), ``th_0 = 0``.
 """
 
@@ -140,7 +142,7 @@ class MpcQp:
         self.drive = drive
         self.dt_s = float(dt_s)
         self.heading = heading
-        self.N = N = int(config.horizon)
+        self.N = int(config.horizon)
         self.n_wheels = drive.n_wheels
         self.has_floor = config.floor is not None
         self._build_params()
@@ -290,7 +292,7 @@ class MpcQp:
 
     @property
     def sparse(self) -> _QpForm:
-        """Sparse form with explicit slacks, ``z = [x0, u0, s0, ..., x_{N-1}, u_{N-1}, s_{N-1}, xN]``."""
+        """Sparse form with explicit slacks, ``z = [x0, u0, s0, ..., u_{N-1}, s_{N-1}, xN]``."""
         if self._sparse is None:
             self._sparse = self._build_sparse()
         return self._sparse
@@ -304,9 +306,11 @@ class MpcQp:
 
     @property
     def dense_soft(self) -> _QpForm:
-        """Condensed form without slack variables, ``z = [u0, ..., u_{N-1}]``; the soft rows are
-        flagged (``soft``) for a solver that penalises their violation itself (DAQP) with
-        ``w_slack s + w_slack_quadratic s^2`` per row, which is the same QP."""
+        """Condensed form without slack variables, ``z = [u0, ..., u_{N-1}]``.
+
+        The soft rows are flagged (``soft``) for a solver that penalises their violation itself
+        (DAQP) with ``w_slack s + w_slack_quadratic s^2`` per row, which is the same QP.
+        """
         if self._dense_soft is None:
             self._dense_soft = self._build_dense(explicit_slack=False)
         return self._dense_soft
@@ -395,7 +399,7 @@ class MpcQp:
         Its parameter is the full vector of :meth:`pack_full`: the human velocity and the blend
         factors are symbols here, the blend of eq. (8) is part of the problem.
         """
-        opts = {
+        opts: dict[str, Any] = {
             "ipopt.print_level": 0,
             "print_time": False,
             "ipopt.tol": 1e-10,
@@ -413,7 +417,7 @@ class MpcQp:
         cost = ca.substitute(cost, *blend)
         # constant bounds for nlpsol: move parameter-dependent bounds into the rows
         g_parts, lbg, ubg = [], [], []
-        for g, lb, ub in zip(rows.g, rows.lb, rows.ub):
+        for g, lb, ub in zip(rows.g, rows.lb, rows.ub, strict=True):
             lb_num = isinstance(lb, float | int)
             ub_num = isinstance(ub, float | int)
             if lb_num and ub_num:
@@ -472,6 +476,33 @@ class _QpForm:
     (``dense_soft`` only).
     """
 
+    name: str
+    n: int
+    m: int
+    H: sp.csc_matrix
+    q: np.ndarray
+    l: np.ndarray  # noqa: E741 - OSQP's name for the lower bounds
+    u: np.ndarray
+    A_nz: np.ndarray
+    A_sparsity: ca.Sparsity
+    A_varies: bool
+    lbz: np.ndarray
+    ubz: np.ndarray
+    soft: np.ndarray
+    row_stage: np.ndarray
+    row_shift: np.ndarray
+    u_idx: np.ndarray
+    keys: list[tuple[str, int, int]]
+    r: np.ndarray
+    _A_rows: np.ndarray
+    _A_cols: np.ndarray
+    _shift: np.ndarray
+    _aff_out: np.ndarray
+    _aff_J: sp.csr_matrix | None
+    _aff_c: np.ndarray | None
+    _buf: Any
+    _eval: Any
+
     @classmethod
     def build(
         cls,
@@ -504,7 +535,7 @@ class _QpForm:
         A_sym = ca.jacobian(g, z)
         g0_sym = ca.substitute(g, z, zero)
         l_parts, u_parts = [], []
-        for i, (lb, ub) in enumerate(zip(rows.lb, rows.ub)):
+        for i, (lb, ub) in enumerate(zip(rows.lb, rows.ub, strict=True)):
             inf_l = isinstance(lb, float | int) and math.isinf(lb)
             inf_u = isinstance(ub, float | int) and math.isinf(ub)
             l_parts.append(ca.SX(-_BIG) if inf_l else lb - g0_sym[i])
@@ -513,7 +544,7 @@ class _QpForm:
         u_sym = ca.vertcat(*u_parts)
         self.A_sparsity = A_sym.sparsity()
         A_nz = A_sym.nonzeros()
-        A_vals = ca.vertcat(*A_nz) if A_nz else ca.SX.zeros(0)
+        A_vals = ca.vertcat(*A_nz) if A_nz else ca.SX.zeros(0)  # type: ignore[call-overload]
         self.A_varies = bool(ca.depends_on(A_vals, R))
         self.r = np.zeros(n_r)
         outputs = {"q": q_sym, "l": l_sym, "u": u_sym, "A_nz": A_vals}
@@ -553,7 +584,7 @@ class _QpForm:
         if buffered:
             fun = ca.Function(f"qp_{name}", [R], [outputs[k] for k in buffered])
             self._buf, self._eval = fun.buffer()
-            self._buf.set_arg(0, memoryview(self.r))
+            self._buf.set_arg(0, memoryview(self.r))  # type: ignore[arg-type]
             for i, key in enumerate(buffered):
                 self._buf.set_res(i, memoryview(getattr(self, key)))
         rows_, cols_ = self.A_sparsity.get_triplet()
@@ -581,7 +612,7 @@ class _QpForm:
     def evaluate(self, r: np.ndarray) -> None:
         """Evaluate q, l, u and the nonzeros of A for a reduced parameter vector."""
         self.r[:] = r
-        if self._aff_J is not None:
+        if self._aff_J is not None and self._aff_c is not None:
             np.add(self._aff_J @ self.r, self._aff_c, out=self._aff_out)
         if self._buf is not None:
             self._eval()

@@ -9,6 +9,7 @@ CasADi's default 1e8 it stalls); CasADi's OSQP gets the sparse form.
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -28,12 +29,12 @@ class CasadiConicBackend:
 
     def __init__(self, qp: MpcQp, solver: SolverConfig) -> None:
         plugin = solver.backend.removeprefix("casadi-")
-        self.name = solver.backend
+        self.name: str = solver.backend
         self.qp = qp
         self.plugin = plugin
         self.form = f = qp.sparse if plugin == "osqp" else qp.dense
         s = solver.osqp
-        opts: dict[str, object] = {"error_on_fail": False}
+        opts: dict[str, Any] = {"error_on_fail": False}
         if plugin == "osqp":
             opts["osqp"] = {
                 "eps_abs": s.eps_abs,
@@ -91,7 +92,7 @@ class CasadiConicBackend:
         f = self.form
         f.evaluate(p)
         A = ca.DM(f.A_sparsity, f.A_nz) if f.A_varies else self._A
-        args = {
+        args: dict[str, Any] = {
             "h": self._H,
             "g": f.q,
             "a": A,
