@@ -283,7 +283,7 @@ class ObjectiveSpec(_Model):
         return list(self.minimize or self.pareto or {})
 
     @property
-    def directions(self) -> list[str]:
+    def directions(self) -> list[Literal["minimize", "maximize"]]:
         """Optuna study directions."""
         if self.pareto is not None:
             return list(self.pareto.values())
@@ -339,9 +339,9 @@ class SamplerSpec(_Model):
 
     kind: Literal["tpe", "random", "grid"] = "tpe"
     n_startup_trials: Annotated[int, Field(ge=0)] = Field(
-        10, description="tpe: random trials before the model is used"
+        default=10, description="tpe: random trials before the model is used"
     )
-    multivariate: bool = Field(True, description="tpe: model the parameters jointly")
+    multivariate: bool = Field(default=True, description="tpe: model the parameters jointly")
 
 
 def _sampler(value: Any) -> Any:
@@ -857,7 +857,7 @@ def fail_dead_trials(study: optuna.Study) -> list[int]:
     failed = []
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         worker = trial.user_attrs.get("worker")
-        if not _is_dead_local(worker):
+        if not isinstance(worker, dict) or not _is_dead_local(worker):
             continue
         try:
             storage.set_trial_user_attr(
@@ -1237,7 +1237,7 @@ def _figures(
     if len(names) == 1:
         targets = [(names[0], None)]
     else:
-        targets = [(n, (lambda t, i=i: t.values[i])) for i, n in enumerate(names)]
+        targets = [(n, _value_getter(i)) for i, n in enumerate(names)]
     complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
 
     def save(ax: Any, name: str) -> None:
@@ -1293,6 +1293,10 @@ def _figures(
     return files, notes
 
 
+def _value_getter(index: int) -> Callable[[Any], float]:
+    return lambda trial: float(trial.values[index])
+
+
 def _importance_evaluator(seed: int) -> Any:
     """The fANOVA evaluator with scikit-learn installed, else PED-ANOVA (needs no sklearn)."""
     from optuna import importance
@@ -1311,7 +1315,7 @@ def finalize(problem: TuneProblem, storage_url: str, out: Path, target: int) -> 
     try:
         study = _load(problem, storage)
         counts = count_trials(study)
-        directions = problem.spec.objective.directions
+        directions: list[str] = list(problem.spec.objective.directions)
         trials = _finished(study)
         best, feasible, front = _select_best(trials, directions)
         notes: list[str] = []
