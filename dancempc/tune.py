@@ -1059,7 +1059,7 @@ def _run_workers(
             storage.engine.dispose()
     codes = [p.exitcode for p in processes]
     if any(code != 0 for code in codes):
-        raise DanceMpcError(f"a tuning worker failed (exit codes {codes}); see its log above")
+        raise RuntimeError(f"a tuning worker failed (exit codes {codes}); see its log above")
 
 
 def _load(problem: TuneProblem, storage: optuna.storages.RDBStorage) -> optuna.Study:
