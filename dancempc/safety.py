@@ -290,7 +290,7 @@ class SafetySupervisor:
 
         # ---- 1. the command: fresh, stale, non-finite
         cmd = _as_vec3(cmd_world)
-        finite = cmd is not None and bool(np.all(np.isfinite(cmd)))
+        finite = cmd is not None and _finite(cmd)
         status_ok = str(status).strip().lower().replace(" ", "_") in OK_STATUSES
         fresh = finite and status_ok and not fallback
         if not finite:
@@ -316,7 +316,7 @@ class SafetySupervisor:
 
         # ---- 2. force limits on the estimated planar force
         force = _as_vec3(force_body)
-        force_ok = force is not None and bool(np.all(np.isfinite(force)))
+        force_ok = force is not None and _finite(force)
         f_planar = float(math.hypot(force[0], force[1])) if force_ok and force is not None else 0.0
         qs_limit = cfg.quasi_static_fraction * cfg.quasi_static_force_n
         self._over_ticks = self._over_ticks + 1 if f_planar > qs_limit else 0
@@ -350,17 +350,13 @@ class SafetySupervisor:
         if not force_ok:
             signs.append("non-finite force estimate")
         if bias_radps is not None:
-            bias = np.asarray(bias_radps, dtype=float)
-            if bias.size and not (
-                np.all(np.isfinite(bias)) and float(np.max(np.abs(bias))) <= cfg.max_gyro_bias_radps
-            ):
-                signs.append(f"gyro bias estimate {np.array2string(bias, precision=3)} rad/s")
+            bias = _peak_abs(bias_radps)
+            if not bias <= cfg.max_gyro_bias_radps:  # also catches NaN
+                signs.append(f"gyro bias estimate |{bias:.3g}| rad/s")
         if torso_rad is not None:
-            tilt = np.asarray(torso_rad, dtype=float)
-            if tilt.size and not (
-                np.all(np.isfinite(tilt)) and float(np.max(np.abs(tilt))) <= cfg.max_tilt_rad
-            ):
-                signs.append(f"torso angle estimate {np.array2string(tilt, precision=3)} rad")
+            tilt = _peak_abs(torso_rad)
+            if not tilt <= cfg.max_tilt_rad:  # also catches NaN
+                signs.append(f"torso angle estimate |{tilt:.3g}| rad")
         if signs:
             self._fault_last_sign_s = t
         fault_active = (
@@ -410,9 +406,7 @@ class SafetySupervisor:
                 for reason, detail in self._latch.details.items():
                     details.setdefault(reason, detail)
             wheel = self._brake()
-            if float(np.max(np.abs(self._wheel_prev), initial=0.0)) > float(
-                np.max(np.abs(wheel), initial=0.0)
-            ):
+            if _peak_abs(self._wheel_prev) > _peak_abs(wheel):
                 reasons.add("wheel_accel")
             mode = "stop"
             if self._previous_mode != "stop":
@@ -439,7 +433,7 @@ class SafetySupervisor:
             wheel = self._limit_wheels(j_world @ target, reasons)
             mode = "reduced" if reduced else "normal"
         cmd_out = rotation_world_to_body(theta).T @ (self._pinv @ wheel)
-        if not np.all(np.isfinite(cmd_out)):  # cannot happen: every input was checked
+        if not _finite(cmd_out):  # cannot happen: every input was checked
             wheel = self._brake()
             cmd_out = rotation_world_to_body(theta).T @ (self._pinv @ wheel)
         self._wheel_prev = wheel
@@ -461,7 +455,7 @@ class SafetySupervisor:
     def _brake(self) -> np.ndarray:
         """The last wheel speeds scaled down by the acceleration limit (direction kept)."""
         prev = self._wheel_prev
-        peak = float(np.max(np.abs(prev), initial=0.0))
+        peak = _peak_abs(prev)
         if peak <= self._a_step:
             return np.zeros_like(prev)
         return prev * (1.0 - self._a_step / peak)
@@ -480,12 +474,12 @@ class SafetySupervisor:
         return cmd * scale if scale < 1.0 else cmd
 
     def _limit_wheels(self, wheel: np.ndarray, reasons: set[str]) -> np.ndarray:
-        peak = float(np.max(np.abs(wheel), initial=0.0))
+        peak = _peak_abs(wheel)
         if peak > self._w_max:
             wheel = wheel * (self._w_max / peak)
             reasons.add("wheel_speed")
         delta = wheel - self._wheel_prev
-        peak = float(np.max(np.abs(delta), initial=0.0))
+        peak = _peak_abs(delta)
         if peak > self._a_step:
             wheel = self._wheel_prev + delta * (self._a_step / peak)
             reasons.add("wheel_accel")
@@ -501,6 +495,23 @@ class SafetySupervisor:
             ) else logging.INFO
             log.log(level, "safety: %s at t=%.2f s%s", reason, t, f": {detail}" if detail else "")
         self._previous_reasons = frozenset(reasons)
+
+
+def _finite(values: np.ndarray) -> bool:
+    return all(map(math.isfinite, values.tolist()))
+
+
+def _peak_abs(values: Any) -> float:
+    """max |x| of a vector (0 if empty; NaN if any entry is not finite or unreadable)."""
+    try:
+        items = np.asarray(values, dtype=float).reshape(-1).tolist()
+    except (TypeError, ValueError):
+        return math.nan
+    if not items:
+        return 0.0
+    if not all(map(math.isfinite, items)):
+        return math.nan
+    return max(map(abs, items))
 
 
 def _as_vec3(value: Any) -> np.ndarray | None:
