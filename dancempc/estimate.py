@@ -103,7 +103,7 @@ def load_estimator_config(path: str | Path | None) -> EstimatorConfig:
         Naming the bad key, as :func:`dancempc.config.load` does.
     """
     if path is None:
-        return EstimatorConfig()
+        return EstimatorConfig.model_validate({})
     from pydantic import ValidationError
 
     from dancempc import config as cfg
@@ -180,7 +180,7 @@ def run_estimate(
         name = name.removesuffix(suffix)
     out = Path(out_path) if out_path is not None else Path.cwd() / f"{name}.angles.csv"
     out.parent.mkdir(parents=True, exist_ok=True)
-    counts = dict.fromkeys([f.name for f in EstimateFlag if f.value], 0)
+    counts = dict.fromkeys([str(f.name) for f in EstimateFlag if f.value], 0)
     keep = _Decimator(_FIGURE_POINTS)
     n_total = 0
     estimate_s = 0.0
@@ -195,7 +195,7 @@ def run_estimate(
                 _write_rows(handle, chunk.t_s, angles, flags)
                 for flag in EstimateFlag:
                     if flag.value:
-                        counts[flag.name or str(flag.value)] += int(
+                        counts[str(flag.name)] += int(
                             np.count_nonzero(flags & flag.value)
                         )
                 keep.add(chunk.t_s, angles, flags)
@@ -384,8 +384,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         return 2
     columns = CsvColumns(
         t=args.time_column,
-        gyro=gyro_cols,  # type: ignore[arg-type]
-        acc=acc_cols,  # type: ignore[arg-type]
+        gyro=gyro_cols,
+        acc=acc_cols,
         time_unit=args.time_unit,
         gyro_unit=args.gyro_unit,
         acc_unit=args.acc_unit,
