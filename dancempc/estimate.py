@@ -68,6 +68,8 @@ class EstimateResult:
         Time spent in the estimator [s] (excluding reading and writing).
     total_s
         Wall time of the whole run [s].
+    estimator
+        Which estimator ran.
     """
 
     out_path: Path
@@ -76,6 +78,7 @@ class EstimateResult:
     flag_counts: dict[str, int] = field(default_factory=dict)
     estimate_s: float = 0.0
     total_s: float = 0.0
+    estimator: str = "paper"
 
     @property
     def samples_per_s(self) -> float:
@@ -127,7 +130,7 @@ def load_estimator_config(path: str | Path | None) -> EstimatorConfig:
 
 def run_estimate(
     log_path: str | Path,
-    estimator: EstimatorKind = "paper",
+    estimator: EstimatorKind | None = None,
     config_path: str | Path | None = None,
     out_path: str | Path | None = None,
     *,
@@ -144,7 +147,7 @@ def run_estimate(
     log_path
         CSV or BROAD HDF5 log.
     estimator
-        ``"paper"`` or ``"robust"``.
+        ``"paper"`` or ``"robust"``; default: the configuration's ``kind`` (``"paper"``).
     config_path
         YAML with the estimator settings (an experiment file or an ``estimator`` section).
     out_path
@@ -174,7 +177,8 @@ def run_estimate(
     settings = config if config is not None else load_estimator_config(config_path)
     log = open_log(log_path, columns)
     period = log.nominal_period_s() if dt_s is None else float(dt_s)
-    est = make_estimator(estimator, settings, period)
+    kind: EstimatorKind = estimator if estimator is not None else settings.kind
+    est = make_estimator(kind, settings, period)
     name = Path(log_path).name
     for suffix in (".gz", ".csv", ".hdf5", ".h5"):
         name = name.removesuffix(suffix)
@@ -195,9 +199,7 @@ def run_estimate(
                 _write_rows(handle, chunk.t_s, angles, flags)
                 for flag in EstimateFlag:
                     if flag.value:
-                        counts[str(flag.name)] += int(
-                            np.count_nonzero(flags & flag.value)
-                        )
+                        counts[str(flag.name)] += int(np.count_nonzero(flags & flag.value))
                 keep.add(chunk.t_s, angles, flags)
                 n_total += len(chunk)
         os.replace(tmp_name, out)
@@ -207,7 +209,7 @@ def run_estimate(
     figure_path = None
     if figure:
         figure_path = out.with_suffix(".png")
-        _figure(figure_path, keep, f"{Path(log_path).name}: {estimator} estimator")
+        _figure(figure_path, keep, f"{Path(log_path).name}: {kind} estimator")
     logger.info("estimated %d samples of %s in %.3f s", n_total, log_path, estimate_s)
     return EstimateResult(
         out, figure_path, n_total, counts, estimate_s, time.perf_counter() - start
@@ -350,7 +352,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "t_s, roll_rad, pitch_rad, twist_rad, flags as CSV and a PNG figure.",
     )
     p.add_argument("log", help="CSV (header with t_s, gyr_x.., acc_x..) or BROAD .hdf5 log")
-    p.add_argument("--estimator", choices=["paper", "robust"], default="paper")
+    p.add_argument(
+        "--estimator",
+        choices=["paper", "robust"],
+        default=None,
+        help="default: the config's estimator.kind (paper)",
+    )
     p.add_argument("--config", default=None, help="YAML: an experiment or an estimator section")
     p.add_argument("--out", default=None, help="angles CSV (default <log>.angles.csv here)")
     p.add_argument("--no-figure", action="store_true", help="do not write the PNG figure")
@@ -410,7 +417,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         return 2
     flagged = ", ".join(f"{k.lower()} {v}" for k, v in result.flag_counts.items() if v) or "none"
     print(
-        f"{result.n_samples} samples, {args.estimator} estimator, "
+        f"{result.n_samples} samples, {result.estimator} estimator, "
         f"{result.samples_per_s:,.0f} samples/s (estimator), {result.total_s:.2f} s total"
     )
     print(f"flagged samples: {flagged}")
