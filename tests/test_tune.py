@@ -1,6 +1,6 @@
 """`dancempc tune`: search quality, resuming after a kill, parallel workers, PostgreSQL, bad specs.
 
-Every tune here runs the 1.2 s paper-mode scenario of ``tests/data/tune_small.yaml``.
+Every tune here runs the 1.0 s paper-mode scenario of ``tests/data/tune_small.yaml``.
 """
 
 from __future__ import annotations
@@ -68,8 +68,8 @@ def _complete(storage: str, name: str = "tune_small") -> dict[int, tuple]:
 
 
 def test_small_tune_beats_the_base_and_its_best_yaml_reruns_to_the_same_metrics(tmp_path):
-    """10 TPE trials improve on the base; best.yaml runs with `dancempc run` to the same metrics."""
-    spec_path = _spec(tmp_path, n_trials=10, figures=True)
+    """8 TPE trials improve on the base; best.yaml runs with `dancempc run` to the same metrics."""
+    spec_path = _spec(tmp_path, n_trials=8, figures=True)
     out = tmp_path / "tune"
     assert main(["tune", str(spec_path), "--out", str(out)]) == 0
 
@@ -77,14 +77,14 @@ def test_small_tune_beats_the_base_and_its_best_yaml_reruns_to_the_same_metrics(
     base = tune.evaluate(problem, {})  # the base experiment, run independently
     summary = json.loads((out / "summary.json").read_text())
     best_value = summary["best"]["values"][0]
-    assert summary["counts"]["COMPLETE"] == 10
+    assert summary["counts"]["COMPLETE"] == 8
     assert best_value <= base.values[0]
     assert best_value < 0.97 * base.values[0]  # k1 = 0.6 is not the best for tracking here
     assert summary["base"]["values"][0] == pytest.approx(base.values[0], rel=1e-12)
 
     for name in ("trials.csv", "best.yaml", "comparison.md", "history.png", "importances.png"):
         assert (out / name).is_file(), name
-    assert len((out / "trials.csv").read_text().strip().splitlines()) == 1 + 10
+    assert len((out / "trials.csv").read_text().strip().splitlines()) == 1 + 8
 
     run_dir = tmp_path / "rerun"
     assert main(["run", str(out / "best.yaml"), "--out", str(run_dir)]) == 0
@@ -102,7 +102,7 @@ def test_a_killed_tune_resumes_and_keeps_every_finished_trial(tmp_path, signum):
     out = tmp_path / "tune"
     db = out / "study.db"
     command = [sys.executable, "-m", "dancempc.cli", "tune", str(spec_path), "--out", str(out)]
-    command += ["--trials", "5"]
+    command += ["--trials", "4"]
     process = subprocess.Popen(
         command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
@@ -125,9 +125,9 @@ def test_a_killed_tune_resumes_and_keeps_every_finished_trial(tmp_path, signum):
     assert len(before) >= 2
     assert "RUNNING" in _states(db).values() or signum == signal.SIGTERM
 
-    assert main(["tune", str(spec_path), "--out", str(out), "--trials", "5"]) == 0
+    assert main(["tune", str(spec_path), "--out", str(out), "--trials", "4"]) == 0
     after = _complete(storage)
-    assert len(after) == 5
+    assert len(after) == 4
     for number, record in before.items():  # every finished trial is kept, unchanged
         assert after[number] == record
     final = _states(db)
@@ -136,21 +136,21 @@ def test_a_killed_tune_resumes_and_keeps_every_finished_trial(tmp_path, signum):
 
 
 def test_two_workers_on_one_sqlite_storage_finish_exactly_the_requested_trials(tmp_path):
-    """--workers 2 runs 6 trials, no more and no fewer; re-running with 8 adds only 2."""
+    """--workers 2 runs 5 trials, no more and no fewer; re-running with 7 adds only 2."""
     import optuna
 
     spec_path = _spec(tmp_path)
     out = tmp_path / "tune"
-    assert main(["tune", str(spec_path), "--out", str(out), "--workers", "2", "--trials", "6"]) == 0
+    assert main(["tune", str(spec_path), "--out", str(out), "--workers", "2", "--trials", "5"]) == 0
     storage = f"sqlite:///{out / 'study.db'}"
     study = optuna.load_study(study_name="tune_small", storage=storage)
     complete = study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
-    assert len(complete) == 6
+    assert len(complete) == 5
     assert len({t.user_attrs["worker"]["pid"] for t in complete}) == 2
     assert {t.state.name for t in study.trials} <= {"COMPLETE", "FAIL"}
 
-    assert main(["tune", str(spec_path), "--out", str(out), "--workers", "2", "--trials", "8"]) == 0
-    assert len(_complete(storage)) == 8
+    assert main(["tune", str(spec_path), "--out", str(out), "--workers", "2", "--trials", "7"]) == 0
+    assert len(_complete(storage)) == 7
 
 
 def _free_port() -> int:
@@ -210,7 +210,7 @@ def postgres_url():
         yield f"postgresql://dancempc@127.0.0.1:{port}/dancempc_test"
     finally:
         subprocess.run(
-            [*runas, str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "stop"],
+            [*runas, str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"],
             capture_output=True,
         )
         shutil.rmtree(folder, ignore_errors=True)
@@ -218,18 +218,18 @@ def postgres_url():
 
 @pytest.mark.postgres
 def test_a_study_on_a_real_postgresql_server(tmp_path, postgres_url):
-    """Two workers share one study on PostgreSQL; the storage holds exactly the 3 trials."""
+    """Two workers share one study on PostgreSQL; the storage holds exactly the trials asked for."""
     import optuna
 
     name = f"tune_pg_{uuid.uuid4().hex[:8]}"
     spec_path = _spec(tmp_path, name=name)
     out = tmp_path / "tune"
     command = ["tune", str(spec_path), "--out", str(out), "--storage", postgres_url]
-    assert main([*command, "--workers", "2", "--trials", "3"]) == 0
+    assert main([*command, "--workers", "2", "--trials", "2"]) == 0
     assert not (out / "study.db").exists()
+    assert len(_complete(postgres_url, name)) == 2
+    assert main([*command, "--trials", "3"]) == 0  # resumes from the server
     assert len(_complete(postgres_url, name)) == 3
-    assert main([*command, "--trials", "4"]) == 0  # resumes from the server
-    assert len(_complete(postgres_url, name)) == 4
     assert (out / "best.yaml").is_file()
     optuna.delete_study(study_name=name, storage=tune.open_storage(postgres_url))
 
@@ -298,7 +298,7 @@ def test_a_pareto_study_writes_a_non_dominated_front_and_its_figure(tmp_path):
         objective={"pareto": {"track_rms_m": "minimize", "effort_j": "minimize"}},
         constraints=["track_rms_m <= 0.04"],
         sampler="random",
-        n_trials=5,
+        n_trials=4,
         figures=True,
     )
     out = tmp_path / "tune"

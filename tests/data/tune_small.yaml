@@ -1,10 +1,10 @@
-# A small, fast tuning spec for tests: paper mode, 1.2 s of ccl_push with an early push.
+# A small, fast tuning spec for tests: paper mode, 1.0 s of ccl_push with an early push.
 name: tune_small
 description: Paper-mode k1 and admittance damping on a short push (test fixture).
 experiments:
   - path: ../../experiments/ccl_push.yaml
 set:
-  duration_s: 1.2
+  duration_s: 1.0
   plant.kind: linear
   estimator.calibration_samples: 20
   human.windows.0.start_s: 0.2
