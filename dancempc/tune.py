@@ -883,6 +883,9 @@ class _Interrupted(KeyboardInterrupt):
 
 
 def _raise_interrupted(signum: int, frame: Any) -> None:
+    """Raise once; later SIGTERM/SIGINT are ignored so the clean-up (fail, re-enqueue) finishes."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     raise _Interrupted(f"signal {signum}")
 
 
@@ -1538,10 +1541,12 @@ def add_parser(subparsers: Any) -> None:
 @contextlib.contextmanager
 def _sigterm_interrupts() -> Iterator[None]:
     previous = signal.signal(signal.SIGTERM, _raise_interrupted)
+    previous_int = signal.signal(signal.SIGINT, _raise_interrupted)
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
@@ -1571,7 +1576,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
             "run the same command again to resume",
             file=sys.stderr,
         )
-        return 143 if isinstance(error, _Interrupted) else 130
+        return 143 if "signal 15" in str(error) else 130
     finally:
         if "bar" in bar:
             bar["bar"].close()
