@@ -1,4 +1,4 @@
-"""Fault injection driven by the config: sensor faults around the IMU, solver faults in the corrector.
+"""Fault injection driven by the config: sensor faults around the IMU, solver faults in a corrector.
 
 Sensor faults (``imu.fault_*``) wrap the plant's IMU model after calibration (so start-up still
 works) and use music time (``t = 0`` at the start of the routine):
@@ -210,8 +210,9 @@ class FaultyCorrector:
     of its own, so the safety supervisor is the only line of defence.
     """
 
-    def __init__(self, inner: Corrector, fault: CorrectorFaultConfig, dt_s: float,
-                 time_budget_s: float) -> None:
+    def __init__(
+        self, inner: Corrector, fault: CorrectorFaultConfig, dt_s: float, time_budget_s: float
+    ) -> None:
         self.inner = inner
         self.fault = fault
         self.dt_s = float(dt_s)
@@ -239,11 +240,16 @@ class FaultyCorrector:
             return out
         kind = self.fault.status
         if kind in ("primal_infeasible", "dual_infeasible", "nonfinite"):
-            return replace(out, cmd=np.full(3, np.nan),
-                           status="solved" if kind == "nonfinite" else kind)
+            return replace(
+                out, cmd=np.full(3, np.nan), status="solved" if kind == "nonfinite" else kind
+            )
         if kind == "late":
-            return replace(out, cmd=self._last_cmd.copy(), fallback="previous_command",
-                           solve_time_s=self.time_budget_s + self.fault.late_by_s)
+            return replace(
+                out,
+                cmd=self._last_cmd.copy(),
+                fallback="previous_command",
+                solve_time_s=self.time_budget_s + self.fault.late_by_s,
+            )
         return replace(out, status=kind)
 
 

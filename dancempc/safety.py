@@ -22,9 +22,9 @@ with their sources there and in ``docs/safety.md``):
 3. **Estimator health.** Signs of a fault: the filter not finite / not positive definite, a
    covariance reset or a saturated sample in the tick, no usable (finite, unsaturated) sample for
    ``sample_timeout_s``, a non-finite force estimate, an implausible gyro bias estimate
-   (``> max_gyro_bias_radps``) or torso angle estimate (``> max_tilt_rad``). A fault stays active ``fault_hold_s`` after its last sign; while
-   active the speed is reduced, and a fault active for ``fault_stop_s`` stops the robot (latched
-   like a force stop).
+   (``> max_gyro_bias_radps``) or torso angle estimate (``> max_tilt_rad``). A fault stays
+   active ``fault_hold_s`` after its last sign; while active the speed is reduced, and a fault
+   active for ``fault_stop_s`` stops the robot (latched like a force stop).
 4. **Speed limits.** Reduced speed (``reduced_speed_mps``, ``reduced_yaw_rate_radps``) for
    ``startup_reduced_s`` after the start, ``reduced_after_stop_s`` after a stop ends, and while a
    fault is active; otherwise the normal body limits. The whole twist is scaled, so the path's
@@ -324,15 +324,26 @@ class SafetySupervisor:
         self._f_prev = f_planar
         predicted = f_planar + max(rate, 0.0) * cfg.transient_lookahead_s
         if f_planar > cfg.transient_force_n:
-            self._trip("force_transient", t, f"estimated force {f_planar:.1f} N > "
-                       f"{cfg.transient_force_n:.1f} N")
+            self._trip(
+                "force_transient",
+                t,
+                f"estimated force {f_planar:.1f} N > {cfg.transient_force_n:.1f} N",
+            )
         elif predicted > cfg.transient_force_n:
-            self._trip("force_transient", t, f"estimated force {f_planar:.1f} N rising at "
-                       f"{rate:.0f} N/s: {predicted:.1f} N > {cfg.transient_force_n:.1f} N within "
-                       f"{cfg.transient_lookahead_s:.2f} s")
+            self._trip(
+                "force_transient",
+                t,
+                f"estimated force {f_planar:.1f} N rising at "
+                f"{rate:.0f} N/s: {predicted:.1f} N > {cfg.transient_force_n:.1f} N within "
+                f"{cfg.transient_lookahead_s:.2f} s",
+            )
         elif self._over_ticks > self._qs_ticks:
-            self._trip("force_quasi_static", t, f"estimated force {f_planar:.1f} N > "
-                       f"{qs_limit:.1f} N for {self._over_ticks * dt:.2f} s")
+            self._trip(
+                "force_quasi_static",
+                t,
+                f"estimated force {f_planar:.1f} N > "
+                f"{qs_limit:.1f} N for {self._over_ticks * dt:.2f} s",
+            )
 
         # ---- 3. estimator health
         h = self._health
@@ -369,8 +380,12 @@ class SafetySupervisor:
             if signs:
                 details["estimator_fault"] = "; ".join(signs)
             if t - self._fault_since_s >= cfg.fault_stop_s - 1e-12:
-                self._trip("estimator_stop", t, f"estimator fault for "
-                           f"{t - self._fault_since_s:.2f} s ({'; '.join(signs) or 'held'})")
+                self._trip(
+                    "estimator_stop",
+                    t,
+                    f"estimator fault for "
+                    f"{t - self._fault_since_s:.2f} s ({'; '.join(signs) or 'held'})",
+                )
         else:
             self._fault_since_s = None
 
@@ -490,9 +505,11 @@ class SafetySupervisor:
         for reason in _ordered(new):
             detail = details.get(reason, "")
             self.events.append(SafetyEvent(t_s=t, reason=reason, detail=detail))
-            level = logging.WARNING if reason in STOP_REASONS or reason in (
-                "estimator_fault", "nonfinite_command"
-            ) else logging.INFO
+            level = (
+                logging.WARNING
+                if reason in STOP_REASONS or reason in ("estimator_fault", "nonfinite_command")
+                else logging.INFO
+            )
             log.log(level, "safety: %s at t=%.2f s%s", reason, t, f": {detail}" if detail else "")
         self._previous_reasons = frozenset(reasons)
 
@@ -502,7 +519,7 @@ def _finite(values: np.ndarray) -> bool:
 
 
 def _peak_abs(values: Any) -> float:
-    """max |x| of a vector (0 if empty; NaN if any entry is not finite or unreadable)."""
+    """Largest |x| of a vector (0 if empty; NaN if any entry is not finite or unreadable)."""
     try:
         items = np.asarray(values, dtype=float).reshape(-1).tolist()
     except (TypeError, ValueError):

@@ -63,6 +63,7 @@ COLUMNS: tuple[str, ...] = (
     "safety_state",
 )  # fmt: skip
 """Columns of ``timeseries.csv``; the suffix of each name is its unit."""
+_STRING_COLUMNS = ("solver_status", "fallback", "safety_state")
 
 
 @dataclass
@@ -274,7 +275,7 @@ def run(
             progress(k + 1, n_ticks)
 
     arrays = {
-        name: np.asarray(values, dtype=object if name in ("solver_status", "fallback", "safety_state") else float)
+        name: np.asarray(values, dtype=object if name in _STRING_COLUMNS else float)
         for name, values in data.items()
     }
     # Eq. (15): waypoint i shifted by the deviation accumulated before it is reached.

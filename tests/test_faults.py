@@ -46,8 +46,9 @@ def wheel_commands(run: Any) -> np.ndarray:
     """(n, n_wheels) wheel speeds the drive was commanded at each tick [rad/s]."""
     drive = Drive(run.config.drive)
     cmd = np.column_stack([run["vx_cmd_mps"], run["vy_cmd_mps"], run["omega_cmd_radps"]])
-    return np.array([drive.jacobian_world(th) @ c for th, c in zip(run["theta_rad"], cmd,
-                                                                    strict=True)])
+    return np.array(
+        [drive.jacobian_world(th) @ c for th, c in zip(run["theta_rad"], cmd, strict=True)]
+    )
 
 
 def modes_and_reasons(run: Any) -> tuple[list[str], list[set[str]]]:
@@ -150,8 +151,8 @@ def check_shove_stop(run: Any, within_s: float) -> None:
     assert k_stop <= k_over
     n = int(round(within_s / dt))
     wheel = wheel_commands(run)
-    assert np.all(wheel[k_stop + n :][: 20] == 0.0)  # zero command 0.2 s after the stop ...
-    assert np.all(wheel[k_over + n :][: 20] == 0.0)  # ... and 0.2 s after 280 N was passed
+    assert np.all(wheel[k_stop + n :][:20] == 0.0)  # zero command 0.2 s after the stop ...
+    assert np.all(wheel[k_over + n :][:20] == 0.0)  # ... and 0.2 s after 280 N was passed
     speed = np.hypot(run["vx_mps"], run["vy_mps"])
     assert speed[k_over + n] < 0.01  # measured base speed: at rest (motor lag included)
 
@@ -191,8 +192,14 @@ def test_fault_scenario(path, mode, tmp_path):
 def test_every_osqp_failure_status_has_a_scenario():
     """primal/dual infeasible, max_iter, time_limit, non-finite result and a late solve."""
     statuses = {cfg.load(p).safety.inject.status for p in FAULTS if cfg.load(p).safety.inject}
-    assert statuses == {"primal_infeasible", "dual_infeasible", "max_iter", "time_limit",
-                        "nonfinite", "late"}
+    assert statuses == {
+        "primal_infeasible",
+        "dual_infeasible",
+        "max_iter",
+        "time_limit",
+        "nonfinite",
+        "late",
+    }
 
 
 # ------------------------------------------------------------------------- interrupted runs
@@ -215,7 +222,10 @@ def _interrupt(tmp_path: Path, sig: int, when: str) -> tuple[int, Path]:
     env = {**os.environ, "MPLBACKEND": "Agg"}
     proc = subprocess.Popen(
         [sys.executable, "-m", "dancempc.cli", "run", str(scenario), "--out", str(out)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env, cwd=tmp_path,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        env=env,
+        cwd=tmp_path,
     )
     progressed = threading.Event()
 
@@ -243,7 +253,8 @@ def _interrupt(tmp_path: Path, sig: int, when: str) -> tuple[int, Path]:
 
 
 @pytest.mark.parametrize(
-    ("sig", "when"), [(signal.SIGINT, "simulating"), (signal.SIGTERM, "writing")],
+    ("sig", "when"),
+    [(signal.SIGINT, "simulating"), (signal.SIGTERM, "writing")],
     ids=["SIGINT-simulating", "SIGTERM-writing"],
 )
 def test_an_interrupted_run_leaves_a_complete_directory_or_none(tmp_path, sig, when):
@@ -253,8 +264,7 @@ def test_an_interrupted_run_leaves_a_complete_directory_or_none(tmp_path, sig, w
     assert code in (128 + sig, 0), code
     if out.exists():
         assert (out / ".complete").is_file()
-        assert {"config.yaml", "timeseries.csv", "metrics.json"} <= {p.name for p in
-                                                                     out.iterdir()}
+        assert {"config.yaml", "timeseries.csv", "metrics.json"} <= {p.name for p in out.iterdir()}
     else:
         assert code == 128 + sig
     leftovers = [p for p in out.parent.iterdir() if p.name != "run"] if out.parent.exists() else []

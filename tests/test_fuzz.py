@@ -53,12 +53,25 @@ def experiments(draw: Any) -> cfg.ExperimentConfig:
     imu_rate = control * draw(st.sampled_from([1, 2]))
     plant_rate = imu_rate * draw(st.sampled_from([1, 2]))  # low rates: 10,000 ticks stay fast
     mode = draw(st.sampled_from(["paper"] * 5 + ["mpc"]))
-    inject = draw(st.none() | st.fixed_dictionaries({
-        "status": st.sampled_from(["primal_infeasible", "dual_infeasible", "max_iter",
-                                   "time_limit", "nonfinite", "late"]),
-        "start_s": floats(0.0, 4.0),
-        "duration_s": floats(0.01, 2.0),
-    }))
+    inject = draw(
+        st.none()
+        | st.fixed_dictionaries(
+            {
+                "status": st.sampled_from(
+                    [
+                        "primal_infeasible",
+                        "dual_infeasible",
+                        "max_iter",
+                        "time_limit",
+                        "nonfinite",
+                        "late",
+                    ]
+                ),
+                "start_s": floats(0.0, 4.0),
+                "duration_s": floats(0.01, 2.0),
+            }
+        )
+    )
     data = {
         "name": "fuzz",
         "seed": draw(st.integers(0, 2**31 - 1)),
@@ -89,8 +102,12 @@ def experiments(draw: Any) -> cfg.ExperimentConfig:
         "estimator": {"calibration_samples": 20},
         "intent": {"force_map": {"force_max_n": draw(floats(10.0, 2000.0))}},
         "reference": {
-            "routine": [{"step": draw(st.sampled_from(["CCL", "CCR"])),
-                         "duration_s": draw(floats(2.0, 8.0))}],
+            "routine": [
+                {
+                    "step": draw(st.sampled_from(["CCL", "CCR"])),
+                    "duration_s": draw(floats(2.0, 8.0)),
+                }
+            ],
         },
         "human": {"windows": draw(st.lists(windows(), max_size=4))},
         "corrector": {"mode": mode, "mpc": {"horizon": 5}},
@@ -121,8 +138,9 @@ def drive_commands_ok(run: Any) -> None:
     dt = run.config.dt_s
     cmd = np.column_stack([run["vx_cmd_mps"], run["vy_cmd_mps"], run["omega_cmd_radps"]])
     assert np.all(np.isfinite(cmd)), "a non-finite command reached the drive"
-    wheel = np.array([drive.jacobian_world(th) @ c
-                      for th, c in zip(run["theta_rad"], cmd, strict=True)])
+    wheel = np.array(
+        [drive.jacobian_world(th) @ c for th, c in zip(run["theta_rad"], cmd, strict=True)]
+    )
     assert np.all(np.isfinite(wheel))
     assert np.max(np.abs(wheel)) <= drive.wheel_speed_limit_radps * (1 + TOL)
     delta = np.diff(np.vstack([np.zeros(drive.n_wheels), wheel]), axis=0)
@@ -131,8 +149,13 @@ def drive_commands_ok(run: Any) -> None:
     assert np.max(run["wheel_accel_ratio_max"]) <= 1 + TOL
 
 
-@settings(max_examples=LOOP_EXAMPLES, deadline=None, derandomize=True, database=None,
-          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(
+    max_examples=LOOP_EXAMPLES,
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 @given(experiments())
 def test_whole_loop_fuzz(config):
     """Random config, sensor faults, forces and solver faults: every drive command is finite

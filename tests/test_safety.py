@@ -76,8 +76,9 @@ def test_startup_is_at_reduced_speed():
 @pytest.mark.parametrize("kind", ["omni3", "mecanum4", "differential"])
 def test_wheel_speed_limit_scales_the_whole_vector(kind):
     """A command beyond the wheel speed limit is scaled as a whole: its direction is kept."""
-    sup, drive = make(kind, speed_limit_mps=100.0, yaw_rate_limit_radps=100.0,
-                      startup_reduced_s=0.0)
+    sup, drive = make(
+        kind, speed_limit_mps=100.0, yaw_rate_limit_radps=100.0, startup_reduced_s=0.0
+    )
     cmd = np.array([3.0, 0.0 if kind == "differential" else -2.0, 4.0])
     wheel_prev = np.zeros(drive.n_wheels)
     decision = None
@@ -90,8 +91,9 @@ def test_wheel_speed_limit_scales_the_whole_vector(kind):
     wanted = drive.jacobian_world(0.4) @ cmd
     got = decision.wheel_cmd_radps
     assert float(np.max(np.abs(got))) == pytest.approx(drive.wheel_speed_limit_radps, rel=1e-6)
-    np.testing.assert_allclose(got / np.linalg.norm(got), wanted / np.linalg.norm(wanted),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        got / np.linalg.norm(got), wanted / np.linalg.norm(wanted), atol=1e-9
+    )
     assert "wheel_speed" in decision.reasons
 
 
@@ -141,8 +143,9 @@ def test_solver_failure_bounded_at_once_then_max_deceleration_after_three_ticks(
             expected = max(float(np.max(np.abs(prev))) - a_step, 0.0)
             assert float(np.max(np.abs(wheel))) == pytest.approx(expected, abs=1e-9)
             if expected > 0.0:
-                np.testing.assert_allclose(wheel / np.max(np.abs(wheel)),
-                                           prev / np.max(np.abs(prev)), atol=1e-9)
+                np.testing.assert_allclose(
+                    wheel / np.max(np.abs(wheel)), prev / np.max(np.abs(prev)), atol=1e-9
+                )
         prev = wheel
     assert np.all(prev == 0.0)
     assert sup.stops == 1
@@ -152,8 +155,9 @@ def test_the_corrector_fallback_command_is_used_while_it_lasts():
     """A finite fallback command (the MPC's shifted plan) drives, bounded, for 3 ticks."""
     sup, _ = make()
     t = ramp_to(sup, np.array([0.2, 0.0, 0.0]), 0.0, 40)
-    decision = tick(sup, t, 0.0, np.array([0.19, 0.0, 0.0]), status="solved",
-                        fallback="shifted_plan")
+    decision = tick(
+        sup, t, 0.0, np.array([0.19, 0.0, 0.0]), status="solved", fallback="shifted_plan"
+    )
     np.testing.assert_allclose(decision.cmd_world, [0.19, 0.0, 0.0], atol=1e-12)
     assert "stale_command" in decision.reasons and decision.mode == "normal"
 
@@ -171,7 +175,7 @@ def test_fresh_commands_after_a_brake_resume_at_reduced_speed():
     """When fresh commands return after a brake, the speed is reduced for reduced_after_stop_s."""
     sup, _ = make()
     t = ramp_to(sup, np.array([0.2, 0.0, 0.0]), 0.0, 40)
-    for k in range(10):
+    for _ in range(10):
         tick(sup, t, 0.0, np.full(3, np.nan), status="max_iter")
         t += DT
     decision = tick(sup, t, 0.0, np.array([0.6, 0.0, 0.0]))
@@ -284,9 +288,12 @@ def test_implausible_bias_or_tilt_is_a_fault():
     assert "estimator_fault" in sup2.step(0.0, 0.0, cmd, torso_rad=[0.0, 0.4, 0.0]).reasons
     sup3, _ = make()
     sup3.observe_sample(0)
-    assert "estimator_fault" not in sup3.step(
-        0.0, 0.0, cmd, bias_radps=[0.01, -0.01], torso_rad=[0.01, 0.1, -0.05]
-    ).reasons
+    assert (
+        "estimator_fault"
+        not in sup3.step(
+            0.0, 0.0, cmd, bias_radps=[0.01, -0.01], torso_rad=[0.01, 0.1, -0.05]
+        ).reasons
+    )
 
 
 def test_each_intervention_is_logged_once_with_its_reason(caplog):
@@ -312,10 +319,20 @@ def test_disabled_supervisor_passes_commands_through():
 def test_state_strings_and_counts():
     """safety_state parses into mode and reasons; stops and interventions count episodes."""
     assert parse_state("stop:force_transient+wheel_accel") == (
-        "stop", ("force_transient", "wheel_accel"))
+        "stop",
+        ("force_transient", "wheel_accel"),
+    )
     assert parse_state("normal") == ("normal", ())
-    states = ["reduced:startup", "normal", "normal:wheel_accel", "normal:wheel_accel",
-              "stop:watchdog", "stop:watchdog", "reduced:after_stop", "stop:solver_fault"]
+    states = [
+        "reduced:startup",
+        "normal",
+        "normal:wheel_accel",
+        "normal:wheel_accel",
+        "stop:watchdog",
+        "stop:watchdog",
+        "reduced:after_stop",
+        "stop:solver_fault",
+    ]
     assert stop_count(states) == 2
     # wheel_accel (1), watchdog (1), after_stop (1), solver_fault (1); startup not counted
     assert intervention_count(states) == 4
