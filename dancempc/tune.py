@@ -536,6 +536,10 @@ def prepare(spec: TuneSpec, source: str = "tuning spec") -> TuneProblem:
                 try:
                     experiment.with_updates({key: candidate})
                 except ConfigError as error:
+                    if key not in error.keys:
+                        # A rule across fields (e.g. off_force_n <= on_force_n): valid or not
+                        # depends on the other sampled values; such trials are pruned.
+                        continue
                     problems.append(
                         (
                             f"search.{key}",

@@ -332,3 +332,21 @@ def test_grid_values_and_the_grid_sampler_spec():
                 "sampler": "grid",
             }
         )
+
+
+def test_a_sampled_combination_that_breaks_a_cross_field_rule_is_pruned_and_counted(tmp_path):
+    """off_force_n = 5 N > on_force_n = 4 N is invalid only jointly: PRUNED, counted, explained."""
+    import optuna
+
+    search = {"intent.gate.off_force_n": {"type": "float", "low": 1.0, "high": 5.0, "grid": [2, 5]}}
+    spec_path = _spec(tmp_path, search=search, sampler="grid", n_trials=2, figures=False)
+    out = tmp_path / "tune"
+    assert main(["tune", str(spec_path), "--out", str(out)]) == 0
+    study = optuna.load_study(study_name="tune_small", storage=f"sqlite:///{out / 'study.db'}")
+    states = {t.params["intent.gate.off_force_n"]: t for t in study.trials}
+    assert states[2.0].state.name == "COMPLETE"
+    assert states[5.0].state.name == "PRUNED"
+    assert "off_force_n must be <= on_force_n" in states[5.0].user_attrs["error"]
+    assert json.loads((out / "summary.json").read_text())["best"]["params"] == {
+        "intent.gate.off_force_n": 2.0
+    }
