@@ -327,7 +327,7 @@ class EstimatorConfig(_Model):
     euler_rates: bool = Field(
         False, description="paper: False (gyro x/y rates); True: Euler-angle rates from the gyro"
     )
-    robust_block_s: PosFloat = Field(2.0, description="robust: bias/rest/gate update period [s]")
+    robust_block_s: PosFloat = Field(3.0, description="robust: bias/rest/gate update period [s]")
     robust_tau_acc_s: PosFloat = Field(1.5, description="robust: each low-pass stage [s]")
     robust_gravity_mps2: PosFloat = Field(9.81, description="robust: |g| for the norm gate")
     robust_gate_acc_norm_mps2: PosFloat = Field(

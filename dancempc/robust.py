@@ -168,6 +168,26 @@ def _rotate_scalar(
     )
 
 
+def _rotate_inverse_components(
+    w: np.ndarray,
+    ux: np.ndarray,
+    uy: np.ndarray,
+    uz: np.ndarray,
+    vx: np.ndarray,
+    vy: np.ndarray,
+    vz: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``R(q)^T v`` (the conjugate's rotation) with component arrays, without negating ``u``."""
+    tx = 2.0 * (uz * vy - uy * vz)
+    ty = 2.0 * (ux * vz - uz * vx)
+    tz = 2.0 * (uy * vx - ux * vy)
+    return (
+        vx + w * tx - (uy * tz - uz * ty),
+        vy + w * ty - (uz * tx - ux * tz),
+        vz + w * tz - (ux * ty - uy * tx),
+    )
+
+
 def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``R(q) v`` for quaternions (n, 4) and vectors (n, 3)."""
     w = q[:, 0]
@@ -451,14 +471,44 @@ class RobustEstimator:
             return np.empty((0, 3)), np.zeros(0, dtype=np.int64)
         b = self._prepare(t, gyro, acc, yaw)
         m = self.block_samples
-        start = 0
-        while start < n:
-            stop = min(n, start + (m - self._count % m))
+        # block boundaries (the phase continues from earlier calls)
+        first = min(n, m - self._count % m)
+        starts = np.concatenate([[0], np.arange(first, n, m)]).astype(np.intp)
+        starts = starts[starts < n]
+        stops = np.append(starts[1:], n)
+        # rest statistics of each block (state-independent): sums of gyro, gyro^2, acc, acc^2
+        mask = b.rest_ok.astype(float)
+        g, a = b.gyro, b.acc
+        stacked = np.concatenate([g, g * g, a, a * a]) * mask
+        rest_sums = np.add.reduceat(stacked, starts, axis=1)
+        rest_counts = np.add.reduceat(b.rest_ok.astype(np.intp), starts)
+        bias_z = np.empty(n)
+        resets = []
+        twist0 = self._twist
+        for i, (start, stop) in enumerate(zip(starts.tolist(), stops.tolist(), strict=True)):
+            bias_z[start:stop] = self._bias[2]
+            self._rest_sum = self._rest_sum + rest_sums[:, i]
+            self._rest_n += int(rest_counts[i])
             self._block_vectorised(b, start, stop)
             self._count += stop - start
             if self._count % m == 0:
-                b.flags[stop - 1] |= self._end_block()
-            start = stop
+                flag = self._end_block()
+                if flag:
+                    b.flags[stop - 1] |= flag
+                    resets.append(stop)
+        # twist: leaky integral of the bias-corrected z rate, exact for a rate held over dt
+        # (restarting from zero after a reset, as the state does)
+        tau = self.config.twist_leak_time_constant_s
+        drive = tau * (1.0 - b.decay) * (b.gyro[2] - bias_z - b.yaw)
+        edges = [0, *resets, n]
+        for lo, hi in zip(edges[:-1], edges[1:], strict=True):
+            if hi > lo:
+                seg = _recurrence(b.decay[lo:hi], drive[None, lo:hi], np.array([twist0]))[0]
+                b.out[lo:hi, 2] = seg
+                twist0 = float(seg[-1])
+            if hi < n:
+                twist0 = 0.0
+        self._twist = 0.0 if resets and resets[-1] == n else twist0
         self._flags = EstimateFlag(int(b.flags[-1]))
         return b.out, b.flags
 
@@ -487,7 +537,7 @@ class RobustEstimator:
         c2 = complex(q0[2], q0[3])
         zq1 = c1 * z1 - c2 * np.conj(z2)
         zq2 = c1 * z2 + c2 * np.conj(z1)
-        qw, qx, qy, qz = zq1.real, zq1.imag, zq2.real, zq2.imag
+        qw, qx, qy, qz = zq1.real.copy(), zq1.imag.copy(), zq2.real.copy(), zq2.imag.copy()
         # ---- specific force in I
         x = np.stack(_rotate_components(qw, qx, qy, qz, a[0], a[1], a[2]))
         j = 0  # first sample the low-pass filters run on
@@ -525,33 +575,17 @@ class RobustEstimator:
             y1[:, j:] = _recurrence(1.0 - alpha1[j:], alpha1[j:] * x[:, j:], self._y1)
             y2[:, j:] = _recurrence(1.0 - e1[j:], e1[j:] * y1[:, j:], self._y2)
         # ---- output: gravity direction in the body frame -> roll, pitch
-        ux, uy, uz = -qx, -qy, -qz
-        b2x, b2y, b2z = _rotate_components(qw, ux, uy, uz, y2[0], y2[1], y2[2])
+        b2x, b2y, b2z = _rotate_inverse_components(qw, qx, qy, qz, y2[0], y2[1], y2[2])
         out = b.out
         out[sl, 0] = np.arctan2(b2y, b2z)
         out[sl, 1] = np.arctan2(-b2x, np.hypot(b2y, b2z))
-        # ---- twist: leaky integral, exact for a rate held over dt
-        tau = self.config.twist_leak_time_constant_s
-        dec = b.decay[sl]
-        rate = g[2] - bias[2] - b.yaw[sl]
-        twist = _recurrence(dec, (tau * (1.0 - dec) * rate)[None, :], np.array([self._twist]))[0]
-        out[sl, 2] = twist
-        self._twist = float(twist[-1])
         # ---- bias: integral of the drift of the gravity estimate, y2^ x y1^ in the body frame
-        b1x, b1y, b1z = _rotate_components(qw, ux, uy, uz, y1[0], y1[1], y1[2])
+        b1x, b1y, b1z = _rotate_inverse_components(qw, qx, qy, qz, y1[0], y1[1], y1[2])
         scale = b.dt_c[sl] / np.sqrt(
             (b2x * b2x + b2y * b2y + b2z * b2z) * (b1x * b1x + b1y * b1y + b1z * b1z)
         )
         err = np.stack([b2y * b1z - b2z * b1y, b2z * b1x - b2x * b1z, b2x * b1y - b2y * b1x])
         self._sum_err = self._sum_err + err @ scale
-        # ---- rest statistics
-        ro = b.rest_ok[sl]
-        count = int(np.count_nonzero(ro))
-        if count:
-            weights = ro.astype(float)
-            stacked = np.concatenate([g, g * g, a, a * a])
-            self._rest_sum = self._rest_sum + stacked @ weights
-            self._rest_n += count
         self._q = np.array([qw[-1], qx[-1], qy[-1], qz[-1]])
         self._y1 = y1[:, -1].copy()
         self._y2 = y2[:, -1].copy()
