@@ -350,3 +350,11 @@ def test_a_sampled_combination_that_breaks_a_cross_field_rule_is_pruned_and_coun
     assert json.loads((out / "summary.json").read_text())["best"]["params"] == {
         "intent.gate.off_force_n": 2.0
     }
+
+
+def test_the_shipped_mpc_tuning_spec_is_valid_against_its_experiments():
+    """experiments/tune_mpc.yaml loads, and every search key exists in both scenarios."""
+    problem = tune.prepare(tune.load_spec(REPO / "experiments" / "tune_mpc.yaml"))
+    assert problem.names == ["ccl_push", "leading_partner"]
+    assert all(e.corrector.mode == "mpc" for e in problem.experiments)
+    assert set(problem.base_params) == set(problem.spec.search)
