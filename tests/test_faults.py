@@ -158,7 +158,8 @@ def check_shove_stop(run: Any, within_s: float) -> None:
 
 
 def check_never_toward_person(run: Any) -> None:
-    """From the shove on, the base never moves toward the person (opposite the push)."""
+    """From the shove on, the base never moves toward the person (opposite the push); once it
+    is at rest, the force estimate does not grow again while the push lasts."""
     window = run.config.human.windows[-1]
     direction = np.array(window.direction) / np.hypot(*window.direction)
     t = run["t_s"]
@@ -167,6 +168,13 @@ def check_never_toward_person(run: Any) -> None:
             [run["vx_mps"][k], run["vy_mps"][k], 0.0]
         )
         assert float(direction @ v_body[:2]) >= -1e-3, f"t={t[k]:.2f}: moving into the person"
+    speed = np.hypot(run["vx_mps"], run["vy_mps"])
+    force = np.hypot(run["force_x_n"], run["force_y_n"])
+    pushing = (t >= window.start_s) & (t <= window.start_s + window.duration_s)
+    k_rest = int(np.argmax(pushing & (speed < 0.01)))
+    assert pushing[k_rest], "the base never came to rest during the push"
+    later = pushing & (np.arange(len(t)) >= k_rest)
+    assert np.max(force[later]) <= force[k_rest] + 1e-6
 
 
 @pytest.mark.parametrize("mode", ["paper", "mpc"])
