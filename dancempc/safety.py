@@ -112,6 +112,9 @@ _FLAG_NAN = 2
 _FLAG_RESET = 16
 _MARGIN = 1.0 - 1e-9
 """Limits are applied with this factor, so rounding never lands a value above its limit."""
+_MATERIAL = 1.0 + 1e-6
+"""A clip is recorded as an intervention only when the value was this much above the limit (a
+corrector that already respects the limit is clipped by the margin alone, silently)."""
 
 
 @dataclass(frozen=True)
@@ -482,22 +485,26 @@ class SafetySupervisor:
         scale = 1.0
         if speed > v_lim:
             scale = v_lim / speed
-            reasons.add("body_speed")
+            if speed > v_lim * _MATERIAL:
+                reasons.add("body_speed")
         if abs(cmd[2]) > w_lim:
             scale = min(scale, w_lim / abs(cmd[2]))
-            reasons.add("yaw_rate")
+            if abs(cmd[2]) > w_lim * _MATERIAL:
+                reasons.add("yaw_rate")
         return cmd * scale if scale < 1.0 else cmd
 
     def _limit_wheels(self, wheel: np.ndarray, reasons: set[str]) -> np.ndarray:
         peak = _peak_abs(wheel)
         if peak > self._w_max:
             wheel = wheel * (self._w_max / peak)
-            reasons.add("wheel_speed")
+            if peak > self._w_max * _MATERIAL:
+                reasons.add("wheel_speed")
         delta = wheel - self._wheel_prev
         peak = _peak_abs(delta)
         if peak > self._a_step:
             wheel = self._wheel_prev + delta * (self._a_step / peak)
-            reasons.add("wheel_accel")
+            if peak > self._a_step * _MATERIAL:
+                reasons.add("wheel_accel")
         return wheel
 
     def _log_episodes(self, t: float, reasons: set[str], details: dict[str, str]) -> None:
