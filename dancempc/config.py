@@ -553,8 +553,9 @@ class SafetyConfig(_Model):
         280.0, description="ISO/TS 15066 A.3.3: transient = 2 x quasi-static; stop at once [N]"
     )
     transient_lookahead_s: NonNegFloat = Field(
-        0.1, description="design: also stop when the estimated force extrapolated by its rate "
-        "over this horizon exceeds transient_force_n (the torso lags a shove) [s]; 0 = off"
+        0.1,
+        description="design: also stop when the estimated force extrapolated by its rate "
+        "over this horizon exceeds transient_force_n (the torso lags a shove) [s]; 0 = off",
     )
     release_force_n: NonNegFloat = Field(
         20.0, description="design: a force stop releases below this estimated force [N] ..."
@@ -591,8 +592,9 @@ class SafetyConfig(_Model):
         0.05, description="design: |estimated gyro bias| above this is implausible -> fault"
     )
     max_tilt_rad: Annotated[Angle, Field(gt=0.0)] = Field(
-        0.35, description="design: |estimated relative torso angle| above this (20 deg, beyond "
-        "the springs' travel under 2 x 140 N) is implausible -> fault [rad]"
+        0.35,
+        description="design: |estimated relative torso angle| above this (20 deg, beyond "
+        "the springs' travel under 2 x 140 N) is implausible -> fault [rad]",
     )
     fault_hold_s: NonNegFloat = Field(
         0.5, description="a fault stays active this long after its last sign [s]"
@@ -601,6 +603,24 @@ class SafetyConfig(_Model):
     inject: CorrectorFaultConfig | None = Field(
         None, description="fault scenarios: force a solver failure (see CorrectorFaultConfig)"
     )
+
+    @model_validator(mode="after")
+    def _ordered_limits(self) -> SafetyConfig:
+        if self.reduced_speed_mps > self.speed_limit_mps:
+            raise ValueError("reduced_speed_mps must be <= speed_limit_mps")
+        if self.reduced_yaw_rate_radps > self.yaw_rate_limit_radps:
+            raise ValueError("reduced_yaw_rate_radps must be <= yaw_rate_limit_radps")
+        stop_n = self.quasi_static_fraction * self.quasi_static_force_n
+        if stop_n > self.transient_force_n:
+            raise ValueError(
+                "quasi_static_fraction x quasi_static_force_n must be <= transient_force_n"
+            )
+        if self.release_force_n >= stop_n:
+            raise ValueError(
+                "release_force_n must be below quasi_static_fraction x "
+                "quasi_static_force_n (or a stop could release under a stop force)"
+            )
+        return self
 
 
 class ControlConfig(_Model):

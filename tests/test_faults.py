@@ -277,3 +277,35 @@ def test_an_interrupted_run_leaves_a_complete_directory_or_none(tmp_path, sig, w
         assert code == 128 + sig
     leftovers = [p for p in out.parent.iterdir() if p.name != "run"] if out.parent.exists() else []
     assert leftovers == [], f"half-written temporary directories left: {leftovers}"
+
+
+class _GarbageCorrector:
+    """Returns NaN, inf, huge or plain wrong commands under random statuses, every tick."""
+
+    def __init__(self, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self, pose0: np.ndarray) -> None:
+        """Nothing to reset."""
+
+    def step(self, inp: Any) -> Any:
+        from dancempc.correctors.base import CorrectorOutput
+
+        rng = self._rng
+        special = np.array([np.nan, np.inf, -np.inf, 1e300, -1e9, 3.0, 0.0])
+        cmd = np.where(rng.random(3) < 0.5, rng.choice(special, 3), rng.normal(0.0, 2.0, 3))
+        status = str(rng.choice(["solved", "none", "max_iter", "primal_infeasible", "error"]))
+        fallback = str(rng.choice(["", "", "shifted_plan", "brake"]))
+        return CorrectorOutput(
+            cmd=cmd, pose_ref=np.asarray(inp.pose), status=status, fallback=fallback
+        )
+
+
+def test_a_corrector_returning_garbage_never_reaches_the_drive():
+    """simulate.run(config, corrector=...) with garbage every tick: the drive gets finite
+    commands within its wheel limits, and the robot ends up stopped by the supervisor."""
+    config = cfg.load(REPO / "experiments" / "faults" / "imu_dropouts.yaml")
+    run = simulate.run(config, corrector=_GarbageCorrector(7))
+    check_invariants(run)
+    modes, _ = modes_and_reasons(run)
+    assert "stop" in modes

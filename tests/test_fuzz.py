@@ -72,6 +72,7 @@ def experiments(draw: Any) -> cfg.ExperimentConfig:
             }
         )
     )
+    speed, yaw = draw(floats(0.1, 2.0)), draw(floats(0.2, 4.0))
     data = {
         "name": "fuzz",
         "seed": draw(st.integers(0, 2**31 - 1)),
@@ -113,10 +114,10 @@ def experiments(draw: Any) -> cfg.ExperimentConfig:
         "corrector": {"mode": mode, "mpc": {"horizon": 5}},
         "solver": {"time_budget_s": 1.0},
         "safety": {
-            "speed_limit_mps": draw(floats(0.1, 2.0)),
-            "yaw_rate_limit_radps": draw(floats(0.2, 4.0)),
-            "reduced_speed_mps": draw(floats(0.05, 0.5)),
-            "reduced_yaw_rate_radps": draw(floats(0.1, 2.0)),
+            "speed_limit_mps": speed,
+            "yaw_rate_limit_radps": yaw,
+            "reduced_speed_mps": draw(floats(0.05, 1.0)) * speed,
+            "reduced_yaw_rate_radps": draw(floats(0.05, 1.0)) * yaw,
             "watchdog_ticks": draw(st.integers(1, 10)),
             "solver_fault_ticks": draw(st.integers(0, 6)),
             "transient_lookahead_s": draw(floats(0.0, 0.2)),

@@ -337,3 +337,24 @@ def test_state_strings_and_counts():
     # wheel_accel (1), watchdog (1), after_stop (1), solver_fault (1); startup not counted
     assert intervention_count(states) == 4
     assert set(REASONS) >= {"force_transient", "watchdog", "solver_fault", "estimator_stop"}
+
+
+@pytest.mark.parametrize(
+    ("updates", "message"),
+    [
+        ({"reduced_speed_mps": 1.0}, "reduced_speed_mps"),
+        ({"reduced_yaw_rate_radps": 3.0}, "reduced_yaw_rate_radps"),
+        ({"transient_force_n": 100.0}, "transient_force_n"),
+        ({"release_force_n": 120.0}, "release_force_n"),
+    ],
+)
+def test_inconsistent_limits_are_rejected_naming_the_key(updates, message):
+    """A reduced speed above the normal one, or a release force above the stop force, is an
+    invalid configuration; the error names the safety section and the key."""
+    from dancempc import config as cfg
+    from dancempc.errors import ConfigError
+
+    data = {"name": "x", "reference": {"routine": [{"step": "CCL"}]}, "safety": updates}
+    with pytest.raises(ConfigError, match=message) as info:
+        cfg.load_dict(data)
+    assert "safety" in info.value.keys
