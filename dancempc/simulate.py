@@ -6,7 +6,8 @@ One control tick (period ``dt = 1 / control.rate_hz``) at music time ``t_k = k d
    relative angles (10) -> dead-band (11) -> force map (12) -> state judgement -> admittance (13);
 2. the corrector (paper or MPC) turns the reference, the measured pose and the human velocity into a
    world-frame velocity command;
-3. the safety supervisor (when present) bounds the command; the row is logged;
+3. the safety supervisor (:mod:`dancempc.safety`) bounds the command that reaches the drive;
+   the row is logged (its decision in ``safety_state``);
 4. the plant advances one tick under the command and the person's force, producing IMU samples.
 
 Before ``t = 0`` the robot stands still and untouched while the estimator collects the N1
