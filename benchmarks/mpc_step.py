@@ -81,7 +81,7 @@ def closed_loop(corrector: MpcCorrector, ticks: int, dt: float) -> None:
 
 def measure(
     backend: str, horizon: int, ticks: int, osqp: OsqpSettings, heading: str = "auto"
-) -> dict[str, float]:
+) -> dict[str, Any]:
     dt = 0.02
     drive = Drive(DriveConfig())
     config = MpcConfig(horizon=horizon, heading_linearisation=heading)  # type: ignore[arg-type]
@@ -113,7 +113,8 @@ def measure(
         "ipopt_median_us": float(np.median(ti)),
         "ratio": float(np.median(ti) / np.median(t)),
         "fallbacks": float(corrector.n_fallbacks),
-        "heading": corrector.heading,  # type: ignore[dict-item]
+        "ticks": float(ticks),
+        "heading": corrector.heading,
     }
 
 
@@ -180,6 +181,8 @@ def main() -> None:
     parser.add_argument("--backends", default=",".join(BACKENDS))
     parser.add_argument("--horizons", default="10,25,50")
     parser.add_argument("--ticks", type=int, default=250)
+    parser.add_argument("--conic-ticks", type=int, default=40,
+                        help="ticks for the casadi-* backends (comparison only; they are slow)")
     parser.add_argument("--heading", default="auto", choices=["auto", "plan", "frozen"],
                         help="heading linearisation (auto: frozen for daqp, plan otherwise)")
     parser.add_argument("--json", action="store_true", help="print JSON only")
@@ -188,10 +191,11 @@ def main() -> None:
     if not args.json:
         print(f"calibration: the DESIGN section 8 DAQP problem takes {calibration_us():.1f} us "
               "per tick here (32 us on the machine of section 8)", flush=True)
-    results: dict[str, dict[str, dict[str, float]]] = {}
+    results: dict[str, dict[str, dict[str, Any]]] = {}
     for backend in args.backends.split(","):
         for horizon in (int(h) for h in args.horizons.split(",")):
-            res = measure(backend, horizon, args.ticks, osqp, args.heading)
+            ticks = args.conic_ticks if backend.startswith("casadi-") else args.ticks
+            res = measure(backend, horizon, ticks, osqp, args.heading)
             results.setdefault(backend, {})[str(horizon)] = res
             if not args.json:
                 print(
@@ -199,7 +203,7 @@ def main() -> None:
                     f" median {res['median_us']:9.1f} us"
                     f"  p99 {res['p99_us']:9.1f} us  du_max {res['du_max']:.1e}"
                     f"  ipopt {res['ipopt_median_us']:9.1f} us  ratio {res['ratio']:6.1f}"
-                    f"  fallbacks {int(res['fallbacks'])}",
+                    f"  fallbacks {int(res['fallbacks'])}  ticks {int(res['ticks'])}",
                     flush=True,
                 )
     if args.json:

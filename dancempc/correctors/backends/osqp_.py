@@ -138,10 +138,14 @@ class OsqpBackend:
             eps_abs, eps_rel = self.settings.eps_abs, self.settings.eps_rel
             self._solver.warm_start(x=res.x, y=res.y)
             self._solver.update_settings(eps_abs=eps_abs * 1e-2, eps_rel=eps_rel * 1e-2)
+            first = res
             res = self._solver.solve(raise_error=False)
             self._solver.update_settings(eps_abs=eps_abs, eps_rel=eps_rel)
             iterations += int(res.info.iter)
             refined = 1.0
+            if int(res.info.status_val) != 1:  # refinement did not finish: keep the first answer
+                res = first
+                refined = -1.0
         elapsed = time.perf_counter() - t0
         status = _STATUS.get(int(res.info.status_val), "error")
         z = np.asarray(res.x, dtype=float)
