@@ -25,9 +25,14 @@ Per axis the state is ``X = [angle, gyro bias]``, with ``A = [[1, -dt], [0, 1]]`
 
 ``Q`` is given per nominal sample; a predict step over a different interval ``dt`` uses
 ``Q dt / dt_nominal`` (so dropped samples and jitter are handled consistently). Roll and pitch each
-run one :class:`AxisKalman` driven by the gyro x / y rate and corrected by the accelerometer angle.
-Twist cannot be measured by the accelerometer: it integrates ``gyro_z - base_yaw_rate`` with a leak
-to zero (the torsion spring returns to zero at rest), discretised exactly for a rate held over dt.
+run one :class:`AxisKalman` driven by the gyro x / y rate and corrected by the accelerometer angle;
+their angles start at the accelerometer angles of the first usable sample. With
+``config.euler_rates`` (not the paper; off by default) the filters are driven by the Z-Y'-X''
+Euler-angle rates computed from all three gyro axes and the current estimate instead, which
+removes the coupling of yaw rate into roll and pitch at larger tilts.
+
+Twist cannot be measured by the accelerometer: it integrates ``gyro_z - base_yaw_rate`` with a
+leak to zero (the torsion spring returns to zero at rest), discretised exactly for a rate held over dt.
 
 Faults (issue 7)
 ----------------

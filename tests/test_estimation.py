@@ -283,3 +283,21 @@ def test_still_imu_reads_exactly_zero_after_calibration_and_deadband(seed: int) 
     # and with margin: the largest relative angle is below half of each threshold
     peak = np.abs(cal.relative(angles[k + 1 :])).max(axis=0)
     assert np.all(peak < 0.5 * np.array([db.roll_rad, db.pitch_rad, db.twist_rad]))
+
+
+def test_euler_rates_remove_yaw_coupling_at_a_tilt() -> None:
+    """Spinning about the vertical while rolled by 0.3 rad: Euler rates hold the tilt (1e-3 rad),
+    the paper's direct gyro rates drift away from it."""
+    roll = 0.3
+    n = 400
+    yaw_rate = 1.0  # [rad/s] about the earth vertical
+    # body rates of a constant roll with yaw rotation: w = Rx(roll)^T [0, 0, yaw_rate]
+    gyro = np.tile([0.0, math.sin(roll) * yaw_rate, math.cos(roll) * yaw_rate], (n, 1))
+    acc = np.tile([0.0, G_MPS2 * math.sin(roll), G_MPS2 * math.cos(roll)], (n, 1))
+    t = np.arange(n) * DT_S
+    coupled = EstimatorConfig(euler_rates=True, r_angle=1.0, q_angle=1e-12)
+    direct = EstimatorConfig(euler_rates=False, r_angle=1.0, q_angle=1e-12)
+    with_euler = AttitudeEstimator(coupled, DT_S).estimate(t, gyro, acc)
+    without = AttitudeEstimator(direct, DT_S).estimate(t, gyro, acc)
+    assert np.abs(with_euler[:, :2] - [roll, 0.0]).max() < 1e-3
+    assert np.abs(without[:, 1]).max() > 0.1
