@@ -32,7 +32,8 @@ Euler-angle rates computed from all three gyro axes and the current estimate ins
 removes the coupling of yaw rate into roll and pitch at larger tilts.
 
 Twist cannot be measured by the accelerometer: it integrates ``gyro_z - base_yaw_rate`` with a
-leak to zero (the torsion spring returns to zero at rest), discretised exactly for a rate held over dt.
+leak to zero (the torsion spring returns to zero at rest), discretised exactly for a rate held
+over dt.
 
 Faults (issue 7)
 ----------------
