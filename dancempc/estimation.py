@@ -483,14 +483,47 @@ class AttitudeEstimator:
                 phi, theta = roll._angle, pitch._angle
                 s_phi, c_phi = math.sin(phi), math.cos(phi)
                 wy_wz = rates[1] * s_phi + rates[2] * c_phi
-                roll.predict(rates[0] + wy_wz * math.tan(theta), dt)
-                pitch.predict(rates[1] * c_phi - rates[2] * s_phi, dt)
+                u_roll = rates[0] + wy_wz * math.tan(theta)
+                u_pitch = rates[1] * c_phi - rates[2] * s_phi
             else:
-                roll.predict(rates[0], dt)
-                pitch.predict(rates[1], dt)
-        if correct:
-            roll.correct(roll_meas)
-            pitch.correct(pitch_meas)
+                u_roll, u_pitch = rates[0], rates[1]
+        shared = roll._p00 == pitch._p00 and roll._p01 == pitch._p01 and roll._p11 == pitch._p11
+        if shared:
+            # Both axes have the same Q, R, dt and corrections, hence the same covariance and
+            # gain: AxisKalman.predict/correct inlined, with the covariance computed once.
+            p00, p01, p11 = roll._p00, roll._p01, roll._p11
+            if integrate:
+                scale = dt / self.dt_s
+                roll._angle += (u_roll - roll._bias) * dt
+                pitch._angle += (u_pitch - pitch._bias) * dt
+                p00, p01, p11 = (
+                    p00 - 2.0 * dt * p01 + dt * dt * p11 + roll.q_angle * scale,
+                    p01 - dt * p11,
+                    p11 + roll.q_bias * scale,
+                )
+            if correct:
+                s = p00 + roll.r_angle
+                k0 = p00 / s
+                k1 = p01 / s
+                innovation = roll_meas - roll._angle
+                roll._angle += k0 * innovation
+                roll._bias += k1 * innovation
+                innovation = pitch_meas - pitch._angle
+                pitch._angle += k0 * innovation
+                pitch._bias += k1 * innovation
+                p00, p01, p11 = p00 - k0 * p00, p01 - k0 * p01, p11 - k1 * p01
+                roll._k0 = pitch._k0 = k0
+                roll._k1 = pitch._k1 = k1
+            roll._p00 = pitch._p00 = p00
+            roll._p01 = pitch._p01 = p01
+            roll._p11 = pitch._p11 = p11
+        else:
+            if integrate:
+                roll.predict(u_roll, dt)
+                pitch.predict(u_pitch, dt)
+            if correct:
+                roll.correct(roll_meas)
+                pitch.correct(pitch_meas)
         if not (
             _is_spd(roll._p00, roll._p01, roll._p11) and _is_spd(pitch._p00, pitch._p01, pitch._p11)
         ):

@@ -301,3 +301,24 @@ def test_euler_rates_remove_yaw_coupling_at_a_tilt() -> None:
     without = AttitudeEstimator(direct, DT_S).estimate(t, gyro, acc)
     assert np.abs(with_euler[:, :2] - [roll, 0.0]).max() < 1e-3
     assert np.abs(without[:, 1]).max() > 0.1
+
+
+def test_estimator_runs_exactly_the_axis_filters() -> None:
+    """AttitudeEstimator's roll and pitch equal two AxisKalman filters on the same data, bitwise."""
+    cfg = EstimatorConfig()
+    t, gyro, acc, _ = _random_log(500, seed=9)
+    out = AttitudeEstimator(cfg, DT_S).estimate(t, gyro, acc)
+    # the estimator's accelerometer angles (math.atan2 may differ from numpy's in the last bit)
+    roll_meas = [math.atan2(a[1], a[2]) for a in acc.tolist()]
+    pitch_meas = [math.atan2(-a[0], math.hypot(a[1], a[2])) for a in acc.tolist()]
+    p0 = np.diag([cfg.r_angle, cfg.initial_bias_std_radps**2])
+    filters = [
+        AxisKalman(DT_S, cfg.q_angle, cfg.q_gyro_bias, cfg.r_angle, roll_meas[0], p0=p0),
+        AxisKalman(DT_S, cfg.q_angle, cfg.q_gyro_bias, cfg.r_angle, pitch_meas[0], p0=p0),
+    ]
+    dts = np.diff(t, prepend=0.0)
+    dts[0] = DT_S  # the first sample integrates over the nominal period
+    for k in range(500):
+        for axis, kf in enumerate(filters):
+            measured = (roll_meas, pitch_meas)[axis][k]
+            assert kf.update(gyro[k, axis], measured, dts[k]) == out[k, axis]
