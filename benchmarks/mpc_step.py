@@ -186,6 +186,7 @@ def main() -> None:
     parser.add_argument("--heading", default="auto", choices=["auto", "plan", "frozen"],
                         help="heading linearisation (auto: frozen for daqp, plan otherwise)")
     parser.add_argument("--json", action="store_true", help="print JSON only")
+    parser.add_argument("--json-out", default=None, help="also write the JSON to this file")
     args = parser.parse_args()
     osqp = OsqpSettings()
     if not args.json:
@@ -208,6 +209,9 @@ def main() -> None:
                 )
     if args.json:
         print(json.dumps(results, indent=2))
+    if args.json_out:
+        with open(args.json_out, "w") as handle:
+            json.dump(results, handle, indent=2)
 
 
 if __name__ == "__main__":
