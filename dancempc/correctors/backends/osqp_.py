@@ -148,6 +148,8 @@ class OsqpBackend:
                 refined = -1.0
         elapsed = time.perf_counter() - t0
         status = _STATUS.get(int(res.info.status_val), "error")
+        if refined < 0.0:
+            status = "solved_inaccurate"  # ADMM accuracy only: neither polished nor refined
         z = np.asarray(res.x, dtype=float)
         found = status in ("solved", "solved_inaccurate") and bool(np.all(np.isfinite(z)))
         if found:
