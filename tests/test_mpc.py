@@ -335,3 +335,61 @@ def test_simulated_recovery_rejoins_music_timed_path():
     np.testing.assert_allclose(offset[late], np.broadcast_to(offset[late][0], offset[late].shape),
                                atol=1e-3)
     assert _path_distance(kept)[late].min() > 0.05
+
+
+# ----------------------------------------------------------------------- torso model
+
+
+def _torso_linearisation() -> tuple[np.ndarray, np.ndarray]:
+    """Spring-mounted torso about upright: per axis I th'' + D th' + (K - m g l) th = -m l a."""
+    inertia = np.array([3.2, 3.2, 0.6])
+    stiffness = np.array([600.0, 600.0, 80.0]) - np.array([20 * 9.81 * 0.35] * 2 + [0.0])
+    damping = np.array([40.0, 40.0, 6.0])
+    a = np.zeros((6, 6))
+    a[0:3, 3:6] = np.eye(3)
+    a[3:6, 0:3] = np.diag(-stiffness / inertia)
+    a[3:6, 3:6] = np.diag(-damping / inertia)
+    b = np.zeros((6, 3))
+    b[3, 1] = 20 * 0.35 / 3.2  # roll from lateral acceleration
+    b[4, 0] = -20 * 0.35 / 3.2  # pitch from forward acceleration
+    b[5, 2] = -0.2  # twist from angular acceleration
+    return a, b
+
+
+def _torso_corrector(backend: str, w_tilt: float) -> MpcCorrector:
+    solver = SolverConfig(backend=backend, time_budget_s=1.0)
+    config = MpcConfig(torso_model=True, w_tilt=w_tilt)
+    return MpcCorrector(config, solver, Line(0.4), DRIVE, DT, torso=_torso_linearisation())
+
+
+def test_torso_model_qp_matches_ipopt():
+    """With torso tilt states, DAQP and OSQP still solve the same QP as CasADi + IPOPT."""
+    c = _torso_corrector("daqp", 2e4)
+    closed_loop(c, 8)
+    prm = c.last_params
+    assert np.abs(prm.torso_state).max() > 1e-4  # the start has tilted the torso
+    u, ok = c.qp.ipopt_inputs(c.qp.ipopt_solver(), c.qp.pack_full(prm))
+    assert ok
+    for backend, tol in (("daqp", 1e-6), ("osqp", 1e-4)):
+        solver = SolverConfig(backend=backend, osqp=OsqpSettings(eps_abs=1e-6, eps_rel=1e-6))
+        sol = make_backend(c.qp, solver).solve(c.qp.pack(prm))
+        np.testing.assert_allclose(sol.inputs, u, rtol=0, atol=tol)
+
+
+def test_torso_weight_reduces_self_excited_tilt():
+    """Penalising the tilt the robot's own accelerations excite makes that tilt smaller."""
+    peaks = []
+    for w_tilt in (0.0, 2e4):
+        c = _torso_corrector("daqp", w_tilt)
+        pose, vel = np.zeros(3), np.zeros(3)
+        c.reset(pose)
+        tilt = []
+        for k in range(75):
+            out = c.step(CorrectorInput(t_s=k * DT, pose=pose, velocity=vel, q_human=np.zeros(3),
+                                        human_active=np.zeros(3, bool)))
+            vel = out.cmd
+            pose = pose + DT * vel
+            tilt.append(np.abs(c.torso_state[:3]).max())
+        peaks.append(max(tilt))
+    assert peaks[0] > 1e-3
+    assert peaks[1] < 0.8 * peaks[0]

@@ -92,6 +92,18 @@ def force_failure(ticks: Iterable[int], status: str = "forced_failure") -> Fault
     return inject
 
 
+def _discretise(a_c: np.ndarray, b_c: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation of ``x' = a x + b u`` at ``dt_s`` [s]."""
+    from scipy.linalg import expm
+
+    n, m = a_c.shape[0], b_c.shape[1]
+    big = np.zeros((n + m, n + m))
+    big[:n, :n] = a_c
+    big[:n, n:] = b_c
+    e = expm(big * dt_s)
+    return e[:n, :n], e[:n, n:]
+
+
 def resolve_heading(config: MpcConfig, solver: SolverConfig) -> str:
     """The heading linearisation actually used: ``auto`` is ``frozen`` for daqp, else ``plan``."""
     mode = config.heading_linearisation
@@ -182,6 +194,11 @@ class MpcCorrector:
         Control period [s].
     fault_injector
         Optional ``(tick, solution) -> replacement | None`` (see :func:`force_failure`).
+    torso
+        Continuous linearised torso dynamics ``(a, b_accel)``: states (roll, pitch, twist and
+        their rates), input the base's body-frame acceleration, e.g. from
+        ``PinocchioPlant.linearize()``. Used when ``config.torso_model`` is true: the QP then
+        penalises ``w_tilt`` times the tilt its own accelerations excite.
     """
 
     def __init__(
@@ -192,6 +209,7 @@ class MpcCorrector:
         drive: Drive,
         dt_s: float,
         fault_injector: FaultInjector | None = None,
+        torso: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         if not dt_s > 0.0 or not math.isfinite(dt_s):
             raise ValueError(f"dt_s must be a positive finite period [s], got {dt_s!r}")
@@ -201,13 +219,18 @@ class MpcCorrector:
         self.drive = drive
         self.dt_s = float(dt_s)
         self.heading = resolve_heading(config, solver)
-        self.qp = MpcQp(config, drive, dt_s, "plan" if self.heading != "frozen" else "frozen")
+        self._torso_d: tuple[np.ndarray, np.ndarray] | None = None
+        if config.torso_model and torso is not None:
+            self._torso_d = _discretise(np.asarray(torso[0], float), np.asarray(torso[1], float),
+                                        self.dt_s)
+        self.qp = MpcQp(config, drive, dt_s, "plan" if self.heading != "frozen" else "frozen",
+                        torso=self._torso_d)
         self.backend = make_backend(self.qp, solver)
         self.fault_injector = fault_injector
-        if config.torso_model or config.w_tilt > 0.0:
+        if self._torso_d is None and (config.torso_model or config.w_tilt > 0.0):
             warnings.warn(
-                "corrector.mpc.torso_model / w_tilt are not implemented yet: the MPC has no torso "
-                "tilt states and ignores them",
+                "corrector.mpc.torso_model needs the torso linearisation (MpcCorrector(torso=...))"
+                " and w_tilt needs torso_model: the MPC runs without torso tilt states",
                 DanceMpcWarning,
                 stacklevel=2,
             )
@@ -228,6 +251,7 @@ class MpcCorrector:
         self.wheel_prev = self._J @ rotation_world_to_body(float(pose0[2])) @ self.cmd_prev
         self.u_prev = np.zeros(3)
         self._theta_prev = float(pose0[2])
+        self.torso_state = np.zeros(0 if self._torso_d is None else self._torso_d[0].shape[0])
         self.last_plan: MpcPlan | None = None
         self.last_result: MpcStepResult | None = None
         self.last_params: QpParams | None = None
@@ -359,6 +383,9 @@ class MpcCorrector:
         )
         self.u_prev = u_applied
         self._theta_prev = theta0
+        if self._torso_d is not None:  # self-motion tilt of the applied acceleration
+            a_d, b_d = self._torso_d
+            self.torso_state = a_d @ self.torso_state + b_d @ (rot @ u_applied)
         self.cmd_prev = cmd_out.copy()
         self.wheel_prev = wheel.copy()
         self.tick += 1
@@ -419,6 +446,7 @@ class MpcCorrector:
             u_prev=rot @ self.u_prev,
             speed_limit=self.speed_limit_mps,
             floor_frame=np.array([pose[0], pose[1], rot[0, 0], rot[0, 1]]),
+            torso_state=self.torso_state,
         )
 
     def _solve(

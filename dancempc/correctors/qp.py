@@ -34,6 +34,9 @@ s^2`` for every slack (an exact L1 penalty: zero violation whenever the hard pro
 and the multipliers are below ``w_slack``). The velocity target is eq. (8) with the human velocity
 as a symbol: ``v_tgt = (1 - kappa) v_des + kappa v_human``, ``kappa = k1`` on the axes the person
 drives, else 0 (the forms see ``v_tgt`` itself, so their data are affine in the parameters).
+With a torso model (``torso_model`` and a linearisation given), ``w_tilt |tilt_k|^2`` adds the
+torso tilt (roll, pitch, twist) that the planned accelerations excite, predicted by the discrete
+linearised torso dynamics from the corrector's own running estimate of that self-motion tilt.
 
 Constraints (per stage ``k = 0..N-1``)
 --------------------------------------
@@ -97,6 +100,8 @@ class QpParams:
         Body speed limit this tick [m/s].
     floor_frame
         (4,) world position of the heading frame's origin and cos, sin of theta0.
+    torso_state
+        (n_torso,) predicted self-motion torso state (torso model only).
     """
 
     x0: np.ndarray
@@ -109,6 +114,7 @@ class QpParams:
     u_prev: np.ndarray
     speed_limit: float
     floor_frame: np.ndarray
+    torso_state: np.ndarray | None = None
 
 
 def _rot(theta: ca.SX) -> ca.SX:
@@ -134,7 +140,12 @@ class MpcQp:
     """
 
     def __init__(
-        self, config: MpcConfig, drive: Drive, dt_s: float, heading: str
+        self,
+        config: MpcConfig,
+        drive: Drive,
+        dt_s: float,
+        heading: str,
+        torso: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> None:
         if heading not in ("frozen", "plan"):
             raise ValueError(f"heading must be 'frozen' or 'plan', got {heading!r}")
@@ -145,6 +156,9 @@ class MpcQp:
         self.N = int(config.horizon)
         self.n_wheels = drive.n_wheels
         self.has_floor = config.floor is not None
+        # discrete torso tilt model x+ = Ad x + Bd a_body (roll, pitch, twist first)
+        self.torso = None if torso is None else (np.asarray(torso[0]), np.asarray(torso[1]))
+        self.n_torso = 0 if self.torso is None else int(self.torso[0].shape[0])
         self._build_params()
         self._sparse: _QpForm | None = None
         self._dense: _QpForm | None = None
@@ -164,6 +178,7 @@ class MpcQp:
         self.p_u_prev = sym("u_prev", NU)
         self.p_speed = sym("speed_limit", 1)
         self.p_floor = sym("floor_frame", 4) if self.has_floor else ca.SX.zeros(4)
+        self.p_torso = sym("torso_state", self.n_torso)
         parts = [
             self.p_x0,
             ca.vec(self.p_pose_ref),
@@ -176,6 +191,8 @@ class MpcQp:
         parts += [self.p_wheel_prev, self.p_u_prev, self.p_speed]
         if self.has_floor:
             parts.append(self.p_floor)
+        if self.n_torso:
+            parts.append(self.p_torso)
         self.P = ca.vertcat(*parts)
         self.n_p = int(self.P.numel())
         # the QP itself sees the blended velocity target (eq. 8) as one symbol: its data are then
@@ -188,6 +205,8 @@ class MpcQp:
         r_parts += [self.p_wheel_prev, self.p_u_prev, self.p_speed]
         if self.has_floor:
             r_parts.append(self.p_floor)
+        if self.n_torso:
+            r_parts.append(self.p_torso)
         self.R = ca.vertcat(*r_parts)
         self.n_r = int(self.R.numel())
 
@@ -201,6 +220,8 @@ class MpcQp:
         parts += [prm.wheel_prev, prm.u_prev, np.atleast_1d(prm.speed_limit)]
         if self.has_floor:
             parts.append(prm.floor_frame)
+        if self.n_torso:
+            parts.append(np.zeros(self.n_torso) if prm.torso_state is None else prm.torso_state)
         return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
 
     def pack_full(self, prm: QpParams) -> np.ndarray:
@@ -218,6 +239,8 @@ class MpcQp:
         parts += [prm.wheel_prev, prm.u_prev, np.atleast_1d(prm.speed_limit)]
         if self.has_floor:
             parts.append(prm.floor_frame)
+        if self.n_torso:
+            parts.append(np.zeros(self.n_torso) if prm.torso_state is None else prm.torso_state)
         return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
 
     # ------------------------------------------------------------------------- formulation
@@ -234,6 +257,7 @@ class MpcQp:
         cost = ca.SX(0)
         u_last = self.p_u_prev
         wheel_last = self.p_wheel_prev
+        torso = self.p_torso
         for k in range(N):
             x, u = xs[k], us[k]
             v_next = x[3:6] + dt * u
@@ -261,6 +285,11 @@ class MpcQp:
                 rows.add(f[0] + f[2] * p_next[0] - f[3] * p_next[1], x_min, x_max, k, soft=True)
                 rows.add(f[1] + f[3] * p_next[0] + f[2] * p_next[1], y_min, y_max, k, soft=True)
             cost += cfg.w_accel * ca.sumsqr(u) + cfg.w_jerk * ca.sumsqr(u - u_last)
+            if self.torso is not None:  # tilt the robot's own acceleration excites
+                # body axes taken as the heading frame's over the horizon (keeps H constant)
+                a_d, b_d = self.torso
+                torso = ca.mtimes(ca.DM(a_d), torso) + ca.mtimes(ca.DM(b_d), u)
+                cost += cfg.w_tilt * ca.sumsqr(torso[0:3])
             x1 = xs[k + 1]
             e_p = x1[0:2] - self.p_pose_ref[0:2, k]
             e_th = x1[2] - self.p_pose_ref[2, k]
