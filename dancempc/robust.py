@@ -104,17 +104,6 @@ def quaternion_from_euler(
     )
 
 
-def _cumulative_product(dq: np.ndarray) -> np.ndarray:
-    """Prefix products ``dq_0 (x) dq_1 (x) ... (x) dq_k`` (Hillis-Steele scan), shape (n, 4)."""
-    p = dq.copy()
-    n = p.shape[0]
-    step = 1
-    while step < n:
-        p[step:] = quaternion_multiply(p[:-step], p[step:])
-        step *= 2
-    return p
-
-
 def _scan_complex(z1: np.ndarray, z2: np.ndarray) -> None:
     """In-place prefix products of quaternions held as complex pairs ``q = z1 + z2 j``.
 
@@ -186,32 +175,6 @@ def _rotate_inverse_components(
         vy + w * ty - (uz * tx - ux * tz),
         vz + w * tz - (ux * ty - uy * tx),
     )
-
-
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``R(q) v`` for quaternions (n, 4) and vectors (n, 3)."""
-    w = q[:, 0]
-    ux, uy, uz = q[:, 1], q[:, 2], q[:, 3]
-    vx, vy, vz = v[:, 0], v[:, 1], v[:, 2]
-    # t = 2 u x v ; v' = v + w t + u x t
-    tx = 2.0 * (uy * vz - uz * vy)
-    ty = 2.0 * (uz * vx - ux * vz)
-    tz = 2.0 * (ux * vy - uy * vx)
-    return np.stack(
-        [
-            vx + w * tx + (uy * tz - uz * ty),
-            vy + w * ty + (uz * tx - ux * tz),
-            vz + w * tz + (ux * ty - uy * tx),
-        ],
-        axis=-1,
-    )
-
-
-def _rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``R(q)^T v`` for quaternions (n, 4) and vectors (n, 3)."""
-    qc = q.copy()
-    qc[:, 1:] *= -1.0
-    return _rotate(qc, v)
 
 
 def _recurrence(c: np.ndarray, d: np.ndarray, y0: np.ndarray) -> np.ndarray:
@@ -317,8 +280,9 @@ class RobustEstimator:
     @property
     def gravity_body(self) -> np.ndarray:
         """Current estimated direction of 'up' in the body frame (unit (3,))."""
-        g = self._y2 / np.linalg.norm(self._y2)
-        return _rotate_inverse(self._q[None, :], g[None, :])[0]
+        w, x, y, z = (float(v) for v in self._q)
+        gx, gy, gz = (float(v) for v in self._y2 / np.linalg.norm(self._y2))
+        return np.array(_rotate_scalar(w, -x, -y, -z, gx, gy, gz))
 
     @property
     def last_flags(self) -> EstimateFlag:

@@ -397,3 +397,20 @@ def test_non_finite_state_is_reset_and_flagged() -> None:
     )
     assert np.any(flags & EstimateFlag.RESET)
     assert est.healthy
+
+
+def test_complex_pair_scan_equals_sequential_quaternion_products() -> None:
+    """The prefix-scan of quaternions as complex pairs equals sequential Hamilton products."""
+    from dancempc.robust import _scan_complex, quaternion_multiply
+
+    rng = np.random.default_rng(2)
+    q = rng.standard_normal((37, 4))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    z1 = q[:, 0] + 1j * q[:, 1]
+    z2 = q[:, 2] + 1j * q[:, 3]
+    _scan_complex(z1, z2)
+    expected = q.copy()
+    for k in range(1, 37):
+        expected[k] = quaternion_multiply(expected[k - 1], q[k])
+    got = np.stack([z1.real, z1.imag, z2.real, z2.imag], axis=1)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-14)
