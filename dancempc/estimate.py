@@ -212,7 +212,7 @@ def run_estimate(
         _figure(figure_path, keep, f"{Path(log_path).name}: {kind} estimator")
     logger.info("estimated %d samples of %s in %.3f s", n_total, log_path, estimate_s)
     return EstimateResult(
-        out, figure_path, n_total, counts, estimate_s, time.perf_counter() - start
+        out, figure_path, n_total, counts, estimate_s, time.perf_counter() - start, kind
     )
 
 

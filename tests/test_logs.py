@@ -212,6 +212,7 @@ def test_run_estimate_streams_identically_to_a_batch(tmp_path: Path, kind: str) 
     log = _write_csv(tmp_path / "log.csv", t, gyro, acc)
     result = run_estimate(log, kind, out_path=tmp_path / "a.csv", chunk_samples=257)
     assert result.n_samples == 3000 and result.flag_counts["NAN"] == 1
+    assert result.estimator == kind
     assert result.figure_path is not None and result.figure_path.stat().st_size > 1000
     data = np.loadtxt(result.out_path, delimiter=",", skiprows=1)
     header = result.out_path.read_text().splitlines()[0]
@@ -242,7 +243,7 @@ def test_cli_estimate_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[s
     code = cli.main(["estimate", str(log), "--estimator", "robust", "--out", str(out)])
     assert code == 0
     assert out.is_file() and out.with_suffix(".png").is_file()
-    assert "2000 samples" in capsys.readouterr().out
+    assert "2000 samples, robust estimator" in capsys.readouterr().out
 
 
 def test_cli_estimate_bad_input_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
