@@ -260,6 +260,23 @@ class MpcCorrector:
         self.fallback_counts = {"shifted_plan": 0, "brake": 0}
         self.n_solver_failures = 0
         self.backend.reset()
+        self._warm_up(pose0)
+
+    def _warm_up(self, pose0: np.ndarray) -> None:
+        """Solve the problem of music time 0 once, untimed, so the first tick starts warm.
+
+        A cold first solve (hundreds of OSQP iterations) would overrun the time budget and
+        make the first tick a fallback; the result itself is discarded.
+        """
+        if not np.all(np.isfinite(pose0)):
+            return
+        t0 = 0.0
+        v_des = np.asarray(self.reference.velocity(t0), dtype=float)
+        inp = CorrectorInput(t_s=t0, pose=pose0, velocity=self.cmd_prev.copy(),
+                             q_human=np.zeros(3), human_active=np.zeros(3, dtype=bool))
+        rot = rotation_world_to_body(float(pose0[2]))
+        self._solve(t0, pose0, inp, np.zeros(3), np.zeros(3), v_des, rot)
+        self.last_params = None
 
     @property
     def n_fallbacks(self) -> int:
