@@ -441,19 +441,22 @@ class AttitudeEstimator:
         # ---- non-finite values: predict with the last finite rate, no correction
         rates = [gx, gy, gz]
         finite = True
-        for k in range(3):
-            if math.isfinite(rates[k]):
-                self._last_rate[k] = rates[k]
-            else:
-                rates[k] = self._last_rate[k]
+        if math.isfinite(gx + gy + gz + ax + ay + az + yaw_rate):  # all finite (the usual case)
+            self._last_rate = rates
+        else:
+            for k in range(3):
+                if math.isfinite(rates[k]):
+                    self._last_rate[k] = rates[k]
+                else:
+                    rates[k] = self._last_rate[k]
+                    finite = False
+            if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)):
                 finite = False
-        if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)):
-            finite = False
-        if not finite:
-            flags |= EstimateFlag.NAN
-        if not math.isfinite(yaw_rate):
-            yaw_rate = 0.0
-            flags |= EstimateFlag.NAN
+            if not finite:
+                flags |= EstimateFlag.NAN
+            if not math.isfinite(yaw_rate):
+                yaw_rate = 0.0
+                flags |= EstimateFlag.NAN
         correct = finite
         lim_g, lim_a = self._gyro_limit, self._acc_limit
         if (
@@ -525,7 +528,8 @@ class AttitudeEstimator:
                 roll.correct(roll_meas)
                 pitch.correct(pitch_meas)
         if not (
-            _is_spd(roll._p00, roll._p01, roll._p11) and _is_spd(pitch._p00, pitch._p01, pitch._p11)
+            _is_spd(roll._p00, roll._p01, roll._p11)
+            and (shared or _is_spd(pitch._p00, pitch._p01, pitch._p11))
         ):
             roll.reset_covariance()
             pitch.reset_covariance()
