@@ -393,3 +393,21 @@ def test_torso_weight_reduces_self_excited_tilt():
         peaks.append(max(tilt))
     assert peaks[0] > 1e-3
     assert peaks[1] < 0.8 * peaks[0]
+
+
+def test_late_solve_is_a_fallback():
+    """A solve slower than the time budget is not used: the fallback runs instead."""
+    solver = SolverConfig(backend="daqp", time_budget_s=1e-9)
+    c = MpcCorrector(MpcConfig(), solver, Line(0.3), DRIVE, DT)
+    _poses, cmds, outs = closed_loop(c, 10)
+    assert all(o.status == "solved" and o.fallback == "brake" for o in outs)
+    assert np.all(cmds == 0.0)  # braking from rest stays at rest
+
+
+def test_reduced_speed_limit_holds():
+    """In reduced-speed mode the body speed stays within the reduced limit (octagon inside it)."""
+    c = corrector("daqp", Line(0.6), use_reduced_speed=True)
+    _poses, cmds, outs = closed_loop(c, 150)
+    speed = np.hypot(cmds[:, 0], cmds[:, 1])
+    assert speed.max() <= 0.25 + 1e-6
+    assert speed[-1] >= 0.25 * math.cos(math.pi / 8) - 1e-3  # and it goes as fast as allowed
