@@ -33,6 +33,12 @@ shifted by the ticks since it was made, for at most ``max_fallback_ticks`` ticks
 commanded wheel speeds are scaled down at the maximum deceleration to a stop. A command is never
 non-finite. ``fallback_counts`` counts the ticks of each kind.
 
+``reset`` solves the problem of music time 0 once, untimed, so the first tick starts warm.
+
+Torso (optional): with ``torso_model`` and the linearised torso dynamics passed as ``torso``, the
+QP penalises (``w_tilt``) the torso tilt its own planned accelerations excite, starting from the
+corrector's running prediction of that self-motion tilt.
+
 Fault injection (for the safety layer's tests): ``fault_injector(tick, solution)`` may return a
 replacement :class:`~dancempc.correctors.backends.QpSolution`; :func:`force_failure` builds one
 that fails given ticks.
