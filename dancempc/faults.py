@@ -47,6 +47,8 @@ log = logging.getLogger(__name__)
 
 _FAULT_STREAM = 0xFA017
 """Spawn key of the fault stream (kept apart from the sensor and human streams)."""
+_BLOCK = 512
+"""Samples' worth of random numbers drawn at a time (20 per sample, used or not)."""
 
 
 def sensor_faults_configured(config: ImuConfig) -> bool:
@@ -85,6 +87,8 @@ class FaultyImu:
         self._sat_sign_gyro = np.where(self._rng.random(3) < 0.5, -1.0, 1.0)
         self._sat_sign_acc = np.where(self._rng.random(3) < 0.5, -1.0, 1.0)
         self._bias_on = False
+        self._block = np.empty((0, 20))
+        self._row = 0
         self.counts = {"burst": 0, "garbage": 0, "saturated": 0}
         """Samples affected by each fault so far."""
 
@@ -102,10 +106,12 @@ class FaultyImu:
         """The inner model's sample at plant time ``t_s`` [s], with the faults applied."""
         cfg = self.config
         t = t_s - self.t0_s
-        u_burst, u_garbage = self._rng.random(2)
-        garbage_kind = self._rng.integers(0, 4, size=6)
-        garbage_exp = self._rng.uniform(6.0, 300.0, size=6)
-        garbage_sign = np.where(self._rng.random(6) < 0.5, -1.0, 1.0)
+        if self._row >= len(self._block):
+            self._block = self._rng.random((_BLOCK, 20))
+            self._row = 0
+        draws = self._block[self._row]
+        self._row += 1
+        u_burst, u_garbage = draws[0], draws[1]
         if not self._bias_on and any(cfg.fault_bias_step_radps) and t >= cfg.fault_bias_step_s:
             self.inner.extra_gyro_bias_radps = np.asarray(cfg.fault_bias_step_radps, float)
             self._bias_on = True
@@ -137,14 +143,10 @@ class FaultyImu:
             sample = replace(sample, gyro_radps=np.full(3, np.nan), acc_mps2=np.full(3, np.nan))
         if u_garbage < cfg.fault_garbage_fraction:
             self.counts["garbage"] += 1
+            kind = (draws[2:8] * 4.0).astype(int)  # NaN, +inf, -inf or a huge number
+            huge = np.where(draws[14:20] < 0.5, -1.0, 1.0) * 10.0 ** (6.0 + 294.0 * draws[8:14])
             values = np.choose(
-                garbage_kind,
-                [
-                    np.full(6, np.nan),
-                    np.full(6, np.inf),
-                    np.full(6, -np.inf),
-                    garbage_sign * 10.0**garbage_exp,
-                ],
+                kind, [np.full(6, np.nan), np.full(6, np.inf), np.full(6, -np.inf), huge]
             )
             sample = replace(sample, gyro_radps=values[:3].copy(), acc_mps2=values[3:].copy())
         return sample

@@ -2,7 +2,7 @@
 # Each runs in both modes (tests/test_faults.py); `expect` states what must hold.
 name: fault_nan_bursts
 description: "5% of IMU samples NaN, in bursts of 30 (150 ms > the 100 ms sample timeout): reduced speed while the estimate is blind."
-seed: 22
+seed: 26
 duration_s: 2.5
 plant:
   kind: linear
@@ -23,4 +23,5 @@ imu:
   fault_burst_kind: nan
 expect:
   reasons_required: [estimator_fault]
+  safety_stops: [0, 0]   # with this seed two separate bursts: each fault clears, no stop
   reasons_forbidden: [watchdog, solver_fault, force_transient, force_quasi_static]
