@@ -124,13 +124,26 @@ def make_estimator(config: ExperimentConfig) -> AttitudeEstimator | RobustEstima
     return AttitudeEstimator(config.estimator, dt_imu)
 
 
-def make_corrector(config: ExperimentConfig, reference: Reference, drive: Drive) -> Corrector:
-    """Build the corrector the experiment selects."""
+def make_corrector(
+    config: ExperimentConfig, reference: Reference, drive: Drive, plant: Plant | None = None
+) -> Corrector:
+    """Build the corrector the experiment selects.
+
+    With ``corrector.mpc.torso_model`` the MPC gets the plant's torso linearisation (states roll,
+    pitch, twist and rates; input the base's body acceleration) so it can penalise the tilt its own
+    accelerations cause.
+    """
     if config.corrector.mode == "paper":
         return PaperCorrector(config.corrector.paper, reference, config.dt_s)
     from dancempc.correctors.mpc import MpcCorrector
 
-    return MpcCorrector(config.corrector.mpc, config.solver, reference, drive, config.dt_s)
+    torso = None
+    if config.corrector.mpc.torso_model and plant is not None and hasattr(plant, "linearize"):
+        a_c, b_accel, _ = plant.linearize()
+        torso = (a_c, b_accel)
+    return MpcCorrector(
+        config.corrector.mpc, config.solver, reference, drive, config.dt_s, torso=torso
+    )
 
 
 class _GyroZero:
@@ -195,7 +208,7 @@ def run(
     gate = IntentGate(config.intent.gate)
     admittance = Admittance(config.intent.admittance, dt)
     if corrector is None:
-        corrector = make_corrector(config, reference, drive)
+        corrector = make_corrector(config, reference, drive, plant)
     corrector = faults.install_corrector_fault(corrector, config)  # safety.inject (issue 8)
     pose0 = reference.start_pose
     state = plant.reset(pose0)
