@@ -70,3 +70,26 @@ def test_metrics_keys():
     for key in ("track_rms_m", "track_final_m", "force_rms_n", "force_peak_n"):
         assert np.isfinite(values[key])
     assert values["force_peak_n"] == pytest.approx(30.0, rel=1e-9)
+
+
+def test_mpc_torso_model_excites_the_torso_less():
+    """With the plant's torso linearisation in the MPC, the untouched robot tilts its own torso
+    less (peak true pitch at least 30% lower) while still tracking within 10 cm."""
+    peaks = {}
+    for torso in (False, True):
+        run = simulate.run(
+            experiment(
+                "ccl_push",
+                **{
+                    "corrector.mode": "mpc",
+                    "human.windows": [],
+                    "solver.backend": "daqp",
+                    "corrector.mpc.torso_model": torso,
+                    "corrector.mpc.w_tilt": 1e4 if torso else 0.0,
+                },
+            )
+        )
+        peaks[torso] = np.max(np.abs(run["pitch_true_rad"]))
+        dev = np.hypot(run["x_m"] - run["x_des_m"], run["y_m"] - run["y_des_m"])
+        assert np.max(dev) < 0.1
+    assert peaks[True] < 0.7 * peaks[False]
