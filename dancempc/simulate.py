@@ -56,6 +56,7 @@ COLUMNS: tuple[str, ...] = (
     "roll_rel_rad", "pitch_rel_rad", "twist_rel_rad",
     "roll_true_rad", "pitch_true_rad", "twist_true_rad",
     "force_x_n", "force_y_n", "torque_z_nm",
+    "spring_force_x_n", "spring_force_y_n", "spring_torque_z_nm",
     "accepted_x_n", "accepted_y_n", "accepted_z_nm",
     "human_force_x_n", "human_force_y_n", "human_torque_z_nm",
     "qh_x_mps", "qh_y_mps", "qh_z_radps",
@@ -144,6 +145,16 @@ def make_corrector(
     return MpcCorrector(
         config.corrector.mpc, config.solver, reference, drive, config.dt_s, torso=torso
     )
+
+
+def _spring_gain(plant: Plant) -> np.ndarray:
+    """3x3 map of the relative (roll, pitch, twist) to the static handle force (fx, fy, tz).
+
+    From the plant's linearisation about upright: at rest ``0 = A21 th + Bf2 F``, so
+    ``F = -Bf2^-1 A21 th`` (the spring law, about (K - m g l) / h per axis).
+    """
+    a_c, _, b_force = plant.linearize()  # type: ignore[attr-defined]
+    return -np.linalg.solve(b_force[3:, :], a_c[3:, :3])
 
 
 class _GyroZero:
@@ -239,6 +250,7 @@ def run(
     plant_t0 = plant.state.t_s
     faults.install_sensor_faults(plant, config, plant_t0)  # imu.fault_* (issue 8)
     supervisor = SafetySupervisor(config.safety, drive, dt)
+    spring_gain = _spring_gain(plant)
 
     data: dict[str, list[Any]] = {name: [] for name in COLUMNS}
     prev_wheel_cmd = np.zeros(drive.n_wheels)
@@ -252,6 +264,9 @@ def run(
             relative = relative - self_motion.tilt_rad
         relative = deadband(relative, thresholds, db.mode)
         force_est = force_map.force_body(relative)
+        # The supervisor needs the physical force, which eq. (12) saturates by design (at
+        # force_max_n, far below the ISO limits): the spring law of the linearised torso instead.
+        force_spring = spring_gain @ relative
         desired_speed = float(np.hypot(*reference.velocity(t)[:2]))
         accepted, active = gate.update(force_est, desired_speed, dt)
         qh_body = admittance.step(accepted)
@@ -269,7 +284,7 @@ def run(
             )
         )
         safety = supervisor.step(
-            t, theta, out.cmd, out.status, out.fallback, force_est,
+            t, theta, out.cmd, out.status, out.fallback, force_spring,
             estimator.healthy, estimator.bias_radps, relative,
         )  # fmt: skip
         cmd = safety.cmd_world
@@ -279,7 +294,8 @@ def run(
         desired = reference.pose(t)
         row = (
             t, *state.pose, *state.velocity, *desired, *out.pose_ref, *cmd,
-            *angles, *relative, *state.torso_rad, *force_est, *accepted, *true_force,
+            *angles, *relative, *state.torso_rad, *force_est, *force_spring, *accepted,
+            *true_force,
             *qh_body, *active.astype(float),
             float(np.max(np.abs(wheel_cmd))) / drive.wheel_speed_limit_radps,
             float(np.max(np.abs(wheel_acc))) / drive.wheel_accel_limit_radps2,

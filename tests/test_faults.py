@@ -143,7 +143,7 @@ def check_shove_stop(run: Any, within_s: float) -> None:
     """The stop starts by the tick the force estimate passes 280 N; 0.2 s later, at rest."""
     dt = run.config.dt_s
     limit = run.config.safety.transient_force_n
-    force = np.hypot(run["force_x_n"], run["force_y_n"])
+    force = np.hypot(run["spring_force_x_n"], run["spring_force_y_n"])
     modes, _ = modes_and_reasons(run)
     k_over = int(np.argmax(force > limit))
     assert force[k_over] > limit
@@ -169,7 +169,7 @@ def check_never_toward_person(run: Any) -> None:
         )
         assert float(direction @ v_body[:2]) >= -1e-3, f"t={t[k]:.2f}: moving into the person"
     speed = np.hypot(run["vx_mps"], run["vy_mps"])
-    force = np.hypot(run["force_x_n"], run["force_y_n"])
+    force = np.hypot(run["spring_force_x_n"], run["spring_force_y_n"])
     pushing = (t >= window.start_s) & (t <= window.start_s + window.duration_s)
     k_rest = int(np.argmax(pushing & (speed < 0.01)))
     assert pushing[k_rest], "the base never came to rest during the push"

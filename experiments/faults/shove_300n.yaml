@@ -7,11 +7,6 @@ duration_s: 3.0
 plant:
   kind: linear
   rate_hz: 200.0  # = the IMU rate: fast; the faults are the point here
-intent:
-  force_map:  # a calibrated map with the range to see a shove: slope F_max / theta_c ~ K_eff / h
-    force_max_n: 1500.0
-    theta_c_rad: 1.27
-    theta_max_rad: 0.5
 reference:
   routine:
     - {step: CCL, duration_s: 6.0}
