@@ -34,11 +34,13 @@ SUMMARY_KEYS = (
     "wheel_speed_ratio_max",
     "accel_ratio_max",
     "limit_violation_ticks",
+    "demand_violation_ticks",
     "jerk_rms_mps3",
     "beat_lag_s",
     "solve_time_median_s",
     "solve_time_p99_s",
     "fallbacks",
+    "safety_interventions",
 )
 
 

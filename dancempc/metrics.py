@@ -205,6 +205,11 @@ def compute(run: Run) -> dict[str, Any]:
         "limit_violation_ticks": limit_violation_ticks(
             d["wheel_speed_ratio_max"], d["wheel_accel_ratio_max"]
         ),
+        "demand_speed_ratio_max": float(np.max(d["demand_speed_ratio_max"], initial=0.0)),
+        "demand_accel_ratio_max": float(np.max(d["demand_accel_ratio_max"], initial=0.0)),
+        "demand_violation_ticks": limit_violation_ticks(
+            d["demand_speed_ratio_max"], d["demand_accel_ratio_max"]
+        ),
         "jerk_rms_mps3": jerk_rms(d["vx_mps"], d["vy_mps"], dt),
         "beat_lag_s": float(lags[-1]) if lags.size else 0.0,
         "beat_lag_max_s": float(np.max(lags)) if lags.size else 0.0,

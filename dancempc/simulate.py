@@ -62,6 +62,7 @@ COLUMNS: tuple[str, ...] = (
     "qh_x_mps", "qh_y_mps", "qh_z_radps",
     "active_x", "active_y", "active_z",
     "wheel_speed_ratio_max", "wheel_accel_ratio_max",
+    "demand_speed_ratio_max", "demand_accel_ratio_max",
     "solve_time_s", "solver_status", "iterations", "fallback",
     "safety_state",
 )  # fmt: skip
@@ -290,6 +291,9 @@ def run(
         cmd = safety.cmd_world
         wheel_cmd = drive.jacobian_world(theta) @ cmd
         wheel_acc = (wheel_cmd - prev_wheel_cmd) / dt
+        # What the corrector asked the wheels for, before the supervisor bounded it.
+        demand = drive.jacobian_world(theta) @ np.where(np.isfinite(out.cmd), out.cmd, 0.0)
+        demand_acc = (demand - prev_wheel_cmd) / dt
         prev_wheel_cmd = wheel_cmd
         desired = reference.pose(t)
         row = (
@@ -299,6 +303,8 @@ def run(
             *qh_body, *active.astype(float),
             float(np.max(np.abs(wheel_cmd))) / drive.wheel_speed_limit_radps,
             float(np.max(np.abs(wheel_acc))) / drive.wheel_accel_limit_radps2,
+            float(np.max(np.abs(demand))) / drive.wheel_speed_limit_radps,
+            float(np.max(np.abs(demand_acc))) / drive.wheel_accel_limit_radps2,
             out.solve_time_s, out.status, out.iterations, out.fallback,
             safety.state,
         )  # fmt: skip

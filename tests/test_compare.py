@@ -47,6 +47,7 @@ def test_mpc_force_not_worse_and_within_limits(name):
     m = {mode: metrics.compute(r) for mode, r in runs.items()}
     assert m["mpc"]["force_rms_n"] <= 1.05 * m["paper"]["force_rms_n"]
     assert m["mpc"]["limit_violation_ticks"] == 0
+    assert m["mpc"]["demand_violation_ticks"] == 0  # the MPC itself never asks for too much
 
 
 def test_impulse_tap_ignored():
