@@ -9,6 +9,7 @@ __all__ = [
     "DanceMpcError",
     "DanceMpcWarning",
     "LogFormatError",
+    "ProblemsError",
     "SolverError",
 ]
 
@@ -17,8 +18,8 @@ class DanceMpcError(Exception):
     """Base class of every error raised by dancempc."""
 
 
-class ConfigError(DanceMpcError, ValueError):
-    """An experiment configuration is invalid.
+class ProblemsError(DanceMpcError, ValueError):
+    """A file or mapping with one or more invalid keys.
 
     Parameters
     ----------
@@ -26,14 +27,17 @@ class ConfigError(DanceMpcError, ValueError):
         One ``(key_path, value, allowed)`` triple per problem: the dotted key path, the offending
         value and a sentence saying what is allowed.
     source
-        Where the configuration came from (a file path), for the message.
+        Where it came from (a file path), for the message.
     """
+
+    what = "input"
+    """What was invalid, for the first line of the message."""
 
     def __init__(self, problems: list[tuple[str, Any, str]], source: str | None = None) -> None:
         self.problems = list(problems)
         self.source = source
         where = f" in {source}" if source else ""
-        lines = [f"invalid experiment configuration{where}:"]
+        lines = [f"invalid {self.what}{where}:"]
         for key, value, allowed in self.problems:
             lines.append(f"  {key} = {value!r}: {allowed}")
         super().__init__("\n".join(lines))
@@ -42,6 +46,12 @@ class ConfigError(DanceMpcError, ValueError):
     def keys(self) -> list[str]:
         """Dotted key paths of every problem."""
         return [key for key, _, _ in self.problems]
+
+
+class ConfigError(ProblemsError):
+    """An experiment configuration is invalid (see :class:`ProblemsError`)."""
+
+    what = "experiment configuration"
 
 
 class LogFormatError(DanceMpcError, ValueError):

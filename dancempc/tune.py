@@ -55,7 +55,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 from dancempc import config as cfg
-from dancempc.errors import ConfigError, DanceMpcError
+from dancempc.errors import ConfigError, DanceMpcError, ProblemsError
 
 if TYPE_CHECKING:
     import optuna
@@ -119,30 +119,10 @@ MAX_RETRY = 2
 _STUDY_NAME = r"^[A-Za-z0-9_.-]+$"
 
 
-class TuneSpecError(DanceMpcError, ValueError):
-    """A tuning spec is invalid.
+class TuneSpecError(ProblemsError):
+    """A tuning spec is invalid (see :class:`~dancempc.errors.ProblemsError`)."""
 
-    Parameters
-    ----------
-    problems
-        One ``(key_path, value, allowed)`` triple per problem.
-    source
-        The spec file, for the message.
-    """
-
-    def __init__(self, problems: list[tuple[str, Any, str]], source: str | None = None) -> None:
-        self.problems = list(problems)
-        self.source = source
-        where = f" in {source}" if source else ""
-        lines = [f"invalid tuning spec{where}:"]
-        for key, value, allowed in self.problems:
-            lines.append(f"  {key} = {value!r}: {allowed}")
-        super().__init__("\n".join(lines))
-
-    @property
-    def keys(self) -> list[str]:
-        """Dotted key paths of every problem."""
-        return [key for key, _, _ in self.problems]
+    what = "tuning spec"
 
 
 class TuneStorageError(DanceMpcError, RuntimeError):
