@@ -9,7 +9,8 @@ it from the relative angles leaves the tilt the person causes.
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import expm
+
+from dancempc.discretize import zoh
 
 __all__ = ["SelfMotionModel"]
 
@@ -28,14 +29,8 @@ class SelfMotionModel:
     """
 
     def __init__(self, a_c: np.ndarray, b_accel_c: np.ndarray, dt_s: float) -> None:
-        n, m = a_c.shape[0], b_accel_c.shape[1]
-        big = np.zeros((n + m, n + m))
-        big[:n, :n] = a_c
-        big[:n, n:] = b_accel_c
-        e = expm(big * dt_s)
-        self._ad = e[:n, :n]
-        self._bd = e[:n, n:]
-        self._x = np.zeros(n)
+        self._ad, self._bd = zoh(a_c, b_accel_c, dt_s)
+        self._x = np.zeros(a_c.shape[0])
 
     def reset(self) -> None:
         """Torso upright and at rest."""

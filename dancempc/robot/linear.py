@@ -17,9 +17,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import expm
 
 from dancempc.config import ExperimentConfig
+from dancempc.discretize import zoh
 from dancempc.robot.base import PlantState
 from dancempc.robot.drive import Drive, MotorModel, rotation_world_to_body
 from dancempc.robot.imu import ImuModel
@@ -28,15 +28,6 @@ from dancempc.types import ImuSample
 __all__ = ["GRAVITY_MPS2", "LinearPlant"]
 
 GRAVITY_MPS2 = 9.80665
-
-
-def _zoh(a_c: np.ndarray, b_c: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    n, m = a_c.shape[0], b_c.shape[1]
-    big = np.zeros((n + m, n + m))
-    big[:n, :n] = a_c
-    big[:n, n:] = b_c
-    e = expm(big * dt_s)
-    return e[:n, :n], e[:n, n:]
 
 
 class LinearPlant:
@@ -90,7 +81,7 @@ class LinearPlant:
                 ]
             )
             b_c = np.array([[0.0], [1.0 / inertia[axis]]])
-            ad, bd = _zoh(a_c, b_c, self.dt_s)
+            ad, bd = zoh(a_c, b_c, self.dt_s)
             self._ad.append(ad)
             self._bd.append(bd[:, 0])
         self._inertia = inertia
