@@ -15,7 +15,9 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	touch $(STAMP)
 
 demo: $(STAMP)
+	rm -rf runs/demo
 	$(BIN)/dancempc compare experiments/ccl_push.yaml --out runs/demo
+	@echo "figures: runs/demo/comparison/*.png (run directories: runs/demo/paper, runs/demo/mpc)"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
@@ -27,6 +29,8 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/mpc_step.py
 	$(BIN)/python benchmarks/plant_throughput.py
+	$(BIN)/python benchmarks/estimate_broad.py
+	$(BIN)/python benchmarks/compare_ccl.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
