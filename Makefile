@@ -17,7 +17,6 @@ $(STAMP): pyproject.toml | $(BIN)/python
 demo: $(STAMP)
 	rm -rf runs/demo
 	$(BIN)/dancempc compare experiments/ccl_push.yaml --out runs/demo
-	@echo "figures: runs/demo/comparison/*.png (run directories: runs/demo/paper, runs/demo/mpc)"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
