@@ -504,6 +504,14 @@ class OsqpSettings(_Model):
     refine_unpolished: bool = Field(
         True, description="if polish fails, iterate on at eps / 100 and polish again"
     )
+    hard_first: bool = Field(
+        True,
+        description="solve with the soft rows hard (no slacks) first; its solution is the soft "
+        "QP's when its soft-row multipliers are <= w_slack, else the soft QP is solved",
+    )
+    hard_max_iter: Annotated[int, Field(ge=1)] = Field(
+        200, description="iteration limit of the hard-first solve (then the soft QP)"
+    )
 
 
 class SolverConfig(_Model):
@@ -709,7 +717,7 @@ class _UniqueKeyLoader(yaml.SafeLoader):
 def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
     seen: set[Any] = set()
     for key_node, _ in node.value:
-        key = loader.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+        key = loader.construct_object(key_node, deep=deep)
         if key in seen:
             raise yaml.constructor.ConstructorError(
                 None, None, f"duplicate key {key!r}", key_node.start_mark
@@ -720,7 +728,7 @@ def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: b
 
 _UniqueKeyLoader.add_constructor(
     yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
-    _construct_mapping,  # type: ignore[arg-type]
+    _construct_mapping,
 )
 
 

@@ -6,7 +6,7 @@ Angles are plotted in degrees (the only place outside configs where degrees appe
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -19,7 +19,10 @@ if TYPE_CHECKING:
 
 __all__ = ["comparison_figures", "run_figures"]
 
-_MODE_STYLE = {"paper": {"color": "tab:red"}, "mpc": {"color": "tab:blue"}}
+_MODE_STYLE: dict[str, dict[str, Any]] = {
+    "paper": {"color": "tab:red"},
+    "mpc": {"color": "tab:blue"},
+}
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:

@@ -224,11 +224,10 @@ def run(
     corrector = faults.install_corrector_fault(corrector, config)  # safety.inject (issue 8)
     pose0 = reference.start_pose
     state = plant.reset(pose0)
-    self_motion = (
-        SelfMotionModel(*plant.linearize()[:2], dt)  # type: ignore[attr-defined]
-        if config.estimator.self_motion_compensation
-        else None
-    )
+    self_motion = None
+    if config.estimator.self_motion_compensation:
+        a_c, b_accel, _ = plant.linearize()  # type: ignore[attr-defined]
+        self_motion = SelfMotionModel(a_c, b_accel, dt)
     corrector.reset(pose0)
 
     # Calibration pre-roll, still and untouched: first the gyro offset (mean of N1 rates, as an
