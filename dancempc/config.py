@@ -455,7 +455,8 @@ class MpcConfig(_Model):
         "auto",
         description="heading at which the wheel rows of stages 1..N-1 are linearised: the "
         "previous plan, the shifted reference, or the current heading (constant QP matrices); "
-        "auto = frozen for daqp (its matrix update costs ~1 ms), plan otherwise",
+        "auto = frozen for daqp and osqp (a matrix update costs them a refactorisation), plan "
+        "for the casadi-* backends",
     )
     velocity_state: Literal["command", "measured"] = Field(
         "command",
@@ -511,6 +512,14 @@ class OsqpSettings(_Model):
     )
     hard_max_iter: Annotated[int, Field(ge=1)] = Field(
         200, description="iteration limit of the hard-first solve (then the soft QP)"
+    )
+    hard_eps: PosFloat = Field(
+        1e-2,
+        description="eps_abs = eps_rel of the hard-first ADMM (termination checked every "
+        "iteration): it only finds the active set, the certified polish makes the result exact",
+    )
+    polish_rounds: Annotated[int, Field(ge=0)] = Field(
+        4, description="active-set corrections of the certified polish"
     )
 
 

@@ -156,6 +156,37 @@ def test_default_osqp_settings_accurate_on_pushed_tick():
     np.testing.assert_allclose(sol.inputs[0], ipopt_solution()[0], rtol=0, atol=1e-3)
 
 
+def test_osqp_hard_first_is_certified_exact():
+    """On the constrained pushed tick OSQP's hard-first path answers: certified, so exact (IPOPT's
+    tolerance), with the same result as the soft QP with its slacks (``hard_first: false``)."""
+    c, prm = pushed_tick()
+    sol = make_backend(c.qp, SolverConfig(backend="osqp")).solve(c.qp.pack(prm))
+    assert sol.found and sol.status == "solved"
+    assert sol.extras["soft"] == 0.0 and "certified" in sol.raw_status
+    np.testing.assert_allclose(sol.inputs, ipopt_solution(), rtol=0, atol=1e-6)
+    soft = SolverConfig(backend="osqp", osqp=OsqpSettings(hard_first=False, eps_abs=1e-6,
+                                                          eps_rel=1e-6))
+    sol_soft = make_backend(c.qp, soft).solve(c.qp.pack(prm))
+    assert sol_soft.found and sol_soft.extras["soft"] == 1.0
+    np.testing.assert_allclose(sol_soft.inputs, sol.inputs, rtol=0, atol=1e-4)
+
+
+def test_osqp_small_slack_weight_takes_the_soft_qp():
+    """With w_slack below the soft rows' multipliers the exact-penalty condition fails: the
+    hard-first answer is refused, the soft QP (slacks > 0) is solved, and it equals IPOPT's."""
+    c = corrector("daqp", Circle(0.5, 1.0), heading_linearisation="plan", w_slack=0.5)
+    closed_loop(c, 70, strong_push)
+    prm = c.last_params
+    u, ok = c.qp.ipopt_inputs(c.qp.ipopt_solver(), c.qp.pack_full(prm))
+    assert ok
+    solver = SolverConfig(backend="osqp", osqp=OsqpSettings(eps_abs=1e-6, eps_rel=1e-6))
+    sol = make_backend(c.qp, solver).solve(c.qp.pack(prm))
+    assert sol.found and sol.extras["soft"] == 1.0
+    slacks = sol.z[np.isfinite(c.qp.sparse.lbz)]
+    assert slacks.max() > 1e-4  # the soft rows are violated: the hard QP's answer would be wrong
+    np.testing.assert_allclose(sol.inputs, u, rtol=0, atol=1e-4)
+
+
 def test_frozen_heading_daqp_equals_osqp():
     """With the frozen heading (constant matrices) DAQP and OSQP solve the same QP."""
     c = corrector("daqp", Circle(0.5, 1.0), heading_linearisation="frozen")
@@ -163,6 +194,7 @@ def test_frozen_heading_daqp_equals_osqp():
     prm = c.last_params
     u, ok = c.qp.ipopt_inputs(c.qp.ipopt_solver(), c.qp.pack_full(prm))
     assert ok and not c.qp.dense_soft.A_varies and not c.qp.sparse.A_varies
+    assert not c.qp.velocity_hard.A_varies
     for backend, tol in (("daqp", 1e-6), ("osqp", 1e-4)):
         solver = SolverConfig(backend=backend, osqp=OsqpSettings(eps_abs=1e-6, eps_rel=1e-6))
         sol = make_backend(c.qp, solver).solve(c.qp.pack(prm))

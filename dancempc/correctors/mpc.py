@@ -111,10 +111,14 @@ def _discretise(a_c: np.ndarray, b_c: np.ndarray, dt_s: float) -> tuple[np.ndarr
 
 
 def resolve_heading(config: MpcConfig, solver: SolverConfig) -> str:
-    """The heading linearisation actually used: ``auto`` is ``frozen`` for daqp, else ``plan``."""
+    """The heading linearisation actually used.
+
+    ``auto`` is ``frozen`` for daqp and osqp (constant matrices: no refactorisation per tick),
+    ``plan`` for the casadi-* backends.
+    """
     mode = config.heading_linearisation
     if mode == "auto":
-        return "frozen" if solver.backend == "daqp" else "plan"
+        return "frozen" if solver.backend in ("daqp", "osqp") else "plan"
     return mode
 
 

@@ -163,6 +163,7 @@ class MpcQp:
         self._sparse: _QpForm | None = None
         self._dense: _QpForm | None = None
         self._dense_soft: _QpForm | None = None
+        self._velocity_hard: _QpForm | None = None
 
     # ----------------------------------------------------------------------------- symbols
     def _build_params(self) -> None:
@@ -344,6 +345,40 @@ class MpcQp:
             self._dense_soft = self._build_dense(explicit_slack=False)
         return self._dense_soft
 
+    @property
+    def velocity_hard(self) -> _QpForm:
+        """Velocity form, soft rows hard (flagged ``soft``), no slacks: ``z = [v1, ..., vN]``.
+
+        The QP written in the commanded velocities: ``u_k = (v_{k+1} - v_k) / dt`` and
+        ``p_{k+1} = p_k + dt (v_k + v_{k+1}) / 2`` (the exact discretisation, rearranged), the
+        positions condensed into the cost; every constraint row touches one or two stages, so
+        ``A`` stays sparse (75 variables, 275 rows at N = 25, against 431 and 631 + 200 slack
+        bounds in the sparse form). With the soft rows hard it is not the same QP, but its
+        solution is the soft QP's (every slack zero) exactly when it is feasible and the
+        multipliers of its soft rows are at most ``w_slack`` (the exact-penalty condition;
+        :class:`~dancempc.correctors.backends.osqp_.OsqpBackend` checks it on a certified
+        solution).
+        """
+        if self._velocity_hard is None:
+            self._velocity_hard = self._build_velocity()
+        return self._velocity_hard
+
+    def _build_velocity(self) -> _QpForm:
+        N, dt = self.N, self.dt_s
+        vs = [ca.SX.sym(f"v{k + 1}", NU) for k in range(N)]
+        xs = [self.p_x0]
+        us = []
+        for k in range(N):
+            x = xs[-1]
+            us.append((vs[k] - x[3:6]) / dt)
+            xs.append(ca.vertcat(x[0:3] + 0.5 * dt * (x[3:6] + vs[k]), vs[k]))
+        cost, rows = self._problem(xs, us)
+        keys = [("v", k, j) for k in range(N) for j in range(NU)]
+        z = ca.vertcat(*vs)
+        n = int(z.numel())
+        return _QpForm.build("velocity_hard", z, cost, rows, np.full(n, -_INF),
+                             np.full(n, _INF), self.R, keys, inputs=ca.vertcat(*us))
+
     def _build_sparse(self) -> _QpForm:
         N = self.N
         xs = [ca.SX.sym(f"x{k}", NX) for k in range(N + 1)]
@@ -518,6 +553,7 @@ class _QpForm:
     lbz: np.ndarray
     ubz: np.ndarray
     soft: np.ndarray
+    eq: np.ndarray
     row_stage: np.ndarray
     row_shift: np.ndarray
     u_idx: np.ndarray
@@ -531,6 +567,9 @@ class _QpForm:
     _aff_c: np.ndarray | None
     _buf: Any
     _eval: Any
+    _in_z: np.ndarray | None
+    _in_r: np.ndarray | None
+    _n_in: int
 
     @classmethod
     def build(
@@ -543,6 +582,7 @@ class _QpForm:
         ubz: np.ndarray,
         R: ca.SX,
         keys: list[tuple[str, int, int]],
+        inputs: ca.SX | None = None,
     ) -> _QpForm:
         self = cls()
         self.name = name
@@ -552,6 +592,10 @@ class _QpForm:
         self.lbz = lbz
         self.ubz = ubz
         self.soft = np.asarray(rows.soft, dtype=bool)
+        self.eq = np.array(
+            [isinstance(lb, float | int) and isinstance(ub, float | int) and lb == ub
+             for lb, ub in zip(rows.lb, rows.ub, strict=True)], dtype=bool
+        )
         self.row_stage = np.asarray(rows.stage)
         self.keys = keys
         n_r = int(R.numel())
@@ -624,6 +668,13 @@ class _QpForm:
         n_stage = 1 + max(k for _, k, _ in keys)
         self.u_idx = np.array([[index[("u", k, j)] for j in range(NU)]
                                for k in range(n_stage) if ("u", k, 0) in index])
+        self._in_z = self._in_r = None
+        if inputs is not None:  # inputs affine in (z, R): u = Dz z + Dr R
+            fun = ca.Function("inputs", [z, R], [ca.jacobian(inputs, z), ca.jacobian(inputs, R)])
+            d_z, d_r = fun(ca.DM.zeros(self.n), ca.DM.zeros(n_r))
+            self._in_z = np.asarray(ca.DM(d_z).full())  # dense: small, faster than sparse here
+            self._in_r = np.asarray(ca.DM(d_r).full())
+            self._n_in = int(inputs.numel()) // NU
         self._shift = np.array([
             index.get((kind, k + 1, j), i) for i, (kind, k, j) in enumerate(keys)
         ])
@@ -647,7 +698,10 @@ class _QpForm:
             self._eval()
 
     def inputs(self, z: np.ndarray) -> np.ndarray:
-        """(N, 3) inputs of a solution ``z`` of this form."""
+        """(N, 3) inputs of a solution ``z`` of this form (at the last evaluated parameters)."""
+        if self._in_z is not None:
+            u = self._in_z @ z + self._in_r @ self.r
+            return u.reshape(self._n_in, NU)
         return z[self.u_idx]
 
     def shift(self, z: np.ndarray) -> np.ndarray:

@@ -1,16 +1,27 @@
-"""OSQP called directly: set up once, then per tick ``update(q, l, u[, Ax])``, warm start, solve."""
+"""OSQP called directly: set up once, then per tick ``update(q, l, u[, Ax])``, warm start, solve.
+
+The QP goes to OSQP in its velocity form (:attr:`MpcQp.velocity`: the commanded velocities as
+variables, positions condensed into the cost), first with the soft rows hard and no slack
+variables (:attr:`MpcQp.velocity_hard`, 75 variables and 275 rows at N = 25 against 275 and 675
+with the slacks): when that problem is solved and the multipliers of its soft rows are at most
+``w_slack``, its solution satisfies the optimality conditions of the soft QP with every slack
+zero (the exact-penalty condition), so it is the soft QP's unique solution. Otherwise (a start
+above a limit, a failed solve) the soft QP itself is solved, and the next tick starts there.
+"""
 
 from __future__ import annotations
 
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from scipy.linalg.lapack import dposv
 
 from dancempc.config import OsqpSettings, SolverConfig
 from dancempc.correctors.backends.base import BIG, QpSolution
-from dancempc.correctors.qp import MpcQp
+from dancempc.correctors.qp import MpcQp, _QpForm
 
 __all__ = ["OsqpBackend", "osqp_settings"]
 
@@ -46,22 +57,101 @@ def osqp_settings(settings: OsqpSettings) -> dict[str, object]:
     }
 
 
-class OsqpBackend:
-    """The sparse form solved by OSQP's own Python API.
+class _ActiveSetPolish:
+    """OSQP's polish step in numpy, with an optimality certificate.
+
+    For ``min 0.5 z'Hz + q'z  s.t.  l <= A z <= u`` (``H`` constant and invertible): from ADMM's
+    approximate ``(x, y)`` it guesses the active set as OSQP's polish does (a row is active where
+    its multiplier outweighs its distance to the bound), solves the equality-constrained QP
+    exactly (Schur complement on ``H^-1``, computed once; with a constant ``A`` also ``A H^-1``
+    and ``A H^-1 A'`` once) and checks the KKT conditions: every row within its bounds (to
+    ``tol``), every multiplier of the right sign. A wrong guess is corrected by a few primal-dual
+    active-set steps (add the violated rows, drop those with a multiplier of the wrong sign).
+    Only a certified point is returned, and then it is the exact solution of the QP.
+    """
+
+    def __init__(self, H: np.ndarray, A: np.ndarray, varies: bool, eq: np.ndarray,
+                 soft: np.ndarray, rounds: int, tol: float = 1e-9) -> None:
+        self._H_inv = np.linalg.inv(H)
+        self.A = A
+        self.fixed = not varies
+        self._AH = self._M = self._G = np.zeros((0, 0))
+        n = H.shape[0]
+        if self.fixed:
+            self._G = np.vstack([self._H_inv, A @ self._H_inv])  # H^-1 q and A H^-1 q at once
+            self._AH = self._G[n:]
+            self._M = self._AH @ A.T
+        self._n = n
+        self._eq = eq
+        self._soft = soft
+        self.rounds = rounds
+        self.tol = tol
+
+    def solve(
+        self, q: np.ndarray, l: np.ndarray, u: np.ndarray, x: np.ndarray, y: np.ndarray  # noqa: E741
+    ) -> tuple[np.ndarray, float] | None:
+        """The certified solution and the largest |multiplier| of a ``soft`` row, or None."""
+        A, tol, fixed = self.A, self.tol, self.fixed
+        Ax = A @ x
+        upper = (u - Ax < y) | self._eq
+        lower = (Ax - l < -y) & ~upper
+        if fixed:
+            GQ = self._G @ q
+            Hq, AHq = GQ[: self._n], GQ[self._n :]
+        else:
+            Hq = self._H_inv @ q
+            AHq = A @ Hq
+        u_tol, l_tol = u + tol, l - tol
+        for _ in range(self.rounds + 1):
+            act = np.flatnonzero(upper | lower)
+            if act.size == 0:
+                over, under = -AHq > u_tol, -AHq < l_tol
+                if not (over.any() or under.any()):
+                    return -Hq, 0.0
+                upper, lower = over, under
+                continue
+            if act.size > x.size:
+                return None
+            up = upper[act]
+            b_a = np.where(up, u[act], l[act])
+            if fixed:
+                AH = self._AH[act]
+                M_a = self._M[:, act]
+                S = M_a[act]
+            else:
+                AH = A[act] @ self._H_inv
+                S = AH @ A[act].T
+            # S = A_a H^-1 A_a' is positive definite when the active rows are independent
+            _, lam, info = dposv(S, -(b_a + AHq[act]))
+            if info != 0:
+                return None
+            Az = -AHq - (M_a @ lam if fixed else A @ (AH.T @ lam))
+            over, under = Az > u_tol, Az < l_tol
+            wrong = np.zeros_like(upper)
+            wrong[act] = np.where(up, (lam < -tol) & ~self._eq[act], lam > tol)
+            if not (over.any() or under.any() or wrong.any()):
+                z = -Hq - AH.T @ lam
+                return z, float(np.max(np.abs(lam[self._soft[act]]), initial=0.0))
+            upper = (upper & ~wrong) | over
+            lower = (lower & ~wrong) | under
+        return None
+
+
+class _Instance:
+    """One form of the QP in one ``osqp.OSQP`` workspace, polished by :class:`_ActiveSetPolish`.
 
     The variable bounds (slacks >= 0) become identity rows appended to ``A``. When ``A`` depends
     on the parameters (heading linearisation ``plan`` or a floor), its nonzeros are updated each
     tick (OSQP then refactors its KKT matrix); otherwise only ``q``, ``l`` and ``u`` change.
+    OSQP's own polish is off: the certified polish replaces it.
     """
 
-    name = "osqp"
-
-    def __init__(self, qp: MpcQp, solver: SolverConfig) -> None:
-        self.qp = qp
-        self.form = f = qp.sparse
-        self.settings = solver.osqp
+    def __init__(
+        self, form: _QpForm, settings: OsqpSettings, certify: bool, **overrides: object
+    ) -> None:
+        self.form = f = form
+        self.settings = settings
         bounded = np.flatnonzero(np.isfinite(f.lbz) | np.isfinite(f.ubz))
-        self._bounded = bounded
         n_b = bounded.size
         E = sp.csc_matrix((np.ones(n_b), (np.arange(n_b), bounded)), shape=(n_b, f.n))
         # map A's nonzeros (CasADi order) into the stacked CSC matrix with a marker
@@ -81,89 +171,206 @@ class OsqpBackend:
         A_full = sp.csc_matrix((data, stacked.indices, stacked.indptr), shape=stacked.shape)
         self._l = np.concatenate([f.l, f.lbz[bounded]])
         self._u = np.concatenate([f.u, f.ubz[bounded]])
-        self._m_a = f.m
-        self._clip(self._l)
-        self._clip(self._u)
-        self._solver = osqp.OSQP()
-        self._solver.setup(
-            sp.triu(f.H, format="csc"), f.q.copy(), A_full, self._l, self._u,
-            **osqp_settings(self.settings),
-        )
+        self.m = f.m
+        np.clip(self._l, -BIG, BIG, out=self._l)
+        np.clip(self._u, -BIG, BIG, out=self._u)
+        options = osqp_settings(settings)
+        options.update(overrides)
+        options["polishing"] = settings.polish and not certify  # the certified one replaces it
+        self._eps = (float(options["eps_abs"]), float(options["eps_rel"]))  # type: ignore[arg-type]
+        self.solver = osqp.OSQP()
+        self.solver.setup(sp.triu(f.H, format="csc"), f.q.copy(), A_full, self._l, self._u,
+                          **options)
+        # the compiled solver behind the Python wrapper: its update/solve skip the wrapper's
+        # per-call bookkeeping (~75 us a tick here); the wrapper is used if it is not there
+        self._ext = getattr(self.solver, "_solver", None)
+        if not all(hasattr(self._ext, k) for k in ("update_data_vec", "solve", "solution")):
+            self._ext = None
         position = {int(v): i for i, v in enumerate(bounded)}
         bound_shift = np.array(
             [f.m + position.get(int(f.shift(np.arange(f.n))[v]), i) for i, v in enumerate(bounded)],
             dtype=int,
         )
         self._row_shift = np.concatenate([f.row_shift, bound_shift])
-        self._z: np.ndarray | None = None
-        self._y: np.ndarray | None = None
+        self._polish: _ActiveSetPolish | None = None
+        if settings.polish and certify:
+            A_dense = np.vstack([f.A_dense(), E.toarray()])
+            no = np.zeros(n_b, dtype=bool)
+            self._polish = _ActiveSetPolish(
+                f.H.toarray(), A_dense, f.A_varies, np.concatenate([f.eq, no]),
+                np.concatenate([f.soft, no]), settings.polish_rounds,
+            )
+        self.z: np.ndarray | None = None
+        self.y: np.ndarray | None = None
 
-    @staticmethod
-    def _clip(v: np.ndarray) -> None:
-        np.clip(v, -BIG, BIG, out=v)
+    def reset(self) -> None:
+        self.z = None
+        self.y = None
+
+    def solve(self, p: np.ndarray) -> tuple[SimpleNamespace, int, str]:
+        """Update to ``p``, warm start from the shifted last solution, solve, polish.
+
+        Returns OSQP's result (``x`` replaced by the polished solution when certified), the
+        iterations and how the answer was found: ``certified``, ``refined`` (certified after
+        ADMM iterated on at 1/100 of the tolerances), ``polished`` (not certified, but OSQP's own
+        polish succeeded), ``admm`` (polish off) or ``uncertified``.
+        """
+        f, settings, solver = self.form, self.settings, self.solver
+        f.evaluate(p)
+        m = self.m
+        self._l[:m] = f.l
+        self._u[:m] = f.u  # infinite bounds arrive as +-1e30, OSQP's infinity
+        ext = self._ext
+        if f.A_varies:
+            self._ax[self._ax_pos] = f.A_nz[self._ax_src]
+            if self._polish is not None:
+                self._polish.A[f._A_rows, f._A_cols] = f.A_nz
+        if ext is not None:
+            ext.update_data_vec(q=f.q, l=self._l, u=self._u)
+            if f.A_varies:
+                ext.update_data_mat(P_x=None, P_i=None, A_x=self._ax, A_i=None)
+        elif f.A_varies:
+            solver.update(q=f.q, l=self._l, u=self._u, Ax=self._ax)
+        else:
+            solver.update(q=f.q, l=self._l, u=self._u)
+        if settings.warm_start and self.z is not None and self.y is not None:
+            solver.warm_start(x=f.shift(self.z), y=self.y[self._row_shift])
+        res = self._solve()
+        iterations = res.info.iter
+        if self._polish is not None and self._certify(res):
+            return res, iterations, "certified"
+        if not settings.polish:
+            return res, iterations, "admm"
+        if res.info.status_val == 1 and res.info.status_polish == 1:
+            return res, iterations, "polished"
+        if not (settings.refine_unpolished and res.info.status_val == 1):
+            return res, iterations, "uncertified"
+        # the active set was not found: iterate on from here at 1/100 of the tolerances
+        # (warm, no refactorisation), then polish again
+        eps_abs, eps_rel = self._eps
+        solver.warm_start(x=res.x, y=res.y)
+        solver.update_settings(eps_abs=eps_abs * 1e-2, eps_rel=eps_rel * 1e-2)
+        first = res
+        res = self._solve()
+        solver.update_settings(eps_abs=eps_abs, eps_rel=eps_rel)
+        iterations += res.info.iter
+        if res.info.status_val != 1:  # the refinement did not finish: keep the first answer
+            return first, iterations, "uncertified"
+        if self._polish is not None and self._certify(res):
+            return res, iterations, "refined"
+        return res, iterations, "refined_admm"  # ADMM at 1/100 of the tolerances
+
+    def _certify(self, res: SimpleNamespace) -> bool:
+        """Replace ADMM's ``x`` by the certified polished solution; False if there is none."""
+        assert self._polish is not None
+        x, y = res.x, res.y
+        if res.info.status_val not in (1, 2):  # ADMM solved (or inaccurate): max_iter stays
+            return False
+        # the certificate checks the polished point itself, whatever guess x, y made it
+        polished = self._polish.solve(self.form.q, self._l, self._u, x, y)
+        if polished is None or not np.all(np.isfinite(polished[0])):
+            return False
+        res.admm_x = x
+        res.x, res.soft_multiplier = polished
+        return True
+
+    def _solve(self) -> SimpleNamespace:
+        """Solve; ``x``, ``y`` and the info fields used here, copied."""
+        ext = self._ext
+        if ext is None:
+            res = self.solver.solve(raise_error=False)
+            info, x, y = res.info, res.x, res.y
+        else:
+            ext.solve()
+            info, x, y = ext.info, ext.solution.x, ext.solution.y
+        return SimpleNamespace(
+            x=np.asarray(x, dtype=float), y=np.asarray(y, dtype=float), soft_multiplier=0.0,
+            info=SimpleNamespace(status_val=int(info.status_val), iter=int(info.iter),
+                                 status=str(info.status), status_polish=int(info.status_polish)))
+
+    def keep(self, res: SimpleNamespace) -> None:
+        """Remember a usable solution as the next warm start (ADMM's own iterate)."""
+        self.z = getattr(res, "admm_x", res.x)
+        self.y = res.y
+
+
+class OsqpBackend:
+    """The velocity form solved by OSQP's own Python API, soft rows hard first (module doc).
+
+    ``solver.osqp.hard_first = false`` always solves the soft QP (with its slack variables).
+    """
+
+    name = "osqp"
+
+    def __init__(self, qp: MpcQp, solver: SolverConfig) -> None:
+        self.qp = qp
+        self.settings = s = solver.osqp
+        self.w_slack = float(qp.config.w_slack)
+        # the soft QP (rare: a start above a limit): the sparse form with OSQP's own polish
+        self._soft = _Instance(qp.sparse, s, certify=False)
+        self.form = self._soft.form
+        self._hard: _Instance | None = None
+        if s.hard_first and s.polish:  # the exact-penalty check needs the certified multipliers
+            # ADMM only has to find the active set: loose tolerances, checked every iteration
+            self._hard = _Instance(
+                qp.velocity_hard, s, certify=True, max_iter=min(s.max_iter, s.hard_max_iter),
+                eps_abs=s.hard_eps, eps_rel=s.hard_eps, check_termination=1,
+            )
+        self._use_soft = False  # the last tick needed the slacks: start with the soft QP
+        self._slacks = np.flatnonzero(np.isfinite(self._soft.form.lbz))
 
     def reset(self) -> None:
         """Forget the warm start."""
-        self._z = None
-        self._y = None
+        self._soft.reset()
+        if self._hard is not None:
+            self._hard.reset()
+        self._use_soft = False
 
     def solve(self, p: np.ndarray) -> QpSolution:
         """Update to parameters ``p``, warm start from the shifted last solution, solve."""
         t0 = time.perf_counter()
-        f = self.form
-        f.evaluate(p)
-        m = self._m_a
-        self._l[:m] = f.l
-        self._u[:m] = f.u  # infinite bounds arrive as +-1e30, OSQP's infinity
-        if f.A_varies:
-            self._ax[self._ax_pos] = f.A_nz[self._ax_src]
-            self._solver.update(q=f.q, l=self._l, u=self._u, Ax=self._ax)
-        else:
-            self._solver.update(q=f.q, l=self._l, u=self._u)
-        if self.settings.warm_start and self._z is not None and self._y is not None:
-            self._solver.warm_start(
-                x=f.shift(self._z), y=self._y[self._row_shift]
-            )
-        res = self._solver.solve(raise_error=False)
-        iterations = int(res.info.iter)
-        refined = 0.0
-        if (
-            self.settings.polish
-            and int(res.info.status_val) == 1
-            and int(res.info.status_polish) != 1
-            and self.settings.refine_unpolished
-        ):
-            # polish did not find the active set: iterate on from here at 1/100 of the
-            # tolerances (warm, no refactorisation), then polish again
-            eps_abs, eps_rel = self.settings.eps_abs, self.settings.eps_rel
-            self._solver.warm_start(x=res.x, y=res.y)
-            self._solver.update_settings(eps_abs=eps_abs * 1e-2, eps_rel=eps_rel * 1e-2)
-            first = res
-            res = self._solver.solve(raise_error=False)
-            self._solver.update_settings(eps_abs=eps_abs, eps_rel=eps_rel)
-            iterations += int(res.info.iter)
-            refined = 1.0
-            if int(res.info.status_val) != 1:  # refinement did not finish: keep the first answer
-                res = first
-                refined = -1.0
-        elapsed = time.perf_counter() - t0
-        status = _STATUS.get(int(res.info.status_val), "error")
-        if refined < 0.0:
+        iterations = 0
+        hard = self._hard
+        if hard is not None and not self._use_soft:
+            res, iterations, how = hard.solve(p)
+            if how in ("certified", "refined"):
+                hard.keep(res)
+                if res.soft_multiplier <= self.w_slack:  # exact penalty: every slack is zero
+                    return self._solution(hard, res, iterations, how, t0)
+        res, n_iter, how = self._soft.solve(p)
+        return self._solution(self._soft, res, iterations + n_iter, how, t0)
+
+    def _solution(
+        self, used: _Instance, res: SimpleNamespace, iterations: int, how: str, t0: float
+    ) -> QpSolution:
+        status = _STATUS.get(res.info.status_val, "error")
+        if status == "solved_inaccurate" and how in ("certified", "refined"):
+            status = "solved"  # the certificate makes it exact whatever ADMM's own accuracy
+        if how == "uncertified" and status == "solved":
             status = "solved_inaccurate"  # ADMM accuracy only: neither polished nor refined
-        z = np.asarray(res.x, dtype=float)
+        f = used.form
+        z = res.x
         found = status in ("solved", "solved_inaccurate") and bool(np.all(np.isfinite(z)))
         if found:
-            self._z = z.copy()
-            self._y = np.asarray(res.y, dtype=float).copy()
+            used.keep(res)
+            if used is self._soft:
+                self._use_soft = bool(np.max(z[self._slacks], initial=0.0) > 1e-7)
         else:
             z = np.full(f.n, np.nan)
+            self._use_soft = False
+        inputs = f.inputs(z)
+        elapsed = time.perf_counter() - t0
         return QpSolution(
             found=found,
             z=z,
-            inputs=f.inputs(z),
+            inputs=inputs,
             status=status,
             iterations=iterations,
             solve_time_s=elapsed,
-            raw_status=str(res.info.status),
-            extras={"polish_status": float(res.info.status_polish), "refined": refined},
+            raw_status=f"{res.info.status}, {how}",
+            extras={
+                "polish_status": float(how in ("certified", "refined", "polished")),
+                "refined": float(how in ("refined", "refined_admm")),
+                "soft": float(used is self._soft),
+            },
         )
