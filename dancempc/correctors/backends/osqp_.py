@@ -83,6 +83,7 @@ class _ActiveSetPolish:
             self._M = self._AH @ A.T
         self._n = n
         self._eq = eq
+        self._any_eq = bool(eq.any())
         self._soft = soft
         self.rounds = rounds
         self.tol = tol
@@ -93,8 +94,8 @@ class _ActiveSetPolish:
         """The certified solution and the largest |multiplier| of a ``soft`` row, or None."""
         A, tol, fixed = self.A, self.tol, self.fixed
         Ax = A @ x
-        upper = (u - Ax < y) | self._eq
-        lower = (Ax - l < -y) & ~upper
+        upper = u - Ax < y
+        lower = Ax - l < -y
         if fixed:
             GQ = self._G @ q
             Hq, AHq = GQ[: self._n], GQ[self._n :]
@@ -102,6 +103,15 @@ class _ActiveSetPolish:
             Hq = self._H_inv @ q
             AHq = A @ Hq
         u_tol, l_tol = u + tol, l - tol
+        if not (upper.any() or lower.any() or self._any_eq):  # the usual tick: nothing active
+            z_free = -AHq
+            over, under = z_free > u_tol, z_free < l_tol
+            if not (over.any() or under.any()):
+                return -Hq, 0.0
+            upper, lower = over, under
+        else:
+            upper |= self._eq
+            lower &= ~upper
         for _ in range(self.rounds + 1):
             act = np.flatnonzero(upper | lower)
             if act.size == 0:
