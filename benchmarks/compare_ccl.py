@@ -45,8 +45,10 @@ def main() -> None:
     if args.json:
         print(json.dumps(result))
     else:
-        print(f"dancempc compare {Path(args.experiment).name}: median {result['median_s']:.2f} s "
-              f"(min {result['min_s']:.2f}, max {result['max_s']:.2f}, {len(times)} runs)")
+        print(
+            f"dancempc compare {Path(args.experiment).name}: median {result['median_s']:.2f} s "
+            f"(min {result['min_s']:.2f}, max {result['max_s']:.2f}, {len(times)} runs)"
+        )
 
 
 if __name__ == "__main__":

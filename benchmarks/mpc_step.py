@@ -72,8 +72,13 @@ def closed_loop(corrector: MpcCorrector, ticks: int, dt: float) -> None:
         push = 1.0 <= t < 2.5
         q_h = np.array([0.5, 0.3, 0.4]) if push else np.zeros(3)
         out = corrector.step(
-            CorrectorInput(t_s=t, pose=pose.copy(), velocity=vel.copy(), q_human=q_h,
-                           human_active=np.array([push, push, push]))
+            CorrectorInput(
+                t_s=t,
+                pose=pose.copy(),
+                velocity=vel.copy(),
+                q_human=q_h,
+                human_active=np.array([push, push, push]),
+            )
         )
         vel = vel + gain * (out.cmd - vel)
         pose = pose + dt * vel
@@ -152,8 +157,9 @@ def calibration_us(ticks: int = 300) -> float:
         f = np.empty(3 * N)
         for ax in range(3):
             p_free = x[ax] + dt * np.arange(1, N + 1) * x[3 + ax]
-            f[ax * N : (ax + 1) * N] = 2 * (wp * Gp.T @ (p_free - pr[:, ax])
-                                            + wv * Gv.T @ (x[3 + ax] - vr[:, ax]))
+            f[ax * N : (ax + 1) * N] = 2 * (
+                wp * Gp.T @ (p_free - pr[:, ax]) + wv * Gv.T @ (x[3 + ax] - vr[:, ax])
+            )
             bu[3 * N + ax * N : 3 * N + (ax + 1) * N] = v_max - x[3 + ax]
             bl[3 * N + ax * N : 3 * N + (ax + 1) * N] = -v_max - x[3 + ax]
         t0 = time.perf_counter()
@@ -181,17 +187,28 @@ def main() -> None:
     parser.add_argument("--backends", default=",".join(BACKENDS))
     parser.add_argument("--horizons", default="10,25,50")
     parser.add_argument("--ticks", type=int, default=250)
-    parser.add_argument("--conic-ticks", type=int, default=40,
-                        help="ticks for the casadi-* backends (comparison only; they are slow)")
-    parser.add_argument("--heading", default="auto", choices=["auto", "plan", "frozen"],
-                        help="heading linearisation (auto: frozen for daqp, plan otherwise)")
+    parser.add_argument(
+        "--conic-ticks",
+        type=int,
+        default=40,
+        help="ticks for the casadi-* backends (comparison only; they are slow)",
+    )
+    parser.add_argument(
+        "--heading",
+        default="auto",
+        choices=["auto", "plan", "frozen"],
+        help="heading linearisation (auto: the backend's default, see docs/mpc.md)",
+    )
     parser.add_argument("--json", action="store_true", help="print JSON only")
     parser.add_argument("--json-out", default=None, help="also write the JSON to this file")
     args = parser.parse_args()
     osqp = OsqpSettings()
     if not args.json:
-        print(f"calibration: the DESIGN section 8 DAQP problem takes {calibration_us():.1f} us "
-              "per tick here (32 us on the machine of section 8)", flush=True)
+        print(
+            f"calibration: the DESIGN section 8 DAQP problem takes {calibration_us():.1f} us "
+            "per tick here (32 us on the machine of section 8)",
+            flush=True,
+        )
     results: dict[str, dict[str, dict[str, Any]]] = {}
     for backend in args.backends.split(","):
         for horizon in (int(h) for h in args.horizons.split(",")):

@@ -77,9 +77,15 @@ def closed_loop(c: MpcCorrector, ticks: int, push=None, pose0=None, lag_s: float
     for k in range(ticks):
         t = k * DT
         q_h, active = push(t) if push else (np.zeros(3), np.zeros(3, bool))
-        out = c.step(CorrectorInput(t_s=t, pose=pose.copy(), velocity=vel.copy(),
-                                    q_human=np.asarray(q_h, float),
-                                    human_active=np.asarray(active, bool)))
+        out = c.step(
+            CorrectorInput(
+                t_s=t,
+                pose=pose.copy(),
+                velocity=vel.copy(),
+                q_human=np.asarray(q_h, float),
+                human_active=np.asarray(active, bool),
+            )
+        )
         poses.append(pose.copy())
         cmds.append(out.cmd.copy())
         outs.append(out)
@@ -164,8 +170,9 @@ def test_osqp_hard_first_is_certified_exact():
     assert sol.found and sol.status == "solved"
     assert sol.extras["soft"] == 0.0 and "certified" in sol.raw_status
     np.testing.assert_allclose(sol.inputs, ipopt_solution(), rtol=0, atol=1e-6)
-    soft = SolverConfig(backend="osqp", osqp=OsqpSettings(hard_first=False, eps_abs=1e-6,
-                                                          eps_rel=1e-6))
+    soft = SolverConfig(
+        backend="osqp", osqp=OsqpSettings(hard_first=False, eps_abs=1e-6, eps_rel=1e-6)
+    )
     sol_soft = make_backend(c.qp, soft).solve(c.qp.pack(prm))
     assert sol_soft.found and sol_soft.extras["soft"] == 1.0
     np.testing.assert_allclose(sol_soft.inputs, sol.inputs, rtol=0, atol=1e-4)
@@ -244,11 +251,12 @@ def test_recovery_rejoins_path_within_two_seconds():
     ref = Line(0.2)
     c = corrector("osqp", ref, recovery_time_constant_s=0.4)
     poses, _cmds, outs = closed_loop(c, 200, _push_then_release)
-    assert max(np.linalg.norm(o.pose_ref[:2] - ref.pose(k * DT)[:2])
-               for k, o in enumerate(outs)) > 0.05  # the push moved the path
+    assert (
+        max(np.linalg.norm(o.pose_ref[:2] - ref.pose(k * DT)[:2]) for k, o in enumerate(outs))
+        > 0.05
+    )  # the push moved the path
     k_back = int(round(3.5 / DT))
-    dist = np.linalg.norm(poses[k_back:, :2] - ref.pose(DT * np.arange(k_back, 200))[:, :2],
-                          axis=1)
+    dist = np.linalg.norm(poses[k_back:, :2] - ref.pose(DT * np.arange(k_back, 200))[:, :2], axis=1)
     assert dist.max() <= 0.02
 
 
@@ -274,8 +282,15 @@ def test_start_above_speed_limit_is_solved():
     c.reset(pose, velocity0=v0)
     wheels_prev = DRIVE.jacobian_world(0.0) @ v0
     for k in range(5):
-        out = c.step(CorrectorInput(t_s=k * DT, pose=pose, velocity=v0, q_human=np.zeros(3),
-                                    human_active=np.zeros(3, bool)))
+        out = c.step(
+            CorrectorInput(
+                t_s=k * DT,
+                pose=pose,
+                velocity=v0,
+                q_human=np.zeros(3),
+                human_active=np.zeros(3, bool),
+            )
+        )
         assert out.status == "solved" and out.fallback == ""
         wheels = DRIVE.jacobian_world(0.0) @ out.cmd
         np.testing.assert_allclose(np.abs(wheels - wheels_prev).max(), A_MAX * DT, rtol=1e-4)
@@ -320,9 +335,15 @@ def test_non_finite_measurement_never_gives_non_finite_command():
     """A NaN pose makes the corrector brake; the command stays finite."""
     c = corrector("daqp", Line(0.3))
     closed_loop(c, 30)
-    out = c.step(CorrectorInput(t_s=0.6, pose=np.array([np.nan, 0.0, 0.0]),
-                                velocity=np.zeros(3), q_human=np.zeros(3),
-                                human_active=np.zeros(3, bool)))
+    out = c.step(
+        CorrectorInput(
+            t_s=0.6,
+            pose=np.array([np.nan, 0.0, 0.0]),
+            velocity=np.zeros(3),
+            q_human=np.zeros(3),
+            human_active=np.zeros(3, bool),
+        )
+    )
     assert np.all(np.isfinite(out.cmd)) and out.fallback in ("shifted_plan", "brake")
 
 
@@ -355,8 +376,11 @@ def test_simulated_recovery_rejoins_music_timed_path():
     """Full simulation of ccl_push (60 N) in MPC mode: back within 2 cm of the music-timed path no
     later than 2 s after the push ends; with time constant 0 the offset is kept."""
     push_end = 1.5 + 2.0
-    common = {"corrector.mode": "mpc", "solver.backend": "daqp",
-              "human.windows.0.magnitude_n": 60.0}
+    common = {
+        "corrector.mode": "mpc",
+        "solver.backend": "daqp",
+        "human.windows.0.magnitude_n": 60.0,
+    }
     d = _sim("ccl_push", **common)
     late = d["t_s"] >= push_end + 2.0
     assert _path_distance(d)[d["t_s"] < push_end].max() > 0.05  # the push moved the robot
@@ -364,8 +388,9 @@ def test_simulated_recovery_rejoins_music_timed_path():
     kept = _sim("ccl_push", **common, **{"corrector.mpc.recovery_time_constant_s": 0.0})
     offset = np.column_stack([kept["x_ref_m"] - kept["x_des_m"], kept["y_ref_m"] - kept["y_des_m"]])
     assert np.linalg.norm(offset[late], axis=1).min() > 0.05
-    np.testing.assert_allclose(offset[late], np.broadcast_to(offset[late][0], offset[late].shape),
-                               atol=1e-3)
+    np.testing.assert_allclose(
+        offset[late], np.broadcast_to(offset[late][0], offset[late].shape), atol=1e-3
+    )
     assert _path_distance(kept)[late].min() > 0.05
 
 
@@ -417,8 +442,15 @@ def test_torso_weight_reduces_self_excited_tilt():
         c.reset(pose)
         tilt = []
         for k in range(75):
-            out = c.step(CorrectorInput(t_s=k * DT, pose=pose, velocity=vel, q_human=np.zeros(3),
-                                        human_active=np.zeros(3, bool)))
+            out = c.step(
+                CorrectorInput(
+                    t_s=k * DT,
+                    pose=pose,
+                    velocity=vel,
+                    q_human=np.zeros(3),
+                    human_active=np.zeros(3, bool),
+                )
+            )
             vel = out.cmd
             pose = pose + DT * vel
             tilt.append(np.abs(c.torso_state[:3]).max())

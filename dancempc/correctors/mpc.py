@@ -59,6 +59,7 @@ from dancempc.config import MpcConfig, SolverConfig
 from dancempc.correctors.backends import QpSolution, make_backend
 from dancempc.correctors.base import CorrectorInput, CorrectorOutput
 from dancempc.correctors.qp import NX, MpcQp, QpParams
+from dancempc.discretize import zoh
 from dancempc.errors import DanceMpcWarning
 from dancempc.robot.drive import Drive, rotation_world_to_body
 
@@ -96,18 +97,6 @@ def force_failure(ticks: Iterable[int], status: str = "forced_failure") -> Fault
         )
 
     return inject
-
-
-def _discretise(a_c: np.ndarray, b_c: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretisation of ``x' = a x + b u`` at ``dt_s`` [s]."""
-    from scipy.linalg import expm
-
-    n, m = a_c.shape[0], b_c.shape[1]
-    big = np.zeros((n + m, n + m))
-    big[:n, :n] = a_c
-    big[:n, n:] = b_c
-    e = expm(big * dt_s)
-    return e[:n, :n], e[:n, n:]
 
 
 def resolve_heading(config: MpcConfig, solver: SolverConfig) -> str:
@@ -231,10 +220,14 @@ class MpcCorrector:
         self.heading = resolve_heading(config, solver)
         self._torso_d: tuple[np.ndarray, np.ndarray] | None = None
         if config.torso_model and torso is not None:
-            self._torso_d = _discretise(np.asarray(torso[0], float), np.asarray(torso[1], float),
-                                        self.dt_s)
-        self.qp = MpcQp(config, drive, dt_s, "plan" if self.heading != "frozen" else "frozen",
-                        torso=self._torso_d)
+            self._torso_d = zoh(np.asarray(torso[0], float), np.asarray(torso[1], float), self.dt_s)
+        self.qp = MpcQp(
+            config,
+            drive,
+            dt_s,
+            "plan" if self.heading != "frozen" else "frozen",
+            torso=self._torso_d,
+        )
         self.backend = make_backend(self.qp, solver)
         self.fault_injector = fault_injector
         if self._torso_d is None and (config.torso_model or config.w_tilt > 0.0):
@@ -282,8 +275,13 @@ class MpcCorrector:
             return
         t0 = 0.0
         v_des = np.asarray(self.reference.velocity(t0), dtype=float)
-        inp = CorrectorInput(t_s=t0, pose=pose0, velocity=self.cmd_prev.copy(),
-                             q_human=np.zeros(3), human_active=np.zeros(3, dtype=bool))
+        inp = CorrectorInput(
+            t_s=t0,
+            pose=pose0,
+            velocity=self.cmd_prev.copy(),
+            q_human=np.zeros(3),
+            human_active=np.zeros(3, dtype=bool),
+        )
         rot = rotation_world_to_body(float(pose0[2]))
         self._solve(t0, pose0, inp, np.zeros(3), np.zeros(3), v_des, rot)
         self.last_params = None
@@ -303,8 +301,9 @@ class MpcCorrector:
     def _update_offset(self, kappa: np.ndarray, q_human: np.ndarray, v_des: np.ndarray) -> None:
         active = kappa > 0.0
         tau = self.config.recovery_time_constant_s
-        self.offset = np.where(active, self.offset + self.dt_s * kappa * (q_human - v_des),
-                               self.offset)
+        self.offset = np.where(
+            active, self.offset + self.dt_s * kappa * (q_human - v_des), self.offset
+        )
         if tau > 0.0:
             self.offset = np.where(active, self.offset, self.offset * math.exp(-self.dt_s / tau))
 
@@ -381,8 +380,7 @@ class MpcCorrector:
                 fallback = "brake"
             self.fallback_counts[fallback] += 1
             if sol is not None:
-                logger.debug("MPC tick %d: status %s, fallback %s", self.tick, sol.status,
-                             fallback)
+                logger.debug("MPC tick %d: status %s, fallback %s", self.tick, sol.status, fallback)
         wheel, clipped = self._guard(cmd, theta0)
         cmd_out = rot.T @ (self._J_pinv @ wheel)
         if not np.all(np.isfinite(cmd_out)):  # cannot happen; never send a NaN
@@ -493,8 +491,15 @@ class MpcCorrector:
         except Exception as error:  # a backend crash is a failed tick, not a crashed robot
             logger.warning("MPC backend %s raised %r", self.backend.name, error)
             n = self.qp.N
-            sol = QpSolution(False, np.full(1, np.nan), np.full((n, 3), np.nan), "error", 0, 0.0,
-                             raw_status=repr(error))
+            sol = QpSolution(
+                False,
+                np.full(1, np.nan),
+                np.full((n, 3), np.nan),
+                "error",
+                0,
+                0.0,
+                raw_status=repr(error),
+            )
         return sol, prm
 
     def _acceptable(self, sol: QpSolution, prm: QpParams) -> bool:
@@ -523,8 +528,7 @@ class MpcCorrector:
         pose_ref = np.empty_like(prm.pose_ref)
         pose_ref[:, :2] = pose[:2] + prm.pose_ref[:, :2] @ rot[:2, :2]
         pose_ref[:, 2] = pose[2] + prm.pose_ref[:, 2]
-        self.last_plan = MpcPlan(t_s=t, states=states, inputs=sol.inputs @ rot,
-                                 pose_ref=pose_ref)
+        self.last_plan = MpcPlan(t_s=t, states=states, inputs=sol.inputs @ rot, pose_ref=pose_ref)
 
     def _guard(self, cmd: np.ndarray | None, theta0: float) -> tuple[np.ndarray, bool]:
         """Wheel speeds of a command after the limit guard (None = brake); and if it acted."""

@@ -376,8 +376,17 @@ class MpcQp:
         keys = [("v", k, j) for k in range(N) for j in range(NU)]
         z = ca.vertcat(*vs)
         n = int(z.numel())
-        return _QpForm.build("velocity_hard", z, cost, rows, np.full(n, -_INF),
-                             np.full(n, _INF), self.R, keys, inputs=ca.vertcat(*us))
+        return _QpForm.build(
+            "velocity_hard",
+            z,
+            cost,
+            rows,
+            np.full(n, -_INF),
+            np.full(n, _INF),
+            self.R,
+            keys,
+            inputs=ca.vertcat(*us),
+        )
 
     def _build_sparse(self) -> _QpForm:
         N = self.N
@@ -428,8 +437,9 @@ class MpcQp:
                 keys += [("u", k, j) for j in range(NU)]
             z = ca.vertcat(*z_parts)
             n = int(z.numel())
-            return _QpForm.build("dense_soft", z, cost, rows, np.full(n, -_INF),
-                                 np.full(n, _INF), self.R, keys)
+            return _QpForm.build(
+                "dense_soft", z, cost, rows, np.full(n, -_INF), np.full(n, _INF), self.R, keys
+            )
         ns = int(np.count_nonzero(soft & (stages == 0)))
         out = _Rows()
         for k in range(N):
@@ -593,8 +603,11 @@ class _QpForm:
         self.ubz = ubz
         self.soft = np.asarray(rows.soft, dtype=bool)
         self.eq = np.array(
-            [isinstance(lb, float | int) and isinstance(ub, float | int) and lb == ub
-             for lb, ub in zip(rows.lb, rows.ub, strict=True)], dtype=bool
+            [
+                isinstance(lb, float | int) and isinstance(ub, float | int) and lb == ub
+                for lb, ub in zip(rows.lb, rows.ub, strict=True)
+            ],
+            dtype=bool,
         )
         self.row_stage = np.asarray(rows.stage)
         self.keys = keys
@@ -632,8 +645,10 @@ class _QpForm:
                 buffered.append(key)
                 continue
             jac_num, const = ca.Function("aff", [R], [jac, expr])(ca.DM.zeros(n_r))
-            affine[key] = (np.asarray(ca.DM(jac_num).full()),
-                           np.asarray(ca.DM(const).full()).ravel())
+            affine[key] = (
+                np.asarray(ca.DM(jac_num).full()),
+                np.asarray(ca.DM(const).full()).ravel(),
+            )
         # one stacked sparse matvec for every affine output that is not constant
         varying = [k for k, (jac, _) in affine.items() if np.any(jac != 0.0)]
         sizes = {k: int(outputs[k].numel()) for k in outputs}
@@ -649,9 +664,7 @@ class _QpForm:
             if key in affine:
                 arr[:] = affine[key][1]  # constant: evaluated once
             setattr(self, key, arr)
-        self._aff_J = (
-            sp.csr_matrix(np.vstack([affine[k][0] for k in varying])) if varying else None
-        )
+        self._aff_J = sp.csr_matrix(np.vstack([affine[k][0] for k in varying])) if varying else None
         self._aff_c = np.concatenate([affine[k][1] for k in varying]) if varying else None
         self._buf = None
         if buffered:
@@ -666,8 +679,13 @@ class _QpForm:
         # decoding and warm-start shifts
         index = {key: i for i, key in enumerate(keys)}
         n_stage = 1 + max(k for _, k, _ in keys)
-        self.u_idx = np.array([[index[("u", k, j)] for j in range(NU)]
-                               for k in range(n_stage) if ("u", k, 0) in index])
+        self.u_idx = np.array(
+            [
+                [index[("u", k, j)] for j in range(NU)]
+                for k in range(n_stage)
+                if ("u", k, 0) in index
+            ]
+        )
         self._in_z = self._in_r = None
         if inputs is not None:  # inputs affine in (z, R): u = Dz z + Dr R
             fun = ca.Function("inputs", [z, R], [ca.jacobian(inputs, z), ca.jacobian(inputs, R)])
@@ -675,9 +693,9 @@ class _QpForm:
             self._in_z = np.asarray(ca.DM(d_z).full())  # dense: small, faster than sparse here
             self._in_r = np.asarray(ca.DM(d_r).full())
             self._n_in = int(inputs.numel()) // NU
-        self._shift = np.array([
-            index.get((kind, k + 1, j), i) for i, (kind, k, j) in enumerate(keys)
-        ])
+        self._shift = np.array(
+            [index.get((kind, k + 1, j), i) for i, (kind, k, j) in enumerate(keys)]
+        )
         stages = self.row_stage
         row_shift = np.arange(self.m)
         for k in range(int(stages.max(initial=-1))):

@@ -61,8 +61,13 @@ class CasadiConicBackend:
                     "nu": [0],
                     "ng": [f.m],
                     "inf": HPIPM_INF,
-                    "hpipm": {"iter_max": 200, "res_g_max": 1e-10, "res_b_max": 1e-10,
-                              "res_d_max": 1e-10, "res_m_max": 1e-10},
+                    "hpipm": {
+                        "iter_max": 200,
+                        "res_g_max": 1e-10,
+                        "res_b_max": 1e-10,
+                        "res_d_max": 1e-10,
+                        "res_m_max": 1e-10,
+                    },
                 }
             )
         else:

@@ -59,8 +59,9 @@ class DaqpBackend:
     def _setup(self) -> None:
         f = self.form
         self._model = daqp.Model()
-        flag = self._model.setup(self._H, f.q.copy(), self._A, f.u.copy(), f.l.copy(),
-                                 self._sense.copy())
+        flag = self._model.setup(
+            self._H, f.q.copy(), self._A, f.u.copy(), f.l.copy(), self._sense.copy()
+        )
         if isinstance(flag, tuple):
             flag = flag[0]
         if flag < 0:

@@ -70,8 +70,16 @@ class _ActiveSetPolish:
     Only a certified point is returned, and then it is the exact solution of the QP.
     """
 
-    def __init__(self, H: np.ndarray, A: np.ndarray, varies: bool, eq: np.ndarray,
-                 soft: np.ndarray, rounds: int, tol: float = 1e-9) -> None:
+    def __init__(
+        self,
+        H: np.ndarray,
+        A: np.ndarray,
+        varies: bool,
+        eq: np.ndarray,
+        soft: np.ndarray,
+        rounds: int,
+        tol: float = 1e-9,
+    ) -> None:
         self._H_inv = np.linalg.inv(H)
         self.A = A
         self.fixed = not varies
@@ -89,7 +97,12 @@ class _ActiveSetPolish:
         self.tol = tol
 
     def solve(
-        self, q: np.ndarray, l: np.ndarray, u: np.ndarray, x: np.ndarray, y: np.ndarray  # noqa: E741
+        self,
+        q: np.ndarray,
+        l: np.ndarray,  # noqa: E741 - OSQP's name for the lower bound
+        u: np.ndarray,
+        x: np.ndarray,
+        y: np.ndarray,  # noqa: E741
     ) -> tuple[np.ndarray, float] | None:
         """The certified solution and the largest |multiplier| of a ``soft`` row, or None."""
         A, tol, fixed = self.A, self.tol, self.fixed
@@ -189,8 +202,9 @@ class _Instance:
         options["polishing"] = settings.polish and not certify  # the certified one replaces it
         self._eps = (float(options["eps_abs"]), float(options["eps_rel"]))  # type: ignore[arg-type]
         self.solver = osqp.OSQP()
-        self.solver.setup(sp.triu(f.H, format="csc"), f.q.copy(), A_full, self._l, self._u,
-                          **options)
+        self.solver.setup(
+            sp.triu(f.H, format="csc"), f.q.copy(), A_full, self._l, self._u, **options
+        )
         # the compiled solver behind the Python wrapper: its update/solve skip the wrapper's
         # per-call bookkeeping (~75 us a tick here); the wrapper is used if it is not there
         self._ext = getattr(self.solver, "_solver", None)
@@ -207,8 +221,12 @@ class _Instance:
             A_dense = np.vstack([f.A_dense(), E.toarray()])
             no = np.zeros(n_b, dtype=bool)
             self._polish = _ActiveSetPolish(
-                f.H.toarray(), A_dense, f.A_varies, np.concatenate([f.eq, no]),
-                np.concatenate([f.soft, no]), settings.polish_rounds,
+                f.H.toarray(),
+                A_dense,
+                f.A_varies,
+                np.concatenate([f.eq, no]),
+                np.concatenate([f.soft, no]),
+                settings.polish_rounds,
             )
         self.z: np.ndarray | None = None
         self.y: np.ndarray | None = None
@@ -294,9 +312,16 @@ class _Instance:
             ext.solve()
             info, x, y = ext.info, ext.solution.x, ext.solution.y
         return SimpleNamespace(
-            x=np.asarray(x, dtype=float), y=np.asarray(y, dtype=float), soft_multiplier=0.0,
-            info=SimpleNamespace(status_val=int(info.status_val), iter=int(info.iter),
-                                 status=str(info.status), status_polish=int(info.status_polish)))
+            x=np.asarray(x, dtype=float),
+            y=np.asarray(y, dtype=float),
+            soft_multiplier=0.0,
+            info=SimpleNamespace(
+                status_val=int(info.status_val),
+                iter=int(info.iter),
+                status=str(info.status),
+                status_polish=int(info.status_polish),
+            ),
+        )
 
     def keep(self, res: SimpleNamespace) -> None:
         """Remember a usable solution as the next warm start (ADMM's own iterate)."""
@@ -323,8 +348,13 @@ class OsqpBackend:
         if s.hard_first and s.polish:  # the exact-penalty check needs the certified multipliers
             # ADMM only has to find the active set: loose tolerances, checked every iteration
             self._hard = _Instance(
-                qp.velocity_hard, s, certify=True, max_iter=min(s.max_iter, s.hard_max_iter),
-                eps_abs=s.hard_eps, eps_rel=s.hard_eps, check_termination=1,
+                qp.velocity_hard,
+                s,
+                certify=True,
+                max_iter=min(s.max_iter, s.hard_max_iter),
+                eps_abs=s.hard_eps,
+                eps_rel=s.hard_eps,
+                check_termination=1,
             )
         self._use_soft = False  # the last tick needed the slacks: start with the soft QP
         self._slacks = np.flatnonzero(np.isfinite(self._soft.form.lbz))
