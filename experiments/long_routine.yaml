@@ -22,10 +22,6 @@ reference:
     - {step: CCR, scale: 0.6}
     - {step: WHISK}
     - {step: CHASSE}
-solver:
-  # The exact dual active-set backend: about 20x faster than OSQP on this QP (see the README's
-  # MPC benchmark), so no tick of the 30 s routine is late even on a loaded 2-core machine.
-  backend: daqp
 human:
   windows:
     - {start_s: 3.0, duration_s: 1.5, ramp_s: 0.3, magnitude_n: 25.0, direction: [1.0, 0.0]}
