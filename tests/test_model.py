@@ -342,45 +342,6 @@ def test_protocol_reset_step_and_durations():
         plant.step(np.zeros(3), np.array([np.nan, 0.0, 0.0]), 0.02)
 
 
-# ------------------------------------------------------------------------ closed loop
-
-
-def _window(run, t0, t1):
-    t = run["t_s"]
-    return (t >= t0) & (t < t1)
-
-
-@pytest.mark.parametrize(("name", "sign"), [("ccl_push", +1.0), ("ccr_pull", -1.0)])
-def test_paper_behaviour_on_the_pinocchio_plant(name, sign):
-    """ccl_push / ccr_pull on this plant: pitch follows the force, the offset is kept (paper)."""
-    from tests.conftest import cached_run
-
-    run = cached_run(name, (("plant.kind", "pinocchio"),))
-    assert run.config.plant.kind == "pinocchio"
-    win = run.config.human.windows[0]
-    push = _window(run, win.start_s + 0.5, win.start_s + win.duration_s - 0.2)
-    pitch = run["pitch_rel_rad"][push]
-    assert np.mean(np.sign(pitch) == sign) > 0.95
-    assert np.min(np.abs(pitch)) > np.deg2rad(0.3)
-    assert np.max(np.abs(run["roll_rel_rad"])) < np.deg2rad(0.3)
-    assert np.max(np.abs(run["twist_rel_rad"])) < np.deg2rad(0.3)
-    assert np.all(run["active_x"][push] == 1.0)
-    dev = np.hypot(run["x_ref_m"] - run["x_des_m"], run["y_ref_m"] - run["y_des_m"])
-    before = _window(run, 0.0, win.start_s)
-    assert np.max(dev[before]) < 1e-3
-    end_push = win.start_s + win.duration_s + 0.5
-    after = _window(run, end_push, 10.0)
-    assert dev[after][0] > 0.01
-    vdes = np.column_stack([np.gradient(run["x_des_m"]), np.gradient(run["y_des_m"])])
-    along = (run["x_ref_m"] - run["x_des_m"]) * vdes[:, 0] + (
-        run["y_ref_m"] - run["y_des_m"]
-    ) * vdes[:, 1]
-    assert np.mean(along[push] < 0) > 0.9
-    assert np.ptp(dev[after]) < 1e-3
-    err = np.hypot(run["x_m"] - run["x_ref_m"], run["y_m"] - run["y_ref_m"])
-    assert np.max(err) < 0.02
-
-
 def test_integrators_agree():
     """Semi-implicit (Verlet) and RK4 give the same trajectory under a push while turning."""
     a, b = _plant(), _plant(integrator="rk4")

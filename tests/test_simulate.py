@@ -23,10 +23,13 @@ def test_untouched_robot_reads_zero_and_tracks_desired():
         np.testing.assert_allclose(run[f"{a}_ref_{u}"], run[f"{a}_des_{u}"], atol=1e-3)
 
 
+@pytest.mark.parametrize("plant", ["linear", "pinocchio"])
 @pytest.mark.parametrize(("name", "sign"), [("ccl_push", +1.0), ("ccr_pull", -1.0)])
-def test_paper_behaviour(name, sign):
-    """Pitch responds with the force's sign; roll and twist stay near zero; the offset is kept."""
-    run = cached_run(name, LINEAR)
+def test_paper_behaviour(name, sign, plant):
+    """On both plants: pitch responds with the force's sign; roll and twist stay near zero; the
+    robot lags the desired path during the push and keeps the offset afterwards."""
+    run = cached_run(name, (("plant.kind", plant),))
+    assert run.config.plant.kind == plant
     win = run.config.human.windows[0]
     push = _window(run, win.start_s + 0.5, win.start_s + win.duration_s - 0.2)
     pitch = run["pitch_rel_rad"][push]
