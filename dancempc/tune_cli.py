@@ -1,0 +1,132 @@
+"""Command-line front end of ``dancempc tune`` (the library is :mod:`dancempc.tune`).
+
+This module prints; :mod:`dancempc.tune` only logs and raises.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+from dancempc.tune import _raise_interrupted, load_spec, run_tune
+
+__all__ = ["add_parser", "cmd_tune"]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
+
+
+def add_parser(subparsers: Any) -> None:
+    """Register ``dancempc tune``."""
+    p = subparsers.add_parser(
+        "tune",
+        help="tune parameters over a YAML search space (Optuna; resumable, multi-process)",
+        description="Run or resume an Optuna study over a YAML search space. Re-running the "
+        "same command resumes it; the trial count is the study's total.",
+    )
+    p.add_argument("spec", help="tuning spec YAML (see docs/tuning.md)")
+    p.add_argument("--out", default=None, help="output directory (default runs/tune-<name>)")
+    p.add_argument("--workers", type=_positive_int, default=1, help="local worker processes")
+    p.add_argument(
+        "--storage",
+        default=None,
+        help="SQLAlchemy URL of the study storage, e.g. postgresql://user:pw@host/db "
+        "(default: sqlite:///<out>/study.db)",
+    )
+    p.add_argument(
+        "--trials", type=_positive_int, default=None, help="total trials (overrides n_trials)"
+    )
+    p.set_defaults(func=cmd_tune)
+
+
+@contextlib.contextmanager
+def _sigterm_interrupts() -> Iterator[None]:
+    previous = signal.signal(signal.SIGTERM, _raise_interrupted)
+    previous_int = signal.signal(signal.SIGINT, _raise_interrupted)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    """``dancempc tune TUNE.yaml [--out DIR] [--workers N] [--storage URL] [--trials N]``."""
+    from tqdm import tqdm
+
+    from dancempc.cli import format_table
+
+    bar: dict[str, Any] = {}
+
+    def progress(done: int, total: int) -> None:
+        if "bar" not in bar:
+            bar["bar"] = tqdm(total=total, initial=done, desc="tune", unit="trial", file=sys.stderr)
+        bar["bar"].n = done
+        bar["bar"].refresh()
+
+    try:
+        with _sigterm_interrupts():
+            result = run_tune(
+                args.spec, args.out, args.workers, args.storage, args.trials, progress
+            )
+    except KeyboardInterrupt as error:
+        if "bar" in bar:
+            bar["bar"].close()
+        print(
+            "dancempc: tune interrupted; finished trials are kept in the study storage: "
+            "run the same command again to resume",
+            file=sys.stderr,
+        )
+        return 143 if "signal 15" in str(error) else 130
+    finally:
+        if "bar" in bar:
+            bar["bar"].close()
+    counts = result.counts
+    print(
+        f"study: {counts.get('COMPLETE', 0)} complete, {counts.get('PRUNED', 0)} pruned, "
+        f"{counts.get('FAIL', 0)} failed (not counted)  storage: {result.storage}"
+    )
+    if result.best_number is None:
+        print("no complete trial")
+        return 0
+    spec = load_spec(args.spec)
+    names = spec.objective.names
+    values = ", ".join(
+        f"{n} = {v:.6g}" for n, v in zip(names, result.best_values or [], strict=True)
+    )
+    base = ", ".join(f"{n} = {v:.6g}" for n, v in zip(names, result.base_values, strict=True))
+    print(
+        f"best trial {result.best_number}: {values}  (default: {base})"
+        + ("" if result.feasible else "  [infeasible]")
+    )
+    for key, value in result.best_params.items():
+        print(f"  {key}: {value!r}")
+    for name in result.base_metrics:
+        problem_keys = spec.objective.metrics + [c.metric for c in spec.constraints]
+        keys = list(
+            dict.fromkeys(problem_keys + ["track_rms_m", "force_rms_n", "limit_violation_ticks"])
+        )
+        print(f"\n{name}")
+        print(
+            format_table(
+                {"default": result.base_metrics[name], "tuned": result.best_metrics.get(name, {})},
+                keys,
+            )
+        )
+    for note in result.notes:
+        print(f"note: {note}")
+    print(f"\noutput: {result.out_dir}")
+    for path in result.best_yaml.values():
+        print(f"best experiment: {path}  (dancempc run {path})")
+    return 0
