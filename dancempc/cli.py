@@ -174,7 +174,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-SUBCOMMAND_MODULES = ("dancempc.estimate", "dancempc.tune_cli")
+SUBCOMMAND_MODULES = ("dancempc.estimate_cli", "dancempc.tune_cli")
 """Modules that register their own subcommand with ``add_parser(subparsers)``."""
 
 

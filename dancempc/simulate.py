@@ -30,18 +30,18 @@ from dancempc.config import ExperimentConfig
 from dancempc.correctors.base import Corrector, CorrectorInput
 from dancempc.correctors.paper import PaperCorrector
 from dancempc.errors import DanceMpcError
-from dancempc.estimation import AttitudeEstimator, Calibration, deadband
+from dancempc.estimate import make_estimator
+from dancempc.estimation import Calibration, deadband
 from dancempc.human import make_human
 from dancempc.intent import Admittance, ForceMap, IntentGate
 from dancempc.reference import Reference, build_reference
 from dancempc.robot.base import Plant
 from dancempc.robot.drive import Drive, rotation_world_to_body
-from dancempc.robust import RobustEstimator
 from dancempc.safety import SafetySupervisor
 from dancempc.selfmotion import SelfMotionModel
 from dancempc.types import ImuSample
 
-__all__ = ["COLUMNS", "Run", "make_corrector", "make_estimator", "make_plant", "run"]
+__all__ = ["COLUMNS", "Run", "make_corrector", "make_plant", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -116,14 +116,6 @@ def make_plant(config: ExperimentConfig, rng: np.random.Generator) -> Plant:
     from dancempc.robot.model import PinocchioPlant
 
     return PinocchioPlant(config, rng)
-
-
-def make_estimator(config: ExperimentConfig) -> AttitudeEstimator | RobustEstimator:
-    """Build the attitude estimator the experiment selects (the paper's, or the robust one)."""
-    dt_imu = 1.0 / config.imu.rate_hz
-    if config.estimator.kind == "robust":
-        return RobustEstimator(config.estimator, dt_imu)
-    return AttitudeEstimator(config.estimator, dt_imu)
 
 
 def make_corrector(
@@ -212,7 +204,7 @@ def run(
     plant = make_plant(config, sensor_rng)
     drive = Drive(config.drive)
     human = make_human(config.human, reference)
-    estimator = make_estimator(config)
+    estimator = make_estimator(config.estimator.kind, config.estimator, 1.0 / config.imu.rate_hz)
     calibration = Calibration(config.estimator.calibration_samples)
     db = config.estimator.deadband
     thresholds = np.array([db.roll_rad, db.pitch_rad, db.twist_rad])

@@ -1,0 +1,99 @@
+"""Command-line front end of ``dancempc estimate`` (the library is :mod:`dancempc.estimate`).
+
+This module prints; :mod:`dancempc.estimate` only logs and raises.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from dancempc.errors import DanceMpcError
+from dancempc.estimate import run_estimate
+from dancempc.logs import DEFAULT_CHUNK_SAMPLES, CsvColumns
+
+__all__ = ["add_parser", "cmd_estimate"]
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``dancempc estimate LOG [--estimator] [--config] [--out]``."""
+    p = subparsers.add_parser(
+        "estimate",
+        help="attitude (roll, pitch, twist) from a recorded IMU log",
+        description="Stream a CSV or BROAD HDF5 IMU log through an estimator; write "
+        "t_s, roll_rad, pitch_rad, twist_rad, flags as CSV and a PNG figure.",
+    )
+    p.add_argument("log", help="CSV (header with t_s, gyr_x.., acc_x..) or BROAD .hdf5 log")
+    p.add_argument(
+        "--estimator",
+        choices=["paper", "robust"],
+        default=None,
+        help="default: the config's estimator.kind (paper)",
+    )
+    p.add_argument("--config", default=None, help="YAML: an experiment or an estimator section")
+    p.add_argument("--out", default=None, help="angles CSV (default <log>.angles.csv here)")
+    p.add_argument("--no-figure", action="store_true", help="do not write the PNG figure")
+    p.add_argument("--chunk-samples", type=int, default=DEFAULT_CHUNK_SAMPLES)
+    p.add_argument("--dt", type=float, default=None, help="nominal sample period [s]")
+    p.add_argument("--time-column", default="t_s")
+    p.add_argument("--gyro-columns", default="gyr_x,gyr_y,gyr_z", help="x,y,z names")
+    p.add_argument("--acc-columns", default="acc_x,acc_y,acc_z", help="x,y,z names")
+    p.add_argument("--time-unit", choices=["s", "ms", "us"], default="s")
+    p.add_argument("--gyro-unit", choices=["rad/s", "deg/s"], default="rad/s")
+    p.add_argument("--acc-unit", choices=["m/s^2", "g"], default="m/s^2")
+    p.set_defaults(func=cmd_estimate)
+    return p
+
+
+def cmd_estimate(args: argparse.Namespace) -> int:
+    """Handler of ``dancempc estimate``; returns the exit code (2 on bad input)."""
+    import sys
+
+    gyro_cols = tuple(c.strip() for c in args.gyro_columns.split(","))
+    acc_cols = tuple(c.strip() for c in args.acc_columns.split(","))
+    if len(gyro_cols) != 3 or len(acc_cols) != 3:
+        print(
+            "dancempc: error: --gyro-columns and --acc-columns need three comma-separated "
+            "names (x,y,z).",
+            file=sys.stderr,
+        )
+        return 2
+    if args.chunk_samples < 1 or (args.dt is not None and not args.dt > 0.0):
+        print("dancempc: error: --chunk-samples must be >= 1 and --dt > 0.", file=sys.stderr)
+        return 2
+    columns = CsvColumns(
+        t=args.time_column,
+        gyro=gyro_cols,
+        acc=acc_cols,
+        time_unit=args.time_unit,
+        gyro_unit=args.gyro_unit,
+        acc_unit=args.acc_unit,
+    )
+    try:
+        result = run_estimate(
+            args.log,
+            args.estimator,
+            args.config,
+            args.out,
+            columns=columns,
+            figure=not args.no_figure,
+            chunk_samples=args.chunk_samples,
+            dt_s=args.dt,
+        )
+    except (DanceMpcError, OSError) as error:
+        message = " ".join(str(error).split())
+        print(
+            f"dancempc: error: cannot estimate from {args.log}: {message}. Nothing was written.",
+            file=sys.stderr,
+        )
+        return 2
+    flagged = ", ".join(f"{k.lower()} {v}" for k, v in result.flag_counts.items() if v) or "none"
+    print(
+        f"{result.n_samples} samples, {result.estimator} estimator, "
+        f"{result.samples_per_s:,.0f} samples/s (estimator), {result.total_s:.2f} s total"
+    )
+    print(f"flagged samples: {flagged}")
+    print(f"angles: {result.out_path}")
+    if result.figure_path is not None:
+        print(f"figure: {result.figure_path}")
+    return 0
