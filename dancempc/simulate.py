@@ -280,10 +280,11 @@ def run(
             estimator.healthy, estimator.bias_radps, relative,
         )  # fmt: skip
         cmd = safety.cmd_world
-        wheel_cmd = drive.jacobian_world(theta) @ cmd
+        jacobian = drive.jacobian_world(theta)
+        wheel_cmd = jacobian @ cmd
         wheel_acc = (wheel_cmd - prev_wheel_cmd) / dt
         # What the corrector asked the wheels for, before the supervisor bounded it.
-        demand = drive.jacobian_world(theta) @ np.where(np.isfinite(out.cmd), out.cmd, 0.0)
+        demand = jacobian @ np.where(np.isfinite(out.cmd), out.cmd, 0.0)
         demand_acc = (demand - prev_wheel_cmd) / dt
         prev_wheel_cmd = wheel_cmd
         desired = reference.pose(t)
