@@ -174,6 +174,8 @@ def solver_fault_injector(fault: CorrectorFaultConfig, dt_s: float, time_budget_
     - ``nonfinite``: reported ``solved`` with a NaN result;
     - ``late``: ``solved`` and correct, but the solve took ``time_budget_s + late_by_s``.
     """
+    from dancempc.correctors.mpc import nan_solution  # lazily: CasADi only for MPC runs
+
     ticks = _window_ticks(fault, dt_s)
 
     def inject(tick: int, solution: Any) -> Any:
@@ -181,22 +183,13 @@ def solver_fault_injector(fault: CorrectorFaultConfig, dt_s: float, time_budget_
             return None
         kind = fault.status
         if kind in ("primal_infeasible", "dual_infeasible"):
-            return replace(
-                solution,
-                found=False,
-                z=np.full_like(solution.z, np.nan),
-                inputs=np.full_like(solution.inputs, np.nan),
-                status=kind,
-                raw_status=kind.replace("_", " "),
+            return nan_solution(
+                solution, found=False, status=kind, raw_status=kind.replace("_", " ")
             )
         if kind in ("max_iter", "time_limit"):
             return replace(solution, found=False, status=kind, raw_status=kind)
         if kind == "nonfinite":
-            return replace(
-                solution,
-                z=np.full_like(solution.z, np.nan),
-                inputs=np.full_like(solution.inputs, np.nan),
-            )
+            return nan_solution(solution)
         return replace(solution, solve_time_s=time_budget_s + fault.late_by_s)
 
     return inject

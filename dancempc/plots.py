@@ -32,32 +32,27 @@ def _save(fig: plt.Figure, path: Path) -> Path:
     return path
 
 
-def fig_attitude(run: Run, path: Path) -> Path:
-    """Fig. 2: estimated attitude angles (roll, pitch, twist) over time."""
+def _fig_angles(run: Run, path: Path, suffix: str, ylabel: str, title: str) -> Path:
     d = run.data
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for name in ("roll", "pitch", "twist"):
-        ax.plot(d["t_s"], np.rad2deg(d[f"{name}_rad"]), label=name)
-    ax.set(xlabel="time [s]", ylabel="angle [deg]", title=f"Attitude angles — {run.config.name}")
+        ax.plot(d["t_s"], np.rad2deg(d[f"{name}{suffix}"]), label=name)
+    ax.set(xlabel="time [s]", ylabel=ylabel, title=f"{title} — {run.config.name}")
     ax.grid(alpha=0.3)
     ax.legend()
     return _save(fig, path)
+
+
+def fig_attitude(run: Run, path: Path) -> Path:
+    """Fig. 2: estimated attitude angles (roll, pitch, twist) over time."""
+    return _fig_angles(run, path, "_rad", "angle [deg]", "Attitude angles")
 
 
 def fig_relative(run: Run, path: Path) -> Path:
     """Fig. 3: relative angles after calibration and the jitter threshold."""
-    d = run.data
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    for name in ("roll", "pitch", "twist"):
-        ax.plot(d["t_s"], np.rad2deg(d[f"{name}_rel_rad"]), label=name)
-    ax.set(
-        xlabel="time [s]",
-        ylabel="relative angle [deg]",
-        title=f"Relative angles after the threshold — {run.config.name}",
+    return _fig_angles(
+        run, path, "_rel_rad", "relative angle [deg]", "Relative angles after the threshold"
     )
-    ax.grid(alpha=0.3)
-    ax.legend()
-    return _save(fig, path)
 
 
 def fig_trajectory(run: Run, path: Path) -> Path:

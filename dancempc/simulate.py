@@ -119,34 +119,34 @@ def make_plant(config: ExperimentConfig, rng: np.random.Generator) -> Plant:
 
 
 def make_corrector(
-    config: ExperimentConfig, reference: Reference, drive: Drive, plant: Plant | None = None
+    config: ExperimentConfig,
+    reference: Reference,
+    drive: Drive,
+    torso: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Corrector:
     """Build the corrector the experiment selects.
 
-    With ``corrector.mpc.torso_model`` the MPC gets the plant's torso linearisation (states roll,
-    pitch, twist and rates; input the base's body acceleration) so it can penalise the tilt its own
-    accelerations cause.
+    ``torso`` is the plant's torso linearisation ``(A, B_accel)`` (states roll, pitch, twist and
+    rates; input the base's body acceleration); with ``corrector.mpc.torso_model`` the MPC uses it
+    to penalise the tilt its own accelerations cause.
     """
     if config.corrector.mode == "paper":
         return PaperCorrector(config.corrector.paper, reference, config.dt_s)
     from dancempc.correctors.mpc import MpcCorrector
 
-    torso = None
-    if config.corrector.mpc.torso_model and plant is not None and hasattr(plant, "linearize"):
-        a_c, b_accel, _ = plant.linearize()
-        torso = (a_c, b_accel)
+    if not config.corrector.mpc.torso_model:
+        torso = None
     return MpcCorrector(
         config.corrector.mpc, config.solver, reference, drive, config.dt_s, torso=torso
     )
 
 
-def _spring_gain(plant: Plant) -> np.ndarray:
+def _spring_gain(a_c: np.ndarray, b_force: np.ndarray) -> np.ndarray:
     """3x3 map of the relative (roll, pitch, twist) to the static handle force (fx, fy, tz).
 
     From the plant's linearisation about upright: at rest ``0 = A21 th + Bf2 F``, so
     ``F = -Bf2^-1 A21 th`` (the spring law, about (K - m g l) / h per axis).
     """
-    a_c, _, b_force = plant.linearize()  # type: ignore[attr-defined]
     return -np.linalg.solve(b_force[3:, :], a_c[3:, :3])
 
 
@@ -211,15 +211,17 @@ def run(
     force_map = ForceMap(config.intent.force_map)
     gate = IntentGate(config.intent.gate)
     admittance = Admittance(config.intent.admittance, dt)
+    # The torso linearisation, once: self-motion compensation, the MPC's torso model and the
+    # supervisor's spring-law force all use it.
+    a_c, b_accel, b_force = plant.linearize()
     if corrector is None:
-        corrector = make_corrector(config, reference, drive, plant)
+        corrector = make_corrector(config, reference, drive, (a_c, b_accel))
     corrector = faults.install_corrector_fault(corrector, config)  # safety.inject (issue 8)
     pose0 = reference.start_pose
     state = plant.reset(pose0)
-    self_motion = None
-    if config.estimator.self_motion_compensation:
-        a_c, b_accel, _ = plant.linearize()  # type: ignore[attr-defined]
-        self_motion = SelfMotionModel(a_c, b_accel, dt)
+    self_motion = (
+        SelfMotionModel(a_c, b_accel, dt) if config.estimator.self_motion_compensation else None
+    )
     corrector.reset(pose0)
 
     # Calibration pre-roll, still and untouched: first the gyro offset (mean of N1 rates, as an
@@ -242,7 +244,7 @@ def run(
     plant_t0 = plant.state.t_s
     faults.install_sensor_faults(plant, config, plant_t0)  # imu.fault_* (issue 8)
     supervisor = SafetySupervisor(config.safety, drive, dt)
-    spring_gain = _spring_gain(plant)
+    spring_gain = _spring_gain(a_c, b_force)
 
     data: dict[str, list[Any]] = {name: [] for name in COLUMNS}
     prev_wheel_cmd = np.zeros(drive.n_wheels)

@@ -69,6 +69,7 @@ __all__ = [
     "MpcPlan",
     "MpcStepResult",
     "force_failure",
+    "nan_solution",
     "resolve_heading",
 ]
 
@@ -81,6 +82,16 @@ _FEASIBILITY_TOL = 1e-3
 """Relative stage-0 violation up to which a ``solved_inaccurate`` result is still used."""
 
 
+def nan_solution(solution: QpSolution, **changes: Any) -> QpSolution:
+    """``solution`` with a NaN result and any other fields changed (for fault injection)."""
+    return replace(
+        solution,
+        z=np.full_like(solution.z, np.nan),
+        inputs=np.full_like(solution.inputs, np.nan),
+        **changes,
+    )
+
+
 def force_failure(ticks: Iterable[int], status: str = "forced_failure") -> FaultInjector:
     """A fault injector that makes the solve of the given ticks fail with ``status``."""
     bad = frozenset(int(t) for t in ticks)
@@ -88,13 +99,7 @@ def force_failure(ticks: Iterable[int], status: str = "forced_failure") -> Fault
     def inject(tick: int, solution: QpSolution) -> QpSolution | None:
         if tick not in bad:
             return None
-        return replace(
-            solution,
-            found=False,
-            z=np.full_like(solution.z, np.nan),
-            inputs=np.full_like(solution.inputs, np.nan),
-            status=status,
-        )
+        return nan_solution(solution, found=False, status=status)
 
     return inject
 

@@ -187,28 +187,20 @@ class MpcQp:
             ca.vec(self.p_v_human),
             self.p_kappa,
         ]
-        if self.heading == "plan":
-            parts.append(self.p_theta)
-        parts += [self.p_wheel_prev, self.p_u_prev, self.p_speed]
+        # symbols after the velocity targets, shared by the full (P) and reduced (R) parameters
+        tail = [self.p_theta] if self.heading == "plan" else []
+        tail += [self.p_wheel_prev, self.p_u_prev, self.p_speed]
         if self.has_floor:
-            parts.append(self.p_floor)
+            tail.append(self.p_floor)
         if self.n_torso:
-            parts.append(self.p_torso)
-        self.P = ca.vertcat(*parts)
+            tail.append(self.p_torso)
+        self.P = ca.vertcat(*parts, *tail)
         self.n_p = int(self.P.numel())
         # the QP itself sees the blended velocity target (eq. 8) as one symbol: its data are then
         # affine in the reduced parameters R, which makes the per-tick update a few matvecs
         self.p_v_tgt = sym("v_tgt", 3, N)
         self.v_tgt_of_P = (1 - self.p_kappa) * self.p_v_des + self.p_kappa * self.p_v_human
-        r_parts = [self.p_x0, ca.vec(self.p_pose_ref), ca.vec(self.p_v_tgt)]
-        if self.heading == "plan":
-            r_parts.append(self.p_theta)
-        r_parts += [self.p_wheel_prev, self.p_u_prev, self.p_speed]
-        if self.has_floor:
-            r_parts.append(self.p_floor)
-        if self.n_torso:
-            r_parts.append(self.p_torso)
-        self.R = ca.vertcat(*r_parts)
+        self.R = ca.vertcat(self.p_x0, ca.vec(self.p_pose_ref), ca.vec(self.p_v_tgt), *tail)
         self.n_r = int(self.R.numel())
 
     def pack(self, prm: QpParams) -> np.ndarray:

@@ -64,3 +64,10 @@ class Plant(Protocol):
     @property
     def state(self) -> PlantState:
         """Current true state."""
+
+    def linearize(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Continuous torso model about upright: ``(A, B_accel, B_force)``.
+
+        States (roll, pitch, twist) [rad] and rates [rad/s]; inputs the base's body acceleration
+        (ax, ay [m/s^2], alpha [rad/s^2]) and the handle force (fx, fy [N], tz [N m]).
+        """

@@ -166,8 +166,9 @@ class LinearPlant:
     def _substep(self, cmd_world: np.ndarray, generalised: np.ndarray) -> None:
         dt = self.dt_s
         theta = self._pose[2]
-        cmd_body = rotation_world_to_body(theta) @ cmd_world
-        vel_body_old = rotation_world_to_body(theta) @ self._vel
+        to_body = rotation_world_to_body(theta)
+        cmd_body = to_body @ cmd_world
+        vel_body_old = to_body @ self._vel
         wheels = self.motors.step(self.drive.wheel_speeds(cmd_body), dt)
         vel_body = self.drive.body_twist(wheels)
         acc_body = (vel_body - vel_body_old) / dt
