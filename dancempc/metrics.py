@@ -7,7 +7,8 @@ body frame unless named ``_world``.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -17,7 +18,10 @@ if TYPE_CHECKING:
     from dancempc.simulate import Run
 
 __all__ = [
+    "METRICS",
+    "METRIC_NAMES",
     "FORCE_CONTACT_N",
+    "MetricSpec",
     "LIMIT_TOLERANCE",
     "beat_lags",
     "compliance",
@@ -29,6 +33,7 @@ __all__ = [
     "jerk_rms",
     "limit_violation_ticks",
     "solve_time_stats",
+    "spec",
     "track_final",
     "track_rms",
 ]
@@ -37,6 +42,76 @@ FORCE_CONTACT_N = 1.0
 """A handle force above this [N] counts as touched."""
 LIMIT_TOLERANCE = 1e-6
 """A ratio to limit above ``1 + LIMIT_TOLERANCE`` is a violation."""
+
+
+@dataclass(frozen=True)
+class MetricSpec:
+    """One metric of ``metrics.json``: its key, unit, meaning and which direction is better.
+
+    The single source of truth for the comparison table, the tuning objectives and constraints and
+    the README's metric table.
+    """
+
+    name: str
+    unit: str
+    description: str
+    better: Literal["lower", "higher", "closer_to_zero", "none"]
+
+
+METRICS: tuple[MetricSpec, ...] = (
+    MetricSpec("force_rms_n", "N", "RMS of the planar handle force magnitude", "lower"),
+    MetricSpec("force_peak_n", "N", "peak planar handle force magnitude", "lower"),
+    MetricSpec("impulse_ns", "N s", "impulse of the handle force magnitude, sum |F| dt", "lower"),
+    MetricSpec("effort_j", "J", "human effort, sum |F . v_handle| dt", "lower"),
+    MetricSpec("track_rms_m", "m", "RMS distance to the music-timed desired path", "lower"),
+    MetricSpec(
+        "track_rms_untouched_m", "m", "RMS distance to the desired path while untouched", "lower"
+    ),
+    MetricSpec("track_final_m", "m", "distance to the desired path at the last tick", "lower"),
+    MetricSpec(
+        "compliance_m_per_ns",
+        "m/(N s)",
+        "displacement yielded along the force per unit impulse (negative: the robot moved against"
+        " the force relative to the music, e.g. slowed under a push from behind under eq. 8)",
+        "none",
+    ),
+    MetricSpec("wheel_speed_ratio_max", "1", "max wheel speed / its limit", "lower"),
+    MetricSpec("accel_ratio_max", "1", "max wheel acceleration / its limit", "lower"),
+    MetricSpec("limit_violation_ticks", "ticks", "ticks over a wheel speed/accel limit", "lower"),
+    MetricSpec(
+        "demand_speed_ratio_max", "1", "max wheel-speed demand / limit, pre-safety", "lower"
+    ),
+    MetricSpec(
+        "demand_accel_ratio_max", "1", "max wheel-accel demand / limit, pre-safety", "lower"
+    ),
+    MetricSpec(
+        "demand_violation_ticks", "ticks", "ticks the corrector demanded over a limit", "lower"
+    ),
+    MetricSpec("jerk_rms_mps3", "m/s^3", "RMS planar jerk of the base", "lower"),
+    MetricSpec("beat_lag_s", "s", "time lag to the beat at the end of the last step", "lower"),
+    MetricSpec("beat_lag_max_s", "s", "largest time lag to the beat over all steps", "lower"),
+    MetricSpec("solve_time_median_s", "s", "median corrector solve time per tick", "lower"),
+    MetricSpec("solve_time_p99_s", "s", "99th percentile corrector solve time", "lower"),
+    MetricSpec("solve_time_max_s", "s", "largest corrector solve time", "lower"),
+    MetricSpec("fallbacks", "ticks", "ticks on the fallback command (solver failed)", "lower"),
+    MetricSpec("safety_stops", "count", "times the safety supervisor stopped the robot", "lower"),
+    MetricSpec(
+        "safety_interventions", "count", "times the supervisor clipped, slowed or stopped", "lower"
+    ),
+    MetricSpec("wall_time_s", "s", "wall-clock time of the simulation", "lower"),
+)
+"""Every key of ``metrics.json``, in table order (the single source of truth)."""
+
+METRIC_NAMES: tuple[str, ...] = tuple(m.name for m in METRICS)
+"""The names of :data:`METRICS`, in order."""
+
+
+def spec(name: str) -> MetricSpec:
+    """The :class:`MetricSpec` of ``name``; ``KeyError`` naming the known metrics otherwise."""
+    for m in METRICS:
+        if m.name == name:
+            return m
+    raise KeyError(f"unknown metric {name!r}; known: {list(METRIC_NAMES)}")
 
 
 def _norm2(fx: np.ndarray, fy: np.ndarray) -> np.ndarray:

@@ -54,6 +54,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 from dancempc import config as cfg
+from dancempc import metrics
 from dancempc.errors import ConfigError, DanceMpcError, ProblemsError
 
 if TYPE_CHECKING:
@@ -82,28 +83,8 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-METRIC_NAMES = (
-    "force_rms_n",
-    "force_peak_n",
-    "impulse_ns",
-    "effort_j",
-    "track_rms_m",
-    "track_rms_untouched_m",
-    "track_final_m",
-    "compliance_m_per_ns",
-    "wheel_speed_ratio_max",
-    "accel_ratio_max",
-    "limit_violation_ticks",
-    "jerk_rms_mps3",
-    "beat_lag_s",
-    "beat_lag_max_s",
-    "solve_time_median_s",
-    "solve_time_p99_s",
-    "solve_time_max_s",
-    "fallbacks",
-    "wall_time_s",
-)
-"""Metric names an objective or a constraint may use (the keys of ``metrics.compute``)."""
+METRIC_NAMES = metrics.METRIC_NAMES
+"""Metric names an objective or a constraint may use (the registry in :mod:`dancempc.metrics`)."""
 
 HEARTBEAT_INTERVAL_S = 5
 """How often a running trial records a heartbeat in the storage [s]."""

@@ -70,3 +70,14 @@ def test_solve_time_stats():
     assert med == pytest.approx(50.5e-6)
     assert p99 == pytest.approx(np.percentile(s, 99))
     assert worst == pytest.approx(100e-6)
+
+
+def test_registry_names_every_key_of_compute_once():
+    """The metric registry and ``metrics.compute`` name the same keys, each once."""
+    from dancempc import metrics
+    from tests.conftest import cached_run
+
+    keys = list(metrics.compute(cached_run("ccl_push", (("plant.kind", "linear"),))))
+    assert len(set(metrics.METRIC_NAMES)) == len(metrics.METRIC_NAMES)
+    assert sorted(keys) == sorted(metrics.METRIC_NAMES)
+    assert all(m.unit and m.description for m in metrics.METRICS)
