@@ -133,10 +133,105 @@ def cmd_run(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _seed_list(args: argparse.Namespace) -> list[int] | None:
+    """The campaign's seeds from ``--seeds N`` / ``--seed-list``, or None for one compare."""
+    if args.seeds is not None and args.seed_list is not None:
+        raise _BadArgumentsError("give --seeds N or --seed-list, not both")
+    if args.seeds is None and args.seed_list is None:
+        if args.workers is not None or args.scheduler is not None:
+            raise _BadArgumentsError("--workers and --scheduler need --seeds N or --seed-list")
+        return None
+    if args.seed is not None:
+        raise _BadArgumentsError(
+            "--seed is for one comparison; with --seeds/--seed-list leave it out"
+        )
+    if args.workers is not None and args.scheduler is not None:
+        raise _BadArgumentsError("give --workers K (local processes) or --scheduler URL, not both")
+    if args.workers is not None and args.workers < 1:
+        raise _BadArgumentsError(f"--workers must be >= 1, got {args.workers}")
+    if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://")):
+        raise _BadArgumentsError(
+            f"--scheduler must be tcp://HOST:PORT or tls://HOST:PORT, got {args.scheduler!r}"
+        )
+    if args.seeds is not None:
+        if args.seeds < 1:
+            raise _BadArgumentsError(f"--seeds must be >= 1, got {args.seeds}")
+        return list(range(args.seeds))
+    try:
+        seeds = [int(part) for part in args.seed_list.split(",") if part.strip()]
+    except ValueError:
+        raise _BadArgumentsError(
+            f"--seed-list must be comma-separated integers >= 0, got {args.seed_list!r}"
+        ) from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise _BadArgumentsError(
+            f"--seed-list must be distinct comma-separated integers >= 0, got {args.seed_list!r}"
+        )
+    return seeds
+
+
+class _BadArgumentsError(DanceMpcError):
+    """Command-line arguments that do not fit together (exit 2)."""
+
+
+def cmd_campaign(args: argparse.Namespace, seeds: list[int]) -> int:
+    """``dancempc compare EXPERIMENT.yaml --seeds N``: both modes on many seeds, paired stats."""
+    from tqdm import tqdm
+
+    from dancempc import campaign, rundir
+    from dancempc import config as cfg
+
+    base = _load_config(args.experiment, None, None)
+    out = Path(args.out) if args.out else rundir.default_run_dir(base.name, "campaign")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise FileExistsError(f"output directory {out} exists and is not empty")
+    bar = tqdm(total=2 * len(seeds), desc=f"{base.name} seeds x modes", unit="run", file=sys.stderr)
+
+    def progress(done: int, total: int) -> None:
+        bar.update(done - bar.n)
+
+    try:
+        result = campaign.run_campaign(
+            base, seeds, workers=args.workers or 1, scheduler=args.scheduler, progress=progress
+        )
+    finally:
+        bar.close()
+    stats = campaign.statistics(result)
+    table = campaign.format_statistics(stats, result.modes, SUMMARY_KEYS)
+    failed = result.failed
+    with rundir.atomic_directory(out) as tmp:
+        (tmp / "config.yaml").write_text(cfg.dump(base))
+        campaign.write_per_seed(result, tmp / "per_seed.csv")
+        payload: dict[str, Any] = dict(stats)
+        payload["_campaign"] = {
+            "experiment": base.name,
+            "seeds": list(result.seeds),
+            "modes": list(result.modes),
+            "paired_seeds": result.paired_seeds(),
+            "failed": [{"seed": r.seed, "mode": r.mode, "error": r.error} for r in failed],
+            "engine": args.scheduler or f"{args.workers or 1} local worker(s)",
+        }
+        rundir.write_json(tmp / "statistics.json", payload)
+        (tmp / "table.txt").write_text(table + "\n")
+        campaign.statistics_figure(result, stats).savefig(tmp / "statistics.png", dpi=110)
+    print(table)
+    if failed:
+        names = ", ".join(f"{r.seed} [{r.mode}]" for r in failed)
+        print(f"\n{len(failed)} of {len(result.results)} runs failed: {names}", file=sys.stderr)
+    print(f"\ncampaign directory: {out} (per_seed.csv, statistics.json, table.txt, statistics.png)")
+    return EXIT_OK if len(failed) < len(result.results) else EXIT_FAILURE
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
-    """``dancempc compare EXPERIMENT.yaml [--out DIR] [--seed N]``: paper vs MPC, same scenario."""
+    """``dancempc compare EXPERIMENT.yaml [--out DIR] [--seed N | --seeds N ...]``.
+
+    Paper vs MPC on the same scenario; with ``--seeds``/``--seed-list`` a campaign over seeds.
+    """
     from dancempc import metrics, plots, rundir, simulate
 
+    seeds = _seed_list(args)
+    if seeds is not None:
+        return cmd_campaign(args, seeds)
     base = _load_config(args.experiment, None, args.seed)
     out = Path(args.out) if args.out else rundir.default_run_dir(base.name, "compare")
     results = {}
@@ -197,6 +292,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("experiment", help="experiment YAML")
     p.add_argument("--out", default=None, help="output directory")
     p.add_argument("--seed", type=int, default=None, help="override the seed")
+    p.add_argument(
+        "--seeds", type=int, default=None, metavar="N", help="a campaign on seeds 0..N-1"
+    )
+    p.add_argument("--seed-list", default=None, metavar="S,S,...", help="a campaign on these seeds")
+    p.add_argument(
+        "--workers", type=int, default=None, metavar="K", help="local worker processes (campaign)"
+    )
+    p.add_argument(
+        "--scheduler", default=None, metavar="tcp://HOST:PORT", help="run on a Dask cluster"
+    )
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("plot", help="show a run directory's metrics and figures")

@@ -26,7 +26,9 @@ from pydantic import (
     model_validator,
 )
 
+from dancempc import variability
 from dancempc.errors import ConfigError
+from dancempc.variability import Distribution
 
 __all__ = [
     "AdmittanceConfig",
@@ -667,6 +669,11 @@ class ExperimentConfig(_Model):
     corrector: CorrectorConfig = CorrectorConfig()
     solver: SolverConfig = SolverConfig()
     safety: SafetyConfig = SafetyConfig()
+    variability: dict[str, Distribution] = Field(
+        default_factory=dict,
+        description="dotted key -> distribution drawn per seed (filled on load from inline "
+        "distributions; see dancempc.variability)",
+    )
     expect: dict[str, Any] = Field(
         default_factory=dict, description="what must hold (checked by tests), free-form"
     )
@@ -820,10 +827,19 @@ def load_dict(
         raise ConfigError([("(top level)", type(data).__name__, "a mapping of sections")], source)
     if base_dir is not None:
         data = {**data, "base_dir": base_dir}
+    data, _, problems = variability.extract(data)
+    if problems:
+        raise ConfigError(problems, source)
     try:
-        return ExperimentConfig.model_validate(data)
+        config = ExperimentConfig.model_validate(data)
     except ValidationError as error:
         raise ConfigError(_problems(error), source) from None
+    if config.variability:
+        problems = variability.check_keys(dict(config.variability))
+        problems = problems or variability.support_problems(config)
+        if problems:
+            raise ConfigError(problems, source)
+    return config
 
 
 def read_yaml(path: str | Path) -> Any:

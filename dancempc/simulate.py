@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from dancempc import faults
+from dancempc import faults, variability
 from dancempc.config import ExperimentConfig
 from dancempc.correctors.base import Corrector, CorrectorInput
 from dancempc.correctors.paper import PaperCorrector
@@ -196,6 +196,7 @@ def run(
         Use this corrector instead of building the one the config names (tests, fault injection).
     """
     wall0 = time.perf_counter()
+    config = variability.resolve(config)
     dt = config.dt_s
     sensor_rng, _human_rng = _streams(config.seed)
     reference = build_reference(config.reference)

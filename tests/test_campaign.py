@@ -1,0 +1,253 @@
+"""Campaigns over seeds (issue 18): engines agree, statistics are right, the CLI writes them."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from dancempc import campaign
+from dancempc.cli import main
+from dancempc.metrics import METRIC_NAMES
+from tests.conftest import EXPERIMENTS, experiment
+
+# A short, cheap experiment. The 10 s solver time budget takes the wall clock (machine load) out of
+# the results, so the engines must agree exactly.
+SHORT = {"duration_s": 2.5, "plant.kind": "linear", "solver.time_budget_s": 10.0}
+SEEDS = (0, 1, 2)
+
+
+def _comparable(result):
+    return {
+        (r.seed, r.mode): {k: v for k, v in r.metrics.items() if k not in campaign.TIMING_METRICS}
+        for r in result.results
+    }
+
+
+@pytest.fixture(scope="module")
+def local_one():
+    return campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, workers=1)
+
+
+def _fake(values_by_mode):
+    from dancempc.config import ExperimentConfig  # noqa: F401
+
+    seeds = tuple(range(len(next(iter(values_by_mode.values())))))
+    results = []
+    for s in seeds:
+        for mode, values in values_by_mode.items():
+            results.append(campaign.SeedResult(s, mode, {"force_rms_n": float(values[s])}))
+    return campaign.CampaignResult(
+        experiment("ccl_push"), seeds, tuple(values_by_mode), tuple(results)
+    )
+
+
+def test_local_workers_give_identical_results(local_one):
+    """Two local worker processes give bit-identical per-seed metrics to one (timing aside)."""
+    two = campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, workers=2)
+    assert [(r.seed, r.mode) for r in two.results] == [(r.seed, r.mode) for r in local_one.results]
+    assert _comparable(two) == _comparable(local_one)
+    assert all(r.ok for r in local_one.results)
+
+
+def test_seeds_differ(local_one):
+    """Different seeds draw different sensor noise: the metrics are not all equal."""
+    force = local_one.values("track_rms_m", "mpc", SEEDS)
+    assert len(set(force.tolist())) == len(SEEDS)
+
+
+def test_statistics_of_a_known_shift():
+    """mpc = paper - 1 on every seed: difference mean -1 with a zero-width CI, small p."""
+    paper = np.arange(20, dtype=float) * 0.37 + 5.0
+    result = _fake({"paper": paper, "mpc": paper - 1.0})
+    s = campaign.statistics(result, ["force_rms_n"])["force_rms_n"]
+    assert s["difference"]["mean"] == pytest.approx(-1.0, abs=1e-12)
+    assert s["difference"]["ci95_low"] == pytest.approx(-1.0, abs=1e-12)
+    assert s["difference"]["ci95_high"] == pytest.approx(-1.0, abs=1e-12)
+    assert s["paper"]["mean"] == pytest.approx(np.mean(paper), rel=1e-12)
+    assert s["paper"]["std"] == pytest.approx(np.std(paper, ddof=1), rel=1e-12)
+    assert s["paper"]["ci95_low"] < s["paper"]["mean"] < s["paper"]["ci95_high"]
+    assert s["p_value"] < 1e-4
+    assert s["n"] == 20
+
+
+def test_statistics_agree_with_scipy_and_cover_the_mean():
+    """Noisy paired data: p-value equals SciPy's Wilcoxon; the bootstrap CI of the difference
+    contains the sample mean and lies within the t-interval widened by 50 %."""
+    rng = np.random.default_rng(7)
+    paper = rng.normal(10.0, 2.0, 40)
+    mpc = paper + rng.normal(0.3, 1.0, 40)
+    s = campaign.statistics(_fake({"paper": paper, "mpc": mpc}), ["force_rms_n"])["force_rms_n"]
+    d = mpc - paper
+    assert s["p_value"] == pytest.approx(sps.wilcoxon(mpc, paper).pvalue, rel=1e-12)
+    low, high = s["difference"]["ci95_low"], s["difference"]["ci95_high"]
+    assert low < d.mean() < high
+    half = sps.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size)
+    assert high - low < 2 * 1.5 * half
+    assert high - low > 2 * 0.5 * half
+
+
+def test_no_difference_has_p_one():
+    """Identical modes: difference 0 and p = 1 (Wilcoxon is undefined; defined here as 1)."""
+    x = np.linspace(1.0, 2.0, 10)
+    s = campaign.statistics(_fake({"paper": x, "mpc": x.copy()}), ["force_rms_n"])["force_rms_n"]
+    assert s["difference"]["mean"] == 0.0
+    assert s["p_value"] == 1.0
+
+
+def test_failed_seed_is_reported_not_fatal(monkeypatch):
+    """A run that raises is kept as an error; the others finish and are paired without it."""
+    from dancempc import simulate
+
+    original = simulate.run
+
+    def flaky(config, *args, **kwargs):
+        if config.seed == 1 and config.corrector.mode == "mpc":
+            raise RuntimeError("deterministic test fault")
+        return original(config, *args, **kwargs)
+
+    monkeypatch.setattr(simulate, "run", flaky)
+    result = campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, workers=1)
+    assert [(r.seed, r.mode) for r in result.failed] == [(1, "mpc")]
+    assert "deterministic test fault" in result.failed[0].error
+    assert result.paired_seeds() == [0, 2]
+    assert campaign.statistics(result, ["force_rms_n"])["force_rms_n"]["n"] == 2
+
+
+def test_bad_campaign_arguments_raise():
+    """No seeds, repeated seeds, one mode, zero workers: ValueError naming the problem."""
+    config = experiment("ccl_push", **SHORT)
+    for kwargs, word in (
+        ({"seeds": []}, "at least one seed"),
+        ({"seeds": [1, 1]}, "distinct"),
+        ({"seeds": [0], "modes": ("mpc",)}, "two distinct modes"),
+        ({"seeds": [0], "workers": 0}, "workers"),
+    ):
+        with pytest.raises(ValueError, match=word):
+            campaign.run_campaign(config, **kwargs)
+
+
+def _short_yaml(tmp_path):
+    import yaml
+
+    data = yaml.safe_load((EXPERIMENTS / "ccl_push.yaml").read_text())
+    data.update({"duration_s": 2.5})
+    data["plant"] = {"kind": "linear"}
+    data["solver"] = {"time_budget_s": 10.0}
+    data["human"]["windows"][0]["magnitude_n"] = {"dist": "normal", "mean": 30, "std": 5, "low": 5}
+    path = tmp_path / "short.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_cli_campaign_writes_every_output(tmp_path, capsys):
+    """``compare --seeds 3``: per_seed.csv with every registry metric, statistics.json in the
+    documented shape, table.txt, the figure; the drawn push magnitude is recorded per seed."""
+    out = tmp_path / "camp"
+    assert main(["compare", str(_short_yaml(tmp_path)), "--seeds", "3", "--out", str(out)]) == 0
+    rows = list(csv.DictReader((out / "per_seed.csv").open()))
+    assert [(int(r["seed"]), r["mode"]) for r in rows] == [
+        (s, m) for s in range(3) for m in ("paper", "mpc")
+    ]
+    assert set(METRIC_NAMES) <= set(rows[0])
+    draws = [float(r["draw:human.windows.0.magnitude_n"]) for r in rows]
+    assert draws[0] == draws[1] and draws[0] != draws[2]  # paired within a seed, varies by seed
+    stats = json.loads((out / "statistics.json").read_text())
+    for name in METRIC_NAMES:
+        entry = stats[name]
+        assert set(entry["paper"]) == {"mean", "std", "ci95_low", "ci95_high"}
+        assert set(entry["difference"]) == {"mean", "ci95_low", "ci95_high"}
+        assert "p_value" in entry
+    assert (out / "statistics.png").stat().st_size > 10_000
+    assert "force_rms_n" in (out / "table.txt").read_text()
+    assert "campaign directory" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--seeds", "0"],
+        ["--seed-list", "a,b"],
+        ["--seed-list", "1,1"],
+        ["--workers", "2"],
+        ["--seeds", "2", "--workers", "0"],
+        ["--seeds", "2", "--seed", "3"],
+        ["--seeds", "2", "--scheduler", "localhost:8786"],
+        ["--seeds", "2", "--seed-list", "1,2"],
+    ],
+)
+def test_cli_bad_campaign_arguments_exit_2(tmp_path, capsys, extra):
+    """Contradictory or malformed campaign arguments: exit 2, a message, nothing written."""
+    out = tmp_path / "camp"
+    assert main(["compare", str(EXPERIMENTS / "ccl_push.yaml"), *extra, "--out", str(out)]) == 2
+    assert "error" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def _start(args, log):
+    return subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env={**os.environ})
+
+
+def test_dask_cluster_gives_the_local_results(tmp_path, local_one):
+    """A scheduler and two workers as separate processes on 127.0.0.1: identical results."""
+    pytest.importorskip("distributed")
+    bin_dir = Path(sys.executable).parent
+    file = tmp_path / "scheduler.json"
+    log = (tmp_path / "dask.log").open("w")
+    procs = [
+        _start(
+            [
+                str(bin_dir / "dask"),
+                "scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                "0",
+                "--no-dashboard",
+                "--scheduler-file",
+                str(file),
+            ],
+            log,
+        )
+    ]
+    try:
+        deadline = time.monotonic() + 120.0
+        while not file.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert file.exists(), (tmp_path / "dask.log").read_text()
+        for _ in range(2):
+            procs.append(
+                _start(
+                    [
+                        str(bin_dir / "dask"),
+                        "worker",
+                        "--scheduler-file",
+                        str(file),
+                        "--nthreads",
+                        "1",
+                        "--host",
+                        "127.0.0.1",
+                        "--no-dashboard",
+                    ],
+                    log,
+                )
+            )
+        address = json.loads(file.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        result = campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, scheduler=address)
+        assert _comparable(result) == _comparable(local_one)
+    finally:
+        for p in procs[::-1]:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        log.close()
