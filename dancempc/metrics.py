@@ -32,6 +32,7 @@ __all__ = [
     "impulse",
     "jerk_rms",
     "limit_violation_ticks",
+    "port_energy_min",
     "solve_time_stats",
     "spec",
     "track_final",
@@ -97,6 +98,13 @@ METRICS: tuple[MetricSpec, ...] = (
     MetricSpec("safety_stops", "count", "times the safety supervisor stopped the robot", "lower"),
     MetricSpec(
         "safety_interventions", "count", "times the supervisor clipped, slowed or stopped", "lower"
+    ),
+    MetricSpec(
+        "port_energy_min_j",
+        "J",
+        "minimum over time of the energy the person has put into the robot through the handle, "
+        "cumulative sum (F . v_handle + tau_z omega) dt (a passive robot keeps it >= -E0)",
+        "higher",
     ),
     MetricSpec("wall_time_s", "s", "wall-clock time of the simulation", "lower"),
 )
@@ -188,6 +196,31 @@ def compliance(
     step = np.diff(dev, axis=0)
     along = np.sum(step[touched] * f[:-1][touched], axis=1) / mag[touched]
     return float(np.sum(along) / (np.sum(mag[touched]) * dt_s))
+
+
+def port_energy_min(
+    fx_world: np.ndarray,
+    fy_world: np.ndarray,
+    tz: np.ndarray,
+    vx: np.ndarray,
+    vy: np.ndarray,
+    omega: np.ndarray,
+    dt_s: float,
+) -> float:
+    """Minimum over time of the cumulative energy the person put into the robot [J] (<= 0).
+
+    ``E(t) = sum_{k <= t} (F_k . v_k + tau_k omega_k) dt`` with the handle moving with the base;
+    the minimum includes ``E(0) = 0``. Negative values are energy the robot put into the person: a
+    passive interaction port keeps it above minus the robot's initially stored energy.
+    """
+    power = (
+        np.asarray(fx_world, dtype=float) * np.asarray(vx, dtype=float)
+        + np.asarray(fy_world, dtype=float) * np.asarray(vy, dtype=float)
+        + np.asarray(tz, dtype=float) * np.asarray(omega, dtype=float)
+    )
+    if power.size == 0:
+        return 0.0
+    return float(min(0.0, np.min(np.cumsum(power) * dt_s)))
 
 
 def limit_violation_ticks(*ratios: np.ndarray) -> int:
@@ -294,5 +327,8 @@ def compute(run: Run) -> dict[str, Any]:
         "fallbacks": fallbacks,
         "safety_stops": safety.stop_count(d.get("safety_state", ())),
         "safety_interventions": safety.intervention_count(d.get("safety_state", ())),
+        "port_energy_min_j": port_energy_min(
+            fxw, fyw, d["human_torque_z_nm"], d["vx_mps"], d["vy_mps"], d["omega_radps"], dt
+        ),
         "wall_time_s": run.wall_time_s,
     }

@@ -81,3 +81,31 @@ def test_registry_names_every_key_of_compute_once():
     assert len(set(metrics.METRIC_NAMES)) == len(metrics.METRIC_NAMES)
     assert sorted(keys) == sorted(metrics.METRIC_NAMES)
     assert all(m.unit and m.description for m in metrics.METRICS)
+
+
+def test_port_energy_min_by_hand():
+    """Power +2 W for 1 s then -3 W for 1 s at dt = 0.5: E = 1, 2, 0.5, -1 -> min -1 J."""
+    from dancempc.metrics import port_energy_min
+
+    fx = np.array([2.0, 2.0, -3.0, -3.0])
+    ones, zeros = np.ones(4), np.zeros(4)
+    assert port_energy_min(fx, zeros, zeros, ones, zeros, zeros, 0.5) == pytest.approx(-1.0)
+    # Pure pushing along the motion never goes below zero.
+    assert port_energy_min(ones, zeros, zeros, ones, zeros, zeros, 0.5) == 0.0
+    # The torque channel counts: tau = -1 N m at omega = 1 rad/s for 2 s -> -2 J.
+    assert port_energy_min(zeros, zeros, -ones, zeros, zeros, ones, 0.5) == pytest.approx(-2.0)
+
+
+def test_port_energy_is_frame_invariant():
+    """Rotating forces and velocities together leaves the port energy unchanged (1e-12)."""
+    from dancempc.metrics import port_energy_min
+
+    rng = np.random.default_rng(3)
+    f, v = rng.normal(size=(2, 50)), rng.normal(size=(2, 50))
+    tz, om = rng.normal(size=50), rng.normal(size=50)
+    c, s = np.cos(0.7), np.sin(0.7)
+    rot = np.array([[c, -s], [s, c]])
+    fr, vr = rot @ f, rot @ v
+    a = port_energy_min(f[0], f[1], tz, v[0], v[1], om, 0.02)
+    b = port_energy_min(fr[0], fr[1], tz, vr[0], vr[1], om, 0.02)
+    assert a == pytest.approx(b, abs=1e-12)

@@ -1,0 +1,20 @@
+# Larger figures: the partner's path is 50% larger than the robot's.
+# Partner scenarios (issue 19): the same CCL + CCR as leading_partner, one partner each.
+name: partner_larger
+description: "A partner leading a 50% larger figure (150 N/m), 0.3 s ahead."
+seed: 5
+reference:
+  routine:
+    - {step: CCL, duration_s: 5.0}
+    - {step: CCR, duration_s: 5.0}
+human:
+  kind: leading
+  leading:
+    stiffness_n_per_m: 150.0
+    damping_ns_per_m: 40.0
+    force_limit_n: 80.0
+    scale: 1.5
+    time_shift_s: 0.3
+corrector:
+  paper: {k1: 0.6}
+  mpc: {k1: 0.6}

@@ -1,0 +1,20 @@
+# A late leader: 0.5 s behind the music.
+# Partner scenarios (issue 19): the same CCL + CCR as leading_partner, one partner each.
+name: partner_late
+description: "A partner dancing 0.5 s behind the music (150 N/m), 25% larger."
+seed: 5
+reference:
+  routine:
+    - {step: CCL, duration_s: 5.0}
+    - {step: CCR, duration_s: 5.0}
+human:
+  kind: leading
+  leading:
+    stiffness_n_per_m: 150.0
+    damping_ns_per_m: 40.0
+    force_limit_n: 80.0
+    scale: 1.25
+    time_shift_s: -0.5
+corrector:
+  paper: {k1: 0.6}
+  mpc: {k1: 0.6}

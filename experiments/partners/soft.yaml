@@ -1,0 +1,20 @@
+# A soft partner: a loose hold, 50 N/m.
+# Partner scenarios (issue 19): the same CCL + CCR as leading_partner, one partner each.
+name: partner_soft
+description: "A soft partner (50 N/m) leading a 25% larger CCL + CCR 0.3 s ahead."
+seed: 5
+reference:
+  routine:
+    - {step: CCL, duration_s: 5.0}
+    - {step: CCR, duration_s: 5.0}
+human:
+  kind: leading
+  leading:
+    stiffness_n_per_m: 50.0
+    damping_ns_per_m: 20.0
+    force_limit_n: 80.0
+    scale: 1.25
+    time_shift_s: 0.3
+corrector:
+  paper: {k1: 0.6}
+  mpc: {k1: 0.6}

@@ -1,0 +1,20 @@
+# A stiff, lightly damped partner: a firm hold, 1500 N/m and 5 N s/m, who pulls up to 250 N.
+# Partner scenarios (issue 19): the same CCL + CCR as leading_partner, one partner each.
+name: partner_stiff
+description: "A stiff, lightly damped partner (1500 N/m, 5 N s/m), 25% larger, 0.3 s ahead."
+seed: 5
+reference:
+  routine:
+    - {step: CCL, duration_s: 5.0}
+    - {step: CCR, duration_s: 5.0}
+human:
+  kind: leading
+  leading:
+    stiffness_n_per_m: 1500.0
+    damping_ns_per_m: 5.0
+    force_limit_n: 250.0
+    scale: 1.25
+    time_shift_s: 0.3
+corrector:
+  paper: {k1: 0.6}
+  mpc: {k1: 0.6}
