@@ -1,4 +1,4 @@
-"""Small value types shared by the sensor, estimator and plant (no behaviour)."""
+"""Small value types shared by the sensor, estimator, plant and controller (no behaviour)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["ImuSample"]
+__all__ = ["BaseState", "ImuSample"]
 
 
 @dataclass(frozen=True)
@@ -33,3 +33,23 @@ class ImuSample:
     acc_mps2: np.ndarray
     base_yaw_rate_radps: float = 0.0
     base_accel_body_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass(frozen=True)
+class BaseState:
+    """What the controller needs from the base's odometry at a control tick (world frame).
+
+    Attributes
+    ----------
+    pose
+        (x [m], y [m], theta [rad]).
+    velocity
+        (vx [m/s], vy [m/s], omega [rad/s]).
+    accel
+        (ax [m/s^2], ay [m/s^2], alpha [rad/s^2]) over the last control period; used only by
+        self-motion compensation (``estimator.self_motion_compensation``); zeros if unknown.
+    """
+
+    pose: np.ndarray
+    velocity: np.ndarray
+    accel: np.ndarray = field(default_factory=lambda: np.zeros(3))
