@@ -164,7 +164,7 @@ class ReplaySource(Uplink):
         self.recorded = _is_uplink_csv(self.path)
         if self.recorded:
             self._calibration, self._ticks = _read_uplink(self.path)
-            self.last_tick = max(self._ticks, default=-1)
+            self.last_tick: int | None = max(self._ticks, default=-1)
         else:
             from dancempc.logs import open_log
 
@@ -210,7 +210,7 @@ class ReplaySource(Uplink):
                     self.exhausted = True
                     return []
                 return self._calibration.pop(0)
-            if self._tick > self.last_tick:
+            if self.last_tick is not None and self._tick > self.last_tick:
                 self.exhausted = True
             return self._ticks.get(self._tick, [])
         out: list[wire.Packet] = []
