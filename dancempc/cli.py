@@ -269,7 +269,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-SUBCOMMAND_MODULES = ("dancempc.estimate_cli", "dancempc.tune_cli")
+SUBCOMMAND_MODULES = ("dancempc.estimate_cli", "dancempc.tune_cli", "dancempc.runtime.cli")
 """Modules that register their own subcommand with ``add_parser(subparsers)``."""
 
 
@@ -330,7 +330,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.WARNING - 10 * min(args.verbose, 2),
         format="%(levelname)s %(name)s: %(message)s",
     )
-    previous = _install_sigterm() if args.command in ("run", "compare") else None
+    previous = (
+        _install_sigterm() if args.command in ("run", "compare", "serve", "sim-robot") else None
+    )
     try:
         return int(args.func(args))
     except DanceMpcError as error:

@@ -2,7 +2,8 @@
 
 Everything is written into a hidden temporary folder beside the destination and renamed into place
 once complete, so an interrupted run leaves either a complete directory or none. A directory is
-complete when it holds ``config.yaml``, ``timeseries.csv``, ``metrics.json`` and its figures; the
+complete when it holds ``config.yaml``, ``timeseries.csv``, ``metrics.json``, ``log.mcap`` and its
+figures; the
 last file written inside the temporary folder is ``.complete``.
 """
 
@@ -94,11 +95,21 @@ def write_run(
     out_dir: str | Path,
     figures: Callable[[Any, Path], list[Path]] | None = None,
 ) -> Path:
-    """Write config.yaml, timeseries.csv, metrics.json and figures atomically into ``out_dir``."""
+    """Write config.yaml, timeseries.csv, metrics.json, log.mcap and figures into ``out_dir``.
+
+    Atomically; ``log.mcap`` is the ROS 2 log (:mod:`dancempc.runtime.mcaplog`).
+    """
+    from dancempc.runtime.mcaplog import write_run_mcap
+
     with atomic_directory(out_dir) as tmp:
         (tmp / "config.yaml").write_text(dump(run.config))
         write_timeseries(tmp / "timeseries.csv", run.data)
         write_json(tmp / "metrics.json", metrics)
+        write_run_mcap(
+            tmp / "log.mcap",
+            run.data,
+            {"experiment": run.config.name, "mode": run.config.corrector.mode},
+        )
         if figures is not None:
             figures(run, tmp)
     log.info("wrote run directory %s", out_dir)

@@ -103,6 +103,8 @@ class LoopResult:
         True if Ctrl-C (or SIGTERM) ended the run early.
     imu_samples
         Every IMU sample observed after calibration, with its music time: ``(t_music_s, sample)``.
+    epoch_s
+        UNIX time [s] at music time 0.
     """
 
     rows: list[Sequence[Any]] = field(default_factory=list)
@@ -114,6 +116,7 @@ class LoopResult:
     wall_s: float = 0.0
     interrupted: bool = False
     imu_samples: list[tuple[float, ImuSample]] = field(default_factory=list)
+    epoch_s: float = 0.0
 
     @property
     def n_ticks(self) -> int:
@@ -213,6 +216,7 @@ def run_loop(
     reckoning = DeadReckoning(pose0 if pose0 is not None else np.zeros(3), dt_s)
     pacer.start()
     music0 = clock()
+    result.epoch_s = time.time()
     previous_start = math.nan
     try:
         for k in range(n_ticks):

@@ -1,7 +1,8 @@
 """MCAP logs with ROS 2 message types, so Foxglove and the ROS 2 bag tools open a run.
 
 Every ``run`` and ``serve`` writes ``log.mcap`` (profile ``ros2``, CDR-encoded, zstd chunks) next
-to ``timeseries.csv``, through the ``mcap`` and ``mcap-ros2-support`` libraries. Topics (one
+to ``timeseries.csv``, with the ``mcap`` library (the messages are CDR-encoded by :class:`Cdr`,
+which agrees byte for byte with ``mcap-ros2-support``'s encoder and is faster). Topics (one
 message per control tick unless said otherwise; frames REP-103/105):
 
 ========================  ==================================  ==================================
@@ -37,13 +38,27 @@ sample.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+import struct
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 
-__all__ = ["MSGDEFS", "TOPICS", "McapLog", "quaternion_from_rpy", "write_run_mcap"]
+__all__ = [
+    "MSGDEFS",
+    "TOPICS",
+    "Cdr",
+    "McapLog",
+    "Status",
+    "encode_diagnostic_array",
+    "encode_imu",
+    "encode_pose_stamped",
+    "encode_twist_stamped",
+    "quaternion_from_rpy",
+    "write_run_mcap",
+]
 
 _SEP = "=" * 80 + "\n"
 
@@ -110,36 +125,154 @@ TOPICS: dict[str, str] = {
 """Topic -> message type."""
 
 _LEVEL = {"normal": 0, "disabled": 0, "reduced": 1, "stop": 2}
-_UNKNOWN = [-1.0] + [0.0] * 8
-_ZERO9 = [0.0] * 9
+_UNKNOWN = (-1.0,) + (0.0,) * 8
+_ZERO9 = (0.0,) * 9
+_IDENTITY = (0.0, 0.0, 0.0, 1.0)
 
 
-def quaternion_from_rpy(roll: float, pitch: float, yaw: float) -> dict[str, float]:
-    """The unit quaternion of intrinsic z-y'-x'' (yaw, pitch, roll) angles [rad], as x, y, z, w."""
+def quaternion_from_rpy(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """The unit quaternion (x, y, z, w) of intrinsic z-y'-x'' (yaw, pitch, roll) angles [rad]."""
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return {
-        "x": sr * cp * cy - cr * sp * sy,
-        "y": cr * sp * cy + sr * cp * sy,
-        "z": cr * cp * sy - sr * sp * cy,
-        "w": cr * cp * cy + sr * sp * sy,
-    }
-
-
-def _stamp(t_s: float) -> dict[str, int]:
-    ns = int(round(t_s * 1e9))
-    return {"sec": ns // 1_000_000_000, "nanosec": ns % 1_000_000_000}
+    return (
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+        cr * cp * cy + sr * sp * sy,
+    )
 
 
 def _f(value: Any) -> float:
-    x = float(value)
-    return x if math.isfinite(x) else math.nan
+    return float(value)
 
 
 def _int_text(value: Any) -> str:
     x = float(value)
     return str(int(x)) if math.isfinite(x) else "nan"
+
+
+class Cdr:
+    """A little-endian CDR (XCDR1, the ROS 2 default) message being encoded.
+
+    Written for the fixed message types of this log because ``mcap-ros2-support``'s generic
+    encoder spends about four times as long per tick (``benchmarks/serve_loop.py``); the tests
+    check it byte for byte against that encoder and decode it with ``rosbags``.
+    """
+
+    __slots__ = ("buf",)
+
+    def __init__(self) -> None:
+        self.buf = bytearray(b"\x00\x01\x00\x00")  # encapsulation: CDR little-endian
+
+    def _align(self, n: int) -> None:
+        pad = -(len(self.buf) - 4) % n
+        if pad:
+            self.buf += bytes(pad)
+
+    def u8(self, value: int) -> None:
+        """One byte (``byte``/``uint8``)."""
+        self.buf.append(value & 0xFF)
+
+    def u32(self, value: int) -> None:
+        """``uint32`` (also sequence lengths)."""
+        self._align(4)
+        self.buf += _U32.pack(value)
+
+    def time(self, t_s: float) -> None:
+        """``builtin_interfaces/Time`` from seconds."""
+        ns = int(round(t_s * 1e9))
+        self._align(4)
+        self.buf += _TIME_S.pack(ns // 1_000_000_000, ns % 1_000_000_000)
+
+    def string(self, text: str) -> None:
+        """``string``: length with the terminating NUL, the bytes, NUL."""
+        data = text.encode("utf-8")
+        self.u32(len(data) + 1)
+        self.buf += data
+        self.buf.append(0)
+
+    def f64(self, values: Sequence[float]) -> None:
+        """Consecutive ``float64`` fields (aligned once: they pack with no padding)."""
+        self._align(8)
+        self.buf += struct.pack(f"<{len(values)}d", *values)
+
+    def header(self, t_s: float, frame: str) -> None:
+        """``std_msgs/Header``."""
+        self.time(t_s)
+        self.string(frame)
+
+
+_U32 = struct.Struct("<I")
+_TIME_S = struct.Struct("<iI")
+
+
+def encode_imu(
+    t_s: float,
+    frame: str,
+    orientation: Sequence[float],
+    orientation_covariance: Sequence[float],
+    angular_velocity: Sequence[float],
+    angular_velocity_covariance: Sequence[float],
+    linear_acceleration: Sequence[float],
+    linear_acceleration_covariance: Sequence[float],
+) -> bytes:
+    """``sensor_msgs/msg/Imu``; the orientation as x, y, z, w."""
+    c = Cdr()
+    c.header(t_s, frame)
+    c.f64(
+        (*orientation, *orientation_covariance, *angular_velocity, *angular_velocity_covariance,
+         *linear_acceleration, *linear_acceleration_covariance)
+    )  # fmt: skip
+    return bytes(c.buf)
+
+
+def encode_twist_stamped(
+    t_s: float, frame: str, linear: Sequence[float], angular: Sequence[float]
+) -> bytes:
+    """``geometry_msgs/msg/TwistStamped``."""
+    c = Cdr()
+    c.header(t_s, frame)
+    c.f64((*linear, *angular))
+    return bytes(c.buf)
+
+
+def encode_pose_stamped(
+    t_s: float, frame: str, position: Sequence[float], orientation: Sequence[float]
+) -> bytes:
+    """``geometry_msgs/msg/PoseStamped``; the orientation as x, y, z, w."""
+    c = Cdr()
+    c.header(t_s, frame)
+    c.f64((*position, *orientation))
+    return bytes(c.buf)
+
+
+@dataclass(frozen=True)
+class Status:
+    """One ``diagnostic_msgs/msg/DiagnosticStatus``."""
+
+    level: int
+    name: str
+    message: str
+    values: tuple[tuple[str, str], ...] = ()
+    hardware_id: str = ""
+
+
+def encode_diagnostic_array(t_s: float, frame: str, statuses: Sequence[Status]) -> bytes:
+    """``diagnostic_msgs/msg/DiagnosticArray``."""
+    c = Cdr()
+    c.header(t_s, frame)
+    c.u32(len(statuses))
+    for st in statuses:
+        c.u8(st.level)
+        c.string(st.name)
+        c.string(st.message)
+        c.string(st.hardware_id)
+        c.u32(len(st.values))
+        for key, value in st.values:
+            c.string(key)
+            c.string(value)
+    return bytes(c.buf)
 
 
 class McapLog:
@@ -158,62 +291,42 @@ class McapLog:
     def __init__(
         self, path: str | Path, epoch_s: float = 0.0, metadata: Mapping[str, str] | None = None
     ) -> None:
-        from mcap_ros2.writer import Writer
+        from mcap.well_known import MessageEncoding, Profile, SchemaEncoding
+        from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
         self.epoch_s = float(epoch_s)
         self._handle: IO[bytes] = self.path.open("wb")
-        self._writer = Writer(self._handle)
-        self._schemas = {
-            name: self._writer.register_msgdef(name, text) for name, text in MSGDEFS.items()
+        self._writer = Writer(self._handle, compression=CompressionType.ZSTD)
+        self._writer.start(profile=Profile.ROS2, library="dancempc")
+        schemas = {
+            name: self._writer.register_schema(name, SchemaEncoding.ROS2, text.encode())
+            for name, text in MSGDEFS.items()
+        }
+        self._channels = {
+            topic: self._writer.register_channel(topic, MessageEncoding.CDR, schemas[kind])
+            for topic, kind in TOPICS.items()
         }
         if metadata:
             self._writer.add_metadata("dancempc", {k: str(v) for k, v in metadata.items()})
         self.messages = 0
 
-    def _write(self, topic: str, t_s: float, message: dict[str, Any]) -> None:
-        ns = int(round((self.epoch_s + t_s) * 1e9))
-        self._writer.write_message(
-            topic,
-            self._schemas[TOPICS[topic]],
-            message,
-            log_time=max(ns, 0),
-            sequence=self.messages,
-        )
+    def _write(self, topic: str, t_s: float, data: bytes) -> None:
+        ns = max(int(round((self.epoch_s + t_s) * 1e9)), 0)
+        self._writer.add_message(
+            channel_id=self._channels[topic], log_time=ns, publish_time=ns,
+            sequence=self.messages, data=data,
+        )  # fmt: skip
         self.messages += 1
-
-    def _header(self, t_s: float, frame: str) -> dict[str, Any]:
-        return {"stamp": _stamp(self.epoch_s + t_s), "frame_id": frame}
 
     def write_imu(self, t_s: float, gyro_radps: Any, acc_mps2: Any) -> None:
         """One raw IMU sample at music time ``t_s`` [s] (IMU frame)."""
-        g, a = [_f(x) for x in gyro_radps], [_f(x) for x in acc_mps2]
+        stamp = self.epoch_s + t_s
         self._write(
-            "/imu",
-            t_s,
-            {
-                "header": self._header(t_s, "imu_link"),
-                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
-                "orientation_covariance": _UNKNOWN,
-                "angular_velocity": {"x": g[0], "y": g[1], "z": g[2]},
-                "angular_velocity_covariance": _ZERO9,
-                "linear_acceleration": {"x": a[0], "y": a[1], "z": a[2]},
-                "linear_acceleration_covariance": _ZERO9,
-            },
-        )
-
-    def _pose(self, topic: str, t_s: float, x: float, y: float, theta: float) -> None:
-        self._write(
-            topic,
-            t_s,
-            {
-                "header": self._header(t_s, "odom"),
-                "pose": {
-                    "position": {"x": _f(x), "y": _f(y), "z": 0.0},
-                    "orientation": quaternion_from_rpy(0.0, 0.0, _f(theta)),
-                },
-            },
-        )
+            "/imu", t_s,
+            encode_imu(stamp, "imu_link", _IDENTITY, _UNKNOWN, [float(x) for x in gyro_radps],
+                       _ZERO9, [float(x) for x in acc_mps2], _ZERO9),
+        )  # fmt: skip
 
     def write_tick(self, row: Mapping[str, Any], loop: Mapping[str, float] | None = None) -> None:
         """One control tick from a ``timeseries.csv`` row (column name -> value).
@@ -222,38 +335,29 @@ class McapLog:
         ``deadline_miss``) of ``serve``.
         """
         t = float(row["t_s"])
+        stamp = self.epoch_s + t
         theta = _f(row["theta_rad"])
         c, s = math.cos(theta), math.sin(theta)
         vx, vy, wz = (_f(row[k]) for k in ("vx_cmd_mps", "vy_cmd_mps", "omega_cmd_radps"))
         self._write(
-            "/cmd_vel",
-            t,
-            {
-                "header": self._header(t, "base_link"),
-                "twist": {
-                    "linear": {"x": c * vx + s * vy, "y": -s * vx + c * vy, "z": 0.0},
-                    "angular": {"x": 0.0, "y": 0.0, "z": wz},
-                },
-            },
+            "/cmd_vel", t,
+            encode_twist_stamped(stamp, "base_link", (c * vx + s * vy, -s * vx + c * vy, 0.0),
+                                 (0.0, 0.0, wz)),
+        )  # fmt: skip
+        for topic, (kx, ky, kt) in _POSES.items():
+            self._write(
+                topic, t,
+                encode_pose_stamped(stamp, "odom", (_f(row[kx]), _f(row[ky]), 0.0),
+                                    quaternion_from_rpy(0.0, 0.0, _f(row[kt]))),
+            )  # fmt: skip
+        tilt = quaternion_from_rpy(
+            _f(row["roll_rel_rad"]), _f(row["pitch_rel_rad"]), _f(row["twist_rel_rad"])
         )
-        self._pose("/pose", t, row["x_m"], row["y_m"], theta)
-        self._pose("/pose/desired", t, row["x_des_m"], row["y_des_m"], row["theta_des_rad"])
-        self._pose("/pose/reference", t, row["x_ref_m"], row["y_ref_m"], row["theta_ref_rad"])
         self._write(
-            "/torso",
-            t,
-            {
-                "header": self._header(t, "base_link"),
-                "orientation": quaternion_from_rpy(
-                    _f(row["roll_rel_rad"]), _f(row["pitch_rel_rad"]), _f(row["twist_rel_rad"])
-                ),
-                "orientation_covariance": _ZERO9,
-                "angular_velocity": {"x": 0.0, "y": 0.0, "z": 0.0},
-                "angular_velocity_covariance": _UNKNOWN,
-                "linear_acceleration": {"x": 0.0, "y": 0.0, "z": 0.0},
-                "linear_acceleration_covariance": _UNKNOWN,
-            },
-        )
+            "/torso", t,
+            encode_imu(stamp, "base_link", tilt, _ZERO9, (0.0, 0.0, 0.0), _UNKNOWN,
+                       (0.0, 0.0, 0.0), _UNKNOWN),
+        )  # fmt: skip
         state = str(row["safety_state"])
         status = str(row["solver_status"])
         fallback = str(row["fallback"])
@@ -261,41 +365,26 @@ class McapLog:
         if status not in ("none", "solved", "solved_inaccurate"):
             solver_level = 2
         statuses = [
-            {
-                "level": _LEVEL.get(state.partition(":")[0], 1),
-                "name": "dancempc/safety",
-                "message": state,
-                "hardware_id": "",
-                "values": [
-                    {"key": k, "value": repr(_f(row[k]))}
-                    for k in ("force_x_n", "force_y_n", "torque_z_nm")
-                    if k in row
-                ],
-            },
-            {
-                "level": solver_level,
-                "name": "dancempc/solver",
-                "message": status,
-                "hardware_id": "",
-                "values": [
-                    {"key": "solve_time_s", "value": repr(_f(row["solve_time_s"]))},
-                    {"key": "iterations", "value": _int_text(row["iterations"])},
-                    {"key": "fallback", "value": fallback},
-                ],
-            },
-        ]
+            Status(
+                _LEVEL.get(state.partition(":")[0], 1), "dancempc/safety", state,
+                tuple((k, repr(_f(row[k]))) for k in ("force_x_n", "force_y_n", "torque_z_nm")
+                      if k in row),
+            ),
+            Status(
+                solver_level, "dancempc/solver", status,
+                (("solve_time_s", repr(_f(row["solve_time_s"]))),
+                 ("iterations", _int_text(row["iterations"])), ("fallback", fallback)),
+            ),
+        ]  # fmt: skip
         if loop is not None:
             miss = bool(loop.get("deadline_miss", 0.0))
             statuses.append(
-                {
-                    "level": (1 if miss else 0),
-                    "name": "dancempc/loop",
-                    "message": "deadline missed" if miss else "ok",
-                    "hardware_id": "",
-                    "values": [{"key": k, "value": repr(float(v))} for k, v in loop.items()],
-                }
-            )
-        self._write("/diagnostics", t, {"header": self._header(t, ""), "status": statuses})
+                Status(
+                    1 if miss else 0, "dancempc/loop", "deadline missed" if miss else "ok",
+                    tuple((k, repr(float(v))) for k, v in loop.items()),
+                )
+            )  # fmt: skip
+        self._write("/diagnostics", t, encode_diagnostic_array(stamp, "", statuses))
 
     def close(self) -> None:
         """Finish and close the file."""
@@ -303,18 +392,42 @@ class McapLog:
         self._handle.close()
 
 
+_POSES = {
+    "/pose": ("x_m", "y_m", "theta_rad"),
+    "/pose/desired": ("x_des_m", "y_des_m", "theta_des_rad"),
+    "/pose/reference": ("x_ref_m", "y_ref_m", "theta_ref_rad"),
+}
+
+
 def write_run_mcap(
     path: str | Path,
     data: Mapping[str, np.ndarray],
     metadata: Mapping[str, str] | None = None,
     epoch_s: float = 0.0,
+    imu: Sequence[tuple[float, Any]] = (),
+    loop: Mapping[str, np.ndarray] | None = None,
 ) -> Path:
-    """Write the MCAP log of a finished run from its columns (``Run.data`` or a served run)."""
+    """Write the MCAP log of a finished run from its columns (``Run.data`` or a served run).
+
+    ``imu`` holds ``(music_time_s, ImuSample)`` pairs (``/imu``); ``loop`` per-tick columns for
+    the ``dancempc/loop`` diagnostics (``serve``).
+    """
     log = McapLog(path, epoch_s, metadata)
     try:
         names = list(data)
-        for values in zip(*(data[n] for n in names), strict=True):
-            log.write_tick(dict(zip(names, values, strict=True)))
+        columns = [np.asarray(data[n]).tolist() for n in names]
+        loop_names = list(loop or {})
+        loop_columns = [np.asarray(loop[n]).tolist() for n in loop_names] if loop else []
+        j = 0
+        for k, values in enumerate(zip(*columns, strict=True)):
+            row = dict(zip(names, values, strict=True))
+            while j < len(imu) and imu[j][0] <= float(row["t_s"]) + 1e-9:
+                log.write_imu(imu[j][0], imu[j][1].gyro_radps, imu[j][1].acc_mps2)
+                j += 1
+            extra = {n: c[k] for n, c in zip(loop_names, loop_columns, strict=True)} or None
+            log.write_tick(row, extra)
+        for t_music, sample in imu[j:]:
+            log.write_imu(t_music, sample.gyro_radps, sample.acc_mps2)
     finally:
         log.close()
     return Path(path)

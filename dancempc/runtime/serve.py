@@ -33,7 +33,7 @@ from dancempc.config import ExperimentConfig, dump
 from dancempc.metrics import MetricSpec, limit_violation_ticks, solve_time_stats, track_rms
 from dancempc.runtime.links import Uplink, open_controller_links
 from dancempc.runtime.loop import LoopResult, run_loop
-from dancempc.runtime.mcaplog import McapLog
+from dancempc.runtime.mcaplog import write_run_mcap
 from dancempc.runtime.pacing import make_pacer
 from dancempc.runtime.replay import ReplaySource, UplinkRecorder
 
@@ -61,8 +61,6 @@ RUNTIME_METRICS: tuple[MetricSpec, ...] = (
     MetricSpec("calibration_wall_s", "s", "wall time of the calibration", "lower"),
 )
 """The loop's keys of a served run's ``metrics.json`` (its link counters follow under ``link``)."""
-
-LOOP_COLUMNS = ("t_s", "tick_time_s", "period_s", "deadline_miss", "imu_samples")
 
 
 def _pct(values: Sequence[float], q: float) -> float:
@@ -195,49 +193,32 @@ def serve(
             (tmp / "config.yaml").write_text(dump(config))
             recorder = UplinkRecorder(tmp / "uplink.csv")
             source.recorder = recorder
-            mcap = McapLog(
-                tmp / "log.mcap",
-                epoch_s=time.time(),
-                metadata={"experiment": config.name, "mode": config.corrector.mode,
-                          "imu": imu_uri, "drive": drive_uri},
-            )  # fmt: skip
-            loop_rows: list[tuple[float, ...]] = []
             result = LoopResult()
-            written = 0
-
-            def on_tick(k: int, command: Any, row: Sequence[Any]) -> None:
-                nonlocal written
-                # the IMU samples observed this tick, then the tick itself
-                for t_music, sample in result.imu_samples[written:]:
-                    mcap.write_imu(t_music, sample.gyro_radps, sample.acc_mps2)
-                written = len(result.imu_samples)
-                timing = (
-                    k * dt, result.tick_time_s[k], result.period_s[k],
-                    float(result.deadline_miss[k]), float(result.samples_per_tick[k]),
-                )  # fmt: skip
-                loop_rows.append(timing)
-                mcap.write_tick(
-                    dict(zip(columns, row, strict=True)),
-                    {"tick_time_s": timing[1], "deadline_miss": timing[3]},
-                )
-
             try:
                 run_loop(
                     controller, source, sink, n_ticks, dt,
                     lambda command: ctl.record_row(command.record),
                     pacer=pacer, clock=clock, pose0=controller.reference.start_pose,
-                    calibration_timeout_s=calibration_timeout_s, on_tick=on_tick,
-                    result=result,
+                    calibration_timeout_s=calibration_timeout_s, result=result,
                 )  # fmt: skip
             finally:
                 recorder.close()
-                mcap.close()
             data = _columns(columns, result.rows)
             rundir.write_timeseries(tmp / "timeseries.csv", data)
-            rundir.write_timeseries(
-                tmp / "loop.csv",
-                {name: np.asarray([r[i] for r in loop_rows], dtype=float)
-                 for i, name in enumerate(LOOP_COLUMNS)},
+            loop = {
+                "t_s": np.arange(result.n_ticks) * dt,
+                "tick_time_s": np.asarray(result.tick_time_s, dtype=float),
+                "period_s": np.asarray(result.period_s, dtype=float),
+                "deadline_miss": np.asarray(result.deadline_miss, dtype=float),
+                "imu_samples": np.asarray(result.samples_per_tick, dtype=float),
+            }
+            rundir.write_timeseries(tmp / "loop.csv", loop)
+            write_run_mcap(
+                tmp / "log.mcap", data,
+                {"experiment": config.name, "mode": config.corrector.mode, "imu": imu_uri,
+                 "drive": drive_uri},
+                epoch_s=result.epoch_s, imu=result.imu_samples,
+                loop={k: v for k, v in loop.items() if k != "t_s"},
             )  # fmt: skip
             metrics = loop_metrics(result, dt)
             stats = source.stats.as_dict()
