@@ -5,8 +5,8 @@ URIs (docs/hardware.md):
 - ``udp://HOST:PORT``: as an IMU source, bind HOST:PORT and receive binary packets (port 0: the
   system picks one; :attr:`UdpTransport.local_uri` says which); as a drive sink, send to
   HOST:PORT (from the IMU socket when the IMU is on UDP too).
-- ``reply:``: drive sink only: send the commands back to the address the IMU packets come from
-  (the robot then needs no fixed address for the controller).
+- ``reply:``: drive sink only: send the commands back to the address the last valid IMU or
+  odometry packet came from (the robot then needs no fixed address for the controller).
 - ``serial:///dev/ttyX?baud=N``: text lines over a serial port (pyserial), 115200 baud unless
   ``baud`` says otherwise. The IMU source and the drive sink may name the same port; it is opened
   once.
@@ -196,6 +196,13 @@ class UdpTransport:
         self.peer = peer
         self.reply = reply
         self.send_errors = 0
+        self.last_sources: list[tuple[str, int]] = []
+        """The sender of each datagram the last :meth:`receive` returned."""
+
+    def accepted(self, index: int) -> None:
+        """The ``index``-th datagram of the last receive was valid: reply to its sender."""
+        if self.reply:
+            self.peer = self.last_sources[index]
 
     @property
     def local_uri(self) -> str:
@@ -206,6 +213,7 @@ class UdpTransport:
     def receive(self, timeout_s: float) -> list[bytes]:
         """Datagrams arrived since the last call (waits at most ``timeout_s`` for the first)."""
         out: list[bytes] = []
+        self.last_sources = []
         if timeout_s > 0.0:
             ready, _, _ = select.select([self._sock], [], [], timeout_s)
             if not ready:
@@ -219,9 +227,8 @@ class UdpTransport:
                 if error.errno in (errno.ECONNREFUSED, errno.ECONNRESET):
                     continue
                 raise
-            if self.reply:
-                self.peer = address[:2]
             out.append(data)
+            self.last_sources.append(address[:2])
 
     def send(self, data: bytes) -> bool:
         """Send one datagram to :attr:`peer`; False if there is none yet or it failed."""
@@ -408,7 +415,8 @@ def decode_all(
 ) -> list[wire.Packet]:
     """Decode raw packets, count and drop the malformed, stale and unexpected ones."""
     out = []
-    for data in raw:
+    accepted = getattr(transport, "accepted", None)
+    for i, data in enumerate(raw):
         try:
             packet = transport.decode(data)
         except wire.MalformedPacketError as error:
@@ -420,6 +428,8 @@ def decode_all(
             continue
         if stats.accept(packet):
             out.append(packet)
+            if accepted is not None:
+                accepted(i)
     return out
 
 

@@ -188,6 +188,7 @@ class ReplaySource(Uplink):
 
     def start(self, tick: int | None) -> None:
         """The next read belongs to control tick ``tick`` (None: a calibration read)."""
+        super().start(tick)
         if tick is None:
             return
         if self._tick is None and self.recorded and self._calibration:

@@ -42,7 +42,8 @@ ROBOT_COLUMNS: tuple[str, ...] = (
     "roll_true_rad", "pitch_true_rad", "twist_true_rad",
     "command_age_s",
 )  # fmt: skip
-"""Columns of the robot's ``robot.csv`` (music_t_s NaN before the first command)."""
+"""Columns of the robot's ``robot.csv``, one row per period, the state at its end (music_t_s NaN
+before the first command; the command and force are those held during the period)."""
 
 
 @dataclass
@@ -149,9 +150,10 @@ def run_sim_robot(
             link.send_odometry(
                 state.t_s, state.pose, to_body @ state.velocity, to_body @ state.accel
             )
+            music_after = state.t_s - music_offset if music_offset is not None else math.nan
             rows.append(
                 (
-                    state.t_s, music_t, *state.pose, *twist, *force, *state.torso_rad,
+                    state.t_s, music_after, *state.pose, *twist, *force, *state.torso_rad,
                     age if math.isfinite(age) else math.nan,
                 )
             )  # fmt: skip

@@ -1,0 +1,295 @@
+"""The served loop's bookkeeping on an injected clock: pacing, deadline misses, replay."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dancempc.runtime import wire
+from dancempc.runtime.loop import CalibrationError, run_loop
+from dancempc.runtime.pacing import FreeRunPacer, GridPacer
+from dancempc.runtime.replay import ReplaySource, UplinkRecorder
+from dancempc.types import BaseState, ImuSample
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+        self.sleeps: list[float] = []
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, d: float) -> None:
+        assert d > 0
+        self.sleeps.append(d)
+        self.t += d
+
+
+@given(st.lists(st.floats(0.0, 0.05), min_size=1, max_size=60))
+def test_grid_pacer_keeps_slots_on_the_grid(work):
+    clock = FakeClock()
+    period = 0.02
+    pacer = GridPacer(period, clock, clock.sleep)
+    pacer.start()
+    t0 = clock.t
+    starts = []
+    for w in work:
+        starts.append(clock.t)
+        deadline = pacer.deadline()
+        clock.t += w
+        missed = clock.t > deadline
+        assert missed == (clock.t > deadline)
+        pacer.wait()
+    # every tick starts at a grid point of the (possibly restarted) grid, never before its slot
+    slip = pacer.slip_s
+    for k, s in enumerate(starts):
+        assert s >= t0 + k * period - 1e-9 or slip > 0
+    if slip == 0.0:
+        # no restart: tick k started exactly at slot k or later (catching up), and the run's
+        # total length is the grid's length unless the last ticks were late
+        assert all(s >= t0 + k * period - 1e-12 for k, s in enumerate(starts))
+        assert clock.t >= t0 + len(work) * period - 1e-9
+
+
+def test_grid_pacer_catches_up_then_restarts_after_a_long_stall():
+    clock = FakeClock()
+    pacer = GridPacer(0.01, clock, clock.sleep)
+    pacer.start()
+    t0 = clock.t
+    clock.t += 0.015  # late by half a period: next slot has begun, no sleep
+    pacer.wait()
+    assert clock.sleeps == [] and pacer.slip_s == 0.0
+    pacer.wait()  # slot 2 at t0 + 0.02: sleep 5 ms
+    assert clock.sleeps == [pytest.approx(0.005)] and clock.t == pytest.approx(t0 + 0.02)
+    clock.t += 0.05  # a stall of five periods
+    pacer.wait()
+    assert pacer.slip_s == pytest.approx(0.04)
+    assert pacer.deadline() == pytest.approx(clock.t + 0.01)
+
+
+@dataclass
+class Cmd:
+    t_s: float
+    velocity_world: np.ndarray
+    velocity_body: np.ndarray
+    mode: str = "normal"
+
+
+class StubController:
+    """Calibrates on 4 samples; each tick costs ``cost[k]`` seconds of the fake clock."""
+
+    def __init__(self, clock: FakeClock, cost: list[float]) -> None:
+        self.clock = clock
+        self.cost = cost
+        self.n_cal = 0
+        self.seen: list[float] = []
+        self.bases: list[BaseState] = []
+
+    def calibrate(self, samples):
+        self.n_cal += len(list(samples))
+        return self.n_cal >= 4
+
+    def observe(self, sample):
+        self.seen.append(sample.t_s)
+
+    def tick(self, t_s, base):
+        k = len(self.bases)
+        self.bases.append(base)
+        self.clock.t += self.cost[k]
+        v = np.array([0.1, 0.0, 0.0])
+        return Cmd(t_s, v, v)
+
+
+class ListSource:
+    def __init__(self, batches):
+        self.batches = list(batches)
+        self.ticks: list[int | None] = []
+
+    def start(self, tick):
+        self.ticks.append(tick)
+
+    def read(self, timeout_s):
+        return self.batches.pop(0) if self.batches else []
+
+    def base_state(self):
+        return None
+
+
+class ListSink:
+    def __init__(self):
+        self.sent = []
+
+    def send(self, command):
+        self.sent.append((command.t_s, command.mode))
+
+    def send_twist(self, t_s, twist, mode):
+        self.sent.append((t_s, mode))
+
+
+def s(t):
+    return ImuSample(t, np.zeros(3), np.array([0.0, 0.0, 9.81]))
+
+
+def test_loop_counts_exactly_the_late_ticks_on_a_fake_clock():
+    clock = FakeClock()
+    dt = 0.02
+    cost = [0.001, 0.019, 0.021, 0.001, 0.05, 0.001, 0.001]
+    ctl = StubController(clock, cost)
+    source = ListSource([[s(0.0), s(0.005)], [s(0.01), s(0.015)], [s(0.02)], [], [s(0.03)]])
+    sink = ListSink()
+    result = run_loop(
+        ctl,
+        source,
+        sink,
+        len(cost),
+        dt,
+        lambda c: (c.t_s,),
+        pacer=GridPacer(dt, clock, clock.sleep),
+        clock=clock,
+        pose0=np.array([1.0, 0.0, 0.0]),
+    )
+    assert result.deadline_miss == [False, False, True, False, True, False, False]
+    np.testing.assert_allclose(result.tick_time_s, cost)
+    assert result.samples_per_tick == [1, 0, 1, 0, 0, 0, 0]
+    assert sink.sent[-1] == (len(cost) * dt, "stop")  # brake after the last tick
+    assert [t for t, _ in sink.sent[:-1]] == [k * dt for k in range(len(cost))]
+    assert source.ticks == [None, None, *range(len(cost))]
+    # no odometry: the base is dead-reckoned from the commands (0.1 m/s forward)
+    assert [b.pose[0] for b in ctl.bases] == pytest.approx(
+        [1.0 + 0.1 * dt * k for k in range(len(cost))]
+    )
+    # after the 50 ms stall the grid restarted: music time lags the wall by the slip
+    assert result.wall_s - len(cost) * dt > 0.0
+
+
+def test_calibration_that_never_completes_is_an_error():
+    clock = FakeClock()
+
+    class Never(ListSource):
+        def read(self, timeout_s):
+            clock.t += timeout_s
+            return []
+
+    with pytest.raises(CalibrationError, match="calibration did not complete"):
+        run_loop(
+            StubController(clock, []),
+            Never([]),
+            ListSink(),
+            5,
+            0.02,
+            lambda c: (),
+            clock=clock,
+            calibration_timeout_s=1.0,
+        )
+
+
+def test_interrupt_ends_the_run_with_a_brake():
+    clock = FakeClock()
+
+    class Interrupting(StubController):
+        def tick(self, t_s, base):
+            if len(self.bases) == 3:
+                raise KeyboardInterrupt
+            return super().tick(t_s, base)
+
+    sink = ListSink()
+    result = run_loop(
+        Interrupting(clock, [0.0] * 10),
+        ListSource([[s(0), s(1), s(2), s(3)]]),
+        sink,
+        10,
+        0.02,
+        lambda c: (c.t_s,),
+        clock=clock,
+        pacer=FreeRunPacer(0.02, clock),
+    )
+    assert result.interrupted and result.n_ticks == 3
+    assert sink.sent[-1] == (0.06, "stop")
+
+
+packets_per_read = st.lists(st.lists(st.sampled_from("IO"), max_size=4), min_size=1, max_size=12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    calibration=st.lists(st.lists(st.sampled_from("IO"), max_size=3), max_size=4),
+    ticks=packets_per_read,
+)
+def test_replay_of_a_recording_returns_each_read_exactly(tmp_path_factory, calibration, ticks):
+    """What the live loop consumed in each read, replay returns in the same read (bit-exact)."""
+    path = tmp_path_factory.mktemp("rec") / "uplink.csv"
+    rec = UplinkRecorder(path)
+    seq = {"I": 0, "O": 0}
+    t = [0.0]
+
+    def make(kind):
+        t[0] += 0.001
+        k = seq[kind]
+        seq[kind] += 1
+        if kind == "I":
+            return wire.ImuPacket(k, t[0], (0.1 * k, -0.0, math.nan), (1e-300, 2.0, 9.81))
+        return wire.OdomPacket(
+            k, t[0], (float(k), 2.0, 0.5), (0.1, 0.2, 0.3), (0.0, 0.0, 1.0 / 3.0)
+        )
+
+    live_cal, live_ticks = [], []
+    for batch in calibration:
+        rec.start_read(None)
+        ps = [make(kind) for kind in batch]
+        for p in ps:
+            rec(p)
+        if ps:
+            live_cal.append(ps)
+    for k, batch in enumerate(ticks):
+        rec.start_read(k)
+        ps = [make(kind) for kind in batch]
+        for p in ps:
+            rec(p)
+        live_ticks.append(ps)
+    rec.close()
+
+    source = ReplaySource(path, 0.02)
+    assert source.recorded
+    seen: list = []
+
+    class Seen:
+        def start_read(self, tick):
+            pass
+
+        def __call__(self, packet):
+            seen.append(packet)
+
+    source.recorder = Seen()
+    for batch in live_cal:
+        source.start(None)
+        source.read(0.0)
+        assert [repr(p) for p in seen] == [repr(p) for p in batch]
+        seen.clear()
+    for k, batch in enumerate(live_ticks):
+        source.start(k)
+        samples = source.read(0.0)
+        assert [repr(p) for p in seen] == [repr(p) for p in batch]
+        assert len(samples) == sum(p.kind == "I" for p in batch)
+        seen.clear()
+
+
+def test_replay_of_an_imu_log_falls_into_ticks_by_time(tmp_path):
+    path = tmp_path / "imu.csv"
+    rows = ["t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z"]
+    rows += [f"{0.005 * k},0,0,{k},0,0,9.81" for k in range(40)]
+    path.write_text("\n".join(rows) + "\n")
+    source = ReplaySource(path, 0.02)
+    assert not source.recorded and source.base_state() is None
+    source.start(None)
+    cal = source.read(0.0)
+    assert [x.gyro_radps[2] for x in cal] == [0, 1, 2, 3]  # one control period per read
+    for k in range(3):
+        source.start(k)
+        got = [x.gyro_radps[2] for x in source.read(0.0)]
+        assert got == ([] if k == 0 else [4 * k, 4 * k + 1, 4 * k + 2, 4 * k + 3])
