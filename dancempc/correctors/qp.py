@@ -378,6 +378,7 @@ class MpcQp:
             self.R,
             keys,
             inputs=ca.vertcat(*us),
+            numeric=True,
         )
 
     def _build_sparse(self) -> _QpForm:
@@ -430,7 +431,15 @@ class MpcQp:
             z = ca.vertcat(*z_parts)
             n = int(z.numel())
             return _QpForm.build(
-                "dense_soft", z, cost, rows, np.full(n, -_INF), np.full(n, _INF), self.R, keys
+                "dense_soft",
+                z,
+                cost,
+                rows,
+                np.full(n, -_INF),
+                np.full(n, _INF),
+                self.R,
+                keys,
+                numeric=True,
             )
         ns = int(np.count_nonzero(soft & (stages == 0)))
         out = _Rows()
@@ -445,7 +454,9 @@ class MpcQp:
             cost += self._slack_cost(s)
         z = ca.vertcat(*z_parts)
         lbz = np.array([0.0 if key[0] == "s" else -_INF for key in keys])
-        return _QpForm.build("dense", z, cost, out, lbz, np.full(z.numel(), _INF), self.R, keys)
+        return _QpForm.build(
+            "dense", z, cost, out, lbz, np.full(z.numel(), _INF), self.R, keys, numeric=True
+        )
 
     # ---------------------------------------------------------------------------- decoding
     def rollout(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
@@ -585,6 +596,7 @@ class _QpForm:
         R: ca.SX,
         keys: list[tuple[str, int, int]],
         inputs: ca.SX | None = None,
+        numeric: bool = False,
     ) -> _QpForm:
         self = cls()
         self.name = name
@@ -604,45 +616,65 @@ class _QpForm:
         self.row_stage = np.asarray(rows.stage)
         self.keys = keys
         n_r = int(R.numel())
-        H_sym, grad = ca.hessian(cost, z)
-        if ca.depends_on(H_sym, R):
-            raise RuntimeError("the MPC Hessian must not depend on the parameters")
-        self.H = _to_csc(ca.Function("H", [R], [H_sym])(ca.DM.zeros(n_r)))
         zero = ca.DM.zeros(self.n)
+        zR = ca.vertcat(z, R)
+        if numeric:
+            # condensed forms: H and a constant A are dense; evaluated numerically (columns of
+            # forward derivatives) instead of CasADi's symbolic Hessian/Jacobian (seconds at N=100)
+            grad = ca.gradient(cost, z)
+            H_dense = _unit_columns(grad, z, zR, "the MPC Hessian must not depend on the parameters")
+            self.H = sp.csc_matrix(0.5 * (H_dense + H_dense.T))
+        else:
+            H_sym, grad = ca.hessian(cost, z)
+            if ca.depends_on(H_sym, R):
+                raise RuntimeError("the MPC Hessian must not depend on the parameters")
+            self.H = _to_csc(ca.Function("H", [R], [H_sym])(ca.DM.zeros(n_r)))
         q_sym = ca.substitute(grad, z, zero)
-        A_sym = ca.jacobian(g, z)
         g0_sym = ca.substitute(g, z, zero)
-        l_parts, u_parts = [], []
-        for i, (lb, ub) in enumerate(zip(rows.lb, rows.ub, strict=True)):
-            inf_l = isinstance(lb, float | int) and math.isinf(lb)
-            inf_u = isinstance(ub, float | int) and math.isinf(ub)
-            l_parts.append(ca.SX(-_BIG) if inf_l else lb - g0_sym[i])
-            u_parts.append(ca.SX(_BIG) if inf_u else ub - g0_sym[i])
-        l_sym = ca.vertcat(*l_parts)
-        u_sym = ca.vertcat(*u_parts)
-        self.A_sparsity = A_sym.sparsity()
-        A_nz = A_sym.nonzeros()
-        A_vals = ca.vertcat(*A_nz) if A_nz else ca.SX.zeros(0)  # type: ignore[call-overload]
-        self.A_varies = bool(ca.depends_on(A_vals, R))
+        # bounds as one vector expression each (numbers, parameter expressions or +-1e30)
+        finite_l = [not (isinstance(lb, float | int) and math.isinf(lb)) for lb in rows.lb]
+        finite_u = [not (isinstance(ub, float | int) and math.isinf(ub)) for ub in rows.ub]
+        lb_sx = ca.vertcat(*[lb if ok else -_BIG for lb, ok in zip(rows.lb, finite_l, strict=True)])
+        ub_sx = ca.vertcat(*[ub if ok else _BIG for ub, ok in zip(rows.ub, finite_u, strict=True)])
+        l_sym = lb_sx - g0_sym * ca.DM(np.asarray(finite_l, dtype=float))
+        u_sym = ub_sx - g0_sym * ca.DM(np.asarray(finite_u, dtype=float))
+        A_const = None
+        if numeric and not ca.depends_on(ca.jtimes(g, z, ca.SX.sym("dz", self.n)), zR):
+            A_const = sp.csc_matrix(_unit_columns(g, z, zR, ""))
+            self.A_sparsity = ca.Sparsity(
+                self.m, self.n, A_const.indptr.tolist(), A_const.indices.tolist()
+            )
+            A_vals = ca.SX.zeros(0)
+            self.A_varies = False
+        else:
+            A_sym = ca.jacobian(g, z)
+            self.A_sparsity = A_sym.sparsity()
+            A_nz = A_sym.nonzeros()
+            A_vals = ca.vertcat(*A_nz) if A_nz else ca.SX.zeros(0)  # type: ignore[call-overload]
+            self.A_varies = bool(ca.depends_on(A_vals, R))
         self.r = np.zeros(n_r)
         outputs = {"q": q_sym, "l": l_sym, "u": u_sym, "A_nz": A_vals}
-        affine: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        affine: dict[str, tuple[sp.csr_matrix, np.ndarray]] = {}
         buffered: list[str] = []
+        r0 = ca.DM.zeros(n_r)
         for key, expr in outputs.items():
-            if expr.numel() == 0:
-                affine[key] = (np.zeros((0, n_r)), np.zeros(0))
+            size = int(expr.numel())
+            if size == 0 or not ca.depends_on(expr, R):  # constant (A when it does not vary)
+                const = _dense_vector(ca.Function("c", [R], [expr])(r0), size)
+                affine[key] = (sp.csr_matrix((size, n_r)), const)
                 continue
             jac = ca.jacobian(expr, R)
             if ca.depends_on(jac, R):
                 buffered.append(key)
                 continue
-            jac_num, const = ca.Function("aff", [R], [jac, expr])(ca.DM.zeros(n_r))
-            affine[key] = (
-                np.asarray(ca.DM(jac_num).full()),
-                np.asarray(ca.DM(const).full()).ravel(),
-            )
+            jac_num, const = ca.Function("aff", [R], [jac, expr])(r0)
+            # sparse all the way: a dense (rows x parameters) Jacobian made the N = 100 build
+            # spend seconds in DM.full()
+            affine[key] = (_to_csc(jac_num).tocsr(), _dense_vector(const, size))
         # one stacked sparse matvec for every affine output that is not constant
-        varying = [k for k, (jac, _) in affine.items() if np.any(jac != 0.0)]
+        for key in affine:
+            affine[key][0].eliminate_zeros()
+        varying = [k for k, (jac, _) in affine.items() if jac.nnz > 0]
         sizes = {k: int(outputs[k].numel()) for k in outputs}
         self._aff_out = np.zeros(sum(sizes[k] for k in varying))
         offset = 0
@@ -656,7 +688,9 @@ class _QpForm:
             if key in affine:
                 arr[:] = affine[key][1]  # constant: evaluated once
             setattr(self, key, arr)
-        self._aff_J = sp.csr_matrix(np.vstack([affine[k][0] for k in varying])) if varying else None
+        if A_const is not None:
+            self.A_nz = A_const.data.copy()
+        self._aff_J = sp.vstack([affine[k][0] for k in varying], format="csr") if varying else None
         self._aff_c = np.concatenate([affine[k][1] for k in varying]) if varying else None
         self._buf = None
         if buffered:
@@ -682,8 +716,8 @@ class _QpForm:
         if inputs is not None:  # inputs affine in (z, R): u = Dz z + Dr R
             fun = ca.Function("inputs", [z, R], [ca.jacobian(inputs, z), ca.jacobian(inputs, R)])
             d_z, d_r = fun(ca.DM.zeros(self.n), ca.DM.zeros(n_r))
-            self._in_z = np.asarray(ca.DM(d_z).full())  # dense: small, faster than sparse here
-            self._in_r = np.asarray(ca.DM(d_r).full())
+            self._in_z = _to_csc(d_z).toarray()  # dense: small, faster than sparse here
+            self._in_r = _to_csc(d_r).toarray()
             self._n_in = int(inputs.numel()) // NU
         self._shift = np.array(
             [index.get((kind, k + 1, j), i) for i, (kind, k, j) in enumerate(keys)]
@@ -729,6 +763,37 @@ class _QpForm:
         out = np.zeros((self.m, self.n))
         out[self._A_rows, self._A_cols] = self.A_nz
         return out
+
+
+def _unit_columns(expr: ca.SX, v: ca.SX, free: ca.SX, message: str) -> np.ndarray:
+    """The constant Jacobian of ``expr`` (affine in ``v``) as a dense array, numerically.
+
+    Forward derivatives along every unit vector, one mapped evaluation (no symbolic Jacobian);
+    raises RuntimeError with ``message`` if the derivative depends on any symbol of ``free``.
+    """
+    n, rows = int(v.numel()), int(expr.numel())
+    dv = ca.SX.sym("dv", n)
+    d = ca.densify(ca.jtimes(expr, v, dv))
+    if ca.depends_on(d, free):
+        raise RuntimeError(message or "the expression is not affine")
+    out = np.zeros((n, rows))  # column-major (rows, n) buffer
+    if n and rows:
+        fun = ca.Function("unit_columns", [dv], [d]).map(n)
+        eye = np.eye(n)
+        buf, run = fun.buffer()
+        buf.set_arg(0, memoryview(eye))  # type: ignore[arg-type]
+        buf.set_res(0, memoryview(out))  # type: ignore[arg-type]
+        run()
+    return out.T
+
+
+def _dense_vector(M: ca.DM, size: int) -> np.ndarray:
+    """A CasADi column (possibly with structural zeros) as a dense (size,) array."""
+    out = np.zeros(size)
+    if size:
+        sparsity = M.sparsity()
+        out[np.asarray(sparsity.row(), dtype=int)] = np.asarray(M.nonzeros(), dtype=float)
+    return out
 
 
 def _to_csc(M: ca.DM) -> sp.csc_matrix:
