@@ -51,6 +51,7 @@ import math
 import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -77,6 +78,9 @@ logger = logging.getLogger(__name__)
 
 FaultInjector = Callable[[int, QpSolution], "QpSolution | None"]
 """``(tick, solution) -> replacement or None``; ticks count from 0 after ``reset``."""
+
+_NO_FLOOR = np.zeros(4)
+_NO_FLOOR.flags.writeable = False
 
 _FEASIBILITY_TOL = 1e-3
 """Relative stage-0 violation up to which a ``solved_inaccurate`` result is still used."""
@@ -116,9 +120,8 @@ def resolve_heading(config: MpcConfig, solver: SolverConfig) -> str:
     return mode
 
 
-@dataclass(frozen=True)
 class MpcPlan:
-    """The predicted trajectory of one solve, world frame.
+    """The predicted trajectory of one solve, world frame (worked out when first read).
 
     Attributes
     ----------
@@ -132,10 +135,50 @@ class MpcPlan:
         (N, 3) shifted reference of stages 1..N.
     """
 
-    t_s: float
-    states: np.ndarray
-    inputs: np.ndarray
-    pose_ref: np.ndarray
+    def __init__(
+        self,
+        t_s: float,
+        qp: MpcQp,
+        pose: np.ndarray,
+        x0: np.ndarray,
+        inputs_h: np.ndarray,
+        pose_ref_h: np.ndarray,
+        rot: np.ndarray,
+    ) -> None:
+        # the solve's own numbers (heading frame); the world frame is made on demand, since
+        # most ticks never read it (the fallback and the ``plan`` heading do)
+        self.t_s = t_s
+        self._qp = qp
+        self._pose = pose
+        self._x0 = x0
+        self._inputs_h = inputs_h
+        self._pose_ref_h = pose_ref_h
+        self._rot = rot
+
+    @cached_property
+    def states(self) -> np.ndarray:
+        """(N + 1, 6) predicted states, world frame."""
+        pose, rot = self._pose, self._rot
+        states_h = self._qp.rollout(self._x0, self._inputs_h)
+        states = np.empty_like(states_h)
+        states[:, :2] = pose[:2] + states_h[:, :2] @ rot[:2, :2]
+        states[:, 2] = pose[2] + states_h[:, 2]
+        states[:, 3:6] = states_h[:, 3:6] @ rot
+        return states
+
+    @cached_property
+    def inputs(self) -> np.ndarray:
+        """(N, 3) planned accelerations, world frame."""
+        return self._inputs_h @ self._rot
+
+    @cached_property
+    def pose_ref(self) -> np.ndarray:
+        """(N, 3) shifted reference of stages 1..N, world frame."""
+        pose, rot = self._pose, self._rot
+        pose_ref = np.empty_like(self._pose_ref_h)
+        pose_ref[:, :2] = pose[:2] + self._pose_ref_h[:, :2] @ rot[:2, :2]
+        pose_ref[:, 2] = pose[2] + self._pose_ref_h[:, 2]
+        return pose_ref
 
     @property
     def commands(self) -> np.ndarray:
@@ -155,8 +198,8 @@ class MpcStepResult:
         Applied acceleration this tick, world frame [m/s^2, rad/s^2].
     cmd
         Velocity command, world frame.
-    x_pred
-        (N + 1, 6) predicted states of the plan in use (None before the first good solve).
+    plan
+        The plan in use (None before the first good solve); ``x_pred`` its states.
     status, solve_time_s, iterations, fallback
         Solver bookkeeping; fallback is "", "shifted_plan" or "brake".
     clipped
@@ -170,7 +213,7 @@ class MpcStepResult:
     found: bool
     u: np.ndarray
     cmd: np.ndarray
-    x_pred: np.ndarray | None
+    plan: MpcPlan | None
     status: str
     solve_time_s: float
     iterations: int
@@ -179,6 +222,11 @@ class MpcStepResult:
     wheel_speed_ratio_max: float
     wheel_accel_ratio_max: float
     extras: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def x_pred(self) -> np.ndarray | None:
+        """(N + 1, 6) predicted states of the plan in use (None before the first good solve)."""
+        return None if self.plan is None else self.plan.states
 
 
 class MpcCorrector:
@@ -245,8 +293,16 @@ class MpcCorrector:
         self.reduced_speed = bool(config.use_reduced_speed)
         self._J = drive.jacobian_body
         self._J_pinv = np.linalg.pinv(self._J)
+        self._w_max = float(drive.wheel_speed_limit_radps)
+        self._a_step = float(drive.wheel_accel_limit_radps2) * self.dt_s  # [rad/s per tick]
+        tau = config.recovery_time_constant_s
+        self._offset_decay = math.exp(-self.dt_s / tau) if tau > 0.0 else 1.0
         N = config.horizon
-        self._stage_times = self.dt_s * np.arange(1, N + 1)
+        # music times of the tick (0) and of stages 1..N, relative to the tick's
+        self._times = self.dt_s * np.arange(0, N + 1)
+        self._stage_times = self._times[1:]
+        tau = config.recovery_time_constant_s
+        self._decay = np.exp(-self._stage_times / tau)[:, None] if tau > 0.0 else None
         self.reset(np.zeros(3))
 
     # ------------------------------------------------------------------------------- state
@@ -279,7 +335,7 @@ class MpcCorrector:
         if not np.all(np.isfinite(pose0)):
             return
         t0 = 0.0
-        v_des = np.asarray(self.reference.velocity(t0), dtype=float)
+        ref_pose, ref_vel = self._reference(t0)
         inp = CorrectorInput(
             t_s=t0,
             pose=pose0,
@@ -288,7 +344,7 @@ class MpcCorrector:
             human_active=np.zeros(3, dtype=bool),
         )
         rot = rotation_world_to_body(float(pose0[2]))
-        self._solve(t0, pose0, inp, np.zeros(3), np.zeros(3), v_des, rot)
+        self._solve(t0, pose0, inp, np.zeros(3), np.zeros(3), ref_pose, ref_vel, rot)
         self.last_params = None
 
     @property
@@ -305,29 +361,47 @@ class MpcCorrector:
     # ----------------------------------------------------------------------- human offset
     def _update_offset(self, kappa: np.ndarray, q_human: np.ndarray, v_des: np.ndarray) -> None:
         active = kappa > 0.0
-        tau = self.config.recovery_time_constant_s
-        self.offset = np.where(
-            active, self.offset + self.dt_s * kappa * (q_human - v_des), self.offset
-        )
-        if tau > 0.0:
-            self.offset = np.where(active, self.offset, self.offset * math.exp(-self.dt_s / tau))
+        if active.any():
+            grown = self.offset + self.dt_s * kappa * (q_human - v_des)
+        else:
+            grown = self.offset
+        if self.config.recovery_time_constant_s > 0.0:
+            self.offset = np.where(active, grown, self.offset * self._offset_decay)
+        else:
+            self.offset = np.where(active, grown, self.offset)
 
     def _predict_offsets(
-        self, kappa: np.ndarray, q_human: np.ndarray, v_des_now: np.ndarray, v_des: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 3) offsets at stages 1..N and the recovery velocity they add on released axes."""
+        self, kappa: np.ndarray, q_human: np.ndarray, v_prev: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | float]:
+        """(N, 3) offsets at stages 1..N and the recovery velocity they add on released axes.
+
+        ``v_prev`` is the desired velocity of stages 0..N-1.
+        """
         dt, tau = self.dt_s, self.config.recovery_time_constant_s
         active = kappa > 0.0
-        v_prev = np.vstack([v_des_now[None, :], v_des[:-1]])
-        integrated = self.offset + np.cumsum(dt * kappa * (q_human - v_prev), axis=0)
-        if tau > 0.0:
-            decayed = self.offset * np.exp(-self._stage_times / tau)[:, None]
+        n_active = int(np.count_nonzero(active))
+        integrated = decayed = None
+        rate: np.ndarray | float = 0.0
+        if n_active:
+            integrated = self.offset + np.cumsum(dt * kappa * (q_human - v_prev), axis=0)
+            if n_active == active.size:
+                return integrated, 0.0
+        if self._decay is not None:
+            decayed = self.offset * self._decay
             rate = -decayed / tau
         else:
-            decayed = np.broadcast_to(self.offset, integrated.shape)
-            rate = np.zeros_like(integrated)
-        offsets = np.where(active, integrated, decayed)
-        return offsets, np.where(active, 0.0, rate)
+            decayed = np.broadcast_to(self.offset, v_prev.shape)
+        if integrated is None:
+            return decayed, rate
+        return np.where(active, integrated, decayed), np.where(active, 0.0, rate)
+
+    def _reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(N + 1, 3) reference pose and velocity at the tick and its N stages (one call each)."""
+        times = t + self._times
+        n = times.size
+        pose = np.asarray(self.reference.pose(times), dtype=float).reshape(n, 3)
+        vel = np.asarray(self.reference.velocity(times), dtype=float).reshape(n, 3)
+        return pose, vel
 
     # -------------------------------------------------------------------------------- step
     def step(self, inp: CorrectorInput) -> CorrectorOutput:
@@ -337,20 +411,21 @@ class MpcCorrector:
         pose = np.asarray(inp.pose, dtype=float)
         q_human = np.asarray(inp.q_human, dtype=float)
         active = np.asarray(inp.human_active, dtype=bool)
-        if not np.all(np.isfinite(q_human)):
+        if not np.isfinite(q_human).all():
             q_human = np.zeros(3)
             active = np.zeros(3, dtype=bool)
         kappa = np.where(active, cfg.k1, 0.0)
-        v_des_now = np.asarray(self.reference.velocity(t), dtype=float)
-        self._update_offset(kappa, q_human, v_des_now)
-        pose_ref_now = np.asarray(self.reference.pose(t), dtype=float) + self.offset
-        measured_ok = bool(np.all(np.isfinite(pose))) and (
-            cfg.velocity_state == "command" or bool(np.all(np.isfinite(inp.velocity)))
+        ref_pose, ref_vel = self._reference(t)
+        self._update_offset(kappa, q_human, ref_vel[0])
+        pose_ref_now = ref_pose[0] + self.offset
+        measured_ok = bool(np.isfinite(pose).all()) and (
+            cfg.velocity_state == "command"
+            or bool(np.isfinite(np.asarray(inp.velocity, dtype=float)).all())
         )
         theta0 = float(pose[2]) if measured_ok else self._theta_prev
         rot = rotation_world_to_body(theta0)
         if measured_ok:
-            sol, prm = self._solve(t, pose, inp, kappa, q_human, v_des_now, rot)
+            sol, prm = self._solve(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
         else:
             sol, prm = None, None
         if self.fault_injector is not None and sol is not None:
@@ -364,7 +439,9 @@ class MpcCorrector:
             u0 = sol.inputs[0]
             cmd_h = prm.x0[3:6] + dt * u0
             cmd = rot.T @ cmd_h
-            self._store_plan(t, pose, prm, sol, rot)
+            self.last_plan = MpcPlan(
+                t, self.qp, pose.copy(), prm.x0, sol.inputs.copy(), prm.pose_ref, rot
+            )
             self._plan_age = 0
             self.consecutive_failures = 0
             fallback = ""
@@ -386,22 +463,20 @@ class MpcCorrector:
             self.fallback_counts[fallback] += 1
             if sol is not None:
                 logger.debug("MPC tick %d: status %s, fallback %s", self.tick, sol.status, fallback)
-        wheel, clipped = self._guard(cmd, theta0)
+        wheel, clipped = self._guard(cmd, rot)
         cmd_out = rot.T @ (self._J_pinv @ wheel)
-        if not np.all(np.isfinite(cmd_out)):  # cannot happen; never send a NaN
+        if not np.isfinite(cmd_out).all():  # cannot happen; never send a NaN
             cmd_out = np.zeros(3)
             wheel = np.zeros_like(wheel)
         u_applied = (cmd_out - self.cmd_prev) / dt
-        w_max = self.drive.wheel_speed_limit_radps
-        a_max = self.drive.wheel_accel_limit_radps2
-        speed_ratio = float(np.max(np.abs(wheel))) / w_max
-        accel_ratio = float(np.max(np.abs(wheel - self.wheel_prev))) / (a_max * dt)
+        speed_ratio = float(np.abs(wheel).max()) / self._w_max
+        accel_ratio = float(np.abs(wheel - self.wheel_prev).max()) / self._a_step
         status = "invalid_input" if sol is None else sol.status
         self.last_result = MpcStepResult(
             found=accepted,
             u=u_applied,
             cmd=cmd_out.copy(),
-            x_pred=None if self.last_plan is None else self.last_plan.states,
+            plan=self.last_plan,
             status=status,
             solve_time_s=0.0 if sol is None else sol.solve_time_s,
             iterations=0 if sol is None else sol.iterations,
@@ -436,17 +511,15 @@ class MpcCorrector:
         inp: CorrectorInput,
         kappa: np.ndarray,
         q_human: np.ndarray,
-        v_des_now: np.ndarray,
+        ref_pose: np.ndarray,
+        ref_vel: np.ndarray,
         rot: np.ndarray,
     ) -> QpParams:
-        """The QP parameters of this tick, heading frame."""
+        """The QP parameters of this tick, heading frame (reference at the tick and stages)."""
         cfg, N = self.config, self.config.horizon
-        times = t + self._stage_times
-        ref_pose = np.asarray(self.reference.pose(times), dtype=float).reshape(N, 3)
-        ref_vel = np.asarray(self.reference.velocity(times), dtype=float).reshape(N, 3)
-        offsets, recovery_rate = self._predict_offsets(kappa, q_human, v_des_now, ref_vel)
-        pose_ref = ref_pose + offsets
-        v_des = ref_vel + recovery_rate
+        offsets, recovery_rate = self._predict_offsets(kappa, q_human, ref_vel[:-1])
+        pose_ref = ref_pose[1:] + offsets
+        v_des = ref_vel[1:] + recovery_rate
         theta0 = float(pose[2])
         r2 = rot[:2, :2]
         pose_ref_h = np.empty((N, 3))
@@ -465,17 +538,21 @@ class MpcCorrector:
         elif self.heading in ("plan", "reference"):
             theta_lin[1:] = dth[:-1]
         theta_lin[0] = 0.0
+        v_human = np.empty((N, 3))
+        v_human[:] = rot @ q_human  # held over the horizon
         return QpParams(
             x0=x0,
             pose_ref=pose_ref_h,
             v_des=v_des @ rot.T,
-            v_human=np.broadcast_to(rot @ q_human, (N, 3)),
+            v_human=v_human,
             kappa=kappa,
             theta_lin=theta_lin,
             wheel_prev=self.wheel_prev,
             u_prev=rot @ self.u_prev,
             speed_limit=self.speed_limit_mps,
-            floor_frame=np.array([pose[0], pose[1], rot[0, 0], rot[0, 1]]),
+            floor_frame=np.array([pose[0], pose[1], rot[0, 0], rot[0, 1]])
+            if self.qp.has_floor
+            else _NO_FLOOR,
             torso_state=self.torso_state,
         )
 
@@ -486,10 +563,11 @@ class MpcCorrector:
         inp: CorrectorInput,
         kappa: np.ndarray,
         q_human: np.ndarray,
-        v_des_now: np.ndarray,
+        ref_pose: np.ndarray,
+        ref_vel: np.ndarray,
         rot: np.ndarray,
     ) -> tuple[QpSolution, QpParams]:
-        prm = self._params(t, pose, inp, kappa, q_human, v_des_now, rot)
+        prm = self._params(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
         self.last_params = prm
         try:
             sol = self.backend.solve(self.qp.pack(prm))
@@ -510,7 +588,7 @@ class MpcCorrector:
     def _acceptable(self, sol: QpSolution, prm: QpParams) -> bool:
         if not sol.found or sol.status not in ("solved", "solved_inaccurate"):
             return False
-        if not np.all(np.isfinite(sol.inputs)):
+        if not np.isfinite(sol.inputs).all():
             return False
         if sol.solve_time_s > self.solver_config.time_budget_s:
             return False
@@ -522,37 +600,22 @@ class MpcCorrector:
                 return False
         return True
 
-    def _store_plan(
-        self, t: float, pose: np.ndarray, prm: QpParams, sol: QpSolution, rot: np.ndarray
-    ) -> None:
-        states_h = self.qp.rollout(prm.x0, sol.inputs)
-        states = np.empty_like(states_h)
-        states[:, :2] = pose[:2] + states_h[:, :2] @ rot[:2, :2]
-        states[:, 2] = pose[2] + states_h[:, 2]
-        states[:, 3:6] = states_h[:, 3:6] @ rot
-        pose_ref = np.empty_like(prm.pose_ref)
-        pose_ref[:, :2] = pose[:2] + prm.pose_ref[:, :2] @ rot[:2, :2]
-        pose_ref[:, 2] = pose[2] + prm.pose_ref[:, 2]
-        self.last_plan = MpcPlan(t_s=t, states=states, inputs=sol.inputs @ rot, pose_ref=pose_ref)
-
-    def _guard(self, cmd: np.ndarray | None, theta0: float) -> tuple[np.ndarray, bool]:
+    def _guard(self, cmd: np.ndarray | None, rot: np.ndarray) -> tuple[np.ndarray, bool]:
         """Wheel speeds of a command after the limit guard (None = brake); and if it acted."""
-        dt = self.dt_s
-        w_max = self.drive.wheel_speed_limit_radps
-        a_step = self.drive.wheel_accel_limit_radps2 * dt
+        w_max, a_step = self._w_max, self._a_step
         prev = self.wheel_prev
-        if cmd is None or not np.all(np.isfinite(cmd)):
-            peak = float(np.max(np.abs(prev)))
+        if cmd is None or not np.isfinite(cmd).all():
+            peak = float(np.abs(prev).max())
             scale = max(0.0, 1.0 - a_step / peak) if peak > 0.0 else 0.0
             return prev * scale, False
-        wheel = self._J @ (rotation_world_to_body(theta0) @ cmd)
+        wheel = self._J @ (rot @ cmd)
         clipped = False
-        peak = float(np.max(np.abs(wheel)))
+        peak = float(np.abs(wheel).max())
         if peak > w_max * (1.0 + 1e-12):
             wheel = wheel * (w_max / peak)
             clipped = True
         delta = wheel - prev
-        peak = float(np.max(np.abs(delta)))
+        peak = float(np.abs(delta).max())
         if peak > a_step * (1.0 + 1e-12):
             wheel = prev + delta * (a_step / peak)
             clipped = True

@@ -205,17 +205,28 @@ class MpcQp:
 
     def pack(self, prm: QpParams) -> np.ndarray:
         """Reduced parameter vector R of the QP forms (the blend of eq. 8 done here)."""
+        N, nw = self.N, self.n_wheels
         kappa = np.asarray(prm.kappa, dtype=float)
-        v_tgt = (1.0 - kappa) * prm.v_des + kappa * prm.v_human
-        parts = [prm.x0, prm.pose_ref.ravel(), v_tgt.ravel()]
+        r = np.empty(self.n_r)
+        r[:NX] = prm.x0
+        i = NX + 3 * N
+        r[NX:i] = np.reshape(prm.pose_ref, -1)
+        r[i : i + 3 * N] = np.reshape((1.0 - kappa) * prm.v_des + kappa * prm.v_human, -1)
+        i += 3 * N
         if self.heading == "plan":
-            parts.append(prm.theta_lin)
-        parts += [prm.wheel_prev, prm.u_prev, np.atleast_1d(prm.speed_limit)]
+            r[i : i + N] = prm.theta_lin
+            i += N
+        r[i : i + nw] = prm.wheel_prev
+        r[i + nw : i + nw + NU] = prm.u_prev
+        i += nw + NU
+        r[i] = prm.speed_limit
+        i += 1
         if self.has_floor:
-            parts.append(prm.floor_frame)
+            r[i : i + 4] = prm.floor_frame
+            i += 4
         if self.n_torso:
-            parts.append(np.zeros(self.n_torso) if prm.torso_state is None else prm.torso_state)
-        return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+            r[i:] = 0.0 if prm.torso_state is None else prm.torso_state
+        return r
 
     def pack_full(self, prm: QpParams) -> np.ndarray:
         """Full parameter vector P (human velocity and blend factors as separate symbols)."""
@@ -460,13 +471,19 @@ class MpcQp:
 
     # ---------------------------------------------------------------------------- decoding
     def rollout(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """(N + 1, 6) states from x0 under the inputs (heading frame)."""
+        """(N + 1, 6) states from x0 under the inputs (heading frame), vectorised.
+
+        ``v_{k+1} = v_k + dt u_k`` is a running sum (the same additions as a loop) and
+        ``p_{k+1} = p_k + dt (v_k + v_{k+1}) / 2`` (the exact double integrator) another.
+        """
         dt = self.dt_s
-        x = np.empty((self.N + 1, NX))
+        u = np.asarray(inputs, dtype=float)
+        x = np.empty((u.shape[0] + 1, NX))
         x[0] = x0
-        for k in range(self.N):
-            x[k + 1, 0:3] = x[k, 0:3] + dt * x[k, 3:6] + 0.5 * dt * dt * inputs[k]
-            x[k + 1, 3:6] = x[k, 3:6] + dt * inputs[k]
+        x[1:, 3:6] = dt * u
+        np.cumsum(x[:, 3:6], axis=0, out=x[:, 3:6])
+        x[1:, 0:3] = (0.5 * dt) * (x[:-1, 3:6] + x[1:, 3:6])
+        np.cumsum(x[:, 0:3], axis=0, out=x[:, 0:3])
         return x
 
     # ----------------------------------------------------------------------- exact reference
@@ -583,6 +600,7 @@ class _QpForm:
     _in_z: np.ndarray | None
     _in_r: np.ndarray | None
     _n_in: int
+    _u_leading: bool
 
     @classmethod
     def build(
@@ -622,7 +640,7 @@ class _QpForm:
             # condensed forms: H and a constant A are dense; evaluated numerically (columns of
             # forward derivatives) instead of CasADi's symbolic Hessian/Jacobian (seconds at N=100)
             grad = ca.gradient(cost, z)
-            H_dense = _unit_columns(grad, z, zR, "the MPC Hessian must not depend on the parameters")
+            H_dense = _unit_columns(grad, z, zR, "the MPC Hessian must not depend on parameters")
             self.H = sp.csc_matrix(0.5 * (H_dense + H_dense.T))
         else:
             H_sym, grad = ca.hessian(cost, z)
@@ -667,10 +685,10 @@ class _QpForm:
             if ca.depends_on(jac, R):
                 buffered.append(key)
                 continue
-            jac_num, const = ca.Function("aff", [R], [jac, expr])(r0)
+            jac_num, const_dm = ca.Function("aff", [R], [jac, expr])(r0)
             # sparse all the way: a dense (rows x parameters) Jacobian made the N = 100 build
             # spend seconds in DM.full()
-            affine[key] = (_to_csc(jac_num).tocsr(), _dense_vector(const, size))
+            affine[key] = (_to_csc(jac_num).tocsr(), _dense_vector(const_dm, size))
         # one stacked sparse matvec for every affine output that is not constant
         for key in affine:
             affine[key][0].eliminate_zeros()
@@ -712,6 +730,7 @@ class _QpForm:
                 if ("u", k, 0) in index
             ]
         )
+        self._u_leading = bool(np.array_equal(self.u_idx.ravel(), np.arange(self.u_idx.size)))
         self._in_z = self._in_r = None
         if inputs is not None:  # inputs affine in (z, R): u = Dz z + Dr R
             fun = ca.Function("inputs", [z, R], [ca.jacobian(inputs, z), ca.jacobian(inputs, R)])
@@ -746,6 +765,8 @@ class _QpForm:
         if self._in_z is not None:
             u = self._in_z @ z + self._in_r @ self.r
             return u.reshape(self._n_in, NU)
+        if self._u_leading:  # z starts with the inputs, stage by stage (dense_soft)
+            return z[: self.u_idx.size].reshape(-1, NU)
         return z[self.u_idx]
 
     def shift(self, z: np.ndarray) -> np.ndarray:
@@ -781,8 +802,8 @@ def _unit_columns(expr: ca.SX, v: ca.SX, free: ca.SX, message: str) -> np.ndarra
         fun = ca.Function("unit_columns", [dv], [d]).map(n)
         eye = np.eye(n)
         buf, run = fun.buffer()
-        buf.set_arg(0, memoryview(eye))  # type: ignore[arg-type]
-        buf.set_res(0, memoryview(out))  # type: ignore[arg-type]
+        buf.set_arg(0, memoryview(eye))  # type: ignore[arg-type,call-arg]
+        buf.set_res(0, memoryview(out))  # type: ignore[arg-type,call-arg]
         run()
     return out.T
 

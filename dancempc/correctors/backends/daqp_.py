@@ -87,7 +87,7 @@ class DaqpBackend:
         elapsed = time.perf_counter() - t0
         status = _STATUS.get(int(exitflag), "error")
         z = np.asarray(x, dtype=float)
-        found = status == "solved" and bool(np.all(np.isfinite(z)))
+        found = status == "solved" and bool(np.isfinite(z).all())
         if not found:
             z = np.full(f.n, np.nan)
             if status != "max_iter":
