@@ -5,17 +5,27 @@ follows the command with a 30 ms lag. At every tick the same QP (same parameter 
 solved by CasADi + IPOPT (``nlpsol`` on the same symbolic problem, tol 1e-10), timed, and its
 first input taken as the exact answer.
 
+``median_us``/``p99_us`` time the backend's update + solve (``QpSolution.solve_time_s``),
+``step_median_us``/``step_p99_us`` the whole ``MpcCorrector.step()`` (wall clock, GC on), and
+``build_s`` the construction of the corrector (QP forms, solver set-up, warm-up solve).
+
     .venv/bin/python benchmarks/mpc_step.py                # table
-    .venv/bin/python benchmarks/mpc_step.py --json         # {"backend": {"N": {...}}}
+    .venv/bin/python benchmarks/mpc_step.py --json         # only {"backend": {"N": {...}}}
+    .venv/bin/python benchmarks/mpc_step.py --json-out FILE --backends daqp,osqp
     .venv/bin/python benchmarks/mpc_step.py --horizons 25 --backends daqp,osqp --ticks 300
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import json
 import math
+import os
+import sys
 import time
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -61,27 +71,30 @@ class Recorder:
         return sol
 
 
-def closed_loop(corrector: MpcCorrector, ticks: int, dt: float) -> None:
-    """Run the corrector against a lagged base with a push from 1 s to 2.5 s."""
+def closed_loop(corrector: MpcCorrector, ticks: int, dt: float) -> list[float]:
+    """Run the corrector against a lagged base with a push from 1 s to 2.5 s; step times [s]."""
     pose = np.zeros(3)
     vel = np.zeros(3)
     corrector.reset(pose)
     gain = -math.expm1(-dt / 0.03)
+    step_s = []
     for k in range(ticks):
         t = k * dt
         push = 1.0 <= t < 2.5
         q_h = np.array([0.5, 0.3, 0.4]) if push else np.zeros(3)
-        out = corrector.step(
-            CorrectorInput(
-                t_s=t,
-                pose=pose.copy(),
-                velocity=vel.copy(),
-                q_human=q_h,
-                human_active=np.array([push, push, push]),
-            )
+        inp = CorrectorInput(
+            t_s=t,
+            pose=pose.copy(),
+            velocity=vel.copy(),
+            q_human=q_h,
+            human_active=np.array([push, push, push]),
         )
+        t0 = time.perf_counter()
+        out = corrector.step(inp)
+        step_s.append(time.perf_counter() - t0)
         vel = vel + gain * (out.cmd - vel)
         pose = pose + dt * vel
+    return step_s
 
 
 def measure(
@@ -91,10 +104,14 @@ def measure(
     drive = Drive(DriveConfig())
     config = MpcConfig(horizon=horizon, heading_linearisation=heading)  # type: ignore[arg-type]
     solver = SolverConfig(backend=backend, osqp=osqp, time_budget_s=1.0)  # type: ignore[arg-type]
+    t_build = time.perf_counter()
     corrector = MpcCorrector(config, solver, Circle(), drive, dt)
+    build_s = time.perf_counter() - t_build
     recorder = Recorder(corrector.backend)
     corrector.backend = recorder  # type: ignore[assignment]
-    closed_loop(corrector, ticks, dt)
+    step_s = closed_loop(corrector, ticks, dt)
+    recorder.calls = recorder.calls[-ticks:]  # not the warm-up solve
+    steps = np.asarray(step_s) * 1e6
     qp = corrector.qp
     ipopt = qp.ipopt_solver()
     n_p = qp.n_p
@@ -117,6 +134,9 @@ def measure(
         "du_max": float(np.max(du)),
         "ipopt_median_us": float(np.median(ti)),
         "ratio": float(np.median(ti) / np.median(t)),
+        "step_median_us": float(np.median(steps)),
+        "step_p99_us": float(np.percentile(steps, 99)),
+        "build_s": float(build_s),
         "fallbacks": float(corrector.n_fallbacks),
         "ticks": float(ticks),
         "heading": corrector.heading,
@@ -185,7 +205,7 @@ def _full_from_reduced(qp: Any, r: np.ndarray, n_p: int) -> np.ndarray:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backends", default=",".join(BACKENDS))
-    parser.add_argument("--horizons", default="10,25,50")
+    parser.add_argument("--horizons", default="10,25,50,100")
     parser.add_argument("--ticks", type=int, default=250)
     parser.add_argument(
         "--conic-ticks",
@@ -202,8 +222,41 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="print JSON only")
     parser.add_argument("--json-out", default=None, help="also write the JSON to this file")
     args = parser.parse_args()
+    if args.json:
+        with _stdout_silenced():
+            results = run(args, quiet=True)
+        print(json.dumps(results, indent=2))
+    else:
+        results = run(args, quiet=False)
+    if args.json_out:
+        tmp = f"{args.json_out}.tmp"
+        with open(tmp, "w") as handle:
+            json.dump(results, handle, indent=2)
+        os.replace(tmp, args.json_out)
+
+
+@contextlib.contextmanager
+def _stdout_silenced() -> Iterator[None]:
+    """File descriptor 1 to /dev/null meanwhile: solvers' C banners (qpOASES's) go there."""
+    libc = ctypes.CDLL(None)
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        libc.fflush(None)  # C stdio buffers, before fd 1 is the terminal again
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+def run(args: argparse.Namespace, quiet: bool) -> dict[str, dict[str, dict[str, Any]]]:
+    """Measure every (backend, horizon) of ``args``; print a table row each unless ``quiet``."""
     osqp = OsqpSettings()
-    if not args.json:
+    if not quiet:
         print(
             f"calibration: the DESIGN section 8 DAQP problem takes {calibration_us():.1f} us "
             "per tick here (32 us on the machine of section 8)",
@@ -215,20 +268,17 @@ def main() -> None:
             ticks = args.conic_ticks if backend.startswith("casadi-") else args.ticks
             res = measure(backend, horizon, ticks, osqp, args.heading)
             results.setdefault(backend, {})[str(horizon)] = res
-            if not args.json:
+            if not quiet:
                 print(
                     f"{backend:15s} N={horizon:3d} [{res['heading']}]"
-                    f" median {res['median_us']:9.1f} us"
-                    f"  p99 {res['p99_us']:9.1f} us  du_max {res['du_max']:.1e}"
+                    f" solve {res['median_us']:8.1f} / {res['p99_us']:8.1f} us"
+                    f"  step {res['step_median_us']:8.1f} / {res['step_p99_us']:8.1f} us"
+                    f"  build {res['build_s']:5.2f} s  du_max {res['du_max']:.1e}"
                     f"  ipopt {res['ipopt_median_us']:9.1f} us  ratio {res['ratio']:6.1f}"
                     f"  fallbacks {int(res['fallbacks'])}  ticks {int(res['ticks'])}",
                     flush=True,
                 )
-    if args.json:
-        print(json.dumps(results, indent=2))
-    if args.json_out:
-        with open(args.json_out, "w") as handle:
-            json.dump(results, handle, indent=2)
+    return results
 
 
 if __name__ == "__main__":

@@ -7,6 +7,14 @@ with the slacks): when that problem is solved and the multipliers of its soft ro
 ``w_slack``, its solution satisfies the optimality conditions of the soft QP with every slack
 zero (the exact-penalty condition), so it is the soft QP's unique solution. Otherwise (a start
 above a limit, a failed solve) the soft QP itself is solved, and the next tick starts there.
+
+Active set first: before any ADMM iteration, the certified polish is tried from the last tick's
+solution and multipliers shifted by a stage, i.e. from its active set. When that active set (or
+one a few primal-dual corrections away) is this tick's, the certificate holds and the tick costs
+one small Cholesky solve and no ADMM iteration (``iterations`` 0); otherwise ADMM runs warm from
+the same point as before. Either way the answer is the certified exact solution, so the closed
+loop is the same; what it removes is the deterministic ADMM spike of the first tick and of most
+switches of the active set.
 """
 
 from __future__ import annotations
@@ -103,8 +111,12 @@ class _ActiveSetPolish:
         u: np.ndarray,
         x: np.ndarray,
         y: np.ndarray,  # noqa: E741
-    ) -> tuple[np.ndarray, float] | None:
-        """The certified solution and the largest |multiplier| of a ``soft`` row, or None."""
+    ) -> tuple[np.ndarray, float, np.ndarray] | None:
+        """The certified solution, its largest |soft-row multiplier| and every multiplier.
+
+        The multipliers follow OSQP's sign convention (> 0 at an upper bound); None when no
+        certified point was found.
+        """
         A, tol, fixed = self.A, self.tol, self.fixed
         Ax = A @ x
         upper = u - Ax < y
@@ -120,17 +132,19 @@ class _ActiveSetPolish:
             z_free = -AHq
             over, under = z_free > u_tol, z_free < l_tol
             if not (over.any() or under.any()):
-                return -Hq, 0.0
+                return -Hq, 0.0, np.zeros_like(u)
             upper, lower = over, under
         else:
             upper |= self._eq
             lower &= ~upper
-        for _ in range(self.rounds + 1):
+        rounds = steps = 0
+        while rounds <= self.rounds and steps <= self.rounds + u.size:
+            steps += 1
             act = np.flatnonzero(upper | lower)
             if act.size == 0:
                 over, under = -AHq > u_tol, -AHq < l_tol
                 if not (over.any() or under.any()):
-                    return -Hq, 0.0
+                    return -Hq, 0.0, np.zeros_like(u)
                 upper, lower = over, under
                 continue
             if act.size > x.size:
@@ -146,18 +160,33 @@ class _ActiveSetPolish:
                 S = AH @ A[act].T
             # S = A_a H^-1 A_a' is positive definite when the active rows are independent
             _, lam, info = dposv(S, -(b_a + AHq[act]))
+            if info > 0:
+                # row info-1 depends on the rows before it (e.g. three of the octagon's faces,
+                # or four mecanum wheels): leave it out and factor again (not a round)
+                dependent = act[info - 1]
+                upper[dependent] = lower[dependent] = False
+                continue
             if info != 0:
                 return None
+            rounds += 1
             Az = -AHq - (M_a @ lam if fixed else A @ (AH.T @ lam))
             over, under = Az > u_tol, Az < l_tol
             wrong = np.zeros_like(upper)
             wrong[act] = np.where(up, (lam < -tol) & ~self._eq[act], lam > tol)
             if not (over.any() or under.any() or wrong.any()):
                 z = -Hq - AH.T @ lam
-                return z, float(np.max(np.abs(lam[self._soft[act]]), initial=0.0))
+                y_all = np.zeros_like(u)
+                y_all[act] = lam
+                return z, float(np.max(np.abs(lam[self._soft[act]]), initial=0.0)), y_all
             upper = (upper & ~wrong) | over
             lower = (lower & ~wrong) | under
         return None
+
+
+def _exact(x: np.ndarray, soft_multiplier: float, y: np.ndarray) -> SimpleNamespace:
+    """A certified solution found without ADMM, shaped like :meth:`_Instance._solve`'s."""
+    info = SimpleNamespace(status_val=1, iter=0, status="solved", status_polish=1)
+    return SimpleNamespace(x=x, y=y, soft_multiplier=soft_multiplier, info=info)
 
 
 class _Instance:
@@ -262,7 +291,14 @@ class _Instance:
         else:
             solver.update(q=f.q, l=self._l, u=self._u)
         if settings.warm_start and self.z is not None and self.y is not None:
-            solver.warm_start(x=f.shift(self.z), y=self.y[self._row_shift])
+            x_warm, y_warm = f.shift(self.z), self.y[self._row_shift]
+            if self._polish is not None:
+                # the last tick's active set, shifted a stage, is usually this tick's: try it
+                # (with the polish's active-set corrections) before any ADMM iteration
+                guess = self._polish.solve(f.q, self._l, self._u, x_warm, y_warm)
+                if guess is not None and np.isfinite(guess[0]).all():
+                    return _exact(*guess), 0, "certified"
+            solver.warm_start(x=x_warm, y=y_warm)
         res = self._solve()
         iterations = res.info.iter
         if self._polish is not None and self._certify(res):
@@ -299,7 +335,7 @@ class _Instance:
         if polished is None or not np.all(np.isfinite(polished[0])):
             return False
         res.admm_x = x
-        res.x, res.soft_multiplier = polished
+        res.x, res.soft_multiplier, _ = polished
         return True
 
     def _solve(self) -> SimpleNamespace:
