@@ -7,16 +7,19 @@ STAMP := $(VENV)/.installed
 .PHONY: demo test lint bench clean
 
 $(BIN)/python:
-	$(PYTHON) -m venv $(VENV) || python3 -m venv $(VENV)
+	@$(PYTHON) -m venv $(VENV) 2>/dev/null || python3 -m venv $(VENV)
 
+# pip's output goes to .venv/install.log (shown only if the install fails).
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --upgrade pip >/dev/null
-	$(BIN)/python -m pip install -e ".[test,dev]"
-	touch $(STAMP)
+	@echo "installing dancempc and its dependencies into $(VENV) (log: $(VENV)/install.log)"
+	@$(BIN)/python -m pip install --upgrade pip >$(VENV)/install.log 2>&1 \
+		&& $(BIN)/python -m pip install -e ".[test,dev]" >>$(VENV)/install.log 2>&1 \
+		|| { tail -n 30 $(VENV)/install.log; exit 1; }
+	@touch $(STAMP)
 
 demo: $(STAMP)
-	rm -rf runs/demo
-	$(BIN)/dancempc compare experiments/ccl_push.yaml --out runs/demo
+	@rm -rf runs/demo
+	@$(BIN)/dancempc compare experiments/ccl_push.yaml --out runs/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

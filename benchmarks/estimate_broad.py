@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import tempfile
@@ -48,7 +49,9 @@ PAPER_BROAD = {"euler_rates": True, "q_angle": 3e-10, "q_gyro_bias": 3e-12, "r_a
 def find_data(explicit: str | None) -> Path:
     here = Path(__file__).resolve()
     candidates = [Path(explicit)] if explicit else []
-    candidates += [here.parents[2] / "shared/data/imu/broad", Path("/work/shared/data/imu/broad")]
+    if os.environ.get("DANCEMPC_SHARED_DATA"):
+        candidates.append(Path(os.environ["DANCEMPC_SHARED_DATA"]) / "imu/broad")
+    candidates += [here.parents[2] / "shared/data/imu/broad"]
     for candidate in candidates:
         if (candidate / f"{TRIALS['12']}.hdf5").is_file():
             return candidate

@@ -49,12 +49,18 @@ def _fail(message: str) -> int:
     return EXIT_BAD_INPUT
 
 
+_QUIET = False
+"""Set by ``-q``: no progress bars."""
+
+
 def _progress_bar(desc: str) -> tuple[Callable[[int, int], None], Callable[[], None]]:
     from tqdm import tqdm
 
     bar: dict[str, Any] = {}
 
     def update(done: int, total: int) -> None:
+        if _QUIET:
+            return
         if "bar" not in bar:
             bar["bar"] = tqdm(total=total, desc=desc, unit="tick", leave=False, file=sys.stderr)
         bar["bar"].update(done - bar["bar"].n)
@@ -91,11 +97,51 @@ def format_table(columns: dict[str, dict[str, Any]], keys: Sequence[str] = SUMMA
     return "\n".join(lines)
 
 
-def _load_config(path: str, mode: str | None, seed: int | None) -> Any:
+def add_set_option(parser: argparse.ArgumentParser) -> None:
+    """Add ``--set dotted.key=value`` (repeatable) to a subcommand."""
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config key, e.g. --set corrector.mpc.horizon=30 or "
+        "--set safety.yaw_rate_limit_radps='90 deg/s' (the value is read as YAML; repeatable)",
+    )
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``["a.b=1", "c=x"]`` -> ``{"a.b": 1, "c": "x"}``, each value read as YAML.
+
+    Raises
+    ------
+    ConfigError
+        If an item has no ``=``, an empty key, or a value that is not valid YAML.
+    """
+    import yaml
+
+    from dancempc.errors import ConfigError
+
+    updates: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError([("--set", item, "KEY=VALUE with a dotted key, e.g. seed=3")])
+        try:
+            updates[key] = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError as error:
+            raise ConfigError([(key, text, f"a YAML value: {error}")]) from None
+    return updates
+
+
+def _load_config(
+    path: str, mode: str | None, seed: int | None, overrides: Sequence[str] = ()
+) -> Any:
     from dancempc import config as cfg
 
     experiment = cfg.load(path)
-    updates: dict[str, Any] = {}
+    updates = parse_overrides(overrides)
     if mode is not None:
         updates["corrector.mode"] = mode
     if seed is not None:
@@ -121,7 +167,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """``dancempc run EXPERIMENT.yaml [--mode paper|mpc] [--out DIR] [--seed N]``."""
     from dancempc import rundir
 
-    experiment = _load_config(args.experiment, args.mode, args.seed)
+    experiment = _load_config(args.experiment, args.mode, args.seed, args.overrides)
     out = (
         Path(args.out)
         if args.out
@@ -181,7 +227,7 @@ def cmd_campaign(args: argparse.Namespace, seeds: list[int]) -> int:
     from dancempc import campaign, rundir
     from dancempc import config as cfg
 
-    base = _load_config(args.experiment, None, None)
+    base = _load_config(args.experiment, None, None, args.overrides)
     out = Path(args.out) if args.out else rundir.default_run_dir(base.name, "campaign")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"output directory {out} exists and is not empty")
@@ -232,7 +278,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     seeds = _seed_list(args)
     if seeds is not None:
         return cmd_campaign(args, seeds)
-    base = _load_config(args.experiment, None, args.seed)
+    base = _load_config(args.experiment, None, args.seed, args.overrides)
     out = Path(args.out) if args.out else rundir.default_run_dir(base.name, "compare")
     results = {}
     values = {}
@@ -278,7 +324,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="dancempc", description="Trajectory correction for a dance-partner robot."
     )
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
+    from dancempc import __version__
+
+    parser.add_argument("--version", action="version", version=f"dancempc {__version__}")
+    _add_verbosity(parser, "")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="run one experiment")
@@ -286,6 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["paper", "mpc"], default=None, help="override the mode")
     p.add_argument("--out", default=None, help="run directory (default runs/<name>-<mode>-<ts>)")
     p.add_argument("--seed", type=int, default=None, help="override the seed")
+    add_set_option(p)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("compare", help="paper vs MPC on the same scenario")
@@ -302,6 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scheduler", default=None, metavar="tcp://HOST:PORT", help="run on a Dask cluster"
     )
+    add_set_option(p)
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("plot", help="show a run directory's metrics and figures")
@@ -319,17 +370,45 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         if hasattr(module, "add_parser"):
             module.add_parser(sub)
+    for subparser in sub.choices.values():  # -v/-q after the subcommand too, for every one
+        _add_verbosity(subparser, "_sub")
     return parser
+
+
+def _add_verbosity(parser: argparse.ArgumentParser, suffix: str) -> None:
+    """``-v/--verbose`` and ``-q/--quiet`` counters (before and after the subcommand add up)."""
+    group = parser.add_argument_group("output")
+    group.add_argument(
+        "-v", "--verbose", dest=f"verbose{suffix}", action="count", default=0,
+        help="more logging (-vv: debug)",
+    )  # fmt: skip
+    group.add_argument(
+        "-q", "--quiet", dest=f"quiet{suffix}", action="count", default=0,
+        help="less output: no progress bar, errors only (-qq: critical only)",
+    )  # fmt: skip
+
+
+def verbosity(args: argparse.Namespace) -> int:
+    """Net verbosity: +1 per -v, -1 per -q, wherever they were given."""
+    return (
+        getattr(args, "verbose", 0)
+        + getattr(args, "verbose_sub", 0)
+        - getattr(args, "quiet", 0)
+        - getattr(args, "quiet_sub", 0)
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dancempc`` command."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    level = verbosity(args)
     logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
+        level=logging.WARNING - 10 * max(-2, min(level, 2)),
         format="%(levelname)s %(name)s: %(message)s",
     )
+    global _QUIET
+    _QUIET = level < 0
     previous = (
         _install_sigterm() if args.command in ("run", "compare", "serve", "sim-robot") else None
     )

@@ -63,6 +63,7 @@ __all__ = [
 ]
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+"""The folder above the package: the repository in a clone, site-packages once installed."""
 
 _UNIT_RE = re.compile(r"^\s*([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*([a-zA-Z/^0-9]+)\s*$")
 _ANGLE_UNITS = {"rad": 1.0, "deg": math.pi / 180.0}
@@ -704,15 +705,24 @@ class ExperimentConfig(_Model):
         return 1.0 / self.control.rate_hz
 
     def resolve_path(self, path: str) -> Path:
-        """Resolve a file path given in the config: absolute, next to the YAML, or in the repo."""
+        """Resolve a file path given in the config.
+
+        Absolute; else next to the YAML, in the working directory, or shipped in the package
+        (``models/dancer.urdf`` is, see :mod:`dancempc.resources`), first match wins.
+        """
         candidate = Path(path)
         if candidate.is_absolute():
             return candidate
         bases = [Path(self.base_dir)] if self.base_dir else []
-        bases += [Path.cwd(), REPO_ROOT]
+        bases.append(Path.cwd())
         for base in bases:
             if (base / candidate).exists():
                 return (base / candidate).resolve()
+        from dancempc.resources import package_file
+
+        shipped = package_file(candidate)
+        if shipped is not None:
+            return shipped
         return (bases[0] / candidate).resolve()
 
     def with_updates(self, updates: dict[str, Any]) -> ExperimentConfig:

@@ -22,6 +22,7 @@ import os
 import tempfile
 import time
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
 
@@ -32,6 +33,7 @@ from dancempc.errors import ConfigError, DanceMpcError
 from dancempc.estimation import AttitudeEstimator, EstimateFlag
 from dancempc.logs import DEFAULT_CHUNK_SAMPLES, CsvColumns, open_log
 from dancempc.robust import RobustEstimator, quaternion_from_euler, quaternion_multiply
+from dancempc.rundir import respect_umask
 
 __all__ = [
     "EstimateResult",
@@ -149,7 +151,7 @@ def run_estimate(
     config_path
         YAML with the estimator settings (an experiment file or an ``estimator`` section).
     out_path
-        Angles CSV; default ``<log name>.angles.csv`` in the current folder. The figure is
+        Angles CSV; default ``runs/estimate-<log name>-<UTC time>.angles.csv``. The figure is
         written next to it with the suffix ``.png``.
     config
         Estimator settings (instead of ``config_path``).
@@ -180,7 +182,11 @@ def run_estimate(
     name = Path(log_path).name
     for suffix in (".gz", ".csv", ".hdf5", ".h5"):
         name = name.removesuffix(suffix)
-    out = Path(out_path) if out_path is not None else Path.cwd() / f"{name}.angles.csv"
+    if out_path is None:
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        out = Path("runs") / f"estimate-{name}-{stamp}.angles.csv"
+    else:
+        out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     counts = dict.fromkeys([str(f.name) for f in EstimateFlag if f.value], 0)
     keep = _Decimator(_FIGURE_POINTS)
@@ -188,6 +194,7 @@ def run_estimate(
     estimate_s = 0.0
     fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
     try:
+        respect_umask(tmp_name)
         with os.fdopen(fd, "w", newline="") as handle:
             handle.write("t_s,roll_rad,pitch_rad,twist_rad,flags\n")
             for chunk in log.chunks(chunk_samples):

@@ -31,7 +31,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="default: the config's estimator.kind (paper)",
     )
     p.add_argument("--config", default=None, help="YAML: an experiment or an estimator section")
-    p.add_argument("--out", default=None, help="angles CSV (default <log>.angles.csv here)")
+    p.add_argument(
+        "--out", default=None, help="angles CSV (default runs/estimate-<log>-<UTC time>.angles.csv)"
+    )
     p.add_argument("--no-figure", action="store_true", help="do not write the PNG figure")
     p.add_argument("--chunk-samples", type=int, default=DEFAULT_CHUNK_SAMPLES)
     p.add_argument("--dt", type=float, default=None, help="nominal sample period [s]")

@@ -25,7 +25,13 @@ import numpy as np
 
 from dancempc.config import dump
 
-__all__ = ["atomic_directory", "default_run_dir", "write_run", "write_timeseries"]
+__all__ = [
+    "atomic_directory",
+    "default_run_dir",
+    "respect_umask",
+    "write_run",
+    "write_timeseries",
+]
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +40,24 @@ def default_run_dir(name: str, mode: str, root: str | Path = "runs") -> Path:
     """``runs/<experiment>-<mode>-<timestamp>``."""
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
     return Path(root) / f"{name}-{mode}-{stamp}"
+
+
+def _umask() -> int:
+    """The process's umask (read by setting it and setting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def respect_umask(path: str | Path) -> None:
+    """Give a file or folder made by :mod:`tempfile` (0600/0700) the user's umask permissions.
+
+    Outputs are renamed into place from temporary names, so they would otherwise stay private
+    whatever the umask says.
+    """
+    path = Path(path)
+    base = 0o777 if path.is_dir() else 0o666
+    os.chmod(path, base & ~_umask())
 
 
 @contextlib.contextmanager
@@ -51,6 +75,7 @@ def atomic_directory(final: str | Path) -> Iterator[Path]:
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
     try:
+        respect_umask(tmp)
         yield tmp
         (tmp / ".complete").write_text("ok\n")
         if final.exists():
@@ -99,12 +124,14 @@ def write_run(
 
     Atomically; ``log.mcap`` is the ROS 2 log (:mod:`dancempc.runtime.mcaplog`).
     """
+    from dancempc.provenance import provenance
     from dancempc.runtime.mcaplog import write_run_mcap
 
+    config_yaml = dump(run.config)
     with atomic_directory(out_dir) as tmp:
-        (tmp / "config.yaml").write_text(dump(run.config))
+        (tmp / "config.yaml").write_text(config_yaml)
         write_timeseries(tmp / "timeseries.csv", run.data)
-        write_json(tmp / "metrics.json", metrics)
+        write_json(tmp / "metrics.json", {**metrics, "provenance": provenance(config_yaml)})
         write_run_mcap(
             tmp / "log.mcap",
             run.data,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,37 @@ from dancempc.config import ExperimentConfig
 
 REPO = Path(__file__).resolve().parents[1]
 EXPERIMENTS = REPO / "experiments"
+SHARED_DATA_ENV = "DANCEMPC_SHARED_DATA"
+"""Environment variable naming the shared data folder (the one holding ``imu/broad``)."""
+
+
+def shared_data_candidates() -> list[Path]:
+    """Where the shared data may be: ``$DANCEMPC_SHARED_DATA``, else ``shared/data`` beside the
+    repository (or beside the main checkout of a git worktree)."""
+    candidates = []
+    if os.environ.get(SHARED_DATA_ENV):
+        candidates.append(Path(os.environ[SHARED_DATA_ENV]))
+    candidates += [REPO.parent / "shared" / "data", REPO / "shared" / "data"]
+    git = REPO / ".git"
+    if git.is_file():  # a worktree: .git names the main repository's git folder
+        text = git.read_text().strip().removeprefix("gitdir:").strip()
+        main = Path(text).resolve().parents[2]
+        candidates.append(main.parent / "shared" / "data")
+    return candidates
+
+
+def shared_data(relative: str, marker: str) -> Path | None:
+    """The shared data folder ``relative`` (e.g. ``imu/broad``) holding ``marker``, or None."""
+    for base in shared_data_candidates():
+        if (base / relative / marker).is_file():
+            return base / relative
+    return None
+
+
+def missing_shared_data(relative: str) -> str:
+    """The skip message when shared data is truly absent: where it was looked for."""
+    where = ", ".join(str(c / relative) for c in shared_data_candidates())
+    return f"shared data {relative} not found (looked in {where}; set {SHARED_DATA_ENV})"
 
 
 def experiment(name: str, **updates: Any) -> ExperimentConfig:

@@ -95,3 +95,60 @@ def test_console_script(tmp_path):
     )
     assert proc.returncode == 2
     assert "missing.yaml" in proc.stderr
+
+
+def test_set_overrides_are_validated_and_recorded(tmp_path, capsys):
+    """--set applies dotted keys (values read as YAML, units too) and config.yaml records them."""
+    exp = _short_experiment(tmp_path)
+    out = tmp_path / "out"
+    argv = ["run", str(exp), "--out", str(out), "-q", "--set", "corrector.mpc.horizon=12"]
+    argv += ["--set", "intent.gate.dwell_static_s=0.2", "--set", "description=a b"]
+    assert main(argv) == 0
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["corrector"]["mpc"]["horizon"] == 12
+    assert saved["intent"]["gate"]["dwell_static_s"] == 0.2
+    assert saved["description"] == "a b"
+
+
+@pytest.mark.parametrize(
+    ("item", "named"),
+    [
+        ("corrector.mpc.horizn=3", "corrector.mpc.horizn"),
+        ("corrector.mpc.horizon=1", "corrector.mpc.horizon"),
+        ("corrector.mpc.horizon", "KEY=VALUE"),
+        ("seed=[1", "seed"),
+    ],
+)
+def test_bad_set_exits_2_and_writes_nothing(tmp_path, capsys, item, named):
+    exp = _short_experiment(tmp_path)
+    out = tmp_path / "out"
+    assert main(["compare", str(exp), "--out", str(out), "--set", item]) == 2
+    assert named in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_verbosity_flags_anywhere():
+    """-v/-q count before and after the subcommand, for every subcommand."""
+    from dancempc.cli import build_parser, verbosity
+
+    parser = build_parser()
+    assert verbosity(parser.parse_args(["-v", "run", "x.yaml", "-v"])) == 2
+    assert verbosity(parser.parse_args(["run", "x.yaml", "-q"])) == -1
+    for command, rest in (("compare", ["x"]), ("plot", ["d"]), ("estimate", ["l"])):
+        assert verbosity(parser.parse_args([command, *rest, "-vv"])) == 2
+    assert verbosity(parser.parse_args(["tune", "s.yaml", "--quiet"])) == -1
+
+
+def test_outputs_follow_the_umask(tmp_path):
+    """Run directories and files get the user's umask permissions, not tempfile's 0700/0600."""
+    import os
+    import stat
+
+    exp = _short_experiment(tmp_path)
+    old = os.umask(0o027)
+    try:
+        assert main(["run", str(exp), "--out", str(tmp_path / "out"), "-q"]) == 0
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "out").stat().st_mode) == 0o750
+    assert stat.S_IMODE((tmp_path / "out" / "metrics.json").stat().st_mode) == 0o640

@@ -15,26 +15,13 @@ from dancempc.estimate import broad_errors_deg, load_estimator_config, run_estim
 from dancempc.estimation import AttitudeEstimator
 from dancempc.logs import CsvColumns, open_log, read_broad_reference, read_log
 from dancempc.robust import RobustEstimator, quaternion_from_euler
+from tests.conftest import missing_shared_data, shared_data
 
 HEADER = "t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z"
 
 
-def _broad_dir() -> Path | None:
-    here = Path(__file__).resolve()
-    for candidate in (
-        here.parents[2] / "shared/data/imu/broad",
-        here.parents[1].parent / "shared/data/imu/broad",
-        Path("/work/shared/data/imu/broad"),
-    ):
-        if (candidate / "12_undisturbed_slow_translation_C.hdf5").is_file():
-            return candidate
-    return None
-
-
-BROAD = _broad_dir()
-needs_broad = pytest.mark.skipif(
-    BROAD is None, reason="BROAD data not found at ../shared/data/imu/broad (beside the repo)"
-)
+BROAD = shared_data("imu/broad", "12_undisturbed_slow_translation_C.hdf5")
+needs_broad = pytest.mark.skipif(BROAD is None, reason=missing_shared_data("imu/broad"))
 
 
 def _samples(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

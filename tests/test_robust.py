@@ -11,7 +11,6 @@ import math
 import os
 import time
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +22,7 @@ from dancempc.estimation import AttitudeEstimator, EstimateFlag
 from dancempc.logs import read_broad_reference, read_log
 from dancempc.robust import RobustEstimator
 from dancempc.types import ImuSample
+from tests.conftest import missing_shared_data, shared_data
 
 G_MPS2 = 9.81
 
@@ -52,22 +52,8 @@ AHRS_RMSE_DEG = {
 }
 
 
-def _broad_dir() -> Path | None:
-    here = Path(__file__).resolve()
-    for candidate in (
-        here.parents[2] / "shared/data/imu/broad",
-        here.parents[1].parent / "shared/data/imu/broad",
-        Path("/work/shared/data/imu/broad"),
-    ):
-        if (candidate / f"{TRIALS['12']}.hdf5").is_file():
-            return candidate
-    return None
-
-
-BROAD = _broad_dir()
-needs_broad = pytest.mark.skipif(
-    BROAD is None, reason="BROAD data not found at ../shared/data/imu/broad (beside the repo)"
-)
+BROAD = shared_data("imu/broad", f"{TRIALS['12']}.hdf5")
+needs_broad = pytest.mark.skipif(BROAD is None, reason=missing_shared_data("imu/broad"))
 
 
 @cache
