@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 from collections.abc import Callable, Sequence
@@ -24,6 +25,7 @@ EXIT_FAILURE = 1
 EXIT_BAD_INPUT = 2
 
 SUMMARY_KEYS = (
+    "outcome",
     "force_rms_n",
     "force_peak_n",
     "impulse_ns",
@@ -73,6 +75,8 @@ def _progress_bar(desc: str) -> tuple[Callable[[int, int], None], Callable[[], N
 
 
 def _format_value(value: Any) -> str:
+    if isinstance(value, dict) and "short" in value:  # an outcome (dancempc.outcome)
+        return str(value["short"])
     if isinstance(value, bool) or value is None:
         return str(value)
     if isinstance(value, int):
@@ -150,7 +154,7 @@ def _load_config(
 
 
 def run_one(experiment: Any, out_dir: Path, progress_desc: str | None = None) -> dict[str, Any]:
-    """Simulate one experiment and write its run directory; return its metrics."""
+    """Simulate one experiment and write its run directory; return its summary (metrics.json)."""
     from dancempc import metrics, plots, rundir, simulate
 
     update, close = _progress_bar(progress_desc or experiment.name)
@@ -160,7 +164,23 @@ def run_one(experiment: Any, out_dir: Path, progress_desc: str | None = None) ->
         close()
     values = metrics.compute(result)
     rundir.write_run(result, values, out_dir, figures=plots.run_figures)
-    return values
+    return rundir.summary(result, values)
+
+
+def _outcome_lines(columns: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per run that did not end well (stopped, degraded, fallbacks)."""
+    lines = []
+    for name, values in columns.items():
+        outcome = values.get("outcome") or {}
+        if outcome.get("status", "ok") != "ok":
+            lines.append(f"{name}: {outcome.get('summary')}")
+    return lines
+
+
+def _print_table(columns: dict[str, dict[str, Any]]) -> None:
+    print(format_table(columns))
+    for line in _outcome_lines(columns):
+        print(f"note: {line}")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -174,7 +194,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         else rundir.default_run_dir(experiment.name, experiment.corrector.mode)
     )
     values = run_one(experiment, out, f"{experiment.name} [{experiment.corrector.mode}]")
-    print(format_table({experiment.corrector.mode: values}))
+    _print_table({experiment.corrector.mode: values})
     print(f"\nrun directory: {out}")
     return EXIT_OK
 
@@ -290,29 +310,66 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 results[mode] = simulate.run(experiment, progress=update)
             finally:
                 close()
-            values[mode] = metrics.compute(results[mode])
-            rundir.write_run(results[mode], values[mode], tmp / mode, figures=plots.run_figures)
+            computed = metrics.compute(results[mode])
+            rundir.write_run(results[mode], computed, tmp / mode, figures=plots.run_figures)
+            values[mode] = rundir.summary(results[mode], computed)
         comparison = tmp / "comparison"
         comparison.mkdir()
+        rundir.respect_umask(comparison)
         rundir.write_json(comparison / "comparison.json", values)
-        figures = plots.comparison_figures(results, comparison)
-        (comparison / "table.txt").write_text(format_table(values) + "\n")
-    print(format_table(values))
+        figures = plots.save_figures(plots.comparison_figures(results), comparison)
+        (comparison / "table.txt").write_text(_table_text(values))
+    _print_table(values)
     print(f"\nrun directories: {out / 'paper'}  {out / 'mpc'}")
     print(f"figures: {', '.join(str(out / 'comparison' / f.name) for f in figures)}")
     return EXIT_OK
 
 
-def cmd_show(args: argparse.Namespace) -> int:
-    """``dancempc plot RUN_DIR``: print the metrics of a run directory and list its figures."""
+def _table_text(values: dict[str, dict[str, Any]]) -> str:
+    notes = "".join(f"note: {line}\n" for line in _outcome_lines(values))
+    return format_table(values) + "\n" + notes
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    """``dancempc plot RUN_OR_COMPARE_DIR``: regenerate the figures; print the metrics."""
+    from dancempc import plots, rundir
+
     path = Path(args.run_dir)
-    metrics_file = path / "metrics.json"
-    if not metrics_file.is_file():
-        return _fail(f"{path} is not a run directory (no metrics.json)")
-    print(format_table({path.name: json.loads(metrics_file.read_text())}))
-    for png in sorted(path.glob("*.png")):
-        print(png)
+    if rundir.is_run_dir(path):
+        run = rundir.read_run(path)
+        figures = plots.save_figures(plots.run_figures(run), path)
+        _print_table({run.mode: _read_summary(path)})
+    elif path.is_dir() and rundir.is_compare_dir(path):
+        modes = sorted(p for p in path.iterdir() if rundir.is_run_dir(p))
+        runs = {p.name: rundir.read_run(p) for p in modes}
+        figures = []
+        for p in modes:
+            figures += plots.save_figures(plots.run_figures(runs[p.name]), p)
+        figures += plots.save_figures(plots.comparison_figures(runs), path / "comparison")
+        values = {p.name: _read_summary(p) for p in modes}
+        (path / "comparison" / "table.txt").write_text(_table_text(values))
+        _print_table(values)
+    else:
+        return _fail(
+            f"{path} is neither a run directory (config.yaml, timeseries.csv, metrics.json) nor "
+            "a compare directory (one run directory per mode and comparison/)"
+        )
+    print("\nfigures:")
+    for figure in figures:
+        print(f"  {figure}")
     return EXIT_OK
+
+
+def _read_summary(path: Path) -> dict[str, Any]:
+    from dancempc import rundir
+
+    values: dict[str, Any] = json.loads((path / "metrics.json").read_text())
+    if "outcome" not in values:  # written before outcomes were recorded
+        run = rundir.read_run(path)
+        from dancempc.outcome import judge
+
+        values["outcome"] = judge(run.data, run.config.dt_s).as_dict()
+    return values
 
 
 SUBCOMMAND_MODULES = ("dancempc.estimate_cli", "dancempc.tune_cli", "dancempc.runtime.cli")
@@ -355,9 +412,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_set_option(p)
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("plot", help="show a run directory's metrics and figures")
-    p.add_argument("run_dir")
-    p.set_defaults(func=cmd_show)
+    p = sub.add_parser(
+        "plot", help="regenerate the figures of a run or compare directory; print its metrics"
+    )
+    p.add_argument("run_dir", help="a run directory or a compare directory (dancempc compare)")
+    p.set_defaults(func=cmd_plot)
 
     import importlib
 
@@ -402,6 +461,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dancempc`` command."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    os.environ.setdefault("MPLBACKEND", "Agg")  # the command line draws to files only
     level = verbosity(args)
     logging.basicConfig(
         level=logging.WARNING - 10 * max(-2, min(level, 2)),

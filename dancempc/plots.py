@@ -1,64 +1,129 @@
-"""Figures: the paper's Fig. 2-4 for one run, and paper-vs-MPC overlays for a comparison.
+"""Figures: the paper's Fig. 2-4 and a timeline for one run, paper-vs-MPC overlays for a comparison.
 
-Angles are plotted in degrees (the only place outside configs where degrees appear).
+Every function returns :class:`matplotlib.figure.Figure` objects and never touches pyplot, so
+importing this module does not select a backend (a notebook keeps its own) and figures need no
+closing; the caller saves them (:func:`save_figures`). Angles are plotted in degrees (the only
+place outside configs where degrees appear).
+
+Time axes are shaded with the safety supervisor's mode (:data:`SAFETY_COLOURS`: reduced speed,
+stop) and mark the corrector's fallback ticks; a run that did not end well says so in its titles
+(:mod:`dancempc.outcome`).
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
+import textwrap
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import matplotlib
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from dancempc.outcome import Outcome, judge
 
 if TYPE_CHECKING:
     from dancempc.simulate import Run
 
-__all__ = ["comparison_figures", "run_figures"]
+__all__ = [
+    "SAFETY_COLOURS",
+    "comparison_figures",
+    "fig_attitude",
+    "fig_relative",
+    "fig_timeline",
+    "fig_trajectory",
+    "run_figures",
+    "save_figures",
+    "tracking_error_m",
+]
 
 _MODE_STYLE: dict[str, dict[str, Any]] = {
     "paper": {"color": "tab:red"},
     "mpc": {"color": "tab:blue"},
 }
+SAFETY_COLOURS: dict[str, str] = {
+    "reduced": "#f2c14e",
+    "stop": "#d62728",
+    "disabled": "#7f7f7f",
+}
+"""Shading of each supervisor mode (``normal`` is not shaded)."""
+_FALLBACK_COLOUR = "#9467bd"
+DPI = 110
 
 
-def _save(fig: plt.Figure, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def _fig_angles(run: Run, path: Path, suffix: str, ylabel: str, title: str) -> Path:
-    d = run.data
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    for name in ("roll", "pitch", "twist"):
-        ax.plot(d["t_s"], np.rad2deg(d[f"{name}{suffix}"]), label=name)
-    ax.set(xlabel="time [s]", ylabel=ylabel, title=f"{title} — {run.config.name}")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    return _save(fig, path)
-
-
-def fig_attitude(run: Run, path: Path) -> Path:
-    """Fig. 2: estimated attitude angles (roll, pitch, twist) over time."""
-    return _fig_angles(run, path, "_rad", "angle [deg]", "Attitude angles")
-
-
-def fig_relative(run: Run, path: Path) -> Path:
-    """Fig. 3: relative angles after calibration and the jitter threshold."""
-    return _fig_angles(
-        run, path, "_rel_rad", "relative angle [deg]", "Relative angles after the threshold"
+def tracking_error_m(data: Mapping[str, np.ndarray]) -> np.ndarray:
+    """Distance of the base to the music-timed desired path at each tick [m] (``track_rms_m``)."""
+    return np.hypot(
+        np.asarray(data["x_m"], float) - np.asarray(data["x_des_m"], float),
+        np.asarray(data["y_m"], float) - np.asarray(data["y_des_m"], float),
     )
 
 
-def fig_trajectory(run: Run, path: Path) -> Path:
+def _outcome(run: Run) -> Outcome:
+    return judge(run.data, run.config.dt_s)
+
+
+def _title(text: str, run: Run, outcome: Outcome | None = None) -> str:
+    outcome = outcome or _outcome(run)
+    title = f"{text} — {run.config.name} ({run.mode})"
+    return title if outcome.ok else f"{title}\n{_wrap(outcome.summary)}"
+
+
+def _wrap(text: str) -> str:
+    return textwrap.fill(text, 80)
+
+
+def _shade(ax: Axes, outcome: Outcome, ymin: float = 0.0, ymax: float = 1.0) -> None:
+    """Shade the supervisor's reduced/stop spans and mark fallback ticks on a time axis."""
+    for start, end in outcome.spans.get("fallback", []):
+        ax.axvspan(start, end, ymin=ymin, ymax=ymax, color=_FALLBACK_COLOUR, alpha=0.35, lw=0)
+    for mode, alpha in (("reduced", 0.25), ("stop", 0.45)):
+        for start, end in outcome.spans.get(mode, []):
+            ax.axvspan(
+                start, end, ymin=ymin, ymax=ymax, color=SAFETY_COLOURS[mode], alpha=alpha, lw=0
+            )
+
+
+def _shading_legend() -> list[Patch]:
+    return [
+        Patch(color=SAFETY_COLOURS["reduced"], alpha=0.4, label="reduced speed"),
+        Patch(color=SAFETY_COLOURS["stop"], alpha=0.4, label="safety stop"),
+        Patch(color=_FALLBACK_COLOUR, alpha=0.5, label="fallback"),
+    ]
+
+
+def _fig_angles(run: Run, suffix: str, ylabel: str, title: str) -> Figure:
+    d = run.data
+    fig = Figure(figsize=(7, 3.5), layout="tight")
+    ax = fig.subplots()
+    for name in ("roll", "pitch", "twist"):
+        ax.plot(d["t_s"], np.rad2deg(d[f"{name}{suffix}"]), label=name)
+    _shade(ax, _outcome(run))
+    ax.set(xlabel="time [s]", ylabel=ylabel, title=_title(title, run))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return fig
+
+
+def fig_attitude(run: Run) -> Figure:
+    """Fig. 2: estimated attitude angles (roll, pitch, twist) over time."""
+    return _fig_angles(run, "_rad", "angle [deg]", "Attitude angles")
+
+
+def fig_relative(run: Run) -> Figure:
+    """Fig. 3: relative angles after calibration and the jitter threshold."""
+    return _fig_angles(run, "_rel_rad", "relative angle [deg]", "Relative angles after threshold")
+
+
+def fig_trajectory(run: Run) -> Figure:
     """Fig. 4: desired vs corrected trajectory (top view) with the waypoints."""
     d = run.data
-    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    fig = Figure(figsize=(5.5, 5.5), layout="tight")
+    ax = fig.subplots()
     ax.plot(d["x_des_m"], d["y_des_m"], "k--", label="desired")
     ax.plot(d["x_ref_m"], d["y_ref_m"], color="tab:orange", label="corrected reference")
     ax.plot(d["x_m"], d["y_m"], color="tab:blue", label="robot")
@@ -68,48 +133,126 @@ def fig_trajectory(run: Run, path: Path) -> Path:
     ax.plot(
         wc[:, 0], wc[:, 1], "o", mfc="none", color="tab:orange", ms=6, label="shifted waypoints"
     )
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"Trajectory — {run.config.name} ({run.mode})")
+    outcome = _outcome(run)
+    if outcome.stop_time_s is not None:
+        k = int(np.argmax(np.asarray(d["t_s"]) >= outcome.stop_time_s))
+        ax.plot(d["x_m"][k], d["y_m"][k], "X", color=SAFETY_COLOURS["stop"], ms=10,
+                label=f"safety stop ({outcome.stop_time_s:.2f} s)")  # fmt: skip
+    ax.set(xlabel="x [m]", ylabel="y [m]", title=_title("Trajectory", run, outcome))
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(fig, path)
+    return fig
 
 
-def run_figures(run: Run, out_dir: Path) -> list[Path]:
-    """Write the paper's Fig. 2, 3 and 4 for one run; return their paths."""
-    return [
-        fig_attitude(run, out_dir / "fig2_attitude.png"),
-        fig_relative(run, out_dir / "fig3_relative.png"),
-        fig_trajectory(run, out_dir / "fig4_trajectory.png"),
-    ]
+def _force_norms(d: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    true = np.hypot(d["human_force_x_n"], d["human_force_y_n"])
+    mapped = np.hypot(d["force_x_n"], d["force_y_n"])
+    spring = np.hypot(d["spring_force_x_n"], d["spring_force_y_n"])
+    return true, mapped, spring
 
 
-def comparison_figures(runs: dict[str, Run], out_dir: Path) -> list[Path]:
-    """Overlay figures of paper vs MPC on the same scenario; return their paths."""
-    paths = []
+def fig_timeline(run: Run) -> Figure:
+    """Estimated vs true force, tracking error, solve time against its budget, safety state."""
+    d = run.data
+    t = d["t_s"]
+    outcome = _outcome(run)
+    fig = Figure(figsize=(8, 8.5), layout="constrained")
+    axes = fig.subplots(
+        4, 1, sharex=True, gridspec_kw={"height_ratios": [3, 2, 2, 0.6]}, squeeze=True
+    )
+    true, mapped, spring = _force_norms(d)
+    axes[0].plot(t, true, color="k", lw=1.2, label="true |F| (applied by the person)")
+    axes[0].plot(t, mapped, color="tab:green", label="estimated |F|, eq. 12 (saturating)")
+    axes[0].plot(t, spring, color="tab:purple", ls="--", label="estimated |F|, spring law")
+    axes[0].set(ylabel="handle force [N]")
+    error = tracking_error_m(d)
+    axes[1].plot(t, 100.0 * error, color="tab:blue", label="to the desired path")
+    axes[1].plot(
+        t, 100.0 * np.hypot(d["x_m"] - d["x_ref_m"], d["y_m"] - d["y_ref_m"]),
+        color="tab:orange", lw=0.9, label="to the corrected reference",
+    )  # fmt: skip
+    axes[1].set(ylabel="tracking error [cm]")
+    budget = run.config.solver.time_budget_s
+    axes[2].plot(t, 1e3 * np.asarray(d["solve_time_s"], float), color="tab:gray", lw=0.8,
+                 label="solve time")  # fmt: skip
+    axes[2].axhline(1e3 * budget, color="tab:red", ls="--", lw=1.0,
+                    label=f"budget {1e3 * budget:g} ms")  # fmt: skip
+    axes[2].set(ylabel="solve time [ms]")
+    axes[2].set_yscale("symlog", linthresh=0.1)
+    axes[2].set_ylim(bottom=0.0)
+    for ax in axes[:3]:
+        _shade(ax, outcome)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    _state_strip(axes[3], {run.mode: outcome})
+    axes[3].set(xlabel="time [s]")
+    axes[0].set_title(_title("Timeline", run, outcome))
+    fig.legend(handles=_shading_legend(), loc="outside lower center", ncols=3, fontsize=7)
+    return fig
+
+
+def _state_strip(ax: Axes, outcomes: Mapping[str, Outcome]) -> None:
+    """One row per mode: the supervisor's state as colour (blank = normal)."""
+    names = list(outcomes)
+    for row, name in enumerate(names):
+        lo, hi = row / len(names), (row + 1) / len(names)
+        _shade(ax, outcomes[name], lo + 0.05 / len(names), hi - 0.05 / len(names))
+    ax.set_yticks([(i + 0.5) / len(names) for i in range(len(names))], names)
+    ax.set_ylim(0.0, 1.0)
+    ax.set_ylabel("safety")
+    ax.grid(alpha=0.3, axis="x")
+
+
+def run_figures(run: Run) -> dict[str, Figure]:
+    """The figures of one run by file name: the paper's Fig. 2, 3 and 4 and the timeline."""
+    return {
+        "fig2_attitude.png": fig_attitude(run),
+        "fig3_relative.png": fig_relative(run),
+        "fig4_trajectory.png": fig_trajectory(run),
+        "fig5_timeline.png": fig_timeline(run),
+    }
+
+
+def _label(mode: str, outcome: Outcome) -> str:
+    return mode if outcome.ok else f"{mode} ({outcome.status})"
+
+
+def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
+    """Overlay figures of paper vs MPC on the same scenario, by file name."""
+    figures: dict[str, Figure] = {}
     first = next(iter(runs.values()))
     name = first.config.name
+    outcomes = {mode: _outcome(r) for mode, r in runs.items()}
+    notes = [_wrap(f"{m}: {o.summary}") for m, o in outcomes.items() if not o.ok]
+    suffix = "".join(f"\n{n}" for n in notes)
 
-    fig, ax = plt.subplots(figsize=(6, 6))
+    fig = Figure(figsize=(6, 6), layout="tight")
+    ax = fig.subplots()
     d0 = first.data
     ax.plot(d0["x_des_m"], d0["y_des_m"], "k--", label="desired (music-timed)")
     wp = first.reference.waypoints
     ax.plot(wp[:, 0], wp[:, 1], "ko", ms=4, label="waypoints")
     for mode, r in runs.items():
-        ax.plot(r.data["x_m"], r.data["y_m"], label=mode, **_MODE_STYLE.get(mode, {}))
+        style = _MODE_STYLE.get(mode, {})
+        ax.plot(r.data["x_m"], r.data["y_m"], label=_label(mode, outcomes[mode]), **style)
+        if outcomes[mode].stop_time_s is not None:
+            k = int(np.argmax(np.asarray(r.data["t_s"]) >= outcomes[mode].stop_time_s))
+            ax.plot(r.data["x_m"][k], r.data["y_m"][k], "X", ms=10, **style)
     if first.config.human.kind == "leading" and first.config.human.leading is not None:
         from dancempc.human import LeadingPartner
 
         partner = LeadingPartner(first.config.human.leading, first.reference, [])
         hp = np.array([partner.intended_position(t) for t in d0["t_s"]])
         ax.plot(hp[:, 0], hp[:, 1], ":", color="tab:green", label="partner's path")
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"Top view — {name}")
+    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"Top view — {name}{suffix}")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    paths.append(_save(fig, out_dir / "top_view.png"))
+    figures["top_view.png"] = fig
 
-    fig, axes = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    fig = Figure(figsize=(7, 5), layout="tight")
+    axes = fig.subplots(2, 1, sharex=True)
     for mode, r in runs.items():
         style = _MODE_STYLE.get(mode, {})
         speed = np.hypot(r.data["vx_cmd_mps"], r.data["vy_cmd_mps"])
@@ -119,26 +262,61 @@ def comparison_figures(runs: dict[str, Run], out_dir: Path) -> list[Path]:
             r.data["t_s"], r.data["wheel_accel_ratio_max"], ":", label=f"{mode} accel", **style
         )
     axes[0].axhline(first.config.corrector.mpc.speed_limit_mps, color="k", lw=0.8, ls="--")
-    axes[0].set(ylabel="speed [m/s]")
+    axes[0].set(ylabel="speed [m/s]", title=f"Velocity and wheels — {name}{suffix}")
     axes[1].axhline(1.0, color="k", lw=0.8, ls="--", label="limit")
     axes[1].set(xlabel="time [s]", ylabel="max wheel / limit [-]")
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    paths.append(_save(fig, out_dir / "velocity_wheels.png"))
+    figures["velocity_wheels.png"] = fig
 
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    fig = Figure(figsize=(8, 10), layout="constrained")
+    axes = fig.subplots(
+        5, 1, sharex=True, gridspec_kw={"height_ratios": [3, 2, 2, 2, 0.9]}, squeeze=True
+    )
     for mode, r in runs.items():
         style = _MODE_STYLE.get(mode, {})
-        f = np.hypot(r.data["human_force_x_n"], r.data["human_force_y_n"])
-        axes[0].plot(r.data["t_s"], f, label=f"{mode} |F| applied", **style)
-        axes[1].plot(r.data["t_s"], np.rad2deg(r.data["pitch_rel_rad"]), label=mode, **style)
-        axes[2].plot(r.data["t_s"], 1e6 * r.data["solve_time_s"], label=mode, **style)
-    axes[0].set(ylabel="handle force [N]")
-    axes[1].set(ylabel="torso pitch (rel.) [deg]")
-    axes[2].set(xlabel="time [s]", ylabel="solve time [µs]")
-    for ax in axes:
+        true, mapped, _ = _force_norms(r.data)
+        axes[0].plot(r.data["t_s"], true, label=f"{mode} true |F|", **style)
+        axes[0].plot(r.data["t_s"], mapped, ls="--", lw=0.9, label=f"{mode} estimated", **style)
+        axes[1].plot(r.data["t_s"], 100.0 * tracking_error_m(r.data), label=mode, **style)
+        axes[2].plot(r.data["t_s"], np.rad2deg(r.data["pitch_rel_rad"]), label=mode, **style)
+        axes[3].plot(r.data["t_s"], 1e3 * np.asarray(r.data["solve_time_s"], float),
+                     lw=0.8, label=mode, **style)  # fmt: skip
+    budget = first.config.solver.time_budget_s
+    axes[3].axhline(1e3 * budget, color="k", ls="--", lw=1.0, label=f"budget {1e3 * budget:g} ms")
+    axes[3].set_yscale("symlog", linthresh=0.1)
+    axes[3].set_ylim(bottom=0.0)
+    axes[0].set(ylabel="handle force [N]", title=f"Force, tracking, solve time — {name}{suffix}")
+    axes[1].set(ylabel="tracking error [cm]")
+    axes[2].set(ylabel="torso pitch (rel.) [deg]")
+    axes[3].set(ylabel="solve time [ms]")
+    for ax in axes[:4]:
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    paths.append(_save(fig, out_dir / "force_pitch_solve.png"))
+        ax.legend(fontsize=7, loc="upper right")
+    _state_strip(axes[4], outcomes)
+    axes[4].set(xlabel="time [s]")
+    fig.legend(handles=_shading_legend(), loc="outside lower center", ncols=3, fontsize=7)
+    figures["force_pitch_solve.png"] = fig
+    return figures
+
+
+def save_figures(figures: Mapping[str, Figure], out_dir: str | Path) -> list[Path]:
+    """Save each figure as ``out_dir/<name>``, atomically (temporary name, then rename)."""
+    from dancempc.rundir import respect_umask
+
+    out_dir = Path(out_dir)
+    paths = []
+    for name, fig in figures.items():
+        path = out_dir / name
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=path.suffix, dir=out_dir)
+        os.close(fd)
+        try:
+            fig.savefig(tmp, dpi=DPI)
+            respect_umask(tmp)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        paths.append(path)
     return paths

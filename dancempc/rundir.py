@@ -16,7 +16,7 @@ import logging
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,12 @@ from dancempc.config import dump
 __all__ = [
     "atomic_directory",
     "default_run_dir",
+    "is_compare_dir",
+    "is_run_dir",
+    "read_run",
+    "read_timeseries",
     "respect_umask",
+    "summary",
     "write_run",
     "write_timeseries",
 ]
@@ -97,6 +102,67 @@ def write_timeseries(path: Path, data: dict[str, np.ndarray]) -> None:
             writer.writerow([v if isinstance(v, str) else f"{float(v):.9g}" for v in row])
 
 
+def read_timeseries(path: str | Path) -> dict[str, np.ndarray]:
+    """Read a ``timeseries.csv`` back: float columns, strings for the named string columns."""
+    from dancempc.simulate import STRING_COLUMNS
+
+    with Path(path).open(newline="") as handle:
+        rows = list(csv.reader(handle))
+    if not rows:
+        raise ValueError(f"{path} is empty")
+    names, body = rows[0], rows[1:]
+    columns = list(zip(*body, strict=True)) if body else [()] * len(names)
+    return {
+        name: np.asarray(col, dtype=object) if name in STRING_COLUMNS else np.asarray(col, float)
+        for name, col in zip(names, columns, strict=True)
+    }
+
+
+def is_run_dir(path: str | Path) -> bool:
+    """A run directory holds config.yaml, timeseries.csv and metrics.json."""
+    path = Path(path)
+    return all((path / n).is_file() for n in ("config.yaml", "timeseries.csv", "metrics.json"))
+
+
+def is_compare_dir(path: str | Path) -> bool:
+    """A compare directory holds a run directory per mode and ``comparison/``."""
+    path = Path(path)
+    return (path / "comparison").is_dir() and any(is_run_dir(p) for p in path.iterdir())
+
+
+def read_run(path: str | Path) -> Any:
+    """Rebuild a :class:`~dancempc.simulate.Run` from a run directory (for figures and replays).
+
+    Raises
+    ------
+    DanceMpcError
+        If ``path`` is not a complete run directory; ConfigError if its config.yaml is invalid.
+    """
+    from dancempc.config import load
+    from dancempc.errors import DanceMpcError
+    from dancempc.reference import build_reference
+    from dancempc.simulate import Run, corrected_waypoints
+
+    path = Path(path)
+    if not is_run_dir(path):
+        raise DanceMpcError(
+            f"{path} is not a run directory (needs config.yaml, timeseries.csv and metrics.json)"
+        )
+    config = load(path / "config.yaml")
+    try:
+        data = read_timeseries(path / "timeseries.csv")
+    except (ValueError, KeyError) as error:
+        raise DanceMpcError(f"{path / 'timeseries.csv'} is malformed: {error}") from None
+    reference = build_reference(config.reference)
+    return Run(
+        config=config,
+        data=data,
+        reference=reference,
+        waypoints_corrected=corrected_waypoints(reference, data),
+        wall_time_s=float("nan"),
+    )
+
+
 def _json_safe(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _json_safe(v) for k, v in value.items()}
@@ -114,30 +180,44 @@ def write_json(path: Path, payload: dict[str, Any]) -> None:
     path.write_text(json.dumps(_json_safe(payload), indent=2, sort_keys=False) + "\n")
 
 
+def summary(run: Any, metrics: dict[str, Any]) -> dict[str, Any]:
+    """What ``metrics.json`` holds: the metrics, the run's outcome and its provenance."""
+    from dancempc.outcome import judge
+    from dancempc.provenance import provenance
+
+    return {
+        **metrics,
+        "outcome": judge(run.data, run.config.dt_s).as_dict(),
+        "provenance": provenance(dump(run.config)),
+    }
+
+
 def write_run(
     run: Any,
     metrics: dict[str, Any],
     out_dir: str | Path,
-    figures: Callable[[Any, Path], list[Path]] | None = None,
+    figures: Callable[[Any], Mapping[str, Any]] | None = None,
 ) -> Path:
     """Write config.yaml, timeseries.csv, metrics.json, log.mcap and figures into ``out_dir``.
 
     Atomically; ``log.mcap`` is the ROS 2 log (:mod:`dancempc.runtime.mcaplog`).
+
+    ``figures(run)`` returns matplotlib figures by file name (:func:`dancempc.plots.run_figures`).
     """
-    from dancempc.provenance import provenance
     from dancempc.runtime.mcaplog import write_run_mcap
 
-    config_yaml = dump(run.config)
     with atomic_directory(out_dir) as tmp:
-        (tmp / "config.yaml").write_text(config_yaml)
+        (tmp / "config.yaml").write_text(dump(run.config))
         write_timeseries(tmp / "timeseries.csv", run.data)
-        write_json(tmp / "metrics.json", {**metrics, "provenance": provenance(config_yaml)})
+        write_json(tmp / "metrics.json", summary(run, metrics))
         write_run_mcap(
             tmp / "log.mcap",
             run.data,
             {"experiment": run.config.name, "mode": run.config.corrector.mode},
         )
         if figures is not None:
-            figures(run, tmp)
+            from dancempc.plots import save_figures
+
+            save_figures(figures(run), tmp)
     log.info("wrote run directory %s", out_dir)
     return Path(out_dir)

@@ -41,7 +41,7 @@ from dancempc.safety import SafetySupervisor
 from dancempc.selfmotion import SelfMotionModel
 from dancempc.types import ImuSample
 
-__all__ = ["COLUMNS", "Run", "make_corrector", "make_plant", "run"]
+__all__ = ["COLUMNS", "Run", "corrected_waypoints", "make_corrector", "make_plant", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +67,8 @@ COLUMNS: tuple[str, ...] = (
     "safety_state",
 )  # fmt: skip
 """Columns of ``timeseries.csv``; the suffix of each name is its unit."""
-_STRING_COLUMNS = ("solver_status", "fallback", "safety_state")
+STRING_COLUMNS = ("solver_status", "fallback", "safety_state")
+"""Columns of :data:`COLUMNS` that hold strings."""
 
 
 @dataclass
@@ -105,6 +106,21 @@ class Run:
 
     def __getitem__(self, column: str) -> np.ndarray:
         return self.data[column]
+
+
+def corrected_waypoints(reference: Reference, data: dict[str, np.ndarray]) -> np.ndarray:
+    """Eq. (15): waypoint i shifted by the deviation (ref - desired) accumulated before it."""
+    offset = np.column_stack(
+        [data[f"{a}_ref_{u}"] - data[f"{a}_des_{u}"] for a, u in (("x", "m"), ("y", "m"))]
+        + [data["theta_ref_rad"] - data["theta_des_rad"]]
+    )
+    waypoints = reference.waypoints.copy()
+    if len(data["t_s"]):
+        for axis in range(3):
+            waypoints[:, axis] += np.interp(
+                reference.waypoint_times_s, data["t_s"], offset[:, axis]
+            )
+    return waypoints
 
 
 def make_plant(config: ExperimentConfig, rng: np.random.Generator) -> Plant:
@@ -315,20 +331,10 @@ def run(
             progress(k + 1, n_ticks)
 
     arrays = {
-        name: np.asarray(values, dtype=object if name in _STRING_COLUMNS else float)
+        name: np.asarray(values, dtype=object if name in STRING_COLUMNS else float)
         for name, values in data.items()
     }
-    # Eq. (15): waypoint i shifted by the deviation accumulated before it is reached.
-    offset = np.column_stack(
-        [arrays[f"{a}_ref_{u}"] - arrays[f"{a}_des_{u}"] for a, u in (("x", "m"), ("y", "m"))]
-        + [arrays["theta_ref_rad"] - arrays["theta_des_rad"]]
-    )
-    waypoints = reference.waypoints.copy()
-    if n_ticks:
-        for axis in range(3):
-            waypoints[:, axis] += np.interp(
-                reference.waypoint_times_s, arrays["t_s"], offset[:, axis]
-            )
+    waypoints = corrected_waypoints(reference, arrays)
     wall = time.perf_counter() - wall0
     log.info("run %s (%s): %d ticks in %.2f s", config.name, config.corrector.mode, n_ticks, wall)
     return Run(

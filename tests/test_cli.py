@@ -37,13 +37,13 @@ def _short_experiment(tmp_path, **changes):
 
 
 def test_run_writes_a_complete_directory(tmp_path, capsys):
-    """`dancempc run` writes config.yaml, timeseries.csv, metrics.json and three PNGs."""
+    """`dancempc run` writes config.yaml, timeseries.csv, metrics.json and four PNGs."""
     exp = _short_experiment(tmp_path)
     out = tmp_path / "out"
     assert main(["run", str(exp), "--mode", "paper", "--out", str(out), "--seed", "3"]) == 0
     names = {p.name for p in out.iterdir()}
     assert {"config.yaml", "timeseries.csv", "metrics.json"} <= names
-    assert len([n for n in names if n.endswith(".png")]) == 3
+    assert len([n for n in names if n.endswith(".png")]) == 4
     with (out / "timeseries.csv").open() as handle:
         rows = list(csv.reader(handle))
     assert set(REQUIRED) <= set(rows[0])
