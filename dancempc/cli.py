@@ -372,7 +372,12 @@ def _read_summary(path: Path) -> dict[str, Any]:
     return values
 
 
-SUBCOMMAND_MODULES = ("dancempc.estimate_cli", "dancempc.tune_cli", "dancempc.runtime.cli")
+SUBCOMMAND_MODULES = (
+    "dancempc.estimate_cli",
+    "dancempc.tune_cli",
+    "dancempc.runtime.cli",
+    "dancempc.view_cli",
+)
 """Modules that register their own subcommand with ``add_parser(subparsers)``."""
 
 
