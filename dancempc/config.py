@@ -26,7 +26,7 @@ from pydantic import (
     model_validator,
 )
 
-from dancempc import variability
+from dancempc import units, variability
 from dancempc.errors import ConfigError
 from dancempc.variability import Distribution
 
@@ -104,6 +104,14 @@ Vec3 = tuple[float, float, float]
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _units(cls, data: Any) -> Any:
+        """Values with a unit (``"90 deg/s"``) on keys with a unit suffix become SI (units.py)."""
+        if not isinstance(data, dict):
+            return data
+        return {k: units.convert(k, v) if k in cls.model_fields else v for k, v in data.items()}
 
 
 # ---------------------------------------------------------------------------- reference, human
@@ -819,6 +827,12 @@ def _problems(error: ValidationError) -> list[tuple[str, Any, str]]:
             message = "unknown key (not part of the schema; check the spelling)"
         elif item["type"] == "finite_number":
             message = "must be a finite number (NaN and infinity are not allowed)"
+        elif isinstance(item.get("input"), str) and item["loc"]:
+            hint = units.units_help(str(item["loc"][-1]))
+            if hint is None and len(item["loc"]) > 1:  # an element of a vector key
+                hint = units.units_help(str(item["loc"][-2]))
+            if hint is not None:
+                message = f"{message}; expected {hint}"
         problems.append((key, item.get("input"), message))
     return problems
 
@@ -909,8 +923,10 @@ def _models_in(annotation: Any) -> list[tuple[type[BaseModel], str]]:
 
 
 def config_reference() -> str:
-    """A markdown table of every configuration key: dotted path, type, default, description."""
-    rows = ["| key | type | default | description |", "|---|---|---|---|"]
+    """Markdown: units, every configuration key (path, type, default, description), steps."""
+    from dancempc.config_docs import FIELD_DOCS
+
+    rows = [_units_table(), "", "| key | type | default | description |", "|---|---|---|---|"]
 
     def walk(model: type[BaseModel], prefix: str) -> None:
         for name, info in model.model_fields.items():
@@ -941,12 +957,50 @@ def config_reference() -> str:
                 default = repr(info.default_factory())  # type: ignore[call-arg]
             else:
                 default = repr(info.default)
-            description = (info.description or "").replace("|", "\\|")
+            text = info.description or FIELD_DOCS.get(f"{model.__name__}.{name}", "")
+            description = text.replace("|", "\\|")
             type_name = _type_name(info.annotation).replace("|", "\\|")
             rows.append(f"| `{key}` | {type_name} | `{default}` | {description} |")
 
     walk(ExperimentConfig, "")
+    rows += ["", _step_table()]
     return "\n".join(rows)
+
+
+def _units_table() -> str:
+    """Which keys accept a unit: every key ending in one of these suffixes (dancempc.units)."""
+    lines = [
+        "Values in SI units and radians. A key whose name ends in one of these suffixes also "
+        'accepts a string with a unit, e.g. `"90 deg/s"` or `"250 ms"` (vectors: per '
+        "element); other keys take plain numbers.",
+        "",
+        "| suffix | SI unit | also accepted |",
+        "|---|---|---|",
+    ]
+    for suffix, table in units.SUFFIX_UNITS.items():
+        si, *others = list(table)
+        lines.append(f"| `_{suffix}` | {si} | {', '.join(others) or '—'} |")
+    return "\n".join(lines)
+
+
+def _step_table() -> str:
+    """The step library (``reference.routine[].step``): name, waypoints, where the step ends."""
+    from dancempc.reference import STEP_LIBRARY, STEP_NAMES
+
+    lines = [
+        "Step library (`reference.routine[].step`); where each step ends, in its own frame:",
+        "",
+        "| step | figure | waypoints | x [m] | y [m] | heading [deg] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, points in STEP_LIBRARY.items():
+        x, y, th = (float(v) for v in points[-1])
+        heading = round(math.degrees(th)) or 0  # no "-0"
+        lines.append(
+            f"| `{name}` | {STEP_NAMES.get(name, '')} | {len(points)} | {x:.2f} | {y:.2f} | "
+            f"{heading} |"
+        )
+    return "\n".join(lines)
 
 
 README_START = "<!-- config-reference:start -->"

@@ -19,7 +19,7 @@ from scipy.interpolate import CubicSpline
 from dancempc.config import ReferenceConfig
 from dancempc.errors import ConfigError
 
-__all__ = ["STEP_LIBRARY", "Reference", "build_reference"]
+__all__ = ["STEP_LIBRARY", "STEP_NAMES", "Reference", "build_reference"]
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +66,18 @@ STEP_LIBRARY: dict[str, np.ndarray] = {
 """Waypoints of each figure in its own frame: closed changes left/right (about 0.8 m forward,
 0.6 m sideways, the paper's Fig. 4), natural and reverse quarter turns, whisk, chasse, back step,
 and standing still (REST)."""
+
+STEP_NAMES: dict[str, str] = {
+    "CCL": "closed change left (the paper's Fig. 4)",
+    "CCR": "closed change right (CCL mirrored)",
+    "NT": "natural (right) quarter turn",
+    "RT": "reverse (left) quarter turn (NT mirrored)",
+    "WHISK": "whisk",
+    "CHASSE": "chasse to the right",
+    "BACK": "back step",
+    "REST": "standing still",
+}
+"""What each :data:`STEP_LIBRARY` figure is (for the configuration reference)."""
 
 
 def _compose(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
