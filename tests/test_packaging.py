@@ -112,8 +112,9 @@ def test_metrics_json_records_provenance(tmp_path: Path) -> None:
     record = json.loads((out / "metrics.json").read_text())["provenance"]
     assert record["dancempc_version"] == dancempc.__version__
     assert record["config_sha256"] == config_sha256((out / "config.yaml").read_text())
+    source = Path(dancempc.__file__).resolve().parent  # the checkout the package runs from
     head = subprocess.run(
-        ["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True, check=False
+        ["git", "-C", str(source), "rev-parse", "HEAD"], capture_output=True, text=True, check=False
     )
     if head.returncode == 0:
         assert record["git_sha"] == head.stdout.strip()
