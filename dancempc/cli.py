@@ -101,7 +101,13 @@ def format_table(columns: dict[str, dict[str, Any]], keys: Sequence[str] = SUMMA
     return "\n".join(lines)
 
 
-def add_set_option(parser: argparse.ArgumentParser) -> None:
+SET_COMMANDS = ("run", "compare", "serve", "sim-robot")
+"""Subcommands that load an experiment and so take ``--set`` (added if they lack it)."""
+_OVERRIDES: list[str] = []
+"""``--set`` items of the current command (for subcommands registered by other modules)."""
+
+
+def add_set_option(parser: argparse.ArgumentParser, what: str | None = None) -> None:
     """Add ``--set dotted.key=value`` (repeatable) to a subcommand."""
     parser.add_argument(
         "--set",
@@ -109,8 +115,11 @@ def add_set_option(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override one config key, e.g. --set corrector.mpc.horizon=30 or "
-        "--set safety.yaw_rate_limit_radps='90 deg/s' (the value is read as YAML; repeatable)",
+        help=f"override one key of the {what}"
+        if what
+        else "override one config key, e.g. --set corrector.mpc.horizon=30 or "
+        "--set safety.yaw_rate_limit_radps='90 deg/s' (the value is read as YAML and validated "
+        "like the file; config.yaml records the result; repeatable)",
     )
 
 
@@ -140,12 +149,13 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
 
 
 def _load_config(
-    path: str, mode: str | None, seed: int | None, overrides: Sequence[str] = ()
+    path: str, mode: str | None, seed: int | None, overrides: Sequence[str] | None = None
 ) -> Any:
+    """Load an experiment with ``--set`` items (default: the current command's), mode and seed."""
     from dancempc import config as cfg
 
     experiment = cfg.load(path)
-    updates = parse_overrides(overrides)
+    updates = parse_overrides(_OVERRIDES if overrides is None else overrides)
     if mode is not None:
         updates["corrector.mode"] = mode
     if seed is not None:
@@ -434,8 +444,11 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         if hasattr(module, "add_parser"):
             module.add_parser(sub)
-    for subparser in sub.choices.values():  # -v/-q after the subcommand too, for every one
+    for name, subparser in sub.choices.items():  # -v/-q after the subcommand too, for every one
         _add_verbosity(subparser, "_sub")
+        has_set = any("--set" in a.option_strings for a in subparser._actions)
+        if name in SET_COMMANDS and not has_set:
+            add_set_option(subparser)
     return parser
 
 
@@ -474,6 +487,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     global _QUIET
     _QUIET = level < 0
+    _OVERRIDES[:] = getattr(args, "overrides", [])
     previous = (
         _install_sigterm() if args.command in ("run", "compare", "serve", "sim-robot") else None
     )

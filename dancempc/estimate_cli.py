@@ -35,6 +35,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--out", default=None, help="angles CSV (default runs/estimate-<log>-<UTC time>.angles.csv)"
     )
     p.add_argument("--no-figure", action="store_true", help="do not write the PNG figure")
+    from dancempc.cli import add_set_option
+
+    add_set_option(p, "estimator settings, e.g. --set deadband.roll_rad='0.3 deg'")
     p.add_argument("--chunk-samples", type=int, default=DEFAULT_CHUNK_SAMPLES)
     p.add_argument("--dt", type=float, default=None, help="nominal sample period [s]")
     p.add_argument("--time-column", default="t_s")
@@ -45,6 +48,28 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--acc-unit", choices=["m/s^2", "g"], default="m/s^2")
     p.set_defaults(func=cmd_estimate)
     return p
+
+
+def _settings(path: str | None, overrides: list[str]) -> Any:
+    """The estimator settings from ``--config`` with ``--set`` applied (validated like YAML)."""
+    from pydantic import ValidationError
+
+    from dancempc import config as cfg
+    from dancempc.cli import parse_overrides
+    from dancempc.errors import ConfigError
+    from dancempc.estimate import load_estimator_config
+
+    settings = load_estimator_config(path)
+    updates = parse_overrides(overrides)
+    if not updates:
+        return settings
+    data = settings.model_dump(mode="python")
+    for key, value in updates.items():
+        cfg.set_path(data, key.removeprefix("estimator."), value)
+    try:
+        return type(settings).model_validate(data)
+    except ValidationError as error:
+        raise ConfigError(cfg._problems(error), "--set") from None
 
 
 def cmd_estimate(args: argparse.Namespace) -> int:
@@ -72,11 +97,13 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         acc_unit=args.acc_unit,
     )
     try:
+        settings = _settings(args.config, args.overrides)
         result = run_estimate(
             args.log,
             args.estimator,
-            args.config,
+            None,
             args.out,
+            config=settings,
             columns=columns,
             figure=not args.no_figure,
             chunk_samples=args.chunk_samples,

@@ -152,3 +152,47 @@ def test_outputs_follow_the_umask(tmp_path):
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "out").stat().st_mode) == 0o750
     assert stat.S_IMODE((tmp_path / "out" / "metrics.json").stat().st_mode) == 0o640
+
+
+def _imu_csv(path):
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    t = np.arange(400) * 0.005
+    table = np.column_stack(
+        [
+            t,
+            0.01 * rng.standard_normal((400, 3)),
+            [0.0, 0.0, 9.81] + 0.05 * rng.standard_normal((400, 3)),
+        ]
+    )
+    np.savetxt(path, table, delimiter=",", header="t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z",
+               comments="", fmt="%.9g")  # fmt: skip
+    return path
+
+
+def test_estimate_set_and_default_output_under_runs(tmp_path, monkeypatch, capsys):
+    """estimate --set changes the estimator settings (validated); without --out, output goes
+    under runs/ (not the working directory itself)."""
+    log = _imu_csv(tmp_path / "imu.csv")
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    argv = ["estimate", str(log), "--no-figure", "--set", "estimator.deadband.roll_rad=0.2 deg"]
+    assert main(argv) == 0
+    assert [p.name for p in work.iterdir()] == ["runs"]
+    (out,) = (work / "runs").iterdir()
+    assert out.name.startswith("estimate-imu-") and out.name.endswith(".angles.csv")
+    assert main(["estimate", str(log), "--no-figure", "--set", "deadband.rol_rad=1"]) == 2
+    assert "deadband.rol_rad" in capsys.readouterr().err
+
+
+def test_set_reaches_subcommands_of_other_modules():
+    """Commands registered by other modules that load an experiment get --set too."""
+    from dancempc.cli import SET_COMMANDS, build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, type(parser._subparsers._actions[-1])))
+    for name in SET_COMMANDS:
+        if name in sub.choices:
+            assert any("--set" in a.option_strings for a in sub.choices[name]._actions), name
