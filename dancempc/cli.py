@@ -64,7 +64,10 @@ def _progress_bar(desc: str) -> tuple[Callable[[int, int], None], Callable[[], N
         if _QUIET:
             return
         if "bar" not in bar:
-            bar["bar"] = tqdm(total=total, desc=desc, unit="tick", leave=False, file=sys.stderr)
+            bar["bar"] = tqdm(
+                total=total, desc=desc, unit="tick", leave=False, file=sys.stderr,
+                disable=None,  # no bar when stderr is not a terminal (logs, make demo > file)
+            )  # fmt: skip
         bar["bar"].update(done - bar["bar"].n)
 
     def close() -> None:
