@@ -64,3 +64,16 @@ def cached_run(name: str, items: tuple[tuple[str, Any], ...] = ()) -> Any:
 @pytest.fixture
 def repo() -> Path:
     return REPO
+
+
+@pytest.fixture(autouse=True)
+def _solves_take_no_time(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every MPC built in a test times its solves on a fake clock on which a solve takes 0 s.
+
+    So no test depends on the machine's speed or load (``solver.time_budget_s`` is never hit by
+    accident); a test about late solves passes its own :class:`~dancempc.clock.StepClock` or a
+    deterministic fault (``corrector.fault``, ``force_failure``).
+    """
+    from dancempc import clock
+
+    monkeypatch.setattr(clock, "default_clock", lambda: clock.StepClock(0.0))

@@ -8,7 +8,10 @@ from functools import cache
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from dancempc.clock import StepClock
 from dancempc.config import DriveConfig, MpcConfig, OsqpSettings, SolverConfig
 from dancempc.correctors.backends import make_backend
 from dancempc.correctors.base import CorrectorInput
@@ -459,13 +462,82 @@ def test_torso_weight_reduces_self_excited_tilt():
     assert peaks[1] < 0.8 * peaks[0]
 
 
-def test_late_solve_is_a_fallback():
-    """A solve slower than the time budget is not used: the fallback runs instead."""
-    solver = SolverConfig(backend="daqp", time_budget_s=1e-9)
-    c = MpcCorrector(MpcConfig(), solver, Line(0.3), DRIVE, DT)
+@pytest.mark.parametrize(("step_s", "late"), [(0.016, True), (0.014, False)])
+def test_late_solve_is_a_fallback(step_s, late):
+    """A solve slower than the time budget (15 ms, read on a fake clock: each solve "takes"
+    ``step_s``) is not used and the fallback runs; one within the budget is used."""
+    solver = SolverConfig(backend="daqp", time_budget_s=0.015)
+    clock = StepClock(step_s)
+    c = MpcCorrector(MpcConfig(), solver, Line(0.3), DRIVE, DT, clock=clock)
     _poses, cmds, outs = closed_loop(c, 10)
-    assert all(o.status == "solved" and o.fallback == "brake" for o in outs)
-    assert np.all(cmds == 0.0)  # braking from rest stays at rest
+    assert all(o.status == "solved" and o.solve_time_s == pytest.approx(step_s) for o in outs)
+    if late:
+        assert all(o.fallback == "brake" for o in outs)
+        assert np.all(cmds == 0.0)  # braking from rest stays at rest
+    else:
+        assert all(o.fallback == "" for o in outs) and np.any(cmds[:, 0] > 0.0)
+    assert clock.readings >= 20  # two readings per timed solve
+
+
+class Moved:
+    """``inner`` reference moved by the rigid motion: turn by ``phi`` then translate by ``d``."""
+
+    duration_s = 60.0
+
+    def __init__(self, inner, d, phi: float) -> None:
+        self.inner, self.d, self.phi = inner, np.asarray(d, float), phi
+        c, s = math.cos(phi), math.sin(phi)
+        self.rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def pose(self, t):
+        p = np.asarray(self.inner.pose(t)) @ self.rot.T
+        return p + np.array([*self.d, self.phi])
+
+    def velocity(self, t):
+        return np.asarray(self.inner.velocity(t)) @ self.rot.T
+
+
+def _pushed_loop(c: MpcCorrector, reference, ticks: int = 90):
+    """Closed loop on a lagged kinematic base under a body-frame push on x, y and twist."""
+    pose, vel = np.asarray(reference.pose(0.0), float).copy(), np.zeros(3)
+    c.reset(pose)
+    gain = -math.expm1(-DT / 0.03)
+    cmds, refs = [], []
+    for k in range(ticks):
+        t = k * DT
+        on = 0.4 <= t < 1.2
+        q_body = np.array([0.25, -0.3, 0.5]) if on else np.zeros(3)
+        c_, s_ = math.cos(pose[2]), math.sin(pose[2])
+        q_world = np.array(
+            [c_ * q_body[0] - s_ * q_body[1], s_ * q_body[0] + c_ * q_body[1], q_body[2]]
+        )
+        active = np.array([on, on and t >= 0.6, on])
+        out = c.step(CorrectorInput(t, pose.copy(), vel.copy(), q_world, active))
+        cmds.append(out.cmd.copy())
+        refs.append(out.pose_ref.copy())
+        vel = vel + gain * (out.cmd - vel)
+        pose = pose + DT * vel
+    return np.array(cmds), np.array(refs)
+
+
+@settings(max_examples=6, deadline=None, derandomize=True)
+@given(
+    phi=st.floats(-math.pi, math.pi),
+    dx=st.floats(-10.0, 10.0),
+    dy=st.floats(-10.0, 10.0),
+    backend=st.sampled_from(["osqp", "daqp"]),
+)
+def test_mpc_commands_turn_with_the_world(phi, dx, dy, backend):
+    """Issue 11: the accepted offset and its prediction use the body-axis flags in the body
+    frame, so moving the world by a rigid motion moves every command and corrected reference
+    with it (to 1e-7 m/s, m: rounding through the QP, far below the 0.04 m the frame bug made)."""
+    base = Circle(0.5, 0.8)
+    cmd0, ref0 = _pushed_loop(corrector(backend, base), base)
+    moved = Moved(base, (dx, dy), phi)
+    cmd1, ref1 = _pushed_loop(corrector(backend, moved), moved)
+    np.testing.assert_allclose(cmd1, cmd0 @ moved.rot.T, atol=1e-7)
+    np.testing.assert_allclose(ref1[:, :2], ref0[:, :2] @ moved.rot[:2, :2].T + (dx, dy), atol=1e-7)
+    np.testing.assert_allclose(ref1[:, 2], ref0[:, 2] + phi, atol=1e-7)
 
 
 def test_reduced_speed_limit_holds():

@@ -31,7 +31,9 @@ A tick whose solve is not ``solved`` (or ``solved_inaccurate`` with a finite res
 the stage-0 feasibility check), or is over ``solver.time_budget_s``, uses the previous plan
 shifted by the ticks since it was made, for at most ``max_fallback_ticks`` ticks; after that the
 commanded wheel speeds are scaled down at the maximum deceleration to a stop. A command is never
-non-finite. ``fallback_counts`` counts the ticks of each kind.
+non-finite. ``fallback_counts`` counts the ticks of each kind. The solve time is read on the
+corrector's ``clock`` (default :func:`dancempc.clock.default_clock`, the wall clock); tests pass
+a :class:`~dancempc.clock.StepClock` so "late" never depends on the machine's load.
 
 ``reset`` solves the problem of music time 0 once, untimed, so the first tick starts warm.
 
@@ -56,6 +58,7 @@ from typing import Any
 
 import numpy as np
 
+from dancempc import clock as clocks
 from dancempc.config import MpcConfig, SolverConfig
 from dancempc.correctors.backends import QpSolution, make_backend
 from dancempc.correctors.base import CorrectorInput, CorrectorOutput
@@ -251,6 +254,9 @@ class MpcCorrector:
         their rates), input the base's body-frame acceleration, e.g. from
         ``PinocchioPlant.linearize()``. Used when ``config.torso_model`` is true: the QP then
         penalises ``w_tilt`` times the tilt its own accelerations excite.
+    clock
+        Times each solve against ``solver.time_budget_s`` [s]; default
+        :func:`dancempc.clock.default_clock` (the wall clock).
     """
 
     def __init__(
@@ -262,6 +268,7 @@ class MpcCorrector:
         dt_s: float,
         fault_injector: FaultInjector | None = None,
         torso: tuple[np.ndarray, np.ndarray] | None = None,
+        clock: clocks.Clock | None = None,
     ) -> None:
         if not dt_s > 0.0 or not math.isfinite(dt_s):
             raise ValueError(f"dt_s must be a positive finite period [s], got {dt_s!r}")
@@ -283,6 +290,7 @@ class MpcCorrector:
         )
         self.backend = make_backend(self.qp, solver)
         self.fault_injector = fault_injector
+        self.clock = clock if clock is not None else clocks.default_clock()
         if self._torso_d is None and (config.torso_model or config.w_tilt > 0.0):
             warnings.warn(
                 "corrector.mpc.torso_model needs the torso linearisation (MpcCorrector(torso=...))"
@@ -359,38 +367,48 @@ class MpcCorrector:
         return cfg.reduced_speed_mps if self.reduced_speed else cfg.speed_limit_mps
 
     # ----------------------------------------------------------------------- human offset
-    def _update_offset(self, kappa: np.ndarray, q_human: np.ndarray, v_des: np.ndarray) -> None:
+    def _update_offset(
+        self, kappa: np.ndarray, q_human: np.ndarray, v_des: np.ndarray, rot: np.ndarray
+    ) -> None:
+        """Advance the accepted offset (world frame) by one tick.
+
+        ``kappa`` flags body axes (x, y, twist), so the increment ``kappa (q_human - v_des)`` and
+        the decay of the released axes are taken in the body frame at the current heading
+        (``rot``: world to body) and the result is rotated back once.
+        """
         active = kappa > 0.0
-        if active.any():
-            grown = self.offset + self.dt_s * kappa * (q_human - v_des)
-        else:
-            grown = self.offset
-        if self.config.recovery_time_constant_s > 0.0:
-            self.offset = np.where(active, grown, self.offset * self._offset_decay)
-        else:
-            self.offset = np.where(active, grown, self.offset)
+        if not active.any():  # every axis released: a uniform decay, the same in any frame
+            self.offset = self.offset * self._offset_decay
+            return
+        offset_b = rot @ self.offset
+        grown = offset_b + self.dt_s * kappa * (rot @ (q_human - v_des))
+        self.offset = rot.T @ np.where(active, grown, offset_b * self._offset_decay)
 
     def _predict_offsets(
-        self, kappa: np.ndarray, q_human: np.ndarray, v_prev: np.ndarray
+        self, kappa: np.ndarray, q_human: np.ndarray, v_prev: np.ndarray, rot: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray | float]:
         """(N, 3) offsets at stages 1..N and the recovery velocity they add on released axes.
 
-        ``v_prev`` is the desired velocity of stages 0..N-1.
+        ``v_prev`` is the desired velocity of stages 0..N-1 (world frame). The result is in the
+        heading frame (the body frame of this tick, ``rot``: world to body), the frame of the
+        flags ``kappa`` and of the QP: the flags and the human velocity are held over the horizon.
         """
         dt, tau = self.dt_s, self.config.recovery_time_constant_s
         active = kappa > 0.0
         n_active = int(np.count_nonzero(active))
+        offset_h = rot @ self.offset
         integrated = decayed = None
         rate: np.ndarray | float = 0.0
         if n_active:
-            integrated = self.offset + np.cumsum(dt * kappa * (q_human - v_prev), axis=0)
+            step_h = (q_human - v_prev) @ rot.T
+            integrated = offset_h + np.cumsum(dt * kappa * step_h, axis=0)
             if n_active == active.size:
                 return integrated, 0.0
         if self._decay is not None:
-            decayed = self.offset * self._decay
+            decayed = offset_h * self._decay
             rate = -decayed / tau
         else:
-            decayed = np.broadcast_to(self.offset, v_prev.shape)
+            decayed = np.broadcast_to(offset_h, v_prev.shape)
         if integrated is None:
             return decayed, rate
         return np.where(active, integrated, decayed), np.where(active, 0.0, rate)
@@ -416,14 +434,14 @@ class MpcCorrector:
             active = np.zeros(3, dtype=bool)
         kappa = np.where(active, cfg.k1, 0.0)
         ref_pose, ref_vel = self._reference(t)
-        self._update_offset(kappa, q_human, ref_vel[0])
-        pose_ref_now = ref_pose[0] + self.offset
         measured_ok = bool(np.isfinite(pose).all()) and (
             cfg.velocity_state == "command"
             or bool(np.isfinite(np.asarray(inp.velocity, dtype=float)).all())
         )
         theta0 = float(pose[2]) if measured_ok else self._theta_prev
         rot = rotation_world_to_body(theta0)
+        self._update_offset(kappa, q_human, ref_vel[0], rot)
+        pose_ref_now = ref_pose[0] + self.offset
         if measured_ok:
             sol, prm = self._solve(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
         else:
@@ -517,14 +535,13 @@ class MpcCorrector:
     ) -> QpParams:
         """The QP parameters of this tick, heading frame (reference at the tick and stages)."""
         cfg, N = self.config, self.config.horizon
-        offsets, recovery_rate = self._predict_offsets(kappa, q_human, ref_vel[:-1])
-        pose_ref = ref_pose[1:] + offsets
-        v_des = ref_vel[1:] + recovery_rate
+        offsets_h, recovery_h = self._predict_offsets(kappa, q_human, ref_vel[:-1], rot)
+        ref_pose, ref_vel = ref_pose[1:], ref_vel[1:]
         theta0 = float(pose[2])
         r2 = rot[:2, :2]
         pose_ref_h = np.empty((N, 3))
-        pose_ref_h[:, :2] = (pose_ref[:, :2] - pose[:2]) @ r2.T
-        dth = pose_ref[:, 2] - theta0
+        pose_ref_h[:, :2] = (ref_pose[:, :2] - pose[:2]) @ r2.T + offsets_h[:, :2]
+        dth = ref_pose[:, 2] + offsets_h[:, 2] - theta0
         dth -= 2.0 * math.pi * round(dth[0] / (2.0 * math.pi))
         pose_ref_h[:, 2] = dth
         v0 = self.cmd_prev if cfg.velocity_state == "command" else np.asarray(inp.velocity, float)
@@ -543,7 +560,7 @@ class MpcCorrector:
         return QpParams(
             x0=x0,
             pose_ref=pose_ref_h,
-            v_des=v_des @ rot.T,
+            v_des=ref_vel @ rot.T + recovery_h,
             v_human=v_human,
             kappa=kappa,
             theta_lin=theta_lin,
@@ -569,8 +586,10 @@ class MpcCorrector:
     ) -> tuple[QpSolution, QpParams]:
         prm = self._params(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
         self.last_params = prm
+        packed = self.qp.pack(prm)
+        start = self.clock()
         try:
-            sol = self.backend.solve(self.qp.pack(prm))
+            sol = self.backend.solve(packed)
         except Exception as error:  # a backend crash is a failed tick, not a crashed robot
             logger.warning("MPC backend %s raised %r", self.backend.name, error)
             n = self.qp.N
@@ -583,6 +602,7 @@ class MpcCorrector:
                 0.0,
                 raw_status=repr(error),
             )
+        sol.solve_time_s = self.clock() - start  # the corrector's clock judges the budget
         return sol, prm
 
     def _acceptable(self, sol: QpSolution, prm: QpParams) -> bool:

@@ -1,0 +1,52 @@
+"""Clocks: what measures a solve against ``solver.time_budget_s``.
+
+A clock is any ``() -> float`` of seconds that only grows (default :func:`time.perf_counter`).
+The MPC corrector takes one (``MpcCorrector(clock=...)``), so tests decide what "late" means
+instead of the machine's load: :class:`StepClock` advances by a fixed amount per reading, so a
+solve "takes" exactly one step whatever the CPU is doing.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+__all__ = ["Clock", "StepClock", "default_clock", "wall_clock"]
+
+Clock = Callable[[], float]
+"""A monotonic clock [s]."""
+
+wall_clock: Clock = time.perf_counter
+"""The real clock (monotonic, high resolution)."""
+
+
+class StepClock:
+    """A fake clock that advances by ``step_s`` each time it is read.
+
+    Two readings around a solve are ``step_s`` apart, so every solve takes ``step_s`` [s]:
+    ``StepClock(0.0)`` makes every solve instant, ``StepClock(budget + 1e-3)`` every solve late.
+    """
+
+    def __init__(self, step_s: float = 0.0, start_s: float = 0.0) -> None:
+        if not (step_s >= 0.0 and math.isfinite(step_s)):
+            raise ValueError(f"step_s must be a finite time >= 0 [s], got {step_s!r}")
+        self.step_s = float(step_s)
+        self._now = float(start_s)
+        self.readings = 0
+
+    def __call__(self) -> float:
+        """The current time [s]; then advance by ``step_s``."""
+        now = self._now
+        self._now += self.step_s
+        self.readings += 1
+        return now
+
+
+def default_clock() -> Clock:
+    """The clock a corrector uses when it is given none: :data:`wall_clock`.
+
+    One seam for the test suite (``tests/conftest.py`` replaces it by a :class:`StepClock`, so no
+    test depends on the machine's speed or load).
+    """
+    return wall_clock
