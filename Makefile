@@ -28,11 +28,9 @@ lint: $(STAMP)
 	$(BIN)/ruff check dancempc tests benchmarks
 	$(BIN)/ruff format --check dancempc tests benchmarks
 
-bench: $(STAMP)
-	$(BIN)/python benchmarks/mpc_step.py
-	$(BIN)/python benchmarks/plant_throughput.py
+bench: $(STAMP)  # runs every benchmark, regenerates docs/benchmarks.md and the README's block
+	$(BIN)/python benchmarks/report.py
 	$(BIN)/python benchmarks/estimate_broad.py
-	$(BIN)/python benchmarks/compare_ccl.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -1,7 +1,7 @@
 """Wall time of a whole `dancempc compare experiments/ccl_push.yaml` (both modes, all figures).
 
 Runs the real command in a subprocess ``--repeat`` times and prints the median and the spread.
-Target (issue 5): under 10 s on a 2-core machine.
+Target (issue 13): ccl_push <= 1.5 s, long_routine <= 3 s, on this 2-core machine.
 
     .venv/bin/python benchmarks/compare_ccl.py [--repeat 3] [--experiment experiments/ccl_push.yaml]
 """
@@ -25,6 +25,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--experiment", default=str(REPO / "experiments" / "ccl_push.yaml"))
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--json-out", default=None, help="also write the result to this file")
     args = parser.parse_args()
     times = []
     for _ in range(args.repeat):
@@ -42,6 +43,8 @@ def main() -> None:
         "max_s": max(times),
         "runs": len(times),
     }
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(result, indent=2))
     if args.json:
         print(json.dumps(result))
     else:

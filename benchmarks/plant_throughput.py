@@ -11,6 +11,7 @@ dance-like curve, heading turning) and a 30 N push from behind for 2 s, IMU at 2
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import statistics
 import time
@@ -69,7 +70,9 @@ def main() -> None:
                         default="pinocchio")  # fmt: skip
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--seconds", type=float, default=6.0, help="simulated time per run [s]")
+    parser.add_argument("--json-out", default=None, help="also write the results to this file")
     args = parser.parse_args()
+    results: dict[str, dict[str, float]] = {}
     cases = {
         "pinocchio": [("pinocchio", "semi_implicit")],
         "rk4": [("pinocchio", "rk4")],
@@ -86,6 +89,12 @@ def main() -> None:
             walls.append(wall)
         label = kind if kind == "linear" else f"{kind} ({integrator})"
         median = statistics.median(rates)
+        results[label] = {
+            "steps_per_s": median,
+            "steps_per_cpu_s": statistics.median(cpu_rates),
+            "wall_s": statistics.median(walls),
+            "runs": args.runs,
+        }
         verdict = ""
         if kind != "linear":
             verdict = f"  [target >= {TARGET_STEPS_PER_S:,}: "
@@ -96,6 +105,9 @@ def main() -> None:
             f"{statistics.median(cpu_rates):,.0f} per CPU second; "
             f"{args.seconds:g} s at 1 kHz in {statistics.median(walls):.3f} s{verdict}"
         )
+    if args.json_out:
+        with open(args.json_out, "w") as handle:
+            json.dump(results, handle, indent=2)
 
 
 if __name__ == "__main__":

@@ -394,8 +394,16 @@ SUBCOMMAND_MODULES = (
 """Modules that register their own subcommand with ``add_parser(subparsers)``."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every subcommand."""
+CORE_COMMANDS = ("run", "compare", "plot")
+"""Subcommands defined here: with one of them, the other modules are not imported at all."""
+
+
+def build_parser(with_modules: bool = True) -> argparse.ArgumentParser:
+    """The argument parser with every subcommand.
+
+    Without ``with_modules`` only this module's (run, compare, plot): importing the tuner's and
+    the estimator's front ends (Optuna-side and estimator modules) is wasted start-up for them.
+    """
     parser = argparse.ArgumentParser(
         prog="dancempc", description="Trajectory correction for a dance-partner robot."
     )
@@ -438,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     import importlib
 
-    for name in SUBCOMMAND_MODULES:
+    for name in SUBCOMMAND_MODULES if with_modules else ():
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as error:
@@ -480,8 +488,10 @@ def verbosity(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dancempc`` command."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    words = list(sys.argv[1:] if argv is None else argv)
+    command = next((w for w in words if not w.startswith("-")), None)
+    parser = build_parser(with_modules=command not in CORE_COMMANDS)
+    args = parser.parse_args(words)
     os.environ.setdefault("MPLBACKEND", "Agg")  # the command line draws to files only
     level = verbosity(args)
     logging.basicConfig(

@@ -1,0 +1,137 @@
+"""Time the whole controller tick: one tick's IMU samples through the estimator, then intent, MPC
+and safety (``Controller.observe`` for each sample + ``Controller.tick``), as on a robot.
+
+The experiment (default ``experiments/ccl_push.yaml``, MPC mode) runs in closed loop on its
+plant; only the controller's part of each tick is on the clock (``plant.step`` is not). The
+MPC's own ``step()`` is timed inside the same ticks, so the table says where the time goes.
+``solver.time_budget_s`` is raised to 1 s so that a preempted solve (a loaded machine) does not
+change the closed loop.
+
+    .venv/bin/python benchmarks/controller_tick.py                       # daqp, N = 25
+    .venv/bin/python benchmarks/controller_tick.py --backend osqp --json-out FILE
+    .venv/bin/python benchmarks/controller_tick.py --json                # only the JSON
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from dancempc import config as cfg
+from dancempc.human import make_human
+from dancempc.reference import build_reference
+from dancempc.simulate import make_plant
+
+_ZERO = np.zeros(3)
+
+
+class _Timed:
+    """Wraps a corrector; keeps the wall time of each ``step`` [s]."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.times: list[float] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def step(self, inp: Any) -> Any:
+        t0 = time.perf_counter()
+        out = self.inner.step(inp)
+        self.times.append(time.perf_counter() - t0)
+        return out
+
+
+def measure(experiment: str, backend: str, horizon: int) -> dict[str, Any]:
+    """One closed-loop run; per-tick controller times [us] and the MPC step's share."""
+    from dancempc.controller import Controller  # issue 12: the tick as one object
+
+    base = cfg.load(experiment)
+    config = base.with_updates(
+        {
+            "corrector.mode": "mpc",
+            "solver.backend": backend,
+            "solver.time_budget_s": 1.0,
+            "corrector.mpc.horizon": horizon,
+        }
+    )
+    dt = config.dt_s
+    plant = make_plant(config, np.random.default_rng(config.seed))
+    reference = build_reference(config.reference)
+    human = make_human(config.human, reference)
+    ctl = Controller(config, plant)
+    timed = _Timed(ctl.corrector)
+    ctl.corrector = timed  # type: ignore[assignment]
+    plant.reset(reference.start_pose)
+    for _ in range(100_000):
+        if ctl.calibrate(plant.step(_ZERO, _ZERO, dt)):
+            break
+    n_ticks = int(round(reference.duration_s / dt))
+    tick_s, observe_s = [], []
+    samples: list[Any] = []
+    for k in range(n_ticks):
+        t = k * dt
+        state = plant.state
+        t0 = time.perf_counter()
+        for sample in samples:
+            ctl.observe(sample)
+        t1 = time.perf_counter()
+        command = ctl.tick(t, state)
+        t2 = time.perf_counter()
+        tick_s.append(t2 - t0)
+        observe_s.append(t1 - t0)
+        samples = plant.step(command.velocity_world, human.force_body(t, state), dt)
+    tick = np.asarray(tick_s) * 1e6
+    step = np.asarray(timed.times) * 1e6
+    return {
+        "median_us": float(np.median(tick)),
+        "p99_us": float(np.percentile(tick, 99)),
+        "max_us": float(np.max(tick)),
+        "observe_median_us": float(np.median(np.asarray(observe_s) * 1e6)),
+        "mpc_step_median_us": float(np.median(step)),
+        "mpc_step_p99_us": float(np.percentile(step, 99)),
+        "ticks": n_ticks,
+        "backend": backend,
+        "horizon": horizon,
+        "experiment": config.name,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--experiment", default="experiments/ccl_push.yaml")
+    parser.add_argument("--backend", default="daqp", choices=["daqp", "osqp"])
+    parser.add_argument("--horizon", type=int, default=25)
+    parser.add_argument("--repeats", type=int, default=3, help="runs; the median run is kept")
+    parser.add_argument("--json", action="store_true", help="print JSON only")
+    parser.add_argument("--json-out", default=None, help="also write the JSON to this file")
+    args = parser.parse_args()
+    runs = [measure(args.experiment, args.backend, args.horizon) for _ in range(args.repeats)]
+    runs.sort(key=lambda r: r["median_us"])
+    result = dict(runs[len(runs) // 2])
+    result["run_medians_us"] = [r["median_us"] for r in runs]
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(
+            f"controller tick ({result['experiment']}, {args.backend}, N = {args.horizon}):"
+            f" median {result['median_us']:.1f} us, p99 {result['p99_us']:.1f} us"
+            f" (max {result['max_us']:.0f} us) over {result['ticks']} ticks;"
+            f" of which IMU samples {result['observe_median_us']:.1f} us,"
+            f" MPC step {result['mpc_step_median_us']:.1f} us (medians);"
+            f" run medians {', '.join(f'{m:.1f}' for m in result['run_medians_us'])} us"
+        )
+    if args.json_out:
+        tmp = f"{args.json_out}.tmp"
+        with open(tmp, "w") as handle:
+            json.dump(result, handle, indent=2)
+        os.replace(tmp, args.json_out)
+
+
+if __name__ == "__main__":
+    main()
