@@ -394,14 +394,14 @@ SUBCOMMAND_MODULES = (
 """Modules that register their own subcommand with ``add_parser(subparsers)``."""
 
 
-CORE_COMMANDS = ("run", "compare", "plot")
+CORE_COMMANDS = ("run", "compare")
 """Subcommands defined here: with one of them, the other modules are not imported at all."""
 
 
 def build_parser(with_modules: bool = True) -> argparse.ArgumentParser:
     """The argument parser with every subcommand.
 
-    Without ``with_modules`` only this module's (run, compare, plot): importing the tuner's and
+    Without ``with_modules`` only this module's (run, compare): importing the tuner's and
     the estimator's front ends (Optuna-side and estimator modules) is wasted start-up for them.
     """
     parser = argparse.ArgumentParser(
