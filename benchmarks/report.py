@@ -136,6 +136,18 @@ def summary(work: Path) -> str:
     long_ = _read(work, "compare_long_routine")
     plants = _read(work, "plant_throughput") or {}
     lines = []
+    log_path = work / "log.json"
+    if log_path.exists():
+        one_min = [
+            float(info[k].split(" / ")[0])
+            for info in json.loads(log_path.read_text())["runs"].values()
+            for k in ("load_before", "load_after")
+        ]
+        lines.append(
+            f"- load average (1 min) {min(one_min):.1f} to {max(one_min):.1f} on"
+            f" {os.cpu_count()} cores while measuring: wall-clock figures are time-shared"
+            " (CPU-second figures much less so)"
+        )
     for backend in ("daqp", "osqp"):
         r25, r100 = mpc.get(backend, {}).get("25"), mpc.get(backend, {}).get("100")
         if r25:
@@ -165,10 +177,16 @@ def summary(work: Path) -> str:
     pin = plants.get("pinocchio (semi_implicit)")
     lin = plants.get("linear")
     if pin:
-        line = f"- Pinocchio plant: {pin['steps_per_s']:,.0f} steps/s"
+        line = (
+            f"- Pinocchio plant: {pin['steps_per_s']:,.0f} steps/s wall,"
+            f" {pin['steps_per_cpu_s']:,.0f} per CPU second"
+        )
         if lin:
-            ratio = lin["steps_per_s"] / pin["steps_per_s"]
-            line += f"; linear plant {lin['steps_per_s']:,.0f} steps/s ({ratio:.2f}x)"
+            ratio = lin["steps_per_cpu_s"] / pin["steps_per_cpu_s"]
+            line += (
+                f"; linear plant {lin['steps_per_cpu_s']:,.0f} per CPU second"
+                f" ({ratio:.2f}x Pinocchio's)"
+            )
         lines.append(line)
     return "\n".join(lines)
 
@@ -222,6 +240,8 @@ def render(work: Path) -> str:
                     f" | {r['du_max']:.1e} | {r['ratio']:.0f} |"
                 )
     parts += ["", "## Controller tick", ""]
+    if not any(_read(work, f"controller_tick_{b}") for b in ("daqp", "osqp")):
+        parts.append("Not measured in this run (see the commands table).")
     for backend in ("daqp", "osqp"):
         r = _read(work, f"controller_tick_{backend}")
         if r:
