@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dancempc.metrics import METRIC_NAMES, METRICS
+from dancempc.modes import MODES
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -185,7 +186,7 @@ class CampaignResult:
 def run_campaign(
     config: ExperimentConfig,
     seeds: Sequence[int],
-    modes: Sequence[str] = ("paper", "mpc"),
+    modes: Sequence[str] = MODES,
     workers: int = 1,
     scheduler: str | None = None,
     progress: Progress | None = None,

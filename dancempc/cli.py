@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from dancempc.errors import DanceMpcError
+from dancempc.modes import MODES
 
 __all__ = ["main"]
 
@@ -264,14 +265,24 @@ def cmd_campaign(args: argparse.Namespace, seeds: list[int]) -> int:
     out = Path(args.out) if args.out else rundir.default_run_dir(base.name, "campaign")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"output directory {out} exists and is not empty")
-    bar = tqdm(total=2 * len(seeds), desc=f"{base.name} seeds x modes", unit="run", file=sys.stderr)
+    bar = tqdm(
+        total=len(args.modes) * len(seeds),
+        desc=f"{base.name} seeds x modes",
+        unit="run",
+        file=sys.stderr,
+    )
 
     def progress(done: int, total: int) -> None:
         bar.update(done - bar.n)
 
     try:
         result = campaign.run_campaign(
-            base, seeds, workers=args.workers or 1, scheduler=args.scheduler, progress=progress
+            base,
+            seeds,
+            modes=args.modes,
+            workers=args.workers or 1,
+            scheduler=args.scheduler,
+            progress=progress,
         )
     finally:
         bar.close()
@@ -308,6 +319,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     """
     from dancempc import metrics, plots, rundir, simulate
 
+    if len(args.modes) < 2 or len(set(args.modes)) != len(args.modes):
+        raise _BadArgumentsError(f"--modes needs two or more distinct modes of {list(MODES)}")
     seeds = _seed_list(args)
     if seeds is not None:
         return cmd_campaign(args, seeds)
@@ -316,7 +329,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     results = {}
     values = {}
     with rundir.atomic_directory(out) as tmp:
-        for mode in ("paper", "mpc"):
+        for mode in args.modes:
             experiment = base.with_updates({"corrector.mode": mode})
             update, close = _progress_bar(f"{base.name} [{mode}]")
             try:
@@ -333,7 +346,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         figures = plots.save_figures(plots.comparison_figures(results), comparison)
         (comparison / "table.txt").write_text(_table_text(values))
     _print_table(values)
-    print(f"\nrun directories: {out / 'paper'}  {out / 'mpc'}")
+    print(f"\nrun directories: {'  '.join(str(out / mode) for mode in args.modes)}")
     print(f"figures: {', '.join(str(out / 'comparison' / f.name) for f in figures)}")
     return EXIT_OK
 
@@ -415,7 +428,7 @@ def build_parser(with_modules: bool = True) -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run one experiment")
     p.add_argument("experiment", help="experiment YAML")
-    p.add_argument("--mode", choices=["paper", "mpc"], default=None, help="override the mode")
+    p.add_argument("--mode", choices=list(MODES), default=None, help="override the mode")
     p.add_argument("--out", default=None, help="run directory (default runs/<name>-<mode>-<ts>)")
     p.add_argument("--seed", type=int, default=None, help="override the seed")
     add_set_option(p)
@@ -425,6 +438,13 @@ def build_parser(with_modules: bool = True) -> argparse.ArgumentParser:
     p.add_argument("experiment", help="experiment YAML")
     p.add_argument("--out", default=None, help="output directory")
     p.add_argument("--seed", type=int, default=None, help="override the seed")
+    p.add_argument(
+        "--modes",
+        nargs="+",
+        choices=list(MODES),
+        default=list(MODES),
+        help="modes to compare, baseline first (default: all; differences are last - first)",
+    )
     p.add_argument(
         "--seeds", type=int, default=None, metavar="N", help="a campaign on seeds 0..N-1"
     )

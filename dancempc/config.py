@@ -28,6 +28,7 @@ from pydantic import (
 
 from dancempc import units, variability
 from dancempc.errors import ConfigError
+from dancempc.modes import CorrectorMode
 from dancempc.variability import Distribution
 
 __all__ = [
@@ -417,12 +418,36 @@ class AdmittanceConfig(_Model):
     damping_nms_per_rad: PosFloat = 20.0
 
 
+class FollowingConfig(_Model):
+    """Following a leading partner (dancempc.following; docs/following.md). Off by default."""
+
+    enabled: bool = Field(
+        False, description="passivity controller at the handle and the phase follower"
+    )
+    reserve_j: NonNegFloat = Field(
+        0.5, description="energy the robot may give the person over a run, E0 [J]"
+    )
+    admittance_force: Literal["eq12", "spring"] = Field(
+        "eq12",
+        description="force into the admittance: eq. (12)'s saturating map, or the torso's "
+        "spring law (linear, the physical force)",
+    )
+    phase_rate_max: Annotated[float, Field(ge=0.0, lt=1.0)] = Field(
+        0.3, description="largest |ds/dt - 1| of the reference's phase [-]; 0 = music time"
+    )
+    phase_lead_force_n: PosFloat = Field(
+        15.0, description="force along the path that asks for phase_rate_max [N]"
+    )
+    phase_lead_max_s: NonNegFloat = Field(1.0, description="bound of |phase - music time| [s]")
+
+
 class IntentConfig(_Model):
     """Force map, state judgement and admittance."""
 
     force_map: ForceMapConfig = ForceMapConfig()
     gate: GateConfig = GateConfig()
     admittance: AdmittanceConfig = AdmittanceConfig()
+    following: FollowingConfig = FollowingConfig()
 
 
 # -------------------------------------------------------------------------------- correctors
@@ -486,9 +511,13 @@ class MpcConfig(_Model):
 
 
 class CorrectorConfig(_Model):
-    """Which corrector runs, and each one's parameters."""
+    """Which corrector runs, and each one's parameters.
 
-    mode: Literal["paper", "mpc"] = "paper"
+    ``paper_feedback`` uses ``paper.k1`` for the blend and ``mpc`` for everything else (weights,
+    horizon, limits), with the offset of eq. (15): kept for ever, held over the horizon.
+    """
+
+    mode: CorrectorMode = "paper"
     paper: PaperConfig = PaperConfig()
     mpc: MpcConfig = MpcConfig()
 

@@ -43,6 +43,7 @@ __all__ = [
 
 _MODE_STYLE: dict[str, dict[str, Any]] = {
     "paper": {"color": "tab:red"},
+    "paper_feedback": {"color": "tab:orange"},
     "mpc": {"color": "tab:blue"},
 }
 SAFETY_COLOURS: dict[str, str] = {

@@ -32,6 +32,7 @@ from dancempc.correctors.paper import PaperCorrector
 from dancempc.errors import DanceMpcError
 from dancempc.estimate import make_estimator
 from dancempc.estimation import Calibration, deadband
+from dancempc.following import PassivityController, PhaseFollower
 from dancempc.human import make_human
 from dancempc.intent import Admittance, ForceMap, IntentGate
 from dancempc.reference import Reference, build_reference
@@ -152,6 +153,11 @@ def make_corrector(
 
     if not config.corrector.mpc.torso_model:
         torso = None
+    if config.corrector.mode == "paper_feedback":
+        mpc = config.corrector.mpc.model_copy(update={"k1": config.corrector.paper.k1})
+        return MpcCorrector(
+            mpc, config.solver, reference, drive, config.dt_s, torso=torso, offset_model="paper"
+        )
     return MpcCorrector(
         config.corrector.mpc, config.solver, reference, drive, config.dt_s, torso=torso
     )
@@ -262,6 +268,13 @@ def run(
     faults.install_sensor_faults(plant, config, plant_t0)  # imu.fault_* (issue 8)
     supervisor = SafetySupervisor(config.safety, drive, dt)
     spring_gain = _spring_gain(a_c, b_force)
+    follow = config.intent.following
+    passivity = PassivityController(follow.reserve_j) if follow.enabled else None
+    phase = (
+        PhaseFollower(follow.phase_rate_max, follow.phase_lead_force_n, follow.phase_lead_max_s)
+        if follow.enabled
+        else None
+    )
 
     data: dict[str, list[Any]] = {name: [] for name in COLUMNS}
     prev_wheel_cmd = np.zeros(drive.n_wheels)
@@ -278,14 +291,19 @@ def run(
         # The supervisor needs the physical force, which eq. (12) saturates by design (at
         # force_max_n, far below the ISO limits): the spring law of the linearised torso instead.
         force_spring = spring_gain @ relative
-        desired_speed = float(np.hypot(*reference.velocity(t)[:2]))
+        t_ref = phase.phase_s if phase is not None else t
+        desired_speed = float(np.hypot(*reference.velocity(t_ref)[:2]))
         accepted, active = gate.update(force_est, desired_speed, dt)
-        qh_body = admittance.step(accepted)
+        if follow.enabled and follow.admittance_force == "spring":
+            qh_body = admittance.step(np.where(active, force_spring, 0.0))
+        else:
+            qh_body = admittance.step(accepted)
         theta = float(state.pose[2])
-        qh_world = rotation_world_to_body(theta).T @ qh_body
+        to_world = rotation_world_to_body(theta).T
+        qh_world = to_world @ qh_body
         out = corrector.step(
             CorrectorInput(
-                t_s=t,
+                t_s=t_ref,
                 pose=state.pose,
                 velocity=state.velocity,
                 q_human=qh_world,
@@ -294,11 +312,21 @@ def run(
                 torso_rad=relative,
             )
         )
+        cmd_corrector = out.cmd
+        if passivity is not None:
+            cmd_corrector = passivity.step(to_world @ force_spring, out.cmd, dt).cmd_world
+        if phase is not None:
+            phase.step(
+                t, to_world @ accepted, reference.velocity(t_ref), dt, bool(active[:2].any())
+            )
         safety = supervisor.step(
-            t, theta, out.cmd, out.status, out.fallback, force_spring,
+            t, theta, cmd_corrector, out.status, out.fallback, force_spring,
             estimator.healthy, estimator.bias_radps, relative,
         )  # fmt: skip
         cmd = safety.cmd_world
+        applied = getattr(corrector, "applied", None)
+        if applied is not None and follow.enabled:
+            applied(cmd)
         jacobian = drive.jacobian_world(theta)
         wheel_cmd = jacobian @ cmd
         wheel_acc = (wheel_cmd - prev_wheel_cmd) / dt

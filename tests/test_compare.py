@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from dancempc import metrics
+from dancempc.modes import MODES
 from dancempc.cli import main
 from dancempc.robot import imu as imu_module
 from tests.conftest import EXPERIMENTS, cached_run, experiment
@@ -91,8 +92,8 @@ def test_compare_cli(tmp_path, capsys):
     out = tmp_path / "cmp"
     assert main(["compare", str(path), "--out", str(out), "--seed", "7"]) == 0
     comparison = json.loads((out / "comparison" / "comparison.json").read_text())
-    assert set(comparison) == {"paper", "mpc"}
-    for mode in ("paper", "mpc"):
+    assert set(comparison) == set(MODES)
+    for mode in MODES:
         assert (out / mode / "timeseries.csv").is_file()
         assert comparison[mode]["force_rms_n"] == pytest.approx(
             json.loads((out / mode / "metrics.json").read_text())["force_rms_n"]

@@ -269,9 +269,16 @@ class MpcCorrector:
         fault_injector: FaultInjector | None = None,
         torso: tuple[np.ndarray, np.ndarray] | None = None,
         clock: clocks.Clock | None = None,
+        offset_model: str = "mpc",
     ) -> None:
         if not dt_s > 0.0 or not math.isfinite(dt_s):
             raise ValueError(f"dt_s must be a positive finite period [s], got {dt_s!r}")
+        if offset_model not in ("mpc", "paper"):
+            raise ValueError(f"offset_model must be 'mpc' or 'paper', got {offset_model!r}")
+        if offset_model == "paper":
+            # Eq. (15): the offset is kept for ever and shifts the whole remaining path.
+            config = config.model_copy(update={"recovery_time_constant_s": 0.0})
+        self.offset_model = offset_model
         self.config = config
         self.solver_config = solver
         self.reference = reference
@@ -393,6 +400,9 @@ class MpcCorrector:
         heading frame (the body frame of this tick, ``rot``: world to body), the frame of the
         flags ``kappa`` and of the QP: the flags and the human velocity are held over the horizon.
         """
+        if self.offset_model == "paper":
+            # Eq. (15) has no preview: every later waypoint is shifted by today's offset.
+            return np.broadcast_to(self.offset, v_prev.shape).copy(), 0.0
         dt, tau = self.dt_s, self.config.recovery_time_constant_s
         active = kappa > 0.0
         n_active = int(np.count_nonzero(active))
@@ -522,6 +532,15 @@ class MpcCorrector:
         )
 
     # ----------------------------------------------------------------------------- pieces
+    def applied(self, cmd_world: np.ndarray) -> None:
+        """The command the base really got this tick (after the passivity controller and the
+        supervisor): the next prediction starts from it, not from this corrector's own.
+        """
+        cmd = np.asarray(cmd_world, dtype=float)
+        if np.all(np.isfinite(cmd)):
+            self.cmd_prev = cmd.copy()
+            self.wheel_prev = self._J @ rotation_world_to_body(self._theta_prev) @ cmd
+
     def _params(
         self,
         t: float,

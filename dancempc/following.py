@@ -1,0 +1,201 @@
+"""Following a leading partner: a passive interaction port and a phase that follows the partner.
+
+Two pieces, both between the intent chain and the base, both shared by every corrector:
+
+- :class:`PassivityController` -- the time-domain passivity observer/controller of Hannaford &
+  Ryu (IEEE T-RO 2002; Ryu, Kwon & Hannaford, IEEE T-RO 2004) at the handle. The observer sums
+  the energy the person has put into the robot through the handle, ``E = sum F . v dt`` (the
+  estimated handle force, world frame, and the commanded base velocity; the twist channel
+  likewise with torque and yaw rate). Whenever a command would take ``E`` below ``-E0`` (the
+  robot giving the person more than the reserve ``E0`` it may spend), the controller adds the
+  smallest velocity *along the force* that keeps ``E = -E0``: an extra admittance that yields to
+  the person exactly as much as the energy balance needs. So by construction the port never
+  gives more than ``E0`` whatever the corrector (paper or MPC), the music or the partner does:
+  stiff or soft, early or late. It needs no model of the partner.
+- :class:`PhaseFollower` -- a phase variable (a time scaling of the music-timed reference, as in
+  phase-based human-robot dance of Kosuge et al. and in Hirata's ballroom dance robots): the
+  reference is read at phase time ``s`` instead of music time ``t``, with
+  ``ds/dt = 1 + r``, ``r = r_max * clip(F_t / F_lead, -1, 1)`` where ``F_t`` is the accepted force
+  along the reference's direction of travel. A partner who pulls along the path (ahead of the
+  music) speeds the reference up, one who holds back slows it down; released, the phase returns to
+  the music at ``r_max`` (``|s - t|`` is bounded by ``lead_max_s``). The paper's push and pull
+  still produce the corrector's offset and its decay; the phase only moves the reference in time.
+
+Frames: world frame (REP-103) for forces and velocities; body frame nowhere here. Units: N, m/s,
+N m, rad/s, J, s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["PassivityController", "PassivityStep", "PhaseFollower"]
+
+
+@dataclass(frozen=True)
+class PassivityStep:
+    """One tick of the passivity controller."""
+
+    cmd_world: np.ndarray
+    """The command after the controller: (vx [m/s], vy [m/s], omega [rad/s]), world frame."""
+    energy_j: float
+    """The observed port energy after this tick [J] (>= -reserve by construction)."""
+    added_admittance: float
+    """The added velocity per unit force of this tick [m/(N s)] (0: the command was passive)."""
+
+
+class PassivityController:
+    """Time-domain passivity observer/controller at the handle (Hannaford & Ryu 2002).
+
+    Parameters
+    ----------
+    reserve_j
+        ``E0``: the energy [J] the robot may give the person over the whole run (>= 0).
+    torque_arm_m
+        Converts the twist channel: torque [N m] and yaw rate [rad/s] enter the energy as the
+        product ``tau omega``; the yielding velocity for the twist is ``beta * tau / arm^2`` so
+        that one admittance ``beta`` [m/(N s)] is used for both channels.
+
+    Since ``E >= -E0`` holds before every tick, the deficit of a tick is at most the energy the
+    command itself would give away, so the added velocity is at most the command's component
+    against the force: the controller projects the command onto ``F . v >= 0`` once the reserve
+    is spent, never more. No model of the partner, no tuning beyond ``E0``.
+    """
+
+    def __init__(self, reserve_j: float, torque_arm_m: float = 0.25) -> None:
+        if not reserve_j >= 0.0 or not math.isfinite(reserve_j):
+            raise ValueError(f"reserve_j must be a finite energy >= 0 [J], got {reserve_j!r}")
+        if not torque_arm_m > 0.0:
+            raise ValueError(f"torque_arm_m must be > 0 [m], got {torque_arm_m!r}")
+        self.reserve_j = float(reserve_j)
+        self.torque_arm_m = float(torque_arm_m)
+        self.reset()
+
+    def reset(self) -> None:
+        """No energy exchanged yet."""
+        self._energy_j = 0.0
+
+    @property
+    def energy_j(self) -> float:
+        """Observed energy the person has put in so far [J]."""
+        return self._energy_j
+
+    def step(self, force_world: np.ndarray, cmd_world: np.ndarray, dt_s: float) -> PassivityStep:
+        """Observe one tick and, if needed, add the yielding velocity that keeps ``E >= -E0``.
+
+        Parameters
+        ----------
+        force_world
+            Estimated handle force and torque (fx [N], fy [N], tz [N m]), world frame.
+        cmd_world
+            The corrector's command (vx [m/s], vy [m/s], omega [rad/s]), world frame.
+        dt_s
+            Control period [s].
+        """
+        f = np.asarray(force_world, dtype=float)
+        v = np.asarray(cmd_world, dtype=float)
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(v))):
+            # No trustworthy force or command: pass the command on (the supervisor brakes on
+            # non-finite commands); the observer does not count the tick.
+            return PassivityStep(v.copy(), self._energy_j, 0.0)
+        arm2 = self.torque_arm_m**2
+        power = f[0] * v[0] + f[1] * v[1] + f[2] * v[2]
+        after = self._energy_j + power * dt_s
+        beta = 0.0
+        if after < -self.reserve_j:
+            # Yield along the force: v' = v + beta (fx, fy, tz / arm^2); the energy grows by
+            # beta (fx^2 + fy^2 + tz^2 / arm^2) dt >= 0.
+            gain = f[0] ** 2 + f[1] ** 2 + f[2] ** 2 / arm2
+            if gain > 0.0:
+                beta = (-self.reserve_j - after) / (gain * dt_s)
+                v = v + beta * np.array([f[0], f[1], f[2] / arm2])
+                after = after + beta * gain * dt_s
+        self._energy_j = after
+        return PassivityStep(v, after, beta)
+
+
+class PhaseFollower:
+    """Phase time ``s`` of the music-timed reference, sped up or slowed by the partner's lead.
+
+    Parameters
+    ----------
+    rate_max
+        Largest relative change of the phase rate, ``|ds/dt - 1| <= rate_max`` [-].
+    lead_force_n
+        Accepted force along the direction of travel [N] that asks for ``rate_max``.
+    lead_max_s
+        Bound of ``|s - t|`` [s].
+    min_speed_mps
+        Below this reference speed [m/s] the direction of travel is undefined and the phase
+        returns toward the music.
+    """
+
+    def __init__(
+        self,
+        rate_max: float = 0.3,
+        lead_force_n: float = 15.0,
+        lead_max_s: float = 1.0,
+        min_speed_mps: float = 0.02,
+    ) -> None:
+        if not 0.0 <= rate_max < 1.0:
+            raise ValueError(f"rate_max must be in [0, 1), got {rate_max!r}")
+        if not lead_force_n > 0.0:
+            raise ValueError(f"lead_force_n must be > 0 [N], got {lead_force_n!r}")
+        if not lead_max_s >= 0.0:
+            raise ValueError(f"lead_max_s must be >= 0 [s], got {lead_max_s!r}")
+        self.rate_max = float(rate_max)
+        self.lead_force_n = float(lead_force_n)
+        self.lead_max_s = float(lead_max_s)
+        self.min_speed_mps = float(min_speed_mps)
+        self.reset()
+
+    def reset(self, t0_s: float = 0.0) -> None:
+        """Phase equal to music time ``t0_s``."""
+        self._s = float(t0_s)
+
+    @property
+    def phase_s(self) -> float:
+        """The phase time at which the reference is read [s]."""
+        return self._s
+
+    def step(
+        self,
+        t_s: float,
+        force_world: np.ndarray,
+        ref_velocity_world: np.ndarray,
+        dt_s: float,
+        active: bool,
+    ) -> float:
+        """Advance one tick; return the phase time for the next tick [s].
+
+        Parameters
+        ----------
+        t_s
+            Music time of this tick [s].
+        force_world
+            Accepted handle force (fx [N], fy [N], ...), world frame.
+        ref_velocity_world
+            The reference velocity at the current phase (vx [m/s], vy [m/s], ...).
+        dt_s
+            Control period [s].
+        active
+            Whether state judgement accepts a force on a planar axis.
+        """
+        v = np.asarray(ref_velocity_world, dtype=float)[:2]
+        f = np.asarray(force_world, dtype=float)[:2]
+        speed = float(np.hypot(*v))
+        lead = self._s - t_s
+        if active and speed >= self.min_speed_mps and np.all(np.isfinite(f)):
+            along = float(f @ v) / speed
+            rate = self.rate_max * max(-1.0, min(1.0, along / self.lead_force_n))
+        else:
+            # Back toward the music at most at rate_max, without overshooting it.
+            rate = -math.copysign(min(self.rate_max, abs(lead) / dt_s), lead) if lead else 0.0
+        s = self._s + (1.0 + rate) * dt_s
+        t_next = t_s + dt_s
+        s = min(max(s, t_next - self.lead_max_s), t_next + self.lead_max_s)
+        self._s = max(s, 0.0)
+        return self._s
