@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from dancempc import metrics
-from dancempc.modes import MODES
 from dancempc.cli import main
+from dancempc.modes import MODES
 from dancempc.robot import imu as imu_module
 from tests.conftest import EXPERIMENTS, cached_run, experiment
 

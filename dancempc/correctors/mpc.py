@@ -533,8 +533,10 @@ class MpcCorrector:
 
     # ----------------------------------------------------------------------------- pieces
     def applied(self, cmd_world: np.ndarray) -> None:
-        """The command the base really got this tick (after the passivity controller and the
-        supervisor): the next prediction starts from it, not from this corrector's own.
+        """Tell the corrector the command the base really got this tick.
+
+        After the passivity controller and the supervisor, the next prediction starts from it,
+        not from the corrector's own command.
         """
         cmd = np.asarray(cmd_world, dtype=float)
         if np.all(np.isfinite(cmd)):
