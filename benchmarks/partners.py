@@ -12,6 +12,8 @@ import argparse
 import json
 from pathlib import Path
 
+from dancempc.modes import MODES
+
 REPO = Path(__file__).resolve().parents[1]
 COLUMNS = (
     ("force_rms_n", "F rms [N]", "{:.1f}"),
@@ -26,17 +28,23 @@ COLUMNS = (
 
 
 def main() -> None:
+    import yaml
+
     from dancempc import config as cfg
     from dancempc import metrics, simulate
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--modes", nargs="+", default=["paper", "mpc"])
+    parser.add_argument("--modes", nargs="+", default=list(MODES))
+    parser.add_argument(
+        "--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides (YAML values)"
+    )
     parser.add_argument("--out", default=None, help="write the markdown table here")
     parser.add_argument("--json-out", default=None, help="write every metric as JSON here")
     args = parser.parse_args()
+    overrides = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
     rows, everything = [], {}
     for path in sorted((REPO / "experiments" / "partners").glob("*.yaml")):
-        base = cfg.load(path)
+        base = cfg.load(path).with_updates(overrides) if overrides else cfg.load(path)
         for mode in args.modes:
             values = metrics.compute(simulate.run(base.with_updates({"corrector.mode": mode})))
             everything[f"{path.stem}/{mode}"] = values

@@ -439,6 +439,18 @@ class FollowingConfig(_Model):
         15.0, description="force along the path that asks for phase_rate_max [N]"
     )
     phase_lead_max_s: NonNegFloat = Field(1.0, description="bound of |phase - music time| [s]")
+    stop_yield_force_n: PosFloat = Field(
+        30.0, description="during a safety stop, a handle force above this moves the robot [N]"
+    )
+    stop_yield_damping_ns_per_m: PosFloat = Field(
+        200.0, description="damping of the stopped robot's yield to the force [N s/m]"
+    )
+    stop_yield_speed_mps: PosFloat = Field(
+        0.25, description="speed cap of the stopped robot's yield [m/s]"
+    )
+    stop_yield_accel_mps2: PosFloat = Field(
+        0.8, description="acceleration bound of the stopped robot's yield [m/s^2]"
+    )
 
 
 class IntentConfig(_Model):

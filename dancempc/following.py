@@ -199,3 +199,78 @@ class PhaseFollower:
         s = min(max(s, t_next - self.lead_max_s), t_next + self.lead_max_s)
         self._s = max(s, 0.0)
         return self._s
+
+
+def compliant_stop(
+    force_world: np.ndarray,
+    cmd_prev_world: np.ndarray,
+    dt_s: float,
+    threshold_n: float,
+    damping_ns_per_m: float,
+    speed_max_mps: float,
+    accel_max_mps2: float,
+) -> np.ndarray:
+    """The velocity of a stopped robot that yields to a pull instead of braking against it.
+
+    While the supervisor holds a stop, the robot does nothing of its own, but a handle force above
+    ``threshold_n`` moves it along that force as a damper, ``|v| = (|F| - threshold) / D`` capped
+    at ``speed_max_mps`` (hand guiding: the person moves the robot), reached at most at
+    ``accel_max_mps2`` from the previous command; the heading is held. Below the threshold it
+    brakes at ``accel_max_mps2`` to rest. With the defaults the force a person needs to move a
+    stopped robot stays far below ISO/TS 15066's quasi-static limit.
+
+    Parameters
+    ----------
+    force_world
+        Estimated handle force (fx [N], fy [N], ...), world frame.
+    cmd_prev_world
+        The previous command (vx [m/s], vy [m/s], omega [rad/s]), world frame.
+    dt_s
+        Control period [s].
+    threshold_n, damping_ns_per_m, speed_max_mps, accel_max_mps2
+        Yield threshold [N], damping [N s/m], speed cap [m/s] and acceleration bound [m/s^2].
+    """
+    f = np.asarray(force_world, dtype=float)[:2]
+    prev = np.asarray(cmd_prev_world, dtype=float)
+    prev = np.where(np.isfinite(prev), prev, 0.0)
+    target = np.zeros(3)
+    mag = float(np.hypot(*f)) if np.all(np.isfinite(f)) else 0.0
+    if mag > threshold_n:
+        speed = min((mag - threshold_n) / damping_ns_per_m, speed_max_mps)
+        target[:2] = speed * f / mag
+    step = target - prev
+    size = float(np.linalg.norm(step[:2]))
+    limit = accel_max_mps2 * dt_s
+    if size > limit:
+        step[:2] *= limit / size
+    step[2] = float(np.clip(step[2], -limit * 4.0, limit * 4.0))  # yaw: 4 rad/s^2 per m/s^2
+    return prev + step
+
+
+def wheel_guard(
+    cmd_world: np.ndarray,
+    wheel_prev_radps: np.ndarray,
+    jacobian_world: np.ndarray,
+    speed_limit_radps: float,
+    accel_limit_radps2: float,
+    dt_s: float,
+) -> np.ndarray:
+    """Bound a command to the wheels, in wheel space.
+
+    Moves from the previous wheel speeds toward the command's by the largest fraction
+    ``alpha`` in [0, 1] that keeps every wheel within the acceleration limit and the speed limit
+    (the previous speeds are within it, so ``alpha = 0`` always is); returns the body twist of
+    those wheel speeds in the world frame.
+    """
+    j = np.asarray(jacobian_world, dtype=float)
+    prev = np.asarray(wheel_prev_radps, dtype=float)
+    change = j @ np.asarray(cmd_world, dtype=float) - prev
+    alpha = 1.0
+    for p_i, c_i in zip(prev, change, strict=True):
+        if c_i == 0.0:
+            continue
+        alpha = min(alpha, accel_limit_radps2 * dt_s / abs(c_i))
+        room = (speed_limit_radps - p_i) if c_i > 0.0 else (speed_limit_radps + p_i)
+        alpha = min(alpha, max(room, 0.0) / abs(c_i))
+    out: np.ndarray = np.linalg.lstsq(j, prev + alpha * change, rcond=None)[0]
+    return out

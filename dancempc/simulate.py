@@ -32,7 +32,12 @@ from dancempc.correctors.paper import PaperCorrector
 from dancempc.errors import DanceMpcError
 from dancempc.estimate import make_estimator
 from dancempc.estimation import Calibration, deadband
-from dancempc.following import PassivityController, PhaseFollower
+from dancempc.following import (
+    PassivityController,
+    PhaseFollower,
+    compliant_stop,
+    wheel_guard,
+)
 from dancempc.human import make_human
 from dancempc.intent import Admittance, ForceMap, IntentGate
 from dancempc.reference import Reference, build_reference
@@ -278,6 +283,7 @@ def run(
 
     data: dict[str, list[Any]] = {name: [] for name in COLUMNS}
     prev_wheel_cmd = np.zeros(drive.n_wheels)
+    prev_cmd = np.zeros(3)
     every = max(1, n_ticks // 50)
     for k in range(n_ticks):
         t = k * dt
@@ -324,6 +330,25 @@ def run(
             estimator.healthy, estimator.bias_radps, relative,
         )  # fmt: skip
         cmd = safety.cmd_world
+        if follow.enabled and safety.state.startswith("stop"):
+            cmd = compliant_stop(
+                to_world @ force_spring,
+                prev_cmd,
+                dt,
+                follow.stop_yield_force_n,
+                follow.stop_yield_damping_ns_per_m,
+                follow.stop_yield_speed_mps,
+                follow.stop_yield_accel_mps2,
+            )
+            cmd = wheel_guard(
+                cmd,
+                prev_wheel_cmd,
+                drive.jacobian_world(theta),
+                drive.wheel_speed_limit_radps,
+                drive.wheel_accel_limit_radps2,
+                dt,
+            )
+        prev_cmd = cmd
         applied = getattr(corrector, "applied", None)
         if applied is not None and follow.enabled:
             applied(cmd)

@@ -127,3 +127,31 @@ def test_phase_is_rotation_invariant():
         pa = a.step(k * DT, fs[k], vs[k], DT, True)
         pb = b.step(k * DT, rot @ fs[k], rot @ vs[k], DT, True)
         assert pa == pytest.approx(pb, abs=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    fx=finite,
+    fy=finite,
+    vx=speed,
+    vy=speed,
+    threshold=st.floats(min_value=1.0, max_value=100.0),
+)
+def test_compliant_stop_yields_along_the_force_within_bounds(fx, fy, vx, vy, threshold):
+    """A stopped robot's command changes at most accel*dt per tick, never exceeds the speed cap
+    once settled, and settles along the force (or at rest below the threshold)."""
+    from dancempc.following import compliant_stop
+
+    f = np.array([fx, fy, 0.0])
+    cmd = np.array([vx, vy, 0.0])
+    for _ in range(200):
+        new = compliant_stop(f, cmd, DT, threshold, 200.0, 0.25, 0.8)
+        assert np.linalg.norm(new[:2] - cmd[:2]) <= 0.8 * DT + 1e-12
+        cmd = new
+    mag = math.hypot(fx, fy)
+    assert np.linalg.norm(cmd[:2]) <= 0.25 + 1e-9
+    if mag <= threshold:
+        np.testing.assert_allclose(cmd[:2], 0.0, atol=1e-12)
+    else:
+        expected = min((mag - threshold) / 200.0, 0.25) * np.array([fx, fy]) / mag
+        np.testing.assert_allclose(cmd[:2], expected, atol=1e-9)

@@ -18,3 +18,11 @@ human:
 corrector:
   paper: {k1: 0.6}
   mpc: {k1: 0.6}
+intent:
+  admittance: {damping_ns_per_m: 75.0}
+  following:
+    enabled: true
+    admittance_force: spring
+    stop_yield_speed_mps: 0.6
+    stop_yield_damping_ns_per_m: 100.0
+    stop_yield_accel_mps2: 1.0
