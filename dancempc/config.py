@@ -439,6 +439,17 @@ class FollowingConfig(_Model):
         15.0, description="force along the path that asks for phase_rate_max [N]"
     )
     phase_lead_max_s: NonNegFloat = Field(1.0, description="bound of |phase - music time| [s]")
+    damping_per_stiffness_s: NonNegFloat = Field(
+        0.0,
+        description="variable admittance: planar damping = max(admittance damping, this x the "
+        "estimated partner stiffness) [s]; 0 = fixed damping",
+    )
+    damping_max_ns_per_m: PosFloat = Field(
+        600.0, description="upper bound of the variable planar damping [N s/m]"
+    )
+    stiffness_time_constant_s: PosFloat = Field(
+        0.5, description="low-pass time constant of the partner-stiffness estimate [s]"
+    )
     stop_yield_force_n: PosFloat = Field(
         30.0, description="during a safety stop, a handle force above this moves the robot [N]"
     )
@@ -618,6 +629,11 @@ class SafetyConfig(_Model):
         0.8, description="stop when the estimated force exceeds this x quasi_static_force_n ..."
     )
     quasi_static_time_s: PosFloat = Field(0.5, description="... for more than this long [s]")
+    quasi_static_yield_speed_mps: NonNegFloat | None = Field(
+        None,
+        description="if set, the quasi-static timer runs only while the robot moves along the "
+        "force slower than this (a force it yields to is not a clamp) [m/s]; None: always",
+    )
     transient_force_n: PosFloat = Field(
         280.0, description="ISO/TS 15066 A.3.3: transient = 2 x quasi-static; stop at once [N]"
     )

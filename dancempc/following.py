@@ -274,3 +274,55 @@ def wheel_guard(
         alpha = min(alpha, max(room, 0.0) / abs(c_i))
     out: np.ndarray = np.linalg.lstsq(j, prev + alpha * change, rcond=None)[0]
     return out
+
+
+class StiffnessEstimator:
+    """A running estimate of how stiffly the partner holds the handle [N/m].
+
+    ``K = LPF(|dF|) / LPF(|dp|)``: the low-passed size of the change of the estimated handle force
+    over a tick divided by the low-passed size of the robot's own displacement over that tick
+    (first-order low-pass, time constant ``time_constant_s``). A stiff hold turns every
+    centimetre the robot moves into a large change of force; a soft one into a small change. The
+    partner's own motion also changes the force, so the estimate errs high (it reads the
+    interaction as stiffer than the hold alone), which errs toward more damping: the safe side.
+    Before the robot has moved ``min_motion_m`` (low-passed) the estimate is ``prior_n_per_m``.
+    """
+
+    def __init__(
+        self,
+        time_constant_s: float = 0.5,
+        prior_n_per_m: float = 150.0,
+        min_motion_m: float = 1e-4,
+    ) -> None:
+        if not time_constant_s > 0.0:
+            raise ValueError(f"time_constant_s must be > 0 [s], got {time_constant_s!r}")
+        self.time_constant_s = float(time_constant_s)
+        self.prior_n_per_m = float(prior_n_per_m)
+        self.min_motion_m = float(min_motion_m)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the prior."""
+        self._df = 0.0
+        self._dp = 0.0
+        self._f_prev: np.ndarray | None = None
+
+    @property
+    def stiffness_n_per_m(self) -> float:
+        """The current estimate [N/m]."""
+        if self._dp < self.min_motion_m:
+            return self.prior_n_per_m
+        return self._df / self._dp
+
+    def step(self, force_world: np.ndarray, velocity_world: np.ndarray, dt_s: float) -> float:
+        """Add one tick: the estimated handle force [N] and the base velocity [m/s], world."""
+        f = np.asarray(force_world, dtype=float)[:2]
+        v = np.asarray(velocity_world, dtype=float)[:2]
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(v))):
+            return self.stiffness_n_per_m
+        if self._f_prev is not None:
+            a = 1.0 - math.exp(-dt_s / self.time_constant_s)
+            self._df += a * (float(np.hypot(*(f - self._f_prev))) - self._df)
+            self._dp += a * (float(np.hypot(*v)) * dt_s - self._dp)
+        self._f_prev = f.copy()
+        return self.stiffness_n_per_m

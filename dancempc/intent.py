@@ -136,6 +136,7 @@ class Admittance:
         self.damping = np.array(
             [config.damping_ns_per_m, config.damping_ns_per_m, config.damping_nms_per_rad]
         )
+        self._mass = mass
         self.time_constant_s = mass / self.damping
         self._a = np.exp(-dt_s / self.time_constant_s)
         self._velocity = np.zeros(3)
@@ -143,6 +144,17 @@ class Admittance:
     def reset(self) -> None:
         """Human velocity back to zero."""
         self._velocity = np.zeros(3)
+
+    def set_planar_damping(self, damping_ns_per_m: float) -> None:
+        """Change the x and y damping [N s/m]: a variable admittance.
+
+        Still passive for any D > 0: the storage M v^2 / 2 changes by F v - D v^2 <= F v.
+        """
+        if not damping_ns_per_m > 0.0:
+            raise ValueError(f"damping must be > 0 [N s/m], got {damping_ns_per_m!r}")
+        self.damping[:2] = damping_ns_per_m
+        self.time_constant_s = self._mass / self.damping
+        self._a = np.exp(-self.dt_s / self.time_constant_s)
 
     @property
     def velocity_body(self) -> np.ndarray:

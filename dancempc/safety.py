@@ -204,10 +204,20 @@ class SafetySupervisor:
         self.reset()
 
     # ------------------------------------------------------------------------------ state
+    def applied(self, wheel_speeds_radps: np.ndarray) -> None:
+        """The wheel speeds the base really got this tick, if a later stage changed them.
+
+        (The compliant stop of :mod:`dancempc.following` moves a stopped robot with a pull.) The
+        next tick's acceleration bound and the yield test start from them.
+        """
+        wheels = np.asarray(wheel_speeds_radps, dtype=float)
+        if wheels.shape == self._wheel_prev.shape and np.all(np.isfinite(wheels)):
+            self._wheel_prev = wheels.copy()
+
     def reset(self, wheel_speeds_radps: np.ndarray | None = None) -> None:
         """Start over at rest (or at the given wheel speeds), before music time 0."""
         n = self.drive.n_wheels
-        self._wheel_prev = (
+        self._wheel_prev: np.ndarray = (
             np.zeros(n) if wheel_speeds_radps is None else np.asarray(wheel_speeds_radps, float)
         )
         self._health = _Health()
@@ -322,7 +332,14 @@ class SafetySupervisor:
         force_ok = force is not None and _finite(force)
         f_planar = float(math.hypot(force[0], force[1])) if force_ok and force is not None else 0.0
         qs_limit = cfg.quasi_static_fraction * cfg.quasi_static_force_n
-        self._over_ticks = self._over_ticks + 1 if f_planar > qs_limit else 0
+        over = f_planar > qs_limit
+        if over and cfg.quasi_static_yield_speed_mps is not None and force is not None:
+            # A force the robot is moving away from, along it, is not a clamp (ISO/TS 15066's
+            # quasi-static contact traps a body part): the timer counts only while not yielding.
+            v_body = self._pinv @ self._wheel_prev
+            along = (v_body[0] * force[0] + v_body[1] * force[1]) / f_planar
+            over = along < cfg.quasi_static_yield_speed_mps
+        self._over_ticks = self._over_ticks + 1 if over else 0
         rate = (f_planar - self._f_prev) / dt if force_ok else 0.0
         self._f_prev = f_planar
         predicted = f_planar + max(rate, 0.0) * cfg.transient_lookahead_s

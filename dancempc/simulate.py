@@ -35,6 +35,7 @@ from dancempc.estimation import Calibration, deadband
 from dancempc.following import (
     PassivityController,
     PhaseFollower,
+    StiffnessEstimator,
     compliant_stop,
     wheel_guard,
 )
@@ -275,6 +276,12 @@ def run(
     spring_gain = _spring_gain(a_c, b_force)
     follow = config.intent.following
     passivity = PassivityController(follow.reserve_j) if follow.enabled else None
+    stiffness = (
+        StiffnessEstimator(follow.stiffness_time_constant_s)
+        if follow.enabled and follow.damping_per_stiffness_s > 0.0
+        else None
+    )
+    damping0 = config.intent.admittance.damping_ns_per_m
     phase = (
         PhaseFollower(follow.phase_rate_max, follow.phase_lead_force_n, follow.phase_lead_max_s)
         if follow.enabled
@@ -300,6 +307,16 @@ def run(
         t_ref = phase.phase_s if phase is not None else t
         desired_speed = float(np.hypot(*reference.velocity(t_ref)[:2]))
         accepted, active = gate.update(force_est, desired_speed, dt)
+        if stiffness is not None:
+            k_hat = stiffness.step(
+                rotation_world_to_body(float(state.pose[2])).T @ force_spring, state.velocity, dt
+            )
+            admittance.set_planar_damping(
+                min(
+                    max(damping0, follow.damping_per_stiffness_s * k_hat),
+                    follow.damping_max_ns_per_m,
+                )
+            )
         if follow.enabled and follow.admittance_force == "spring":
             qh_body = admittance.step(np.where(active, force_spring, 0.0))
         else:
@@ -348,6 +365,7 @@ def run(
                 drive.wheel_accel_limit_radps2,
                 dt,
             )
+            supervisor.applied(drive.jacobian_world(theta) @ cmd)
         prev_cmd = cmd
         applied = getattr(corrector, "applied", None)
         if applied is not None and follow.enabled:

@@ -23,6 +23,9 @@ intent:
   following:
     enabled: true
     admittance_force: spring
+    damping_per_stiffness_s: 0.5
     stop_yield_speed_mps: 0.6
     stop_yield_damping_ns_per_m: 100.0
     stop_yield_accel_mps2: 1.0
+safety:
+  quasi_static_yield_speed_mps: 0.1
