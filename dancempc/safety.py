@@ -211,13 +211,14 @@ class SafetySupervisor:
         next tick's acceleration bound and the yield test start from them.
         """
         wheels = np.asarray(wheel_speeds_radps, dtype=float)
-        if wheels.shape == self._wheel_prev.shape and np.all(np.isfinite(wheels)):
+        prev: np.ndarray = self.wheel_prev_radps
+        if wheels.shape == prev.shape and np.all(np.isfinite(wheels)):
             self._wheel_prev = wheels.copy()
 
     def reset(self, wheel_speeds_radps: np.ndarray | None = None) -> None:
         """Start over at rest (or at the given wheel speeds), before music time 0."""
         n = self.drive.n_wheels
-        self._wheel_prev: np.ndarray = (
+        self._wheel_prev = (
             np.zeros(n) if wheel_speeds_radps is None else np.asarray(wheel_speeds_radps, float)
         )
         self._health = _Health()
