@@ -93,13 +93,18 @@ def run_task(config_data: dict[str, Any], seed: int, mode: str) -> SeedResult:
     not fatal to the campaign).
     """
     try:
+        from threadpoolctl import threadpool_limits
+
         from dancempc import config as cfg
         from dancempc import metrics, simulate, variability
 
         config = cfg.load_dict(config_data, source=f"campaign seed {seed} [{mode}]")
         config = config.with_updates({"seed": seed, "corrector.mode": mode})
         draws = variability.draw(config)
-        values = metrics.compute(simulate.run(config))
+        # One BLAS thread on every engine: a multi-threaded BLAS may sum in another order and
+        # change the last bits, and a Dask worker runs single-threaded BLAS by default.
+        with threadpool_limits(limits=1):
+            values = metrics.compute(simulate.run(config))
         return SeedResult(seed, mode, values, draws)
     except Exception as error:  # noqa: BLE001 - reported per seed, the campaign goes on
         log.debug("seed %d [%s] failed:\n%s", seed, mode, traceback.format_exc())

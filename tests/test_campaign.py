@@ -21,6 +21,7 @@ from tests.conftest import EXPERIMENTS, experiment
 # the results, so the engines must agree exactly.
 SHORT = {"duration_s": 2.5, "plant.kind": "linear", "solver.time_budget_s": 10.0}
 SEEDS = (0, 1, 2)
+TWO = ("paper", "mpc")  # two modes keep the engine tests cheap; the third changes nothing here
 
 
 def _comparable(result):
@@ -32,7 +33,7 @@ def _comparable(result):
 
 @pytest.fixture(scope="module")
 def local_one():
-    return campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, workers=1)
+    return campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, TWO, workers=1)
 
 
 def _fake(values_by_mode):
@@ -50,7 +51,7 @@ def _fake(values_by_mode):
 
 def test_local_workers_give_identical_results(local_one):
     """Two local worker processes give bit-identical per-seed metrics to one (timing aside)."""
-    two = campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, workers=2)
+    two = campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, TWO, workers=2)
     assert [(r.seed, r.mode) for r in two.results] == [(r.seed, r.mode) for r in local_one.results]
     assert _comparable(two) == _comparable(local_one)
     assert all(r.ok for r in local_one.results)
@@ -113,7 +114,7 @@ def test_failed_seed_is_reported_not_fatal(monkeypatch):
         return original(config, *args, **kwargs)
 
     monkeypatch.setattr(simulate, "run", flaky)
-    result = campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, workers=1)
+    result = campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, TWO, workers=1)
     assert [(r.seed, r.mode) for r in result.failed] == [(1, "mpc")]
     assert "deterministic test fault" in result.failed[0].error
     assert result.paired_seeds() == [0, 2]
@@ -150,7 +151,8 @@ def test_cli_campaign_writes_every_output(tmp_path, capsys):
     """``compare --seeds 3``: per_seed.csv with every registry metric, statistics.json in the
     documented shape, table.txt, the figure; the drawn push magnitude is recorded per seed."""
     out = tmp_path / "camp"
-    assert main(["compare", str(_short_yaml(tmp_path)), "--seeds", "3", "--out", str(out)]) == 0
+    args = ["compare", str(_short_yaml(tmp_path)), "--seeds", "3", "--modes", "paper", "mpc"]
+    assert main([*args, "--out", str(out)]) == 0
     rows = list(csv.DictReader((out / "per_seed.csv").open()))
     assert [(int(r["seed"]), r["mode"]) for r in rows] == [
         (s, m) for s in range(3) for m in ("paper", "mpc")
@@ -240,7 +242,9 @@ def test_dask_cluster_gives_the_local_results(tmp_path, local_one):
             )
         address = json.loads(file.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
-        result = campaign.run_campaign(experiment("ccl_push", **SHORT), SEEDS, scheduler=address)
+        result = campaign.run_campaign(
+            experiment("ccl_push", **SHORT), SEEDS, TWO, scheduler=address
+        )
         assert _comparable(result) == _comparable(local_one)
     finally:
         for p in procs[::-1]:
