@@ -402,7 +402,7 @@ class MpcCorrector:
         """
         if self.offset_model == "paper":
             # Eq. (15) has no preview: every later waypoint is shifted by today's offset.
-            return np.broadcast_to(self.offset, v_prev.shape).copy(), 0.0
+            return np.broadcast_to(rot @ self.offset, v_prev.shape).copy(), 0.0
         dt, tau = self.dt_s, self.config.recovery_time_constant_s
         active = kappa > 0.0
         n_active = int(np.count_nonzero(active))
