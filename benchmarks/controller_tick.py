@@ -5,7 +5,8 @@ The experiment (default ``experiments/ccl_push.yaml``, MPC mode) runs in closed 
 plant; only the controller's part of each tick is on the clock (``plant.step`` is not). The
 MPC's own ``step()`` is timed inside the same ticks, so the table says where the time goes.
 ``solver.time_budget_s`` is raised to 1 s so that a preempted solve (a loaded machine) does not
-change the closed loop.
+change the closed loop. ``median_us``/``p99_us`` are wall clock, ``cpu_median_us``/``cpu_p99_us``
+the thread's CPU time of the same ticks (a loaded machine's preemption is not in it).
 
     .venv/bin/python benchmarks/controller_tick.py                       # daqp, N = 25
     .venv/bin/python benchmarks/controller_tick.py --backend osqp --json-out FILE
@@ -72,17 +73,19 @@ def measure(experiment: str, backend: str, horizon: int) -> dict[str, Any]:
         if ctl.calibrate(plant.step(_ZERO, _ZERO, dt)):
             break
     n_ticks = int(round(reference.duration_s / dt))
-    tick_s, observe_s = [], []
+    tick_s, observe_s, cpu_ns = [], [], []
     samples: list[Any] = []
     for k in range(n_ticks):
         t = k * dt
         state = plant.state
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter()
         for sample in samples:
             ctl.observe(sample)
         t1 = time.perf_counter()
         command = ctl.tick(t, state)
         t2 = time.perf_counter()
+        cpu_ns.append(time.thread_time_ns() - c0)
         tick_s.append(t2 - t0)
         observe_s.append(t1 - t0)
         samples = plant.step(command.velocity_world, human.force_body(t, state), dt)
@@ -92,6 +95,8 @@ def measure(experiment: str, backend: str, horizon: int) -> dict[str, Any]:
         "median_us": float(np.median(tick)),
         "p99_us": float(np.percentile(tick, 99)),
         "max_us": float(np.max(tick)),
+        "cpu_median_us": float(np.median(cpu_ns) * 1e-3),
+        "cpu_p99_us": float(np.percentile(cpu_ns, 99) * 1e-3),
         "observe_median_us": float(np.median(np.asarray(observe_s) * 1e6)),
         "mpc_step_median_us": float(np.median(step)),
         "mpc_step_p99_us": float(np.percentile(step, 99)),
@@ -121,7 +126,9 @@ def main() -> None:
         print(
             f"controller tick ({result['experiment']}, {args.backend}, N = {args.horizon}):"
             f" median {result['median_us']:.1f} us, p99 {result['p99_us']:.1f} us"
-            f" (max {result['max_us']:.0f} us) over {result['ticks']} ticks;"
+            f" (max {result['max_us']:.0f} us) over {result['ticks']} ticks"
+            f" (thread CPU time: median {result['cpu_median_us']:.1f} us,"
+            f" p99 {result['cpu_p99_us']:.1f} us);"
             f" of which IMU samples {result['observe_median_us']:.1f} us,"
             f" MPC step {result['mpc_step_median_us']:.1f} us (medians);"
             f" run medians {', '.join(f'{m:.1f}' for m in result['run_medians_us'])} us"

@@ -167,6 +167,7 @@ def summary(work: Path) -> str:
         lines.append(
             f"- whole controller tick (IMU samples, estimator, intent, MPC, safety), N = 25,"
             f" `daqp`: median {tick['median_us']:.0f} µs, p99 {tick['p99_us']:.0f} µs"
+            f" (thread CPU time {tick.get('cpu_median_us', float('nan')):.0f} µs median)"
         )
     for name, res in (("ccl_push", ccl), ("long_routine", long_)):
         if res:
@@ -248,7 +249,9 @@ def render(work: Path) -> str:
             parts.append(
                 f"- `{backend}`, N = {r['horizon']}, {r['experiment']}: median {r['median_us']:.1f}"
                 f" µs, p99 {r['p99_us']:.1f} µs, max {r['max_us']:.0f} µs over {r['ticks']}"
-                f" ticks; of which the tick's IMU samples {r['observe_median_us']:.1f} µs and"
+                f" ticks (thread CPU time: median {r.get('cpu_median_us', float('nan')):.1f} µs,"
+                f" p99 {r.get('cpu_p99_us', float('nan')):.1f} µs); of which the tick's IMU"
+                f" samples {r['observe_median_us']:.1f} µs and"
                 f" `MpcCorrector.step()` {r['mpc_step_median_us']:.1f} µs (medians); medians"
                 f" of the runs {', '.join(f'{m:.1f}' for m in r['run_medians_us'])} µs"
             )
