@@ -21,6 +21,7 @@ from pydantic import (
     BeforeValidator,
     ConfigDict,
     Field,
+    StrictBool,
     ValidationError,
     field_validator,
     model_validator,
@@ -66,6 +67,15 @@ __all__ = [
 REPO_ROOT = Path(__file__).resolve().parents[1]
 """The folder above the package: the repository in a clone, site-packages once installed."""
 
+GRAVITY_MPS2 = 9.80665
+"""Standard gravity [m/s^2], as the plants use it."""
+MAX_DURATION_S = 3600.0
+"""Longest experiment [s]: one hour of music."""
+MAX_CALIBRATION_SAMPLES = 100_000
+"""Most calibration samples (N1 of eq. 10) of an estimator."""
+MAX_CALIBRATION_S = 60.0
+"""Longest calibration pre-roll of an experiment [s]."""
+
 _UNIT_RE = re.compile(r"^\s*([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*([a-zA-Z/^0-9]+)\s*$")
 _ANGLE_UNITS = {"rad": 1.0, "deg": math.pi / 180.0}
 _RATE_UNITS = {
@@ -101,6 +111,19 @@ AngularRate = Annotated[float, BeforeValidator(_rate)]
 PosFloat = Annotated[float, Field(gt=0.0)]
 NonNegFloat = Annotated[float, Field(ge=0.0)]
 Vec3 = tuple[float, float, float]
+
+
+class _CrossFieldError(ValueError):
+    """Raised by a cross-field validator: which key (relative to the model), its value, the rule.
+
+    :func:`load_dict` reports it under the key's full dotted path instead of the model's.
+    """
+
+    def __init__(self, key: str, value: Any, allowed: str) -> None:
+        super().__init__(f"{key} = {value!r}: {allowed}")
+        self.key = key
+        self.value = value
+        self.allowed = allowed
 
 
 class _Model(BaseModel):
@@ -224,6 +247,23 @@ class LinearPlantConfig(_Model):
             raise ValueError("every component must be >= 0")
         return value
 
+    @model_validator(mode="after")
+    def _upright_stable(self) -> LinearPlantConfig:
+        mgl = self.torso_mass_kg * GRAVITY_MPS2 * self.com_height_m
+        weak = [
+            a
+            for a, k in zip(("roll", "pitch"), self.stiffness_nm_per_rad[:2], strict=True)
+            if k <= mgl
+        ]
+        if weak:
+            raise _CrossFieldError(
+                "stiffness_nm_per_rad",
+                list(self.stiffness_nm_per_rad),
+                f"the {' and '.join(weak)} spring must be stiffer than m g l = torso_mass_kg x "
+                f"{GRAVITY_MPS2} x com_height_m = {mgl:.1f} N m/rad, or the torso falls over",
+            )
+        return self
+
 
 class PinocchioPlantConfig(_Model):
     """The Pinocchio plant: URDF and parameter file (relative to the experiment or repo)."""
@@ -257,7 +297,9 @@ class PlantConfig(_Model):
     """Which plant simulates the robot, and at what rate."""
 
     kind: Literal["pinocchio", "linear"] = "pinocchio"
-    rate_hz: PosFloat = 1000.0
+    rate_hz: Annotated[float, Field(gt=0.0, le=100_000.0)] = Field(
+        1000.0, description="plant integration rate, at most 100 kHz [Hz]"
+    )
     linear: LinearPlantConfig = LinearPlantConfig()
     pinocchio: PinocchioPlantConfig = PinocchioPlantConfig()
 
@@ -265,7 +307,9 @@ class PlantConfig(_Model):
 class ImuConfig(_Model):
     """The IMU sensor model. Noise densities are per-sample standard deviations."""
 
-    rate_hz: PosFloat = 200.0
+    rate_hz: Annotated[float, Field(gt=0.0, le=10_000.0)] = Field(
+        200.0, description="sample rate, at most 10 kHz [Hz]"
+    )
     gyro_noise_radps: NonNegFloat = 0.002
     acc_noise_mps2: NonNegFloat = 0.02
     gyro_bias_radps: Vec3 = (0.003, -0.002, 0.001)
@@ -328,15 +372,17 @@ class EstimatorConfig(_Model):
         "accelerations disturb the accelerometer (slow correction, time constant ~3 s)",
     )
     twist_leak_time_constant_s: PosFloat = Field(1.0, description="twist channel leak [s]")
-    calibration_samples: Annotated[int, Field(ge=1)] = Field(200, description="N1 of eq. (10)")
-    self_motion_compensation: bool = Field(
+    calibration_samples: Annotated[int, Field(ge=1, le=MAX_CALIBRATION_SAMPLES)] = Field(
+        200, description="N1 of eq. (10); at most 60 s of samples in an experiment"
+    )
+    self_motion_compensation: StrictBool = Field(
         True,
         description="subtract the base's known acceleration from the accelerometer and the "
         "torso tilt it predicts (linearised plant) from the relative angles",
     )
     deadband: DeadbandConfig = DeadbandConfig()
     initial_bias_std_radps: PosFloat = Field(0.01, description="prior std of the gyro bias")
-    euler_rates: bool = Field(
+    euler_rates: StrictBool = Field(
         False, description="paper: False (gyro x/y rates); True: Euler-angle rates from the gyro"
     )
     robust_block_s: PosFloat = Field(3.0, description="robust: bias/rest/gate update period [s]")
@@ -501,12 +547,12 @@ class MpcConfig(_Model):
     speed_limit_mps: PosFloat = Field(0.8, description="normal body speed limit [m/s]")
     reduced_speed_mps: PosFloat = Field(0.25, description="reduced speed near a person [m/s]")
     yaw_rate_limit_radps: PosFloat = 2.0
-    use_reduced_speed: bool = False
+    use_reduced_speed: StrictBool = False
     floor: tuple[float, float, float, float] | None = Field(
         None, description="dance-floor rectangle x_min, x_max, y_min, y_max [m]"
     )
     recovery_time_constant_s: NonNegFloat = Field(0.6, description="0 = keep offset for ever")
-    torso_model: bool = False
+    torso_model: StrictBool = False
     max_fallback_ticks: Annotated[int, Field(ge=0)] = Field(
         3, description="ticks on the shifted previous plan before braking"
     )
@@ -522,6 +568,24 @@ class MpcConfig(_Model):
         description="initial velocity of the prediction: the previous command (the base is "
         "velocity controlled) or the measured velocity",
     )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> MpcConfig:
+        if self.reduced_speed_mps > self.speed_limit_mps:
+            raise _CrossFieldError(
+                "reduced_speed_mps",
+                self.reduced_speed_mps,
+                f"at most speed_limit_mps = {self.speed_limit_mps} m/s",
+            )
+        tracking = ("w_position", "w_heading", "w_velocity", "w_terminal")
+        if all(getattr(self, name) == 0.0 for name in tracking):
+            raise _CrossFieldError(
+                "w_position",
+                0.0,
+                f"at least one of {', '.join(tracking)} > 0 (all are 0: the MPC would track "
+                "nothing and its QP is singular)",
+            )
+        return self
 
     @field_validator("floor")
     @classmethod
@@ -555,9 +619,9 @@ class OsqpSettings(_Model):
     max_iter: Annotated[int, Field(ge=1)] = 4000
     time_limit: NonNegFloat = Field(0.0, description="[s]; 0 = none")
     rho: PosFloat = 0.1
-    adaptive_rho: bool = True
-    polish: bool = True
-    warm_start: bool = True
+    adaptive_rho: StrictBool = True
+    polish: StrictBool = True
+    warm_start: StrictBool = True
     scaling: Annotated[int, Field(ge=0)] = 10
     check_termination: Annotated[int, Field(ge=0)] = Field(
         5, description="iterations between termination checks"
@@ -565,10 +629,10 @@ class OsqpSettings(_Model):
     polish_refine_iter: Annotated[int, Field(ge=0)] = Field(3, description="polish refinements")
     sigma: PosFloat = Field(1e-6, description="ADMM regularisation")
     alpha: Annotated[float, Field(gt=0.0, lt=2.0)] = Field(1.6, description="ADMM relaxation")
-    refine_unpolished: bool = Field(
+    refine_unpolished: StrictBool = Field(
         True, description="if polish fails, iterate on at eps / 100 and polish again"
     )
-    hard_first: bool = Field(
+    hard_first: StrictBool = Field(
         True,
         description="solve with the soft rows hard (no slacks) first; its solution is the soft "
         "QP's when its soft-row multipliers are <= w_slack, else the soft QP is solved",
@@ -621,7 +685,9 @@ class SafetyConfig(_Model):
     (reduced speed: at most 250 mm/s). The other values are design choices of dancempc, stated so.
     """
 
-    enabled: bool = Field(True, description="False: commands pass unchanged (measurements only)")
+    enabled: StrictBool = Field(
+        True, description="False: commands pass unchanged (measurements only)"
+    )
     quasi_static_force_n: PosFloat = Field(
         140.0, description="ISO/TS 15066 Annex A Table A.2, hands/fingers and chest [N]"
     )
@@ -711,7 +777,9 @@ class SafetyConfig(_Model):
 class ControlConfig(_Model):
     """Control loop rate."""
 
-    rate_hz: PosFloat = 50.0
+    rate_hz: Annotated[float, Field(gt=0.0, le=10_000.0)] = Field(
+        50.0, description="control rate, at most 10 kHz [Hz]"
+    )
 
 
 # -------------------------------------------------------------------------------- experiment
@@ -723,7 +791,10 @@ class ExperimentConfig(_Model):
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
     description: str = ""
     seed: Annotated[int, Field(ge=0)] = 0
-    duration_s: PosFloat | None = Field(None, description="default: the routine's length [s]")
+    duration_s: Annotated[float, Field(gt=0.0, le=MAX_DURATION_S)] | None = Field(
+        None,
+        description="default: the routine's length; at least one control tick, at most 1 h [s]",
+    )
     control: ControlConfig = ControlConfig()
     plant: PlantConfig = PlantConfig()
     drive: DriveConfig = DriveConfig()
@@ -763,6 +834,42 @@ class ExperimentConfig(_Model):
         if abs(ratio - round(ratio)) > 1e-9:
             raise ValueError("plant.rate_hz must be an integer multiple of imu.rate_hz")
         return self
+
+    @model_validator(mode="after")
+    def _bounded(self) -> ExperimentConfig:
+        duration = self.duration_s if self.duration_s is not None else self.routine_length_s
+        if duration < self.dt_s * (1.0 - 1e-9):
+            key = "duration_s" if self.duration_s is not None else "reference.routine"
+            raise _CrossFieldError(
+                key,
+                duration,
+                f"at least one control tick, 1 / control.rate_hz = {self.dt_s:.6g} s",
+            )
+        if duration > MAX_DURATION_S:
+            raise _CrossFieldError(
+                "reference.routine",
+                f"{duration:.6g} s long",
+                f"at most {MAX_DURATION_S:.0f} s (set duration_s or a shorter routine)",
+            )
+        calibration_s = self.estimator.calibration_samples / self.imu.rate_hz
+        if calibration_s > MAX_CALIBRATION_S:
+            raise _CrossFieldError(
+                "estimator.calibration_samples",
+                self.estimator.calibration_samples,
+                f"at most {MAX_CALIBRATION_S:.0f} s of samples at imu.rate_hz = "
+                f"{self.imu.rate_hz} Hz ({int(MAX_CALIBRATION_S * self.imu.rate_hz)})",
+            )
+        return self
+
+    @property
+    def routine_length_s(self) -> float:
+        """Length of the reference routine [s] (``beats * 60 / tempo_bpm`` or ``duration_s``)."""
+        ref = self.reference
+        beat_s = 60.0 / ref.tempo_bpm
+        return sum(
+            s.duration_s if s.duration_s is not None else (s.beats or ref.beats_per_step) * beat_s
+            for s in ref.routine
+        )
 
     @property
     def dt_s(self) -> float:
@@ -805,7 +912,9 @@ class _UniqueKeyLoader(yaml.SafeLoader):
     """A SafeLoader that rejects duplicate mapping keys."""
 
 
-def _construct_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
+def _construct_mapping(
+    loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: StrictBool = False
+) -> Any:
     seen: set[Any] = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node, deep=deep)
@@ -879,9 +988,16 @@ def _problems(error: ValidationError) -> list[tuple[str, Any, str]]:
     problems = []
     for item in error.errors():
         key = ".".join(str(p) for p in item["loc"]) or "(top level)"
-        message = item["msg"]
-        if item["type"] == "extra_forbidden":
+        message = item["msg"].removeprefix("Value error, ")
+        value = item.get("input")
+        cause = (item.get("ctx") or {}).get("error")
+        if isinstance(cause, _CrossFieldError):
+            key = cause.key if key == "(top level)" else f"{key}.{cause.key}"
+            value, message = cause.value, cause.allowed
+        elif item["type"] == "extra_forbidden":
             message = "unknown key (not part of the schema; check the spelling)"
+        elif item["type"] == "bool_type":
+            message = "true or false (a YAML boolean; a string such as 'no' is not one)"
         elif item["type"] == "finite_number":
             message = "must be a finite number (NaN and infinity are not allowed)"
         elif isinstance(item.get("input"), str) and item["loc"]:
@@ -890,7 +1006,7 @@ def _problems(error: ValidationError) -> list[tuple[str, Any, str]]:
                 hint = units.units_help(str(item["loc"][-2]))
             if hint is not None:
                 message = f"{message}; expected {hint}"
-        problems.append((key, item.get("input"), message))
+        problems.append((key, value, message))
     return problems
 
 
@@ -923,16 +1039,159 @@ def load_dict(
     return config
 
 
+MAX_YAML_BYTES = 1_000_000
+"""Largest YAML file :func:`read_yaml` reads [bytes] (an experiment is a few kB)."""
+MAX_YAML_DEPTH = 64
+"""Deepest nesting of mappings and lists :func:`read_yaml` accepts (the schema needs 6)."""
+MAX_YAML_NODES = 100_000
+"""Most nodes a YAML document may have once every alias is expanded (a few hundred in practice)."""
+
+
+class _BoundedLoader(_UniqueKeyLoader):
+    """A :class:`_UniqueKeyLoader` whose cost is bounded before any Python object is built.
+
+    The composer's nesting depth is limited while it composes, and the composed node graph is
+    measured with every alias expanded (each shared node counted once per use, in time linear in
+    the number of distinct nodes) before construction, so an alias bomb ("billion laughs") or a
+    recursive anchor is refused instead of expanded.
+    """
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise _YamlLimitError(
+                    f"nesting deeper than {MAX_YAML_DEPTH} levels",
+                    f"at most {MAX_YAML_DEPTH} levels of nested mappings and lists",
+                )
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+class _YamlLimitError(Exception):
+    """A YAML document exceeds one of the limits of :class:`_BoundedLoader`."""
+
+    def __init__(self, found: str, allowed: str) -> None:
+        super().__init__(found)
+        self.found = found
+        self.allowed = allowed
+
+
+_RECURSIVE = ("a recursive alias", "no alias (*name) inside the anchor (&name) it refers to")
+
+
+def _expanded_size(root: yaml.Node) -> int:
+    """Number of nodes of ``root`` with every alias expanded; raise on a cycle or the limit."""
+    sizes: dict[int, int] = {}
+    on_path: set[int] = set()
+    # Iterative post-order walk: (node, children pushed?).
+    stack: list[tuple[yaml.Node, bool]] = [(root, False)]
+    while stack:
+        node, expanded = stack.pop()
+        key = id(node)
+        if expanded:
+            on_path.discard(key)
+            total = 1 + sum(sizes[id(child)] for child in _children(node))
+            if total > MAX_YAML_NODES:
+                raise _YamlLimitError(
+                    f"more than {MAX_YAML_NODES:,} nodes with its aliases expanded",
+                    f"at most {MAX_YAML_NODES:,} values, mappings and lists with every alias "
+                    "(*name) expanded",
+                )
+            sizes[key] = total
+            continue
+        if key in sizes:
+            continue
+        if key in on_path:
+            raise _YamlLimitError(*_RECURSIVE)
+        on_path.add(key)
+        stack.append((node, True))
+        for child in _children(node):
+            if id(child) in on_path:
+                raise _YamlLimitError(*_RECURSIVE)
+            if id(child) not in sizes:
+                stack.append((child, False))
+    return sizes[id(root)]
+
+
+def _children(node: yaml.Node) -> list[yaml.Node]:
+    if isinstance(node, yaml.MappingNode):
+        return [part for pair in node.value for part in pair]
+    if isinstance(node, yaml.SequenceNode):
+        return list(node.value)
+    return []
+
+
+def _decode(raw: bytes, path: Path) -> str:
+    """UTF-8 text (a UTF-8 byte-order mark is allowed); anything else is a ConfigError."""
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        hint = ""
+        if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):
+            hint = " (it looks like UTF-16)"
+        raise ConfigError(
+            [
+                (
+                    "(encoding)",
+                    f"byte 0x{raw[error.start]:02x} at offset {error.start}",
+                    f"a UTF-8 text file{hint}; save it as UTF-8",
+                )
+            ],
+            str(path),
+        ) from None
+
+
 def read_yaml(path: str | Path) -> Any:
-    """Read a YAML file, rejecting duplicate keys; errors become ConfigError naming the file."""
+    """Read a YAML file, rejecting duplicate keys; errors become ConfigError naming the file.
+
+    The cost is bounded: at most :data:`MAX_YAML_BYTES` bytes are read, the text must be UTF-8,
+    nesting is limited to :data:`MAX_YAML_DEPTH` levels and the document, aliases expanded, to
+    :data:`MAX_YAML_NODES` nodes.
+    """
     path = Path(path)
     if not path.is_file():
         raise ConfigError([("(file)", str(path), "an existing YAML file")], str(path))
     try:
-        with path.open() as handle:
-            return yaml.load(handle, Loader=_UniqueKeyLoader)  # noqa: S506 - safe loader subclass
+        with path.open("rb") as handle:
+            raw = handle.read(MAX_YAML_BYTES + 1)
+    except OSError as error:
+        raise ConfigError(
+            [("(file)", str(path), f"a readable file ({error.strerror})")], str(path)
+        ) from None
+    if len(raw) > MAX_YAML_BYTES:
+        raise ConfigError(
+            [
+                (
+                    "(file)",
+                    f"{path.stat().st_size:,} bytes",
+                    f"a YAML file of at most {MAX_YAML_BYTES:,} bytes",
+                )
+            ],
+            str(path),
+        )
+    loader = _BoundedLoader(_decode(raw, path))
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _expanded_size(node)
+        return loader.construct_document(node)
+    except _YamlLimitError as error:
+        raise ConfigError([("(yaml)", error.found, error.allowed)], str(path)) from None
     except yaml.YAMLError as error:
         raise ConfigError([("(yaml)", str(path), f"valid YAML: {error}")], str(path)) from None
+    except RecursionError:
+        raise ConfigError(
+            [("(yaml)", "nesting too deep", f"at most {MAX_YAML_DEPTH} levels")], str(path)
+        ) from None
+    finally:
+        loader.dispose()
 
 
 def load(path: str | Path) -> ExperimentConfig:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import reprlib
 from typing import Any
 
 __all__ = [
@@ -39,13 +40,28 @@ class ProblemsError(DanceMpcError, ValueError):
         where = f" in {source}" if source else ""
         lines = [f"invalid {self.what}{where}:"]
         for key, value, allowed in self.problems:
-            lines.append(f"  {key} = {value!r}: {allowed}")
+            lines.append(f"  {key} = {_short_repr(value)}: {allowed}")
         super().__init__("\n".join(lines))
 
     @property
     def keys(self) -> list[str]:
         """Dotted key paths of every problem."""
         return [key for key, _, _ in self.problems]
+
+
+MAX_VALUE_REPR = 200
+"""Longest shown value in a :class:`ProblemsError` message [characters]."""
+
+
+def _short_repr(value: Any) -> str:
+    """``repr(value)``, cut to :data:`MAX_VALUE_REPR` characters (a huge value stays readable)."""
+    shortener = reprlib.Repr()
+    shortener.maxstring = shortener.maxother = MAX_VALUE_REPR
+    shortener.maxlist = shortener.maxtuple = shortener.maxdict = 8
+    text = shortener.repr(value)
+    if len(text) > MAX_VALUE_REPR:
+        text = text[: MAX_VALUE_REPR - 3] + "..."
+    return text
 
 
 class ConfigError(ProblemsError):

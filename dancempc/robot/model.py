@@ -34,7 +34,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import pinocchio as pin
@@ -81,10 +81,10 @@ class FrameNames(_Strict):
 class UrdfCheck(_Strict):
     """Values the URDF must hold (documented with their reasoning in the parameter file)."""
 
-    base_mass_kg: float | None = None
+    base_mass_kg: float | None = Field(None, gt=0.0)
     waist_height_m: float | None = None
-    ring_mass_kg: list[float] | None = None
-    torso_mass_kg: float | None = None
+    ring_mass_kg: list[Annotated[float, Field(gt=0.0)]] | None = None
+    torso_mass_kg: float | None = Field(None, gt=0.0)
     torso_com_height_m: float | None = None
     torso_inertia_com_kgm2: Vec3 | None = None
     imu_height_m: float | None = None
@@ -291,6 +291,7 @@ class DancerModel:
         self._rotation_view = self.torso_data.oMi[self._handle_joint_torso].rotation
         self._wrench_view = self._fext[self._handle_joint].vector
         self._views_ok = self._check_views()
+        self._check_physics(stiffness_nm_per_rad is None)
         if p.urdf_check is not None:
             self._check_urdf(p.urdf_check)
 
@@ -372,6 +373,52 @@ class DancerModel:
                 )
         if problems:
             raise ConfigError(problems, str(self.urdf_path))
+
+    def _check_physics(self, stiffness_from_params: bool) -> None:
+        """Refuse a model that cannot stand: a negative mass or inertia, or a spring < m g l."""
+        model = self.model
+        problems: list[tuple[str, Any, str]] = []
+        for i in range(1, model.njoints):
+            inertia = model.inertias[i]
+            name = model.names[i]
+            if not inertia.mass >= 0.0:
+                problems.append((f"mass of the bodies on joint {name}", inertia.mass, ">= 0 kg"))
+            eig = np.linalg.eigvalsh(np.asarray(inertia.inertia))
+            if not eig.min() >= -1e-12:
+                problems.append(
+                    (
+                        f"rotational inertia of the bodies on joint {name}",
+                        [float(e) for e in eig],
+                        "positive semi-definite (principal moments >= 0 kg m^2)",
+                    )
+                )
+        if problems:
+            raise ConfigError(problems, str(self.urdf_path))
+        params = self.torso_parameters()
+        weak = [
+            axis
+            for axis, effective in zip(
+                ("roll", "pitch"), params.effective_stiffness_nm_per_rad[:2], strict=True
+            )
+            if not effective > 0.0
+        ]
+        if weak:
+            key = (
+                "stiffness_nm_per_rad (robot parameter file)"
+                if stiffness_from_params
+                else "plant.pinocchio.stiffness_nm_per_rad"
+            )
+            mgl = ", ".join(f"{g:.1f}" for g in params.gravity_stiffness_nm_per_rad[:2])
+            raise ConfigError(
+                [
+                    (
+                        key,
+                        [float(k) for k in self.stiffness_nm_per_rad],
+                        f"the {' and '.join(weak)} spring must be stiffer than the model's "
+                        f"m g l (roll, pitch: {mgl} N m/rad), or the torso falls over",
+                    )
+                ]
+            )
 
     def _frame_height(self, frame_id: int) -> float:
         data = self.model.createData()
@@ -564,7 +611,7 @@ class DancerModel:
         horizontal = np.array([math.hypot(axis[0], axis[1]) for axis in axes])
         gravity_stiffness = sprung * gravity * com_height * horizontal**2
         effective = self.stiffness_nm_per_rad - gravity_stiffness
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore", divide="ignore"):
             frequency = np.sqrt(np.maximum(effective, 0.0) / inertia) / (2.0 * math.pi)
             ratio = self.damping_nms_per_rad / (2.0 * np.sqrt(np.maximum(effective, 0.0) * inertia))
         return TorsoParameters(
