@@ -207,6 +207,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.out
         else rundir.default_run_dir(experiment.name, experiment.corrector.mode)
     )
+    rundir.check_output_dir(out)  # before simulating: a refused --out loses nothing (issue 15)
     values = run_one(experiment, out, f"{experiment.name} [{experiment.corrector.mode}]")
     _print_table({experiment.corrector.mode: values})
     print(f"\nrun directory: {out}")
@@ -262,9 +263,9 @@ def cmd_campaign(args: argparse.Namespace, seeds: list[int]) -> int:
     from dancempc import config as cfg
 
     base = _load_config(args.experiment, None, None, args.overrides)
-    out = Path(args.out) if args.out else rundir.default_run_dir(base.name, "campaign")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise FileExistsError(f"output directory {out} exists and is not empty")
+    out = rundir.check_output_dir(
+        Path(args.out) if args.out else rundir.default_run_dir(base.name, "campaign")
+    )
     bar = tqdm(
         total=len(args.modes) * len(seeds),
         desc=f"{base.name} seeds x modes",
@@ -325,7 +326,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if seeds is not None:
         return cmd_campaign(args, seeds)
     base = _load_config(args.experiment, None, args.seed, args.overrides)
-    out = Path(args.out) if args.out else rundir.default_run_dir(base.name, "compare")
+    out = rundir.check_output_dir(  # before simulating (issue 15)
+        Path(args.out) if args.out else rundir.default_run_dir(base.name, "compare")
+    )
     results = {}
     values = {}
     with rundir.atomic_directory(out) as tmp:

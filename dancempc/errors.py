@@ -10,6 +10,7 @@ __all__ = [
     "DanceMpcError",
     "DanceMpcWarning",
     "LogFormatError",
+    "OutputError",
     "ProblemsError",
     "SolverError",
 ]
@@ -79,6 +80,18 @@ class LogFormatError(DanceMpcError, ValueError):
         self.reason = reason
         at = f", line {line}" if line is not None else ""
         super().__init__(f"{path}{at}: {reason}")
+
+
+class OutputError(DanceMpcError, FileExistsError):
+    """An output path dancempc refuses to write: it would overwrite, follow a link or fail.
+
+    Raised before any work is done, so nothing is lost.
+    """
+
+    def __init__(self, path: str, reason: str) -> None:
+        self.path = path
+        self.reason = reason
+        super().__init__(f"output {path}: {reason}")
 
 
 class SolverError(DanceMpcError, RuntimeError):

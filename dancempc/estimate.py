@@ -19,7 +19,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -28,12 +27,12 @@ from typing import Any, Literal
 
 import numpy as np
 
+from dancempc import rundir
 from dancempc.config import EstimatorConfig, read_yaml
-from dancempc.errors import ConfigError, DanceMpcError
+from dancempc.errors import ConfigError, DanceMpcError, OutputError
 from dancempc.estimation import AttitudeEstimator, EstimateFlag
 from dancempc.logs import DEFAULT_CHUNK_SAMPLES, CsvColumns, open_log
 from dancempc.robust import RobustEstimator, quaternion_from_euler, quaternion_multiply
-from dancempc.rundir import respect_umask
 
 __all__ = [
     "EstimateResult",
@@ -139,6 +138,7 @@ def run_estimate(
     figure: bool = True,
     chunk_samples: int = DEFAULT_CHUNK_SAMPLES,
     dt_s: float | None = None,
+    force: bool = False,
 ) -> EstimateResult:
     """Stream a log through an estimator; write the angles CSV and a figure.
 
@@ -163,6 +163,8 @@ def run_estimate(
         Samples per chunk (memory is proportional to it).
     dt_s
         Nominal sample period [s]; default: from the file (BROAD) or the first timestamps.
+    force
+        Replace an existing angles CSV or figure (never the log or the configuration).
 
     Raises
     ------
@@ -170,32 +172,26 @@ def run_estimate(
         If the log is malformed (the message names the line).
     ConfigError
         If the configuration is invalid.
+    OutputError
+        If an output path exists (without ``force``), is an input, a link or not writable.
     """
     start = time.perf_counter()
     if config is not None and config_path is not None:
         raise DanceMpcError("give either config or config_path, not both")
+    out, figure_out = _check_outputs(log_path, config_path, out_path, figure, force)
     settings = config if config is not None else load_estimator_config(config_path)
     log = open_log(log_path, columns)
     period = log.nominal_period_s() if dt_s is None else float(dt_s)
     kind: EstimatorKind = estimator if estimator is not None else settings.kind
     est = make_estimator(kind, settings, period)
-    name = Path(log_path).name
-    for suffix in (".gz", ".csv", ".hdf5", ".h5"):
-        name = name.removesuffix(suffix)
-    if out_path is None:
-        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-        out = Path("runs") / f"estimate-{name}-{stamp}.angles.csv"
-    else:
-        out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     counts = dict.fromkeys([str(f.name) for f in EstimateFlag if f.value], 0)
     keep = _Decimator(_FIGURE_POINTS)
     n_total = 0
     estimate_s = 0.0
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{out.name}.", dir=out.parent)
+    tmp_name = rundir.temporary_path(out)
     try:
-        respect_umask(tmp_name)
-        with os.fdopen(fd, "w", newline="") as handle:
+        with tmp_name.open("x", newline="") as handle:
             handle.write("t_s,roll_rad,pitch_rad,twist_rad,flags\n")
             for chunk in log.chunks(chunk_samples):
                 t0 = time.perf_counter()
@@ -212,13 +208,43 @@ def run_estimate(
         Path(tmp_name).unlink(missing_ok=True)
         raise
     figure_path = None
-    if figure:
-        figure_path = out.with_suffix(".png")
+    if figure_out is not None:
+        figure_path = figure_out
         _figure(figure_path, keep, f"{Path(log_path).name}: {kind} estimator")
     logger.info("estimated %d samples of %s in %.3f s", n_total, log_path, estimate_s)
     return EstimateResult(
         out, figure_path, n_total, counts, estimate_s, time.perf_counter() - start, kind
     )
+
+
+def _check_outputs(
+    log_path: str | Path,
+    config_path: str | Path | None,
+    out_path: str | Path | None,
+    figure: bool,
+    force: bool,
+) -> tuple[Path, Path | None]:
+    """The angles CSV and figure paths, checked before any work (issue 15).
+
+    Neither may be an input, a link or a directory, nor an existing file unless ``force``.
+    """
+    name = Path(log_path).name
+    for suffix in (".gz", ".csv", ".hdf5", ".h5"):
+        name = name.removesuffix(suffix)
+    if out_path is None:
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+        out = Path("runs") / f"estimate-{name}-{stamp}.angles.csv"
+    else:
+        out = Path(out_path)
+    inputs = (log_path, config_path)
+    rundir.check_output_file(out, inputs, force)
+    if not figure:
+        return out, None
+    figure_path = out.with_suffix(".png")
+    if figure_path == out:
+        raise OutputError(str(out), "ends in .png, where the figure goes; give a .csv path")
+    rundir.check_output_file(figure_path, inputs, force)
+    return out, figure_path
 
 
 def _write_rows(handle: Any, t: np.ndarray, angles: np.ndarray, flags: np.ndarray) -> None:
@@ -285,8 +311,8 @@ def _figure(path: Path, kept: _Decimator, title: str) -> None:
     ax_flags.set_xlabel("time [s]")
     ax_flags.set_ylim(-0.5, 4.5)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
+    tmp = rundir.temporary_path(path)
+    fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
     os.replace(tmp, path)
 

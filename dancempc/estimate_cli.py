@@ -38,6 +38,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     from dancempc.cli import add_set_option
 
     add_set_option(p, "estimator settings, e.g. --set deadband.roll_rad='0.3 deg'")
+    p.add_argument("--force", action="store_true", help="replace an existing angles CSV and figure")
     p.add_argument("--chunk-samples", type=int, default=DEFAULT_CHUNK_SAMPLES)
     p.add_argument("--dt", type=float, default=None, help="nominal sample period [s]")
     p.add_argument("--time-column", default="t_s")
@@ -108,6 +109,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
             figure=not args.no_figure,
             chunk_samples=args.chunk_samples,
             dt_s=args.dt,
+            force=args.force,
         )
     except (DanceMpcError, OSError) as error:
         message = " ".join(str(error).split())

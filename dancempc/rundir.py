@@ -5,6 +5,12 @@ once complete, so an interrupted run leaves either a complete directory or none.
 complete when it holds ``config.yaml``, ``timeseries.csv``, ``metrics.json``, ``log.mcap`` and its
 figures; the
 last file written inside the temporary folder is ``.complete``.
+
+Output safety (issue 15), shared by every command: an output path is checked before any work
+(:func:`check_output_dir`, :func:`check_output_file`, :func:`claim_output_dir`), nothing a user
+made is overwritten, and the commands' own temporaries are named
+``.<name>.tmp-dancempc-<pid>-<random>`` so that one left by a killed process is recognised and
+removed at the next start (:func:`clean_stale_temporaries`), and never anything else.
 """
 
 from __future__ import annotations
@@ -14,6 +20,8 @@ import csv
 import json
 import logging
 import os
+import re
+import secrets
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator, Mapping
@@ -24,9 +32,14 @@ from typing import Any
 import numpy as np
 
 from dancempc.config import dump
+from dancempc.errors import OutputError
 
 __all__ = [
     "atomic_directory",
+    "check_output_dir",
+    "check_output_file",
+    "claim_output_dir",
+    "clean_stale_temporaries",
     "default_run_dir",
     "is_compare_dir",
     "is_run_dir",
@@ -34,6 +47,7 @@ __all__ = [
     "read_timeseries",
     "respect_umask",
     "summary",
+    "temporary_path",
     "write_run",
     "write_timeseries",
 ]
@@ -65,20 +79,206 @@ def respect_umask(path: str | Path) -> None:
     os.chmod(path, base & ~_umask())
 
 
+_TMP_TAG = ".tmp-dancempc-"
+_TMP_RE = re.compile(r"^\..+\.tmp-dancempc-(\d+)-[A-Za-z0-9_]+$")
+OWNER_MARKER = ".dancempc"
+"""File a command writes into an output directory it made (holds the command's name)."""
+
+
+def _tmp_prefix(final: Path) -> str:
+    return f".{final.name}{_TMP_TAG}{os.getpid()}-"
+
+
+def temporary_path(final: str | Path) -> Path:
+    """A hidden, recognisably named temporary path beside ``final`` (rename it into place)."""
+    final = Path(final)
+    return final.with_name(_tmp_prefix(final) + secrets.token_hex(4))
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def clean_stale_temporaries(folder: str | Path) -> list[Path]:
+    """Remove the temporaries of dancempc processes that no longer run from ``folder``.
+
+    Only entries named as :func:`temporary_path` and :func:`atomic_directory` name them, whose
+    process id is not alive, are removed (a symbolic link is unlinked, never followed).
+    Returns what was removed.
+    """
+    folder = Path(folder)
+    removed: list[Path] = []
+    try:
+        entries = list(folder.iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        match = _TMP_RE.match(entry.name)
+        if match is None or _alive(int(match.group(1))):
+            continue
+        try:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+        except OSError as error:
+            log.warning("could not remove the stale temporary %s: %s", entry, error)
+            continue
+        log.info("removed the stale temporary %s (its process is gone)", entry)
+        removed.append(entry)
+    return removed
+
+
+def _check_writable(path: Path) -> None:
+    """Raise OutputError unless a file can be created in ``path``'s folder (made if missing)."""
+    folder = path.parent
+    ancestor = folder
+    while not ancestor.exists():
+        if ancestor.is_symlink():
+            raise OutputError(str(path), f"{ancestor} is a broken symbolic link")
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise OutputError(str(path), f"{ancestor} is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=_tmp_prefix(path), dir=ancestor)
+    except OSError as error:
+        raise OutputError(
+            str(path), f"cannot write in {ancestor} ({error.strerror or error})"
+        ) from None
+    os.close(fd)
+    os.unlink(probe)
+
+
+def check_output_dir(path: str | Path) -> Path:
+    """Check, before any work, that ``path`` can become a new output directory.
+
+    It must not be a symbolic link, a file or a non-empty directory, and its folder must be
+    writable. Stale temporaries of dancempc beside it are removed.
+
+    Raises
+    ------
+    OutputError
+        Saying what is wrong and what is allowed.
+    """
+    path = Path(path)
+    if path.is_symlink():
+        raise OutputError(str(path), "is a symbolic link; give a real, new directory")
+    if path.exists():
+        if not path.is_dir():
+            raise OutputError(str(path), "exists and is not a directory; give a new directory")
+        if any(path.iterdir()):
+            raise OutputError(
+                str(path),
+                "exists and is not empty (nothing is overwritten); give a new or empty directory",
+            )
+    _check_writable(path)
+    clean_stale_temporaries(_existing(path.parent))
+    return path
+
+
+def check_output_file(
+    path: str | Path, inputs: tuple[str | Path | None, ...] = (), force: bool = False
+) -> Path:
+    """Check, before any work, that the file ``path`` may be written.
+
+    Never an input of the command (even with ``force``), a symbolic link or a directory; an
+    existing file only with ``force``; its folder must be writable. Stale temporaries of
+    dancempc beside it are removed.
+
+    Raises
+    ------
+    OutputError
+        Saying what is wrong and what is allowed.
+    """
+    path = Path(path)
+    for source in inputs:
+        if source is not None and _same_file(path, Path(source)):
+            raise OutputError(str(path), f"is the input {source}; give another output path")
+    if path.is_symlink():
+        raise OutputError(str(path), "is a symbolic link; give a real file path")
+    if path.is_dir():
+        raise OutputError(str(path), "is a directory; give a file path")
+    if path.exists() and not force:
+        raise OutputError(
+            str(path),
+            "exists and dancempc does not overwrite a file it was not asked to "
+            "(pass --force, or give another path)",
+        )
+    _check_writable(path)
+    clean_stale_temporaries(_existing(path.parent))
+    return path
+
+
+def claim_output_dir(path: str | Path, owner: str) -> Path:
+    """Create (or re-open) an output directory that ``owner`` (a command name) may fill.
+
+    A new or empty directory is claimed by writing :data:`OWNER_MARKER` with ``owner`` in it; a
+    directory holding that marker was made by the same command and is re-opened (a resumed
+    study); any other existing directory, a file or a symbolic link is refused.
+
+    Raises
+    ------
+    OutputError
+        Saying what is wrong and what is allowed.
+    """
+    path = Path(path)
+    if path.is_symlink():
+        raise OutputError(str(path), "is a symbolic link; give a real directory")
+    marker = path / OWNER_MARKER
+    if path.exists():
+        if not path.is_dir():
+            raise OutputError(str(path), "exists and is not a directory")
+        if marker.is_file() and not marker.is_symlink():
+            if marker.read_text().strip() == owner:
+                clean_stale_temporaries(path)
+                return path
+        if any(path.iterdir()):
+            raise OutputError(
+                str(path),
+                f"exists and holds files that 'dancempc {owner}' did not write (nothing is "
+                "overwritten); give a new or empty directory",
+            )
+    _check_writable(marker)
+    path.mkdir(parents=True, exist_ok=True)
+    marker.write_text(owner + "\n")
+    return path
+
+
+def _existing(folder: Path) -> Path:
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    return folder
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
 @contextlib.contextmanager
 def atomic_directory(final: str | Path) -> Iterator[Path]:
     """Yield a temporary folder that becomes ``final`` when the block completes without error.
 
     Raises
     ------
-    FileExistsError
-        If ``final`` exists and is not empty (nothing is overwritten).
+    OutputError
+        If ``final`` exists and is not empty (nothing is overwritten), is a file or a symbolic
+        link, or its folder is not writable (see :func:`check_output_dir`).
     """
     final = Path(final)
-    if final.exists() and any(final.iterdir()):
-        raise FileExistsError(f"output directory {final} exists and is not empty")
+    check_output_dir(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=final.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=_tmp_prefix(final), dir=final.parent))
     try:
         respect_umask(tmp)
         yield tmp

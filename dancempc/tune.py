@@ -54,7 +54,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 from dancempc import config as cfg
-from dancempc import metrics
+from dancempc import metrics, rundir
 from dancempc.errors import ConfigError, DanceMpcError, ProblemsError
 
 if TYPE_CHECKING:
@@ -1114,7 +1114,7 @@ def _select_best(
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = rundir.temporary_path(path)  # recognisably named: cleaned if left (issue 15)
     tmp.write_text(text)
     os.replace(tmp, path)
 

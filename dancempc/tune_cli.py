@@ -10,6 +10,7 @@ import contextlib
 import signal
 import sys
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 from dancempc.tune import _raise_interrupted, load_spec, run_tune
@@ -61,6 +62,14 @@ def _sigterm_interrupts() -> Iterator[None]:
         signal.signal(signal.SIGINT, previous_int)
 
 
+def _claim_out(spec_path: str, out: str | None) -> Path:
+    """The output directory, checked before any trial (issue 15): new, empty, or tune's own."""
+    from dancempc import rundir
+
+    path = Path(out) if out is not None else Path("runs") / f"tune-{load_spec(spec_path).name}"
+    return rundir.claim_output_dir(path, "tune")
+
+
 def cmd_tune(args: argparse.Namespace) -> int:
     """``dancempc tune TUNE.yaml [--out DIR] [--workers N] [--storage URL] [--trials N]``."""
     from tqdm import tqdm
@@ -75,11 +84,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
         bar["bar"].n = done
         bar["bar"].refresh()
 
+    out = _claim_out(args.spec, args.out)
     try:
         with _sigterm_interrupts():
-            result = run_tune(
-                args.spec, args.out, args.workers, args.storage, args.trials, progress
-            )
+            result = run_tune(args.spec, out, args.workers, args.storage, args.trials, progress)
     except KeyboardInterrupt as error:
         if "bar" in bar:
             bar["bar"].close()
