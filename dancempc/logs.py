@@ -27,7 +27,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Literal
+from typing import IO, Any, Literal
 
 import numpy as np
 
@@ -278,6 +278,18 @@ def _broad_header(path: Path) -> tuple[float, int]:
             missing = [k for k in ("imu_gyr", "imu_acc") if k not in f]
             if missing:
                 raise LogFormatError(str(path), None, f"HDF5 file without dataset(s) {missing}")
+            for key in ("imu_gyr", "imu_acc"):
+                item = f[key]
+                if not isinstance(item, h5py.Dataset):
+                    raise LogFormatError(
+                        str(path), None, f"{key} is a {type(item).__name__}, not a dataset"
+                    )
+                if item.dtype.kind not in "iuf":
+                    raise LogFormatError(
+                        str(path), None, f"{key} holds {item.dtype}, not real numbers"
+                    )
+                if item.ndim != 2:
+                    raise LogFormatError(str(path), None, f"{key} {item.shape} must be (N, 3)")
             n = int(f["imu_gyr"].shape[0])
             if f["imu_gyr"].shape != (n, 3) or f["imu_acc"].shape != (n, 3):
                 raise LogFormatError(
@@ -285,12 +297,26 @@ def _broad_header(path: Path) -> tuple[float, int]:
                     None,
                     f"imu_gyr {f['imu_gyr'].shape} and imu_acc {f['imu_acc'].shape} must be (N, 3)",
                 )
-            rate = float(f.attrs.get("sampling_rate", float("nan")))
+            rate = _sampling_rate(path, f.attrs.get("sampling_rate"))
     except OSError as error:
         raise LogFormatError(str(path), None, f"unreadable HDF5 file: {error}") from None
-    if not (math.isfinite(rate) and rate > 0.0):
-        raise LogFormatError(str(path), None, "attribute sampling_rate missing or not > 0")
     return rate, n
+
+
+def _sampling_rate(path: Path, value: Any) -> float:
+    """The ``sampling_rate`` attribute as a positive finite number [Hz] (a scalar or [x])."""
+    array = np.asarray(value) if value is not None else np.empty(0)
+    if array.size != 1 or array.dtype.kind not in "iuf":
+        shown = repr(value)[:60]
+        raise LogFormatError(
+            str(path), None, f"attribute sampling_rate is {shown}: one number > 0 [Hz] is needed"
+        )
+    rate = float(array.reshape(-1)[0])
+    if not (math.isfinite(rate) and rate > 0.0):
+        raise LogFormatError(
+            str(path), None, f"attribute sampling_rate is {rate}: one number > 0 [Hz] is needed"
+        )
+    return rate
 
 
 def _broad_chunks(path: Path, chunk_samples: int) -> Iterator[ImuLogChunk]:

@@ -273,3 +273,72 @@ def test_copy_helper_is_self_contained(tmp_path):
     path = _write(tmp_path, _model_copy(tmp_path))
     DancerModel.from_config(cfg.load(path))
     shutil.rmtree(tmp_path)
+
+
+# ----------------------------------------------------------------------- logs (estimate)
+
+
+def _hdf5(tmp_path, build):
+    import h5py
+    import numpy as np
+
+    path = tmp_path / "log.hdf5"
+    with h5py.File(path, "w") as f:
+        f["imu_gyr"] = np.zeros((50, 3))
+        f["imu_acc"] = np.tile([0.0, 0.0, 9.81], (50, 1))
+        f.attrs["sampling_rate"] = 100.0
+        build(f, np)
+    return path
+
+
+def _set_attr(value):
+    def build(f, np):
+        f.attrs["sampling_rate"] = value
+
+    return build
+
+
+def _replace(key, make):
+    def build(f, np):
+        del f[key]
+        make(f, np)
+
+    return build
+
+
+@pytest.mark.parametrize(
+    ("build", "words"),
+    [
+        (_set_attr("fast"), "sampling_rate"),
+        (_set_attr(b"100"), "sampling_rate"),
+        (_set_attr([100.0, 200.0]), "sampling_rate"),
+        (_set_attr(-5.0), "sampling_rate"),
+        (_set_attr(float("nan")), "sampling_rate"),
+        (_replace("imu_gyr", lambda f, np: f.create_group("imu_gyr")), "not a dataset"),
+        (
+            _replace("imu_acc", lambda f, np: f.create_dataset("imu_acc", data=[b"a"] * 50)),
+            "not real numbers",
+        ),
+        (
+            _replace("imu_acc", lambda f, np: f.create_dataset("imu_acc", data=np.zeros(50))),
+            "must be (N, 3)",
+        ),
+        (
+            _replace("imu_gyr", lambda f, np: f.create_dataset("imu_gyr", data=np.zeros((50, 4)))),
+            "must be (N, 3)",
+        ),
+    ],
+)
+def test_malformed_hdf5_exits_2_naming_the_problem(tmp_path, capsys, build, words):
+    path = _hdf5(tmp_path, build)
+    assert main(["estimate", str(path), "--out", str(tmp_path / "a.csv")]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and words in err and "Traceback" not in err
+    assert not (tmp_path / "a.csv").exists()
+
+
+def test_a_one_element_sampling_rate_array_is_read(tmp_path):
+    from dancempc.logs import open_log
+
+    path = _hdf5(tmp_path, _set_attr([200.0]))
+    assert open_log(path).sampling_rate_hz == 200.0
