@@ -38,6 +38,7 @@ __all__ = [
     "CorrectorConfig",
     "CorrectorFaultConfig",
     "DeadbandConfig",
+    "DetectorsConfig",
     "DriveConfig",
     "EstimatorConfig",
     "ExperimentConfig",
@@ -75,6 +76,10 @@ MAX_CALIBRATION_SAMPLES = 100_000
 """Most calibration samples (N1 of eq. 10) of an estimator."""
 MAX_CALIBRATION_S = 60.0
 """Longest calibration pre-roll of an experiment [s]."""
+MAX_HUMAN_FORCE_N = 10_000.0
+"""Largest scripted handle force [N]: far above any person (ISO/TS 15066 limits are 140-280 N)."""
+MAX_HUMAN_TORQUE_NM = 1_000.0
+"""Largest scripted handle torque [N m]."""
 
 _UNIT_RE = re.compile(r"^\s*([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*([a-zA-Z/^0-9]+)\s*$")
 _ANGLE_UNITS = {"rad": 1.0, "deg": math.pi / 180.0}
@@ -168,9 +173,13 @@ class ForceWindow(_Model):
     start_s: NonNegFloat
     duration_s: PosFloat
     ramp_s: NonNegFloat = 0.0
-    magnitude_n: NonNegFloat = 0.0
+    magnitude_n: Annotated[float, Field(ge=0.0, le=MAX_HUMAN_FORCE_N)] = Field(
+        0.0, description="force [N]; at most 10 kN (no person pushes harder)"
+    )
     direction: tuple[float, float] = Field((1.0, 0.0), description="body-frame x, y; normalised")
-    torque_nm: float = Field(0.0, description="torque about body z at the handle [N m]")
+    torque_nm: Annotated[float, Field(ge=-MAX_HUMAN_TORQUE_NM, le=MAX_HUMAN_TORQUE_NM)] = Field(
+        0.0, description="torque about body z at the handle, at most 1 kN m in size [N m]"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> ForceWindow:
@@ -341,6 +350,10 @@ class ImuConfig(_Model):
     fault_saturation_duration_s: NonNegFloat = Field(
         0.2, description="fault: how long every axis reads +-full scale [s]"
     )
+    fault_stuck_start_s: NonNegFloat | None = Field(
+        None, description="fault: music time the IMU freezes (repeats its last reading) [s]"
+    )
+    fault_stuck_duration_s: PosFloat = Field(1.0, description="fault: how long it stays frozen [s]")
 
     @field_validator("gyro_range_radps", mode="before")
     @classmethod
@@ -677,6 +690,33 @@ class CorrectorFaultConfig(_Model):
     late_by_s: PosFloat = Field(0.01, description="late: solve time beyond the budget [s]")
 
 
+class DetectorsConfig(_Model):
+    """Frozen-IMU and divergence detection (:mod:`dancempc.detectors`, issue 15)."""
+
+    enabled: StrictBool = Field(True, description="False: neither detector runs")
+    stuck_window_s: PosFloat = Field(
+        0.2, description="a sensor reading unchanged this long while the base moves is frozen [s]"
+    )
+    stuck_acc_span_mps2: NonNegFloat = Field(
+        0.0, description="accelerometer axes within this of one reading = unchanged; 0 = exact"
+    )
+    stuck_gyro_span_radps: NonNegFloat = Field(
+        0.0, description="gyro axes within this of one reading = unchanged; 0 = exact repeats"
+    )
+    stuck_excitation_mps: PosFloat = Field(
+        0.02, description="the base moves: measured or commanded velocity changed by this [m/s]"
+    )
+    stuck_excitation_radps: PosFloat = Field(
+        0.1, description="... or the yaw rate changed by this [rad/s]"
+    )
+    divergence_max_speed_mps: PosFloat = Field(
+        10.0, description="a plant base speed above this has diverged (stop, report) [m/s]"
+    )
+    divergence_max_tilt_rad: Annotated[Angle, Field(gt=0.0)] = Field(
+        1.0, description="a plant torso tilt above this (57 deg) has diverged [rad]"
+    )
+
+
 class SafetyConfig(_Model):
     """The safety supervisor between every corrector and the wheels (issue 8).
 
@@ -754,6 +794,7 @@ class SafetyConfig(_Model):
     inject: CorrectorFaultConfig | None = Field(
         None, description="fault scenarios: force a solver failure (see CorrectorFaultConfig)"
     )
+    detectors: DetectorsConfig = DetectorsConfig()
 
     @model_validator(mode="after")
     def _ordered_limits(self) -> SafetyConfig:

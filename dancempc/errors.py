@@ -9,6 +9,7 @@ __all__ = [
     "ConfigError",
     "DanceMpcError",
     "DanceMpcWarning",
+    "DivergenceError",
     "LogFormatError",
     "OutputError",
     "ProblemsError",
@@ -92,6 +93,21 @@ class OutputError(DanceMpcError, FileExistsError):
         self.path = path
         self.reason = reason
         super().__init__(f"output {path}: {reason}")
+
+
+class DivergenceError(DanceMpcError, RuntimeError):
+    """The simulated plant diverged (non-finite or impossible state); the run was stopped.
+
+    Attributes ``t_s`` (music time [s]) and ``what`` (a sentence naming the value).
+    """
+
+    def __init__(self, t_s: float, what: str) -> None:
+        self.t_s = float(t_s)
+        self.what = what
+        super().__init__(
+            f"the plant diverged at t = {t_s:.3f} s: {what}; the simulation was stopped "
+            "(check the forces, springs and rates of the experiment)"
+        )
 
 
 class SolverError(DanceMpcError, RuntimeError):

@@ -11,7 +11,9 @@ works) and use music time (``t = 0`` at the start of the routine):
   huge number (1e6 .. 1e300, either sign);
 - ``fault_saturation_start_s`` for ``fault_saturation_duration_s``: every axis reads full scale
   (``gyro_range_radps``, ``acc_range_mps2``; default +-2000 deg/s, +-16 g), one sign per axis for
-  the whole window, as a hard shove that drives the sensor into its limits.
+  the whole window, as a hard shove that drives the sensor into its limits;
+- ``fault_stuck_start_s`` for ``fault_stuck_duration_s``: the IMU freezes, repeating the last
+  reading before the window exactly (new timestamps), as a hung driver does (issue 15).
 
 Solver faults (``safety.inject``) force a status for the ticks of a window: in MPC mode through
 the corrector's ``fault_injector`` hook (:mod:`dancempc.correctors.mpc`), so the corrector's own
@@ -58,6 +60,7 @@ def sensor_faults_configured(config: ImuConfig) -> bool:
         or config.fault_burst_fraction > 0.0
         or config.fault_garbage_fraction > 0.0
         or config.fault_saturation_start_s is not None
+        or config.fault_stuck_start_s is not None
     )
 
 
@@ -89,7 +92,8 @@ class FaultyImu:
         self._bias_on = False
         self._block = np.empty((0, 20))
         self._row = 0
-        self.counts = {"burst": 0, "garbage": 0, "saturated": 0}
+        self._last: ImuSample | None = None
+        self.counts = {"burst": 0, "garbage": 0, "saturated": 0, "stuck": 0}
         """Samples affected by each fault so far."""
 
     def __getattr__(self, name: str) -> Any:
@@ -128,6 +132,18 @@ class FaultyImu:
             in_burst = True
         if sample is None:
             return None
+        stuck = cfg.fault_stuck_start_s
+        if stuck is not None and stuck <= t < stuck + cfg.fault_stuck_duration_s:
+            if self._last is not None:
+                self.counts["stuck"] += 1
+                return replace(  # the odometry fields stay live: only the IMU is frozen
+                    self._last,
+                    t_s=sample.t_s,
+                    base_yaw_rate_radps=sample.base_yaw_rate_radps,
+                    base_accel_body_mps2=sample.base_accel_body_mps2,
+                )
+        else:
+            self._last = sample
         start = cfg.fault_saturation_start_s
         if start is not None and start <= t < start + cfg.fault_saturation_duration_s:
             self.counts["saturated"] += 1

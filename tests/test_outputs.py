@@ -232,3 +232,34 @@ def test_estimate_cleans_its_own_stale_temporary(tmp_path):
     stale.write_text("t_s,roll_rad\n" * 1000)
     assert main(["estimate", str(log), "--out", str(tmp_path / "angles.csv")]) == 0
     assert not stale.exists()
+
+
+def test_a_sigkilled_estimate_leaves_a_temporary_the_next_start_removes(tmp_path):
+    """The issue's case: SIGKILL while writing left a hidden temporary for ever."""
+    import signal
+    import time
+
+    n = 100_000
+    t = np.arange(n) * 0.005
+    table = np.zeros((n, 7))
+    table[:, 0] = t
+    table[:, 6] = 9.81
+    log = tmp_path / "big.csv"
+    np.savetxt(log, table, delimiter=",", header=HEADER, comments="", fmt="%.6g")
+    out = tmp_path / "angles.csv"
+    argv = [sys.executable, "-m", "dancempc.cli", "estimate", str(log), "--out", str(out)]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300.0
+    while time.monotonic() < deadline and proc.poll() is None:
+        if [p for p in tmp_path.iterdir() if ".tmp-dancempc-" in p.name]:
+            break
+        time.sleep(0.002)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(60)
+    left = [p for p in tmp_path.iterdir() if ".tmp-dancempc-" in p.name]
+    if not left:
+        pytest.skip("the estimate finished before it could be killed")
+    assert not out.exists()
+    assert main(["estimate", str(log), "--out", str(out), "--no-figure"]) == 0
+    assert not [p for p in tmp_path.iterdir() if ".tmp-dancempc-" in p.name]
+    assert out.is_file()

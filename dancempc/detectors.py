@@ -1,0 +1,201 @@
+"""Sanity detectors beside the safety supervisor (issue 15): a frozen IMU and a diverging plant.
+
+:class:`StuckImuDetector`
+    An IMU that repeats one reading (a frozen driver, a stuck bus, a sensor in a latched fault)
+    looks plausible to every other check: finite, unsaturated, upright. It is recognised from
+    the robot's own motion: while the base's measured or commanded velocity changes, a working
+    accelerometer and gyro cannot read the same values sample after sample. When either sensor's
+    three axes stay within ``stuck_*_span`` (0: exact repeats) for ``stuck_window_s`` while the
+    base velocity changes by more than ``stuck_excitation_mps`` (or the yaw rate by more than
+    ``stuck_excitation_radps``), the detector reports a fault sign. The supervisor treats it as
+    an estimator fault: reduced speed at once, and a latched stop (``estimator_stop``) if it
+    lasts ``safety.fault_stop_s``, because the person's force cannot be observed through a frozen
+    sensor. A frozen reading while the base stands still is not distinguishable from a still
+    robot and is not reported.
+
+:class:`DivergenceDetector`
+    A plant (in simulation) or an odometry stream (on a robot) whose state is non-finite or
+    beyond any physical value (speed above ``divergence_max_speed_mps``, a torso angle beyond
+    ``divergence_max_tilt_rad``) has diverged; nothing computed from it can be trusted. The
+    simulation stops and raises :class:`~dancempc.errors.DivergenceError`, naming the time and
+    the value (the command line exits 2 with that message).
+
+Both only read what they are given, never the clock, so they are deterministic.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import numpy as np
+
+from dancempc.config import DetectorsConfig
+from dancempc.types import ImuSample
+
+__all__ = ["DivergenceDetector", "StuckImuDetector"]
+
+log = logging.getLogger(__name__)
+
+
+class _FrozenRun:
+    """Consecutive samples of one sensor (3 axes) that stay within ``span`` of the first."""
+
+    def __init__(self, span: float) -> None:
+        self.span = float(span)
+        self.ref: np.ndarray | None = None
+        self.count = 0
+
+    def add(self, values: np.ndarray) -> bool:
+        """Add a finite sample; True if it started a new run (the reading changed)."""
+        if self.ref is not None and float(np.max(np.abs(values - self.ref))) <= self.span:
+            self.count += 1
+            return False
+        self.ref = values.copy()
+        self.count = 1
+        return True
+
+
+class _Range:
+    """Running min and max of a vector since the last reset."""
+
+    def __init__(self, n: int) -> None:
+        self.lo = np.full(n, np.inf)
+        self.hi = np.full(n, -np.inf)
+
+    def reset(self) -> None:
+        self.lo[:] = np.inf
+        self.hi[:] = -np.inf
+
+    def add(self, values: np.ndarray) -> None:
+        if np.all(np.isfinite(values)):
+            np.minimum(self.lo, values, out=self.lo)
+            np.maximum(self.hi, values, out=self.hi)
+
+    def span(self) -> np.ndarray:
+        return np.where(self.hi >= self.lo, self.hi - self.lo, 0.0)
+
+
+class StuckImuDetector:
+    """Reports a frozen accelerometer or gyro while the base moves (see the module docstring).
+
+    Parameters
+    ----------
+    config
+        ``safety.detectors``.
+    imu_rate_hz
+        The IMU's sample rate [Hz] (samples are counted, not timed).
+    """
+
+    SENSORS = ("accelerometer", "gyro")
+
+    def __init__(self, config: DetectorsConfig, imu_rate_hz: float) -> None:
+        self.config = config
+        self._window = max(2, int(math.ceil(config.stuck_window_s * imu_rate_hz - 1e-9)))
+        self._rate = float(imu_rate_hz)
+        self._runs = {
+            "accelerometer": _FrozenRun(config.stuck_acc_span_mps2),
+            "gyro": _FrozenRun(config.stuck_gyro_span_radps),
+        }
+        # Excitation (velocity and command ranges) since each sensor's run began.
+        self._motion = {name: _Range(6) for name in self.SENSORS}
+        self.stuck: dict[str, bool] = dict.fromkeys(self.SENSORS, False)
+        """Whether each sensor is judged frozen now."""
+
+    def observe(self, sample: ImuSample) -> None:
+        """One IMU sample (before or after the gyro offset: only changes matter)."""
+        if not self.config.enabled:
+            return
+        for name, values in (("accelerometer", sample.acc_mps2), ("gyro", sample.gyro_radps)):
+            values = np.asarray(values, dtype=float)
+            if not np.all(np.isfinite(values)):
+                continue  # non-finite samples are the estimator-health rule's business
+            if self._runs[name].add(values):
+                self._motion[name].reset()
+
+    def tick(self, velocity_world: Any, cmd_world: Any) -> list[str]:
+        """Update with this tick's measured and commanded velocity; return the fault signs.
+
+        Parameters
+        ----------
+        velocity_world
+            Measured base velocity (vx [m/s], vy [m/s], omega [rad/s]).
+        cmd_world
+            The command sent this tick (same units).
+        """
+        if not self.config.enabled:
+            return []
+        cfg = self.config
+        motion = np.concatenate([np.asarray(velocity_world, float), np.asarray(cmd_world, float)])
+        signs = []
+        for name in self.SENSORS:
+            self._motion[name].add(motion)
+            run = self._runs[name]
+            span = self._motion[name].span()
+            dv = float(max(math.hypot(span[0], span[1]), math.hypot(span[3], span[4])))
+            dw = float(max(span[2], span[5]))
+            excited = dv > cfg.stuck_excitation_mps or dw > cfg.stuck_excitation_radps
+            frozen = run.count >= self._window and excited
+            if frozen and not self.stuck[name]:
+                log.warning(
+                    "IMU %s frozen at %s for %d samples while the base velocity changed by "
+                    "%.3g m/s, the yaw rate by %.3g rad/s",
+                    name,
+                    np.array2string(run.ref if run.ref is not None else np.zeros(3), precision=4),
+                    run.count,
+                    dv,
+                    dw,
+                )
+            self.stuck[name] = frozen
+            if frozen:
+                signs.append(
+                    f"IMU {name} frozen for {run.count / self._rate:.2f} s while the base moved "
+                    f"(velocity change {dv:.3g} m/s, yaw rate change {dw:.3g} rad/s)"
+                )
+        return signs
+
+
+class DivergenceDetector:
+    """Checks a plant or odometry state for non-finite or physically impossible values.
+
+    Parameters
+    ----------
+    config
+        ``safety.detectors``.
+    """
+
+    def __init__(self, config: DetectorsConfig) -> None:
+        self.config = config
+
+    def check(self, pose: Any, velocity: Any, torso_rad: Any = None) -> str | None:
+        """A sentence naming what diverged, or None if the state is plausible.
+
+        Parameters
+        ----------
+        pose
+            (x [m], y [m], theta [rad]).
+        velocity
+            (vx [m/s], vy [m/s], omega [rad/s]).
+        torso_rad
+            The torso's angles (roll, pitch, twist) [rad] if known (simulation), else None.
+        """
+        cfg = self.config
+        pose = np.asarray(pose, dtype=float)
+        velocity = np.asarray(velocity, dtype=float)
+        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(velocity))):
+            return f"non-finite base state (pose {pose.tolist()}, velocity {velocity.tolist()})"
+        speed = math.hypot(velocity[0], velocity[1])
+        if speed > cfg.divergence_max_speed_mps:
+            return f"base speed {speed:.4g} m/s > {cfg.divergence_max_speed_mps:g} m/s"
+        if torso_rad is not None:
+            torso = np.asarray(torso_rad, dtype=float)
+            if not np.all(np.isfinite(torso)):
+                return f"non-finite torso angles {torso.tolist()}"
+            tilt = float(np.max(np.abs(torso[:2])))
+            if tilt > cfg.divergence_max_tilt_rad:
+                return (
+                    f"torso tilt {tilt:.4g} rad > {cfg.divergence_max_tilt_rad:g} rad "
+                    "(far beyond the springs' travel)"
+                )
+        return None
