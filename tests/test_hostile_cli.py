@@ -17,6 +17,7 @@ import io
 import resource
 import subprocess
 import sys
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -60,11 +61,21 @@ COST_KEYS = (
 
 
 def _keys() -> list[str]:
-    keys = []
-    for line in cfg.config_reference().splitlines()[2:]:
-        key = line.split("`")[1]
-        if "[]" not in key and not any(part in key for part in COST_KEYS):
-            keys.append(key)
+    """Every leaf key of the schema (dotted), from the pydantic models themselves."""
+    from pydantic import BaseModel
+
+    keys: list[str] = []
+
+    def walk(model: type[BaseModel], prefix: str) -> None:
+        for name, info in model.model_fields.items():
+            key = f"{prefix}{name}"
+            nested = [m for m, _ in cfg._models_in(info.annotation) if not key.endswith("base_dir")]
+            if nested and typing.get_origin(info.annotation) is not list:
+                walk(nested[0], f"{key}.")
+            elif name != "base_dir" and not any(part in key for part in COST_KEYS):
+                keys.append(key)
+
+    walk(cfg.ExperimentConfig, "")
     return keys
 
 
