@@ -56,7 +56,7 @@ BOOTSTRAP_RESAMPLES = 10_000
 """Bootstrap resamples per interval."""
 BOOTSTRAP_SEED = 0
 """Seed of the bootstrap's resampling (the statistics of the same results are reproducible)."""
-TIMING_METRICS = ("wall_time_s", "solve_time_median_s", "solve_time_p99_s", "solve_time_max_s")
+TIMING_METRICS = tuple(m.name for m in METRICS if m.timing)
 """Metrics that measure the machine, not the controller: they differ between engines and runs."""
 FIGURE_METRICS = (
     "force_rms_n",
@@ -180,7 +180,8 @@ class CampaignResult:
     def values(self, metric: str, mode: str, seeds: Iterable[int]) -> np.ndarray:
         """One metric of one mode on the given seeds (in that order)."""
         by_seed = {r.seed: r for r in self.results if r.mode == mode and r.ok}
-        return np.asarray([float(by_seed[s].metrics[metric]) for s in seeds])  # type: ignore[index]
+        values = [by_seed[s].metrics[metric] for s in seeds]  # type: ignore[index]
+        return np.asarray([math.nan if v is None else float(v) for v in values])
 
     def paired_seeds(self) -> list[int]:
         """Seeds on which every mode finished."""

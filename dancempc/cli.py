@@ -25,26 +25,12 @@ EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_BAD_INPUT = 2
 
-SUMMARY_KEYS = (
-    "outcome",
-    "force_rms_n",
-    "force_peak_n",
-    "impulse_ns",
-    "effort_j",
-    "track_rms_m",
-    "track_final_m",
-    "compliance_m_per_ns",
-    "wheel_speed_ratio_max",
-    "accel_ratio_max",
-    "limit_violation_ticks",
-    "demand_violation_ticks",
-    "jerk_rms_mps3",
-    "beat_lag_s",
-    "solve_time_median_s",
-    "solve_time_p99_s",
-    "fallbacks",
-    "safety_interventions",
-)
+
+def _summary_keys() -> tuple[str, ...]:
+    """The rows of the comparison table: the run's outcome, then the registry's summary metrics."""
+    from dancempc.metrics import SUMMARY_NAMES
+
+    return ("outcome", *SUMMARY_NAMES)
 
 
 def _fail(message: str) -> int:
@@ -79,9 +65,11 @@ def _progress_bar(desc: str) -> tuple[Callable[[int, int], None], Callable[[], N
 
 
 def _format_value(value: Any) -> str:
+    if value is None:
+        return "-"
     if isinstance(value, dict) and "short" in value:  # an outcome (dancempc.outcome)
         return str(value["short"])
-    if isinstance(value, bool) or value is None:
+    if isinstance(value, bool):
         return str(value)
     if isinstance(value, int):
         return str(value)
@@ -90,17 +78,37 @@ def _format_value(value: Any) -> str:
     return str(value)
 
 
-def format_table(columns: dict[str, dict[str, Any]], keys: Sequence[str] = SUMMARY_KEYS) -> str:
-    """An aligned text table: one row per metric, one column per mode."""
+def format_table(columns: dict[str, dict[str, Any]], keys: Sequence[str] | None = None) -> str:
+    """An aligned text table: one row per metric with its unit, one column per mode.
+
+    ``keys`` default to the registry's comparison metrics (``metrics.SUMMARY_NAMES``); a value
+    that is not defined for the run (``None``, e.g. ``partner_lag_s`` without a leading partner)
+    shows as ``-``.
+    """
+    from dancempc.metrics import METRICS
+
+    keys = _summary_keys() if keys is None else tuple(keys)
+    units = {m.name: m.unit for m in METRICS}
     names = list(columns)
     width = max(len(k) for k in keys)
+    unit_w = max(len("unit"), *(len(units.get(k, "")) for k in keys))
     cells = {n: [_format_value(columns[n].get(k)) for k in keys] for n in names}
     col_w = {n: max(len(n), *(len(c) for c in cells[n])) for n in names}
-    lines = ["metric".ljust(width) + "  " + "  ".join(n.rjust(col_w[n]) for n in names)]
+    lines = [
+        "metric".ljust(width)
+        + "  "
+        + "unit".ljust(unit_w)
+        + "  "
+        + "  ".join(n.rjust(col_w[n]) for n in names)
+    ]
     lines.append("-" * len(lines[0]))
     for i, key in enumerate(keys):
         lines.append(
-            key.ljust(width) + "  " + "  ".join(cells[n][i].rjust(col_w[n]) for n in names)
+            key.ljust(width)
+            + "  "
+            + units.get(key, "").ljust(unit_w)
+            + "  "
+            + "  ".join(cells[n][i].rjust(col_w[n]) for n in names)
         )
     return "\n".join(lines)
 
@@ -288,7 +296,7 @@ def cmd_campaign(args: argparse.Namespace, seeds: list[int]) -> int:
     finally:
         bar.close()
     stats = campaign.statistics(result)
-    table = campaign.format_statistics(stats, result.modes, SUMMARY_KEYS)
+    table = campaign.format_statistics(stats, result.modes, _summary_keys())
     failed = result.failed
     with rundir.atomic_directory(out) as tmp:
         (tmp / "config.yaml").write_text(cfg.dump(base))

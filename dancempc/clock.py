@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 
-__all__ = ["Clock", "StepClock", "default_clock", "wall_clock"]
+__all__ = ["Clock", "StepClock", "default_clock", "using_clock", "wall_clock"]
 
 Clock = Callable[[], float]
 """A monotonic clock [s]."""
@@ -43,10 +44,33 @@ class StepClock:
         return now
 
 
-def default_clock() -> Clock:
-    """The clock a corrector uses when it is given none: :data:`wall_clock`.
-
-    One seam for the test suite (``tests/conftest.py`` replaces it by a :class:`StepClock`, so no
-    test depends on the machine's speed or load).
-    """
+def _wall() -> Clock:
     return wall_clock
+
+
+_factory: Callable[[], Clock] = _wall
+
+
+def default_clock() -> Clock:
+    """The clock a corrector uses when it is given none.
+
+    :data:`wall_clock`, unless inside :func:`using_clock`.
+    """
+    return _factory()
+
+
+@contextmanager
+def using_clock(factory: Callable[[], Clock]) -> Iterator[None]:
+    """Within the block, :func:`default_clock` returns ``factory()`` (one clock per corrector).
+
+    The seam for the test suite (``tests/conftest.py``: every solve takes 0 s on a
+    :class:`StepClock`, so no test depends on the machine's speed or load) and for scripts whose
+    numbers must not depend on it (``benchmarks/frames_table.py``).
+    """
+    global _factory
+    previous = _factory
+    _factory = factory
+    try:
+        yield
+    finally:
+        _factory = previous

@@ -31,6 +31,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "SAFETY_COLOURS",
+    "SIGN_NOTE",
     "comparison_figures",
     "fig_attitude",
     "fig_relative",
@@ -40,6 +41,12 @@ __all__ = [
     "save_figures",
     "tracking_error_m",
 ]
+
+SIGN_NOTE = (
+    "REP-103: a forward lean (a push from behind) is +pitch; the paper's Figs. 2-3 plot"
+    " it as -pitch"
+)
+"""The caption note of Fig. 2/3 (docs/frames.md, Conventions)."""
 
 _MODE_STYLE: dict[str, dict[str, Any]] = {
     "paper": {"color": "tab:red"},
@@ -105,6 +112,7 @@ def _fig_angles(run: Run, suffix: str, ylabel: str, title: str) -> Figure:
         ax.plot(d["t_s"], np.rad2deg(d[f"{name}{suffix}"]), label=name)
     _shade(ax, _outcome(run))
     ax.set(xlabel="time [s]", ylabel=ylabel, title=_title(title, run))
+    ax.text(0.01, 0.02, SIGN_NOTE, transform=ax.transAxes, fontsize=7, color="0.35")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return fig

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -66,9 +67,11 @@ def repo() -> Path:
     return REPO
 
 
-@pytest.fixture(autouse=True)
-def _solves_take_no_time(monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.fixture(autouse=True, scope="session")
+def _solves_take_no_time() -> Iterator[None]:
     """Every MPC built in a test times its solves on a fake clock on which a solve takes 0 s.
+
+    Session scope, so that it is in force before any fixture of a wider scope runs a simulation.
 
     So no test depends on the machine's speed or load (``solver.time_budget_s`` is never hit by
     accident); a test about late solves passes its own :class:`~dancempc.clock.StepClock` or a
@@ -76,4 +79,5 @@ def _solves_take_no_time(monkeypatch: pytest.MonkeyPatch) -> None:
     """
     from dancempc import clock
 
-    monkeypatch.setattr(clock, "default_clock", lambda: clock.StepClock(0.0))
+    with clock.using_clock(lambda: clock.StepClock(0.0)):
+        yield

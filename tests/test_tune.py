@@ -23,13 +23,13 @@ from pathlib import Path
 import pytest
 import yaml
 
-from dancempc import tune
+from dancempc import metrics, tune
 from dancempc.cli import main
 
 DATA = Path(__file__).resolve().parent / "data"
 SPEC = DATA / "tune_small.yaml"
 REPO = Path(__file__).resolve().parents[1]
-DETERMINISTIC = [m for m in tune.METRIC_NAMES if not m.startswith(("solve_time", "wall_time"))]
+DETERMINISTIC = [m.name for m in metrics.METRICS if not m.timing]
 
 
 def _spec(tmp_path: Path, **changes: object) -> Path:
