@@ -196,3 +196,21 @@ def test_quaternion_is_unit_and_matches_scipy(roll, pitch, yaw):
     ref = Rotation.from_euler("ZYX", [yaw, pitch, roll]).as_quat()  # x, y, z, w
     assert math.isclose(sum(x * x for x in q), 1.0, abs_tol=1e-12)
     assert np.allclose(q, ref, atol=1e-12) or np.allclose(q, -ref, atol=1e-12)
+
+
+def test_every_run_directory_has_a_log_that_matches_its_timeseries(tmp_path, typestore):
+    from dancempc import config as cfg
+    from dancempc import metrics, rundir, simulate
+
+    experiment = cfg.load("experiments/ccl_push.yaml").with_updates(
+        {"duration_s": 1.0, "plant.kind": "linear"}
+    )
+    run = simulate.run(experiment)
+    out = rundir.write_run(run, metrics.compute(run), tmp_path / "run")
+    topics = read(out / "log.mcap", typestore)
+    n = len(run.data["t_s"])
+    assert len(topics["/pose"]) == n and len(topics["/diagnostics"]) == n
+    x = np.array([m.pose.position.x for _, m in topics["/pose"]])
+    np.testing.assert_array_equal(x, run.data["x_m"])
+    states = [m.status[0].message for _, m in topics["/diagnostics"]]
+    assert states == [str(s) for s in run.data["safety_state"]]

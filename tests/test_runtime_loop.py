@@ -33,28 +33,30 @@ class FakeClock:
 
 @given(st.lists(st.floats(0.0, 0.05), min_size=1, max_size=60))
 def test_grid_pacer_keeps_slots_on_the_grid(work):
+    """Each tick starts at its grid slot, or at once if the last one overran it; a tick more
+    than a period late restarts the grid there (and only then is time lost)."""
     clock = FakeClock()
     period = 0.02
     pacer = GridPacer(period, clock, clock.sleep)
     pacer.start()
-    t0 = clock.t
-    starts = []
+    t0, k = clock.t, 0
+    end_previous = None
+    lost = 0.0
     for w in work:
-        starts.append(clock.t)
-        deadline = pacer.deadline()
+        slot = t0 + k * period
+        if end_previous is not None and end_previous > slot + period:  # restart expected
+            lost += end_previous - slot
+            t0, k, slot = end_previous, 0, end_previous
+        start = clock.t
+        assert start == pytest.approx(slot if end_previous is None else max(slot, end_previous))
+        assert pacer.deadline() == pytest.approx(slot + period)
         clock.t += w
-        missed = clock.t > deadline
-        assert missed == (clock.t > deadline)
+        end_previous = clock.t
+        k += 1
         pacer.wait()
-    # every tick starts at a grid point of the (possibly restarted) grid, never before its slot
-    slip = pacer.slip_s
-    for k, s in enumerate(starts):
-        assert s >= t0 + k * period - 1e-9 or slip > 0
-    if slip == 0.0:
-        # no restart: tick k started exactly at slot k or later (catching up), and the run's
-        # total length is the grid's length unless the last ticks were late
-        assert all(s >= t0 + k * period - 1e-12 for k, s in enumerate(starts))
-        assert clock.t >= t0 + len(work) * period - 1e-9
+    if end_previous > t0 + k * period + period:  # the last wait restarted the grid too
+        lost += end_previous - (t0 + k * period)
+    assert pacer.slip_s == pytest.approx(lost)
 
 
 def test_grid_pacer_catches_up_then_restarts_after_a_long_stall():
@@ -168,25 +170,33 @@ def test_loop_counts_exactly_the_late_ticks_on_a_fake_clock():
     assert result.wall_s - len(cost) * dt > 0.0
 
 
-def test_calibration_that_never_completes_is_an_error():
+def test_no_imu_or_a_calibration_that_never_completes_is_an_error():
     clock = FakeClock()
 
-    class Never(ListSource):
+    class Silent(ListSource):
         def read(self, timeout_s):
             clock.t += timeout_s
             return []
 
+    with pytest.raises(CalibrationError, match="no IMU sample arrived"):
+        run_loop(
+            StubController(clock, []), Silent([]), ListSink(), 5, 0.02, lambda c: (),
+            clock=clock, imu_wait_s=3.0,
+        )  # fmt: skip
+    assert clock.t == pytest.approx(100.0 + 3.0, abs=0.021)
+
+    class Trickle(ListSource):  # one sample, then nothing: the calibration never completes
+        def read(self, timeout_s):
+            clock.t += timeout_s
+            return [s(clock.t)] if clock.t < 200.03 else []
+
+    clock.t = 200.0
     with pytest.raises(CalibrationError, match="calibration did not complete"):
         run_loop(
-            StubController(clock, []),
-            Never([]),
-            ListSink(),
-            5,
-            0.02,
-            lambda c: (),
-            clock=clock,
-            calibration_timeout_s=1.0,
-        )
+            StubController(clock, []), Trickle([]), ListSink(), 5, 0.02, lambda c: (),
+            clock=clock, calibration_timeout_s=1.0, imu_wait_s=100.0,
+        )  # fmt: skip
+    assert clock.t == pytest.approx(200.02 + 1.0, abs=0.021)
 
 
 def test_interrupt_ends_the_run_with_a_brake():
@@ -293,3 +303,20 @@ def test_replay_of_an_imu_log_falls_into_ticks_by_time(tmp_path):
         source.start(k)
         got = [x.gyro_radps[2] for x in source.read(0.0)]
         assert got == ([] if k == 0 else [4 * k, 4 * k + 1, 4 * k + 2, 4 * k + 3])
+
+
+def test_replay_of_a_broad_hdf5_log(tmp_path):
+    h5py = pytest.importorskip("h5py")
+    path = tmp_path / "trial.hdf5"
+    n = 30
+    with h5py.File(path, "w") as f:
+        f.attrs["sampling_rate"] = 100.0
+        f["imu_gyr"] = np.column_stack([np.arange(n), np.zeros(n), np.zeros(n)]).astype(float)
+        f["imu_acc"] = np.tile([0.0, 0.0, 9.81], (n, 1))
+    source = ReplaySource(path, 0.02)  # 2 samples per control period
+    source.start(None)
+    assert [x.gyro_radps[0] for x in source.read(0.0)] == [0.0, 1.0]
+    source.start(0)
+    assert source.read(0.0) == []
+    source.start(1)
+    assert [(x.t_s, x.gyro_radps[0]) for x in source.read(0.0)] == [(0.02, 2.0), (0.03, 3.0)]

@@ -267,3 +267,28 @@ def test_serial_link_over_a_pseudo_terminal_pair():
         uplink.close()
         os.close(master)
         os.close(slave)
+
+
+def test_udp_drive_sink_sends_from_the_imu_socket_and_null_discards():
+    from dancempc.runtime.links import open_controller_links
+
+    robot = UdpTransport(bind=("127.0.0.1", 0))
+    rport = int(robot.local_uri.rsplit(":", 1)[1])
+    source, sink = open_controller_links("udp://127.0.0.1:0", f"udp://127.0.0.1:{rport}", 0.02)
+    try:
+        sink.send_twist(0.5, np.array([0.3, -0.1, 0.2]), "stop")
+        got, end = [], time.monotonic() + 20
+        while not got and time.monotonic() < end:
+            got = robot.receive(0.05)
+        packet = wire.decode_binary(got[0])
+        assert isinstance(packet, wire.CommandPacket)
+        assert (packet.t_s, packet.twist_body, packet.mode) == (0.5, (0.3, -0.1, 0.2), "stop")
+        assert robot.last_sources[0] == source.transport._sock.getsockname()[:2]
+    finally:
+        sink.close()
+        source.close()
+        robot.close()
+    with pytest.raises(LinkError, match="reply"):
+        open_controller_links("replay:x.csv", "reply:", 0.02)
+    with pytest.raises(LinkError, match="IMU source"):
+        open_controller_links("null:", "null:", 0.02)

@@ -645,42 +645,52 @@ class _Ports:
 
 
 def open_controller_links(imu_uri: str, drive_uri: str, dt_s: float) -> tuple[Uplink, Any]:
-    """Open the IMU source and drive sink of ``serve``; raise :class:`LinkError` on a bad URI."""
+    """Open the IMU source and drive sink of ``serve``; raise :class:`LinkError` on a bad URI.
+
+    Both URIs are checked before anything is opened; on an error nothing stays open.
+    """
     imu, drive = parse_uri(imu_uri), parse_uri(drive_uri)
+    if imu.scheme not in ("udp", "serial", "replay"):
+        raise LinkError(
+            f"--imu {imu_uri!r}: an IMU source is udp://HOST:PORT, serial:///dev/ttyX or "
+            "replay:PATH"
+        )
+    if drive.scheme not in ("udp", "reply", "serial", "null"):
+        raise LinkError(
+            f"--drive {drive_uri!r}: a drive sink is udp://HOST:PORT, reply:, "
+            "serial:///dev/ttyX or null:"
+        )
+    if drive.scheme == "reply" and imu.scheme != "udp":
+        raise LinkError("--drive reply: needs a udp:// IMU source (it replies to its sender)")
     ports = _Ports()
     source: Uplink
     if imu.scheme == "udp":
         source = Uplink(UdpTransport(bind=(imu.host, imu.port)), imu.text)
     elif imu.scheme == "serial":
         source = Uplink(ports.open_serial(imu), imu.text)
-    elif imu.scheme == "replay":
+    else:
         from dancempc.runtime.replay import ReplaySource
 
         source = ReplaySource(imu.path, dt_s)
-    else:
-        raise LinkError(
-            f"--imu {imu_uri!r}: an IMU source is udp://HOST:PORT, serial:///dev/ttyX or "
-            "replay:PATH"
-        )
-    sink: Any
-    if drive.scheme == "null":
-        sink = NullSink()
-    elif drive.scheme == "udp":
-        own = source.transport if isinstance(source, Uplink) else None
-        udp = own if isinstance(own, UdpTransport) else UdpTransport()
-        sink = CommandSink(_SendTo(udp, (drive.host, drive.port), owned=own is None), drive.text)
-    elif drive.scheme == "reply":
-        if not (isinstance(source, Uplink) and isinstance(source.transport, UdpTransport)):
-            raise LinkError("--drive reply: needs a udp:// IMU source (it replies to its sender)")
-        source.transport.reply = True
-        sink = CommandSink(source.transport, drive.text)
-    elif drive.scheme == "serial":
-        sink = CommandSink(ports.open_serial(drive), drive.text)
-    else:
-        raise LinkError(
-            f"--drive {drive_uri!r}: a drive sink is udp://HOST:PORT, reply:, "
-            "serial:///dev/ttyX or null:"
-        )
+    try:
+        sink: Any
+        if drive.scheme == "null":
+            sink = NullSink()
+        elif drive.scheme == "udp":
+            own = source.transport if isinstance(source.transport, UdpTransport) else None
+            udp = own if own is not None else UdpTransport()
+            sink = CommandSink(
+                _SendTo(udp, (drive.host, drive.port), owned=own is None), drive.text
+            )
+        elif drive.scheme == "reply":
+            assert isinstance(source.transport, UdpTransport)
+            source.transport.reply = True
+            sink = CommandSink(source.transport, drive.text)
+        else:
+            sink = CommandSink(ports.open_serial(drive), drive.text)
+    except BaseException:
+        source.close()
+        raise
     return source, sink
 
 

@@ -154,6 +154,7 @@ def run_loop(
     clock: Callable[[], float] = time.perf_counter,
     pose0: np.ndarray | None = None,
     calibration_timeout_s: float = 10.0,
+    imu_wait_s: float = 60.0,
     on_tick: Callable[[int, Any, Sequence[Any]], None] | None = None,
     stop_when: Callable[[], bool] | None = None,
     result: LoopResult | None = None,
@@ -177,7 +178,9 @@ def run_loop(
     pose0
         Start pose for dead reckoning (a source without odometry).
     calibration_timeout_s
-        Wall time allowed for calibration [s].
+        Wall time allowed for calibration from the first IMU sample [s].
+    imu_wait_s
+        Wall time allowed for the first IMU sample to arrive [s].
     on_tick
         Called as ``on_tick(k, command, row)`` after each tick (logging).
     stop_when
@@ -188,12 +191,13 @@ def run_loop(
     Raises
     ------
     CalibrationError
-        If the calibration does not complete within ``calibration_timeout_s``, or the source
-        ends first.
+        If no sample arrives within ``imu_wait_s``, the calibration does not complete within
+        ``calibration_timeout_s`` of the first sample, or the source ends first.
     """
     pacer = pacer if pacer is not None else FreeRunPacer(dt_s, clock)
     result = result if result is not None else LoopResult()
     start = clock()
+    first: float | None = None
     reads = 0
     last_t: float | None = None
     while True:
@@ -202,14 +206,22 @@ def run_loop(
         reads += 1
         if batch:
             last_t = batch[-1].t_s
+            if first is None:
+                first = clock()
         if controller.calibrate(batch):
             break
         exhausted = bool(getattr(source, "exhausted", False))
-        if exhausted or clock() - start > calibration_timeout_s:
+        now = clock()
+        if first is None and (exhausted or now - start > imu_wait_s):
+            raise CalibrationError(
+                f"no IMU sample arrived in {now - start:.3g} s (allowed {imu_wait_s:g} s): "
+                "is the robot sending to this address?"
+            )
+        if first is not None and (exhausted or now - first > calibration_timeout_s):
             why = "the source ended" if exhausted else f"{calibration_timeout_s:g} s passed"
             raise CalibrationError(
                 f"calibration did not complete: {why} after {reads} reads "
-                "(the robot must stand still, untouched, and its IMU stream)"
+                "(the robot must stand still, untouched, and stream its IMU)"
             )
     result.calibration_wall_s = clock() - start
     t_sample0 = last_t if last_t is not None else 0.0

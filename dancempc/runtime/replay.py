@@ -169,6 +169,7 @@ class ReplaySource(Uplink):
             from dancempc.logs import open_log
 
             self._log = open_log(self.path)
+            self._per_read = max(1, int(round(self.dt_s / self._log.nominal_period_s())))
             self._samples = self._iter_log()
             self._pending: wire.ImuPacket | None = None
             self.last_tick = None
@@ -216,8 +217,7 @@ class ReplaySource(Uplink):
             return self._ticks.get(self._tick, [])
         out: list[wire.Packet] = []
         if self._tick is None:
-            n = max(1, int(round(self.dt_s * (1.0 / self._log.nominal_period_s()))))
-            for _ in range(n):
+            for _ in range(self._per_read):
                 packet = self._take()
                 if packet is None:
                     break
