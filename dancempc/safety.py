@@ -269,6 +269,7 @@ class SafetySupervisor:
         estimator_healthy: bool = True,
         bias_radps: Any = None,
         torso_rad: Any = None,
+        fault_signs: tuple[str, ...] | list[str] = (),
     ) -> SafetyDecision:
         """Bound one command.
 
@@ -293,6 +294,9 @@ class SafetySupervisor:
         torso_rad
             The estimated relative torso angles (roll, pitch, twist) [rad] (plausibility
             check), or None.
+        fault_signs
+            Signs of a sensor fault found elsewhere (:mod:`dancempc.detectors`: a frozen IMU),
+            treated as estimator-fault signs.
         """
         cfg = self.config
         dt = self.dt_s
@@ -389,6 +393,7 @@ class SafetySupervisor:
             tilt = _peak_abs(torso_rad)
             if not tilt <= cfg.max_tilt_rad:  # also catches NaN
                 signs.append(f"torso angle estimate |{tilt:.3g}| rad")
+        signs.extend(fault_signs)
         if signs:
             self._fault_last_sign_s = t
         fault_active = (

@@ -29,7 +29,8 @@ from dancempc import faults, variability
 from dancempc.config import ExperimentConfig
 from dancempc.correctors.base import Corrector, CorrectorInput
 from dancempc.correctors.paper import PaperCorrector
-from dancempc.errors import DanceMpcError
+from dancempc.detectors import DivergenceDetector, StuckImuDetector
+from dancempc.errors import DanceMpcError, DivergenceError
 from dancempc.estimate import make_estimator
 from dancempc.estimation import Calibration, deadband
 from dancempc.following import (
@@ -273,6 +274,9 @@ def run(
     plant_t0 = plant.state.t_s
     faults.install_sensor_faults(plant, config, plant_t0)  # imu.fault_* (issue 8)
     supervisor = SafetySupervisor(config.safety, drive, dt)
+    stuck = StuckImuDetector(config.safety.detectors, config.imu.rate_hz)  # issue 15
+    divergence = DivergenceDetector(config.safety.detectors)
+    stuck_signs: list[str] = []
     spring_gain = _spring_gain(a_c, b_force)
     follow = config.intent.following
     passivity = PassivityController(follow.reserve_j) if follow.enabled else None
@@ -344,7 +348,7 @@ def run(
             )
         safety = supervisor.step(
             t, theta, cmd_corrector, out.status, out.fallback, force_spring,
-            estimator.healthy, estimator.bias_radps, relative,
+            estimator.healthy, estimator.bias_radps, relative, stuck_signs,
         )  # fmt: skip
         cmd = safety.cmd_world
         if follow.enabled and safety.state.startswith("stop"):
@@ -395,6 +399,13 @@ def run(
         for sample in plant.step(cmd, true_force, dt):
             angles = estimator.update(gyro_zero.apply(sample))
             supervisor.observe_sample(estimator.last_flags)
+            stuck.observe(sample)
+        after = plant.state
+        stuck_signs = stuck.tick(after.velocity, cmd)
+        diverged = divergence.check(after.pose, after.velocity, after.torso_rad)
+        if config.safety.detectors.enabled and diverged is not None:
+            log.error("run %s: the plant diverged at t=%.3f s: %s", config.name, t + dt, diverged)
+            raise DivergenceError(t + dt, diverged)
         if self_motion is not None:
             after = plant.state
             self_motion.step(rotation_world_to_body(float(after.pose[2])) @ after.accel)

@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import yaml
 
+from dancempc import simulate
+from dancempc.cli import main
 from dancempc.config import DetectorsConfig
 from dancempc.detectors import DivergenceDetector, StuckImuDetector
+from dancempc.errors import DivergenceError
 from dancempc.types import ImuSample
+from tests.conftest import EXPERIMENTS, experiment
 
 RATE = 200.0
 CFG = DetectorsConfig()
@@ -123,3 +128,57 @@ def test_a_plausible_state_has_not_diverged():
     assert (
         DivergenceDetector(CFG).check([5.0, -3.0, 40.0], [0.8, 0.3, 2.0], [0.3, -0.3, 3.0]) is None
     )
+
+
+@pytest.mark.parametrize("kind", ["linear", "pinocchio"])
+def test_a_diverging_plant_stops_the_run_and_says_when(kind):
+    config = experiment(
+        "ccl_push",
+        **{"plant.kind": kind, "duration_s": 2.0, "human.windows.0.magnitude_n": 10_000.0},
+    )
+    with pytest.raises(DivergenceError) as info:
+        simulate.run(config)
+    start = config.human.windows[0].start_s
+    assert start < info.value.t_s < start + 0.5
+    assert "diverged" in str(info.value)
+
+
+def test_cli_reports_divergence_with_exit_2(tmp_path, capsys):
+    data = yaml.safe_load((EXPERIMENTS / "ccl_push.yaml").read_text())
+    data.update({"plant": {"kind": "linear"}, "duration_s": 2.0})
+    data["human"]["windows"][0]["magnitude_n"] = 10_000.0
+    path = tmp_path / "exp.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "the plant diverged at t = " in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_the_shipped_experiments_raise_no_frozen_sign():
+    """No false alarm on the normal scenarios (noise on, the base moving)."""
+    for name in ("ccl_push", "strong_push"):
+        run = simulate.run(experiment(name, **{"plant.kind": "linear", "duration_s": 3.0}))
+        assert not [e for e in run.extras["safety_events"] if "frozen" in e.detail]
+
+
+def test_without_the_detector_the_frozen_imu_goes_unnoticed():
+    """The scenario of the issue: frozen IMU during a 300 N shove; only the detector sees it."""
+    from dancempc.safety import parse_state
+
+    config = experiment("faults/stuck_imu", **{"safety.detectors.enabled": False})
+    run = simulate.run(config)
+    modes = {
+        parse_state(s)[0] for s, t in zip(run["safety_state"], run["t_s"], strict=True) if t > 1.0
+    }
+    assert modes == {"normal"}
+
+
+def test_docs_list_every_detector_key_with_its_default():
+    from tests.conftest import REPO
+
+    text = (REPO / "docs" / "safety.md").read_text()
+    for name in DetectorsConfig.model_fields:
+        assert f"`{name}`" in text, name
+    assert "0.2 s" in text and "0.02 m/s" in text and "0.1 rad/s" in text and "10 m/s" in text

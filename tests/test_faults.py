@@ -108,12 +108,38 @@ def check_expect(run: Any) -> None:
         k0 = int(math.ceil(start / dt - 1e-9))
         k_limit = k0 + int(math.ceil(expect["reduced_within_s"] / dt)) + 1
         assert any(m in ("reduced", "stop") for m in modes[k0:k_limit])
+    if "stuck_reduced_within_s" in expect:  # issue 15: the frozen-IMU detector
+        check_stuck_imu(
+            run, float(expect["stuck_reduced_within_s"]), float(expect["stuck_stop_within_s"])
+        )
     if "solver_fault_brake_after_ticks" in expect:
         check_solver_failure(run, int(expect["solver_fault_brake_after_ticks"]))
     if "stop_within_s" in expect:
         check_shove_stop(run, float(expect["stop_within_s"]))
     if expect.get("never_toward_person"):
         check_never_toward_person(run)
+
+
+def check_stuck_imu(run: Any, reduced_within_s: float, stop_within_s: float) -> None:
+    """Normal before the freeze; reduced (or stopped) within ``reduced_within_s`` of it, by the
+    detector's sign; stopped within ``stop_within_s`` and for the rest of the freeze."""
+    dt = run.config.dt_s
+    start = run.config.imu.fault_stuck_start_s
+    end = start + run.config.imu.fault_stuck_duration_s
+    modes, _ = modes_and_reasons(run)
+    t = run["t_s"]
+    k0 = int(math.ceil(start / dt - 1e-9))
+    startup = int(math.ceil(run.config.safety.startup_reduced_s / dt)) + 1
+    assert all(m == "normal" for m in modes[startup:k0]), "a fault before the freeze"
+    k_red = k0 + int(math.ceil(reduced_within_s / dt))
+    assert any(m in ("reduced", "stop") for m in modes[k0 : k_red + 1])
+    k_stop = k0 + int(math.ceil(stop_within_s / dt))
+    assert "stop" in modes[k0 : k_stop + 1]
+    first_stop = modes.index("stop", k0)
+    frozen = (t >= t[first_stop]) & (t < end)
+    assert all(modes[k] == "stop" for k in np.nonzero(frozen)[0])
+    events = [e for e in run.extras["safety_events"] if "frozen" in e.detail]
+    assert events, "no safety event names the frozen IMU"
 
 
 def check_solver_failure(run: Any, ticks: int) -> None:
