@@ -13,9 +13,12 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from dancempc.tune import _raise_interrupted, load_spec, run_tune
+from dancempc.tune import load_spec, raise_interrupted, run_tune
 
-__all__ = ["add_parser", "cmd_tune"]
+__all__ = ["EXIT_WORKER_FAILED", "add_parser", "cmd_tune"]
+
+EXIT_WORKER_FAILED = 3
+"""Exit code when a worker failed; the results of the other workers are written all the same."""
 
 
 def _positive_int(text: str) -> int:
@@ -42,8 +45,8 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--storage",
         default=None,
-        help="SQLAlchemy URL of the study storage, e.g. postgresql://user:pw@host/db "
-        "(default: sqlite:///<out>/study.db)",
+        help="the study storage: a journal file, or an SQLAlchemy URL such as "
+        "postgresql://user:pw@host/db for several machines (default: <out>/study.journal)",
     )
     p.add_argument(
         "--trials", type=_positive_int, default=None, help="total trials (overrides n_trials)"
@@ -53,8 +56,8 @@ def add_parser(subparsers: Any) -> None:
 
 @contextlib.contextmanager
 def _sigterm_interrupts() -> Iterator[None]:
-    previous = signal.signal(signal.SIGTERM, _raise_interrupted)
-    previous_int = signal.signal(signal.SIGINT, _raise_interrupted)
+    previous = signal.signal(signal.SIGTERM, raise_interrupted)
+    previous_int = signal.signal(signal.SIGINT, raise_interrupted)
     try:
         yield
     finally:
@@ -101,21 +104,27 @@ def cmd_tune(args: argparse.Namespace) -> int:
         if "bar" in bar:
             bar["bar"].close()
     counts = result.counts
+    code = 0
+    for failure in result.failures:
+        print(f"dancempc: tuning {failure}", file=sys.stderr)
+        code = EXIT_WORKER_FAILED
     print(
         f"study: {counts.get('COMPLETE', 0)} complete, {counts.get('PRUNED', 0)} pruned, "
         f"{counts.get('FAIL', 0)} failed (not counted)  storage: {result.storage}"
     )
     if result.best_number is None:
         print("no complete trial")
-        return 0
+        return code
     spec = load_spec(args.spec)
     names = spec.objective.names
     values = ", ".join(
         f"{n} = {v:.6g}" for n, v in zip(names, result.best_values or [], strict=True)
     )
-    base = ", ".join(f"{n} = {v:.6g}" for n, v in zip(names, result.base_values, strict=True))
+    base = ", ".join(
+        f"{n} = {v:.6g}" for n, v in zip(names, result.base_values or [], strict=False)
+    )
     print(
-        f"best trial {result.best_number}: {values}  (default: {base})"
+        f"best trial {result.best_number}: {values}  (default: {base or 'not evaluated'})"
         + ("" if result.feasible else "  [infeasible]")
     )
     for key, value in result.best_params.items():
@@ -137,4 +146,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
     print(f"\noutput: {result.out_dir}")
     for path in result.best_yaml.values():
         print(f"best experiment: {path}  (dancempc run {path})")
-    return 0
+    if code:
+        print(
+            f"dancempc: {len(result.failures)} tuning worker(s) failed (see above)", file=sys.stderr
+        )
+    return code

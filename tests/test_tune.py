@@ -5,14 +5,12 @@ Every tune here runs the 1.0 s paper-mode scenario of ``tests/data/tune_small.ya
 
 from __future__ import annotations
 
-import contextlib
 import glob
 import json
 import os
 import shutil
 import signal
 import socket
-import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -42,19 +40,22 @@ def _spec(tmp_path: Path, **changes: object) -> Path:
     return path
 
 
-def _states(db: Path) -> dict[int, str]:
-    with contextlib.closing(sqlite3.connect(db, timeout=30)) as connection:
-        return dict(connection.execute("SELECT number, state FROM trials").fetchall())
+def _trials(storage: str, name: str = "tune_small") -> list:
+    import optuna
+
+    try:
+        study = optuna.load_study(study_name=name, storage=tune.open_storage(storage))
+    except KeyError:  # not created yet
+        return []
+    return study.get_trials(deepcopy=False)
 
 
-def _running_with_worker(db: Path) -> bool:
-    query = (
-        "SELECT COUNT(*) FROM trials JOIN trial_user_attributes USING (trial_id) "
-        "WHERE state = 'RUNNING' AND key = 'worker'"
-    )
-    with contextlib.suppress(sqlite3.Error), contextlib.closing(sqlite3.connect(db)) as c:
-        return bool(c.execute(query).fetchone()[0])
-    return False
+def _states(storage: str, name: str = "tune_small") -> dict[int, str]:
+    return {t.number: t.state.name for t in _trials(storage, name)}
+
+
+def _running_with_worker(storage: str) -> bool:
+    return any(t.state.name == "RUNNING" and "worker" in t.user_attrs for t in _trials(storage))
 
 
 def _complete(storage: str, name: str = "tune_small") -> dict[int, tuple]:
@@ -100,7 +101,7 @@ def test_a_killed_tune_resumes_and_keeps_every_finished_trial(tmp_path, signum):
     """Kill `dancempc tune` mid-trial; the same command completes the study, losing nothing."""
     spec_path = _spec(tmp_path)
     out = tmp_path / "tune"
-    db = out / "study.db"
+    db = str(out / "study.journal")
     command = [sys.executable, "-m", "dancempc.cli", "tune", str(spec_path), "--out", str(out)]
     command += ["--trials", "4"]
     process = subprocess.Popen(
@@ -110,8 +111,7 @@ def test_a_killed_tune_resumes_and_keeps_every_finished_trial(tmp_path, signum):
     states: dict[int, str] = {}
     while time.monotonic() < deadline and process.poll() is None:
         time.sleep(0.1)
-        with contextlib.suppress(sqlite3.Error):
-            states = _states(db) if db.exists() else {}
+        states = _states(db) if Path(db).exists() else {}
         done = sum(s == "COMPLETE" for s in states.values())
         if done >= 2 and _running_with_worker(db):  # mid-trial, after it recorded its process
             break
@@ -120,7 +120,7 @@ def test_a_killed_tune_resumes_and_keeps_every_finished_trial(tmp_path, signum):
     code = process.wait(timeout=60)
     assert code == (-9 if signum == signal.SIGKILL else 143)
 
-    storage = f"sqlite:///{db}"
+    storage = db
     before = _complete(storage)
     assert len(before) >= 2
     assert "RUNNING" in _states(db).values() or signum == signal.SIGTERM
@@ -135,15 +135,15 @@ def test_a_killed_tune_resumes_and_keeps_every_finished_trial(tmp_path, signum):
     assert sum(s == "FAIL" for s in final.values()) >= 1  # the interrupted one, not counted
 
 
-def test_two_workers_on_one_sqlite_storage_finish_exactly_the_requested_trials(tmp_path):
+def test_two_workers_on_one_journal_storage_finish_exactly_the_requested_trials(tmp_path):
     """--workers 2 runs 5 trials, no more and no fewer; re-running with 7 adds only 2."""
     import optuna
 
     spec_path = _spec(tmp_path)
     out = tmp_path / "tune"
     assert main(["tune", str(spec_path), "--out", str(out), "--workers", "2", "--trials", "5"]) == 0
-    storage = f"sqlite:///{out / 'study.db'}"
-    study = optuna.load_study(study_name="tune_small", storage=storage)
+    storage = str(out / "study.journal")
+    study = optuna.load_study(study_name="tune_small", storage=tune.open_storage(storage))
     complete = study.get_trials(states=(optuna.trial.TrialState.COMPLETE,))
     assert len(complete) == 5
     assert len({t.user_attrs["worker"]["pid"] for t in complete}) == 2
@@ -226,7 +226,7 @@ def test_a_study_on_a_real_postgresql_server(tmp_path, postgres_url):
     out = tmp_path / "tune"
     command = ["tune", str(spec_path), "--out", str(out), "--storage", postgres_url]
     assert main([*command, "--workers", "2", "--trials", "2"]) == 0
-    assert not (out / "study.db").exists()
+    assert not (out / "study.journal").exists()
     assert len(_complete(postgres_url, name)) == 2
     assert main([*command, "--trials", "3"]) == 0  # resumes from the server
     assert len(_complete(postgres_url, name)) == 3
@@ -243,7 +243,7 @@ def test_a_search_key_missing_from_the_experiment_fails_before_any_trial(tmp_pat
     assert main(["tune", str(spec_path), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "search.corrector.mpc.w_bogus" in err and "no such key" in err
-    assert not (out / "study.db").exists()
+    assert not (out / "study.journal").exists()
 
     with pytest.raises(tune.TuneSpecError) as info:
         tune.prepare(tune.load_spec(spec_path))
@@ -342,7 +342,9 @@ def test_a_sampled_combination_that_breaks_a_cross_field_rule_is_pruned_and_coun
     spec_path = _spec(tmp_path, search=search, sampler="grid", n_trials=2, figures=False)
     out = tmp_path / "tune"
     assert main(["tune", str(spec_path), "--out", str(out)]) == 0
-    study = optuna.load_study(study_name="tune_small", storage=f"sqlite:///{out / 'study.db'}")
+    study = optuna.load_study(
+        study_name="tune_small", storage=tune.open_storage(str(out / "study.journal"))
+    )
     states = {t.params["intent.gate.off_force_n"]: t for t in study.trials}
     assert states[2.0].state.name == "COMPLETE"
     assert states[5.0].state.name == "PRUNED"
