@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import glob
 import os
+import shutil
+import socket
+import subprocess
+import tempfile
 from collections.abc import Iterator
 from functools import cache
 from pathlib import Path
@@ -81,3 +86,66 @@ def _solves_take_no_time() -> Iterator[None]:
 
     with clock.using_clock(lambda: clock.StepClock(0.0)):
         yield
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="session")
+def postgres_url():
+    """DANCEMPC_TEST_POSTGRES_URL (set by .ci/run), else a throwaway local server if installed."""
+    try:
+        import psycopg2  # noqa: F401
+    except ImportError:
+        pytest.skip("PostgreSQL test skipped: psycopg2 is not installed (pip install -e .[test])")
+    url = os.environ.get("DANCEMPC_TEST_POSTGRES_URL")
+    if url:
+        yield url
+        return
+    initdb = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb")) or [shutil.which("initdb")]
+    if not initdb[-1]:
+        pytest.skip(
+            "PostgreSQL test skipped: DANCEMPC_TEST_POSTGRES_URL is not set and no PostgreSQL "
+            "server is installed (.ci/run installs one; or apt-get install postgresql)"
+        )
+    bindir = Path(initdb[-1]).parent
+    folder = Path(tempfile.mkdtemp(prefix="dancempc-pg-test-"))
+    runas: list[str] = []
+    if os.geteuid() == 0:  # the server refuses to run as root
+        shutil.chown(folder, "postgres")
+        runas = ["runuser", "-u", "postgres", "--"]
+    port = _free_port()
+    data = folder / "data"
+    try:
+        subprocess.run(
+            [*runas, str(bindir / "initdb"), "-D", str(data), "-U", "dancempc", "--auth=trust"],
+            check=True,
+            capture_output=True,
+        )
+        options = f"-c listen_addresses=127.0.0.1 -p {port} -k {folder}"
+        subprocess.run(
+            [*runas, str(bindir / "pg_ctl"), "-D", str(data), "-l", str(folder / "log"), "-w"]
+            + ["-o", options, "start"],
+            check=True,
+            capture_output=True,
+        )
+    except (subprocess.CalledProcessError, OSError) as error:
+        shutil.rmtree(folder, ignore_errors=True)
+        pytest.skip(f"PostgreSQL test skipped: could not start a local server: {error}")
+    try:
+        subprocess.run(
+            [str(bindir / "createdb"), "-h", "127.0.0.1", "-p", str(port), "-U", "dancempc"]
+            + ["dancempc_test"],
+            check=True,
+            capture_output=True,
+        )
+        yield f"postgresql://dancempc@127.0.0.1:{port}/dancempc_test"
+    finally:
+        subprocess.run(
+            [*runas, str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"],
+            capture_output=True,
+        )
+        shutil.rmtree(folder, ignore_errors=True)

@@ -5,15 +5,10 @@ Every tune here runs the 1.0 s paper-mode scenario of ``tests/data/tune_small.ya
 
 from __future__ import annotations
 
-import glob
 import json
-import os
-import shutil
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -151,69 +146,6 @@ def test_two_workers_on_one_journal_storage_finish_exactly_the_requested_trials(
 
     assert main(["tune", str(spec_path), "--out", str(out), "--workers", "2", "--trials", "7"]) == 0
     assert len(_complete(storage)) == 7
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@pytest.fixture(scope="session")
-def postgres_url():
-    """DANCEMPC_TEST_POSTGRES_URL (set by .ci/run), else a throwaway local server if installed."""
-    try:
-        import psycopg2  # noqa: F401
-    except ImportError:
-        pytest.skip("PostgreSQL test skipped: psycopg2 is not installed (pip install -e .[test])")
-    url = os.environ.get("DANCEMPC_TEST_POSTGRES_URL")
-    if url:
-        yield url
-        return
-    initdb = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb")) or [shutil.which("initdb")]
-    if not initdb[-1]:
-        pytest.skip(
-            "PostgreSQL test skipped: DANCEMPC_TEST_POSTGRES_URL is not set and no PostgreSQL "
-            "server is installed (.ci/run installs one; or apt-get install postgresql)"
-        )
-    bindir = Path(initdb[-1]).parent
-    folder = Path(tempfile.mkdtemp(prefix="dancempc-pg-test-"))
-    runas: list[str] = []
-    if os.geteuid() == 0:  # the server refuses to run as root
-        shutil.chown(folder, "postgres")
-        runas = ["runuser", "-u", "postgres", "--"]
-    port = _free_port()
-    data = folder / "data"
-    try:
-        subprocess.run(
-            [*runas, str(bindir / "initdb"), "-D", str(data), "-U", "dancempc", "--auth=trust"],
-            check=True,
-            capture_output=True,
-        )
-        options = f"-c listen_addresses=127.0.0.1 -p {port} -k {folder}"
-        subprocess.run(
-            [*runas, str(bindir / "pg_ctl"), "-D", str(data), "-l", str(folder / "log"), "-w"]
-            + ["-o", options, "start"],
-            check=True,
-            capture_output=True,
-        )
-    except (subprocess.CalledProcessError, OSError) as error:
-        shutil.rmtree(folder, ignore_errors=True)
-        pytest.skip(f"PostgreSQL test skipped: could not start a local server: {error}")
-    try:
-        subprocess.run(
-            [str(bindir / "createdb"), "-h", "127.0.0.1", "-p", str(port), "-U", "dancempc"]
-            + ["dancempc_test"],
-            check=True,
-            capture_output=True,
-        )
-        yield f"postgresql://dancempc@127.0.0.1:{port}/dancempc_test"
-    finally:
-        subprocess.run(
-            [*runas, str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"],
-            capture_output=True,
-        )
-        shutil.rmtree(folder, ignore_errors=True)
 
 
 @pytest.mark.postgres
@@ -360,3 +292,44 @@ def test_the_shipped_mpc_tuning_spec_is_valid_against_its_experiments():
     assert problem.names == ["ccl_push", "leading_partner"]
     assert all(e.corrector.mode == "mpc" for e in problem.experiments)
     assert set(problem.base_params) == set(problem.spec.search)
+
+
+def test_every_metric_of_the_registry_can_be_an_objective_or_a_constraint(tmp_path):
+    """Each name of dancempc.metrics.METRICS validates and is scored from a real evaluation."""
+    from dancempc.metrics import METRICS
+
+    problem = tune.prepare(tune.load_spec(_spec(tmp_path)))
+    evaluation = tune.evaluate(problem, {})  # one real simulation of the base
+    assert set(evaluation.metrics["ccl_push"]) == {m.name for m in METRICS}
+    for metric in METRICS:
+        spec = tune.TuneSpec.model_validate(
+            {
+                "name": "every_metric",
+                "experiments": ["a.yaml"],
+                "search": {"corrector.paper.k1": {"type": "float", "low": 0, "high": 1}},
+                "objective": {"minimize": {metric.name: 2.0}},
+                "constraints": [f"{metric.name} <= 1e9"],
+                "n_trials": 1,
+            }
+        )
+        scored = tune.score(
+            tune.TuneProblem(spec, "x", ["ccl_push"], [1.0], [], {}), evaluation.metrics
+        )
+        value = evaluation.metrics["ccl_push"][metric.name]
+        assert scored.values == [pytest.approx(2.0 * value)], metric.name
+        assert scored.constraints == [pytest.approx(value - 1e9)], metric.name
+
+
+def test_a_tune_on_safety_interventions_runs_end_to_end(tmp_path):
+    """The metric the old hard-coded list rejected: objective and constraint, two real trials."""
+    spec_path = _spec(
+        tmp_path,
+        objective={"minimize": {"safety_interventions": 1.0, "track_rms_m": 100.0}},
+        constraints=["safety_stops <= 0"],
+    )
+    out = tmp_path / "tune"
+    assert main(["tune", str(spec_path), "--out", str(out), "--trials", "2"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["counts"]["COMPLETE"] == 2
+    assert summary["constraints"] == ["safety_stops <= 0"]
+    assert "safety_interventions" in summary["best_metrics"]["ccl_push"]

@@ -27,7 +27,11 @@ SECRET = "Zq9PW"
         (f"postgresql://tuner:{SECRET}@x@db-host/tune", f"{SECRET}@x", "db-host"),  # unencoded @
         (f"postgresql://tuner:a@{SECRET}@b@db-host/tune", f"a@{SECRET}@b", "db-host"),
         (f"mysql+pymysql://tuner:{SECRET}%40x@db-host/tune", f"{SECRET}@x", "db-host"),  # encoded
-        (f"postgresql://tuner:{SECRET}@db-host/tune?sslpassword={SECRET}2&connect_timeout=3", None, ""),
+        (
+            f"postgresql://tuner:{SECRET}@db-host/tune?sslpassword={SECRET}2&connect_timeout=3",
+            None,
+            "",
+        ),
     ],
     ids=["empty-user", "query-password", "unencoded-at", "two-unencoded-at", "encoded", "ssl"],
 )
@@ -104,7 +108,9 @@ def test_an_unreachable_storage_fails_with_exit_2_and_no_secret_anywhere(
     pytest.importorskip("psycopg2")
     caplog.set_level(logging.DEBUG)
     out = tmp_path / "tune"
-    assert main(["-v", "-v", "tune", str(_spec(tmp_path)), "--out", str(out), "--storage", url]) == 2
+    assert (
+        main(["-v", "-v", "tune", str(_spec(tmp_path)), "--out", str(out), "--storage", url]) == 2
+    )
     captured = capfd.readouterr()
     assert "cannot open the study storage postgresql" in captured.err
     for text in (captured.out, captured.err, caplog.text):

@@ -295,7 +295,7 @@ def finalize(
     failures: Sequence[WorkerFailure] = (),
 ) -> TuneResult:
     """Write trials.csv, the best experiment YAMLs, summary.json, comparison.md and figures."""
-    storage = open_storage(location)
+    storage = open_storage(location, create=False)
     try:
         study = optuna_load(problem, storage)
         counts = count_trials(study)

@@ -232,9 +232,12 @@ def retry_callback() -> optuna.storages.RetryHeartbeatStaleTrialCallback:
 
 
 def open_storage(
-    location: StorageLocation | str, processes: int = 1
+    location: StorageLocation | str, processes: int = 1, create: bool = True
 ) -> optuna.storages.BaseStorage:
     """Open (creating if needed) the storage; close it with :func:`close_storage`.
+
+    ``processes`` is how many will use it (SQLite warns above 1); ``create=False`` skips Optuna's
+    table creation and schema check, for a storage this job already opened once.
 
     Raises
     ------
@@ -265,13 +268,15 @@ def open_storage(
                 engine_kwargs: dict[str, Any] = {"connect_args": {"timeout": 120}}
             else:
                 engine_kwargs = {"pool_pre_ping": True}
-            with _schema_lock(location):
+            with _schema_lock(location) if create else contextlib.nullcontext():
                 return optuna.storages.RDBStorage(
                     location.engine_url(),
                     engine_kwargs=engine_kwargs,
+                    skip_compatibility_check=not create,
                     heartbeat_interval=HEARTBEAT_INTERVAL_S,
                     grace_period=GRACE_PERIOD_S,
                     heartbeat_stale_trial_callback=retry_callback(),
+                    skip_table_creation=not create,
                 )
     except TuneStorageError:
         raise

@@ -331,7 +331,7 @@ def work(
     from optuna.study import MaxTrialsCallback
     from optuna.trial import TrialState
 
-    storage = open_storage(location)
+    storage = open_storage(location, create=False)
     try:
         study, _ = open_study(problem, storage, make_sampler(problem, seed))
         objective = _Objective(problem, target, index)
@@ -456,7 +456,7 @@ def run_workers(
         process.start()
     storage = None
     try:
-        storage = open_storage(location)
+        storage = open_storage(location, create=False)
         study = optuna_load(problem, storage)
         while True:
             alive = [p.is_alive() for p in processes]  # also reaps the dead ones
