@@ -145,7 +145,8 @@ def _redact_unparsed(text: str) -> str:
 def parse_storage(text: str) -> StorageLocation:
     """Parse ``--storage``: a path (journal file) or an SQLAlchemy URL (``dialect[+driver]://``).
 
-    A password with an unencoded ``@`` is taken up to the last ``@`` before the host.
+    With two or more ``@``, the user information ends at the last one (so a password may hold an
+    unencoded ``@``; an ``@`` after the host must then be percent-encoded, ``%40``).
 
     Raises
     ------
@@ -163,23 +164,48 @@ def parse_storage(text: str) -> StorageLocation:
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import ArgumentError
 
-    try:
-        url = make_url(text)
-    except (ArgumentError, ValueError) as error:
-        shown = _redact_unparsed(text)
-        reason = str(error).replace(text, shown)
-        raise TuneStorageError(
-            f"--storage {shown}: not an SQLAlchemy URL ({_redact_unparsed(reason)}); "
-            "allowed: dialect[+driver]://user:password@host[:port]/database or a journal file path"
-        ) from None
-    if url.host is not None and "@" in url.host:  # an unencoded '@' in the password
-        extra, _, host = url.host.rpartition("@")
-        url = url.set(password=f"{url.password or ''}@{extra}", host=host)
+    shown = _redact_unparsed(text)
+    if text.partition("://")[2].count("@") >= 2:  # an unencoded '@' in the password
+        url = _reparse_at_last_at(text, shown)
+    else:
+        try:
+            url = make_url(text)
+        except (ArgumentError, ValueError) as error:
+            reason = _redact_unparsed(str(error).replace(text, shown))
+            raise TuneStorageError(
+                f"--storage {shown}: not an SQLAlchemy URL ({reason}); allowed: "
+                "dialect[+driver]://user:password@host[:port]/database or a journal file path"
+            ) from None
     secrets = [str(url.password)] if url.password else []
     for key, value in url.query.items():
         if SECRET_QUERY_KEY.search(key):
             secrets += [value] if isinstance(value, str) else list(value)
     return StorageLocation("rdb", url=_with_driver(url), secrets=tuple(s for s in secrets if s))
+
+
+def _reparse_at_last_at(text: str, shown: str) -> URL:
+    """Parse ``text`` with the user information ending at its last ``@`` (percent-encoded)."""
+    from urllib.parse import unquote
+
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    scheme, _, rest = text.partition("://")
+    userinfo, _, tail = rest.rpartition("@")
+    user, sep, password = userinfo.partition(":")
+    encoded = quote(unquote(user), safe="")
+    if sep:
+        encoded += ":" + quote(unquote(password), safe="")
+    try:
+        url = make_url(f"{scheme}://{encoded}@{tail}")
+    except (ArgumentError, ValueError):
+        url = None
+    if url is None or url.host is None or "@" in url.host:
+        raise TuneStorageError(
+            f"--storage {shown}: cannot tell the password from the host; percent-encode it "
+            "(@ as %40, / as %2F, ? as %3F)"
+        )
+    return url
 
 
 def _with_driver(url: URL) -> URL:
