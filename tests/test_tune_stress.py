@@ -223,3 +223,24 @@ def test_one_worker_whose_trial_raises_still_writes_the_results(tmp_path, monkey
     assert "ValueError: bad" in summary["failures"][0]
     assert any("0 of 3 trials" in note for note in summary["notes"])
     assert (out / "trials.csv").is_file() and (out / "comparison.md").is_file()
+
+
+def test_a_journal_trial_no_worker_claimed_is_failed_after_the_grace_period(tmp_path):
+    """A process killed between creating a trial and recording itself: retried after 60 s."""
+    import datetime
+
+    import optuna
+
+    from dancempc.tune.storage import GRACE_PERIOD_S
+    from dancempc.tune.workers import fail_dead_trials
+
+    study = optuna.create_study(storage=tune.open_storage(str(tmp_path / "s.journal")))
+    trial = study.ask({"x": optuna.distributions.FloatDistribution(0.0, 1.0)})  # RUNNING
+    start = study.trials[0].datetime_start
+    soon = start + datetime.timedelta(seconds=GRACE_PERIOD_S - 1)
+    assert fail_dead_trials(study, now=soon) == []
+    later = start + datetime.timedelta(seconds=GRACE_PERIOD_S + 1)
+    assert fail_dead_trials(study, now=later) == [trial.number]
+    states = [t.state.name for t in study.trials]
+    assert states == ["FAIL", "WAITING"]  # failed, and its parameters re-enqueued
+    assert study.trials[1].params == trial.params

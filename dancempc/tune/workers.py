@@ -27,6 +27,7 @@ Trial bookkeeping (what makes a kill, a crash and many processes safe):
 from __future__ import annotations
 
 import contextlib
+import datetime
 import logging
 import math
 import os
@@ -45,6 +46,7 @@ from dancempc.errors import ConfigError, DanceMpcError
 from dancempc.tune import problem as tune_problem
 from dancempc.tune.spec import ParamSpec
 from dancempc.tune.storage import (
+    GRACE_PERIOD_S,
     StorageLocation,
     close_storage,
     count_trials,
@@ -208,24 +210,39 @@ def _is_dead_local(worker: Any) -> bool:
     return False
 
 
-def fail_dead_trials(study: optuna.Study) -> list[int]:
+def _unclaimed_for(trial: optuna.trial.FrozenTrial, now: datetime.datetime) -> float:
+    """Seconds a RUNNING trial has been without a worker identity (0 if it has one)."""
+    if "worker" in trial.user_attrs or trial.datetime_start is None:
+        return 0.0
+    return (now - trial.datetime_start).total_seconds()
+
+
+def fail_dead_trials(study: optuna.Study, now: datetime.datetime | None = None) -> list[int]:
     """Fail the RUNNING trials whose process on this machine is gone; re-enqueue their parameters.
 
-    Trials of other machines are left to Optuna's heartbeat. Returns the failed trial numbers.
+    Trials of other machines are left to Optuna's heartbeat (RDB storages). A journal has no
+    heartbeat, so there a RUNNING trial that never recorded its worker (the process died in the
+    milliseconds after creating it) is failed after :data:`GRACE_PERIOD_S`. Returns the failed
+    trial numbers.
     """
     from optuna.exceptions import UpdateFinishedTrialError
+    from optuna.storages._heartbeat import is_heartbeat_enabled
     from optuna.trial import TrialState
 
     storage = study._storage
+    now = now or datetime.datetime.now()
+    heartbeat = is_heartbeat_enabled(storage)
     failed = []
     for trial in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         worker = trial.user_attrs.get("worker")
-        if not isinstance(worker, dict) or not _is_dead_local(worker):
+        if isinstance(worker, dict) and _is_dead_local(worker):
+            reason = f"worker process {worker['pid']} died"
+        elif not heartbeat and _unclaimed_for(trial, now) > GRACE_PERIOD_S:
+            reason = f"no worker claimed it for {GRACE_PERIOD_S} s"
+        else:
             continue
         try:
-            storage.set_trial_user_attr(
-                trial._trial_id, "interrupted", f"worker process {worker['pid']} died"
-            )
+            storage.set_trial_user_attr(trial._trial_id, "interrupted", reason)
             if storage.set_trial_state_values(trial._trial_id, state=TrialState.FAIL):
                 failed.append(trial.number)
                 retry_callback()(study, storage.get_trial(trial._trial_id))
