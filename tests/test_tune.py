@@ -87,6 +87,9 @@ def test_small_tune_beats_the_base_and_its_best_yaml_reruns_to_the_same_metrics(
     rerun = json.loads((run_dir / "metrics.json").read_text())
     recorded = summary["best_metrics"]["ccl_push"]
     for key in DETERMINISTIC:
+        if rerun[key] is None:  # not defined for this scenario (partner_lag_s): not recorded
+            assert key not in recorded, key
+            continue
         assert rerun[key] == pytest.approx(recorded[key], rel=1e-9, abs=1e-12), key
     assert tune.score(problem, {"ccl_push": rerun}).values[0] == pytest.approx(best_value, rel=1e-9)
 
@@ -300,8 +303,10 @@ def test_every_metric_of_the_registry_can_be_an_objective_or_a_constraint(tmp_pa
 
     problem = tune.prepare(tune.load_spec(_spec(tmp_path)))
     evaluation = tune.evaluate(problem, {})  # one real simulation of the base
-    assert set(evaluation.metrics["ccl_push"]) == {m.name for m in METRICS}
-    for metric in METRICS:
+    available = set(evaluation.metrics["ccl_push"])
+    assert available <= {m.name for m in METRICS}
+    assert {m.name for m in METRICS} - available <= {"partner_lag_s"}  # None without a leader
+    for metric in (m for m in METRICS if m.name in available):
         spec = tune.TuneSpec.model_validate(
             {
                 "name": "every_metric",
