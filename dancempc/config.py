@@ -41,6 +41,7 @@ __all__ = [
     "DetectorsConfig",
     "DriveConfig",
     "EstimatorConfig",
+    "VqfConfig",
     "ExperimentConfig",
     "ForceMapConfig",
     "GateConfig",
@@ -373,10 +374,82 @@ class DeadbandConfig(_Model):
     mode: Literal["zero", "shrink"] = "zero"
 
 
-class EstimatorConfig(_Model):
-    """The paper's per-axis Kalman filter (eqs. 1-7), calibration (10) and dead-band (11)."""
+class VqfConfig(_Model):
+    """Parameters of the ``vqf`` estimator: VQF's own names (snake case), defaults and units.
 
-    kind: Literal["paper", "robust"] = "paper"
+    D. Laidig and T. Seel, "VQF: Highly Accurate IMU Orientation Estimation with Bias Estimation
+    and Magnetic Disturbance Rejection", Information Fusion 91:187-204, 2023. The values are
+    passed unchanged to ``vqf.VQF`` (PyPI ``vqf``); VQF's units are kept (deg/s where VQF uses
+    them) and named in each key. The twist channel's rest detection uses the same thresholds.
+    """
+
+    tau_acc_s: PosFloat = Field(
+        3.0, description="VQF tauAcc: time constant of the accelerometer low-pass [s]"
+    )
+    motion_bias_est_enabled: bool = Field(
+        True, description="VQF motionBiasEstEnabled: gyro bias estimation during motion"
+    )
+    rest_bias_est_enabled: bool = Field(
+        True, description="VQF restBiasEstEnabled: rest detection and gyro bias estimation at rest"
+    )
+    bias_sigma_init_degps: PosFloat = Field(
+        0.5, description="VQF biasSigmaInit: std of the initial bias estimate [deg/s]"
+    )
+    bias_forgetting_time_s: PosFloat = Field(
+        100.0, description="VQF biasForgettingTime: bias uncertainty grows to 0.1 deg/s in [s]"
+    )
+    bias_clip_degps: PosFloat = Field(
+        2.0, description="VQF biasClip: the bias estimate is clipped to +-this [deg/s]"
+    )
+    bias_sigma_motion_degps: PosFloat = Field(
+        0.1, description="VQF biasSigmaMotion: in-motion bias measurement std [deg/s]"
+    )
+    bias_vertical_forgetting_factor: PosFloat = Field(
+        0.0001, description="VQF biasVerticalForgettingFactor: vertical bias in motion [1]"
+    )
+    bias_sigma_rest_degps: PosFloat = Field(
+        0.03, description="VQF biasSigmaRest: at-rest bias measurement std [deg/s]"
+    )
+    rest_min_t_s: PosFloat = Field(
+        1.5, description="VQF restMinT: still this long before rest is detected [s]"
+    )
+    rest_filter_tau_s: PosFloat = Field(
+        0.5, description="VQF restFilterTau: low-pass of the rest detection [s]"
+    )
+    rest_th_gyr_degps: PosFloat = Field(
+        2.0, description="VQF restThGyr: gyro deviation threshold of rest [deg/s]"
+    )
+    rest_th_acc_mps2: PosFloat = Field(
+        0.5, description="VQF restThAcc: accelerometer deviation threshold of rest [m/s^2]"
+    )
+
+    def vqf_kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``vqf.VQF`` (VQF's camel-case names and units)."""
+        return {
+            "tauAcc": self.tau_acc_s,
+            "motionBiasEstEnabled": self.motion_bias_est_enabled,
+            "restBiasEstEnabled": self.rest_bias_est_enabled,
+            "biasSigmaInit": self.bias_sigma_init_degps,
+            "biasForgettingTime": self.bias_forgetting_time_s,
+            "biasClip": self.bias_clip_degps,
+            "biasSigmaMotion": self.bias_sigma_motion_degps,
+            "biasVerticalForgettingFactor": self.bias_vertical_forgetting_factor,
+            "biasSigmaRest": self.bias_sigma_rest_degps,
+            "restMinT": self.rest_min_t_s,
+            "restFilterTau": self.rest_filter_tau_s,
+            "restThGyr": self.rest_th_gyr_degps,
+            "restThAcc": self.rest_th_acc_mps2,
+        }
+
+
+class EstimatorConfig(_Model):
+    """The attitude estimator: the paper's per-axis Kalman filter (eqs. 1-7) or VQF, the twist
+    channel, calibration (10), dead-band (11) and the sample checks."""
+
+    kind: Literal["paper", "vqf"] = Field(
+        "paper",
+        description="paper: the per-axis Kalman filter (eqs. 1-7); vqf: VQF 6D (the vqf package)",
+    )
     q_angle: PosFloat = Field(1e-8, description="process noise of the angle [rad^2] per sample")
     q_gyro_bias: PosFloat = Field(3e-9, description="process noise of the bias [(rad/s)^2]")
     r_angle: PosFloat = Field(
@@ -384,7 +457,15 @@ class EstimatorConfig(_Model):
         description="accelerometer angle noise [rad^2]; large because the base's own "
         "accelerations disturb the accelerometer (slow correction, time constant ~3 s)",
     )
-    twist_leak_time_constant_s: PosFloat = Field(1.0, description="twist channel leak [s]")
+    twist_leak_time_constant_s: PosFloat | None = Field(
+        None,
+        description="twist channel leak to zero [s]; None = no leak (a held twist stays; drift "
+        "is bounded by the rest bias and re-zeroing, see docs/estimation.md)",
+    )
+    twist_rezero: StrictBool = Field(
+        True,
+        description="at rest (VQF's rest detection), a twist within the dead-band is set to zero",
+    )
     calibration_samples: Annotated[int, Field(ge=1, le=MAX_CALIBRATION_SAMPLES)] = Field(
         200, description="N1 of eq. (10); at most 60 s of samples in an experiment"
     )
@@ -398,42 +479,18 @@ class EstimatorConfig(_Model):
     euler_rates: StrictBool = Field(
         False, description="paper: False (gyro x/y rates); True: Euler-angle rates from the gyro"
     )
-    robust_block_s: PosFloat = Field(3.0, description="robust: bias/rest/gate update period [s]")
-    robust_tau_acc_s: PosFloat = Field(1.5, description="robust: each low-pass stage [s]")
-    robust_gravity_mps2: PosFloat = Field(9.81, description="robust: |g| for the norm gate")
-    robust_gate_acc_norm_mps2: PosFloat = Field(
-        2.0, description="robust: scale s_a of the weight 1/(1+(d/s_a)^2), d = smoothed ||a|-g|"
-    )
-    robust_gate_time_constant_s: PosFloat = Field(
-        0.2, description="robust: smoothing of ||a|-g| for the weight [s]"
-    )
-    robust_gate_innovation_rad: Annotated[Angle, Field(gt=0.0)] = Field(
-        1.0, description="robust: reject a sample this far from the gravity estimate [rad]"
-    )
-    robust_bias_gain_per_s: NonNegFloat = Field(
-        0.2, description="robust: integral gain k_i of the in-motion bias estimate [1/s]"
-    )
-    robust_rest_bias_gain: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
-        0.5, description="robust: fraction of the rest-bias error corrected per block"
-    )
-    robust_rest_gyro_std_radps: NonNegFloat = Field(
-        0.5 * math.pi / 180.0, description="robust: rest if the gyro std per axis is below"
-    )
-    robust_rest_gyro_max_radps: NonNegFloat = Field(
-        2.0 * math.pi / 180.0, description="robust: rest if |mean gyro| per axis is below"
-    )
-    robust_rest_acc_std_mps2: NonNegFloat = Field(
-        0.2, description="robust: rest if the accelerometer std per axis is below"
-    )
-    robust_bias_max_radps: PosFloat = Field(
-        10.0 * math.pi / 180.0, description="robust: the bias estimate is clipped to +-this"
-    )
+    vqf: VqfConfig = VqfConfig()
     max_dt_factor: PosFloat = Field(5.0, description="dt above this x nominal: not integrated")
     saturation_gyro_radps: PosFloat = Field(
         0.999 * 2000.0 * math.pi / 180.0, description="|gyro| at or above: saturated [rad/s]"
     )
     saturation_acc_mps2: PosFloat = Field(
         0.999 * 16.0 * 9.80665, description="|acc| at or above: saturated [m/s^2]"
+    )
+    reject_factor: Annotated[float, Field(gt=1.0)] = Field(
+        2.0,
+        description="a value beyond this x the saturation threshold cannot come from the "
+        "sensor: rejected like a NaN (flag REJECTED)",
     )
 
 

@@ -1,14 +1,17 @@
 """Attitude from a recorded IMU log: ``dancempc estimate LOG`` and BROAD's error metrics.
 
 :func:`run_estimate` streams a log (CSV or BROAD HDF5, see :mod:`dancempc.logs`) through the
-paper's estimator or the robust one in chunks (bounded memory), writes
+paper's estimator or VQF (the default, :mod:`dancempc.vqf_estimator`) in chunks (bounded memory),
+writes
 ``t_s, roll_rad, pitch_rad, twist_rad, flags`` as CSV and a figure. ``flags`` is the integer value
-of :class:`~dancempc.estimation.EstimateFlag` (1 dropped, 2 NaN, 4 saturated, 8 gated, 16 reset).
+of :class:`~dancempc.estimation.EstimateFlag` (1 dropped, 2 NaN, 4 saturated, 8 gated, 16 reset,
+32 rejected).
 
 :func:`broad_errors_deg` implements the error metrics exactly as BROAD defines them (Laidig et
 al., Data 6(7):72, 2021): ``q_err = q_est (x) q_ref^-1`` in the earth frame; total error
 ``2 acos(|w|)``, heading error ``2 atan(|z / w|)``, inclination error ``2 acos(sqrt(w^2 + z^2))``;
-RMSE over the ``movement`` samples, in degrees. The inclination error does not depend on the
+RMSE over the ``movement`` samples that have a ground truth (BROAD has motion-capture gaps during
+movement in some trials: those samples are skipped), in degrees. The inclination error does not depend on the
 estimate's heading (a rotation about the earth's vertical), so no heading offset needs removing
 for it; :func:`broad_rmse_deg` also reports the heading and total errors after removing the
 mean heading offset (for a 6D estimator whose heading is arbitrary).
@@ -32,20 +35,25 @@ from dancempc.config import EstimatorConfig, read_yaml
 from dancempc.errors import ConfigError, DanceMpcError, OutputError
 from dancempc.estimation import AttitudeEstimator, EstimateFlag
 from dancempc.logs import DEFAULT_CHUNK_SAMPLES, CsvColumns, open_log
-from dancempc.robust import RobustEstimator, quaternion_from_euler, quaternion_multiply
+from dancempc.vqf_estimator import VqfEstimator
 
 __all__ = [
+    "ESTIMATOR_KINDS",
     "EstimateResult",
     "broad_errors_deg",
     "broad_rmse_deg",
     "load_estimator_config",
     "make_estimator",
+    "quaternion_from_euler",
+    "quaternion_multiply",
     "run_estimate",
 ]
 
 logger = logging.getLogger(__name__)
 
-EstimatorKind = Literal["paper", "robust"]
+EstimatorKind = Literal["paper", "vqf"]
+ESTIMATOR_KINDS: tuple[str, ...] = ("vqf", "paper")
+"""The estimators ``make_estimator`` builds (the first is the default of ``dancempc estimate``)."""
 _FIGURE_POINTS = 20000
 
 
@@ -77,7 +85,7 @@ class EstimateResult:
     flag_counts: dict[str, int] = field(default_factory=dict)
     estimate_s: float = 0.0
     total_s: float = 0.0
-    estimator: str = "paper"
+    estimator: str = "vqf"
 
     @property
     def samples_per_s(self) -> float:
@@ -87,13 +95,13 @@ class EstimateResult:
 
 def make_estimator(
     kind: EstimatorKind, config: EstimatorConfig, dt_s: float
-) -> AttitudeEstimator | RobustEstimator:
-    """The paper's (``"paper"``) or the robust (``"robust"``) estimator; ``dt_s`` nominal [s]."""
+) -> AttitudeEstimator | VqfEstimator:
+    """The paper's (``"paper"``) or VQF (``"vqf"``) estimator; ``dt_s`` nominal [s]."""
     if kind == "paper":
         return AttitudeEstimator(config, dt_s)
-    if kind == "robust":
-        return RobustEstimator(config, dt_s)
-    raise DanceMpcError(f"estimator must be 'paper' or 'robust', got {kind!r}")
+    if kind == "vqf":
+        return VqfEstimator(config, dt_s)
+    raise DanceMpcError(f"estimator must be one of {list(ESTIMATOR_KINDS)}, got {kind!r}")
 
 
 def load_estimator_config(path: str | Path | None) -> EstimatorConfig:
@@ -147,7 +155,8 @@ def run_estimate(
     log_path
         CSV or BROAD HDF5 log.
     estimator
-        ``"paper"`` or ``"robust"``; default: the configuration's ``kind`` (``"paper"``).
+        ``"vqf"`` or ``"paper"``; default: the configuration's ``kind`` if the file sets it,
+        else ``"vqf"``.
     config_path
         YAML with the estimator settings (an experiment file or an ``estimator`` section).
     out_path
@@ -182,7 +191,13 @@ def run_estimate(
     settings = config if config is not None else load_estimator_config(config_path)
     log = open_log(log_path, columns)
     period = log.nominal_period_s() if dt_s is None else float(dt_s)
-    kind: EstimatorKind = estimator if estimator is not None else settings.kind
+    kind: EstimatorKind
+    if estimator is not None:
+        kind = estimator
+    elif "kind" in settings.model_fields_set:
+        kind = settings.kind
+    else:
+        kind = "vqf"
     est = make_estimator(kind, settings, period)
     out.parent.mkdir(parents=True, exist_ok=True)
     counts = dict.fromkeys([str(f.name) for f in EstimateFlag if f.value], 0)
@@ -295,6 +310,9 @@ def _figure(path: Path, kept: _Decimator, title: str) -> None:
     import matplotlib.pyplot as plt
 
     t, angles, flags = kept.arrays()
+    # the estimate is finite by design; still, never let a bad value break the figure
+    angles = np.where(np.isfinite(angles) & (np.abs(angles) < 1e6), angles, np.nan)
+    flag_list = [f for f in EstimateFlag if f.value]
     fig, (ax, ax_flags) = plt.subplots(
         2, 1, figsize=(10, 6), sharex=True, gridspec_kw={"height_ratios": [4, 1]}
     )
@@ -304,12 +322,12 @@ def _figure(path: Path, kept: _Decimator, title: str) -> None:
     ax.set_title(title)
     ax.legend(loc="upper right")
     ax.grid(True, alpha=0.3)
-    for bit, flag in enumerate(f for f in EstimateFlag if f.value):
+    for bit, flag in enumerate(flag_list):
         mask = (flags & flag.value) != 0
         ax_flags.plot(t[mask], np.full(mask.sum(), bit), "|", ms=6, label=flag.name)
-    ax_flags.set_yticks(range(5), [f.name or "" for f in EstimateFlag if f.value])
+    ax_flags.set_yticks(range(len(flag_list)), [f.name or "" for f in flag_list])
     ax_flags.set_xlabel("time [s]")
-    ax_flags.set_ylim(-0.5, 4.5)
+    ax_flags.set_ylim(-0.5, len(flag_list) - 0.5)
     fig.tight_layout()
     tmp = rundir.temporary_path(path)
     fig.savefig(tmp, dpi=110, format="png")
@@ -318,6 +336,42 @@ def _figure(path: Path, kept: _Decimator, title: str) -> None:
 
 
 # ---------------------------------------------------------------------------- BROAD metric
+
+
+def quaternion_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a (x) b`` of quaternions ``(..., 4)`` stored ``[w, x, y, z]``."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quaternion_from_euler(
+    roll_rad: np.ndarray, pitch_rad: np.ndarray, yaw_rad: np.ndarray | None = None
+) -> np.ndarray:
+    """Quaternions ``[w, x, y, z]`` (N, 4) of ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (body -> earth)."""
+    roll = np.asarray(roll_rad, dtype=float)
+    pitch = np.asarray(pitch_rad, dtype=float)
+    yaw = np.zeros_like(roll) if yaw_rad is None else np.asarray(yaw_rad, dtype=float)
+    cr, sr = np.cos(0.5 * roll), np.sin(0.5 * roll)
+    cp, sp = np.cos(0.5 * pitch), np.sin(0.5 * pitch)
+    cy, sy = np.cos(0.5 * yaw), np.sin(0.5 * yaw)
+    return np.stack(
+        [
+            cy * cp * cr + sy * sp * sr,
+            cy * cp * sr - sy * sp * cr,
+            cy * sp * cr + sy * cp * sr,
+            sy * cp * cr - cy * sp * sr,
+        ],
+        axis=-1,
+    )
 
 
 def broad_errors_deg(q_est_wxyz: np.ndarray, q_ref_wxyz: np.ndarray) -> dict[str, np.ndarray]:
@@ -354,13 +408,14 @@ def broad_rmse_deg(
     The estimate is ``R = Rz(yaw) Ry(pitch) Rx(roll)``. ``inclination`` is BROAD's inclination
     RMSE (independent of the estimate's heading). ``heading`` and ``total`` are computed after
     removing the mean heading offset over the movement samples (a 6D estimator's heading is
-    arbitrary).
+    arbitrary). Movement samples whose reference is not finite (motion-capture gaps) are skipped.
     """
     q_est = quaternion_from_euler(roll_rad, pitch_rad, yaw_rad)
-    movement = np.asarray(movement, dtype=bool)
     ref = np.asarray(q_ref_wxyz, dtype=float)
-    if np.any(~np.isfinite(ref[movement])):
-        raise DanceMpcError("reference orientation has NaN during movement")
+    # BROAD's evaluation skips samples without ground truth (motion-capture gaps)
+    movement = np.asarray(movement, dtype=bool) & np.all(np.isfinite(ref), axis=1)
+    if not np.any(movement):
+        raise DanceMpcError("no movement sample has a finite reference orientation")
     err = quaternion_multiply(q_est, ref * np.array([1.0, -1.0, -1.0, -1.0]))
     # heading offset: the mean of the error quaternions' heading, removed in the earth frame
     psi = 2.0 * np.arctan2(err[movement, 3], err[movement, 0])

@@ -9,7 +9,7 @@ import argparse
 from typing import Any
 
 from dancempc.errors import DanceMpcError
-from dancempc.estimate import run_estimate
+from dancempc.estimate import ESTIMATOR_KINDS, run_estimate
 from dancempc.logs import DEFAULT_CHUNK_SAMPLES, CsvColumns
 
 __all__ = ["add_parser", "cmd_estimate"]
@@ -26,9 +26,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("log", help="CSV (header with t_s, gyr_x.., acc_x..) or BROAD .hdf5 log")
     p.add_argument(
         "--estimator",
-        choices=["paper", "robust"],
+        choices=list(ESTIMATOR_KINDS),
         default=None,
-        help="default: the config's estimator.kind (paper)",
+        help="default: the config's estimator.kind if it sets one, else vqf",
     )
     p.add_argument("--config", default=None, help="YAML: an experiment or an estimator section")
     p.add_argument(

@@ -31,9 +31,10 @@ their angles start at the accelerometer angles of the first usable sample. With
 Euler-angle rates computed from all three gyro axes and the current estimate instead, which
 removes the coupling of yaw rate into roll and pitch at larger tilts.
 
-Twist cannot be measured by the accelerometer: it integrates ``gyro_z - base_yaw_rate`` with a
-leak to zero (the torsion spring returns to zero at rest), discretised exactly for a rate held
-over dt.
+Twist cannot be measured by the accelerometer: :class:`~dancempc.twist.TwistChannel` integrates
+``gyro_z - bias_z - base_yaw_rate``, with ``bias_z`` from rest detection
+(:class:`~dancempc.twist.RestDetector`, VQF's thresholds ``config.vqf.rest_*``) and a twist within
+the dead-band re-zeroed at the onset of a rest (see :mod:`dancempc.twist` for why not a leak).
 
 Faults (issue 7)
 ----------------
@@ -49,7 +50,11 @@ Each sample gets :class:`EstimateFlag` bits:
 - ``SATURATED``: an axis at or beyond the configured range; the accelerometer correction is
   skipped for that sample.
 - ``RESET``: a covariance was not finite symmetric positive definite and was reset to its prior.
-- ``GATED``: the accelerometer was rejected by a gate (used by the robust estimator).
+- ``GATED``: the accelerometer was rejected by a gate (no estimator gates today; kept for the
+  CSV's flag values).
+- ``REJECTED``: a value beyond ``config.reject_factor`` x the saturation threshold: it cannot
+  come from the sensor (a 1e6 rad/s spike, 1e308), so it is treated like a NaN: the gyro axis
+  holds its last usable rate, the accelerometer is not used for that sample.
 """
 
 from __future__ import annotations
@@ -63,6 +68,7 @@ import scipy.linalg
 
 from dancempc.config import EstimatorConfig
 from dancempc.errors import DanceMpcError
+from dancempc.twist import RestDetector, TwistChannel
 from dancempc.types import ImuSample
 
 __all__ = [
@@ -71,6 +77,8 @@ __all__ = [
     "Calibration",
     "EstimateFlag",
     "accelerometer_angles",
+    "clean_samples",
+    "runs",
     "deadband",
     "steady_state_gain",
 ]
@@ -92,6 +100,9 @@ class EstimateFlag(IntFlag):
     """The accelerometer was rejected (or down-weighted) as disturbed by linear acceleration."""
     RESET = 16
     """A covariance lost symmetric positive definiteness and was reset."""
+    REJECTED = 32
+    """A value beyond ``reject_factor`` x the saturation threshold (no sensor reports it, e.g. a
+    1e6 rad/s spike or 1e308): not used, like a NaN."""
 
 
 def accelerometer_angles(acc_mps2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -282,6 +293,8 @@ class AttitudeEstimator:
         self._max_dt_s = config.max_dt_factor * self.dt_s
         self._gyro_limit = config.saturation_gyro_radps
         self._acc_limit = config.saturation_acc_mps2
+        self._gyro_reject = config.reject_factor * config.saturation_gyro_radps
+        self._acc_reject = config.reject_factor * config.saturation_acc_mps2
         self._euler_rates = config.euler_rates
         self.reset()
 
@@ -292,6 +305,19 @@ class AttitudeEstimator:
         self._roll = AxisKalman(self.dt_s, cfg.q_angle, cfg.q_gyro_bias, cfg.r_angle, p0=p0)
         self._pitch = AxisKalman(self.dt_s, cfg.q_angle, cfg.q_gyro_bias, cfg.r_angle, p0=p0)
         self._twist = 0.0
+        self._twist_channel = TwistChannel(
+            cfg.deadband.twist_rad if cfg.twist_rezero else None, cfg.twist_leak_time_constant_s
+        )
+        v = cfg.vqf
+        deg = math.pi / 180.0
+        self._rest = RestDetector(
+            self.dt_s,
+            v.rest_filter_tau_s,
+            v.rest_min_t_s,
+            v.rest_th_gyr_degps * deg,
+            v.rest_th_acc_mps2,
+            v.bias_clip_degps * deg,
+        )
         self._t_last: float | None = None
         self._initialised = False
         self._last_rate = [0.0, 0.0, 0.0]
@@ -389,18 +415,184 @@ class AttitudeEstimator:
         n = t.shape[0]
         out = np.empty((n, 3))
         flags = np.zeros(n, dtype=np.int64)
-        step = self._step
+        if n == 0:
+            return out, flags
+        clean = clean_samples(
+            t, gyro, acc, yaw, self._t_last, self.dt_s, self._gyro_limit, self._acc_limit
+        )
+        k = 0
+        for start, stop in runs(clean):
+            self._one_by_one(t, gyro, acc, yaw, k, start, out, flags)
+            self._run(t, gyro, acc, yaw, start, stop, out)
+            k = stop
+        self._one_by_one(t, gyro, acc, yaw, k, n, out, flags)
+        self._flags = EstimateFlag(int(flags[-1]))
+        return out, flags
+
+    def _one_by_one(
+        self,
+        t: np.ndarray,
+        gyro: np.ndarray,
+        acc: np.ndarray,
+        yaw: np.ndarray,
+        start: int,
+        stop: int,
+        out: np.ndarray,
+        flags: np.ndarray,
+    ) -> None:
+        """Samples start..stop-1 through :meth:`_step` (those that need a check)."""
         roll, pitch = self._roll, self._pitch
-        for i, (ti, g, a, w) in enumerate(
-            zip(t.tolist(), gyro.tolist(), acc.tolist(), yaw.tolist(), strict=True)
-        ):
-            flags[i] = step(ti, g[0], g[1], g[2], a[0], a[1], a[2], w)
+        for i in range(start, stop):
+            g, a = gyro[i].tolist(), acc[i].tolist()
+            flags[i] = self._step(float(t[i]), *g, *a, float(yaw[i]))
             out[i, 0] = roll._angle
             out[i, 1] = pitch._angle
             out[i, 2] = self._twist
-        if n:
-            self._flags = EstimateFlag(int(flags[-1]))
-        return out, flags
+
+    def _run(
+        self,
+        t: np.ndarray,
+        gyro: np.ndarray,
+        acc: np.ndarray,
+        yaw: np.ndarray,
+        start: int,
+        stop: int,
+        out: np.ndarray,
+    ) -> None:
+        """Samples start..stop-1, all clean (nothing to flag): :meth:`_step`'s equations with the
+        checks done in advance, the accelerometer angles and the twist channel vectorised."""
+        ts = t[start:stop]
+        g = gyro[start:stop]
+        a = acc[start:stop]
+        m = stop - start
+        dt = np.empty(m)
+        dt[0] = self.dt_s if self._t_last is None else ts[0] - self._t_last
+        dt[1:] = np.diff(ts)
+        roll_meas, pitch_meas = accelerometer_angles(a)
+        roll, pitch = self._roll, self._pitch
+        if not self._initialised:
+            roll.set_angle(float(roll_meas[0]))
+            pitch.set_angle(float(pitch_meas[0]))
+            self._initialised = True
+        shared = roll._p00 == pitch._p00 and roll._p01 == pitch._p01 and roll._p11 == pitch._p11
+        if not shared:
+            self._run_general(g, dt, roll_meas, pitch_meas, out[start:stop])
+        else:
+            self._run_shared(g, dt, roll_meas, pitch_meas, out[start:stop])
+        rest, bias = self._rest.batch(g, a, dt)
+        self._twist_channel_batch(g[:, 2] - bias[:, 2] - yaw[start:stop], dt, rest, out, start)
+        self._t_last = float(ts[-1])
+        self._last_rate = g[-1].tolist()
+        self._count += m
+
+    def _twist_channel_batch(
+        self, rate: np.ndarray, dt: np.ndarray, rest: np.ndarray, out: np.ndarray, start: int
+    ) -> None:
+        twist = self._twist_channel.batch(rate, dt, rest)
+        out[start : start + twist.shape[0], 2] = twist
+        self._twist = float(twist[-1])
+
+    def _run_shared(
+        self,
+        g: np.ndarray,
+        dt: np.ndarray,
+        roll_meas: np.ndarray,
+        pitch_meas: np.ndarray,
+        out: np.ndarray,
+    ) -> None:
+        """Both axes share covariance and gain (the usual case): one covariance update."""
+        roll, pitch = self._roll, self._pitch
+        dt_nom = self.dt_s
+        qa, qb, r_angle = roll.q_angle, roll.q_bias, roll.r_angle
+        p00, p01, p11 = roll._p00, roll._p01, roll._p11
+        ra, rb, pa, pb = roll._angle, roll._bias, pitch._angle, pitch._bias
+        k0 = k1 = 0.0
+        euler = self._euler_rates
+        sin, cos, tan = math.sin, math.cos, math.tan
+        res = np.empty((g.shape[0], 2))
+        for i, (d, gx, gy, gz, mr, mp) in enumerate(
+            zip(
+                dt.tolist(),
+                g[:, 0].tolist(),
+                g[:, 1].tolist(),
+                g[:, 2].tolist(),
+                roll_meas.tolist(),
+                pitch_meas.tolist(),
+                strict=True,
+            )
+        ):
+            if euler:
+                # Euler-angle kinematics of Z-Y'-X'' (as in _step)
+                s_phi, c_phi = sin(ra), cos(ra)
+                gx, gy = gx + (gy * s_phi + gz * c_phi) * tan(pa), gy * c_phi - gz * s_phi
+            scale = d / dt_nom
+            ra += (gx - rb) * d
+            pa += (gy - pb) * d
+            p00, p01, p11 = (
+                p00 - 2.0 * d * p01 + d * d * p11 + qa * scale,
+                p01 - d * p11,
+                p11 + qb * scale,
+            )
+            s = p00 + r_angle
+            k0 = p00 / s
+            k1 = p01 / s
+            inn = mr - ra
+            ra += k0 * inn
+            rb += k1 * inn
+            inn = mp - pa
+            pa += k0 * inn
+            pb += k1 * inn
+            p00, p01, p11 = p00 - k0 * p00, p01 - k0 * p01, p11 - k1 * p01
+            if not (p00 > 0.0 and p11 > 0.0 and p00 * p11 - p01 * p01 > 0.0):
+                # not SPD (never seen in practice): the careful path resets and flags it
+                roll._p00 = pitch._p00 = p00
+                roll._p01 = pitch._p01 = p01
+                roll._p11 = pitch._p11 = p11
+                roll.reset_covariance()
+                pitch.reset_covariance()
+                logger.warning("estimator covariance not SPD, reset")
+                p00, p01, p11 = roll._p00, roll._p01, roll._p11
+            res[i, 0] = ra
+            res[i, 1] = pa
+        out[:, :2] = res
+        roll._angle, roll._bias, pitch._angle, pitch._bias = ra, rb, pa, pb
+        roll._p00 = pitch._p00 = p00
+        roll._p01 = pitch._p01 = p01
+        roll._p11 = pitch._p11 = p11
+        roll._k0 = pitch._k0 = k0
+        roll._k1 = pitch._k1 = k1
+
+    def _run_general(
+        self,
+        g: np.ndarray,
+        dt: np.ndarray,
+        roll_meas: np.ndarray,
+        pitch_meas: np.ndarray,
+        out: np.ndarray,
+    ) -> None:
+        """Euler-angle rates or distinct covariances: the axis filters' own methods."""
+        roll, pitch = self._roll, self._pitch
+        euler = self._euler_rates
+        for i, (d, gg, mr, mp) in enumerate(
+            zip(dt.tolist(), g.tolist(), roll_meas.tolist(), pitch_meas.tolist(), strict=True)
+        ):
+            if euler:
+                phi, theta = roll._angle, pitch._angle
+                s_phi, c_phi = math.sin(phi), math.cos(phi)
+                u_roll = gg[0] + (gg[1] * s_phi + gg[2] * c_phi) * math.tan(theta)
+                u_pitch = gg[1] * c_phi - gg[2] * s_phi
+            else:
+                u_roll, u_pitch = gg[0], gg[1]
+            roll.predict(u_roll, d)
+            pitch.predict(u_pitch, d)
+            roll.correct(mr)
+            pitch.correct(mp)
+            if not (roll.healthy and pitch.healthy):
+                roll.reset_covariance()
+                pitch.reset_covariance()
+                logger.warning("estimator covariance not SPD, reset")
+            out[i, 0] = roll._angle
+            out[i, 1] = pitch._angle
 
     def _step(
         self,
@@ -438,37 +630,48 @@ class AttitudeEstimator:
         elif dt > 1.5 * self.dt_s:
             flags |= EstimateFlag.DROPPED
         self._t_last = t
-        # ---- non-finite values: predict with the last finite rate, no correction
+        # ---- non-finite or impossible values: predict with the last usable rate, no correction
         rates = [gx, gy, gz]
-        finite = True
-        if math.isfinite(gx + gy + gz + ax + ay + az + yaw_rate):  # all finite (the usual case)
+        lim_g, lim_a = self._gyro_limit, self._acc_limit
+        rej_g, rej_a = self._gyro_reject, self._acc_reject
+        correct = True
+        if (
+            abs(gx) < lim_g
+            and abs(gy) < lim_g
+            and abs(gz) < lim_g
+            and abs(ax) < lim_a
+            and abs(ay) < lim_a
+            and abs(az) < lim_a
+            and abs(yaw_rate) < rej_g
+        ):  # finite and in range (the usual case; NaN compares False)
             self._last_rate = rates
         else:
             for k in range(3):
-                if math.isfinite(rates[k]):
-                    self._last_rate[k] = rates[k]
-                else:
+                r = rates[k]
+                if not math.isfinite(r):
+                    flags |= EstimateFlag.NAN
                     rates[k] = self._last_rate[k]
-                    finite = False
+                elif abs(r) > rej_g:
+                    flags |= EstimateFlag.REJECTED
+                    rates[k] = self._last_rate[k]
+                else:
+                    if abs(r) >= lim_g:
+                        flags |= EstimateFlag.SATURATED
+                    self._last_rate[k] = r
             if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)):
-                finite = False
-            if not finite:
                 flags |= EstimateFlag.NAN
+            elif abs(ax) > rej_a or abs(ay) > rej_a or abs(az) > rej_a:
+                flags |= EstimateFlag.REJECTED
+            elif abs(ax) >= lim_a or abs(ay) >= lim_a or abs(az) >= lim_a:
+                flags |= EstimateFlag.SATURATED
+            if flags & (EstimateFlag.NAN | EstimateFlag.REJECTED | EstimateFlag.SATURATED):
+                correct = False
             if not math.isfinite(yaw_rate):
                 yaw_rate = 0.0
                 flags |= EstimateFlag.NAN
-        correct = finite
-        lim_g, lim_a = self._gyro_limit, self._acc_limit
-        if (
-            abs(rates[0]) >= lim_g
-            or abs(rates[1]) >= lim_g
-            or abs(rates[2]) >= lim_g
-            or abs(ax) >= lim_a
-            or abs(ay) >= lim_a
-            or abs(az) >= lim_a
-        ):
-            flags |= EstimateFlag.SATURATED
-            correct = False
+            elif abs(yaw_rate) > rej_g:
+                yaw_rate = 0.0
+                flags |= EstimateFlag.REJECTED
         # ---- first usable sample: start from the accelerometer's angles
         roll_meas = pitch_meas = 0.0
         if correct:
@@ -535,12 +738,44 @@ class AttitudeEstimator:
             pitch.reset_covariance()
             flags |= EstimateFlag.RESET
             logger.warning("sample %d: estimator covariance not SPD, reset", self._count)
-        # ---- twist: d(twist)/dt = (gz - yaw_rate) - twist / tau, exact for a rate held over dt
-        if integrate:
-            tau = self.config.twist_leak_time_constant_s
-            decay = math.exp(-dt / tau)
-            self._twist = decay * self._twist + tau * (1.0 - decay) * (rates[2] - yaw_rate)
+        # ---- twist: gyro z - rest bias - base yaw rate, integrated (see dancempc.twist)
+        rest = self._rest.step(rates, [ax, ay, az] if correct else None, dt)
+        self._twist = self._twist_channel.step(
+            rates[2] - self._rest.bias_radps[2] - yaw_rate, dt if integrate else 0.0, rest
+        )
         return flags
+
+
+def clean_samples(
+    t: np.ndarray,
+    gyro: np.ndarray,
+    acc: np.ndarray,
+    yaw: np.ndarray,
+    t_last: float | None,
+    dt_s: float,
+    saturation_gyro: float,
+    saturation_acc: float,
+) -> np.ndarray:
+    """Which samples need no check (nothing to flag), vectorised: finite and below saturation,
+    interval in (0, 1.5 dt_s] after an accepted timestamp (``t_last``: the last one before)."""
+    prev = np.empty_like(t)
+    prev[0] = (t[0] - dt_s) if t_last is None else t_last
+    prev[1:] = t[:-1]
+    with np.errstate(invalid="ignore"):
+        dt = t - prev
+        clean = (dt > 0.0) & (dt <= 1.5 * dt_s) & (np.abs(yaw) < saturation_gyro)
+        clean &= np.all(np.abs(gyro) < saturation_gyro, axis=1)  # NaN compares False
+        clean &= np.all(np.abs(acc) < saturation_acc, axis=1)
+    # after a skipped sample (dt <= 0 or NaN time) the interval is measured from the last
+    # accepted timestamp: leave those to the careful path
+    clean[1:] &= np.isfinite(t[:-1]) & (t[1:] > t[:-1])
+    return clean
+
+
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """The (start, stop) index pairs of the runs of True in a boolean array."""
+    edges = np.flatnonzero(np.diff(mask.astype(np.int8), prepend=np.int8(0), append=np.int8(0)))
+    return list(zip(edges[0::2].tolist(), edges[1::2].tolist(), strict=True))
 
 
 def _check_batch(

@@ -11,10 +11,14 @@ import pytest
 from dancempc import cli
 from dancempc.config import EstimatorConfig
 from dancempc.errors import ConfigError, LogFormatError
-from dancempc.estimate import broad_errors_deg, load_estimator_config, run_estimate
-from dancempc.estimation import AttitudeEstimator
+from dancempc.estimate import (
+    broad_errors_deg,
+    load_estimator_config,
+    make_estimator,
+    quaternion_from_euler,
+    run_estimate,
+)
 from dancempc.logs import CsvColumns, open_log, read_broad_reference, read_log
-from dancempc.robust import RobustEstimator, quaternion_from_euler
 from tests.conftest import missing_shared_data, shared_data
 
 HEADER = "t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z"
@@ -191,20 +195,20 @@ def test_broad_error_definitions() -> None:
 # ------------------------------------------------------------------------------- estimate
 
 
-@pytest.mark.parametrize("kind", ["paper", "robust"])
+@pytest.mark.parametrize("kind", ["paper", "vqf"])
 def test_run_estimate_streams_identically_to_a_batch(tmp_path: Path, kind: str) -> None:
     """The written angles equal one batch estimate, whatever the chunk size (1e-8 rad, CSV %.9g)."""
     t, gyro, acc = _samples(3000, seed=2)
     gyro[700] = np.nan
     log = _write_csv(tmp_path / "log.csv", t, gyro, acc)
-    result = run_estimate(log, kind, out_path=tmp_path / "a.csv", chunk_samples=257)
+    result = run_estimate(log, kind, out_path=tmp_path / "a.csv", chunk_samples=257, dt_s=0.005)
     assert result.n_samples == 3000 and result.flag_counts["NAN"] == 1
     assert result.estimator == kind
     assert result.figure_path is not None and result.figure_path.stat().st_size > 1000
     data = np.loadtxt(result.out_path, delimiter=",", skiprows=1)
     header = result.out_path.read_text().splitlines()[0]
     assert header == "t_s,roll_rad,pitch_rad,twist_rad,flags"
-    est = (AttitudeEstimator if kind == "paper" else RobustEstimator)(EstimatorConfig(), 0.005)
+    est = make_estimator(kind, EstimatorConfig(), 0.005)
     angles, flags = est.estimate_flagged(t, gyro, acc)
     np.testing.assert_allclose(data[:, 1:4], angles, rtol=1e-8, atol=1e-10)
     np.testing.assert_array_equal(data[:, 4], flags)
@@ -213,8 +217,9 @@ def test_run_estimate_streams_identically_to_a_batch(tmp_path: Path, kind: str) 
 def test_estimator_config_from_yaml(tmp_path: Path) -> None:
     """An 'estimator' section or a bare mapping loads; an unknown key names its path."""
     good = tmp_path / "good.yaml"
-    good.write_text("estimator:\n  r_angle: 0.001\n  robust_block_s: 1.0\n")
+    good.write_text("estimator:\n  r_angle: 0.001\n  vqf: {tau_acc_s: 1.0}\n")
     assert load_estimator_config(good).r_angle == 0.001
+    assert load_estimator_config(good).vqf.tau_acc_s == 1.0
     bad = tmp_path / "bad.yaml"
     bad.write_text("estimator:\n  r_angel: 0.001\n")
     with pytest.raises(ConfigError) as info:
@@ -223,14 +228,16 @@ def test_estimator_config_from_yaml(tmp_path: Path) -> None:
 
 
 def test_cli_estimate_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """`dancempc estimate LOG --estimator robust --out F` writes the CSV and the figure."""
+    """`dancempc estimate LOG --out F` (VQF by default) writes the CSV and the figure."""
     t, gyro, acc = _samples(2000)
     log = _write_csv(tmp_path / "log.csv", t, gyro, acc)
     out = tmp_path / "out" / "angles.csv"
-    code = cli.main(["estimate", str(log), "--estimator", "robust", "--out", str(out)])
+    code = cli.main(["estimate", str(log), "--out", str(out)])
     assert code == 0
     assert out.is_file() and out.with_suffix(".png").is_file()
-    assert "2000 samples, robust estimator" in capsys.readouterr().out
+    assert "2000 samples, vqf estimator" in capsys.readouterr().out
+    code = cli.main(["estimate", str(log), "--estimator", "paper", "--out", str(out)])
+    assert code == 0 and "2000 samples, paper estimator" in capsys.readouterr().out
 
 
 def test_cli_estimate_bad_input_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -1,0 +1,280 @@
+"""``estimator.kind: vqf``: VQF 6D (the ``vqf`` package) with dancempc's flags and twist channel.
+
+VQF: D. Laidig and T. Seel, "VQF: Highly Accurate IMU Orientation Estimation with Bias Estimation
+and Magnetic Disturbance Rejection", Information Fusion 91:187-204, 2023 (PyPI ``vqf``, a C++ core).
+Its parameters are ``estimator.vqf`` (VQF's own names, defaults and units), passed unchanged.
+
+What dancempc adds around it (the same for every estimator, see :mod:`dancempc.estimation`):
+
+- sample checks, each flagged (:class:`~dancempc.estimation.EstimateFlag`): a non-finite value
+  (``NAN``) or one beyond ``reject_factor`` x the saturation threshold (``REJECTED``, e.g. a
+  1e6 rad/s spike or 1e308) is not used: a gyro axis holds its last usable rate, the
+  accelerometer is skipped (``VQF.updateGyr`` only); an axis at or beyond saturation
+  (``SATURATED``) skips the accelerometer; a repeated or backwards timestamp skips the sample, an
+  interval longer than ``max_dt_factor`` periods is not integrated (``VQF.updateAcc`` only), lost
+  samples (interval > 1.5 periods) are integrated with the rate held (``DROPPED`` in all three).
+- self-motion compensation: the base's known body acceleration is subtracted from the specific
+  force before VQF sees it (``estimator.self_motion_compensation``);
+- outputs roll and pitch of VQF's 6D quaternion (Z-Y'-X'' Euler angles) and the twist channel
+  (:class:`~dancempc.twist.TwistChannel`, with VQF's z bias estimate and rest detection).
+
+``GATED`` is never set: VQF 6D weights the accelerometer through its low-pass, it does not gate.
+
+:meth:`VqfEstimator.estimate_flagged` runs the clean stretches of a log through
+``VQF.updateBatch`` (compiled loop) and only the flagged samples one by one; it gives the same
+result as :meth:`VqfEstimator.update` sample by sample.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import vqf
+
+from dancempc.config import EstimatorConfig
+from dancempc.errors import DanceMpcError
+from dancempc.estimation import EstimateFlag, _check_batch, clean_samples, runs
+from dancempc.twist import TwistChannel
+from dancempc.types import ImuSample
+
+__all__ = ["VqfEstimator", "euler_from_quaternion"]
+
+
+def euler_from_quaternion(q_wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Roll, pitch, yaw [rad] (intrinsic Z-Y'-X'', ``R = Rz Ry Rx``) of quaternions (..., 4)."""
+    q = np.asarray(q_wxyz, dtype=float)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+class VqfEstimator:
+    """Roll, pitch (VQF 6D) and twist (gyro z integrated) from IMU samples.
+
+    Parameters
+    ----------
+    config
+        The ``estimator`` section (``config.vqf``: VQF's parameters).
+    dt_s
+        Nominal IMU sample period [s] (VQF's ``gyrTs``).
+    """
+
+    def __init__(self, config: EstimatorConfig, dt_s: float) -> None:
+        if not (math.isfinite(dt_s) and dt_s > 0.0):
+            raise DanceMpcError(f"VqfEstimator: dt_s must be finite and > 0, got {dt_s!r}")
+        self.config = config
+        self.dt_s = float(dt_s)
+        self._max_dt_s = config.max_dt_factor * self.dt_s
+        self._sat_g = config.saturation_gyro_radps
+        self._sat_a = config.saturation_acc_mps2
+        self._rej_g = config.reject_factor * config.saturation_gyro_radps
+        self._rej_a = config.reject_factor * config.saturation_acc_mps2
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all state."""
+        cfg = self.config
+        self._vqf = vqf.VQF(self.dt_s, **cfg.vqf.vqf_kwargs())
+        self._twist = TwistChannel(
+            cfg.deadband.twist_rad if cfg.twist_rezero else None, cfg.twist_leak_time_constant_s
+        )
+        self._t_last: float | None = None
+        self._last_rate = [0.0, 0.0, 0.0]
+        self._flags = EstimateFlag.NONE
+        self._angles = np.zeros(3)
+        self._bias = np.zeros(3)
+
+    # ---------------------------------------------------------------------------- state
+    @property
+    def vqf(self) -> vqf.VQF:
+        """The underlying ``vqf.VQF`` instance."""
+        return self._vqf
+
+    @property
+    def angles_rad(self) -> np.ndarray:
+        """Current (roll, pitch, twist) [rad]."""
+        return self._angles.copy()
+
+    @property
+    def bias_radps(self) -> np.ndarray:
+        """VQF's gyro bias estimate of x and y [rad/s] (z: :attr:`bias_xyz_radps`)."""
+        return self._bias[:2].copy()
+
+    @property
+    def bias_xyz_radps(self) -> np.ndarray:
+        """VQF's gyro bias estimate (3,) [rad/s]."""
+        return self._bias.copy()
+
+    @property
+    def last_flags(self) -> EstimateFlag:
+        """The flags of the last sample."""
+        return self._flags
+
+    @property
+    def healthy(self) -> bool:
+        """True if the quaternion, bias and twist are finite."""
+        return bool(
+            np.all(np.isfinite(self._vqf.getQuat6D()))
+            and np.all(np.isfinite(self._bias))
+            and math.isfinite(self._twist.twist_rad)
+        )
+
+    # ---------------------------------------------------------------------------- update
+    def update(self, sample: ImuSample) -> np.ndarray:
+        """Process one sample; return (roll, pitch, twist) [rad]."""
+        acc = np.asarray(sample.acc_mps2, dtype=float)
+        if self.config.self_motion_compensation:
+            acc = acc - np.asarray(sample.base_accel_body_mps2, dtype=float)
+        g = np.asarray(sample.gyro_radps, dtype=float)
+        self._flags = self._sample(
+            float(sample.t_s),
+            g.tolist(),
+            acc.tolist(),
+            float(sample.base_yaw_rate_radps),
+        )
+        return self.angles_rad
+
+    def estimate(
+        self,
+        t_s: np.ndarray,
+        gyro_radps: np.ndarray,
+        acc_mps2: np.ndarray,
+        base_yaw_rate_radps: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Process a batch; return (N, 3) roll, pitch, twist [rad] (as :meth:`update` would)."""
+        return self.estimate_flagged(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)[0]
+
+    def estimate_flagged(
+        self,
+        t_s: np.ndarray,
+        gyro_radps: np.ndarray,
+        acc_mps2: np.ndarray,
+        base_yaw_rate_radps: np.ndarray | None = None,
+        base_accel_body_mps2: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Like :meth:`estimate`, also returning the per-sample flags (N,) as integers."""
+        t, gyro, acc, yaw = _check_batch(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)
+        if base_accel_body_mps2 is not None and self.config.self_motion_compensation:
+            acc = acc - np.asarray(base_accel_body_mps2, dtype=float).reshape(acc.shape)
+        n = t.shape[0]
+        out = np.empty((n, 3))
+        flags = np.zeros(n, dtype=np.int64)
+        if n == 0:
+            return out, flags
+        clean = clean_samples(t, gyro, acc, yaw, self._t_last, self.dt_s, self._sat_g, self._sat_a)
+        k = 0
+        for start, stop in runs(clean):
+            self._one_by_one(t, gyro, acc, yaw, k, start, out, flags)
+            self._run(t, gyro, acc, yaw, start, stop, out)
+            k = stop
+        self._one_by_one(t, gyro, acc, yaw, k, n, out, flags)
+        self._flags = EstimateFlag(int(flags[-1]))
+        return out, flags
+
+    # ---------------------------------------------------------------------------- inside
+    def _one_by_one(
+        self,
+        t: np.ndarray,
+        gyro: np.ndarray,
+        acc: np.ndarray,
+        yaw: np.ndarray,
+        start: int,
+        stop: int,
+        out: np.ndarray,
+        flags: np.ndarray,
+    ) -> None:
+        for i in range(start, stop):
+            flags[i] = self._sample(float(t[i]), gyro[i].tolist(), acc[i].tolist(), float(yaw[i]))
+            out[i] = self._angles
+
+    def _run(
+        self,
+        t: np.ndarray,
+        gyro: np.ndarray,
+        acc: np.ndarray,
+        yaw: np.ndarray,
+        start: int,
+        stop: int,
+        out: np.ndarray,
+    ) -> None:
+        """Samples start..stop-1, all clean: VQF's compiled batch update."""
+        g = np.ascontiguousarray(gyro[start:stop])
+        a = np.ascontiguousarray(acc[start:stop])
+        res = self._vqf.updateBatch(g, a)
+        roll, pitch, _ = euler_from_quaternion(res["quat6D"])
+        bias = res["bias"]
+        ts = t[start:stop]
+        dt = np.empty(stop - start)
+        dt[0] = self.dt_s if self._t_last is None else ts[0] - self._t_last
+        dt[1:] = np.diff(ts)
+        rate = g[:, 2] - bias[:, 2] - yaw[start:stop]
+        twist = self._twist.batch(rate, dt, res["restDetected"])
+        out[start:stop, 0] = roll
+        out[start:stop, 1] = pitch
+        out[start:stop, 2] = twist
+        self._t_last = float(ts[-1])
+        self._last_rate = g[-1].tolist()
+        self._bias = bias[-1].copy()
+        self._angles = out[stop - 1].copy()
+
+    def _sample(self, t: float, g: list[float], a: list[float], yaw_rate: float) -> EstimateFlag:
+        """One sample, with every check (the path of :meth:`update` and of flagged samples)."""
+        flags = EstimateFlag.NONE
+        if not math.isfinite(t):
+            return EstimateFlag.DROPPED
+        dt = self.dt_s if self._t_last is None else t - self._t_last
+        if not (math.isfinite(dt) and dt > 0.0):
+            return EstimateFlag.DROPPED
+        integrate = dt <= self._max_dt_s
+        if not integrate or dt > 1.5 * self.dt_s:
+            flags |= EstimateFlag.DROPPED
+        self._t_last = t
+        sat_g, rej_g = self._sat_g, self._rej_g
+        rates = list(g)
+        for k in range(3):
+            r = rates[k]
+            if not math.isfinite(r):
+                flags |= EstimateFlag.NAN
+                rates[k] = self._last_rate[k]
+            elif abs(r) > rej_g:
+                flags |= EstimateFlag.REJECTED
+                rates[k] = self._last_rate[k]
+            else:
+                if abs(r) >= sat_g:
+                    flags |= EstimateFlag.SATURATED
+                self._last_rate[k] = r
+        use_acc = True
+        if not all(math.isfinite(x) for x in a):
+            flags |= EstimateFlag.NAN
+            use_acc = False
+        elif any(abs(x) > self._rej_a for x in a):
+            flags |= EstimateFlag.REJECTED
+            use_acc = False
+        elif any(abs(x) >= self._sat_a for x in a):
+            flags |= EstimateFlag.SATURATED
+            use_acc = False
+        if flags & EstimateFlag.SATURATED:
+            use_acc = False
+        if not math.isfinite(yaw_rate) or abs(yaw_rate) > rej_g:
+            flags |= EstimateFlag.NAN if not math.isfinite(yaw_rate) else EstimateFlag.REJECTED
+            yaw_rate = 0.0
+        v = self._vqf
+        gyr = np.array(rates)
+        if integrate:
+            # lost samples: the rate held over the gap (VQF integrates at its fixed period)
+            for _ in range(max(1, int(round(dt / self.dt_s)))):
+                v.updateGyr(gyr)
+        if use_acc:
+            v.updateAcc(np.array(a, dtype=float))
+        roll, pitch, _ = euler_from_quaternion(v.getQuat6D())
+        bias = v.getBiasEstimate()[0]
+        rest = bool(v.getRestDetected())
+        twist = self._twist.step(
+            rates[2] - float(bias[2]) - yaw_rate, dt if integrate else 0.0, rest
+        )
+        self._bias = np.asarray(bias, dtype=float)
+        self._angles = np.array([float(roll), float(pitch), twist])
+        return flags
