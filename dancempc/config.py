@@ -443,8 +443,10 @@ class VqfConfig(_Model):
 
 
 class EstimatorConfig(_Model):
-    """The attitude estimator: the paper's per-axis Kalman filter (eqs. 1-7) or VQF, the twist
-    channel, calibration (10), dead-band (11) and the sample checks."""
+    """The attitude estimator (paper filter, eqs. 1-7, or VQF), twist channel, (10), (11).
+
+    Also the sample checks (saturation, rejection, timestamps) shared by both estimators.
+    """
 
     kind: Literal["paper", "vqf"] = Field(
         "paper",
@@ -461,6 +463,12 @@ class EstimatorConfig(_Model):
         None,
         description="twist channel leak to zero [s]; None = no leak (a held twist stays; drift "
         "is bounded by the rest bias and re-zeroing, see docs/estimation.md)",
+    )
+    robot_aware_rest: StrictBool = Field(
+        True,
+        description="rest (VQF's rest bias estimation, the twist channel's rest) only while the "
+        "base is still (odometry: no acceleration, no yaw rate): a steady torso on a moving base "
+        "is not at rest",
     )
     twist_rezero: StrictBool = Field(
         True,

@@ -11,10 +11,10 @@ of :class:`~dancempc.estimation.EstimateFlag` (1 dropped, 2 NaN, 4 saturated, 8 
 al., Data 6(7):72, 2021): ``q_err = q_est (x) q_ref^-1`` in the earth frame; total error
 ``2 acos(|w|)``, heading error ``2 atan(|z / w|)``, inclination error ``2 acos(sqrt(w^2 + z^2))``;
 RMSE over the ``movement`` samples that have a ground truth (BROAD has motion-capture gaps during
-movement in some trials: those samples are skipped), in degrees. The inclination error does not depend on the
-estimate's heading (a rotation about the earth's vertical), so no heading offset needs removing
-for it; :func:`broad_rmse_deg` also reports the heading and total errors after removing the
-mean heading offset (for a 6D estimator whose heading is arbitrary).
+movement in some trials: those samples are skipped), in degrees. The inclination error does not
+depend on the estimate's heading (a rotation about the earth's vertical), so no heading offset
+needs removing for it; :func:`broad_rmse_deg` also reports the heading and total errors after
+removing the mean heading offset (for a 6D estimator whose heading is arbitrary).
 """
 
 from __future__ import annotations

@@ -77,6 +77,8 @@ __all__ = [
     "Calibration",
     "EstimateFlag",
     "accelerometer_angles",
+    "base_still",
+    "base_still_mask",
     "clean_samples",
     "runs",
     "deadband",
@@ -308,21 +310,14 @@ class AttitudeEstimator:
         self._twist_channel = TwistChannel(
             cfg.deadband.twist_rad if cfg.twist_rezero else None, cfg.twist_leak_time_constant_s
         )
-        v = cfg.vqf
-        deg = math.pi / 180.0
-        self._rest = RestDetector(
-            self.dt_s,
-            v.rest_filter_tau_s,
-            v.rest_min_t_s,
-            v.rest_th_gyr_degps * deg,
-            v.rest_th_acc_mps2,
-            v.bias_clip_degps * deg,
-        )
+        self._rest = RestDetector.from_config(cfg.vqf, self.dt_s)
         self._t_last: float | None = None
         self._initialised = False
         self._last_rate = [0.0, 0.0, 0.0]
         self._flags = EstimateFlag.NONE
         self._count = 0
+        self._base_still = True
+        self._still_mask = np.ones(0, dtype=bool)
 
     # ---------------------------------------------------------------------------- state
     @property
@@ -362,6 +357,9 @@ class AttitudeEstimator:
         a = sample.acc_mps2
         if self.config.self_motion_compensation:
             a = np.asarray(a, dtype=float) - sample.base_accel_body_mps2
+        self._base_still = not self.config.robot_aware_rest or base_still(
+            sample.base_yaw_rate_radps, sample.base_accel_body_mps2
+        )
         self._flags = self._step(
             float(sample.t_s),
             float(g[0]),
@@ -410,9 +408,12 @@ class AttitudeEstimator:
         ``config.self_motion_compensation`` is set (as :meth:`update` does with the sample's).
         """
         t, gyro, acc, yaw = _check_batch(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)
+        n = t.shape[0]
+        still = base_still_mask(yaw, base_accel_body_mps2, n)
+        if not self.config.robot_aware_rest:
+            still[:] = True
         if base_accel_body_mps2 is not None and self.config.self_motion_compensation:
             acc = acc - np.asarray(base_accel_body_mps2, dtype=float).reshape(acc.shape)
-        n = t.shape[0]
         out = np.empty((n, 3))
         flags = np.zeros(n, dtype=np.int64)
         if n == 0:
@@ -420,6 +421,8 @@ class AttitudeEstimator:
         clean = clean_samples(
             t, gyro, acc, yaw, self._t_last, self.dt_s, self._gyro_limit, self._acc_limit
         )
+        clean &= still  # samples on a moving base: the one-by-one path (no rest there)
+        self._still_mask = still
         k = 0
         for start, stop in runs(clean):
             self._one_by_one(t, gyro, acc, yaw, k, start, out, flags)
@@ -443,8 +446,10 @@ class AttitudeEstimator:
         """Samples start..stop-1 through :meth:`_step` (those that need a check)."""
         roll, pitch = self._roll, self._pitch
         for i in range(start, stop):
-            g, a = gyro[i].tolist(), acc[i].tolist()
-            flags[i] = self._step(float(t[i]), *g, *a, float(yaw[i]))
+            gx, gy, gz = gyro[i].tolist()
+            ax, ay, az = acc[i].tolist()
+            self._base_still = bool(self._still_mask[i])
+            flags[i] = self._step(float(t[i]), gx, gy, gz, ax, ay, az, float(yaw[i]))
             out[i, 0] = roll._angle
             out[i, 1] = pitch._angle
             out[i, 2] = self._twist
@@ -459,8 +464,11 @@ class AttitudeEstimator:
         stop: int,
         out: np.ndarray,
     ) -> None:
-        """Samples start..stop-1, all clean (nothing to flag): :meth:`_step`'s equations with the
-        checks done in advance, the accelerometer angles and the twist channel vectorised."""
+        """Samples start..stop-1, all clean (nothing to flag): :meth:`_step`'s equations.
+
+        The checks are done in advance; the accelerometer angles and the twist channel are
+        vectorised.
+        """
         ts = t[start:stop]
         g = gyro[start:stop]
         a = acc[start:stop]
@@ -479,8 +487,11 @@ class AttitudeEstimator:
             self._run_general(g, dt, roll_meas, pitch_meas, out[start:stop])
         else:
             self._run_shared(g, dt, roll_meas, pitch_meas, out[start:stop])
-        rest, bias = self._rest.batch(g, a, dt)
-        self._twist_channel_batch(g[:, 2] - bias[:, 2] - yaw[start:stop], dt, rest, out, start)
+        # rest and bias from the torso's rotation relative to the base (base yaw rate removed)
+        rel = g.copy()
+        rel[:, 2] -= yaw[start:stop]
+        rest, bias = self._rest.batch(rel, a, dt)
+        self._twist_channel_batch(rel[:, 2] - bias[:, 2], dt, rest, out, start)
         self._t_last = float(ts[-1])
         self._last_rate = g[-1].tolist()
         self._count += m
@@ -739,9 +750,10 @@ class AttitudeEstimator:
             flags |= EstimateFlag.RESET
             logger.warning("sample %d: estimator covariance not SPD, reset", self._count)
         # ---- twist: gyro z - rest bias - base yaw rate, integrated (see dancempc.twist)
-        rest = self._rest.step(rates, [ax, ay, az] if correct else None, dt)
+        rel = [rates[0], rates[1], rates[2] - yaw_rate]  # relative to the base's heading
+        rest = self._rest.step(rel, [ax, ay, az] if correct else None, dt, self._base_still)
         self._twist = self._twist_channel.step(
-            rates[2] - self._rest.bias_radps[2] - yaw_rate, dt if integrate else 0.0, rest
+            rel[2] - self._rest.bias_radps[2], dt if integrate else 0.0, rest
         )
         return flags
 
@@ -756,8 +768,11 @@ def clean_samples(
     saturation_gyro: float,
     saturation_acc: float,
 ) -> np.ndarray:
-    """Which samples need no check (nothing to flag), vectorised: finite and below saturation,
-    interval in (0, 1.5 dt_s] after an accepted timestamp (``t_last``: the last one before)."""
+    """Which samples need no check (nothing to flag), vectorised.
+
+    Finite and below saturation, interval in (0, 1.5 dt_s] after an accepted timestamp
+    (``t_last``: the last one before the batch).
+    """
     prev = np.empty_like(t)
     prev[0] = (t[0] - dt_s) if t_last is None else t_last
     prev[1:] = t[:-1]
@@ -770,6 +785,31 @@ def clean_samples(
     # accepted timestamp: leave those to the careful path
     clean[1:] &= np.isfinite(t[:-1]) & (t[1:] > t[:-1])
     return clean
+
+
+BASE_STILL_EPS = 1e-6
+"""|base acceleration| [m/s^2] and |base yaw rate| [rad/s] below which the base is still."""
+
+
+def base_still_mask(yaw: np.ndarray, base_accel_body_mps2: np.ndarray | None, n: int) -> np.ndarray:
+    """Samples (N,) at which the robot's base is still (odometry), for robot-aware rest."""
+    with np.errstate(invalid="ignore"):
+        still = ~(np.abs(yaw) > BASE_STILL_EPS)
+        if base_accel_body_mps2 is not None:
+            acc = np.asarray(base_accel_body_mps2, dtype=float).reshape(n, 3)
+            still &= ~np.any(np.abs(acc) > BASE_STILL_EPS, axis=1)
+    return still
+
+
+def base_still(yaw_rate: float, base_accel_body_mps2: np.ndarray) -> bool:
+    """One sample's :func:`base_still_mask`."""
+    a = base_accel_body_mps2
+    return not (
+        abs(yaw_rate) > BASE_STILL_EPS
+        or abs(a[0]) > BASE_STILL_EPS
+        or abs(a[1]) > BASE_STILL_EPS
+        or abs(a[2]) > BASE_STILL_EPS
+    )
 
 
 def runs(mask: np.ndarray) -> list[tuple[int, int]]:

@@ -21,15 +21,16 @@ is bounded without a leak:
 
 A leak can still be configured (``estimator.twist_leak_time_constant_s``; not the default).
 
-The rest decision and ``bias_z`` come from the estimator: VQF's own rest detection and bias
-estimate for ``kind: vqf``, :class:`RestDetector` (a first-order version of VQF's rule with VQF's
-thresholds) for the paper's filter. :meth:`TwistChannel.step` (one sample) and
+The rest decision and ``bias_z`` come from :class:`RestDetector` (a first-order version of VQF's
+rule with VQF's thresholds, ``estimator.vqf.rest_*``) on the torso's rate relative to the base
+(gyro z minus the base's yaw rate), for both estimators. :meth:`TwistChannel.step` (one sample) and
 :meth:`TwistChannel.batch` (vectorised) give the same result.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import scipy.signal
@@ -91,7 +92,10 @@ class TwistChannel:
             return np.empty(0)
         if self.leak_time_constant_s is not None:
             return np.array(
-                [self.step(r, d, s) for r, d, s in zip(rate.tolist(), dt.tolist(), rest.tolist())]
+                [
+                    self.step(r, d, s)
+                    for r, d, s in zip(rate.tolist(), dt.tolist(), rest.tolist(), strict=True)
+                ]
             )
         out = self.twist_rad + np.cumsum(rate * dt)
         m = self.rezero_threshold_rad
@@ -153,6 +157,19 @@ class RestDetector:
         self._clip = bias_clip_radps
         self.reset()
 
+    @classmethod
+    def from_config(cls, vqf: Any, dt_s: float) -> RestDetector:
+        """With VQF's rest thresholds (``estimator.vqf``: a :class:`~dancempc.config.VqfConfig`)."""
+        deg = math.pi / 180.0
+        return cls(
+            dt_s,
+            vqf.rest_filter_tau_s,
+            vqf.rest_min_t_s,
+            vqf.rest_th_gyr_degps * deg,
+            vqf.rest_th_acc_mps2,
+            vqf.bias_clip_degps * deg,
+        )
+
     def reset(self) -> None:
         """No history: the next sample initialises the low-passes."""
         self._gyr_lp: list[float] | None = None
@@ -161,8 +178,11 @@ class RestDetector:
         self.rest = False
         self.bias_radps = [0.0, 0.0, 0.0]
 
-    def step(self, gyr: list[float], acc: list[float] | None, dt_s: float) -> bool:
-        """One sample (``acc`` None: unusable, no rest); return whether at rest."""
+    def step(
+        self, gyr: list[float], acc: list[float] | None, dt_s: float, base_still: bool = True
+    ) -> bool:
+        """One sample (``acc`` None: unusable; ``base_still`` False: the robot's base moves;
+        either: no rest); return whether at rest."""
         if self._gyr_lp is None:
             self._gyr_lp = list(gyr)
             if acc is not None:
@@ -174,14 +194,14 @@ class RestDetector:
             glp[k] += al * (gyr[k] - glp[k])
             dg += (gyr[k] - glp[k]) ** 2
         still = dg < self._th_g2 and max(abs(glp[0]), abs(glp[1]), abs(glp[2])) <= self._clip
-        if acc is None:
+        if acc is None or not base_still:
             still = False
         else:
             da = 0.0
             for k in range(3):
                 alp[k] += al * (acc[k] - alp[k])
                 da += (acc[k] - alp[k]) ** 2
-            still = still and da < self._th_a2
+            still = still and da < self._th_a2 and base_still
         self._rest_t = self._rest_t + dt_s if still else 0.0
         self.rest = self._rest_t >= self._min_t
         if self.rest:
@@ -210,7 +230,9 @@ class RestDetector:
             a_lp[:, k] = scipy.signal.lfilter(b, a, acc[:, k], zi=[(1 - al) * self._acc_lp[k]])[0]
         dg = np.sum((gyr - g_lp) ** 2, axis=1)
         da = np.sum((acc - a_lp) ** 2, axis=1)
-        still = (dg < self._th_g2) & (np.max(np.abs(g_lp), axis=1) <= self._clip) & (da < self._th_a2)
+        still = (
+            (dg < self._th_g2) & (np.max(np.abs(g_lp), axis=1) <= self._clip) & (da < self._th_a2)
+        )
         # time still so far: cumulative dt, restarted wherever not still
         cum = np.cumsum(np.where(still, dt_s, 0.0))
         restart = np.maximum.accumulate(np.where(still, -np.inf, cum))

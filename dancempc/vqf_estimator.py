@@ -16,7 +16,11 @@ What dancempc adds around it (the same for every estimator, see :mod:`dancempc.e
 - self-motion compensation: the base's known body acceleration is subtracted from the specific
   force before VQF sees it (``estimator.self_motion_compensation``);
 - outputs roll and pitch of VQF's 6D quaternion (Z-Y'-X'' Euler angles) and the twist channel
-  (:class:`~dancempc.twist.TwistChannel`, with VQF's z bias estimate and rest detection).
+  (:class:`~dancempc.twist.TwistChannel`; its rest detection and z bias,
+  :class:`~dancempc.twist.RestDetector`, see the torso's rate relative to the base, gyro z minus
+  the base's yaw rate, so a slow turn of the base is not taken for a bias). VQF itself gets the
+  gyro unchanged: subtracting the base's yaw rate about the sensor's z axis only (not about the
+  vertical) would feed it a rotation of order yaw rate x tilt that is not there.
 
 ``GATED`` is never set: VQF 6D weights the accelerometer through its low-pass, it does not gate.
 
@@ -34,8 +38,15 @@ import vqf
 
 from dancempc.config import EstimatorConfig
 from dancempc.errors import DanceMpcError
-from dancempc.estimation import EstimateFlag, _check_batch, clean_samples, runs
-from dancempc.twist import TwistChannel
+from dancempc.estimation import (
+    EstimateFlag,
+    _check_batch,
+    base_still,
+    base_still_mask,
+    clean_samples,
+    runs,
+)
+from dancempc.twist import RestDetector, TwistChannel
 from dancempc.types import ImuSample
 
 __all__ = ["VqfEstimator", "euler_from_quaternion"]
@@ -81,11 +92,14 @@ class VqfEstimator:
         self._twist = TwistChannel(
             cfg.deadband.twist_rad if cfg.twist_rezero else None, cfg.twist_leak_time_constant_s
         )
+        self._rest = RestDetector.from_config(cfg.vqf, self.dt_s)
         self._t_last: float | None = None
         self._last_rate = [0.0, 0.0, 0.0]
         self._flags = EstimateFlag.NONE
         self._angles = np.zeros(3)
         self._bias = np.zeros(3)
+        self._rest_enabled = cfg.vqf.rest_bias_est_enabled
+        self._still_mask = np.ones(0, dtype=bool)
 
     # ---------------------------------------------------------------------------- state
     @property
@@ -129,11 +143,11 @@ class VqfEstimator:
         if self.config.self_motion_compensation:
             acc = acc - np.asarray(sample.base_accel_body_mps2, dtype=float)
         g = np.asarray(sample.gyro_radps, dtype=float)
+        still = not self.config.robot_aware_rest or base_still(
+            sample.base_yaw_rate_radps, sample.base_accel_body_mps2
+        )
         self._flags = self._sample(
-            float(sample.t_s),
-            g.tolist(),
-            acc.tolist(),
-            float(sample.base_yaw_rate_radps),
+            float(sample.t_s), g.tolist(), acc.tolist(), float(sample.base_yaw_rate_radps), still
         )
         return self.angles_rad
 
@@ -157,14 +171,19 @@ class VqfEstimator:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Like :meth:`estimate`, also returning the per-sample flags (N,) as integers."""
         t, gyro, acc, yaw = _check_batch(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)
+        n = t.shape[0]
+        still = base_still_mask(yaw, base_accel_body_mps2, n)
+        if not self.config.robot_aware_rest:
+            still[:] = True
         if base_accel_body_mps2 is not None and self.config.self_motion_compensation:
             acc = acc - np.asarray(base_accel_body_mps2, dtype=float).reshape(acc.shape)
-        n = t.shape[0]
         out = np.empty((n, 3))
         flags = np.zeros(n, dtype=np.int64)
         if n == 0:
             return out, flags
         clean = clean_samples(t, gyro, acc, yaw, self._t_last, self.dt_s, self._sat_g, self._sat_a)
+        clean &= still  # samples on a moving base: the one-by-one path (no rest there)
+        self._still_mask = still
         k = 0
         for start, stop in runs(clean):
             self._one_by_one(t, gyro, acc, yaw, k, start, out, flags)
@@ -187,7 +206,13 @@ class VqfEstimator:
         flags: np.ndarray,
     ) -> None:
         for i in range(start, stop):
-            flags[i] = self._sample(float(t[i]), gyro[i].tolist(), acc[i].tolist(), float(yaw[i]))
+            flags[i] = self._sample(
+                float(t[i]),
+                gyro[i].tolist(),
+                acc[i].tolist(),
+                float(yaw[i]),
+                bool(self._still_mask[i]),
+            )
             out[i] = self._angles
 
     def _run(
@@ -203,6 +228,7 @@ class VqfEstimator:
         """Samples start..stop-1, all clean: VQF's compiled batch update."""
         g = np.ascontiguousarray(gyro[start:stop])
         a = np.ascontiguousarray(acc[start:stop])
+        self._set_rest_enabled(True)  # clean runs are on a still base
         res = self._vqf.updateBatch(g, a)
         roll, pitch, _ = euler_from_quaternion(res["quat6D"])
         bias = res["bias"]
@@ -210,18 +236,33 @@ class VqfEstimator:
         dt = np.empty(stop - start)
         dt[0] = self.dt_s if self._t_last is None else ts[0] - self._t_last
         dt[1:] = np.diff(ts)
-        rate = g[:, 2] - bias[:, 2] - yaw[start:stop]
-        twist = self._twist.batch(rate, dt, res["restDetected"])
+        # twist: rest and bias of the torso's rotation relative to the base (base yaw removed)
+        rel = g.copy()
+        rel[:, 2] -= yaw[start:stop]
+        rest, tbias = self._rest.batch(rel, a, dt)
+        twist = self._twist.batch(rel[:, 2] - tbias[:, 2], dt, rest)
         out[start:stop, 0] = roll
         out[start:stop, 1] = pitch
         out[start:stop, 2] = twist
         self._t_last = float(ts[-1])
-        self._last_rate = g[-1].tolist()
+        self._last_rate = gyro[stop - 1].tolist()
         self._bias = bias[-1].copy()
         self._angles = out[stop - 1].copy()
 
-    def _sample(self, t: float, g: list[float], a: list[float], yaw_rate: float) -> EstimateFlag:
-        """One sample, with every check (the path of :meth:`update` and of flagged samples)."""
+    def _set_rest_enabled(self, still: bool) -> None:
+        """VQF's rest bias estimation on while the base is still (if the config enables it)."""
+        enabled = still and self.config.vqf.rest_bias_est_enabled
+        if enabled != self._rest_enabled:
+            self._vqf.setRestBiasEstEnabled(enabled)
+            self._rest_enabled = enabled
+
+    def _sample(
+        self, t: float, g: list[float], a: list[float], yaw_rate: float, still: bool = True
+    ) -> EstimateFlag:
+        """One sample, with every check (the path of :meth:`update` and of flagged samples).
+
+        ``still``: the robot's base is still (robot-aware rest); else no rest detection.
+        """
         flags = EstimateFlag.NONE
         if not math.isfinite(t):
             return EstimateFlag.DROPPED
@@ -262,6 +303,7 @@ class VqfEstimator:
             flags |= EstimateFlag.NAN if not math.isfinite(yaw_rate) else EstimateFlag.REJECTED
             yaw_rate = 0.0
         v = self._vqf
+        self._set_rest_enabled(still)
         gyr = np.array(rates)
         if integrate:
             # lost samples: the rate held over the gap (VQF integrates at its fixed period)
@@ -271,10 +313,9 @@ class VqfEstimator:
             v.updateAcc(np.array(a, dtype=float))
         roll, pitch, _ = euler_from_quaternion(v.getQuat6D())
         bias = v.getBiasEstimate()[0]
-        rest = bool(v.getRestDetected())
-        twist = self._twist.step(
-            rates[2] - float(bias[2]) - yaw_rate, dt if integrate else 0.0, rest
-        )
+        rel = [rates[0], rates[1], rates[2] - yaw_rate]  # relative to the base's heading
+        rest = self._rest.step(rel, a if use_acc else None, dt, still)
+        twist = self._twist.step(rel[2] - self._rest.bias_radps[2], dt if integrate else 0.0, rest)
         self._bias = np.asarray(bias, dtype=float)
         self._angles = np.array([float(roll), float(pitch), twist])
         return flags
