@@ -38,13 +38,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from dancempc.robust import RobustEstimator
 
 from dancempc.config import EstimatorConfig
 from dancempc.estimate import broad_rmse_deg, run_estimate
 from dancempc.estimation import AttitudeEstimator
 from dancempc.logs import read_broad_reference, read_log
-from dancempc.types import ImuSample
 
 TRIALS = {
     "02": "02_undisturbed_slow_rotation_B",

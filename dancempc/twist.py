@@ -182,7 +182,8 @@ class RestDetector:
         self, gyr: list[float], acc: list[float] | None, dt_s: float, base_still: bool = True
     ) -> bool:
         """One sample (``acc`` None: unusable; ``base_still`` False: the robot's base moves;
-        either: no rest); return whether at rest."""
+        either: no rest); return whether at rest.
+        """
         if self._gyr_lp is None:
             self._gyr_lp = list(gyr)
             if acc is not None:
