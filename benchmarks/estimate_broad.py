@@ -9,8 +9,9 @@ inclination RMSE over the movement samples with ground truth (``dancempc.estimat
 of
 
 - ``vqf``: ``estimator.kind: vqf`` (VQF 6D, the vqf package's defaults) through dancempc;
-- ``paper_broad``: the paper's per-axis Kalman filter with ``experiments/estimators/paper_broad.yaml``
-  (set on the tune split 02 + 12 only, by ``benchmarks/tune_paper_broad.py``);
+- ``paper_broad``: the paper's per-axis Kalman filter with
+  ``experiments/estimators/paper_broad.yaml`` (set on the tune split 02 + 12 only, by
+  ``benchmarks/tune_paper_broad.py``);
 - ``paper_robot``: the paper's filter with the robot's defaults;
 - ``ahrs_*``: the ahrs package's Madgwick, Mahony and EKF in 6D mode (defaults, frequency = the
   trial's rate).
@@ -38,11 +39,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import vqf
 
 from dancempc.config import EstimatorConfig
-from dancempc.estimate import broad_rmse_deg, run_estimate
+from dancempc.estimate import broad_rmse_deg, load_estimator_config, run_estimate
 from dancempc.estimation import AttitudeEstimator
 from dancempc.logs import read_broad_reference, read_log
+from dancempc.vqf_estimator import VqfEstimator, euler_from_quaternion
 
 TRIALS = {
     "02": "02_undisturbed_slow_rotation_B",
@@ -158,7 +161,7 @@ def main() -> int:
                 ("ahrs_ekf", ahrs.filters.EKF),
             ):
                 q = cls(gyr=log.gyro_radps, acc=log.acc_mps2, frequency=ref.sampling_rate_hz).Q
-                roll, pitch = euler_from_wxyz(q)
+                roll, pitch, _ = euler_from_quaternion(q)
                 rmse = broad_rmse_deg(roll, pitch, ref.quat_wxyz, ref.movement)
                 row[key] = {"inclination_rmse_deg": rmse["inclination"]}
         results[name] = row

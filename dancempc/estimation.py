@@ -779,8 +779,9 @@ def clean_samples(
     with np.errstate(invalid="ignore"):
         dt = t - prev
         clean = (dt > 0.0) & (dt <= 1.5 * dt_s) & (np.abs(yaw) < saturation_gyro)
-        clean &= np.all(np.abs(gyro) < saturation_gyro, axis=1)  # NaN compares False
-        clean &= np.all(np.abs(acc) < saturation_acc, axis=1)
+        for k in range(3):  # column by column: much faster than a reduction over axis 1
+            clean &= np.abs(gyro[:, k]) < saturation_gyro  # NaN compares False
+            clean &= np.abs(acc[:, k]) < saturation_acc
     # after a skipped sample (dt <= 0 or NaN time) the interval is measured from the last
     # accepted timestamp: leave those to the careful path
     clean[1:] &= np.isfinite(t[:-1]) & (t[1:] > t[:-1])

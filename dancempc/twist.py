@@ -21,9 +21,10 @@ is bounded without a leak:
 
 A leak can still be configured (``estimator.twist_leak_time_constant_s``; not the default).
 
-The rest decision and ``bias_z`` come from :class:`RestDetector` (a first-order version of VQF's
-rule with VQF's thresholds, ``estimator.vqf.rest_*``) on the torso's rate relative to the base
-(gyro z minus the base's yaw rate), for both estimators. :meth:`TwistChannel.step` (one sample) and
+The rest decision and ``bias_z`` come from VQF's own rest detection and bias estimate for
+``kind: vqf``, and from :class:`RestDetector` (a first-order version of VQF's rule with VQF's
+thresholds, ``estimator.vqf.rest_*``, on the torso's rate relative to the base) for the paper's
+filter. For both, rest is only possible while the base is still (robot-aware rest). :meth:`TwistChannel.step` (one sample) and
 :meth:`TwistChannel.batch` (vectorised) give the same result.
 """
 
@@ -181,8 +182,9 @@ class RestDetector:
     def step(
         self, gyr: list[float], acc: list[float] | None, dt_s: float, base_still: bool = True
     ) -> bool:
-        """One sample (``acc`` None: unusable; ``base_still`` False: the robot's base moves;
-        either: no rest); return whether at rest.
+        """One sample; return whether at rest.
+
+        ``acc`` None (unusable) or ``base_still`` False (the robot's base moves): not still.
         """
         if self._gyr_lp is None:
             self._gyr_lp = list(gyr)

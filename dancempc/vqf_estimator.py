@@ -15,12 +15,14 @@ What dancempc adds around it (the same for every estimator, see :mod:`dancempc.e
   samples (interval > 1.5 periods) are integrated with the rate held (``DROPPED`` in all three).
 - self-motion compensation: the base's known body acceleration is subtracted from the specific
   force before VQF sees it (``estimator.self_motion_compensation``);
+- robot-aware rest (``estimator.robot_aware_rest``): VQF's rest bias estimation is switched off
+  (``VQF.setRestBiasEstEnabled``) while odometry says the base moves: a steady torso on a moving
+  base is not at rest, and VQF would take its slow rotation for gyro bias;
 - outputs roll and pitch of VQF's 6D quaternion (Z-Y'-X'' Euler angles) and the twist channel
-  (:class:`~dancempc.twist.TwistChannel`; its rest detection and z bias,
-  :class:`~dancempc.twist.RestDetector`, see the torso's rate relative to the base, gyro z minus
-  the base's yaw rate, so a slow turn of the base is not taken for a bias). VQF itself gets the
-  gyro unchanged: subtracting the base's yaw rate about the sensor's z axis only (not about the
-  vertical) would feed it a rotation of order yaw rate x tilt that is not there.
+  (:class:`~dancempc.twist.TwistChannel` on gyro z minus the base's yaw rate minus VQF's z bias,
+  re-zeroed at VQF's rests). VQF itself gets the gyro unchanged: subtracting the base's yaw rate
+  about the sensor's z axis only (not about the vertical) would feed it a rotation of order yaw
+  rate x tilt that is not there.
 
 ``GATED`` is never set: VQF 6D weights the accelerometer through its low-pass, it does not gate.
 
@@ -46,7 +48,7 @@ from dancempc.estimation import (
     clean_samples,
     runs,
 )
-from dancempc.twist import RestDetector, TwistChannel
+from dancempc.twist import TwistChannel
 from dancempc.types import ImuSample
 
 __all__ = ["VqfEstimator", "euler_from_quaternion"]
@@ -92,7 +94,6 @@ class VqfEstimator:
         self._twist = TwistChannel(
             cfg.deadband.twist_rad if cfg.twist_rezero else None, cfg.twist_leak_time_constant_s
         )
-        self._rest = RestDetector.from_config(cfg.vqf, self.dt_s)
         self._t_last: float | None = None
         self._last_rate = [0.0, 0.0, 0.0]
         self._flags = EstimateFlag.NONE
@@ -230,19 +231,20 @@ class VqfEstimator:
         a = np.ascontiguousarray(acc[start:stop])
         self._set_rest_enabled(True)  # clean runs are on a still base
         res = self._vqf.updateBatch(g, a)
-        roll, pitch, _ = euler_from_quaternion(res["quat6D"])
+        q = res["quat6D"].T  # rows w, x, y, z
+        w, x, y, z = q[0], q[1], q[2], q[3]
+        out[start:stop, 0] = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+        s = 2.0 * (w * y - z * x)
+        np.clip(s, -1.0, 1.0, out=s)
+        out[start:stop, 1] = np.arcsin(s)
         bias = res["bias"]
         ts = t[start:stop]
         dt = np.empty(stop - start)
         dt[0] = self.dt_s if self._t_last is None else ts[0] - self._t_last
         dt[1:] = np.diff(ts)
-        # twist: rest and bias of the torso's rotation relative to the base (base yaw removed)
-        rel = g.copy()
-        rel[:, 2] -= yaw[start:stop]
-        rest, tbias = self._rest.batch(rel, a, dt)
-        twist = self._twist.batch(rel[:, 2] - tbias[:, 2], dt, rest)
-        out[start:stop, 0] = roll
-        out[start:stop, 1] = pitch
+        # twist: VQF's z bias and rest (clean runs are on a still base: VQF's rest is valid)
+        rate = g[:, 2] - yaw[start:stop] - bias[:, 2]
+        twist = self._twist.batch(rate, dt, res["restDetected"])
         out[start:stop, 2] = twist
         self._t_last = float(ts[-1])
         self._last_rate = gyro[stop - 1].tolist()
@@ -313,9 +315,9 @@ class VqfEstimator:
             v.updateAcc(np.array(a, dtype=float))
         roll, pitch, _ = euler_from_quaternion(v.getQuat6D())
         bias = v.getBiasEstimate()[0]
-        rel = [rates[0], rates[1], rates[2] - yaw_rate]  # relative to the base's heading
-        rest = self._rest.step(rel, a if use_acc else None, dt, still)
-        twist = self._twist.step(rel[2] - self._rest.bias_radps[2], dt if integrate else 0.0, rest)
+        rest = bool(v.getRestDetected())  # False while the base moves (robot-aware rest)
+        rate = rates[2] - yaw_rate - float(bias[2])
+        twist = self._twist.step(rate, dt if integrate else 0.0, rest)
         self._bias = np.asarray(bias, dtype=float)
         self._angles = np.array([float(roll), float(pitch), twist])
         return flags
