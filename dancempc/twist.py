@@ -24,8 +24,9 @@ A leak can still be configured (``estimator.twist_leak_time_constant_s``; not th
 The rest decision and ``bias_z`` come from VQF's own rest detection and bias estimate for
 ``kind: vqf``, and from :class:`RestDetector` (a first-order version of VQF's rule with VQF's
 thresholds, ``estimator.vqf.rest_*``, on the torso's rate relative to the base) for the paper's
-filter. For both, rest is only possible while the base is still (robot-aware rest). :meth:`TwistChannel.step` (one sample) and
-:meth:`TwistChannel.batch` (vectorised) give the same result.
+filter. For both, rest is only possible while the base is still (robot-aware rest).
+:meth:`TwistChannel.step` (one sample) and :meth:`TwistChannel.batch` (vectorised) give the same
+result.
 """
 
 from __future__ import annotations
