@@ -109,6 +109,7 @@ _NOT_COUNTED = frozenset({"startup"})
 
 _FLAG_SATURATED = 4
 _FLAG_NAN = 2
+_FLAG_REJECTED = 32  # EstimateFlag.REJECTED: an impossible value, not used (like NaN)
 _FLAG_RESET = 16
 _MARGIN = 1.0 - 1e-9
 """Limits are applied with this factor, so rounding never lands a value above its limit."""
@@ -255,7 +256,7 @@ class SafetySupervisor:
         h = self._health
         h.n_samples += 1
         h.flags |= int(flags)
-        if not int(flags) & (_FLAG_NAN | _FLAG_SATURATED):
+        if not int(flags) & (_FLAG_NAN | _FLAG_SATURATED | _FLAG_REJECTED):
             h.n_usable += 1
 
     def step(
