@@ -236,7 +236,9 @@ def test_cli_estimate_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert code == 0
     assert out.is_file() and out.with_suffix(".png").is_file()
     assert "2000 samples, vqf estimator" in capsys.readouterr().out
-    code = cli.main(["estimate", str(log), "--estimator", "paper", "--out", str(out)])
+    code = cli.main(
+        ["estimate", str(log), "--estimator", "paper", "--out", str(out.with_name("p.csv"))]
+    )
     assert code == 0 and "2000 samples, paper estimator" in capsys.readouterr().out
 
 
