@@ -53,8 +53,6 @@ FIELD_DOCS: dict[str, str] = {
     "DeadbandConfig.twist_rad": "jitter threshold m of eq. (11), twist [rad]",
     "DeadbandConfig.mode": "zero: values inside the threshold become 0 (the paper); shrink: "
     "sign(x) (|x| - threshold), continuous",
-    "EstimatorConfig.kind": "paper: the per-axis Kalman filter (eqs. 1-7); vqf: VQF 6D (the "
-    "vqf package; the default of dancempc estimate)",
     "ForceMapConfig.theta_c_rad": "characteristic angle th_c of eq. (12), roll and pitch [rad]",
     "ForceMapConfig.theta_c_twist_rad": "characteristic angle th_c of eq. (12), twist [rad]",
     "ForceMapConfig.theta_max_rad": "|th| is clipped to this before eq. (12) [rad]",
