@@ -14,7 +14,6 @@ FIELD_DOCS: dict[str, str] = {
     "ForceWindow.start_s": "music time the window starts [s]",
     "ForceWindow.duration_s": "length of the window, ramps included [s]",
     "ForceWindow.ramp_s": "linear ramp up at the start and down at the end [s]",
-    "ForceWindow.magnitude_n": "force at the plateau [N]",
     "LeadingPartnerConfig.stiffness_n_per_m": "impedance: spring between their path and the "
     "handle [N/m]",
     "LeadingPartnerConfig.damping_ns_per_m": "impedance: damping of the handle's velocity "
@@ -38,8 +37,6 @@ FIELD_DOCS: dict[str, str] = {
     "frames); resolved like urdf",
     "PinocchioPlantConfig.integrator": "time stepping of the plant: semi-implicit Euler or RK4",
     "PlantConfig.kind": "pinocchio: full rigid-body plant; linear: the fast per-axis torso model",
-    "PlantConfig.rate_hz": "plant integration rate, an integer multiple of the IMU rate [Hz]",
-    "ImuConfig.rate_hz": "IMU sample rate, an integer multiple of the control rate [Hz]",
     "ImuConfig.gyro_noise_radps": "gyro white noise, std per sample [rad/s]",
     "ImuConfig.acc_noise_mps2": "accelerometer white noise, std per sample [m/s^2]",
     "ImuConfig.gyro_bias_radps": "constant gyro bias x, y, z [rad/s]",
@@ -87,7 +84,6 @@ FIELD_DOCS: dict[str, str] = {
     "OsqpSettings.warm_start": "start from the previous tick's solution",
     "OsqpSettings.scaling": "OSQP Ruiz scaling iterations (0 = none)",
     "SolverConfig.backend": "QP solver: OSQP or DAQP directly, or through CasADi's conic interface",
-    "ControlConfig.rate_hz": "control loop rate [Hz]",
     "ExperimentConfig.name": "experiment name (letters, digits, _ . -); names the run folder",
     "ExperimentConfig.description": "free text",
     "ExperimentConfig.seed": "seed of every random stream (sensor noise, human); both modes of "

@@ -92,6 +92,9 @@ def _everything_set() -> cfg.ExperimentConfig:
             "plant.pinocchio.stiffness_nm_per_rad": [600.0, 600.0, 80.0],
             "plant.pinocchio.damping_nms_per_rad": [40.0, 40.0, 6.0],
             "imu.fault_saturation_start_s": 1.0,
+            "imu.fault_stuck_start_s": 1.0,
+            "estimator.twist_leak_time_constant_s": 1.0,
+            "safety.quasi_static_yield_speed_mps": 0.1,
             "safety.inject": {"status": "max_iter", "start_s": 1.0, "duration_s": 0.5},
         },
     )
