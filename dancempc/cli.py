@@ -53,7 +53,9 @@ def _progress_bar(desc: str) -> tuple[Callable[[int, int], None], Callable[[], N
         if "bar" not in bar:
             bar["bar"] = tqdm(
                 total=total, desc=desc, unit="tick", leave=False, file=sys.stderr,
-                disable=None,  # no bar when stderr is not a terminal (logs, make demo > file)
+                # No bar when stderr is not a terminal (logs, make demo > file), unless
+                # DANCEMPC_PROGRESS=1 asks for one anyway.
+                disable=False if os.environ.get("DANCEMPC_PROGRESS") == "1" else None,
             )  # fmt: skip
         bar["bar"].update(done - bar["bar"].n)
 

@@ -253,7 +253,7 @@ def _scenario(tmp_path: Path) -> Path:
 def _interrupt(tmp_path: Path, sig: int, when: str) -> tuple[int, Path]:
     scenario = _scenario(tmp_path)
     out = tmp_path / "out" / "run"
-    env = {**os.environ, "MPLBACKEND": "Agg"}
+    env = {**os.environ, "MPLBACKEND": "Agg", "DANCEMPC_PROGRESS": "1"}  # a bar on a pipe
     proc = subprocess.Popen(
         [sys.executable, "-m", "dancempc.cli", "run", str(scenario), "--out", str(out)],
         stdout=subprocess.DEVNULL,
