@@ -161,12 +161,12 @@ def _tune_spec(tmp_path: Path) -> Path:
 
 
 def test_tune_refuses_a_directory_it_did_not_make(tmp_path, capsys, monkeypatch):
-    from dancempc import tune
+    from dancempc import tune_cli
 
     def refuse(*args, **kwargs):
         raise AssertionError("tuned before the output was checked")
 
-    monkeypatch.setattr(tune, "work", refuse)
+    monkeypatch.setattr(tune_cli, "run_tune", refuse)
     out = tmp_path / "results"
     out.mkdir()
     mine = {name: f"user's {name}\n" for name in ("trials.csv", "summary.json", "best.yaml")}
