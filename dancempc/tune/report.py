@@ -213,7 +213,9 @@ def _figures(
         plt.close(figure)
         files.append(path)
 
-    with warnings.catch_warnings():
+    # Optuna's matplotlib plots set a global style (ggplot): keep it inside these figures, so that
+    # other figures of the process (dancempc.plots, dancempc.view) look the same after a tune.
+    with warnings.catch_warnings(), matplotlib.rc_context():
         warnings.simplefilter("ignore")
         for name, target in targets:
             suffix = "" if len(targets) == 1 else f"_{name}"
