@@ -42,7 +42,9 @@ R_ANGLE = [0.03]
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--data", default="/work/shared/data/imu/broad")
+    parser.add_argument(
+        "--data", default=str(Path(__file__).resolve().parents[2] / "shared/data/imu/broad")
+    )
     args = parser.parse_args()
     data = Path(args.data)
     logs = {}

@@ -15,8 +15,9 @@ PRESETS = Path(__file__).resolve().parents[1] / "experiments" / "estimators"
 
 
 def _broad(name: str) -> Path | None:
-    here = Path(__file__).resolve()
-    for folder in (here.parents[2] / "shared/data/imu/broad", Path("/work/shared/data/imu/broad")):
+    from tests.conftest import shared_data_candidates
+
+    for folder in (base / "imu" / "broad" for base in shared_data_candidates()):
         if (folder / name).is_file():
             return folder / name
     return None

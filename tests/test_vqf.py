@@ -23,8 +23,9 @@ HEADER = "t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z"
 
 
 def _broad(name: str) -> Path | None:
-    here = Path(__file__).resolve()
-    for folder in (here.parents[2] / "shared/data/imu/broad", Path("/work/shared/data/imu/broad")):
+    from tests.conftest import shared_data_candidates
+
+    for folder in (base / "imu" / "broad" for base in shared_data_candidates()):
         if (folder / name).is_file():
             return folder / name
     return None
