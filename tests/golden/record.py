@@ -1,7 +1,7 @@
-"""Record (or compare) the golden closed-loop runs: every experiment, both modes.
+"""Record (or compare) the golden closed-loop runs: every experiment, every mode.
 
 The golden data pin the behaviour of ``simulate.run``: for every experiment in ``experiments/``
-and ``experiments/faults/`` (tuning specs excluded), in paper and MPC mode, the whole
+and ``experiments/faults/`` (tuning specs excluded), in every corrector mode (``dancempc.modes.MODES``), the whole
 ``timeseries.csv`` content (every column but the wall-clock ``solve_time_s``), the corrected
 waypoints, the safety events and ``metrics.json`` (every metric but the wall-clock ones).
 ``tests/test_golden.py`` runs them afresh and compares.
@@ -35,7 +35,6 @@ from typing import Any
 
 GOLDEN_DIR = Path(__file__).resolve().parent / "data"
 """Where the committed golden runs live."""
-MODES = ("paper", "mpc")
 TIME_BUDGET_S = 1000.0
 """``solver.time_budget_s`` of the golden runs (see the module docstring) [s]."""
 WALL_CLOCK_COLUMNS = frozenset({"solve_time_s"})
@@ -49,13 +48,23 @@ FORMAT_VERSION = 1
 
 
 def experiment_files(repo: Path) -> list[Path]:
-    """Every experiment YAML of a checkout (tuning specs, which list ``experiments:``, excluded)."""
+    """Every experiment YAML of a checkout.
+
+    Excluded: tuning specs (they list ``experiments:`` or ``search:``) and presets such as
+    ``experiments/estimators/*.yaml`` (a config fragment without a ``name``).
+    """
     import yaml
 
     found = []
     for path in sorted((repo / "experiments").rglob("*.yaml")):
         data = yaml.safe_load(path.read_text())
-        if isinstance(data, dict) and "experiments" not in data and "search" not in data:
+        preset = "name" not in data if isinstance(data, dict) else True  # estimators/*.yaml
+        if (
+            isinstance(data, dict)
+            and not preset
+            and "experiments" not in data
+            and "search" not in data
+        ):
             found.append(path)
     return found
 
@@ -121,7 +130,7 @@ def _json_value(value: Any) -> Any:
 
 
 def record(out: Path, repo: Path, only: list[str] | None = None) -> dict[str, Any]:
-    """Run every experiment in both modes and write ``<id>.npz`` and ``summary.json`` to ``out``.
+    """Run every experiment in every mode and write ``<id>.npz`` and ``summary.json`` to ``out``.
 
     Raises
     ------
@@ -130,6 +139,8 @@ def record(out: Path, repo: Path, only: list[str] | None = None) -> dict[str, An
         accident: remove it first when re-recording).
     """
     import numpy as np
+
+    from dancempc.modes import MODES
 
     out.mkdir(parents=True, exist_ok=True)
     summary_path = out / "summary.json"
