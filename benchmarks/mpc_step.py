@@ -33,9 +33,10 @@ import numpy as np
 from dancempc.config import DriveConfig, MpcConfig, OsqpSettings, SolverConfig
 from dancempc.correctors.base import CorrectorInput
 from dancempc.correctors.mpc import MpcCorrector
+from dancempc.correctors.registry import BACKEND_NAMES
 from dancempc.robot.drive import Drive
 
-BACKENDS = ("daqp", "osqp", "casadi-osqp", "casadi-qpoases", "casadi-hpipm")
+BACKENDS = BACKEND_NAMES
 
 
 class Circle:

@@ -13,7 +13,7 @@ import re
 import types
 import typing
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import yaml
 from pydantic import (
@@ -28,9 +28,15 @@ from pydantic import (
 )
 
 from dancempc import units, variability
+from dancempc.correctors.registry import BACKEND_NAMES
 from dancempc.errors import ConfigError
 from dancempc.modes import CorrectorMode
 from dancempc.variability import Distribution
+
+if TYPE_CHECKING:
+    BackendName = str
+else:
+    BackendName = Literal[BACKEND_NAMES]  # the registry's names, validated as a Literal
 
 __all__ = [
     "AdmittanceConfig",
@@ -731,7 +737,7 @@ class OsqpSettings(_Model):
 class SolverConfig(_Model):
     """The QP backend and its settings."""
 
-    backend: Literal["osqp", "daqp", "casadi-osqp", "casadi-qpoases", "casadi-hpipm"] = "osqp"
+    backend: BackendName = "osqp"
     osqp: OsqpSettings = OsqpSettings()
     time_budget_s: PosFloat = Field(0.015, description="a solve slower than this is late [s]")
     daqp_iter_limit: Annotated[int, Field(ge=1)] = Field(

@@ -34,6 +34,7 @@ import numpy as np
 
 from dancempc.config import CorrectorFaultConfig, ExperimentConfig, ImuConfig
 from dancempc.correctors.base import Corrector, CorrectorInput, CorrectorOutput
+from dancempc.correctors.status import SolverStatus
 from dancempc.types import ImuSample
 
 __all__ = [
@@ -200,10 +201,10 @@ def solver_fault_injector(fault: CorrectorFaultConfig, dt_s: float, time_budget_
         kind = fault.status
         if kind in ("primal_infeasible", "dual_infeasible"):
             return nan_solution(
-                solution, found=False, status=kind, raw_status=kind.replace("_", " ")
+                solution, found=False, status=SolverStatus(kind), raw_status=kind.replace("_", " ")
             )
         if kind in ("max_iter", "time_limit"):
-            return replace(solution, found=False, status=kind, raw_status=kind)
+            return replace(solution, found=False, status=SolverStatus(kind), raw_status=kind)
         if kind == "nonfinite":
             return nan_solution(solution)
         return replace(solution, solve_time_s=time_budget_s + fault.late_by_s)
@@ -251,9 +252,8 @@ class FaultyCorrector:
             return out
         kind = self.fault.status
         if kind in ("primal_infeasible", "dual_infeasible", "nonfinite"):
-            return replace(
-                out, cmd=np.full(3, np.nan), status="solved" if kind == "nonfinite" else kind
-            )
+            status = SolverStatus.SOLVED if kind == "nonfinite" else SolverStatus(kind)
+            return replace(out, cmd=np.full(3, np.nan), status=status)
         if kind == "late":
             return replace(
                 out,
@@ -261,7 +261,7 @@ class FaultyCorrector:
                 fallback="previous_command",
                 solve_time_s=self.time_budget_s + self.fault.late_by_s,
             )
-        return replace(out, status=kind)
+        return replace(out, status=SolverStatus(kind))
 
 
 def install_corrector_fault(corrector: Any, config: ExperimentConfig) -> Any:

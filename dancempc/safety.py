@@ -51,15 +51,16 @@ from typing import Any
 import numpy as np
 
 from dancempc.config import SafetyConfig
+from dancempc.correctors.status import SolverStatus
 from dancempc.robot.drive import Drive, rotation_world_to_body
 
 __all__ = [
     "MODES",
-    "OK_STATUSES",
     "REASONS",
     "STOP_REASONS",
     "SafetyDecision",
     "SafetyEvent",
+    "SafetyInput",
     "SafetySupervisor",
     "intervention_count",
     "parse_state",
@@ -100,9 +101,6 @@ REASONS = (
 - ``body_speed`` / ``yaw_rate`` / ``wheel_speed`` / ``wheel_accel``: the limit that changed the
   command this tick.
 """
-
-OK_STATUSES = frozenset({"none", "solved", "solved_inaccurate", "optimal", "ok"})
-"""Corrector statuses that mean a fresh, successful decision."""
 
 _NOT_COUNTED = frozenset({"startup"})
 """Reasons that are part of normal operation, not counted as interventions."""
@@ -176,6 +174,70 @@ class _Latch:
     reason: str = ""
     clear_s: float = 0.0
     details: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SafetyInput:
+    """What the supervisor judges at one control tick.
+
+    Attributes
+    ----------
+    t_s
+        Music time [s].
+    theta_rad
+        The base heading the command will be applied at [rad].
+    cmd_world
+        The corrector's velocity command (vx, vy, omega), world frame (anything: it is checked).
+    status
+        The corrector's :class:`~dancempc.correctors.status.SolverStatus` (a text is parsed;
+        an unknown one is a failure).
+    fallback
+        The corrector's fallback (``""`` when it did not fall back).
+    force_body
+        The estimated human force (fx [N], fy [N], tz [N m]), body frame.
+    estimator_healthy
+        ``healthy`` of the attitude estimator after the samples observed since the last tick.
+    bias_radps
+        The estimator's gyro bias estimates [rad/s] (plausibility check), or None.
+    torso_rad
+        The estimated relative torso angles (roll, pitch, twist) [rad] (plausibility check), or
+        None.
+    fault_signs
+        Signs of a sensor fault found outside the estimator (e.g. by a stuck-sensor detector),
+        one sentence each; each counts like an estimator-fault sign (rule 3).
+    """
+
+    t_s: float
+    theta_rad: float
+    cmd_world: Any
+    status: SolverStatus | str = SolverStatus.NONE
+    fallback: str = ""
+    force_body: Any = (0.0, 0.0, 0.0)
+    estimator_healthy: bool = True
+    bias_radps: Any = None
+    torso_rad: Any = None
+    fault_signs: tuple[str, ...] = ()
+
+
+@dataclass
+class _Tick:
+    """What the rules found so far in one tick (scratch, one per :meth:`SafetySupervisor.step`)."""
+
+    t: float
+    theta: float
+    reasons: set[str] = field(default_factory=set)
+    details: dict[str, str] = field(default_factory=dict)
+    cmd: np.ndarray | None = None
+    finite: bool = False
+    status_ok: bool = False
+    fallback: bool = False
+    fresh: bool = False
+    brake_reason: str = ""
+    force_ok: bool = True
+    f_planar: float = 0.0
+    fault_active: bool = False
+    stop_reason: str = ""
+    mode: str = "normal"
 
 
 class SafetySupervisor:
@@ -259,84 +321,60 @@ class SafetySupervisor:
         if not int(flags) & (_FLAG_NAN | _FLAG_SATURATED | _FLAG_REJECTED):
             h.n_usable += 1
 
-    def step(
-        self,
-        t_s: float,
-        theta_rad: float,
-        cmd_world: Any,
-        status: str = "none",
-        fallback: str = "",
-        force_body: Any = (0.0, 0.0, 0.0),
-        estimator_healthy: bool = True,
-        bias_radps: Any = None,
-        torso_rad: Any = None,
-        fault_signs: tuple[str, ...] | list[str] = (),
-    ) -> SafetyDecision:
-        """Bound one command.
+    def step(self, inp: SafetyInput) -> SafetyDecision:
+        """Bound one command: the rules of the module docstring, one method each, in order."""
+        theta = float(inp.theta_rad) if math.isfinite(float(inp.theta_rad)) else 0.0
+        tick = _Tick(t=float(inp.t_s), theta=theta)
+        self._rule_command(inp, tick)
+        self._rule_force(inp, tick)
+        self._rule_estimator(inp, tick)
+        self._rule_release(tick)
+        if not self.config.enabled:
+            return self._pass_through(tick)
+        if tick.stop_reason:
+            wheel = self._rule_stop(tick)
+        else:
+            target = self._rule_speed(tick)
+            wheel = self._rule_wheels(self._jac @ rotation_world_to_body(theta) @ target, tick)
+        return self._decide(tick, wheel)
 
-        Parameters
-        ----------
-        t_s
-            Music time [s].
-        theta_rad
-            The base heading the command will be applied at [rad].
-        cmd_world
-            The corrector's velocity command (vx, vy, omega), world frame (anything: it is
-            checked).
-        status, fallback
-            The corrector's status and fallback (:class:`~dancempc.correctors.base.
-            CorrectorOutput`).
-        force_body
-            The estimated human force (fx [N], fy [N], tz [N m]), body frame.
-        estimator_healthy
-            ``AttitudeEstimator.healthy`` after the samples observed since the last tick.
-        bias_radps
-            The estimator's gyro bias estimates [rad/s] (plausibility check), or None.
-        torso_rad
-            The estimated relative torso angles (roll, pitch, twist) [rad] (plausibility
-            check), or None.
-        fault_signs
-            Signs of a sensor fault found elsewhere (:mod:`dancempc.detectors`: a frozen IMU),
-            treated as estimator-fault signs.
-        """
+    # ----------------------------------------------------------------------------- rules
+    def _rule_command(self, inp: SafetyInput, tick: _Tick) -> None:
+        """Rule 1, the command watchdog: fresh, stale or non-finite; solver faults."""
         cfg = self.config
-        dt = self.dt_s
-        t = float(t_s)
-        theta = float(theta_rad) if math.isfinite(float(theta_rad)) else 0.0
-        j_world = self._jac @ rotation_world_to_body(theta)
-        reasons: set[str] = set()
-        details: dict[str, str] = {}
-
-        # ---- 1. the command: fresh, stale, non-finite
-        cmd = _as_vec3(cmd_world)
-        finite = cmd is not None and _finite(cmd)
-        status_ok = str(status).strip().lower().replace(" ", "_") in OK_STATUSES
-        fresh = finite and status_ok and not fallback
+        cmd = _as_vec3(inp.cmd_world)
+        tick.cmd = cmd
+        tick.finite = finite = cmd is not None and _finite(cmd)
+        tick.status_ok = status_ok = SolverStatus.parse(inp.status).ok
+        tick.fallback = fallback = bool(inp.fallback)
+        tick.fresh = fresh = finite and status_ok and not fallback
         if not finite:
-            reasons.add("nonfinite_command")
+            tick.reasons.add("nonfinite_command")
         if fresh:
             self._stale_ticks = 0
         else:
             self._stale_ticks += 1
-            reasons.add("stale_command")
+            tick.reasons.add("stale_command")
         # a failure status, a non-finite result, or the corrector's own fallback (failed or late)
-        solver_failed = not (status_ok and finite) or bool(fallback)
+        solver_failed = not (status_ok and finite) or fallback
         self._solver_fault_ticks = self._solver_fault_ticks + 1 if solver_failed else 0
-        brake_reason = ""
         if solver_failed and self._solver_fault_ticks > cfg.solver_fault_ticks:
-            brake_reason = "solver_fault"
-            details[brake_reason] = (
-                f"{self._solver_fault_ticks} ticks of solver failure (status {status!r}, "
-                f"fallback {fallback!r})"
+            tick.brake_reason = "solver_fault"
+            tick.details["solver_fault"] = (
+                f"{self._solver_fault_ticks} ticks of solver failure (status {str(inp.status)!r}, "
+                f"fallback {inp.fallback!r})"
             )
         elif self._stale_ticks > cfg.watchdog_ticks:
-            brake_reason = "watchdog"
-            details[brake_reason] = f"no fresh finite command for {self._stale_ticks} ticks"
+            tick.brake_reason = "watchdog"
+            tick.details["watchdog"] = f"no fresh finite command for {self._stale_ticks} ticks"
 
-        # ---- 2. force limits on the estimated planar force
-        force = _as_vec3(force_body)
-        force_ok = force is not None and _finite(force)
+    def _rule_force(self, inp: SafetyInput, tick: _Tick) -> None:
+        """Rule 2, force limits (ISO/TS 15066) on the estimated planar force: latch a stop."""
+        cfg, dt, t = self.config, self.dt_s, tick.t
+        force = _as_vec3(inp.force_body)
+        tick.force_ok = force_ok = force is not None and _finite(force)
         f_planar = float(math.hypot(force[0], force[1])) if force_ok and force is not None else 0.0
+        tick.f_planar = f_planar
         qs_limit = cfg.quasi_static_fraction * cfg.quasi_static_force_n
         over = f_planar > qs_limit
         if over and cfg.quasi_static_yield_speed_mps is not None and force is not None:
@@ -371,12 +409,14 @@ class SafetySupervisor:
                 f"{qs_limit:.1f} N for {self._over_ticks * dt:.2f} s",
             )
 
-        # ---- 3. estimator health
+    def _rule_estimator(self, inp: SafetyInput, tick: _Tick) -> None:
+        """Rule 3, estimator health: signs of a fault, reduced speed, a stop if it lasts."""
+        cfg, t = self.config, tick.t
         h = self._health
         self._health = _Health()
-        self._since_usable_s = 0.0 if h.n_usable else self._since_usable_s + dt
+        self._since_usable_s = 0.0 if h.n_usable else self._since_usable_s + self.dt_s
         signs = []
-        if not estimator_healthy:
+        if not inp.estimator_healthy:
             signs.append("filter not finite / not positive definite")
         if h.flags & _FLAG_RESET:
             signs.append("covariance reset")
@@ -384,28 +424,28 @@ class SafetySupervisor:
             signs.append("saturated sample")
         if self._since_usable_s > cfg.sample_timeout_s + 1e-12:
             signs.append(f"no usable IMU sample for {self._since_usable_s:.2f} s")
-        if not force_ok:
+        if not tick.force_ok:
             signs.append("non-finite force estimate")
-        if bias_radps is not None:
-            bias = _peak_abs(bias_radps)
+        if inp.bias_radps is not None:
+            bias = _peak_abs(inp.bias_radps)
             if not bias <= cfg.max_gyro_bias_radps:  # also catches NaN
                 signs.append(f"gyro bias estimate |{bias:.3g}| rad/s")
-        if torso_rad is not None:
-            tilt = _peak_abs(torso_rad)
+        if inp.torso_rad is not None:
+            tilt = _peak_abs(inp.torso_rad)
             if not tilt <= cfg.max_tilt_rad:  # also catches NaN
                 signs.append(f"torso angle estimate |{tilt:.3g}| rad")
-        signs.extend(fault_signs)
+        signs.extend(inp.fault_signs)
         if signs:
             self._fault_last_sign_s = t
-        fault_active = (
+        tick.fault_active = fault_active = (
             self._fault_last_sign_s is not None and t - self._fault_last_sign_s <= cfg.fault_hold_s
         )
         if fault_active:
             if self._fault_since_s is None:
                 self._fault_since_s = t
-            reasons.add("estimator_fault")
+            tick.reasons.add("estimator_fault")
             if signs:
-                details["estimator_fault"] = "; ".join(signs)
+                tick.details["estimator_fault"] = "; ".join(signs)
             if t - self._fault_since_s >= cfg.fault_stop_s - 1e-12:
                 self._trip(
                     "estimator_stop",
@@ -416,9 +456,20 @@ class SafetySupervisor:
         else:
             self._fault_since_s = None
 
-        # ---- 4. latched stop: release when quiet for restart_hold_s
+    def _rule_release(self, tick: _Tick) -> None:
+        """Release a latched stop after ``restart_hold_s`` quiet; set the tick's stop reason.
+
+        Quiet: a fresh command, no estimator fault, the force below ``release_force_n``. The stop
+        reason is the latch's, else the watchdog's brake.
+        """
+        cfg, t = self.config, tick.t
         if self._latch is not None:
-            quiet = fresh and not fault_active and force_ok and f_planar < cfg.release_force_n
+            quiet = (
+                tick.fresh
+                and not tick.fault_active
+                and tick.force_ok
+                and tick.f_planar < cfg.release_force_n
+            )
             if quiet and t >= self._latch.clear_s:
                 if self._release_since_s is None:
                     self._release_since_s = t
@@ -428,61 +479,78 @@ class SafetySupervisor:
                     self._release_since_s = None
             else:
                 self._release_since_s = None
+        tick.stop_reason = self._latch.reason if self._latch is not None else tick.brake_reason
 
-        # ---- mode
-        stop_reason = self._latch.reason if self._latch is not None else brake_reason
-        if not cfg.enabled:
-            wheel = j_world @ cmd if finite and cmd is not None else self._wheel_prev * 0.0
-            decision = SafetyDecision(
-                cmd_world=cmd if finite and cmd is not None else np.zeros(3),
-                wheel_cmd_radps=wheel,
-                mode="disabled",
-                reasons=_ordered(reasons & {"nonfinite_command", "stale_command"}),
-            )
-            self._wheel_prev = wheel
-            return decision
-        if stop_reason:
-            reasons.add(stop_reason)
-            if self._latch is not None:
-                reasons.update(self._latch.details)
-                for reason, detail in self._latch.details.items():
-                    details.setdefault(reason, detail)
-            wheel = self._brake()
-            if _peak_abs(self._wheel_prev) > _peak_abs(wheel):
-                reasons.add("wheel_accel")
-            mode = "stop"
-            if self._previous_mode != "stop":
-                self.stops += 1
+    def _rule_stop(self, tick: _Tick) -> np.ndarray:
+        """A stop: brake at the maximum deceleration (the latch's reasons are reported)."""
+        tick.reasons.add(tick.stop_reason)
+        if self._latch is not None:
+            tick.reasons.update(self._latch.details)
+            for reason, detail in self._latch.details.items():
+                tick.details.setdefault(reason, detail)
+        wheel = self._brake()
+        if _peak_abs(self._wheel_prev) > _peak_abs(wheel):
+            tick.reasons.add("wheel_accel")
+        tick.mode = "stop"
+        if self._previous_mode != "stop":
+            self.stops += 1
+        return wheel
+
+    def _rule_speed(self, tick: _Tick) -> np.ndarray:
+        """Rule 4, speed limits: the body twist to command, reduced or normal limits applied."""
+        cfg, t = self.config, tick.t
+        if self._previous_mode == "stop":
+            self._reduced_until_s = t + cfg.reduced_after_stop_s
+        reduced = False
+        if t < cfg.startup_reduced_s:
+            tick.reasons.add("startup")
+            reduced = True
+        if t < self._reduced_until_s:
+            tick.reasons.add("after_stop")
+            reduced = True
+        if tick.fault_active:
+            reduced = True
+        cmd = tick.cmd
+        if tick.finite and cmd is not None and (tick.status_ok or tick.fallback):
+            target = cmd  # fresh, or the corrector's own fallback (e.g. its shifted plan)
         else:
-            if self._previous_mode == "stop":
-                self._reduced_until_s = t + cfg.reduced_after_stop_s
-            reduced = False
-            if t < cfg.startup_reduced_s:
-                reasons.add("startup")
-                reduced = True
-            if t < self._reduced_until_s:
-                reasons.add("after_stop")
-                reduced = True
-            if fault_active:
-                reduced = True
-            if finite and cmd is not None and (status_ok or fallback):
-                target = cmd  # fresh, or the corrector's own fallback (e.g. its shifted plan)
-            else:
-                target = rotation_world_to_body(theta).T @ (self._pinv @ self._wheel_prev)
-            v_lim = cfg.reduced_speed_mps if reduced else cfg.speed_limit_mps
-            w_lim = cfg.reduced_yaw_rate_radps if reduced else cfg.yaw_rate_limit_radps
-            target = self._limit_body(target, v_lim, w_lim, reasons)
-            wheel = self._limit_wheels(j_world @ target, reasons)
-            mode = "reduced" if reduced else "normal"
-        cmd_out = rotation_world_to_body(theta).T @ (self._pinv @ wheel)
+            target = rotation_world_to_body(tick.theta).T @ (self._pinv @ self._wheel_prev)
+        v_lim = cfg.reduced_speed_mps if reduced else cfg.speed_limit_mps
+        w_lim = cfg.reduced_yaw_rate_radps if reduced else cfg.yaw_rate_limit_radps
+        tick.mode = "reduced" if reduced else "normal"
+        return self._limit_body(target, v_lim, w_lim, tick.reasons)
+
+    def _rule_wheels(self, wheel: np.ndarray, tick: _Tick) -> np.ndarray:
+        """Rule 5, wheel limits: speed scaled to its limit, then its change to the accel limit."""
+        return self._limit_wheels(wheel, tick.reasons)
+
+    def _pass_through(self, tick: _Tick) -> SafetyDecision:
+        """The supervisor is off: the command passes (a non-finite one as zero)."""
+        cmd = tick.cmd
+        ok = tick.finite and cmd is not None
+        j_world = self._jac @ rotation_world_to_body(tick.theta)
+        wheel = j_world @ cmd if ok and cmd is not None else self._wheel_prev * 0.0
+        decision = SafetyDecision(
+            cmd_world=cmd if ok and cmd is not None else np.zeros(3),
+            wheel_cmd_radps=wheel,
+            mode="disabled",
+            reasons=_ordered(tick.reasons & {"nonfinite_command", "stale_command"}),
+        )
+        self._wheel_prev = wheel
+        return decision
+
+    def _decide(self, tick: _Tick, wheel: np.ndarray) -> SafetyDecision:
+        """The decision of a tick from its wheel speeds; the episode log."""
+        rot_t = rotation_world_to_body(tick.theta).T
+        cmd_out = rot_t @ (self._pinv @ wheel)
         if not _finite(cmd_out):  # cannot happen: every input was checked
             wheel = self._brake()
-            cmd_out = rotation_world_to_body(theta).T @ (self._pinv @ wheel)
+            cmd_out = rot_t @ (self._pinv @ wheel)
         self._wheel_prev = wheel
-        self._previous_mode = mode
-        self._log_episodes(t, reasons, details)
+        self._previous_mode = tick.mode
+        self._log_episodes(tick.t, tick.reasons, tick.details)
         return SafetyDecision(
-            cmd_world=cmd_out, wheel_cmd_radps=wheel, mode=mode, reasons=_ordered(reasons)
+            cmd_world=cmd_out, wheel_cmd_radps=wheel, mode=tick.mode, reasons=_ordered(tick.reasons)
         )
 
     # --------------------------------------------------------------------------- pieces

@@ -19,7 +19,7 @@ from dancempc import config as cfg
 from dancempc import simulate
 from dancempc.config import DriveConfig, SafetyConfig
 from dancempc.robot.drive import Drive
-from dancempc.safety import SafetySupervisor
+from dancempc.safety import SafetyInput, SafetySupervisor
 
 TOL = 1e-9
 TICKS_PER_EXAMPLE = 250
@@ -209,15 +209,17 @@ def test_supervisor_output_is_always_finite_and_within_the_wheel_limits(
         for _ in range(rng.poisson(4.0 * p_sample)):
             sup.observe_sample(int(rng.choice([0, 0, 1, 2, 4, 16])))
         d = sup.step(
-            k * dt,
-            float(rng.choice([0.0, 1.0, -2.5, 100.0, 1e9, rng.normal(0.0, 3.0)])),
-            vec(3, 0.8),
-            status=STATUSES[rng.integers(len(STATUSES))] if rng.random() < p_fail else "solved",
-            fallback=FALLBACKS[rng.integers(len(FALLBACKS))] if rng.random() < p_fail else "",
-            force_body=vec(3, 150.0),
-            estimator_healthy=bool(rng.random() > 0.1 * p_fail),
-            bias_radps=vec(2, 0.02) if rng.random() < 0.5 else None,
-            torso_rad=vec(3, 0.1) if rng.random() < 0.5 else None,
+            SafetyInput(
+                k * dt,
+                float(rng.choice([0.0, 1.0, -2.5, 100.0, 1e9, rng.normal(0.0, 3.0)])),
+                vec(3, 0.8),
+                status=STATUSES[rng.integers(len(STATUSES))] if rng.random() < p_fail else "solved",
+                fallback=FALLBACKS[rng.integers(len(FALLBACKS))] if rng.random() < p_fail else "",
+                force_body=vec(3, 150.0),
+                estimator_healthy=bool(rng.random() > 0.1 * p_fail),
+                bias_radps=vec(2, 0.02) if rng.random() < 0.5 else None,
+                torso_rad=vec(3, 0.1) if rng.random() < 0.5 else None,
+            )
         )
         assert np.all(np.isfinite(d.cmd_world)) and np.all(np.isfinite(d.wheel_cmd_radps))
         assert np.max(np.abs(d.wheel_cmd_radps)) <= drive.wheel_speed_limit_radps * (1 + TOL)

@@ -12,6 +12,7 @@ from dancempc.config import DriveConfig, SafetyConfig
 from dancempc.robot.drive import Drive
 from dancempc.safety import (
     REASONS,
+    SafetyInput,
     SafetySupervisor,
     intervention_count,
     parse_state,
@@ -34,11 +35,16 @@ def ratios(drive: Drive, wheel: np.ndarray, wheel_prev: np.ndarray) -> tuple[flo
     return speed, accel
 
 
+def step(sup: SafetySupervisor, *args: object, **kwargs: object):
+    """One supervisor tick, its input given as SafetyInput's fields."""
+    return sup.step(SafetyInput(*args, **kwargs))  # type: ignore[arg-type]
+
+
 def tick(sup: SafetySupervisor, *args: object, samples: int = 4, **kwargs: object):
     """One control tick with ``samples`` healthy IMU samples observed before it."""
     for _ in range(samples):
         sup.observe_sample(0)
-    return sup.step(*args, **kwargs)  # type: ignore[arg-type]
+    return step(sup, *args, **kwargs)
 
 
 def ramp_to(sup: SafetySupervisor, cmd: np.ndarray, t0: float, n: int = 60) -> float:
@@ -258,8 +264,8 @@ def test_no_samples_for_longer_than_the_timeout_is_a_fault():
     for k in range(40):
         for _ in range(4):
             sup.observe_sample(0)
-        assert "estimator_fault" not in sup.step(k * DT, 0.0, cmd).reasons
-    faults = [("estimator_fault" in sup.step((40 + k) * DT, 0.0, cmd).reasons) for k in range(8)]
+        assert "estimator_fault" not in step(sup, k * DT, 0.0, cmd).reasons
+    faults = [("estimator_fault" in step(sup, (40 + k) * DT, 0.0, cmd).reasons) for k in range(8)]
     assert faults == [False] * 5 + [True] * 3  # 0.1 s = 5 ticks without a sample
 
 
@@ -269,12 +275,12 @@ def test_nan_and_saturated_samples_are_not_usable():
     cmd = np.array([0.1, 0.0, 0.0])
     for k in range(6):
         sup.observe_sample(2)  # NAN
-        d = sup.step(k * DT, 0.0, cmd)
+        d = step(sup, k * DT, 0.0, cmd)
     assert "estimator_fault" in d.reasons
     sup2, _ = make()
     sup2.observe_sample(0)
     sup2.observe_sample(4)  # SATURATED
-    assert "estimator_fault" in sup2.step(0.0, 0.0, cmd).reasons
+    assert "estimator_fault" in step(sup2, 0.0, 0.0, cmd).reasons
 
 
 def test_implausible_bias_or_tilt_is_a_fault():
@@ -282,16 +288,16 @@ def test_implausible_bias_or_tilt_is_a_fault():
     sup, _ = make()
     cmd = np.zeros(3)
     sup.observe_sample(0)
-    assert "estimator_fault" in sup.step(0.0, 0.0, cmd, bias_radps=[0.06, 0.0]).reasons
+    assert "estimator_fault" in step(sup, 0.0, 0.0, cmd, bias_radps=[0.06, 0.0]).reasons
     sup2, _ = make()
     sup2.observe_sample(0)
-    assert "estimator_fault" in sup2.step(0.0, 0.0, cmd, torso_rad=[0.0, 0.4, 0.0]).reasons
+    assert "estimator_fault" in step(sup2, 0.0, 0.0, cmd, torso_rad=[0.0, 0.4, 0.0]).reasons
     sup3, _ = make()
     sup3.observe_sample(0)
     assert (
         "estimator_fault"
-        not in sup3.step(
-            0.0, 0.0, cmd, bias_radps=[0.01, -0.01], torso_rad=[0.01, 0.1, -0.05]
+        not in step(
+            sup3, 0.0, 0.0, cmd, bias_radps=[0.01, -0.01], torso_rad=[0.01, 0.1, -0.05]
         ).reasons
     )
 

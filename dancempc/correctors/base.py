@@ -7,6 +7,8 @@ from typing import Protocol
 
 import numpy as np
 
+from dancempc.correctors.status import SolverStatus
+
 __all__ = ["Corrector", "CorrectorInput", "CorrectorOutput", "blend_velocity"]
 
 
@@ -52,13 +54,13 @@ class CorrectorOutput:
     pose_ref
         The corrected reference pose being tracked (x, y, theta).
     solve_time_s, status, iterations, fallback
-        Solver bookkeeping (paper mode: 0, "none", 0, "").
+        Solver bookkeeping (paper mode: 0, ``SolverStatus.NONE``, 0, "").
     """
 
     cmd: np.ndarray
     pose_ref: np.ndarray
     solve_time_s: float = 0.0
-    status: str = "none"
+    status: SolverStatus = SolverStatus.NONE
     iterations: int = 0
     fallback: str = ""
 

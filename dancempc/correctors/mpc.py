@@ -63,6 +63,8 @@ from dancempc.config import MpcConfig, SolverConfig
 from dancempc.correctors.backends import QpSolution, make_backend
 from dancempc.correctors.base import CorrectorInput, CorrectorOutput
 from dancempc.correctors.qp import NX, MpcQp, QpParams
+from dancempc.correctors.registry import backend_spec
+from dancempc.correctors.status import SolverStatus
 from dancempc.discretize import zoh
 from dancempc.errors import DanceMpcWarning
 from dancempc.robot.drive import Drive, rotation_world_to_body
@@ -99,9 +101,18 @@ def nan_solution(solution: QpSolution, **changes: Any) -> QpSolution:
     )
 
 
-def force_failure(ticks: Iterable[int], status: str = "forced_failure") -> FaultInjector:
-    """A fault injector that makes the solve of the given ticks fail with ``status``."""
+def force_failure(
+    ticks: Iterable[int], status: SolverStatus | str = SolverStatus.FORCED_FAILURE
+) -> FaultInjector:
+    """A fault injector that makes the solve of the given ticks fail with ``status``.
+
+    Raises
+    ------
+    ValueError
+        If ``status`` is not a :class:`SolverStatus` value.
+    """
     bad = frozenset(int(t) for t in ticks)
+    status = SolverStatus(status)
 
     def inject(tick: int, solution: QpSolution) -> QpSolution | None:
         if tick not in bad:
@@ -114,12 +125,12 @@ def force_failure(ticks: Iterable[int], status: str = "forced_failure") -> Fault
 def resolve_heading(config: MpcConfig, solver: SolverConfig) -> str:
     """The heading linearisation actually used.
 
-    ``auto`` is ``frozen`` for daqp and osqp (constant matrices: no refactorisation per tick),
-    ``plan`` for the casadi-* backends.
+    ``auto`` is ``frozen`` for the backends with constant matrices (no refactorisation per tick:
+    daqp, osqp), ``plan`` for the others (casadi-*); see :mod:`dancempc.correctors.registry`.
     """
     mode = config.heading_linearisation
     if mode == "auto":
-        return "frozen" if solver.backend in ("daqp", "osqp") else "plan"
+        return "frozen" if backend_spec(solver.backend).constant_matrices else "plan"
     return mode
 
 
@@ -217,7 +228,7 @@ class MpcStepResult:
     u: np.ndarray
     cmd: np.ndarray
     plan: MpcPlan | None
-    status: str
+    status: SolverStatus
     solve_time_s: float
     iterations: int
     fallback: str
@@ -499,7 +510,7 @@ class MpcCorrector:
         u_applied = (cmd_out - self.cmd_prev) / dt
         speed_ratio = float(np.abs(wheel).max()) / self._w_max
         accel_ratio = float(np.abs(wheel - self.wheel_prev).max()) / self._a_step
-        status = "invalid_input" if sol is None else sol.status
+        status = SolverStatus.INVALID_INPUT if sol is None else sol.status
         self.last_result = MpcStepResult(
             found=accepted,
             u=u_applied,
@@ -618,7 +629,7 @@ class MpcCorrector:
                 False,
                 np.full(1, np.nan),
                 np.full((n, 3), np.nan),
-                "error",
+                SolverStatus.ERROR,
                 0,
                 0.0,
                 raw_status=repr(error),
@@ -627,13 +638,13 @@ class MpcCorrector:
         return sol, prm
 
     def _acceptable(self, sol: QpSolution, prm: QpParams) -> bool:
-        if not sol.found or sol.status not in ("solved", "solved_inaccurate"):
+        if not sol.found or not sol.status.usable:
             return False
         if not np.isfinite(sol.inputs).all():
             return False
         if sol.solve_time_s > self.solver_config.time_budget_s:
             return False
-        if sol.status == "solved_inaccurate":
+        if sol.status == SolverStatus.SOLVED_INACCURATE:
             cmd_h = prm.x0[3:6] + self.dt_s * sol.inputs[0]
             wheel = self._J @ cmd_h
             a_lim = self.drive.wheel_accel_limit_radps2 * self.dt_s

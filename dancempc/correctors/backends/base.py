@@ -1,4 +1,7 @@
-"""The backend protocol, the solution dataclass and the factory."""
+"""The backend protocol and the solution dataclass.
+
+The backends are listed, and built by name, in :mod:`dancempc.correctors.registry`.
+"""
 
 from __future__ import annotations
 
@@ -7,21 +10,9 @@ from typing import Protocol
 
 import numpy as np
 
-from dancempc.config import SolverConfig
-from dancempc.correctors.qp import MpcQp
-from dancempc.errors import SolverError
+from dancempc.correctors.status import SolverStatus
 
-__all__ = ["QpBackend", "QpSolution", "make_backend", "STATUSES", "BIG"]
-
-STATUSES = (
-    "solved",
-    "solved_inaccurate",
-    "max_iter",
-    "time_limit",
-    "infeasible",
-    "error",
-)
-"""Normalised statuses every backend maps its own onto."""
+__all__ = ["BIG", "QpBackend", "QpSolution"]
 
 BIG = 1e30
 """Stand-in for an infinite bound where a solver wants a finite number."""
@@ -40,7 +31,7 @@ class QpSolution:
     inputs
         (N, 3) input sequence, heading frame [m/s^2, rad/s^2].
     status
-        One of :data:`STATUSES` (or ``forced:<...>`` from a fault injector).
+        The backend's status mapped onto :class:`~dancempc.correctors.status.SolverStatus`.
     iterations
         Solver iterations.
     solve_time_s
@@ -54,7 +45,7 @@ class QpSolution:
     found: bool
     z: np.ndarray
     inputs: np.ndarray
-    status: str
+    status: SolverStatus
     iterations: int
     solve_time_s: float
     raw_status: str = ""
@@ -62,7 +53,10 @@ class QpSolution:
 
 
 class QpBackend(Protocol):
-    """A QP solver set up once for one :class:`MpcQp`."""
+    """A QP solver set up once for one :class:`~dancempc.correctors.qp.MpcQp`.
+
+    Built as ``Backend(qp, solver_config)``; ``name`` is its registry name.
+    """
 
     name: str
 
@@ -71,31 +65,3 @@ class QpBackend(Protocol):
 
     def reset(self) -> None:
         """Forget the warm start."""
-
-
-def make_backend(qp: MpcQp, solver: SolverConfig) -> QpBackend:
-    """Build the backend named by ``solver.backend``.
-
-    Raises
-    ------
-    SolverError
-        If the backend's package or CasADi plugin is not available.
-    """
-    name = solver.backend
-    try:
-        if name == "osqp":
-            from dancempc.correctors.backends.osqp_ import OsqpBackend
-
-            return OsqpBackend(qp, solver)
-        if name == "daqp":
-            from dancempc.correctors.backends.daqp_ import DaqpBackend
-
-            return DaqpBackend(qp, solver)
-        from dancempc.correctors.backends.casadi_ import CasadiConicBackend
-
-        return CasadiConicBackend(qp, solver)
-    except ImportError as error:
-        raise SolverError(
-            f"QP backend {name!r} needs a package that is not installed ({error}); "
-            "install it or choose another solver.backend"
-        ) from error

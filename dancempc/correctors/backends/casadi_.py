@@ -17,6 +17,7 @@ import numpy as np
 from dancempc.config import SolverConfig
 from dancempc.correctors.backends.base import BIG, QpSolution
 from dancempc.correctors.qp import MpcQp
+from dancempc.correctors.status import SolverStatus
 
 __all__ = ["CasadiConicBackend"]
 
@@ -115,11 +116,11 @@ class CasadiConicBackend:
         success = bool(stats.get("success", False))
         raw = str(stats.get("return_status", ""))
         if success:
-            status = "solved"
+            status = SolverStatus.SOLVED
         elif "iter" in raw.lower() or "MAX" in raw:
-            status = "max_iter"
+            status = SolverStatus.MAX_ITER
         else:
-            status = "error"
+            status = SolverStatus.ERROR
         found = success and bool(np.all(np.isfinite(z)))
         if found:
             self._z = z.copy()

@@ -10,19 +10,20 @@ import numpy as np
 from dancempc.config import SolverConfig
 from dancempc.correctors.backends.base import QpSolution
 from dancempc.correctors.qp import MpcQp
+from dancempc.correctors.status import SolverStatus
 
 __all__ = ["DaqpBackend"]
 
 _STATUS = {
-    1: "solved",
-    2: "solved",  # optimal, some soft constraint violated
-    -1: "infeasible",
-    -2: "error",  # cycling
-    -3: "infeasible",  # unbounded
-    -4: "max_iter",
-    -5: "error",  # non-convex
-    -6: "error",  # overdetermined initial active set
-    -7: "time_limit",
+    1: SolverStatus.SOLVED,
+    2: SolverStatus.SOLVED,  # optimal, some soft constraint violated
+    -1: SolverStatus.INFEASIBLE,
+    -2: SolverStatus.ERROR,  # cycling
+    -3: SolverStatus.INFEASIBLE,  # unbounded
+    -4: SolverStatus.MAX_ITER,
+    -5: SolverStatus.ERROR,  # non-convex
+    -6: SolverStatus.ERROR,  # overdetermined initial active set
+    -7: SolverStatus.TIME_LIMIT,
 }
 
 _SOFT = 8
@@ -41,7 +42,8 @@ class DaqpBackend:
     re-factorisation of its LDP form (about 1 ms at N = 25): use heading ``frozen`` for speed.
     """
 
-    name = "daqp"
+    name = ""
+    """The registry name (set by :func:`~dancempc.correctors.backends.make_backend`)."""
 
     def __init__(self, qp: MpcQp, solver: SolverConfig) -> None:
         self.qp = qp
@@ -85,12 +87,12 @@ class DaqpBackend:
             self._model.update(f=f.q, bupper=f.u, blower=f.l)
         x, _fval, exitflag, info = self._model.solve()
         elapsed = time.perf_counter() - t0
-        status = _STATUS.get(int(exitflag), "error")
+        status = _STATUS.get(int(exitflag), SolverStatus.ERROR)
         z = np.asarray(x, dtype=float)
-        found = status == "solved" and bool(np.isfinite(z).all())
+        found = status == SolverStatus.SOLVED and bool(np.isfinite(z).all())
         if not found:
             z = np.full(f.n, np.nan)
-            if status != "max_iter":
+            if status != SolverStatus.MAX_ITER:
                 self._setup()  # a failed workspace is not a good warm start
         return QpSolution(
             found=found,

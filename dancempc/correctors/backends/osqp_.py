@@ -30,18 +30,19 @@ from scipy.linalg.lapack import dposv
 from dancempc.config import OsqpSettings, SolverConfig
 from dancempc.correctors.backends.base import BIG, QpSolution
 from dancempc.correctors.qp import MpcQp, _QpForm
+from dancempc.correctors.status import SolverStatus
 
 __all__ = ["OsqpBackend", "osqp_settings"]
 
 _STATUS = {
-    1: "solved",
-    2: "solved_inaccurate",
-    3: "infeasible",
-    4: "infeasible",
-    5: "infeasible",
-    6: "infeasible",
-    7: "max_iter",
-    8: "time_limit",
+    1: SolverStatus.SOLVED,
+    2: SolverStatus.SOLVED_INACCURATE,
+    3: SolverStatus.INFEASIBLE,
+    4: SolverStatus.INFEASIBLE,
+    5: SolverStatus.INFEASIBLE,
+    6: SolverStatus.INFEASIBLE,
+    7: SolverStatus.MAX_ITER,
+    8: SolverStatus.TIME_LIMIT,
 }
 
 
@@ -371,7 +372,8 @@ class OsqpBackend:
     ``solver.osqp.hard_first = false`` always solves the soft QP (with its slack variables).
     """
 
-    name = "osqp"
+    name = ""
+    """The registry name (set by :func:`~dancempc.correctors.backends.make_backend`)."""
 
     def __init__(self, qp: MpcQp, solver: SolverConfig) -> None:
         self.qp = qp
@@ -419,14 +421,14 @@ class OsqpBackend:
     def _solution(
         self, used: _Instance, res: SimpleNamespace, iterations: int, how: str, t0: float
     ) -> QpSolution:
-        status = _STATUS.get(res.info.status_val, "error")
-        if status == "solved_inaccurate" and how in ("certified", "refined"):
-            status = "solved"  # the certificate makes it exact whatever ADMM's own accuracy
-        if how == "uncertified" and status == "solved":
-            status = "solved_inaccurate"  # ADMM accuracy only: neither polished nor refined
+        status = _STATUS.get(res.info.status_val, SolverStatus.ERROR)
+        if status == SolverStatus.SOLVED_INACCURATE and how in ("certified", "refined"):
+            status = SolverStatus.SOLVED  # the certificate makes it exact whatever ADMM's accuracy
+        if how == "uncertified" and status == SolverStatus.SOLVED:
+            status = SolverStatus.SOLVED_INACCURATE  # ADMM accuracy only: not polished/refined
         f = used.form
         z = res.x
-        found = status in ("solved", "solved_inaccurate") and bool(np.all(np.isfinite(z)))
+        found = status.usable and bool(np.all(np.isfinite(z)))
         if found:
             used.keep(res)
             if used is self._soft:

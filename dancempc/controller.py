@@ -1,0 +1,569 @@
+"""The control tick as one object: ``Controller(config, plant_model)``.
+
+The same object runs in simulation (:func:`dancempc.simulate.run`) and on a robot. Its life:
+
+1. ``Controller(config, plant_model)``: builds the estimator, calibration, dead-band, force map,
+   state judgement, admittance, corrector and safety supervisor of the experiment. The plant
+   model gives only its torso linearisation (:class:`PlantModel`), used by self-motion
+   compensation, the MPC's torso model and the supervisor's spring-law force.
+2. :meth:`Controller.calibrate`: while the robot stands still and untouched, feed IMU samples
+   until it returns True: the first N1 finite samples give the gyro offset (as an IMU driver
+   zeroes its gyro at start-up), the next N1 attitude estimates the baseline (eq. 10).
+3. Every control period ``dt = 1 / control.rate_hz``: :meth:`Controller.observe` each IMU
+   sample that arrived since the last tick (time order), then :meth:`Controller.tick` with the
+   music time ``t_k = k dt`` and the base's odometry. The tick: relative angles (10) ->
+   self-motion compensation (optional) -> dead-band (11) -> force map (12) -> state judgement ->
+   admittance (13) -> corrector (paper or MPC) -> safety supervisor. It returns a
+   :class:`Command` (finite, within the drive's limits) carrying a :class:`TickRecord`, the
+   tick's log row; :data:`TICK_COLUMNS` names its columns and units.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Protocol
+
+import numpy as np
+
+from dancempc import faults
+from dancempc.config import ExperimentConfig
+from dancempc.correctors.base import Corrector, CorrectorInput
+from dancempc.correctors.paper import PaperCorrector
+from dancempc.correctors.status import SolverStatus
+from dancempc.detectors import StuckImuDetector
+from dancempc.errors import DanceMpcError
+from dancempc.estimate import make_estimator
+from dancempc.estimation import Calibration, deadband
+from dancempc.following import (
+    PassivityController,
+    PhaseFollower,
+    StiffnessEstimator,
+    compliant_stop,
+    wheel_guard,
+)
+from dancempc.intent import Admittance, ForceMap, IntentGate
+from dancempc.reference import Reference, build_reference
+from dancempc.robot.drive import Drive, rotation_world_to_body
+from dancempc.robot.plants import plant_model
+from dancempc.safety import SafetyEvent, SafetyInput, SafetySupervisor
+from dancempc.selfmotion import SelfMotionModel
+from dancempc.types import BaseState, ImuSample
+
+__all__ = [
+    "TICK_COLUMNS",
+    "Column",
+    "Command",
+    "Controller",
+    "PlantModel",
+    "TickRecord",
+    "column_field",
+    "columns_of",
+    "make_corrector",
+    "plant_model",
+    "record_row",
+]
+
+log = logging.getLogger(__name__)
+
+
+class PlantModel(Protocol):
+    """What the controller needs of a model of the robot: the torso linearised about upright."""
+
+    def linearize(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Continuous torso model about upright: ``(A, B_accel, B_force)``.
+
+        States (roll, pitch, twist) [rad] and rates [rad/s]; inputs the base's body acceleration
+        (ax, ay [m/s^2], alpha [rad/s^2]) and the handle force (fx, fy [N], tz [N m]).
+        """
+
+
+# ------------------------------------------------------------------------------ the log row
+
+
+@dataclass(frozen=True)
+class Column:
+    """One column of the log: its name (the unit is its suffix), unit and meaning."""
+
+    name: str
+    unit: str
+    description: str
+
+
+def column_field(names: str, units: str, description: str) -> Any:
+    """A record field with its log columns: space-separated names and units (one unit: all)."""
+    name_list, unit_list = names.split(), units.split()
+    if len(unit_list) == 1:
+        unit_list = unit_list * len(name_list)
+    assert len(name_list) == len(unit_list), names
+    return field(
+        metadata={
+            "columns": tuple(
+                Column(n, u, description) for n, u in zip(name_list, unit_list, strict=True)
+            )
+        }
+    )
+
+
+@dataclass(frozen=True)
+class TickRecord:
+    """What one control tick saw and decided: one row of the log (world frame unless named).
+
+    Each field's columns (names, units, meaning) are in :data:`TICK_COLUMNS`; vector fields are
+    (3,) float arrays, one column per component.
+    """
+
+    t_s: float = column_field("t_s", "s", "music time of the tick")
+    pose: np.ndarray = column_field("x_m y_m theta_rad", "m m rad", "measured base pose (odometry)")
+    velocity: np.ndarray = column_field(
+        "vx_mps vy_mps omega_radps", "m/s m/s rad/s", "measured base velocity"
+    )
+    pose_desired: np.ndarray = column_field(
+        "x_des_m y_des_m theta_des_rad", "m m rad", "music-timed desired pose"
+    )
+    pose_ref: np.ndarray = column_field(
+        "x_ref_m y_ref_m theta_ref_rad", "m m rad", "corrected reference pose being tracked"
+    )
+    cmd: np.ndarray = column_field(
+        "vx_cmd_mps vy_cmd_mps omega_cmd_radps", "m/s m/s rad/s", "command sent (after safety)"
+    )
+    angles: np.ndarray = column_field(
+        "roll_rad pitch_rad twist_rad", "rad", "estimated torso angles (before calibration)"
+    )
+    relative: np.ndarray = column_field(
+        "roll_rel_rad pitch_rel_rad twist_rel_rad",
+        "rad",
+        "relative torso angles (eq. 10, self-motion, dead-band eq. 11)",
+    )
+    force_est: np.ndarray = column_field(
+        "force_x_n force_y_n torque_z_nm", "N N N*m", "estimated human force (eq. 12), body"
+    )
+    force_spring: np.ndarray = column_field(
+        "spring_force_x_n spring_force_y_n spring_torque_z_nm",
+        "N N N*m",
+        "handle force by the linearised spring law (the supervisor's force), body",
+    )
+    force_accepted: np.ndarray = column_field(
+        "accepted_x_n accepted_y_n accepted_z_nm",
+        "N N N*m",
+        "force accepted by state judgement, body",
+    )
+    q_human_body: np.ndarray = column_field(
+        "qh_x_mps qh_y_mps qh_z_radps", "m/s m/s rad/s", "admittance velocity (eq. 13), body"
+    )
+    active: np.ndarray = column_field(
+        "active_x active_y active_z", "1", "state judgement accepts the axis (1) or not (0)"
+    )
+    wheel_speed_ratio_max: float = column_field(
+        "wheel_speed_ratio_max", "1", "largest |commanded wheel speed| / limit"
+    )
+    wheel_accel_ratio_max: float = column_field(
+        "wheel_accel_ratio_max", "1", "largest |commanded wheel acceleration| / limit"
+    )
+    demand_speed_ratio_max: float = column_field(
+        "demand_speed_ratio_max", "1", "the corrector's wheel-speed demand / limit, pre-safety"
+    )
+    demand_accel_ratio_max: float = column_field(
+        "demand_accel_ratio_max", "1", "the corrector's wheel-accel demand / limit, pre-safety"
+    )
+    solve_time_s: float = column_field("solve_time_s", "s", "corrector solve time (wall clock)")
+    solver_status: SolverStatus = column_field(
+        "solver_status", "-", "corrector status (SolverStatus)"
+    )
+    iterations: int = column_field("iterations", "1", "solver iterations")
+    fallback: str = column_field(
+        "fallback", "-", "corrector fallback: '', shifted_plan, brake, ..."
+    )
+    safety_state: str = column_field("safety_state", "-", "supervisor mode[:reason+reason]")
+
+
+def columns_of(record_type: type) -> tuple[tuple[str, tuple[Column, ...]], ...]:
+    """``(field name, its columns)`` of a record dataclass, in field order."""
+    return tuple((f.name, f.metadata["columns"]) for f in fields(record_type))
+
+
+TICK_COLUMNS: tuple[Column, ...] = tuple(c for _, cols in columns_of(TickRecord) for c in cols)
+"""Every column of a :class:`TickRecord`, in order; the name's suffix is the unit."""
+
+STRING_FIELDS = frozenset({"solver_status", "fallback", "safety_state"})
+"""Fields of :class:`TickRecord` that hold text."""
+
+
+def record_row(record: Any) -> list[Any]:
+    """The values of a record in column order (vectors flattened; texts as ``str``)."""
+    out: list[Any] = []
+    for name, cols in columns_of(type(record)):
+        value = getattr(record, name)
+        if len(cols) > 1:
+            out.extend(float(v) for v in value)
+        elif name in STRING_FIELDS:
+            out.append(str(value))
+        else:
+            out.append(value)
+    return out
+
+
+@dataclass(frozen=True)
+class Command:
+    """The controller's decision for one tick, for the drive.
+
+    Attributes
+    ----------
+    t_s
+        Music time of the tick [s].
+    velocity_world
+        (vx [m/s], vy [m/s], omega [rad/s]), world frame, after the safety supervisor: finite
+        and within the drive's limits.
+    wheel_speeds_radps
+        The same command as wheel speeds at :attr:`theta_rad` [rad/s].
+    theta_rad
+        The base heading the command was computed at [rad].
+    mode
+        The supervisor's mode: ``normal``, ``reduced``, ``stop`` or ``disabled``.
+    record
+        The tick's log row.
+    """
+
+    t_s: float
+    velocity_world: np.ndarray
+    wheel_speeds_radps: np.ndarray
+    theta_rad: float
+    mode: str
+    record: TickRecord
+
+    @property
+    def velocity_body(self) -> np.ndarray:
+        """(vx [m/s], vy [m/s], omega [rad/s]) in the body frame at :attr:`theta_rad`."""
+        return rotation_world_to_body(self.theta_rad) @ self.velocity_world
+
+
+# ------------------------------------------------------------------------------- factories
+
+
+def make_corrector(
+    config: ExperimentConfig,
+    reference: Reference,
+    drive: Drive,
+    torso: tuple[np.ndarray, np.ndarray] | None = None,
+) -> Corrector:
+    """Build the corrector the experiment selects.
+
+    ``torso`` is the plant's torso linearisation ``(A, B_accel)`` (states roll, pitch, twist and
+    rates; input the base's body acceleration); with ``corrector.mpc.torso_model`` the MPC uses it
+    to penalise the tilt its own accelerations cause.
+    """
+    if config.corrector.mode == "paper":
+        return PaperCorrector(config.corrector.paper, reference, config.dt_s)
+    from dancempc.correctors.mpc import MpcCorrector
+
+    if not config.corrector.mpc.torso_model:
+        torso = None
+    if config.corrector.mode == "paper_feedback":
+        mpc = config.corrector.mpc.model_copy(update={"k1": config.corrector.paper.k1})
+        return MpcCorrector(
+            mpc, config.solver, reference, drive, config.dt_s, torso=torso, offset_model="paper"
+        )
+    return MpcCorrector(
+        config.corrector.mpc, config.solver, reference, drive, config.dt_s, torso=torso
+    )
+
+
+def _spring_gain(a_c: np.ndarray, b_force: np.ndarray) -> np.ndarray:
+    """3x3 map of the relative (roll, pitch, twist) to the static handle force (fx, fy, tz).
+
+    From the plant's linearisation about upright: at rest ``0 = A21 th + Bf2 F``, so
+    ``F = -Bf2^-1 A21 th`` (the spring law, about (K - m g l) / h per axis).
+    """
+    return -np.linalg.solve(b_force[3:, :], a_c[3:, :3])
+
+
+class _GyroZero:
+    """Gyro offset from the mean of the first ``n`` finite still samples, then subtracted."""
+
+    def __init__(self, n: int) -> None:
+        self._n = n
+        self._sum = np.zeros(3)
+        self._count = 0
+        self.offset_radps = np.zeros(3)
+
+    @property
+    def done(self) -> bool:
+        return self._count >= self._n
+
+    def add(self, sample: ImuSample) -> None:
+        if np.all(np.isfinite(sample.gyro_radps)):
+            self._sum += sample.gyro_radps
+            self._count += 1
+            if self.done:
+                self.offset_radps = self._sum / self._count
+
+    def apply(self, sample: ImuSample) -> ImuSample:
+        return replace(sample, gyro_radps=sample.gyro_radps - self.offset_radps)
+
+
+# ------------------------------------------------------------------------------ the controller
+
+
+class Controller:
+    """One experiment's controller: IMU samples and odometry in, a bounded command out.
+
+    Parameters
+    ----------
+    config
+        A validated experiment (its estimator, intent, corrector, solver, drive and safety
+        sections; ``safety.inject`` wraps the corrector in its fault).
+    plant_model
+        Gives the torso linearisation once (:class:`PlantModel`; any simulation plant does).
+    corrector
+        Use this corrector instead of building the one the config names (tests, fault
+        injection).
+    """
+
+    def __init__(
+        self,
+        config: ExperimentConfig,
+        plant_model: PlantModel,
+        corrector: Corrector | None = None,
+    ) -> None:
+        self.config = config
+        self.dt_s = dt = config.dt_s
+        self.reference = build_reference(config.reference)
+        self.drive = Drive(config.drive)
+        est = config.estimator
+        self.estimator = make_estimator(est.kind, est, 1.0 / config.imu.rate_hz)
+        self._calibration = Calibration(est.calibration_samples)
+        self._gyro_zero = _GyroZero(est.calibration_samples)
+        self._thresholds = np.array(
+            [est.deadband.roll_rad, est.deadband.pitch_rad, est.deadband.twist_rad]
+        )
+        self._deadband_mode = est.deadband.mode
+        self._force_map = ForceMap(config.intent.force_map)
+        self._gate = IntentGate(config.intent.gate)
+        self._admittance = Admittance(config.intent.admittance, dt)
+        # The torso linearisation, once: self-motion compensation, the MPC's torso model and the
+        # supervisor's spring-law force all use it.
+        a_c, b_accel, b_force = plant_model.linearize()
+        if corrector is None:
+            corrector = make_corrector(config, self.reference, self.drive, (a_c, b_accel))
+        self.corrector: Corrector = faults.install_corrector_fault(corrector, config)
+        self._self_motion = (
+            SelfMotionModel(a_c, b_accel, dt) if est.self_motion_compensation else None
+        )
+        self.corrector.reset(self.reference.start_pose)
+        self.supervisor = SafetySupervisor(config.safety, self.drive, dt)
+        self._stuck = StuckImuDetector(config.safety.detectors, config.imu.rate_hz)
+        self._spring_gain = _spring_gain(a_c, b_force)
+        follow = self._follow = config.intent.following
+        self._passivity = PassivityController(follow.reserve_j) if follow.enabled else None
+        self._stiffness = (
+            StiffnessEstimator(follow.stiffness_time_constant_s)
+            if follow.enabled and follow.damping_per_stiffness_s > 0.0
+            else None
+        )
+        self._damping0 = config.intent.admittance.damping_ns_per_m
+        self._phase = (
+            PhaseFollower(follow.phase_rate_max, follow.phase_lead_force_n, follow.phase_lead_max_s)
+            if follow.enabled
+            else None
+        )
+        self._prev_cmd = np.zeros(3)
+        self._angles = np.zeros(3)
+        self._theta_last = float(self.reference.start_pose[2])
+        self._prev_wheel_cmd = np.zeros(self.drive.n_wheels)
+        self._w_max = self.drive.wheel_speed_limit_radps
+        self._a_max = self.drive.wheel_accel_limit_radps2
+        self.n_ticks = 0
+        """Ticks run so far."""
+
+    # ----------------------------------------------------------------------------- inputs
+    @property
+    def calibrated(self) -> bool:
+        """True once :meth:`calibrate` has seen enough still samples."""
+        return self._calibration.done
+
+    def calibrate(self, samples: Iterable[ImuSample]) -> bool:
+        """Feed still, untouched IMU samples; return :attr:`calibrated`.
+
+        Call with batches (e.g. every sample of one control period) until it returns True. All
+        samples of the batch are used, also those after calibration completed within it.
+
+        Raises
+        ------
+        DanceMpcError
+            If called again after calibration completed.
+        """
+        if self._calibration.done:
+            raise DanceMpcError("the controller is calibrated already; observe() the samples")
+        gyro_zero, estimator, calibration = self._gyro_zero, self.estimator, self._calibration
+        for sample in samples:
+            if not gyro_zero.done:
+                gyro_zero.add(sample)
+                continue
+            self._angles = estimator.update(gyro_zero.apply(sample))
+            calibration.add(self._angles)
+        return calibration.done
+
+    def observe(self, sample: ImuSample) -> None:
+        """One IMU sample after calibration: gyro offset removed, estimator, safety health."""
+        self._angles = self.estimator.update(self._gyro_zero.apply(sample))
+        self.supervisor.observe_sample(self.estimator.last_flags)
+        self._stuck.observe(sample)
+
+    # ------------------------------------------------------------------------------- tick
+    def tick(self, t_s: float, base: BaseState) -> Command:
+        """One control tick at music time ``t_s`` [s] with the base's odometry ``base``.
+
+        Raises
+        ------
+        DanceMpcError
+            If the controller is not calibrated.
+        """
+        if not self._calibration.done:
+            raise DanceMpcError("tick() before calibrate() completed")
+        t, dt, drive = t_s, self.dt_s, self.drive
+        theta = float(base.pose[2])
+        if not math.isfinite(theta):  # bad odometry: rotate with the last good heading
+            theta = self._theta_last
+        self._theta_last = theta
+        # A frozen IMU while the base moves (issue 15): judged on the samples since the last tick
+        # against the velocity they produced and the command that produced it.
+        stuck_signs = self._stuck.tick(base.velocity, self._prev_cmd) if self.n_ticks else []
+        if self._self_motion is not None and self.n_ticks:
+            # the base acceleration over the last period (measured after it); unknown: held
+            accel = np.asarray(base.accel, dtype=float)
+            if np.all(np.isfinite(accel)):
+                self._self_motion.step(rotation_world_to_body(theta) @ accel)
+        relative = self._calibration.relative(self._angles)
+        if self._self_motion is not None:
+            relative = relative - self._self_motion.tilt_rad
+        relative = deadband(relative, self._thresholds, self._deadband_mode)
+        force_est = self._force_map.force_body(relative)
+        # The supervisor needs the physical force, which eq. (12) saturates by design (at
+        # force_max_n, far below the ISO limits): the spring law of the linearised torso instead.
+        force_spring = self._spring_gain @ relative
+        follow, phase = self._follow, self._phase
+        t_ref = phase.phase_s if phase is not None else t
+        desired_speed = float(np.hypot(*self.reference.velocity(t_ref)[:2]))
+        accepted, active = self._gate.update(force_est, desired_speed, dt)
+        if self._stiffness is not None:
+            k_hat = self._stiffness.step(
+                rotation_world_to_body(theta).T @ force_spring, base.velocity, dt
+            )
+            self._admittance.set_planar_damping(
+                min(
+                    max(self._damping0, follow.damping_per_stiffness_s * k_hat),
+                    follow.damping_max_ns_per_m,
+                )
+            )
+        if follow.enabled and follow.admittance_force == "spring":
+            qh_body = self._admittance.step(np.where(active, force_spring, 0.0))
+        else:
+            qh_body = self._admittance.step(accepted)
+        to_world = rotation_world_to_body(theta).T
+        qh_world = to_world @ qh_body
+        out = self.corrector.step(
+            CorrectorInput(
+                t_s=t_ref,
+                pose=base.pose,
+                velocity=base.velocity,
+                q_human=qh_world,
+                human_active=active,
+                force_body=accepted,
+                torso_rad=relative,
+            )
+        )
+        cmd_corrector = out.cmd
+        if self._passivity is not None:
+            cmd_corrector = self._passivity.step(to_world @ force_spring, out.cmd, dt).cmd_world
+        if phase is not None:
+            phase.step(
+                t, to_world @ accepted, self.reference.velocity(t_ref), dt, bool(active[:2].any())
+            )
+        estimator = self.estimator
+        safety = self.supervisor.step(
+            SafetyInput(
+                t_s=t,
+                theta_rad=theta,
+                cmd_world=cmd_corrector,
+                status=out.status,
+                fallback=out.fallback,
+                force_body=force_spring,
+                estimator_healthy=estimator.healthy,
+                bias_radps=estimator.bias_radps,
+                torso_rad=relative,
+                fault_signs=tuple(stuck_signs),
+            )
+        )
+        cmd = safety.cmd_world
+        wheel_speeds = safety.wheel_cmd_radps
+        if follow.enabled and safety.state.startswith("stop"):
+            cmd = compliant_stop(
+                to_world @ force_spring,
+                self._prev_cmd,
+                dt,
+                follow.stop_yield_force_n,
+                follow.stop_yield_damping_ns_per_m,
+                follow.stop_yield_speed_mps,
+                follow.stop_yield_accel_mps2,
+            )
+            cmd = wheel_guard(
+                cmd,
+                self._prev_wheel_cmd,
+                drive.jacobian_world(theta),
+                drive.wheel_speed_limit_radps,
+                drive.wheel_accel_limit_radps2,
+                dt,
+            )
+            wheel_speeds = drive.jacobian_world(theta) @ cmd
+            self.supervisor.applied(wheel_speeds)
+        self._prev_cmd = cmd
+        applied = getattr(self.corrector, "applied", None)
+        if applied is not None and follow.enabled:
+            applied(cmd)
+        jacobian = drive.jacobian_world(theta)
+        wheel_cmd = jacobian @ cmd
+        wheel_acc = (wheel_cmd - self._prev_wheel_cmd) / dt
+        # What the corrector asked the wheels for, before the supervisor bounded it.
+        demand = jacobian @ np.where(np.isfinite(out.cmd), out.cmd, 0.0)
+        demand_acc = (demand - self._prev_wheel_cmd) / dt
+        self._prev_wheel_cmd = wheel_cmd
+        record = TickRecord(
+            t_s=t,
+            pose=np.array(base.pose, dtype=float),
+            velocity=np.array(base.velocity, dtype=float),
+            pose_desired=self.reference.pose(t),
+            pose_ref=np.array(out.pose_ref, dtype=float),
+            cmd=cmd,
+            angles=np.array(self._angles, dtype=float),
+            relative=relative,
+            force_est=force_est,
+            force_spring=force_spring,
+            force_accepted=np.array(accepted, dtype=float),
+            q_human_body=qh_body,
+            active=active.astype(float),
+            wheel_speed_ratio_max=float(np.max(np.abs(wheel_cmd))) / self._w_max,
+            wheel_accel_ratio_max=float(np.max(np.abs(wheel_acc))) / self._a_max,
+            demand_speed_ratio_max=float(np.max(np.abs(demand))) / self._w_max,
+            demand_accel_ratio_max=float(np.max(np.abs(demand_acc))) / self._a_max,
+            solve_time_s=out.solve_time_s,
+            solver_status=out.status,
+            iterations=out.iterations,
+            fallback=out.fallback,
+            safety_state=safety.state,
+        )
+        self.n_ticks += 1
+        return Command(
+            t_s=t,
+            velocity_world=cmd,
+            wheel_speeds_radps=wheel_speeds,
+            theta_rad=theta,
+            mode=safety.mode,
+            record=record,
+        )
+
+    @property
+    def events(self) -> list[SafetyEvent]:
+        """The supervisor's intervention episodes so far."""
+        return list(self.supervisor.events)
