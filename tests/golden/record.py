@@ -1,10 +1,10 @@
 """Record (or compare) the golden closed-loop runs: every experiment, every mode.
 
 The golden data pin the behaviour of ``simulate.run``: for every experiment in ``experiments/``
-and ``experiments/faults/`` (tuning specs excluded), in every corrector mode (``dancempc.modes.MODES``), the whole
-``timeseries.csv`` content (every column but the wall-clock ``solve_time_s``), the corrected
-waypoints, the safety events and ``metrics.json`` (every metric but the wall-clock ones).
-``tests/test_golden.py`` runs them afresh and compares.
+(tuning specs and estimator presets excluded), in every corrector mode (``dancempc.modes.MODES``),
+the whole ``timeseries.csv`` content (every column but the wall-clock ``solve_time_s``), the
+corrected waypoints, the safety events and ``metrics.json`` (every metric but the wall-clock
+ones). ``tests/test_golden.py`` runs them afresh and compares.
 
 Usage (from a checkout; ``--repo`` runs another checkout's code with this script)::
 
