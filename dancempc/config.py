@@ -850,6 +850,10 @@ class SafetyConfig(_Model):
     sample_timeout_s: PosFloat = Field(
         0.1, description="no usable IMU sample (finite, unsaturated) this long -> fault [s]"
     )
+    imu_timeout_s: PosFloat = Field(
+        0.5,
+        description="no usable IMU sample this long -> stop (brake; a dead IMU link) [s]",
+    )
     max_gyro_bias_radps: PosFloat = Field(
         0.05, description="design: |estimated gyro bias| above this is implausible -> fault"
     )

@@ -24,7 +24,8 @@ with their sources there and in ``docs/safety.md``):
    ``sample_timeout_s``, a non-finite force estimate, an implausible gyro bias estimate
    (``> max_gyro_bias_radps``) or torso angle estimate (``> max_tilt_rad``). A fault stays
    active ``fault_hold_s`` after its last sign; while active the speed is reduced, and a fault
-   active for ``fault_stop_s`` stops the robot (latched like a force stop).
+   active for ``fault_stop_s`` stops the robot (latched like a force stop). No usable sample for
+   ``imu_timeout_s`` (a dead IMU link on a robot) stops it at once (``imu_timeout``, latched).
 4. **Speed limits.** Reduced speed (``reduced_speed_mps``, ``reduced_yaw_rate_radps``) for
    ``startup_reduced_s`` after the start, ``reduced_after_stop_s`` after a stop ends, and while a
    fault is active; otherwise the normal body limits. The whole twist is scaled, so the path's
@@ -76,6 +77,7 @@ STOP_REASONS = (
     "force_transient",
     "force_quasi_static",
     "estimator_stop",
+    "imu_timeout",
     "solver_fault",
     "watchdog",
 )
@@ -328,6 +330,7 @@ class SafetySupervisor:
         self._rule_command(inp, tick)
         self._rule_force(inp, tick)
         self._rule_estimator(inp, tick)
+        self._rule_imu_timeout(tick)
         self._rule_release(tick)
         if not self.config.enabled:
             return self._pass_through(tick)
@@ -455,6 +458,17 @@ class SafetySupervisor:
                 )
         else:
             self._fault_since_s = None
+
+    def _rule_imu_timeout(self, tick: _Tick) -> None:
+        """Rule 3b: no usable IMU sample for ``imu_timeout_s`` (a dead link) stops at once."""
+        limit = self.config.imu_timeout_s
+        if self._since_usable_s > limit + 1e-12:
+            self._trip(
+                "imu_timeout",
+                tick.t,
+                f"no usable IMU sample for {self._since_usable_s:.2f} s "
+                f"(> imu_timeout_s = {limit:g} s)",
+            )
 
     def _rule_release(self, tick: _Tick) -> None:
         """Release a latched stop after ``restart_hold_s`` quiet; set the tick's stop reason.
