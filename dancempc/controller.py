@@ -23,7 +23,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from typing import Any, Protocol
 
 import numpy as np
@@ -293,14 +293,21 @@ class _GyroZero:
         return self._count >= self._n
 
     def add(self, sample: ImuSample) -> None:
-        if np.all(np.isfinite(sample.gyro_radps)):
+        if np.isfinite(sample.gyro_radps).all():
             self._sum += sample.gyro_radps
             self._count += 1
             if self.done:
                 self.offset_radps = self._sum / self._count
 
     def apply(self, sample: ImuSample) -> ImuSample:
-        return replace(sample, gyro_radps=sample.gyro_radps - self.offset_radps)
+        # the constructor, not dataclasses.replace (the same sample, a third of the time)
+        return ImuSample(
+            sample.t_s,
+            sample.gyro_radps - self.offset_radps,
+            sample.acc_mps2,
+            sample.base_yaw_rate_radps,
+            sample.base_accel_body_mps2,
+        )
 
 
 # ------------------------------------------------------------------------------ the controller
@@ -433,7 +440,7 @@ class Controller:
         if self._self_motion is not None and self.n_ticks:
             # the base acceleration over the last period (measured after it); unknown: held
             accel = np.asarray(base.accel, dtype=float)
-            if np.all(np.isfinite(accel)):
+            if np.isfinite(accel).all():
                 self._self_motion.step(rotation_world_to_body(theta) @ accel)
         relative = self._calibration.relative(self._angles)
         if self._self_motion is not None:
@@ -543,10 +550,10 @@ class Controller:
             force_accepted=np.array(accepted, dtype=float),
             q_human_body=qh_body,
             active=active.astype(float),
-            wheel_speed_ratio_max=float(np.max(np.abs(wheel_cmd))) / self._w_max,
-            wheel_accel_ratio_max=float(np.max(np.abs(wheel_acc))) / self._a_max,
-            demand_speed_ratio_max=float(np.max(np.abs(demand))) / self._w_max,
-            demand_accel_ratio_max=float(np.max(np.abs(demand_acc))) / self._a_max,
+            wheel_speed_ratio_max=float(abs(wheel_cmd).max()) / self._w_max,
+            wheel_accel_ratio_max=float(abs(wheel_acc).max()) / self._a_max,
+            demand_speed_ratio_max=float(abs(demand).max()) / self._w_max,
+            demand_accel_ratio_max=float(abs(demand_acc).max()) / self._a_max,
             solve_time_s=out.solve_time_s,
             solver_status=out.status,
             iterations=out.iterations,

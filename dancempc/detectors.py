@@ -49,7 +49,7 @@ class _FrozenRun:
 
     def add(self, values: np.ndarray) -> bool:
         """Add a finite sample; True if it started a new run (the reading changed)."""
-        if self.ref is not None and float(np.max(np.abs(values - self.ref))) <= self.span:
+        if self.ref is not None and float(abs(values - self.ref).max()) <= self.span:
             self.count += 1
             return False
         self.ref = values.copy()
@@ -69,7 +69,7 @@ class _Range:
         self.hi[:] = -np.inf
 
     def add(self, values: np.ndarray) -> None:
-        if np.all(np.isfinite(values)):
+        if np.isfinite(values).all():
             np.minimum(self.lo, values, out=self.lo)
             np.maximum(self.hi, values, out=self.hi)
 
@@ -109,7 +109,7 @@ class StuckImuDetector:
             return
         for name, values in (("accelerometer", sample.acc_mps2), ("gyro", sample.gyro_radps)):
             values = np.asarray(values, dtype=float)
-            if not np.all(np.isfinite(values)):
+            if not np.isfinite(values).all():
                 continue  # non-finite samples are the estimator-health rule's business
             if self._runs[name].add(values):
                 self._motion[name].reset()
@@ -183,16 +183,16 @@ class DivergenceDetector:
         cfg = self.config
         pose = np.asarray(pose, dtype=float)
         velocity = np.asarray(velocity, dtype=float)
-        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(velocity))):
+        if not (np.isfinite(pose).all() and np.isfinite(velocity).all()):
             return f"non-finite base state (pose {pose.tolist()}, velocity {velocity.tolist()})"
         speed = math.hypot(velocity[0], velocity[1])
         if speed > cfg.divergence_max_speed_mps:
             return f"base speed {speed:.4g} m/s > {cfg.divergence_max_speed_mps:g} m/s"
         if torso_rad is not None:
             torso = np.asarray(torso_rad, dtype=float)
-            if not np.all(np.isfinite(torso)):
+            if not np.isfinite(torso).all():
                 return f"non-finite torso angles {torso.tolist()}"
-            tilt = float(np.max(np.abs(torso[:2])))
+            tilt = float(abs(torso[:2]).max())
             if tilt > cfg.divergence_max_tilt_rad:
                 return (
                     f"torso tilt {tilt:.4g} rad > {cfg.divergence_max_tilt_rad:g} rad "

@@ -10,11 +10,12 @@ clamped to zero velocity at the start and the end of the routine.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicSpline, PPoly
 
 from dancempc.config import ReferenceConfig
 from dancempc.errors import ConfigError
@@ -119,6 +120,17 @@ class Reference:
         self._d1 = self._spline.derivative(1)
         self._d2 = self._spline.derivative(2)
         self.duration_s = float(self.waypoint_times_s[-1])
+        # The scalar fast path (one tick's pose and velocity): the same arithmetic as scipy's
+        # PPoly evaluation, without its per-call array handling (~25 us -> ~4 us).
+        self._breaks = [float(b) for b in self._spline.x]
+        # per spline: per interval, the coefficients highest power first, as Python floats
+        self._coeffs = {
+            id(pp): [
+                [[float(v) for v in pp.c[j, i]] for j in range(pp.c.shape[0])]
+                for i in range(pp.c.shape[1])
+            ]
+            for pp in (self._spline, self._d1)
+        }
 
     @property
     def start_pose(self) -> np.ndarray:
@@ -137,12 +149,38 @@ class Reference:
         t = np.asarray(t_s, dtype=float)
         return (t >= 0.0) & (t <= self.duration_s)
 
+    def _scalar(self, pp: PPoly, t: float) -> np.ndarray:
+        """``pp(t)`` for one finite time already clipped to the routine, bit for bit as scipy.
+
+        scipy's ``PPoly`` evaluates ``sum_m c[k-1-m, i] * s**m`` (powers by repeated
+        multiplication, not Horner) on the interval ``i`` with ``x[i] <= t < x[i+1]`` (the last
+        interval for ``t = x[-1]``); this does the same sums in the same order.
+        """
+        breaks = self._breaks
+        i = min(max(bisect.bisect_right(breaks, t) - 1, 0), len(breaks) - 2)
+        c = self._coeffs[id(pp)][i]
+        s = t - breaks[i]
+        k = len(c)
+        x, y, w = (0.0 + v for v in c[k - 1])
+        z = 1.0
+        for m in range(1, k):
+            z *= s
+            cx, cy, cw = c[k - 1 - m]
+            x, y, w = x + cx * z, y + cy * z, w + cw * z
+        return np.array((x, y, w))
+
     def pose(self, t_s: float | np.ndarray) -> np.ndarray:
         """Desired pose at time(s) t [s]: (3,) or (N, 3); held at the ends outside the routine."""
+        if isinstance(t_s, (float, int)) and math.isfinite(t_s):
+            return self._scalar(self._spline, min(max(float(t_s), 0.0), self.duration_s))
         return np.asarray(self._spline(self._clip(t_s)))
 
     def velocity(self, t_s: float | np.ndarray) -> np.ndarray:
         """Desired world-frame velocity (vx, vy, omega); zero outside the routine."""
+        if isinstance(t_s, (float, int)) and math.isfinite(t_s):
+            t = float(t_s)
+            v1 = self._scalar(self._d1, min(max(t, 0.0), self.duration_s))
+            return v1 * (0.0 <= t <= self.duration_s)
         v = np.asarray(self._d1(self._clip(t_s)))
         inside = self._inside(t_s)
         return v * (inside[..., None] if v.ndim > 1 else inside)

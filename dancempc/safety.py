@@ -277,7 +277,7 @@ class SafetySupervisor:
         """
         wheels = np.asarray(wheel_speeds_radps, dtype=float)
         prev: np.ndarray = self.wheel_prev_radps
-        if wheels.shape == prev.shape and np.all(np.isfinite(wheels)):
+        if wheels.shape == prev.shape and np.isfinite(wheels).all():
             self._wheel_prev = wheels.copy()
 
     def reset(self, wheel_speeds_radps: np.ndarray | None = None) -> None:

@@ -1,5 +1,7 @@
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dancempc.config import ReferenceConfig
 from dancempc.errors import ConfigError
@@ -65,3 +67,37 @@ def test_unknown_step():
     with pytest.raises(ConfigError) as info:
         _ref(routine=[{"step": "CCL"}, {"step": "TANGO"}])
     assert info.value.keys == ["reference.routine.1.step"]
+
+
+_ROUTINES = [
+    ReferenceConfig(routine=[{"step": s} for s in ("CCL", "NT", "CCR", "WHISK", "REST")]),
+    ReferenceConfig(
+        routine=[{"step": "CHASSE", "scale": 1.3}, {"step": "BACK", "beats": 2}],
+        start_pose=(0.4, -1.2, 2.5),
+    ),
+]
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    which=st.integers(0, len(_ROUTINES) - 1),
+    fraction=st.one_of(
+        st.floats(-0.5, 1.5, allow_nan=False),
+        st.sampled_from([0.0, -0.0, 1.0]),
+    ),
+)
+def test_scalar_path_is_scipys_bit_for_bit(which: int, fraction: float) -> None:
+    """One time (the tick's path) gives exactly the bytes of scipy's array evaluation.
+
+    Tolerance 0: the scalar path repeats scipy's sums in scipy's order, at any time, inside, at
+    a waypoint (each waypoint time is also tried) or outside the routine (held / zero).
+    """
+    ref = build_reference(_ROUTINES[which])
+    times = [fraction * ref.duration_s, *map(float, ref.waypoint_times_s)]
+    for t in times:
+        clipped = np.clip(np.array([t]), 0.0, ref.duration_s)
+        inside = (t >= 0.0) & (t <= ref.duration_s)
+        assert ref.pose(t).tobytes() == ref.pose(clipped)[0].tobytes(), t
+        assert ref.velocity(t).tobytes() == (ref.velocity(clipped)[0] * inside).tobytes(), t
+        assert ref.pose(t).shape == (3,)
+    assert np.all(np.isnan(ref.pose(float("nan"))))  # a NaN time is not clipped to a pose
