@@ -38,6 +38,7 @@ COMMANDS: tuple[tuple[str, str], ...] = (
     ),
     ("controller_tick_daqp", "benchmarks/controller_tick.py --backend daqp"),
     ("controller_tick_osqp", "benchmarks/controller_tick.py --backend osqp"),
+    ("serve_loop", "benchmarks/serve_loop.py --duration 10"),
     ("plant_throughput", "benchmarks/plant_throughput.py --plant all"),
     ("compare_ccl_push", "benchmarks/compare_ccl.py --experiment experiments/ccl_push.yaml"),
     (
@@ -137,12 +138,14 @@ def summary(work: Path) -> str:
     plants = _read(work, "plant_throughput") or {}
     lines = []
     log_path = work / "log.json"
+    one_min: list[float] = []
     if log_path.exists():
         one_min = [
             float(info[k].split(" / ")[0])
             for info in json.loads(log_path.read_text())["runs"].values()
             for k in ("load_before", "load_after")
         ]
+    if one_min:
         lines.append(
             f"- load average (1 min) {min(one_min):.1f} to {max(one_min):.1f} on"
             f" {os.cpu_count()} cores while measuring: wall-clock figures are time-shared"
@@ -169,6 +172,13 @@ def summary(work: Path) -> str:
             f" `daqp`: median {tick['median_us']:.0f} µs, p99 {tick['p99_us']:.0f} µs"
             f" (thread CPU time {tick.get('cpu_median_us', float('nan')):.0f} µs median)"
         )
+    for row in (_read(work, "serve_loop") or {}).get("served", []):
+        if row["case"] == "mpc-50Hz-grid":
+            lines.append(
+                f"- `dancempc serve` (MPC, 50 Hz, grid pacer, against `sim-robot` over UDP):"
+                f" tick median {row['tick_median_us']:.0f} µs, p99 {row['tick_p99_us']:.0f} µs,"
+                f" {row['misses']} deadline misses in {row['ticks']} ticks"
+            )
     for name, res in (("ccl_push", ccl), ("long_routine", long_)):
         if res:
             lines.append(
@@ -254,6 +264,41 @@ def render(work: Path) -> str:
                 f" samples {r['observe_median_us']:.1f} µs and"
                 f" `MpcCorrector.step()` {r['mpc_step_median_us']:.1f} µs (medians); medians"
                 f" of the runs {', '.join(f'{m:.1f}' for m in r['run_medians_us'])} µs"
+            )
+    served = _read(work, "serve_loop")
+    if served:
+        parts += [
+            "",
+            "## Served loop",
+            "",
+            f"`dancempc serve` against `dancempc sim-robot` (two processes, UDP on 127.0.0.1),"
+            f" `ccl_push` for {served.get('duration_s', float('nan')):g} s of music per case."
+            " The tick is the controller's work per period (IMU samples, tick, drive send); a"
+            " miss is a tick that ended after its period's deadline; `music lag` is the wall"
+            " time minus the music time at the end (how far the loop fell behind the beat).",
+            "",
+            "| case | ticks | tick median µs | tick p99 µs | tick max µs | misses | period median"
+            " ms | music lag ms |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in served["served"]:
+            parts.append(
+                f"| {r['case']} | {r['ticks']} | {r['tick_median_us']:.0f} |"
+                f" {r['tick_p99_us']:.0f} | {r['tick_max_us']:.0f} | {r['misses']} |"
+                f" {r['period_median_ms']:.3f} | {r['music_lag_ms']:.2f} |"
+            )
+        drift, cost = served.get("pacer_drift", {}), served.get("mcap", {})
+        if drift:
+            parts.append(
+                f"\nAfter 5 s at 50 Hz (250 ticks of 0.2 ms busy work) the loop is behind the"
+                f" music by {drift['lag_ms_grid']:.2f} ms with the grid pacer and"
+                f" {drift['lag_ms_rate-limiter']:.2f} ms with `loop_rate_limiters`."
+            )
+        if cost:
+            parts.append(
+                f"MCAP encoding of one TwistStamped + one PoseStamped:"
+                f" {cost['twist+pose_us_ours']:.1f} µs (this package's CDR encoder) vs"
+                f" {cost['twist+pose_us_mcap_ros2']:.1f} µs (`mcap-ros2-support`)."
             )
     plants = _read(work, "plant_throughput") or {}
     if plants:

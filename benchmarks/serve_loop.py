@@ -9,7 +9,7 @@ each pacer falls behind the music over 5 s of light ticks (``--no-served``: only
 next part), and the cost of the MCAP log per tick: this package's CDR encoder vs
 ``mcap-ros2-support``'s.
 
-    .venv/bin/python benchmarks/serve_loop.py [--duration 10] [--json]
+    .venv/bin/python benchmarks/serve_loop.py [--duration 10] [--json] [--json-out FILE]
 
 On a shared machine, say so next to the numbers: the tick-time median is robust to load, the p99
 and the misses are not.
@@ -164,7 +164,8 @@ def pacer_drift(seconds: float = 5.0, rate_hz: float = 50.0, work_s: float = 2e-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=10.0, help="music time per case [s]")
-    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--json", action="store_true", help="print JSON only")
+    parser.add_argument("--json-out", default=None, help="also write the JSON to this file")
     parser.add_argument("--no-served", action="store_true", help="only the pacer and MCAP parts")
     args = parser.parse_args()
     rows = []
@@ -184,8 +185,13 @@ def main() -> None:
             rows.append(served_case(name, updates, mode, pacer, args.duration, tmp))
     cost = mcap_cost()
     drift = pacer_drift()
+    result = {"served": rows, "mcap": cost, "pacer_drift": drift, "duration_s": args.duration}
+    if args.json_out:
+        tmp_out = Path(f"{args.json_out}.tmp")
+        tmp_out.write_text(json.dumps(result, indent=2))
+        tmp_out.replace(args.json_out)
     if args.json:
-        print(json.dumps({"served": rows, "mcap": cost, "pacer_drift": drift}, indent=2))
+        print(json.dumps(result, indent=2))
         return
     keys = list(rows[0]) if rows else []
     print("  ".join(f"{k:>16}" for k in keys))

@@ -63,3 +63,29 @@ def test_render_and_readme_update_round_trip(tmp_path):
     assert report.readme_block(page) in text and "old" not in text
     assert text.startswith("intro\n") and text.endswith("rest\n")
     assert not report.update_readme(page, readme)  # idempotent
+
+
+def test_served_loop_renders(tmp_path):
+    """The served-loop JSON (benchmarks/serve_loop.py --json-out) becomes a table and a line."""
+    report = _report()
+    row = {
+        "case": "mpc-50Hz-grid", "ticks": 500, "tick_median_us": 812.0, "tick_p99_us": 2400.0,
+        "tick_max_us": 5100.0, "misses": 3, "miss_fraction": 0.006, "period_median_ms": 20.0,
+        "music_lag_ms": 0.4,
+    }  # fmt: skip
+    (tmp_path / "serve_loop.json").write_text(
+        json.dumps(
+            {
+                "served": [row],
+                "duration_s": 10.0,
+                "pacer_drift": {"lag_ms_grid": 0.1, "lag_ms_rate-limiter": 0.2},
+                "mcap": {"twist+pose_us_ours": 5.0, "twist+pose_us_mcap_ros2": 50.0},
+            }
+        )
+    )
+    (tmp_path / "log.json").write_text(
+        json.dumps({"started": "a", "finished": "b", "machine": "m", "runs": {}})
+    )
+    page = report.render(tmp_path)
+    assert "| mpc-50Hz-grid | 500 | 812 | 2400 | 5100 | 3 | 20.000 | 0.40 |" in page
+    assert "tick median 812 µs, p99 2400 µs, 3 deadline misses in 500 ticks" in page
