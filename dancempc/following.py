@@ -27,12 +27,22 @@ N m, rad/s, J, s.
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["PassivityController", "PassivityStep", "PhaseFollower"]
+__all__ = [
+    "ImpedanceEstimate",
+    "ImpedanceEstimator",
+    "PassivityController",
+    "PassivityStep",
+    "PhaseFollower",
+    "StiffnessEstimator",
+    "compliant_stop",
+    "wheel_guard",
+]
 
 
 @dataclass(frozen=True)
@@ -326,3 +336,285 @@ class StiffnessEstimator:
             self._dp += a * (float(np.hypot(*v)) * dt_s - self._dp)
         self._f_prev = f.copy()
         return self.stiffness_n_per_m
+
+
+@dataclass(frozen=True)
+class ImpedanceEstimate:
+    """The partner's impedance and motion as :class:`ImpedanceEstimator` sees them, world frame."""
+
+    stiffness_n_per_m: float
+    """``K``: how stiffly the partner holds [N/m] (>= 0)."""
+    damping_ns_per_m: float
+    """``D``: the partner's damping at the handle [N s/m] (>= 0)."""
+    mass_kg: float
+    """``M``: the apparent mass in the measured force [kg] (>= 0)."""
+    stiffness_std_n_per_m: float
+    """Standard deviation of the stiffness estimate [N/m]."""
+    force_n: np.ndarray
+    """(2,) the filtered handle force of the last sample [N]."""
+    force_rate_n_per_s: np.ndarray
+    """(2,) ``g``: rate of change of the force if the robot stood still [N/s] (the partner's own
+    motion, ``K v_partner + D a_partner``)."""
+
+    def predict_force(
+        self, displacement_m: np.ndarray, velocity_change_mps: np.ndarray, horizon_s: np.ndarray
+    ) -> np.ndarray:
+        """Predicted handle force ``F + g tau - K dp - D dv`` [N], (n, 2).
+
+        After the robot moves by ``displacement_m`` (n, 2) and changes its velocity by
+        ``velocity_change_mps`` (n, 2) over ``horizon_s`` (n,) [s] from the last sample; the
+        partner's motion is extrapolated linearly.
+        """
+        tau = np.asarray(horizon_s, dtype=float).reshape(-1, 1)
+        out: np.ndarray = (
+            self.force_n
+            + tau * self.force_rate_n_per_s
+            - self.stiffness_n_per_m * np.asarray(displacement_m, dtype=float)
+            - self.damping_ns_per_m * np.asarray(velocity_change_mps, dtype=float)
+        )
+        return out
+
+
+class ImpedanceEstimator:
+    """Online estimate of the partner's stiffness and damping: a Kalman filter.
+
+    The partner holds the handle through an impedance, ``F = K (p_h - p) + D (v_h - v)``, toward
+    their own hand at ``p_h`` moving at ``v_h`` (unknown); the force the robot measures also holds
+    an inertial part, ``- M a`` (the torso's own inertia as the base accelerates and the arm's:
+    an apparent mass ``M``). Written as ``F = c - D v - M a`` with ``c = K (p_h - p) + D v_h``,
+    the force is linear in the state, and ``c`` changes by ``g dt - K dp`` over a tick in which
+    the robot moves by ``dp`` (measured: the handle moves with the base): ``K`` enters through the
+    robot's own displacement, never through its absolute position, so the filter is invariant
+    under any rigid motion of the world. The state is
+    ``(K, D, M, c_x, c_y, g_x, g_y, h_x, h_y)``: ``g`` and ``h = dg/dt`` are the partner's own
+    motion (``g = K v_h + D a_h``), a partner of slowly changing acceleration (white noise of
+    intensity ``partner_jerk * max(K, K0 / 10) / K0`` on ``dh/dt``: a stiffer hold turns the same
+    motion into larger forces). ``K``, ``D`` and ``M`` are random walks (the forgetting: their
+    variance grows by ``max(|K|, K0)^2`` (and likewise) per ``forgetting_time_s``, so old data
+    lose weight on that time scale), one isotropic impedance for both planar axes; the
+    measurement is the planar handle force (``force_noise_n`` per axis). They are identifiable
+    from the robot's motion *relative to* a smoothly moving partner (what a smooth drift of ``c``
+    cannot explain); when the robot only moves with the partner, their variances grow up to
+    ``max(K, K0)^2`` (and likewise) and stop there (bounded forgetting: no wind-up). They are
+    projected onto ``>= 0`` after every update; ``K`` and ``D`` are reported clipped to
+    ``stiffness_max`` and ``damping_max``.
+
+    This is recursive least squares with forgetting in its Kalman form (Ljung, *System
+    Identification*, 2nd ed., sec. 11.2: random-walk parameters), on the environment-impedance
+    model of Erickson, Weber & Sharf (IEEE T-RA 2003), with the partner's moving equilibrium as
+    drifting states. The filter is filterpy's ``KalmanFilter`` (Joseph-form update); the tests
+    check it against batch least squares on the same model.
+
+    Parameters
+    ----------
+    prior_stiffness_n_per_m, prior_damping_ns_per_m, prior_mass_kg
+        Prior means ``K0``, ``D0``, ``M0``; their standard deviations are the same values.
+    force_noise_n
+        Standard deviation of the force measurement per axis [N].
+    estimate_mass
+        Estimate ``M``; else it is pinned at 0 (it trades off against the partner's drift, so
+        it costs accuracy of ``K`` when the measured force holds no inertial part).
+    delay_s
+        The force sensor's lag [s]: the force of a tick is matched with the base motion of
+        ``delay_s`` earlier (a torso-tilt force estimate lags the true force by the torso's and
+        the attitude filter's dynamics, which otherwise reads as negative damping).
+    forgetting_time_s
+        Time scale over which ``K``, ``D`` and ``M`` may change by about their own size [s];
+        ``inf`` = constant parameters (plain recursive least squares).
+    partner_jerk_n_per_s3
+        Intensity of the white noise on ``dh/dt`` at ``K0`` [N/s^3 per sqrt(Hz)].
+    stiffness_max_n_per_m, damping_max_ns_per_m
+        Upper bounds of the reported estimates.
+    """
+
+    N_STATES = 9
+    _C = (3, 4)
+    _G = (5, 6)
+    _H = (7, 8)
+
+    def __init__(
+        self,
+        prior_stiffness_n_per_m: float = 150.0,
+        prior_damping_ns_per_m: float = 20.0,
+        prior_mass_kg: float = 5.0,
+        force_noise_n: float = 1.0,
+        estimate_mass: bool = False,
+        delay_s: float = 0.0,
+        forgetting_time_s: float = 5.0,
+        partner_jerk_n_per_s3: float = 100.0,
+        stiffness_max_n_per_m: float = 5000.0,
+        damping_max_ns_per_m: float = 500.0,
+    ) -> None:
+        checks = {
+            "prior_stiffness_n_per_m": prior_stiffness_n_per_m,
+            "prior_damping_ns_per_m": prior_damping_ns_per_m,
+            "prior_mass_kg": prior_mass_kg,
+            "force_noise_n": force_noise_n,
+            "forgetting_time_s": forgetting_time_s,
+            "partner_jerk_n_per_s3": partner_jerk_n_per_s3,
+            "stiffness_max_n_per_m": stiffness_max_n_per_m,
+            "damping_max_ns_per_m": damping_max_ns_per_m,
+        }
+        for name, value in checks.items():
+            if not value > 0.0 or math.isnan(value):
+                raise ValueError(f"{name} must be > 0, got {value!r}")
+        self.prior = np.array(
+            [prior_stiffness_n_per_m, prior_damping_ns_per_m, prior_mass_kg], dtype=float
+        )
+        if not delay_s >= 0.0 or not math.isfinite(delay_s):
+            raise ValueError(f"delay_s must be a finite delay >= 0 [s], got {delay_s!r}")
+        self.estimate_mass = bool(estimate_mass)
+        self.delay_s = float(delay_s)
+        self.force_noise_n = float(force_noise_n)
+        self.forgetting_time_s = float(forgetting_time_s)
+        self.partner_jerk_n_per_s3 = float(partner_jerk_n_per_s3)
+        self.stiffness_max_n_per_m = float(stiffness_max_n_per_m)
+        self.damping_max_ns_per_m = float(damping_max_ns_per_m)
+        self._dt: float | None = None
+        self.reset()
+
+    @property
+    def _prior_used(self) -> np.ndarray:
+        """The prior of (K, D, M); M's is 0 (pinned) unless ``estimate_mass``."""
+        return self.prior if self.estimate_mass else self.prior * np.array([1.0, 1.0, 0.0])
+
+    def reset(self) -> None:
+        """Back to the prior."""
+        from filterpy.kalman import KalmanFilter
+
+        self._raw_v: np.ndarray | None = None
+        kf = KalmanFilter(dim_x=self.N_STATES, dim_z=2)
+        prior = self._prior_used
+        kf.x[:3, 0] = prior
+        # c, g, h start unknown (c is set from the first force below); K, D, M: one prior sigma
+        kf.P = np.diag([*(prior**2), *([1e4] * 6)])
+        kf.R = np.eye(2) * self.force_noise_n**2
+        self._kf = kf
+        self._last_p: np.ndarray | None = None
+        self._last_v = np.zeros(2)
+        self._motion: collections.deque[tuple[np.ndarray, np.ndarray, np.ndarray]] = (
+            collections.deque()
+        )
+        self._Hm = np.zeros((2, self.N_STATES))
+        self._Hm[0, self._C[0]] = self._Hm[1, self._C[1]] = 1.0
+
+    def transition(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(F, Q_partner)``: the state transition over ``dt_s`` and the partner's noise at ``K0``.
+
+        ``F`` for a robot that does not move (``step`` fills in its displacement); the process
+        noise of the partner's states from filterpy's ``Q_continuous_white_noise`` (order 3).
+        """
+        from filterpy.common import Q_continuous_white_noise
+
+        f = np.eye(self.N_STATES)
+        block = Q_continuous_white_noise(3, dt_s, self.partner_jerk_n_per_s3**2)
+        q = np.zeros((self.N_STATES, self.N_STATES))
+        for axis in (0, 1):
+            c, g, h = self._C[axis], self._G[axis], self._H[axis]
+            f[c, g] = f[g, h] = dt_s
+            f[c, h] = 0.5 * dt_s**2
+            idx = np.array([c, g, h])
+            q[np.ix_(idx, idx)] = block
+        return f, q
+
+    def process_noise(self, dt_s: float) -> np.ndarray:
+        """The process noise of the next step (it scales with the current estimate)."""
+        x = self._kf.x[:3, 0]
+        q = self._q_partner * (max(abs(float(x[0])), 0.1 * self.prior[0]) / self.prior[0]) ** 2
+        if math.isfinite(self.forgetting_time_s):
+            size = np.maximum(np.abs(x), self._prior_used)
+            q[0, 0], q[1, 1], q[2, 2] = size**2 * (dt_s / self.forgetting_time_s)
+        return q
+
+    def regressor(self, velocity_mps: np.ndarray, accel_mps2: np.ndarray) -> np.ndarray:
+        """``H`` (2, 9) of the measurement ``F = c - D v - M a = H x``."""
+        h = self._Hm
+        h[0, 1], h[1, 1] = -velocity_mps[0], -velocity_mps[1]
+        h[0, 2], h[1, 2] = -accel_mps2[0], -accel_mps2[1]
+        return h
+
+    @property
+    def estimate(self) -> ImpedanceEstimate:
+        """The current estimate."""
+        x = self._kf.x[:, 0]
+        k = min(max(float(x[0]), 0.0), self.stiffness_max_n_per_m)
+        d = min(max(float(x[1]), 0.0), self.damping_max_ns_per_m)
+        # the model's partner force at the last sample, c - D v (inertial part left out)
+        force = x[3:5] - x[1] * self._last_v
+        return ImpedanceEstimate(
+            stiffness_n_per_m=k,
+            damping_ns_per_m=d,
+            mass_kg=float(x[2]),
+            stiffness_std_n_per_m=float(math.sqrt(max(self._kf.P[0, 0], 0.0))),
+            force_n=force,
+            force_rate_n_per_s=x[5:7].copy(),
+        )
+
+    @property
+    def state(self) -> np.ndarray:
+        """The filter's state ``(K, D, M, c_x, c_y, g_x, g_y, h_x, h_y)`` (a copy)."""
+        return np.asarray(self._kf.x[:, 0], dtype=float).copy()
+
+    def step(
+        self,
+        force_world: np.ndarray,
+        position_world: np.ndarray,
+        velocity_world: np.ndarray,
+        dt_s: float,
+        accel_world: np.ndarray | None = None,
+    ) -> ImpedanceEstimate:
+        """Add one sample and return the new estimate.
+
+        The handle force [N], the base position [m], velocity [m/s] and acceleration [m/s^2]
+        (default: the change of velocity since the last sample over ``dt_s``), world frame (x and
+        y are read). A non-finite sample is skipped (the filter only predicts).
+        """
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0 [s], got {dt_s!r}")
+        f = np.asarray(force_world, dtype=float)[:2]
+        p = np.asarray(position_world, dtype=float)[:2]
+        v = np.asarray(velocity_world, dtype=float)[:2]
+        if accel_world is None:
+            a = (v - self._raw_v) / dt_s if self._raw_v is not None else np.zeros(2)
+        else:
+            a = np.asarray(accel_world, dtype=float)[:2]
+        self._raw_v = v.copy()
+        if self.delay_s > 0.0:
+            # the force measured now answers the motion of delay_s ago (the sensor's lag)
+            self._motion.append((p.copy(), v.copy(), a.copy()))
+            if len(self._motion) <= round(self.delay_s / dt_s):
+                return self.estimate
+            p, v, a = self._motion.popleft()
+        finite = bool(
+            np.isfinite(f).all() and np.isfinite(p).all() and np.isfinite(v).all()
+            and np.isfinite(a).all()
+        )  # fmt: skip
+        if self._last_p is None:
+            if not finite:
+                return self.estimate
+            c = self._C[0], self._C[1]
+            prior = self._prior_used
+            self._kf.x[c, 0] = f + prior[1] * v + prior[2] * a  # the first force
+            self._last_p, self._last_v = p.copy(), v.copy()
+        if self._dt != dt_s:
+            self._F, self._q_partner = self.transition(dt_s)
+            self._dt = dt_s
+        kf = self._kf
+        moved = p - self._last_p if finite else np.zeros(2)
+        # c = K (p_h - p) + D v_h loses K times the robot's own displacement
+        self._F[self._C[0], 0], self._F[self._C[1], 0] = -moved[0], -moved[1]
+        kf.predict(F=self._F, Q=self.process_noise(dt_s))
+        if finite:
+            kf.update(f.reshape(2, 1), H=self.regressor(v, a))
+            self._last_p, self._last_v = p.copy(), v.copy()
+        x, P = kf.x[:, 0], kf.P
+        # K, D, M >= 0: the estimate projected onto the physical set
+        np.maximum(x[:3], 0.0, out=x[:3])
+        # bounded forgetting: the variances never grow beyond max(|x|, prior)^2
+        for i in (0, 1, 2):
+            cap = max(abs(float(x[i])), self._prior_used[i]) ** 2
+            if P[i, i] > cap:
+                scale = math.sqrt(cap / P[i, i])
+                P[i, :] *= scale
+                P[:, i] *= scale
+        return self.estimate
