@@ -40,41 +40,49 @@ log = logging.getLogger(__name__)
 
 
 class _FrozenRun:
-    """Consecutive samples of one sensor (3 axes) that stay within ``span`` of the first."""
+    """Consecutive samples of one sensor (3 axes) that stay within ``span`` of the first.
+
+    Python floats, not numpy: it runs for every IMU sample, and three-element numpy arithmetic
+    costs more in call overhead than the comparison itself.
+    """
 
     def __init__(self, span: float) -> None:
         self.span = float(span)
-        self.ref: np.ndarray | None = None
+        self.ref: tuple[float, float, float] | None = None
         self.count = 0
 
-    def add(self, values: np.ndarray) -> bool:
+    def add(self, values: tuple[float, float, float]) -> bool:
         """Add a finite sample; True if it started a new run (the reading changed)."""
-        if self.ref is not None and float(abs(values - self.ref).max()) <= self.span:
+        ref = self.ref
+        if ref is not None and (
+            max(abs(values[0] - ref[0]), abs(values[1] - ref[1]), abs(values[2] - ref[2]))
+            <= self.span
+        ):
             self.count += 1
             return False
-        self.ref = values.copy()
+        self.ref = values
         self.count = 1
         return True
 
 
 class _Range:
-    """Running min and max of a vector since the last reset."""
+    """Running min and max of a vector since the last reset (Python floats)."""
 
     def __init__(self, n: int) -> None:
-        self.lo = np.full(n, np.inf)
-        self.hi = np.full(n, -np.inf)
+        self.n = n
+        self.reset()
 
     def reset(self) -> None:
-        self.lo[:] = np.inf
-        self.hi[:] = -np.inf
+        self.lo = [math.inf] * self.n
+        self.hi = [-math.inf] * self.n
 
-    def add(self, values: np.ndarray) -> None:
-        if np.isfinite(values).all():
-            np.minimum(self.lo, values, out=self.lo)
-            np.maximum(self.hi, values, out=self.hi)
+    def add(self, values: list[float]) -> None:
+        if all(map(math.isfinite, values)):
+            self.lo = [v if v < lo else lo for v, lo in zip(values, self.lo, strict=True)]
+            self.hi = [v if v > hi else hi for v, hi in zip(values, self.hi, strict=True)]
 
-    def span(self) -> np.ndarray:
-        return np.where(self.hi >= self.lo, self.hi - self.lo, 0.0)
+    def span(self) -> list[float]:
+        return [hi - lo if hi >= lo else 0.0 for lo, hi in zip(self.lo, self.hi, strict=True)]
 
 
 class StuckImuDetector:
@@ -107,11 +115,11 @@ class StuckImuDetector:
         """One IMU sample (before or after the gyro offset: only changes matter)."""
         if not self.config.enabled:
             return
-        for name, values in (("accelerometer", sample.acc_mps2), ("gyro", sample.gyro_radps)):
-            values = np.asarray(values, dtype=float)
-            if not np.isfinite(values).all():
+        for name, raw in (("accelerometer", sample.acc_mps2), ("gyro", sample.gyro_radps)):
+            x, y, z = (float(v) for v in raw)
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
                 continue  # non-finite samples are the estimator-health rule's business
-            if self._runs[name].add(values):
+            if self._runs[name].add((x, y, z)):
                 self._motion[name].reset()
 
     def tick(self, velocity_world: Any, cmd_world: Any) -> list[str]:
@@ -127,7 +135,7 @@ class StuckImuDetector:
         if not self.config.enabled:
             return []
         cfg = self.config
-        motion = np.concatenate([np.asarray(velocity_world, float), np.asarray(cmd_world, float)])
+        motion = [float(v) for v in velocity_world] + [float(v) for v in cmd_world]
         signs = []
         for name in self.SENSORS:
             self._motion[name].add(motion)
@@ -142,7 +150,9 @@ class StuckImuDetector:
                     "IMU %s frozen at %s for %d samples while the base velocity changed by "
                     "%.3g m/s, the yaw rate by %.3g rad/s",
                     name,
-                    np.array2string(run.ref if run.ref is not None else np.zeros(3), precision=4),
+                    np.array2string(
+                        np.array(run.ref if run.ref is not None else (0.0, 0.0, 0.0)), precision=4
+                    ),
                     run.count,
                     dv,
                     dw,

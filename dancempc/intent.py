@@ -49,6 +49,9 @@ class AxisState(IntEnum):
     ACTIVE = 2
 
 
+_IDLE, _DWELL, _ACTIVE = int(AxisState.IDLE), int(AxisState.DWELL), int(AxisState.ACTIVE)
+
+
 class IntentGate:
     """State judgement: a force is accepted only after it has lasted a dwell time.
 
@@ -61,24 +64,36 @@ class IntentGate:
 
     def __init__(self, config: GateConfig) -> None:
         self.config = config
-        self._on = np.array([config.on_force_n, config.on_force_n, config.on_torque_nm])
-        self._off = np.array([config.off_force_n, config.off_force_n, config.off_torque_nm])
+        # Python scalars: the per-axis state machine runs every tick (numpy's per-element
+        # indexing and IntEnum comparisons cost more than the logic)
+        self._on = [float(config.on_force_n), float(config.on_force_n), float(config.on_torque_nm)]
+        self._off = [
+            float(config.off_force_n),
+            float(config.off_force_n),
+            float(config.off_torque_nm),
+        ]
+        self._dwell_static = [float(config.dwell_static_s)] * 3
+        self._dwell_moving = [
+            float(config.dwell_moving_s),
+            float(config.dwell_moving_s),
+            float(config.dwell_twist_s),
+        ]
         self.reset()
 
     def reset(self) -> None:
         """All axes idle."""
-        self._state = np.full(3, AxisState.IDLE, dtype=int)
-        self._dwell_s = np.zeros(3)
+        self._state = [_IDLE, _IDLE, _IDLE]
+        self._dwell_s = [0.0, 0.0, 0.0]
 
     @property
     def states(self) -> np.ndarray:
         """Per-axis :class:`AxisState` values."""
-        return self._state.copy()
+        return np.array(self._state, dtype=int)
 
     @property
     def active(self) -> np.ndarray:
         """Per-axis boolean: force accepted."""
-        return self._state == AxisState.ACTIVE
+        return np.array([s == _ACTIVE for s in self._state])
 
     def update(
         self, force_body: np.ndarray, desired_speed_mps: float, dt_s: float
@@ -95,28 +110,25 @@ class IntentGate:
             Control period [s].
         """
         cfg = self.config
-        magnitude = np.abs(np.asarray(force_body, dtype=float))
-        static = desired_speed_mps < cfg.static_speed_mps and not np.any(self.active)
-        dwell = (
-            np.full(3, cfg.dwell_static_s)
-            if static
-            else np.array([cfg.dwell_moving_s, cfg.dwell_moving_s, cfg.dwell_twist_s])
-        )
+        magnitude = [abs(float(f)) for f in force_body]
+        states, dwell_s = self._state, self._dwell_s
+        static = desired_speed_mps < cfg.static_speed_mps and _ACTIVE not in states
+        dwell = self._dwell_static if static else self._dwell_moving
         for axis in range(3):
-            state = self._state[axis]
-            if state == AxisState.ACTIVE:
+            state = states[axis]
+            if state == _ACTIVE:
                 if magnitude[axis] < self._off[axis]:
-                    self._state[axis] = AxisState.IDLE
+                    states[axis] = _IDLE
             elif magnitude[axis] >= self._on[axis]:
-                if state == AxisState.IDLE:
-                    self._state[axis] = AxisState.DWELL
-                    self._dwell_s[axis] = 0.0
-                self._dwell_s[axis] += dt_s
-                if self._dwell_s[axis] >= dwell[axis] - 1e-12:
-                    self._state[axis] = AxisState.ACTIVE
+                if state == _IDLE:
+                    states[axis] = _DWELL
+                    dwell_s[axis] = 0.0
+                dwell_s[axis] += dt_s
+                if dwell_s[axis] >= dwell[axis] - 1e-12:
+                    states[axis] = _ACTIVE
             else:
-                self._state[axis] = AxisState.IDLE
-                self._dwell_s[axis] = 0.0
+                states[axis] = _IDLE
+                dwell_s[axis] = 0.0
         active = self.active
         return np.where(active, force_body, 0.0), active
 
