@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from dancempc.tune import load_spec, raise_interrupted, run_tune
+from dancempc.tune import TuneResult, TuneSpec, load_spec, raise_interrupted, run_tune_modes
 
 __all__ = ["EXIT_WORKER_FAILED", "add_parser", "cmd_tune"]
 
@@ -77,8 +77,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
     """``dancempc tune TUNE.yaml [--out DIR] [--workers N] [--storage URL] [--trials N]``."""
     from tqdm import tqdm
 
-    from dancempc.cli import format_table
-
     bar: dict[str, Any] = {}
 
     def progress(done: int, total: int) -> None:
@@ -90,7 +88,9 @@ def cmd_tune(args: argparse.Namespace) -> int:
     out = _claim_out(args.spec, args.out)
     try:
         with _sigterm_interrupts():
-            result = run_tune(args.spec, out, args.workers, args.storage, args.trials, progress)
+            results = run_tune_modes(
+                args.spec, out, args.workers, args.storage, args.trials, progress
+            )
     except KeyboardInterrupt as error:
         if "bar" in bar:
             bar["bar"].close()
@@ -103,6 +103,21 @@ def cmd_tune(args: argparse.Namespace) -> int:
     finally:
         if "bar" in bar:
             bar["bar"].close()
+    spec = load_spec(args.spec)
+    code = 0
+    for mode, result in results.items():
+        if mode is not None:
+            print(f"\n=== mode {mode} (study {spec.name}.{mode}) ===")
+        code = max(code, _report(spec, result))
+    if spec.modes is not None:
+        print(f"\nevery mode side by side: {out / 'modes.md'}")
+    return code
+
+
+def _report(spec: TuneSpec, result: TuneResult) -> int:
+    """Print one study's outcome; return its exit code."""
+    from dancempc.cli import format_table
+
     counts = result.counts
     code = 0
     for failure in result.failures:
@@ -115,7 +130,6 @@ def cmd_tune(args: argparse.Namespace) -> int:
     if result.best_number is None:
         print("no complete trial")
         return code
-    spec = load_spec(args.spec)
     names = spec.objective.names
     values = ", ".join(
         f"{n} = {v:.6g}" for n, v in zip(names, result.best_values or [], strict=True)

@@ -8,7 +8,8 @@ One job per module:
   once;
 - :mod:`~dancempc.tune.workers` — the worker processes and the trial bookkeeping;
 - :mod:`~dancempc.tune.report` — trials.csv, best.yaml, summary.json, comparison.md, figures;
-- :mod:`~dancempc.tune.run` — :func:`run_tune`, the whole job.
+- :mod:`~dancempc.tune.run` — :func:`run_tune`, the whole job; :func:`run_tune_modes`, one study
+  per corrector mode.
 
 Constraints: with the TPE sampler they go to Optuna's constrained TPE; the random and grid
 samplers do not look at objective values, so there the constraints only decide which trials may be
@@ -18,7 +19,7 @@ chosen as best. In every case the best trial is the best *feasible* one (every c
 
 from dancempc.tune.problem import Evaluation, TuneProblem, evaluate, prepare, score
 from dancempc.tune.report import TuneResult, finalize, markdown_table, table_keys
-from dancempc.tune.run import run_tune
+from dancempc.tune.run import run_tune, run_tune_modes
 from dancempc.tune.spec import (
     METRIC_NAMES,
     Constraint,
@@ -29,6 +30,7 @@ from dancempc.tune.spec import (
     TuneSpec,
     TuneSpecError,
     load_spec,
+    mode_specs,
 )
 from dancempc.tune.storage import (
     COUNTED_STATES,
@@ -62,12 +64,14 @@ __all__ = [
     "evaluate",
     "finalize",
     "load_spec",
+    "mode_specs",
     "markdown_table",
     "open_storage",
     "parse_storage",
     "prepare",
     "raise_interrupted",
     "run_tune",
+    "run_tune_modes",
     "score",
     "table_keys",
 ]

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from dancempc.tune.problem import prepare
 from dancempc.tune.report import TuneResult, finalize
-from dancempc.tune.spec import TuneSpecError, load_spec
+from dancempc.tune.spec import TuneSpec, TuneSpecError, load_spec, mode_specs
 from dancempc.tune.storage import (
     close_storage,
     default_storage,
@@ -26,7 +29,7 @@ from dancempc.tune.workers import (
     worker_seeds,
 )
 
-__all__ = ["run_tune"]
+__all__ = ["run_tune", "run_tune_modes"]
 
 log = logging.getLogger(__name__)
 
@@ -70,10 +73,103 @@ def run_tune(
     KeyboardInterrupt
         On Ctrl-C or SIGTERM; the study is kept and the same call resumes it.
     """
+    spec = load_spec(spec_path)
+    if spec.modes is not None:
+        raise TuneSpecError(
+            [("modes", spec.modes, "absent for run_tune (run_tune_modes runs one study per mode)")],
+            str(spec_path),
+        )
+    out_dir = Path(out) if out is not None else Path("runs") / f"tune-{spec.name}"
+    return _run_study(spec, str(spec_path), out_dir, workers, storage, trials, progress)
+
+
+def run_tune_modes(
+    spec_path: str | Path,
+    out: str | Path | None = None,
+    workers: int = 1,
+    storage: str | None = None,
+    trials: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str | None, TuneResult]:
+    """Run (or resume) every study of a spec: one, or one per entry of its ``modes``.
+
+    Without ``modes`` this is :func:`run_tune` (key ``None``). With them, mode ``m`` runs the
+    study ``<name>.m`` (:func:`~dancempc.tune.spec.mode_specs`) into ``<out>/m/`` (its journal
+    there too, unless ``storage`` names one storage for all), one mode after the other, and
+    ``<out>/modes.json`` and ``<out>/modes.md`` put the modes' default and tuned objective side
+    by side. Parameters, errors and interruption as :func:`run_tune`; every mode's spec is
+    checked before the first trial of any.
+    """
+    spec = load_spec(spec_path)
+    out_dir = Path(out) if out is not None else Path("runs") / f"tune-{spec.name}"
+    studies = mode_specs(spec)
+    if spec.modes is None:
+        return {None: _run_study(spec, str(spec_path), out_dir, workers, storage, trials, progress)}
+    for mode, mode_spec in studies:  # every mode's keys against every experiment, up front
+        prepare(mode_spec, f"{spec_path} (mode {mode})")
+    results: dict[str | None, TuneResult] = {}
+    for i, (mode, mode_spec) in enumerate(studies):
+        log.info("tune %s: mode %s", spec.name, mode)
+
+        def overall(done: int, total: int, i: int = i) -> None:  # one bar over every mode
+            if progress is not None:
+                progress(i * total + done, len(studies) * total)
+
+        results[mode] = _run_study(
+            mode_spec, f"{spec_path} (mode {mode})", out_dir / str(mode), workers, storage, trials,
+            overall,
+        )  # fmt: skip
+    _write_modes(spec, results, out_dir)
+    return results
+
+
+def _write_modes(spec: TuneSpec, results: dict[str | None, TuneResult], out_dir: Path) -> None:
+    """``modes.json`` and ``modes.md``: each mode's default and tuned objective and parameters."""
+    names = spec.objective.names
+    rows: dict[str, Any] = {}
+    lines = [
+        f"# {spec.name}: every mode tuned on the same scenarios",
+        "",
+        "| mode | trials | " + " | ".join(f"{n} default | {n} tuned" for n in names) + " |",
+        "|---|---:|" + "---:|---:|" * len(names),
+    ]
+    for mode, result in results.items():
+        base = result.base_values or [math.nan] * len(names)
+        best = result.best_values or [math.nan] * len(names)
+        rows[str(mode)] = {
+            "study": f"{spec.name}.{mode}",
+            "complete": result.counts.get("COMPLETE", 0),
+            "base_values": result.base_values,
+            "best_values": result.best_values,
+            "best_params": result.best_params,
+            "feasible": result.feasible,
+            "best_yaml": {k: str(v) for k, v in result.best_yaml.items()},
+        }
+        cells = " | ".join(f"{b:.4g} | {t:.4g}" for b, t in zip(base, best, strict=True))
+        lines.append(f"| {mode} | {result.counts.get('COMPLETE', 0)} | {cells} |")
+    for path, text in (
+        (out_dir / "modes.json", json.dumps({"modes": rows}, indent=1, default=str) + "\n"),
+        (out_dir / "modes.md", "\n".join(lines) + "\n"),
+    ):
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(text)
+        os.replace(tmp, path)
+
+
+def _run_study(
+    spec: TuneSpec,
+    source: str,
+    out_dir: Path,
+    workers: int,
+    storage: str | None,
+    trials: int | None,
+    progress: Callable[[int, int], None] | None,
+) -> TuneResult:
+    """One study: prepare, open the storage, run the workers, finalize."""
     import optuna
 
-    spec = load_spec(spec_path)
-    problem = prepare(spec, str(spec_path))
+    spec_path = source
+    problem = prepare(spec, source)
     if workers < 1:
         raise TuneSpecError([("--workers", workers, "an integer >= 1")], str(spec_path))
     target = trials if trials is not None else spec.n_trials
@@ -84,7 +180,6 @@ def run_tune(
         if target > size:
             log.warning("the grid has %d points: the study stops at %d trials", size, size)
             target = size
-    out_dir = Path(out) if out is not None else Path("runs") / f"tune-{spec.name}"
     location = parse_storage(storage or default_storage(out_dir))
     out_dir.mkdir(parents=True, exist_ok=True)
 

@@ -18,6 +18,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationEr
 from dancempc import config as cfg
 from dancempc import metrics
 from dancempc.errors import ConfigError, ProblemsError
+from dancempc.modes import CorrectorMode, reads
 
 if TYPE_CHECKING:
     import optuna
@@ -32,6 +33,7 @@ __all__ = [
     "TuneSpec",
     "TuneSpecError",
     "load_spec",
+    "mode_specs",
 ]
 
 METRIC_NAMES = metrics.METRIC_NAMES
@@ -268,7 +270,34 @@ class TuneSpec(_Model):
         True, description="enqueue the base experiment's own values as the first trial"
     )
     figures: bool = True
+    modes: list[CorrectorMode] | None = Field(
+        None,
+        min_length=1,
+        description="tune once per corrector mode (a study '<name>.<mode>' each, in <out>/<mode>/),"
+        " each with the search keys that mode reads: a fair comparison tunes the shared intent"
+        " parameters for every mode it compares",
+    )
     base_dir: str | None = Field(None, description="set on load: the spec file's folder")
+
+    @model_validator(mode="after")
+    def _modes(self) -> TuneSpec:
+        if self.modes is None:
+            return self
+        if len(set(self.modes)) != len(self.modes):
+            raise ValueError(f"'modes' lists a mode twice: {self.modes}")
+        if "corrector.mode" in self.set or "corrector.mode" in self.search:
+            raise ValueError("'modes' sets corrector.mode itself: remove it from 'set'/'search'")
+        for ref in self.experiments:
+            if "corrector.mode" in ref.set:
+                raise ValueError(
+                    "'modes' sets corrector.mode itself: remove it from the experiments' 'set'"
+                )
+        for mode in self.modes:
+            if not any(reads(mode, key) for key in self.search):
+                raise ValueError(
+                    f"mode {mode!r} reads none of the search keys {sorted(self.search)}"
+                )
+        return self
 
     @model_validator(mode="after")
     def _grid(self) -> TuneSpec:
@@ -280,6 +309,32 @@ class TuneSpec(_Model):
                     "(continuous or log-scale dimensions)"
                 )
         return self
+
+
+def mode_specs(spec: TuneSpec) -> list[tuple[str | None, TuneSpec]]:
+    """The studies a spec asks for: ``[(None, spec)]``, or one spec per entry of ``modes``.
+
+    A mode's spec is named ``<name>.<mode>``, sets ``corrector.mode`` and searches only the keys
+    that mode reads (:func:`dancempc.modes.reads`: the shared intent, estimator and safety keys,
+    and its own corrector's), so each mode is tuned on the same scenarios, objective, constraints,
+    trial count and seed.
+    """
+    if spec.modes is None:
+        return [(None, spec)]
+    return [
+        (
+            mode,
+            spec.model_copy(
+                update={
+                    "name": f"{spec.name}.{mode}",
+                    "set": {**spec.set, "corrector.mode": mode},
+                    "search": {k: v for k, v in spec.search.items() if reads(mode, k)},
+                    "modes": None,
+                }
+            ),
+        )
+        for mode in spec.modes
+    ]
 
 
 def load_spec(path: str | Path) -> TuneSpec:
