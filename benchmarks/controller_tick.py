@@ -48,6 +48,79 @@ class _Timed:
         return out
 
 
+# (label, attribute path on the Controller, method): the pieces of a tick, timed in a separate run
+PARTS: tuple[tuple[str, str, str], ...] = (
+    ("estimator.update, samples", "estimator", "update"),
+    ("stuck-IMU detector, samples", "_stuck", "observe"),
+    ("stuck-IMU detector, tick", "_stuck", "tick"),
+    ("force map (12)", "_force_map", "force_body"),
+    ("state judgement", "_gate", "update"),
+    ("admittance (13)", "_admittance", "step"),
+    ("MpcCorrector.step()", "corrector", "step"),
+    ("safety supervisor", "supervisor", "step"),
+)
+
+
+def _wrap(obj: Any, name: str, sink: list[float]) -> None:
+    inner = getattr(obj, name)
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        out = inner(*args, **kwargs)
+        sink.append(time.perf_counter() - t0)
+        return out
+
+    setattr(obj, name, timed)
+
+
+def parts(experiment: str, backend: str, horizon: int) -> dict[str, float]:
+    """Where a tick's time goes: per-tick median of each piece [us] (a run of its own, since
+    the timers add ~0.3 us per call); ``other`` is the rest of the tick (the tick's own
+    arithmetic, the reference look-ups, the record, the wheel ratios, the following design)."""
+    from dancempc.controller import Controller
+
+    config = cfg.load(experiment).with_updates(
+        {
+            "corrector.mode": "mpc",
+            "solver.backend": backend,
+            "solver.time_budget_s": 1.0,
+            "corrector.mpc.horizon": horizon,
+        }
+    )
+    dt = config.dt_s
+    plant = make_plant(config, np.random.default_rng(config.seed))
+    ctl = Controller(config, plant)
+    reference = ctl.reference
+    human = make_human(config.human, reference)
+    plant.reset(reference.start_pose)
+    for _ in range(100_000):
+        if ctl.calibrate(plant.step(_ZERO, _ZERO, dt)):
+            break
+    sinks: dict[str, list[float]] = {label: [] for label, _, _ in PARTS}
+    for label, attr, method in PARTS:
+        _wrap(getattr(ctl, attr), method, sinks[label])
+    per_tick: dict[str, list[float]] = {label: [] for label in sinks}
+    per_tick["other"] = []
+    samples: list[Any] = []
+    for k in range(int(round(reference.duration_s / dt))):
+        t = k * dt
+        state = plant.state
+        marks = {label: len(v) for label, v in sinks.items()}
+        t0 = time.perf_counter()
+        for sample in samples:
+            ctl.observe(sample)
+        command = ctl.tick(t, state)
+        total = time.perf_counter() - t0
+        accounted = 0.0
+        for label, values in sinks.items():
+            spent = sum(values[marks[label] :])
+            per_tick[label].append(spent)
+            accounted += spent
+        per_tick["other"].append(total - accounted)
+        samples = plant.step(command.velocity_world, human.force_body(t, state), dt)
+    return {label: float(np.median(v) * 1e6) for label, v in per_tick.items()}
+
+
 def measure(experiment: str, backend: str, horizon: int) -> dict[str, Any]:
     """One closed-loop run; per-tick controller times [us] and the MPC step's share."""
     from dancempc.controller import Controller  # issue 12: the tick as one object
@@ -120,6 +193,7 @@ def main() -> None:
     runs.sort(key=lambda r: r["median_us"])
     result = dict(runs[len(runs) // 2])
     result["run_medians_us"] = [r["median_us"] for r in runs]
+    result["parts_median_us"] = parts(args.experiment, args.backend, args.horizon)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -133,6 +207,9 @@ def main() -> None:
             f" MPC step {result['mpc_step_median_us']:.1f} us (medians);"
             f" run medians {', '.join(f'{m:.1f}' for m in result['run_medians_us'])} us"
         )
+        print("where a tick's time goes (per-tick medians, a separate run with timers):")
+        for label, us in result["parts_median_us"].items():
+            print(f"  {label:32s} {us:8.1f} us")
     if args.json_out:
         tmp = f"{args.json_out}.tmp"
         with open(tmp, "w") as handle:

@@ -265,6 +265,17 @@ def render(work: Path) -> str:
                 f" `MpcCorrector.step()` {r['mpc_step_median_us']:.1f} µs (medians); medians"
                 f" of the runs {', '.join(f'{m:.1f}' for m in r['run_medians_us'])} µs"
             )
+            if r.get("parts_median_us"):
+                parts += [
+                    "",
+                    f"Where a `{backend}` tick's time goes (per-tick medians of each piece, from a"
+                    " separate run with a timer around each; `other` is the rest of the tick):",
+                    "",
+                    "| piece | µs per tick |",
+                    "|---|---|",
+                ]
+                parts += [f"| {k} | {v:.1f} |" for k, v in r["parts_median_us"].items()]
+                parts.append("")
     served = _read(work, "serve_loop")
     if served:
         parts += [

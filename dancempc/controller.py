@@ -434,6 +434,9 @@ class Controller:
         if not math.isfinite(theta):  # bad odometry: rotate with the last good heading
             theta = self._theta_last
         self._theta_last = theta
+        rot = rotation_world_to_body(theta)  # world -> body at this tick's heading, once
+        to_world = rot.T
+        jacobian = drive.jacobian_world(theta)
         # A frozen IMU while the base moves (issue 15): judged on the samples since the last tick
         # against the velocity they produced and the command that produced it.
         stuck_signs = self._stuck.tick(base.velocity, self._prev_cmd) if self.n_ticks else []
@@ -441,7 +444,7 @@ class Controller:
             # the base acceleration over the last period (measured after it); unknown: held
             accel = np.asarray(base.accel, dtype=float)
             if np.isfinite(accel).all():
-                self._self_motion.step(rotation_world_to_body(theta) @ accel)
+                self._self_motion.step(rot @ accel)
         relative = self._calibration.relative(self._angles)
         if self._self_motion is not None:
             relative = relative - self._self_motion.tilt_rad
@@ -452,12 +455,11 @@ class Controller:
         force_spring = self._spring_gain @ relative
         follow, phase = self._follow, self._phase
         t_ref = phase.phase_s if phase is not None else t
-        desired_speed = float(np.hypot(*self.reference.velocity(t_ref)[:2]))
+        v_ref = self.reference.velocity(t_ref)
+        desired_speed = float(np.hypot(*v_ref[:2]))
         accepted, active = self._gate.update(force_est, desired_speed, dt)
         if self._stiffness is not None:
-            k_hat = self._stiffness.step(
-                rotation_world_to_body(theta).T @ force_spring, base.velocity, dt
-            )
+            k_hat = self._stiffness.step(to_world @ force_spring, base.velocity, dt)
             self._admittance.set_planar_damping(
                 min(
                     max(self._damping0, follow.damping_per_stiffness_s * k_hat),
@@ -468,7 +470,6 @@ class Controller:
             qh_body = self._admittance.step(np.where(active, force_spring, 0.0))
         else:
             qh_body = self._admittance.step(accepted)
-        to_world = rotation_world_to_body(theta).T
         qh_world = to_world @ qh_body
         out = self.corrector.step(
             CorrectorInput(
@@ -486,7 +487,7 @@ class Controller:
             cmd_corrector = self._passivity.step(to_world @ force_spring, out.cmd, dt).cmd_world
         if phase is not None:
             phase.step(
-                t, to_world @ accepted, self.reference.velocity(t_ref), dt, bool(active[:2].any())
+                t, to_world @ accepted, v_ref, dt, bool(active[:2].any())
             )
         estimator = self.estimator
         safety = self.supervisor.step(
@@ -518,18 +519,17 @@ class Controller:
             cmd = wheel_guard(
                 cmd,
                 self._prev_wheel_cmd,
-                drive.jacobian_world(theta),
+                jacobian,
                 drive.wheel_speed_limit_radps,
                 drive.wheel_accel_limit_radps2,
                 dt,
             )
-            wheel_speeds = drive.jacobian_world(theta) @ cmd
+            wheel_speeds = jacobian @ cmd
             self.supervisor.applied(wheel_speeds)
         self._prev_cmd = cmd
         applied = getattr(self.corrector, "applied", None)
         if applied is not None and follow.enabled:
             applied(cmd)
-        jacobian = drive.jacobian_world(theta)
         wheel_cmd = jacobian @ cmd
         wheel_acc = (wheel_cmd - self._prev_wheel_cmd) / dt
         # What the corrector asked the wheels for, before the supervisor bounded it.
