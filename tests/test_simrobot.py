@@ -88,3 +88,22 @@ def test_the_human_pushes_in_music_time(pair):
         clock=clock,
     )
     assert np.all(result.data["human_force_x_n"] > 0.0)
+
+
+def test_a_refused_out_exits_2_before_the_robot_starts(tmp_path, capsys):
+    """`sim-robot --out` that is a file or a non-empty directory: exit 2, named, untouched."""
+    from dancempc.cli import main
+
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    (taken / "mine.txt").write_text("keep")
+    a_file = tmp_path / "file"
+    a_file.write_text("keep")
+    for out in (taken, a_file):
+        code = main(
+            ["sim-robot", "experiments/ccl_push.yaml", "--imu-to", "udp://127.0.0.1:9",
+             "--drive-from", "udp://127.0.0.1:0", "--duration", "1", "--out", str(out)]
+        )  # fmt: skip
+        assert code == 2
+        assert str(out) in capsys.readouterr().err
+    assert (taken / "mine.txt").read_text() == "keep" and a_file.read_text() == "keep"

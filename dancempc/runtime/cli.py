@@ -92,9 +92,8 @@ def cmd_sim_robot(args: argparse.Namespace) -> int:
     from dancempc.runtime.simrobot import run_sim_robot
 
     experiment = _load_config(args.experiment, None, None)
-    out = Path(args.out) if args.out else None
-    if out is not None and out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"output directory {out} exists and is not empty")
+    # checked before the robot starts: a refused --out (a file, a link, not empty) loses nothing
+    out = rundir.check_output_dir(args.out) if args.out else None
     link = open_robot_link(args.imu_to, args.drive_from)
     transport = link.transport
     print(f"drive: listening on {getattr(transport, 'local_uri', args.drive_from)}", flush=True)
