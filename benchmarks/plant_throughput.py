@@ -105,6 +105,12 @@ def main() -> None:
             f"{statistics.median(cpu_rates):,.0f} per CPU second; "
             f"{args.seconds:g} s at 1 kHz in {statistics.median(walls):.3f} s{verdict}"
         )
+    pin, lin = results.get("pinocchio (semi_implicit)"), results.get("linear")
+    if pin and lin:
+        print(
+            f"linear / pinocchio: {lin['steps_per_s'] / pin['steps_per_s']:.2f}x wall, "
+            f"{lin['steps_per_cpu_s'] / pin['steps_per_cpu_s']:.2f}x per CPU second (goal >= 5x)"
+        )
     if args.json_out:
         with open(args.json_out, "w") as handle:
             json.dump(results, handle, indent=2)

@@ -9,6 +9,7 @@ quantisation; then it may drop the sample, replace it by NaN, or jitter its time
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -42,6 +43,17 @@ class ImuModel:
         self._normals: list[list[float]] = []
         self._uniforms: list[list[float]] = []
         self._next = 0
+        self._adc_params = (
+            config.gyro_noise_radps,
+            config.acc_noise_mps2,
+            config.gyro_range_radps,
+            config.acc_range_mps2,
+            config.gyro_lsb_radps,
+            config.acc_lsb_mps2,
+        )
+        self._dropout_probability = config.dropout_probability
+        self._nan_probability = config.nan_probability
+        self._jitter_s = config.timestamp_jitter_s
         self.extra_gyro_bias_radps = np.zeros(3)
         """An additional bias a fault scenario may set (e.g. a bias step) [rad/s]."""
 
@@ -67,10 +79,10 @@ class ImuModel:
     def measure(
         self,
         t_s: float,
-        gyro_true_radps: np.ndarray,
-        acc_true_mps2: np.ndarray,
+        gyro_true_radps: np.ndarray | Sequence[float],
+        acc_true_mps2: np.ndarray | Sequence[float],
         base_yaw_rate_radps: float = 0.0,
-        base_accel_body_mps2: np.ndarray | None = None,
+        base_accel_body_mps2: np.ndarray | Sequence[float] | None = None,
     ) -> ImuSample | None:
         """Return the sample the IMU reports at ``t_s`` [s], or None if it is dropped.
 
@@ -86,7 +98,6 @@ class ImuModel:
         base_yaw_rate_radps, base_accel_body_mps2
             Odometry passed through to the sample (not corrupted).
         """
-        cfg = self.config
         # Every call consumes 9 normals and 3 uniforms, so the stream does not depend on which
         # samples are later dropped (both modes of a comparison see the same noise).
         normal, uniform = self._draw()
@@ -96,43 +107,44 @@ class ImuModel:
             w = self._walk_step
             bias = [bias[0] + w * normal[6], bias[1] + w * normal[7], bias[2] + w * normal[8]]
             self._gyro_bias = bias
-        extra = self.extra_gyro_bias_radps
-        g_sigma, a_sigma = cfg.gyro_noise_radps, cfg.acc_noise_mps2
-        g_range, a_range = cfg.gyro_range_radps, cfg.acc_range_mps2
-        g_lsb, a_lsb = cfg.gyro_lsb_radps, cfg.acc_lsb_mps2
-        gyro_true = (
-            gyro_true_radps.tolist()
-            if isinstance(gyro_true_radps, np.ndarray)
-            else list(gyro_true_radps)
+        g_sigma, a_sigma, g_range, a_range, g_lsb, a_lsb = self._adc_params
+        g0, g1, g2 = (
+            gyro_true_radps.tolist() if isinstance(gyro_true_radps, np.ndarray) else gyro_true_radps
         )
-        acc_true = (
-            acc_true_mps2.tolist() if isinstance(acc_true_mps2, np.ndarray) else list(acc_true_mps2)
+        a0, a1, a2 = (
+            acc_true_mps2.tolist() if isinstance(acc_true_mps2, np.ndarray) else acc_true_mps2
         )
-        ex = extra.tolist()
-        gyro = [
-            _adc(gyro_true[i] + bias[i] + ex[i] + g_sigma * normal[i], g_range, g_lsb)
-            for i in range(3)
-        ]
-        acc = [
-            _adc(acc_true[i] + self._acc_bias[i] + a_sigma * normal[3 + i], a_range, a_lsb)
-            for i in range(3)
-        ]
-        if u_drop < cfg.dropout_probability:
+        e0, e1, e2 = self.extra_gyro_bias_radps.tolist()
+        ab = self._acc_bias
+        if u_drop < self._dropout_probability:
             return None
-        if u_nan < cfg.nan_probability:
-            gyro = [math.nan] * 3
-            acc = [math.nan] * 3
-        stamp = t_s + cfg.timestamp_jitter_s * (2.0 * u_jitter - 1.0)
+        if u_nan < self._nan_probability:
+            values = [math.nan] * 6
+        else:
+            values = [
+                _adc(g0 + bias[0] + e0 + g_sigma * normal[0], g_range, g_lsb),
+                _adc(g1 + bias[1] + e1 + g_sigma * normal[1], g_range, g_lsb),
+                _adc(g2 + bias[2] + e2 + g_sigma * normal[2], g_range, g_lsb),
+                _adc(a0 + ab[0] + a_sigma * normal[3], a_range, a_lsb),
+                _adc(a1 + ab[1] + a_sigma * normal[4], a_range, a_lsb),
+                _adc(a2 + ab[2] + a_sigma * normal[5], a_range, a_lsb),
+            ]
+        if base_accel_body_mps2 is None:
+            values += (0.0, 0.0, 0.0)
+        else:
+            values += (
+                base_accel_body_mps2.tolist()
+                if isinstance(base_accel_body_mps2, np.ndarray)
+                else base_accel_body_mps2
+            )
+        # One array for the three vectors (each a separate, non-overlapping view).
+        block = np.array(values, dtype=float)
         return ImuSample(
-            t_s=float(stamp),
-            gyro_radps=np.array(gyro),
-            acc_mps2=np.array(acc),
+            t_s=float(t_s + self._jitter_s * (2.0 * u_jitter - 1.0)),
+            gyro_radps=block[0:3],
+            acc_mps2=block[3:6],
             base_yaw_rate_radps=float(base_yaw_rate_radps),
-            base_accel_body_mps2=(
-                np.zeros(3)
-                if base_accel_body_mps2 is None
-                else np.array(base_accel_body_mps2, dtype=float)
-            ),
+            base_accel_body_mps2=block[6:9],
         )
 
 
