@@ -208,3 +208,70 @@ def test_record_row_follow_the_columns():
     assert values["y_m"] == 10 * list(fields).index("pose") + 1.0
     assert values["torque_z_nm"] == 10 * list(fields).index("force_est") + 2.0
     assert values["safety_state"] == str(float(list(fields).index("safety_state")))
+
+
+def _doc_example(marker: str) -> dict[str, Any]:
+    """The Python block after ``<!-- example: marker -->`` in docs/hardware.md, executed."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "hardware.md").read_text()
+    block = text.split(f"<!-- example: {marker} -->", 1)[1].split("```python\n", 1)[1]
+    namespace: dict[str, Any] = {}
+    exec(compile(block.split("```", 1)[0], f"docs/hardware.md ({marker})", "exec"), namespace)
+    return namespace
+
+
+class _SimulatedRobot:
+    """A robot for the docs' loop: the experiment's plant and person, as ``simulate.run`` has
+    them, behind ``read_imu()``, ``odometry()`` and ``send(body twist)``."""
+
+    def __init__(self, config: Any) -> None:
+        from dancempc.reference import build_reference
+        from dancempc.robot.plants import make_plant
+
+        self.config = config
+        self.plant = make_plant(config, simulate._streams(config.seed)[0])
+        self.human = make_human(config.human, build_reference(config.reference))
+        self.plant.reset(build_reference(config.reference).start_pose)
+        self.samples: list[ImuSample] = []
+        self.ticks = 0  # music time starts with the first odometry read (the first tick)
+        self.force = np.zeros(3)
+
+    def read_imu(self) -> list[ImuSample]:
+        out, self.samples = self.samples, []
+        return out
+
+    def odometry(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        state = self.plant.state
+        self.force = self.human.force_body(self.ticks * self.config.dt_s, state)
+        self.ticks += 1
+        return state.pose, state.velocity, state.accel
+
+    def send(self, body: np.ndarray) -> None:
+        theta = float(self.plant.state.pose[2])
+        world = rotation_world_to_body(theta).T @ np.asarray(body, dtype=float)
+        self.samples += self.plant.step(world, self.force, self.config.dt_s)
+        self.force = np.zeros(3)
+
+
+@pytest.mark.parametrize("mode", ["paper", "mpc"])
+def test_the_documented_own_loop_drives_a_robot_like_simulate_run(tmp_path, mode):
+    """docs/hardware.md's loop, run against the simulated robot, commands what simulate.run
+    commands (tolerance 1e-9 m/s, rad/s: the robot takes body twists, one rotation each way)."""
+    from dancempc import config as cfg
+
+    config = short(**{"corrector.mode": mode, "solver.time_budget_s": 1000.0})
+    path = tmp_path / "experiment.yaml"
+    path.write_text(cfg.dump(config))
+    robot = _SimulatedRobot(config)
+    n = round(config.duration_s / config.dt_s)
+    commands = _doc_example("own-loop")["drive_robot"](path, robot, config.duration_s)
+    assert len(commands) == n == robot.ticks
+    reference = simulate.run(config)
+    sent = np.array([c.velocity_world for c in commands])
+    logged = np.column_stack(
+        [reference[k] for k in ("vx_cmd_mps", "vy_cmd_mps", "omega_cmd_radps")]
+    )
+    np.testing.assert_allclose(sent, logged, rtol=0, atol=1e-9)
+    assert float(np.abs(logged).max()) > 0.05  # the routine really moved the robot
+    assert [c.mode for c in commands] == [s.split(":")[0] for s in reference["safety_state"]]
