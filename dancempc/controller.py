@@ -486,9 +486,7 @@ class Controller:
         if self._passivity is not None:
             cmd_corrector = self._passivity.step(to_world @ force_spring, out.cmd, dt).cmd_world
         if phase is not None:
-            phase.step(
-                t, to_world @ accepted, v_ref, dt, bool(active[:2].any())
-            )
+            phase.step(t, to_world @ accepted, v_ref, dt, bool(active[:2].any()))
         estimator = self.estimator
         safety = self.supervisor.step(
             SafetyInput(

@@ -13,7 +13,15 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from dancempc.tune import TuneResult, TuneSpec, load_spec, raise_interrupted, run_tune_modes
+from dancempc.tune import (
+    TuneResult,
+    TuneSpec,
+    load_spec,
+    mode_specs,
+    prepare,
+    raise_interrupted,
+    run_tune_modes,
+)
 
 __all__ = ["EXIT_WORKER_FAILED", "add_parser", "cmd_tune"]
 
@@ -51,6 +59,13 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument(
         "--trials", type=_positive_int, default=None, help="total trials (overrides n_trials)"
     )
+    from dancempc.cli import add_set_option
+
+    add_set_option(
+        p,
+        "experiments, added to the spec's set: (e.g. --set solver.time_budget_s=10 keeps a busy "
+        "machine's load out of the trials; repeatable)",
+    )
     p.set_defaults(func=cmd_tune)
 
 
@@ -70,11 +85,12 @@ def _claim_out(spec_path: str, out: str | None) -> Path:
     from dancempc import rundir
 
     path = Path(out) if out is not None else Path("runs") / f"tune-{load_spec(spec_path).name}"
+    # (the name does not depend on --set)
     return rundir.claim_output_dir(path, "tune")
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    """``dancempc tune TUNE.yaml [--out DIR] [--workers N] [--storage URL] [--trials N]``."""
+    """``dancempc tune TUNE.yaml [--out DIR] [--workers N] [--storage URL] [--trials N] [--set K=V]``."""
     from tqdm import tqdm
 
     bar: dict[str, Any] = {}
@@ -85,11 +101,16 @@ def cmd_tune(args: argparse.Namespace) -> int:
         bar["bar"].n = done
         bar["bar"].refresh()
 
+    from dancempc.cli import parse_overrides
+
+    overrides = parse_overrides(args.overrides)
+    for _, study_spec in mode_specs(load_spec(args.spec, overrides)):
+        prepare(study_spec, args.spec)  # a bad spec or --set fails here, before --out is made
     out = _claim_out(args.spec, args.out)
     try:
         with _sigterm_interrupts():
             results = run_tune_modes(
-                args.spec, out, args.workers, args.storage, args.trials, progress
+                args.spec, out, args.workers, args.storage, args.trials, progress, overrides
             )
     except KeyboardInterrupt as error:
         if "bar" in bar:
@@ -103,7 +124,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
     finally:
         if "bar" in bar:
             bar["bar"].close()
-    spec = load_spec(args.spec)
+    spec = load_spec(args.spec, overrides)
     code = 0
     for mode, result in results.items():
         if mode is not None:

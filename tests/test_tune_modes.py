@@ -137,3 +137,22 @@ def test_the_shipped_modes_spec_is_valid_for_every_mode():
         problem = tune.prepare(mode_spec)
         assert problem.names == ["ccl_push", "partner_default"]
         assert all(c.corrector.mode == mode for c in problem.configs({}))
+
+
+def test_tune_set_reaches_every_trial_and_a_bad_one_exits_2(tmp_path, capsys):
+    """`dancempc tune SPEC --set KEY=VALUE`: added to the spec's set: for every experiment."""
+    spec_path = _spec(tmp_path, modes=None, n_trials=1, search={"corrector.paper.k1": SEARCH[
+        "corrector.paper.k1"]})  # fmt: skip
+    out = tmp_path / "tune"
+    args = ["tune", str(spec_path), "--out", str(out), "--set", "duration_s=0.5"]
+    assert main([*args, "--set", "intent.gate.on_force_n=7"]) == 0
+    best = cfg.load(out / "best.yaml")
+    assert best.duration_s == 0.5 and best.intent.gate.on_force_n == 7.0
+    assert best.corrector.mode == "paper"  # the spec's own set: still applies
+    capsys.readouterr()
+    bad = tmp_path / "bad"
+    assert main(["tune", str(spec_path), "--out", str(bad), "--set", "intent.gate.nope=1"]) == 2
+    assert "intent.gate.nope" in capsys.readouterr().err
+    assert not bad.exists()
+    assert main(["tune", str(spec_path), "--out", str(bad), "--set", "no_equals_sign"]) == 2
+    assert "KEY=VALUE" in capsys.readouterr().err

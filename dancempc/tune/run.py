@@ -90,6 +90,7 @@ def run_tune_modes(
     storage: str | None = None,
     trials: int | None = None,
     progress: Callable[[int, int], None] | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> dict[str | None, TuneResult]:
     """Run (or resume) every study of a spec: one, or one per entry of its ``modes``.
 
@@ -98,9 +99,10 @@ def run_tune_modes(
     there too, unless ``storage`` names one storage for all), one mode after the other, and
     ``<out>/modes.json`` and ``<out>/modes.md`` put the modes' default and tuned objective side
     by side. Parameters, errors and interruption as :func:`run_tune`; every mode's spec is
-    checked before the first trial of any.
+    checked before the first trial of any. ``overrides`` are added to the spec's ``set:``
+    (:func:`~dancempc.tune.spec.load_spec`).
     """
-    spec = load_spec(spec_path)
+    spec = load_spec(spec_path, overrides)
     out_dir = Path(out) if out is not None else Path("runs") / f"tune-{spec.name}"
     studies = mode_specs(spec)
     if spec.modes is None:

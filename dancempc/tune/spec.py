@@ -337,8 +337,11 @@ def mode_specs(spec: TuneSpec) -> list[tuple[str | None, TuneSpec]]:
     ]
 
 
-def load_spec(path: str | Path) -> TuneSpec:
+def load_spec(path: str | Path, overrides: dict[str, Any] | None = None) -> TuneSpec:
     """Load and validate a tuning spec; experiment paths resolve against the spec's folder.
+
+    ``overrides`` (``dancempc tune --set KEY=VALUE``) are added to the spec's ``set:`` (and win
+    over it): every experiment of every trial gets them, and the study records them.
 
     Raises
     ------
@@ -353,6 +356,11 @@ def load_spec(path: str | Path) -> TuneSpec:
     if not isinstance(data, dict):
         raise TuneSpecError([("(top level)", type(data).__name__, "a mapping")], str(path))
     data = {**data, "base_dir": str(path.resolve().parent)}
+    if overrides:
+        given = data.get("set") or {}
+        if not isinstance(given, dict):
+            raise TuneSpecError([("set", given, "a mapping of dotted keys")], str(path))
+        data["set"] = {**given, **overrides}
     try:
         return TuneSpec.model_validate(data)
     except ValidationError as error:
