@@ -624,6 +624,12 @@ class MpcConfig(_Model):
     w_jerk: NonNegFloat = 0.01
     w_tilt: NonNegFloat = 0.0
     w_terminal: NonNegFloat = 80.0
+    terminal_cost: Literal["weight", "dare"] = Field(
+        "weight",
+        description="terminal cost: w_terminal on the pose error, or the unconstrained "
+        "tracker's cost-to-go from the discrete Riccati equation (python-control dare) on the "
+        "pose and velocity errors (w_terminal unused)",
+    )
     w_slack: PosFloat = Field(1000.0, description="L1 weight of the soft-constraint slacks")
     w_slack_quadratic: PosFloat = Field(
         1.0, description="small quadratic slack weight: every backend sees a strictly convex QP"

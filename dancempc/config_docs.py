@@ -69,7 +69,8 @@ FIELD_DOCS: dict[str, str] = {
     "MpcConfig.w_accel": "weight of the input |u|^2 (body acceleration) per stage",
     "MpcConfig.w_jerk": "weight of the input change |u_k - u_k-1|^2 per stage",
     "MpcConfig.w_tilt": "weight of the predicted self-motion torso tilt (needs torso_model)",
-    "MpcConfig.w_terminal": "weight of the terminal position and heading error",
+    "MpcConfig.w_terminal": "weight of the terminal position and heading error (terminal_cost "
+    "weight)",
     "MpcConfig.yaw_rate_limit_radps": "yaw-rate limit of the prediction [rad/s]",
     "MpcConfig.use_reduced_speed": "use reduced_speed_mps instead of speed_limit_mps",
     "MpcConfig.torso_model": "predict the torso tilt the MPC's own accelerations cause "

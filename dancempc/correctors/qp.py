@@ -29,14 +29,16 @@ Cost (summed over stages; ``e`` = error)
 ----------------------------------------
 ``w_position |e_p,k|^2 + w_heading e_th,k^2 + w_velocity |v_k - v_tgt,k|^2`` for ``k = 1..N``,
 ``w_accel |u_k|^2 + w_jerk |u_k - u_{k-1}|^2`` for ``k = 0..N-1`` (``u_{-1}`` is the input applied
-at the previous tick), ``w_terminal (|e_p,N|^2 + e_th,N^2)`` and ``w_slack s + w_slack_quadratic
-s^2`` for every slack (an exact L1 penalty: zero violation whenever the hard problem is feasible
-and the multipliers are below ``w_slack``). The velocity target is eq. (8) with the human velocity
-as a symbol: ``v_tgt = (1 - kappa) v_des + kappa v_human``, ``kappa = k1`` on the axes the person
-drives, else 0 (the forms see ``v_tgt`` itself, so their data are affine in the parameters).
-With a torso model (``torso_model`` and a linearisation given), ``w_tilt |tilt_k|^2`` adds the
-torso tilt (roll, pitch, twist) that the planned accelerations excite, predicted by the discrete
-linearised torso dynamics from the corrector's own running estimate of that self-motion tilt.
+at the previous tick), ``w_terminal (|e_p,N|^2 + e_th,N^2)`` (or, with ``terminal_cost: dare``, the
+Riccati cost-to-go of :func:`dare_terminal_cost` on the pose and velocity errors) and ``w_slack s +
+w_slack_quadratic s^2`` for every slack (an exact L1 penalty: zero violation whenever the hard
+problem is feasible and the multipliers are below ``w_slack``). The velocity target is eq. (8) with
+the human velocity as a symbol: ``v_tgt = (1 - kappa) v_des + kappa v_human``, ``kappa = k1`` on
+the axes the person drives, else 0 (the forms see ``v_tgt`` itself, so their data are affine in the
+parameters). With a torso model (``torso_model`` and a linearisation given), ``w_tilt |tilt_k|^2``
+adds the torso tilt (roll, pitch, twist) that the planned accelerations excite, predicted by the
+discrete linearised torso dynamics from the corrector's own running estimate of that self-motion
+tilt.
 
 Constraints (per stage ``k = 0..N-1``)
 --------------------------------------
@@ -65,7 +67,7 @@ import scipy.sparse as sp
 from dancempc.config import MpcConfig
 from dancempc.robot.drive import Drive
 
-__all__ = ["MpcQp", "QpParams", "NX", "NU"]
+__all__ = ["MpcQp", "QpParams", "NX", "NU", "dare_terminal_cost"]
 
 NX = 6
 NU = 3
@@ -117,6 +119,37 @@ class QpParams:
     torso_state: np.ndarray | None = None
 
 
+def dare_terminal_cost(config: MpcConfig, dt_s: float) -> np.ndarray:
+    """Terminal cost matrices from the discrete algebraic Riccati equation, (3, 2, 2).
+
+    Per axis (x, y: ``w_position``; heading: ``w_heading``) the error of the tracked pose and
+    velocity, ``e = (e_pose, e_velocity)``, follows the exact double integrator of the QP,
+    ``e+ = A e + B u`` with ``A = [[1, dt], [0, 1]]``, ``B = [dt^2 / 2, dt]`` (the reference moving
+    at its own velocity). With the stage cost ``e' Q e + w_accel u^2``, ``Q = diag(w_pose,
+    w_velocity)``, the cost-to-go of the unconstrained infinite-horizon tracker is ``e' P e``, ``P``
+    the stabilising solution of the DARE (python-control's ``dare``). The QP's stage ``N - 1``
+    already charges ``e_N' Q e_N``, so the terminal cost is ``P - Q``: with it the horizon only
+    has to see the constraints, not the convergence (Rawlings, Mayne & Diehl, *Model Predictive
+    Control*, 2nd ed., sec. 2.2 and 2.5). Left out: the jerk and tilt terms, the constraints and
+    the human blend (which changes the velocity target, not the error dynamics). ``Q`` gets
+    1e-9 on its diagonal so that the DARE is well posed for any non-negative weights, ``R``
+    at least 1e-9.
+    """
+    import control
+
+    dt = float(dt_s)
+    a = np.array([[1.0, dt], [0.0, 1.0]])
+    b = np.array([[0.5 * dt * dt], [dt]])
+    r = np.array([[max(config.w_accel, 1e-9)]])
+    out = np.empty((3, 2, 2))
+    for axis, w_pose in enumerate((config.w_position, config.w_position, config.w_heading)):
+        q = np.diag([w_pose, config.w_velocity]) + 1e-9 * np.eye(2)
+        p, _, _ = control.dare(a, b, q, r)
+        p = 0.5 * (p + p.T)
+        out[axis] = p - q
+    return out
+
+
 def _rot(theta: ca.SX) -> ca.SX:
     """World-to-body rotation of a (vx, vy, w) twist, symbolic."""
     c, s = ca.cos(theta), ca.sin(theta)
@@ -159,6 +192,11 @@ class MpcQp:
         # discrete torso tilt model x+ = Ad x + Bd a_body (roll, pitch, twist first)
         self.torso = None if torso is None else (np.asarray(torso[0]), np.asarray(torso[1]))
         self.n_torso = 0 if self.torso is None else int(self.torso[0].shape[0])
+        self.terminal = (
+            dare_terminal_cost(config, self.dt_s) if config.terminal_cost == "dare" else None
+        )
+        """(3, 2, 2) terminal cost per axis (x, y, heading) on (pose error, velocity error), or
+        None (``w_terminal`` on the pose error)."""
         self._build_params()
         self._sparse: _QpForm | None = None
         self._dense: _QpForm | None = None
@@ -300,7 +338,13 @@ class MpcQp:
             cost += cfg.w_position * ca.sumsqr(e_p) + cfg.w_heading * e_th**2
             cost += cfg.w_velocity * ca.sumsqr(x1[3:6] - self.p_v_tgt[:, k])
             if k == N - 1:
-                cost += cfg.w_terminal * (ca.sumsqr(e_p) + e_th**2)
+                if self.terminal is None:
+                    cost += cfg.w_terminal * (ca.sumsqr(e_p) + e_th**2)
+                else:  # the unconstrained tracker's cost-to-go from stage N (DARE)
+                    e_v = x1[3:6] - self.p_v_tgt[:, k]
+                    for axis, e_pos in enumerate((e_p[0], e_p[1], e_th)):
+                        e = ca.vertcat(e_pos, e_v[axis])
+                        cost += ca.mtimes([e.T, ca.DM(self.terminal[axis]), e])
             u_last = u
             wheel_last = wheel
         return cost, rows
