@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test fuzz lint bench clean
 
 $(BIN)/python:
 	@$(PYTHON) -m venv $(VENV) 2>/dev/null || python3 -m venv $(VENV)
@@ -23,6 +23,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+fuzz: $(STAMP)  # the property tests with fresh random examples (make test draws fixed ones)
+	HYPOTHESIS_PROFILE=explore $(BIN)/python -m pytest -q -m "not slow" -k "not golden"
 
 lint: $(STAMP)
 	$(BIN)/ruff check dancempc tests benchmarks

@@ -14,11 +14,20 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import settings
 
 from dancempc import config as cfg
 from dancempc.config import ExperimentConfig
 
 REPO = Path(__file__).resolve().parents[1]
+
+# Property tests: `make test` (and CI) draws the same examples every run, so its verdict does not
+# depend on luck; `make fuzz` explores new ones (HYPOTHESIS_PROFILE=explore, more examples). A
+# counterexample found there is printed with its @reproduce_failure blob: add it as an
+# @example to the test.
+settings.register_profile("deterministic", derandomize=True, print_blob=True)
+settings.register_profile("explore", derandomize=False, max_examples=400, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
 EXPERIMENTS = REPO / "experiments"
 SHARED_DATA_ENV = "DANCEMPC_SHARED_DATA"
 """Environment variable naming the shared data folder (the one holding ``imu/broad``)."""

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from dancempc.following import ImpedanceEstimator
@@ -63,11 +63,19 @@ def run(estimator, force, p, v, accel=None):
     d=st.floats(min_value=2.0, max_value=80.0),
     seed=st.integers(min_value=0, max_value=2**16),
 )
+@example(k=30.0, d=2.0, seed=1485).via("the counterexample that set the absolute term")
 def test_converges_to_the_partners_impedance(k, d, seed):
-    """Constant K, D (no forgetting), 8 s, 0.5 N noise: K within 10 %, D within 5 % + 1 N s/m."""
+    """Constant K, D (no forgetting), 8 s, 0.5 N noise: K within 10 % + 25 N/m, D within 5 % +
+    1 N s/m.
+
+    The absolute 25 N/m is the resolution the data allow: the robot's own motion, which is what
+    separates K from D, is 2 cm, and 0.5 N of noise on a 2 cm displacement is 25 N/m. Soft,
+    barely damped partners come closest to it (K = 30, D = 2 N s/m: up to 14 N/m off over 12
+    seeds; K = 200, D = 2: 21 N/m), so a bare 10 % fails there (found by hypothesis).
+    """
     _, force, p, v = synthetic(k, d, seed=seed)
     est = run(ImpedanceEstimator(forgetting_time_s=math.inf), force, p, v)[-1]
-    assert est.stiffness_n_per_m == pytest.approx(k, rel=0.10)
+    assert abs(est.stiffness_n_per_m - k) <= 0.10 * k + 25.0
     assert abs(est.damping_ns_per_m - d) <= 0.05 * d + 1.0
 
 

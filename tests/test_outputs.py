@@ -166,7 +166,7 @@ def test_tune_refuses_a_directory_it_did_not_make(tmp_path, capsys, monkeypatch)
     def refuse(*args, **kwargs):
         raise AssertionError("tuned before the output was checked")
 
-    monkeypatch.setattr(tune_cli, "run_tune", refuse)
+    monkeypatch.setattr(tune_cli, "run_tune_modes", refuse)
     out = tmp_path / "results"
     out.mkdir()
     mine = {name: f"user's {name}\n" for name in ("trials.csv", "summary.json", "best.yaml")}
