@@ -90,7 +90,7 @@ def _claim_out(spec_path: str, out: str | None) -> Path:
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
-    """``dancempc tune TUNE.yaml [--out D] [--workers N] [--storage S] [--trials N] [--set K=V]``."""
+    """``dancempc tune SPEC [--out D] [--workers N] [--storage S] [--trials N] [--set K=V]``."""
     from tqdm import tqdm
 
     bar: dict[str, Any] = {}
