@@ -1,4 +1,4 @@
-"""Wall time of a whole `dancempc compare experiments/ccl_push.yaml` (both modes, all figures).
+"""Wall time of a whole `dancempc compare experiments/ccl_push.yaml` (every mode, all figures).
 
 Runs the real command in a subprocess ``--repeat`` times and prints the median and the spread.
 Target (issue 13): ccl_push <= 1.5 s, long_routine <= 3 s, on this 2-core machine.

@@ -182,7 +182,7 @@ def summary(work: Path) -> str:
     for name, res in (("ccl_push", ccl), ("long_routine", long_)):
         if res:
             lines.append(
-                f"- `dancempc compare experiments/{name}.yaml` (whole process, both modes, all"
+                f"- `dancempc compare experiments/{name}.yaml` (whole process, every mode, all"
                 f" figures): median {res['median_s']:.2f} s"
             )
     pin = plants.get("pinocchio (semi_implicit)")
