@@ -35,7 +35,6 @@ import math
 from typing import Any
 
 import numpy as np
-import scipy.signal
 
 __all__ = ["RestDetector", "TwistChannel"]
 
@@ -219,6 +218,8 @@ class RestDetector:
 
         Returns rest (N,) and the bias estimate after each sample (N, 3) [rad/s].
         """
+        import scipy.signal  # here: importing it costs ~0.5 s, and only batches need it
+
         n = gyr.shape[0]
         if n == 0:
             return np.zeros(0, dtype=bool), np.empty((0, 3))
