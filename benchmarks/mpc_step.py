@@ -8,6 +8,10 @@ first input taken as the exact answer.
 ``median_us``/``p99_us`` time the backend's update + solve (``QpSolution.solve_time_s``),
 ``step_median_us``/``step_p99_us`` the whole ``MpcCorrector.step()`` (wall clock, GC on), and
 ``build_s`` the construction of the corrector (QP forms, solver set-up, warm-up solve).
+``iter_*`` are the backend's iterations per tick (``QpSolution.iterations``: OSQP's ADMM
+iterations, 0 when the certified polish solved the tick from the last active set; DAQP's
+active-set iterations): median, p99, max, the first tick's and the most in the ticks around the
+push's release (2.5 s). They do not depend on the machine's speed or load.
 
     .venv/bin/python benchmarks/mpc_step.py                # table
     .venv/bin/python benchmarks/mpc_step.py --json         # only {"backend": {"N": {...}}}
@@ -129,6 +133,9 @@ def measure(
             du.append(math.inf)
     t = np.asarray(times) * 1e6
     ti = np.asarray(ipopt_times) * 1e6
+    # solver iterations per tick (deterministic): the first tick and the push's release (2.5 s)
+    iters = np.array([sol.iterations for _, sol in recorder.calls], dtype=float)
+    release = int(round(2.5 / dt))
     return {
         "median_us": float(np.median(t)),
         "p99_us": float(np.percentile(t, 99)),
@@ -141,6 +148,12 @@ def measure(
         "fallbacks": float(corrector.n_fallbacks),
         "ticks": float(ticks),
         "heading": corrector.heading,
+        "iter_median": float(np.median(iters)),
+        "iter_p99": float(np.percentile(iters, 99)),
+        "iter_max": float(np.max(iters)),
+        "iter_first": float(iters[0]),
+        "iter_release_max": float(np.max(iters[release - 1 : release + 3])),
+        "ticks_iterating": float(np.count_nonzero(iters)),
     }
 
 
@@ -276,7 +289,11 @@ def run(args: argparse.Namespace, quiet: bool) -> dict[str, dict[str, dict[str, 
                     f"  step {res['step_median_us']:8.1f} / {res['step_p99_us']:8.1f} us"
                     f"  build {res['build_s']:5.2f} s  du_max {res['du_max']:.1e}"
                     f"  ipopt {res['ipopt_median_us']:9.1f} us  ratio {res['ratio']:6.1f}"
-                    f"  fallbacks {int(res['fallbacks'])}  ticks {int(res['ticks'])}",
+                    f"  fallbacks {int(res['fallbacks'])}  ticks {int(res['ticks'])}"
+                    f"  iterations median {res['iter_median']:.0f} p99 {res['iter_p99']:.0f}"
+                    f" max {res['iter_max']:.0f} first {res['iter_first']:.0f}"
+                    f" release {res['iter_release_max']:.0f}"
+                    f" ({int(res['ticks_iterating'])} ticks with any)",
                     flush=True,
                 )
     return results
