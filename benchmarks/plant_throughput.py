@@ -65,6 +65,16 @@ def one_run(kind: str, integrator: str, seconds: float, seed: int) -> tuple[floa
 
 
 def main() -> None:
+    from threadpoolctl import threadpool_limits
+
+    import dancempc.robot.linear
+    import dancempc.robot.pinocchio_plant  # noqa: F401 - every BLAS loaded before the limit
+
+    with threadpool_limits(limits=1):
+        _main()
+
+
+def _main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plant", choices=["pinocchio", "rk4", "linear", "all"],
                         default="pinocchio")  # fmt: skip
