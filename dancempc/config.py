@@ -557,6 +557,18 @@ class FollowingConfig(_Model):
     reserve_j: NonNegFloat = Field(
         0.5, description="energy the robot may give the person over a run, E0 [J]"
     )
+    passivity_ports: Literal["joint", "split"] = Field(
+        "joint",
+        description="joint: one energy for the handle force and torque; split: the planar and "
+        "the twist port each keep half the reserve (an estimated torque cannot pay for the "
+        "planar port)",
+    )
+    observer_force: Literal["deadbanded", "raw"] = Field(
+        "deadbanded",
+        description="force of the passivity observer and the kalman impedance estimate: the "
+        "spring law of the dead-banded relative angles, or of the raw ones (sees the small "
+        "forces the dead-band hides)",
+    )
     admittance_force: Literal["eq12", "spring"] = Field(
         "eq12",
         description="force into the admittance: eq. (12)'s saturating map, or the torso's "
@@ -578,7 +590,19 @@ class FollowingConfig(_Model):
         600.0, description="upper bound of the variable planar damping [N s/m]"
     )
     stiffness_time_constant_s: PosFloat = Field(
-        0.5, description="low-pass time constant of the partner-stiffness estimate [s]"
+        0.5, description="low-pass time constant of the partner-stiffness estimate [s] (ratio)"
+    )
+    impedance_estimator: Literal["ratio", "kalman"] = Field(
+        "ratio",
+        description="the partner-stiffness estimate of the variable admittance: the ratio of "
+        "low-passed force and motion changes, or the Kalman filter of the partner's impedance "
+        "(dancempc.following.ImpedanceEstimator; also feeds corrector.mpc.w_force)",
+    )
+    impedance_delay_s: NonNegFloat = Field(
+        0.12, description="kalman: lag of the spring-law force behind the handle force [s]"
+    )
+    impedance_forgetting_s: PosFloat = Field(
+        5.0, description="kalman: time over which the impedance may change by its own size [s]"
     )
     stop_yield_force_n: PosFloat = Field(
         30.0, description="during a safety stop, a handle force above this moves the robot [N]"
@@ -624,6 +648,19 @@ class MpcConfig(_Model):
     w_jerk: NonNegFloat = 0.01
     w_tilt: NonNegFloat = 0.0
     w_terminal: NonNegFloat = 80.0
+    w_force: NonNegFloat = Field(
+        0.0,
+        description="interaction-force objective: weight of the predicted handle force, "
+        "w |F_k|^2 = w K^2 |p_k - p*_k|^2 with p*_k where the estimated partner impedance "
+        "predicts no force at stage k (intent.following.impedance_estimator kalman; mpc mode "
+        "only) [1/N^2]",
+    )
+    w_force_position_max: NonNegFloat = Field(
+        500.0,
+        description="cap of the force objective's position weight w_force K^2 [1/m^2]; the QP "
+        "carries w_position + this on the position error, the reference gets what the partner "
+        "does not",
+    )
     terminal_cost: Literal["weight", "dare"] = Field(
         "weight",
         description="terminal cost: w_terminal on the pose error, or the unconstrained "

@@ -38,6 +38,7 @@ from dancempc.errors import DanceMpcError
 from dancempc.estimate import make_estimator
 from dancempc.estimation import Calibration, deadband
 from dancempc.following import (
+    ImpedanceEstimator,
     PassivityController,
     PhaseFollower,
     StiffnessEstimator,
@@ -363,12 +364,33 @@ class Controller:
         self._stuck = StuckImuDetector(config.safety.detectors, config.imu.rate_hz)
         self._spring_gain = _spring_gain(a_c, b_force)
         follow = self._follow = config.intent.following
-        self._passivity = PassivityController(follow.reserve_j) if follow.enabled else None
-        self._stiffness = (
-            StiffnessEstimator(follow.stiffness_time_constant_s)
-            if follow.enabled and follow.damping_per_stiffness_s > 0.0
+        self._passivity = (
+            PassivityController(follow.reserve_j, split=follow.passivity_ports == "split")
+            if follow.enabled
             else None
         )
+        kalman = follow.enabled and follow.impedance_estimator == "kalman"
+        self._stiffness = (
+            StiffnessEstimator(follow.stiffness_time_constant_s)
+            if follow.enabled and follow.damping_per_stiffness_s > 0.0 and not kalman
+            else None
+        )
+        self._impedance = (
+            ImpedanceEstimator(
+                forgetting_time_s=follow.impedance_forgetting_s, delay_s=follow.impedance_delay_s
+            )
+            if kalman
+            else None
+        )
+        # the MPC's interaction-force objective reads the partner's hand from the estimate
+        set_partner = getattr(self.corrector, "set_partner", None)
+        self._set_partner = (
+            set_partner
+            if kalman and set_partner is not None and getattr(
+                getattr(self.corrector, "config", None), "w_force", 0.0
+            ) > 0.0
+            else None
+        )  # fmt: skip
         self._damping0 = config.intent.admittance.damping_ns_per_m
         self._phase = (
             PhaseFollower(follow.phase_rate_max, follow.phase_lead_force_n, follow.phase_lead_max_s)
@@ -448,18 +470,39 @@ class Controller:
         relative = self._calibration.relative(self._angles)
         if self._self_motion is not None:
             relative = relative - self._self_motion.tilt_rad
+        relative_raw = relative
         relative = deadband(relative, self._thresholds, self._deadband_mode)
         force_est = self._force_map.force_body(relative)
         # The supervisor needs the physical force, which eq. (12) saturates by design (at
         # force_max_n, far below the ISO limits): the spring law of the linearised torso instead.
         force_spring = self._spring_gain @ relative
+        follow = self._follow
+        # the passivity observer's and the impedance estimate's force (observer_force)
+        force_observed = (
+            self._spring_gain @ relative_raw
+            if follow.enabled and follow.observer_force == "raw"
+            else force_spring
+        )
         follow, phase = self._follow, self._phase
         t_ref = phase.phase_s if phase is not None else t
         v_ref = self.reference.velocity(t_ref)
         desired_speed = float(np.hypot(*v_ref[:2]))
         accepted, active = self._gate.update(force_est, desired_speed, dt)
+        k_hat = None
         if self._stiffness is not None:
             k_hat = self._stiffness.step(to_world @ force_spring, base.velocity, dt)
+        elif self._impedance is not None:
+            impedance = self._impedance.step(
+                to_world @ force_observed, base.pose, base.velocity, dt
+            )
+            k_hat = impedance.stiffness_n_per_m
+            if self._set_partner is not None:
+                hand = self._impedance.partner_hand(base.pose, base.velocity)
+                if hand is not None and bool(active[:2].any()):
+                    self._set_partner(*hand, k_hat)
+                else:
+                    self._set_partner(None)
+        if k_hat is not None and follow.damping_per_stiffness_s > 0.0:
             self._admittance.set_planar_damping(
                 min(
                     max(self._damping0, follow.damping_per_stiffness_s * k_hat),
@@ -484,7 +527,7 @@ class Controller:
         )
         cmd_corrector = out.cmd
         if self._passivity is not None:
-            cmd_corrector = self._passivity.step(to_world @ force_spring, out.cmd, dt).cmd_world
+            cmd_corrector = self._passivity.step(to_world @ force_observed, out.cmd, dt).cmd_world
         if phase is not None:
             phase.step(t, to_world @ accepted, v_ref, dt, bool(active[:2].any()))
         estimator = self.estimator

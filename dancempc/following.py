@@ -75,18 +75,28 @@ class PassivityController:
     is spent, never more. No model of the partner, no tuning beyond ``E0``.
     """
 
-    def __init__(self, reserve_j: float, torque_arm_m: float = 0.25) -> None:
+    def __init__(self, reserve_j: float, torque_arm_m: float = 0.25, split: bool = False) -> None:
         if not reserve_j >= 0.0 or not math.isfinite(reserve_j):
             raise ValueError(f"reserve_j must be a finite energy >= 0 [J], got {reserve_j!r}")
         if not torque_arm_m > 0.0:
             raise ValueError(f"torque_arm_m must be > 0 [m], got {torque_arm_m!r}")
         self.reserve_j = float(reserve_j)
         self.torque_arm_m = float(torque_arm_m)
+        self.split = bool(split)
+        """Two ports, planar (F . v) and twist (tau omega), each with half the reserve: the
+        energy an (estimated) torque brings in never pays for the planar port, and back."""
         self.reset()
 
     def reset(self) -> None:
         """No energy exchanged yet."""
         self._energy_j = 0.0
+        self._planar_j = 0.0
+        self._twist_j = 0.0
+
+    @property
+    def channel_energies_j(self) -> tuple[float, float]:
+        """(planar, twist) observed energies [J] (split only; else both 0)."""
+        return self._planar_j, self._twist_j
 
     @property
     def energy_j(self) -> float:
@@ -112,6 +122,8 @@ class PassivityController:
             # non-finite commands); the observer does not count the tick.
             return PassivityStep(v.copy(), self._energy_j, 0.0)
         arm2 = self.torque_arm_m**2
+        if self.split:
+            return self._step_split(f, v, dt_s, arm2)
         power = f[0] * v[0] + f[1] * v[1] + f[2] * v[2]
         after = self._energy_j + power * dt_s
         beta = 0.0
@@ -125,6 +137,28 @@ class PassivityController:
                 after = after + beta * gain * dt_s
         self._energy_j = after
         return PassivityStep(v, after, beta)
+
+    def _step_split(self, f: np.ndarray, v: np.ndarray, dt_s: float, arm2: float) -> PassivityStep:
+        """Each port keeps its own energy >= -E0 / 2 (planar along the force, twist the torque)."""
+        floor = -0.5 * self.reserve_j
+        v = v.copy()
+        planar = self._planar_j + (f[0] * v[0] + f[1] * v[1]) * dt_s
+        beta_p = 0.0
+        gain = f[0] ** 2 + f[1] ** 2
+        if planar < floor and gain > 0.0:
+            beta_p = (floor - planar) / (gain * dt_s)
+            v[:2] += beta_p * f[:2]
+            planar = floor
+        twist = self._twist_j + f[2] * v[2] * dt_s
+        beta_t = 0.0
+        gain_t = f[2] ** 2 / arm2
+        if twist < floor and gain_t > 0.0:
+            beta_t = (floor - twist) / (gain_t * dt_s)
+            v[2] += beta_t * f[2] / arm2
+            twist = floor
+        self._planar_j, self._twist_j = planar, twist
+        self._energy_j = planar + twist
+        return PassivityStep(v, self._energy_j, max(beta_p, beta_t))
 
 
 class PhaseFollower:
@@ -549,6 +583,42 @@ class ImpedanceEstimator:
             force_n=force,
             force_rate_n_per_s=x[5:7].copy(),
         )
+
+    def partner_hand(
+        self,
+        position_world: np.ndarray,
+        velocity_world: np.ndarray,
+        stiffness_min_n_per_m: float = 30.0,
+        offset_max_m: float = 0.5,
+        speed_max_mps: float = 1.0,
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The partner's hand now, relative to the base [m], and its velocity [m/s], world frame.
+
+        The filter's last sample is ``delay_s`` old: the force now is predicted from it over the
+        base's motion since (:meth:`ImpedanceEstimate.predict_force`), the partner's velocity is
+        ``v_h = g / K`` (their acceleration neglected) and ``F = K (p_h - p) + D (v_h - v)`` gives
+        ``p_h - p = (F + D (v - v_h)) / K``. ``K`` is taken at least ``stiffness_min_n_per_m``;
+        the offset is capped at ``offset_max_m`` and the speed at ``speed_max_mps``. None before
+        the first sample or for a non-finite position or velocity.
+        """
+        p = np.asarray(position_world, dtype=float)[:2]
+        v = np.asarray(velocity_world, dtype=float)[:2]
+        if self._last_p is None or not (np.isfinite(p).all() and np.isfinite(v).all()):
+            return None
+        est = self.estimate
+        k = max(est.stiffness_n_per_m, stiffness_min_n_per_m)
+        force = est.predict_force(
+            (p - self._last_p)[None, :], (v - self._last_v)[None, :], np.array([self.delay_s])
+        )[0]
+        v_h = est.force_rate_n_per_s / k
+        speed = float(np.hypot(*v_h))
+        if speed > speed_max_mps:
+            v_h = v_h * (speed_max_mps / speed)
+        offset = (force + est.damping_ns_per_m * (v - v_h)) / k
+        size = float(np.hypot(*offset))
+        if size > offset_max_m:
+            offset = offset * (offset_max_m / size)
+        return offset, v_h
 
     @property
     def state(self) -> np.ndarray:

@@ -155,3 +155,40 @@ def test_compliant_stop_yields_along_the_force_within_bounds(fx, fy, vx, vy, thr
     else:
         expected = min((mag - threshold) / 200.0, 0.25) * np.array([fx, fy]) / mag
         np.testing.assert_allclose(cmd[:2], expected, atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    reserve=st.floats(min_value=0.0, max_value=5.0),
+    ticks=st.lists(st.tuples(finite, finite, finite, speed, speed, speed), min_size=1, max_size=80),
+)
+def test_split_ports_each_keep_half_the_reserve(reserve, ticks):
+    """Split ports: the planar energy (F . v) and the twist energy (tau omega) each stay >= -E0/2
+    (1e-9 J) for any forces and commands; the planar correction is along the planar force, the
+    twist correction along the torque."""
+    pc = PassivityController(reserve, split=True)
+    planar = twist = 0.0
+    for fx, fy, tz, vx, vy, om in ticks:
+        f, v = np.array([fx, fy, tz]), np.array([vx, vy, om])
+        out = pc.step(f, v, DT)
+        planar += (fx * out.cmd_world[0] + fy * out.cmd_world[1]) * DT
+        twist += tz * out.cmd_world[2] * DT
+        assert pc.channel_energies_j == pytest.approx((planar, twist), abs=1e-9)
+        assert planar >= -reserve / 2 - 1e-9 and twist >= -reserve / 2 - 1e-9
+        added = out.cmd_world - v
+        # planar change parallel to the planar force
+        assert abs(added[0] * fy - added[1] * fx) <= 1e-9 * (1.0 + abs(fx) + abs(fy))
+        if tz == 0.0:
+            assert added[2] == 0.0
+
+
+def test_split_ports_an_estimated_torque_cannot_pay_for_the_planar_port():
+    """A (spurious) torque along the yaw rate brings in energy; joint ports let it pay for moving
+    against the planar force, split ports do not."""
+    f, v = np.array([-10.0, 0.0, 4.0]), np.array([0.3, 0.0, 1.0])
+    joint, split = PassivityController(0.5), PassivityController(0.5, split=True)
+    for _ in range(50):
+        j, s = joint.step(f, v, DT), split.step(f, v, DT)
+    assert j.cmd_world[0] == pytest.approx(0.3)  # 4 W in by the torque, 3 W out: passive
+    assert s.cmd_world[0] == pytest.approx(0.0, abs=1e-12)  # the planar port is spent
+    assert split.channel_energies_j[0] == pytest.approx(-0.25)

@@ -227,3 +227,22 @@ def test_bad_parameters_raise():
         ImpedanceEstimator(forgetting_time_s=float("nan"))
     with pytest.raises(ValueError, match="dt_s"):
         ImpedanceEstimator().step(np.zeros(2), np.zeros(2), np.zeros(2), 0.0)
+
+
+def test_partner_hand_is_found():
+    """Converged on a partner circling ahead of the robot (exact data, 0.12 s sensor delay), the
+    estimated hand is within 1 cm + 10 % of the true offset p_h - p and the partner's velocity
+    within 0.05 m/s + 10 %."""
+    k, d = 400.0, 30.0
+    t, force, p, v = synthetic(k, d, duration_s=6.0, noise_n=0.0)
+    late = np.vstack([np.repeat(force[:1], 6, axis=0), force[:-6]])
+    est = ImpedanceEstimator(forgetting_time_s=math.inf, delay_s=0.12)
+    run(est, late, p, v)
+    offset, v_h = est.partner_hand(p[-1], v[-1])
+    w, tt = 0.5, t[-1]
+    true_p = np.array([math.sin(w * tt), 1.0 - math.cos(w * tt)])
+    true_v = 0.5 * np.array([math.cos(w * tt), math.sin(w * tt)])
+    true_offset = true_p - p[-1]
+    assert np.linalg.norm(offset - true_offset) <= 0.01 + 0.1 * np.linalg.norm(true_offset)
+    assert np.linalg.norm(v_h - true_v) <= 0.05 + 0.1 * 0.5
+    assert ImpedanceEstimator().partner_hand(p[0], v[0]) is None

@@ -287,8 +287,9 @@ class MpcCorrector:
         if offset_model not in ("mpc", "paper"):
             raise ValueError(f"offset_model must be 'mpc' or 'paper', got {offset_model!r}")
         if offset_model == "paper":
-            # Eq. (15): the offset is kept for ever and shifts the whole remaining path.
-            config = config.model_copy(update={"recovery_time_constant_s": 0.0})
+            # Eq. (15): the offset is kept for ever and shifts the whole remaining path; the
+            # interaction-force objective is the MPC's own (paper_feedback has none).
+            config = config.model_copy(update={"recovery_time_constant_s": 0.0, "w_force": 0.0})
         self.offset_model = offset_model
         self.config = config
         self.solver_config = solver
@@ -299,8 +300,20 @@ class MpcCorrector:
         self._torso_d: tuple[np.ndarray, np.ndarray] | None = None
         if config.torso_model and torso is not None:
             self._torso_d = zoh(np.asarray(torso[0], float), np.asarray(torso[1], float), self.dt_s)
+        # The interaction-force objective w_f |p - p*|^2 (w_f = w_force K^2 <= w_max) and the
+        # tracking (W - w_f) |p - r|^2, W = w_position + w_max, are one term
+        # W |p - (r + (w_f / W) (p* - r))|^2 up to a constant: the QP keeps its constant Hessian,
+        # only the blended reference moves.
+        self._w_position_total = config.w_position + (
+            config.w_force_position_max if config.w_force > 0.0 else 0.0
+        )
+        qp_config = (
+            config.model_copy(update={"w_position": self._w_position_total})
+            if config.w_force > 0.0
+            else config
+        )
         self.qp = MpcQp(
-            config,
+            qp_config,
             drive,
             dt_s,
             "plan" if self.heading != "frozen" else "frozen",
@@ -345,6 +358,7 @@ class MpcCorrector:
         self.last_plan: MpcPlan | None = None
         self.last_result: MpcStepResult | None = None
         self.last_params: QpParams | None = None
+        self._partner: tuple[np.ndarray, np.ndarray, float] | None = None
         self._plan_age = 0
         self.consecutive_failures = 0
         self.fallback_counts = {"shifted_plan": 0, "brake": 0}
@@ -554,6 +568,34 @@ class MpcCorrector:
             self.cmd_prev = cmd.copy()
             self.wheel_prev = self._J @ rotation_world_to_body(self._theta_prev) @ cmd
 
+    def set_partner(
+        self,
+        offset_world: np.ndarray | None,
+        velocity_world: np.ndarray | None = None,
+        stiffness_n_per_m: float = 0.0,
+    ) -> None:
+        """The partner's predicted hand for the next tick's interaction-force objective.
+
+        ``offset_world`` (2,) is where the estimated partner impedance puts the force-free
+        position relative to the base now [m], ``velocity_world`` (2,) the partner's velocity
+        [m/s], ``stiffness_n_per_m`` their estimated stiffness ``K``: stage ``k`` of the horizon
+        is pulled toward ``p* = p + offset + velocity * k dt`` with the weight
+        ``w_f = min(w_force K^2, w_force_position_max)`` (the force ``K |p - p*|`` the partner
+        would feel, squared), the reference with ``w_position + w_force_position_max - w_f``.
+        None (or non-finite values) clears it: the stages are then pulled toward the reference.
+        """
+        if offset_world is None:
+            self._partner = None
+            return
+        offset = np.asarray(offset_world, dtype=float)[:2]
+        vel = np.zeros(2) if velocity_world is None else np.asarray(velocity_world, float)[:2]
+        k = float(stiffness_n_per_m)
+        if not (np.isfinite(offset).all() and np.isfinite(vel).all() and math.isfinite(k)):
+            self._partner = None
+            return
+        w_f = min(self.config.w_force * k * k, self.config.w_force_position_max)
+        self._partner = (offset.copy(), vel.copy(), max(w_f, 0.0))
+
     def _params(
         self,
         t: float,
@@ -576,6 +618,11 @@ class MpcCorrector:
         dth = ref_pose[:, 2] + offsets_h[:, 2] - theta0
         dth -= 2.0 * math.pi * round(dth[0] / (2.0 * math.pi))
         pose_ref_h[:, 2] = dth
+        if cfg.w_force > 0.0 and self._partner is not None:
+            offset, vel, w_f = self._partner
+            p_star = (offset + self._stage_times[:, None] * vel) @ r2.T  # heading frame
+            share = w_f / self._w_position_total
+            pose_ref_h[:, :2] += share * (p_star - pose_ref_h[:, :2])
         v0 = self.cmd_prev if cfg.velocity_state == "command" else np.asarray(inp.velocity, float)
         x0 = np.zeros(NX)
         x0[3:6] = rot @ v0

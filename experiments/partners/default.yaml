@@ -17,13 +17,15 @@ human:
     time_shift_s: 0.3
 corrector:
   paper: {k1: 0.6}
-  mpc: {k1: 0.6}
+  mpc: {k1: 0.6, w_force: 0.008}
 intent:
-  admittance: {damping_ns_per_m: 75.0}
+  admittance: {damping_ns_per_m: 60.0}
   following:
     enabled: true
     admittance_force: spring
     damping_per_stiffness_s: 0.5
+    impedance_estimator: kalman
+    passivity_ports: split
     stop_yield_speed_mps: 0.6
     stop_yield_damping_ns_per_m: 100.0
     stop_yield_accel_mps2: 1.0
