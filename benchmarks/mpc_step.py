@@ -136,6 +136,7 @@ def measure(
     # solver iterations per tick (deterministic): the first tick and the push's release (2.5 s)
     iters = np.array([sol.iterations for _, sol in recorder.calls], dtype=float)
     release = int(round(2.5 / dt))
+    at_release = iters[max(release - 1, 0) : release + 3]  # empty if the run is shorter
     return {
         "median_us": float(np.median(t)),
         "p99_us": float(np.percentile(t, 99)),
@@ -152,7 +153,7 @@ def measure(
         "iter_p99": float(np.percentile(iters, 99)),
         "iter_max": float(np.max(iters)),
         "iter_first": float(iters[0]),
-        "iter_release_max": float(np.max(iters[release - 1 : release + 3])),
+        "iter_release_max": float(np.max(at_release)) if at_release.size else float("nan"),
         "ticks_iterating": float(np.count_nonzero(iters)),
     }
 
