@@ -25,7 +25,6 @@ import numpy as np
 
 from dancempc import config as cfg
 from dancempc.human import make_human
-from dancempc.reference import build_reference
 from dancempc.simulate import make_plant
 
 _ZERO = np.zeros(3)
@@ -73,11 +72,12 @@ def _wrap(obj: Any, name: str, sink: list[float]) -> None:
     setattr(obj, name, timed)
 
 
-def parts(experiment: str, backend: str, horizon: int) -> dict[str, float]:
-    """Where a tick's time goes: per-tick median of each piece [us] (a run of its own, since
-    the timers add ~0.3 us per call); ``other`` is the rest of the tick (the tick's own
-    arithmetic, the reference look-ups, the record, the wheel ratios, the following design)."""
-    from dancempc.controller import Controller
+def _calibrated(
+    experiment: str, backend: str, horizon: int, wrap: Any = None
+) -> tuple[Any, Any, Any, Any]:
+    """``(config, plant, controller, human)``, the controller calibrated on the still plant;
+    ``wrap(controller)`` runs before calibration (to put timers on its parts)."""
+    from dancempc.controller import Controller  # issue 12: the tick as one object
 
     config = cfg.load(experiment).with_updates(
         {
@@ -87,15 +87,24 @@ def parts(experiment: str, backend: str, horizon: int) -> dict[str, float]:
             "corrector.mpc.horizon": horizon,
         }
     )
-    dt = config.dt_s
     plant = make_plant(config, np.random.default_rng(config.seed))
     ctl = Controller(config, plant)
-    reference = ctl.reference
-    human = make_human(config.human, reference)
-    plant.reset(reference.start_pose)
+    if wrap is not None:
+        wrap(ctl)
+    human = make_human(config.human, ctl.reference)
+    plant.reset(ctl.reference.start_pose)
     for _ in range(100_000):
-        if ctl.calibrate(plant.step(_ZERO, _ZERO, dt)):
+        if ctl.calibrate(plant.step(_ZERO, _ZERO, config.dt_s)):
             break
+    return config, plant, ctl, human
+
+
+def parts(experiment: str, backend: str, horizon: int) -> dict[str, float]:
+    """Where a tick's time goes: per-tick median of each piece [us] (a run of its own, since
+    the timers add ~0.3 us per call); ``other`` is the rest of the tick (the tick's own
+    arithmetic, the reference look-ups, the record, the wheel ratios, the following design)."""
+    config, plant, ctl, human = _calibrated(experiment, backend, horizon)
+    dt, reference = config.dt_s, ctl.reference
     sinks: dict[str, list[float]] = {label: [] for label, _, _ in PARTS}
     for label, attr, method in PARTS:
         _wrap(getattr(ctl, attr), method, sinks[label])
@@ -123,28 +132,14 @@ def parts(experiment: str, backend: str, horizon: int) -> dict[str, float]:
 
 def measure(experiment: str, backend: str, horizon: int) -> dict[str, Any]:
     """One closed-loop run; per-tick controller times [us] and the MPC step's share."""
-    from dancempc.controller import Controller  # issue 12: the tick as one object
+    timers: list[_Timed] = []
 
-    base = cfg.load(experiment)
-    config = base.with_updates(
-        {
-            "corrector.mode": "mpc",
-            "solver.backend": backend,
-            "solver.time_budget_s": 1.0,
-            "corrector.mpc.horizon": horizon,
-        }
-    )
-    dt = config.dt_s
-    plant = make_plant(config, np.random.default_rng(config.seed))
-    reference = build_reference(config.reference)
-    human = make_human(config.human, reference)
-    ctl = Controller(config, plant)
-    timed = _Timed(ctl.corrector)
-    ctl.corrector = timed  # type: ignore[assignment]
-    plant.reset(reference.start_pose)
-    for _ in range(100_000):
-        if ctl.calibrate(plant.step(_ZERO, _ZERO, dt)):
-            break
+    def wrap(ctl: Any) -> None:
+        timers.append(_Timed(ctl.corrector))
+        ctl.corrector = timers[0]
+
+    config, plant, ctl, human = _calibrated(experiment, backend, horizon, wrap)
+    timed, dt, reference = timers[0], config.dt_s, ctl.reference
     n_ticks = int(round(reference.duration_s / dt))
     tick_s, observe_s, cpu_ns = [], [], []
     samples: list[Any] = []
