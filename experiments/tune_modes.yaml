@@ -21,7 +21,7 @@ objective:
   minimize: {force_rms_n: 0.05, track_rms_m: 10.0, jerk_rms_mps3: 0.1}
 constraints:
   - limit_violation_ticks == 0
-  - safety_interventions == 0
+  - safety_stops == 0
 n_trials: 24
 sampler: {kind: tpe, n_startup_trials: 8, multivariate: true}
 seed: 0
