@@ -94,26 +94,47 @@ def test_small_tune_beats_the_base_and_its_best_yaml_reruns_to_the_same_metrics(
     assert tune.score(problem, {"ccl_push": rerun}).values[0] == pytest.approx(best_value, rel=1e-9)
 
 
+_BLOCK_THIRD_TRIAL = """
+import pathlib, sys, time
+from dancempc.tune import problem
+marker, real, calls = pathlib.Path(sys.argv[1]), problem.evaluate, []
+def evaluate(tune_problem, params):
+    calls.append(params)
+    if len(calls) == 3:  # two trials are finished: say so, then stay mid-trial until killed
+        marker.touch()
+        while True:
+            time.sleep(0.05)
+    return real(tune_problem, params)
+problem.evaluate = evaluate
+from dancempc.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+"""``python -c`` program: `dancempc tune` whose third trial blocks (a deterministic mid-trial)."""
+
+
 @pytest.mark.parametrize("signum", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
 def test_a_killed_tune_resumes_and_keeps_every_finished_trial(tmp_path, signum):
-    """Kill `dancempc tune` mid-trial; the same command completes the study, losing nothing."""
+    """Kill `dancempc tune` mid-trial; the same command completes the study, losing nothing.
+
+    Mid-trial is made deterministic, not timed: the killed process's third trial blocks after it
+    touched a marker file (a trial is ~50 ms on a quiet machine, faster than any polling).
+    """
     spec_path = _spec(tmp_path)
     out = tmp_path / "tune"
     db = str(out / "study.journal")
-    command = [sys.executable, "-m", "dancempc.cli", "tune", str(spec_path), "--out", str(out)]
-    command += ["--trials", "4"]
+    marker = tmp_path / "third-trial-started"
+    command = [sys.executable, "-c", _BLOCK_THIRD_TRIAL, str(marker)]
+    command += ["tune", str(spec_path), "--out", str(out), "--trials", "4"]
     process = subprocess.Popen(
         command, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
-    deadline = time.monotonic() + 90.0
-    states: dict[int, str] = {}
-    while time.monotonic() < deadline and process.poll() is None:
-        time.sleep(0.1)
-        states = _states(db) if Path(db).exists() else {}
-        done = sum(s == "COMPLETE" for s in states.values())
-        if done >= 2 and _running_with_worker(db):  # mid-trial, after it recorded its process
-            break
+    deadline = time.monotonic() + 300.0  # a hang guard only
+    while not marker.exists() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert process.poll() is None, process.stderr.read().decode() if process.stderr else ""
+    assert marker.exists(), "the third trial never started"
+    states = _states(db)
+    assert sum(s == "COMPLETE" for s in states.values()) == 2 and _running_with_worker(db)
     process.send_signal(signum)
     code = process.wait(timeout=60)
     assert code == (-9 if signum == signal.SIGKILL else 143)
