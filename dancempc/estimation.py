@@ -62,6 +62,7 @@ from __future__ import annotations
 import logging
 import math
 from enum import IntFlag
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -79,7 +80,9 @@ __all__ = [
     "accelerometer_angles",
     "base_still",
     "base_still_mask",
+    "check_rates",
     "clean_samples",
+    "run_batch",
     "runs",
     "deadband",
     "steady_state_gain",
@@ -407,30 +410,10 @@ class AttitudeEstimator:
         ``base_accel_body_mps2`` (N, 3) [m/s^2] is subtracted from the specific force when
         ``config.self_motion_compensation`` is set (as :meth:`update` does with the sample's).
         """
-        t, gyro, acc, yaw = _check_batch(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)
-        n = t.shape[0]
-        still = base_still_mask(yaw, base_accel_body_mps2, n)
-        if not self.config.robot_aware_rest:
-            still[:] = True
-        if base_accel_body_mps2 is not None and self.config.self_motion_compensation:
-            acc = acc - np.asarray(base_accel_body_mps2, dtype=float).reshape(acc.shape)
-        out = np.empty((n, 3))
-        flags = np.zeros(n, dtype=np.int64)
-        if n == 0:
-            return out, flags
-        clean = clean_samples(
-            t, gyro, acc, yaw, self._t_last, self.dt_s, self._gyro_limit, self._acc_limit
-        )
-        clean &= still  # samples on a moving base: the one-by-one path (no rest there)
-        self._still_mask = still
-        k = 0
-        for start, stop in runs(clean):
-            self._one_by_one(t, gyro, acc, yaw, k, start, out, flags)
-            self._run(t, gyro, acc, yaw, start, stop, out)
-            k = stop
-        self._one_by_one(t, gyro, acc, yaw, k, n, out, flags)
-        self._flags = EstimateFlag(int(flags[-1]))
-        return out, flags
+        return run_batch(
+            self, self._gyro_limit, self._acc_limit,
+            t_s, gyro_radps, acc_mps2, base_yaw_rate_radps, base_accel_body_mps2,
+        )  # fmt: skip
 
     def _one_by_one(
         self,
@@ -657,18 +640,7 @@ class AttitudeEstimator:
         ):  # finite and in range (the usual case; NaN compares False)
             self._last_rate = rates
         else:
-            for k in range(3):
-                r = rates[k]
-                if not math.isfinite(r):
-                    flags |= EstimateFlag.NAN
-                    rates[k] = self._last_rate[k]
-                elif abs(r) > rej_g:
-                    flags |= EstimateFlag.REJECTED
-                    rates[k] = self._last_rate[k]
-                else:
-                    if abs(r) >= lim_g:
-                        flags |= EstimateFlag.SATURATED
-                    self._last_rate[k] = r
+            flags |= check_rates(rates, self._last_rate, lim_g, rej_g)
             if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)):
                 flags |= EstimateFlag.NAN
             elif abs(ax) > rej_a or abs(ay) > rej_a or abs(az) > rej_a:
@@ -756,6 +728,74 @@ class AttitudeEstimator:
             rel[2] - self._rest.bias_radps[2], dt if integrate else 0.0, rest
         )
         return flags
+
+
+def check_rates(
+    rates: list[float], last_rate: list[float], saturation: float, reject: float
+) -> EstimateFlag:
+    """The gyro check both estimators share, per axis, in place.
+
+    A non-finite rate (NAN) or one beyond ``reject`` (REJECTED) is replaced by ``last_rate``'s;
+    one at or beyond ``saturation`` is kept and flagged SATURATED; every usable rate becomes the
+    axis's ``last_rate``. Returns the flags.
+    """
+    flags = EstimateFlag.NONE
+    for k in range(3):
+        r = rates[k]
+        if not math.isfinite(r):
+            flags |= EstimateFlag.NAN
+            rates[k] = last_rate[k]
+        elif abs(r) > reject:
+            flags |= EstimateFlag.REJECTED
+            rates[k] = last_rate[k]
+        else:
+            if abs(r) >= saturation:
+                flags |= EstimateFlag.SATURATED
+            last_rate[k] = r
+    return flags
+
+
+def run_batch(
+    estimator: Any,
+    gyro_limit: float,
+    acc_limit: float,
+    t_s: np.ndarray,
+    gyro_radps: np.ndarray,
+    acc_mps2: np.ndarray,
+    base_yaw_rate_radps: np.ndarray | None,
+    base_accel_body_mps2: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The batch driver both estimators share: ``(angles (N, 3) [rad], flags (N,))``.
+
+    Runs of clean samples on a still base (:func:`clean_samples`, :func:`base_still_mask`) go
+    to ``estimator._run`` (a vectorised or compiled update), every other sample to
+    ``estimator._one_by_one`` (the per-sample checks), so the result is the per-sample
+    ``update``'s. ``gyro_limit``/``acc_limit`` are the estimator's saturation levels.
+    """
+    t, gyro, acc, yaw = _check_batch(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)
+    n = t.shape[0]
+    still = base_still_mask(yaw, base_accel_body_mps2, n)
+    if not estimator.config.robot_aware_rest:
+        still[:] = True
+    if base_accel_body_mps2 is not None and estimator.config.self_motion_compensation:
+        acc = acc - np.asarray(base_accel_body_mps2, dtype=float).reshape(acc.shape)
+    out = np.empty((n, 3))
+    flags = np.zeros(n, dtype=np.int64)
+    if n == 0:
+        return out, flags
+    clean = clean_samples(
+        t, gyro, acc, yaw, estimator._t_last, estimator.dt_s, gyro_limit, acc_limit
+    )
+    clean &= still  # samples on a moving base: the one-by-one path (no rest there)
+    estimator._still_mask = still
+    k = 0
+    for start, stop in runs(clean):
+        estimator._one_by_one(t, gyro, acc, yaw, k, start, out, flags)
+        estimator._run(t, gyro, acc, yaw, start, stop, out)
+        k = stop
+    estimator._one_by_one(t, gyro, acc, yaw, k, n, out, flags)
+    estimator._flags = EstimateFlag(int(flags[-1]))
+    return out, flags
 
 
 def clean_samples(

@@ -40,14 +40,7 @@ import vqf
 
 from dancempc.config import EstimatorConfig
 from dancempc.errors import DanceMpcError
-from dancempc.estimation import (
-    EstimateFlag,
-    _check_batch,
-    base_still,
-    base_still_mask,
-    clean_samples,
-    runs,
-)
+from dancempc.estimation import EstimateFlag, base_still, check_rates, run_batch
 from dancempc.twist import TwistChannel
 from dancempc.types import ImuSample
 
@@ -171,28 +164,10 @@ class VqfEstimator:
         base_accel_body_mps2: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Like :meth:`estimate`, also returning the per-sample flags (N,) as integers."""
-        t, gyro, acc, yaw = _check_batch(t_s, gyro_radps, acc_mps2, base_yaw_rate_radps)
-        n = t.shape[0]
-        still = base_still_mask(yaw, base_accel_body_mps2, n)
-        if not self.config.robot_aware_rest:
-            still[:] = True
-        if base_accel_body_mps2 is not None and self.config.self_motion_compensation:
-            acc = acc - np.asarray(base_accel_body_mps2, dtype=float).reshape(acc.shape)
-        out = np.empty((n, 3))
-        flags = np.zeros(n, dtype=np.int64)
-        if n == 0:
-            return out, flags
-        clean = clean_samples(t, gyro, acc, yaw, self._t_last, self.dt_s, self._sat_g, self._sat_a)
-        clean &= still  # samples on a moving base: the one-by-one path (no rest there)
-        self._still_mask = still
-        k = 0
-        for start, stop in runs(clean):
-            self._one_by_one(t, gyro, acc, yaw, k, start, out, flags)
-            self._run(t, gyro, acc, yaw, start, stop, out)
-            k = stop
-        self._one_by_one(t, gyro, acc, yaw, k, n, out, flags)
-        self._flags = EstimateFlag(int(flags[-1]))
-        return out, flags
+        return run_batch(
+            self, self._sat_g, self._sat_a,
+            t_s, gyro_radps, acc_mps2, base_yaw_rate_radps, base_accel_body_mps2,
+        )  # fmt: skip
 
     # ---------------------------------------------------------------------------- inside
     def _one_by_one(
@@ -277,18 +252,7 @@ class VqfEstimator:
         self._t_last = t
         sat_g, rej_g = self._sat_g, self._rej_g
         rates = list(g)
-        for k in range(3):
-            r = rates[k]
-            if not math.isfinite(r):
-                flags |= EstimateFlag.NAN
-                rates[k] = self._last_rate[k]
-            elif abs(r) > rej_g:
-                flags |= EstimateFlag.REJECTED
-                rates[k] = self._last_rate[k]
-            else:
-                if abs(r) >= sat_g:
-                    flags |= EstimateFlag.SATURATED
-                self._last_rate[k] = r
+        flags |= check_rates(rates, self._last_rate, sat_g, rej_g)
         use_acc = True
         if not all(math.isfinite(x) for x in a):
             flags |= EstimateFlag.NAN

@@ -29,7 +29,6 @@ import json
 import math
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -154,14 +153,12 @@ def record(out: Path, repo: Path, only: list[str] | None = None) -> dict[str, An
             rid = run_id(repo, path, mode)
             if only and not any(o in rid for o in only):
                 continue
-            start = time.perf_counter()
             arrays, info = run_one(path, mode)
             tmp = out / f".{rid}.tmp.npz"
             np.savez_compressed(tmp, **arrays)
             tmp.replace(out / f"{rid}.npz")
             summary["runs"][rid] = info
-            elapsed = time.perf_counter() - start
-            print(f"{rid}: {info['n_ticks']} ticks, {elapsed:.1f} s", flush=True)
+            print(f"{rid}: {info['n_ticks']} ticks", flush=True)  # progress (no wall clock)
     summary["format_version"] = FORMAT_VERSION
     summary["time_budget_s"] = TIME_BUDGET_S
     summary["recorded_from"] = _git_describe(repo)
