@@ -159,7 +159,11 @@ def test_serve_and_sim_robot_over_udp(experiment, tmp_path):
 
 
 class NullModem:
-    """Two pseudo-terminals joined master to master (what socat or a null-modem cable does)."""
+    """Two pseudo-terminals joined master to master (what socat or a null-modem cable does).
+
+    No byte is lost, however slowly a side reads (a loaded machine): what a master cannot take
+    now (``os.write`` wrote part of it, or none) waits in that direction's queue, in order.
+    """
 
     def __init__(self) -> None:
         self.fds = []
@@ -177,14 +181,21 @@ class NullModem:
     def _relay(self) -> None:
         a, b = self.fds[0][0], self.fds[1][0]
         other = {a: b, b: a}
+        pending = {a: bytearray(), b: bytearray()}  # bytes waiting to be written to each master
         while not self._stop.is_set():
-            ready, _, _ = select.select([a, b], [], [], 0.05)
+            writers = [fd for fd, data in pending.items() if data]
+            ready, writable, _ = select.select([a, b], writers, [], 0.05)
             for fd in ready:
                 try:
-                    data = os.read(fd, 65536)
-                    os.write(other[fd], data)
+                    pending[other[fd]] += os.read(fd, 65536)
                 except (BlockingIOError, OSError):
-                    pass  # nobody reading yet: the bytes are lost, as on a real line
+                    pass  # nothing to read after all
+            for fd in writable:
+                try:
+                    written = os.write(fd, pending[fd])
+                except (BlockingIOError, OSError):
+                    continue  # full: kept for the next round
+                del pending[fd][:written]
 
     def close(self) -> None:
         self._stop.set()
