@@ -67,6 +67,7 @@ from dancempc.correctors.registry import backend_spec
 from dancempc.correctors.status import SolverStatus
 from dancempc.discretize import zoh
 from dancempc.errors import DanceMpcWarning
+from dancempc.reference import Reference
 from dancempc.robot.drive import Drive, rotation_world_to_body
 
 __all__ = [
@@ -342,6 +343,10 @@ class MpcCorrector:
         self._stage_times = self._times[1:]
         tau = config.recovery_time_constant_s
         self._decay = np.exp(-self._stage_times / tau)[:, None] if tau > 0.0 else None
+        self._plain_reference = type(reference) is Reference
+        self._two_pi = 2.0 * math.pi
+        self._theta_lin0 = np.zeros(N)
+        self._theta_lin0.flags.writeable = False
         self.reset(np.zeros(3))
 
     # ------------------------------------------------------------------------------- state
@@ -429,28 +434,37 @@ class MpcCorrector:
             # Eq. (15) has no preview: every later waypoint is shifted by today's offset.
             return np.broadcast_to(rot @ self.offset, v_prev.shape).copy(), 0.0
         dt, tau = self.dt_s, self.config.recovery_time_constant_s
-        active = kappa > 0.0
-        n_active = int(np.count_nonzero(active))
+        active = [k > 0.0 for k in kappa.tolist()]
+        n_active = sum(active)
         offset_h = rot @ self.offset
-        integrated = decayed = None
-        rate: np.ndarray | float = 0.0
+        integrated = None
         if n_active:
             step_h = (q_human - v_prev) @ rot.T
             integrated = offset_h + np.cumsum(dt * kappa * step_h, axis=0)
-            if n_active == active.size:
+            if n_active == len(active):
                 return integrated, 0.0
         if self._decay is not None:
             decayed = offset_h * self._decay
-            rate = -decayed / tau
+            rate: np.ndarray | float = -decayed / tau
         else:
-            decayed = np.broadcast_to(offset_h, v_prev.shape)
+            decayed = np.broadcast_to(offset_h, v_prev.shape).copy()
+            rate = 0.0
         if integrated is None:
             return decayed, rate
-        return np.where(active, integrated, decayed), np.where(active, 0.0, rate)
+        # the active axes integrate (no recovery rate), the released ones decay
+        cols = [j for j, on in enumerate(active) if on]
+        decayed[:, cols] = integrated[:, cols]
+        if isinstance(rate, np.ndarray):
+            rate[:, cols] = 0.0
+        else:
+            rate = np.zeros_like(decayed)
+        return decayed, rate
 
     def _reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(N + 1, 3) reference pose and velocity at the tick and its N stages (one call each)."""
         times = t + self._times
+        if self._plain_reference:  # dancempc's Reference: (n, 3) float arrays already
+            return self.reference.pose(times), self.reference.velocity(times)
         n = times.size
         pose = np.asarray(self.reference.pose(times), dtype=float).reshape(n, 3)
         vel = np.asarray(self.reference.velocity(times), dtype=float).reshape(n, 3)
@@ -616,7 +630,8 @@ class MpcCorrector:
         pose_ref_h = np.empty((N, 3))
         pose_ref_h[:, :2] = (ref_pose[:, :2] - pose[:2]) @ r2.T + offsets_h[:, :2]
         dth = ref_pose[:, 2] + offsets_h[:, 2] - theta0
-        dth -= 2.0 * math.pi * round(dth[0] / (2.0 * math.pi))
+        two_pi = self._two_pi
+        dth -= two_pi * round(float(dth[0]) / two_pi)
         pose_ref_h[:, 2] = dth
         if cfg.w_force > 0.0 and self._partner is not None:
             offset, vel, w_f = self._partner
@@ -626,14 +641,16 @@ class MpcCorrector:
         v0 = self.cmd_prev if cfg.velocity_state == "command" else np.asarray(inp.velocity, float)
         x0 = np.zeros(NX)
         x0[3:6] = rot @ v0
-        theta_lin = np.zeros(N)
-        if self.heading == "plan" and self.last_plan is not None:
+        if self.heading == "frozen":  # not a QP parameter: one shared read-only zero vector
+            theta_lin = self._theta_lin0
+        elif self.heading == "plan" and self.last_plan is not None:
             idx = np.minimum(np.arange(N) + self._plan_age + 1, N)
             theta_lin = self.last_plan.states[idx, 2] - theta0
             theta_lin -= 2.0 * math.pi * np.round(theta_lin / (2.0 * math.pi))
-        elif self.heading in ("plan", "reference"):
+            theta_lin[0] = 0.0
+        else:  # plan (no plan yet) or reference
+            theta_lin = np.zeros(N)
             theta_lin[1:] = dth[:-1]
-        theta_lin[0] = 0.0
         v_human = np.empty((N, 3))
         v_human[:] = rot @ q_human  # held over the horizon
         return QpParams(
