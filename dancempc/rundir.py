@@ -277,8 +277,11 @@ def atomic_directory(final: str | Path) -> Iterator[Path]:
     final = Path(final)
     check_output_dir(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=_tmp_prefix(final), dir=final.parent))
+    # The name first, the folder inside the ``try``: a signal (Ctrl-C, SIGTERM) that arrives
+    # just after the folder is made is then cleaned up too (mkdtemp returning it is not atomic).
+    tmp = temporary_path(final)
     try:
+        tmp.mkdir(mode=0o700)
         respect_umask(tmp)
         yield tmp
         (tmp / ".complete").write_text("ok\n")

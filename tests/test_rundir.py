@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 
 from dancempc.rundir import atomic_directory
@@ -23,3 +25,30 @@ def test_existing_non_empty_directory_is_not_overwritten(tmp_path):
     with pytest.raises(FileExistsError), atomic_directory(final):
         pass
     assert (final / "keep.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("where", ["mkdir", "umask"])
+def test_an_interrupt_just_after_the_folder_is_made_leaves_nothing(tmp_path, monkeypatch, where):
+    """Ctrl-C (or SIGTERM, raised the same way) arriving right after the temporary folder
+    exists, before the block runs: no folder is left behind (deterministic: the interrupt is
+    raised by a patched step, not timed)."""
+    import dancempc.rundir as rundir
+
+    final = tmp_path / "run"
+    real_mkdir = Path.mkdir
+
+    def mkdir_then_interrupt(self, *args, **kwargs):
+        real_mkdir(self, *args, **kwargs)
+        if ".tmp-dancempc-" in self.name:  # the temporary folder, not its parents
+            raise KeyboardInterrupt
+
+    def interrupt(path):
+        raise KeyboardInterrupt
+
+    if where == "mkdir":
+        monkeypatch.setattr(Path, "mkdir", mkdir_then_interrupt)
+    else:
+        monkeypatch.setattr(rundir, "respect_umask", interrupt)
+    with pytest.raises(KeyboardInterrupt), atomic_directory(final):
+        pytest.fail("the block must not run")
+    assert list(tmp_path.iterdir()) == []
