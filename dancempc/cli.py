@@ -328,7 +328,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     Paper vs MPC on the same scenario; with ``--seeds``/``--seed-list`` a campaign over seeds.
     """
-    from dancempc import metrics, plots, rundir, simulate
+    from dancempc import metrics, rundir, simulate
 
     if len(args.modes) < 2 or len(set(args.modes)) != len(args.modes):
         raise _BadArgumentsError(f"--modes needs two or more distinct modes of {list(MODES)}")
@@ -339,6 +339,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     out = rundir.check_output_dir(  # before simulating (issue 15)
         Path(args.out) if args.out else rundir.default_run_dir(base.name, "compare")
     )
+    if args.figures != "none":
+        from dancempc import plots
     results = {}
     values = {}
     with rundir.atomic_directory(out) as tmp:
@@ -350,17 +352,23 @@ def cmd_compare(args: argparse.Namespace) -> int:
             finally:
                 close()
             computed = metrics.compute(results[mode])
-            rundir.write_run(results[mode], computed, tmp / mode, figures=plots.run_figures)
+            run_figures = plots.run_figures if args.figures == "all" else None
+            rundir.write_run(results[mode], computed, tmp / mode, figures=run_figures)
             values[mode] = rundir.summary(results[mode], computed)
         comparison = tmp / "comparison"
         comparison.mkdir()
         rundir.respect_umask(comparison)
         rundir.write_json(comparison / "comparison.json", values)
-        figures = plots.save_figures(plots.comparison_figures(results), comparison)
+        figures = []
+        if args.figures != "none":
+            figures = plots.save_figures(plots.comparison_figures(results), comparison)
         (comparison / "table.txt").write_text(_table_text(values))
     _print_table(values)
     print(f"\nrun directories: {'  '.join(str(out / mode) for mode in args.modes)}")
-    print(f"figures: {', '.join(str(out / 'comparison' / f.name) for f in figures)}")
+    if figures:
+        print(f"figures: {', '.join(str(out / 'comparison' / f.name) for f in figures)}")
+    if args.figures != "all":
+        print(f"(each run's Fig. 2-5: dancempc plot {out}, or compare --figures all)")
     return EXIT_OK
 
 
@@ -421,6 +429,8 @@ SUBCOMMAND_MODULES = (
 
 
 CORE_COMMANDS = ("run", "compare")
+FIGURE_CHOICES = ("comparison", "all", "none")
+"""``compare --figures``: which figures a comparison draws."""
 """Subcommands defined here: with one of them, the other modules are not imported at all."""
 
 
@@ -457,6 +467,14 @@ def build_parser(with_modules: bool = True) -> argparse.ArgumentParser:
         choices=list(MODES),
         default=list(MODES),
         help="modes to compare, baseline first (default: all; differences are last - first)",
+    )
+    p.add_argument(
+        "--figures",
+        choices=FIGURE_CHOICES,
+        default="comparison",
+        help="comparison (default): the overlays of every mode in comparison/, drawn once; all: "
+        "also each run directory's Fig. 2-5 (what `dancempc plot DIR` draws later); none: no "
+        "figures (scripts)",
     )
     p.add_argument(
         "--seeds", type=int, default=None, metavar="N", help="a campaign on seeds 0..N-1"

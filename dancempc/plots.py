@@ -30,6 +30,8 @@ if TYPE_CHECKING:
     from dancempc.simulate import Run
 
 __all__ = [
+    "COMPARISON_FIGURES",
+    "RUN_FIGURES",
     "SAFETY_COLOURS",
     "SIGN_NOTE",
     "comparison_figures",
@@ -61,6 +63,53 @@ SAFETY_COLOURS: dict[str, str] = {
 """Shading of each supervisor mode (``normal`` is not shaded)."""
 _FALLBACK_COLOUR = "#9467bd"
 DPI = 110
+RUN_FIGURES = ("fig2_attitude.png", "fig3_relative.png", "fig4_trajectory.png", "fig5_timeline.png")
+"""File names of :func:`run_figures` (a run directory's figures)."""
+COMPARISON_FIGURES = ("top_view.png", "velocity_wheels.png", "force_pitch_solve.png")
+"""File names of :func:`comparison_figures` (a compare directory's ``comparison/``)."""
+_TITLE_LINE_IN = 0.21
+"""Height of one line of an axes title (12 pt, matplotlib's default "large") [in]."""
+_CHAR_IN = 0.075
+"""Mean width of one character of 10 pt DejaVu Sans, matplotlib's default font [in]."""
+
+
+def _fixed_layout(
+    fig: Figure,
+    title: str,
+    *,
+    left_in: float = 0.75,
+    right_in: float = 0.2,
+    bottom_in: float = 0.55,
+    hspace: float | None = None,
+) -> None:
+    """Fixed margins [in], the top one grown by the title's lines: no layout engine.
+
+    A layout engine (tight or constrained) makes ``savefig`` draw every figure twice, once to
+    measure the text and once to render it, and the measuring is most of a figure's cost;
+    these figures have known contents, so their margins are set once here instead.
+    """
+    width, height = fig.get_size_inches()
+    top_in = 0.2 + _TITLE_LINE_IN * (title.count("\n") + 1)
+    fig.subplots_adjust(
+        left=left_in / width,
+        right=1.0 - right_in / width,
+        bottom=bottom_in / height,
+        top=1.0 - top_in / height,
+        hspace=hspace,
+    )
+
+
+def _set_title(ax: Axes, text: str) -> None:
+    """The axes' title just above it (``y=1``: not moved to clear top ticks, which are none).
+
+    Matplotlib otherwise measures every axis's tick labels at each draw to place the title.
+    """
+    ax.set_title(text, y=1.0)
+
+
+def _strip_left_in(names: list[str]) -> float:
+    """Left margin [in] that fits the safety strip's mode names and the other axes' labels."""
+    return max(0.8, 0.45 + _CHAR_IN * max(len(n) for n in names))
 
 
 def tracking_error_m(data: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -75,14 +124,20 @@ def _outcome(run: Run) -> Outcome:
     return judge(run.data, run.config.dt_s)
 
 
-def _title(text: str, run: Run, outcome: Outcome | None = None) -> str:
+def _title(text: str, run: Run, width_in: float, outcome: Outcome | None = None) -> str:
     outcome = outcome or _outcome(run)
     title = f"{text} — {run.config.name} ({run.mode})"
-    return title if outcome.ok else f"{title}\n{_wrap(outcome.summary)}"
+    return title if outcome.ok else f"{title}\n{_wrap(outcome.summary, width_in)}"
 
 
-def _wrap(text: str) -> str:
-    return textwrap.fill(text, 80)
+def _wrap(text: str, width_in: float) -> str:
+    """``text`` broken into lines of a 12 pt title that fit in ``width_in`` [in]."""
+    return textwrap.fill(text, max(30, int(width_in / (1.2 * _CHAR_IN))))
+
+
+def _title_width_in(fig_width_in: float, left_in: float = 0.75, right_in: float = 0.2) -> float:
+    """Room for an axes title [in]: it is centred on the axes, so the wider margin bounds it."""
+    return fig_width_in - 2.0 * max(left_in, right_in) + 2.0 * min(left_in, right_in) - 0.1
 
 
 def _shade(ax: Axes, outcome: Outcome, ymin: float = 0.0, ymax: float = 1.0) -> None:
@@ -106,12 +161,15 @@ def _shading_legend() -> list[Patch]:
 
 def _fig_angles(run: Run, suffix: str, ylabel: str, title: str) -> Figure:
     d = run.data
-    fig = Figure(figsize=(7, 3.5), layout="tight")
+    fig = Figure(figsize=(7, 3.5))
     ax = fig.subplots()
     for name in ("roll", "pitch", "twist"):
         ax.plot(d["t_s"], np.rad2deg(d[f"{name}{suffix}"]), label=name)
     _shade(ax, _outcome(run))
-    ax.set(xlabel="time [s]", ylabel=ylabel, title=_title(title, run))
+    text = _title(title, run, _title_width_in(7))
+    ax.set(xlabel="time [s]", ylabel=ylabel)
+    _set_title(ax, text)
+    _fixed_layout(fig, text)
     ax.text(0.01, 0.02, SIGN_NOTE, transform=ax.transAxes, fontsize=7, color="0.35")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -131,7 +189,7 @@ def fig_relative(run: Run) -> Figure:
 def fig_trajectory(run: Run) -> Figure:
     """Fig. 4: desired vs corrected trajectory (top view) with the waypoints."""
     d = run.data
-    fig = Figure(figsize=(5.5, 5.5), layout="tight")
+    fig = Figure(figsize=(5.5, 5.5))
     ax = fig.subplots()
     ax.plot(d["x_des_m"], d["y_des_m"], "k--", label="desired")
     ax.plot(d["x_ref_m"], d["y_ref_m"], color="tab:orange", label="corrected reference")
@@ -147,8 +205,11 @@ def fig_trajectory(run: Run) -> Figure:
         k = int(np.argmax(np.asarray(d["t_s"]) >= outcome.stop_time_s))
         ax.plot(d["x_m"][k], d["y_m"][k], "X", color=SAFETY_COLOURS["stop"], ms=10,
                 label=f"safety stop ({outcome.stop_time_s:.2f} s)")  # fmt: skip
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=_title("Trajectory", run, outcome))
+    text = _title("Trajectory", run, _title_width_in(5.5), outcome)
+    ax.set(xlabel="x [m]", ylabel="y [m]")
+    _set_title(ax, text)
     ax.set_aspect("equal", adjustable="datalim")
+    _fixed_layout(fig, text)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return fig
@@ -166,7 +227,7 @@ def fig_timeline(run: Run) -> Figure:
     d = run.data
     t = d["t_s"]
     outcome = _outcome(run)
-    fig = Figure(figsize=(8, 8.5), layout="constrained")
+    fig = Figure(figsize=(8, 8.5))
     axes = fig.subplots(
         4, 1, sharex=True, gridspec_kw={"height_ratios": [3, 2, 2, 0.6]}, squeeze=True
     )
@@ -196,9 +257,20 @@ def fig_timeline(run: Run) -> Figure:
         ax.legend(fontsize=7, loc="upper right")
     _state_strip(axes[3], {run.mode: outcome})
     axes[3].set(xlabel="time [s]")
-    axes[0].set_title(_title("Timeline", run, outcome))
-    fig.legend(handles=_shading_legend(), loc="outside lower center", ncols=3, fontsize=7)
+    left_in = _strip_left_in([run.mode])
+    text = _title("Timeline", run, _title_width_in(8, left_in), outcome)
+    _set_title(axes[0], text)
+    _shading_legend_below(fig)
+    _fixed_layout(fig, text, left_in=left_in, bottom_in=0.85, hspace=0.12)
     return fig
+
+
+def _shading_legend_below(fig: Figure) -> None:
+    """The shading's legend centred under the axes (in the bottom margin)."""
+    fig.legend(
+        handles=_shading_legend(), loc="lower center", bbox_to_anchor=(0.5, 0.01), ncols=3,
+        fontsize=7,
+    )  # fmt: skip
 
 
 def _state_strip(ax: Axes, outcomes: Mapping[str, Outcome]) -> None:
@@ -215,12 +287,8 @@ def _state_strip(ax: Axes, outcomes: Mapping[str, Outcome]) -> None:
 
 def run_figures(run: Run) -> dict[str, Figure]:
     """The figures of one run by file name: the paper's Fig. 2, 3 and 4 and the timeline."""
-    return {
-        "fig2_attitude.png": fig_attitude(run),
-        "fig3_relative.png": fig_relative(run),
-        "fig4_trajectory.png": fig_trajectory(run),
-        "fig5_timeline.png": fig_timeline(run),
-    }
+    drawn = (fig_attitude(run), fig_relative(run), fig_trajectory(run), fig_timeline(run))
+    return dict(zip(RUN_FIGURES, drawn, strict=True))
 
 
 def _label(mode: str, outcome: Outcome) -> str:
@@ -233,10 +301,12 @@ def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
     first = next(iter(runs.values()))
     name = first.config.name
     outcomes = {mode: _outcome(r) for mode, r in runs.items()}
-    notes = [_wrap(f"{m}: {o.summary}") for m, o in outcomes.items() if not o.ok]
-    suffix = "".join(f"\n{n}" for n in notes)
 
-    fig = Figure(figsize=(6, 6), layout="tight")
+    def suffix(width_in: float) -> str:
+        notes = [_wrap(f"{m}: {o.summary}", width_in) for m, o in outcomes.items() if not o.ok]
+        return "".join(f"\n{n}" for n in notes)
+
+    fig = Figure(figsize=(6, 6))
     ax = fig.subplots()
     d0 = first.data
     ax.plot(d0["x_des_m"], d0["y_des_m"], "k--", label="desired (music-timed)")
@@ -254,13 +324,16 @@ def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
         partner = LeadingPartner(first.config.human.leading, first.reference, [])
         hp = np.array([partner.intended_position(t) for t in d0["t_s"]])
         ax.plot(hp[:, 0], hp[:, 1], ":", color="tab:green", label="partner's path")
-    ax.set(xlabel="x [m]", ylabel="y [m]", title=f"Top view — {name}{suffix}")
+    text = f"Top view — {name}{suffix(_title_width_in(6))}"
+    ax.set(xlabel="x [m]", ylabel="y [m]")
+    _set_title(ax, text)
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    figures["top_view.png"] = fig
+    _fixed_layout(fig, text)
+    figures[COMPARISON_FIGURES[0]] = fig
 
-    fig = Figure(figsize=(7, 5), layout="tight")
+    fig = Figure(figsize=(7, 5))
     axes = fig.subplots(2, 1, sharex=True)
     for mode, r in runs.items():
         style = _MODE_STYLE.get(mode, {})
@@ -271,15 +344,18 @@ def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
             r.data["t_s"], r.data["wheel_accel_ratio_max"], ":", label=f"{mode} accel", **style
         )
     axes[0].axhline(first.config.corrector.mpc.speed_limit_mps, color="k", lw=0.8, ls="--")
-    axes[0].set(ylabel="speed [m/s]", title=f"Velocity and wheels — {name}{suffix}")
+    text = f"Velocity and wheels — {name}{suffix(_title_width_in(7))}"
+    axes[0].set(ylabel="speed [m/s]")
+    _set_title(axes[0], text)
     axes[1].axhline(1.0, color="k", lw=0.8, ls="--", label="limit")
     axes[1].set(xlabel="time [s]", ylabel="max wheel / limit [-]")
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    figures["velocity_wheels.png"] = fig
+    _fixed_layout(fig, text, hspace=0.1)
+    figures[COMPARISON_FIGURES[1]] = fig
 
-    fig = Figure(figsize=(8, 10), layout="constrained")
+    fig = Figure(figsize=(8, 10))
     axes = fig.subplots(
         5, 1, sharex=True, gridspec_kw={"height_ratios": [3, 2, 2, 2, 0.9]}, squeeze=True
     )
@@ -296,7 +372,10 @@ def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
     axes[3].axhline(1e3 * budget, color="k", ls="--", lw=1.0, label=f"budget {1e3 * budget:g} ms")
     axes[3].set_yscale("symlog", linthresh=0.1)
     axes[3].set_ylim(bottom=0.0)
-    axes[0].set(ylabel="handle force [N]", title=f"Force, tracking, solve time — {name}{suffix}")
+    left_in = _strip_left_in(list(runs))
+    text = f"Force, tracking, solve time — {name}{suffix(_title_width_in(8, left_in))}"
+    axes[0].set(ylabel="handle force [N]")
+    _set_title(axes[0], text)
     axes[1].set(ylabel="tracking error [cm]")
     axes[2].set(ylabel="torso pitch (rel.) [deg]")
     axes[3].set(ylabel="solve time [ms]")
@@ -305,8 +384,9 @@ def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
         ax.legend(fontsize=7, loc="upper right")
     _state_strip(axes[4], outcomes)
     axes[4].set(xlabel="time [s]")
-    fig.legend(handles=_shading_legend(), loc="outside lower center", ncols=3, fontsize=7)
-    figures["force_pitch_solve.png"] = fig
+    _shading_legend_below(fig)
+    _fixed_layout(fig, text, left_in=left_in, bottom_in=0.85, hspace=0.12)
+    figures[COMPARISON_FIGURES[2]] = fig
     return figures
 
 

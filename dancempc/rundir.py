@@ -2,8 +2,9 @@
 
 Everything is written into a hidden temporary folder beside the destination and renamed into place
 once complete, so an interrupted run leaves either a complete directory or none. A directory is
-complete when it holds ``config.yaml``, ``timeseries.csv``, ``metrics.json``, ``log.mcap`` and its
-figures; the last file written inside the temporary folder is ``.complete``.
+complete when it holds ``config.yaml``, ``timeseries.csv``, ``metrics.json``, ``log.mcap`` and the
+figures it was asked for (``dancempc run`` draws them; ``dancempc compare`` by default only its
+overlays, see ``--figures``); the last file written inside the temporary folder is ``.complete``.
 
 Output safety (issue 15), shared by every command: an output path is checked before any work
 (:func:`check_output_dir`, :func:`check_output_file`, :func:`claim_output_dir`), nothing a user

@@ -142,7 +142,9 @@ def test_run_table_and_summary_report_a_stop(tmp_path: Path, capsys) -> None:
 def test_plot_regenerates_run_and_compare_figures(tmp_path: Path, capsys) -> None:
     """`dancempc plot` redraws a run directory's and a compare directory's figures."""
     exp = _stopped_config(tmp_path)
-    assert main(["compare", str(exp), "--out", str(tmp_path / "cmp"), "-q"]) == 0
+    assert (
+        main(["compare", str(exp), "--out", str(tmp_path / "cmp"), "--figures", "all", "-q"]) == 0
+    )
     cmp = tmp_path / "cmp"
     removed = [cmp / "paper" / "fig5_timeline.png", cmp / "comparison" / "top_view.png"]
     for path in removed:
@@ -160,6 +162,57 @@ def test_plot_regenerates_run_and_compare_figures(tmp_path: Path, capsys) -> Non
     original = _stopped_run()
     np.testing.assert_allclose(rebuilt["x_m"], original["x_m"], rtol=1e-8, atol=1e-9)
     assert judge(rebuilt.data, rebuilt.config.dt_s) == judge(original.data, original.config.dt_s)
+
+
+@pytest.mark.parametrize(
+    ("choice", "comparison", "per_run"),
+    [("comparison", True, False), ("all", True, True), ("none", False, False)],
+)
+def test_compare_draws_each_figure_once(
+    tmp_path: Path, choice: str, comparison: bool, per_run: bool
+) -> None:
+    """`compare --figures`: the overlays only (default), also every run's Fig. 2-5, or none."""
+    out = tmp_path / "cmp"
+    args = ["compare", str(_stopped_config(tmp_path)), "--out", str(out), "-q"]
+    assert main(args if choice == "comparison" else [*args, "--figures", choice]) == 0
+    pngs = {p.relative_to(out).as_posix() for p in out.rglob("*.png")}
+    overlays = {f"comparison/{n}" for n in plots.COMPARISON_FIGURES}
+    runs = {f"{m}/{n}" for m in ("paper", "paper_feedback", "mpc") for n in plots.RUN_FIGURES}
+    assert pngs == (overlays if comparison else set()) | (runs if per_run else set())
+    assert all(rundir.is_run_dir(out / m) for m in ("paper", "paper_feedback", "mpc"))
+
+
+def test_figures_have_no_layout_engine() -> None:
+    """Fixed margins: savefig draws each figure once (a layout engine draws it twice)."""
+    run = _stopped_run()
+    figures = {**plots.run_figures(run), **plots.comparison_figures({"paper": run})}
+    assert set(figures) == set(plots.RUN_FIGURES) | set(plots.COMPARISON_FIGURES)
+    for name, fig in figures.items():
+        assert fig.get_layout_engine() is None, name
+
+
+def test_titles_and_legends_stay_inside_the_figure() -> None:
+    """The fixed margins fit the (wrapped) multi-line titles of a stopped run, the axis labels
+    and the legends: every text's drawn box lies within the figure (1 px tolerance)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    run = _stopped_run()
+    figures = {**plots.run_figures(run), **plots.comparison_figures({"paper": run, "mpc": run})}
+    for name, fig in figures.items():
+        canvas = FigureCanvasAgg(fig)
+        canvas.draw()
+        renderer = canvas.get_renderer()
+        width, height = canvas.get_width_height()
+        # each axes' tight box holds its drawn tick labels, axis labels, title and legend
+        boxes = [ax.get_tightbbox(renderer) for ax in fig.axes]
+        boxes += [leg.get_window_extent(renderer) for leg in fig.legends]
+        for box in boxes:
+            assert box.x0 >= -1 and box.y0 >= -1, name
+            assert box.x1 <= width + 1 and box.y1 <= height + 1, name
+        # the title does not overlap the axes below it
+        top_axes = max(fig.axes, key=lambda ax: ax.get_position().y1)
+        title_box = top_axes.title.get_window_extent(renderer)
+        assert title_box.y0 >= top_axes.get_window_extent(renderer).y1 - 1, name
 
 
 def test_plot_rejects_other_folders(tmp_path: Path, capsys) -> None:
