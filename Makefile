@@ -9,11 +9,14 @@ STAMP := $(VENV)/.installed
 $(BIN)/python:
 	@$(PYTHON) -m venv $(VENV) 2>/dev/null || python3 -m venv $(VENV)
 
-# pip's output goes to .venv/install.log (shown only if the install fails).
+# pip's output goes to .venv/install.log (shown only if the install fails). An editable install
+# compiles nothing, so compileall writes dancempc's bytecode: every command then starts without
+# recompiling its sources, even in a shell with PYTHONDONTWRITEBYTECODE set.
 $(STAMP): pyproject.toml | $(BIN)/python
 	@echo "installing dancempc and its dependencies into $(VENV) (log: $(VENV)/install.log)"
 	@$(BIN)/python -m pip install --upgrade pip >$(VENV)/install.log 2>&1 \
 		&& $(BIN)/python -m pip install -e ".[test,dev]" >>$(VENV)/install.log 2>&1 \
+		&& $(BIN)/python -m compileall -q dancempc >>$(VENV)/install.log 2>&1 \
 		|| { tail -n 30 $(VENV)/install.log; exit 1; }
 	@touch $(STAMP)
 

@@ -182,8 +182,9 @@ def summary(work: Path) -> str:
     for name, res in (("ccl_push", ccl), ("long_routine", long_)):
         if res:
             lines.append(
-                f"- `dancempc compare experiments/{name}.yaml` (whole process, every mode, all"
-                f" figures): median {res['median_s']:.2f} s"
+                f"- `dancempc compare experiments/{name}.yaml` (whole process, every mode, its"
+                f" figures, bytecode cached): median {res['median_s']:.2f} s"
+                + (f", CPU {res['cpu_median_s']:.2f} s" if "cpu_median_s" in res else "")
             )
     pin = plants.get("pinocchio (semi_implicit)")
     lin = plants.get("linear")
@@ -326,7 +327,10 @@ def render(work: Path) -> str:
         if r:
             parts.append(
                 f"- `dancempc compare experiments/{name}.yaml`: median {r['median_s']:.2f} s"
-                f" (min {r['min_s']:.2f}, max {r['max_s']:.2f}, {r['runs']} runs)"
+                f" (min {r['min_s']:.2f}, max {r['max_s']:.2f}, {r['runs']} runs"
+                + (f"; CPU {r['cpu_median_s']:.2f} s" if "cpu_median_s" in r else "")
+                + (f"; bytecode {r['bytecode']}" if "bytecode" in r else "")
+                + ")"
             )
     return "\n".join(parts) + "\n"
 
