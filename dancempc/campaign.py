@@ -22,7 +22,7 @@ import traceback
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -41,6 +41,7 @@ __all__ = [
     "CampaignResult",
     "SeedResult",
     "format_statistics",
+    "map_local",
     "run_campaign",
     "run_task",
     "statistics",
@@ -68,6 +69,7 @@ FIGURE_METRICS = (
 )
 """The metrics the statistics figure shows (those present in the results)."""
 Progress = Callable[[int, int], None]
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -115,30 +117,85 @@ def _tasks(seeds: Sequence[int], modes: Sequence[str]) -> list[tuple[int, str]]:
     return [(seed, mode) for seed in seeds for mode in modes]
 
 
-def _run_local(
-    data: dict[str, Any], tasks: list[tuple[int, str]], workers: int, progress: Progress | None
-) -> list[SeedResult]:
+def map_local(
+    fn: Callable[..., T],
+    calls: Sequence[tuple[Any, ...]],
+    workers: int,
+    progress: Progress | None = None,
+    start_method: str = "spawn",
+    meanwhile: Callable[[], object] | None = None,
+) -> list[T]:
+    """``[fn(*args) for args in calls]``, in this process or in a pool of local processes.
+
+    Parameters
+    ----------
+    fn
+        A module-level function (the pool pickles it by name) whose arguments and result pickle.
+    calls
+        The arguments of each call.
+    workers
+        Processes (1: in this process, in order).
+    progress
+        Called as ``progress(done, total)`` after each call.
+    start_method
+        ``"spawn"``: fresh interpreters, no inherited threads or solver state; each worker pays
+        the imports once and then runs many calls. ``"fork"`` (where the platform has it; else
+        spawn): workers start as copies of this process, with its imports already done, which
+        is much the cheaper start for a few calls; the caller must not have built any solver
+        or thread that a copy would share.
+    meanwhile
+        Called in this process while the workers run (after the calls with ``workers == 1``):
+        work of its own that overlaps theirs, e.g. an import.
+
+    Returns
+    -------
+    list
+        The results in the order of ``calls``. An exception of a call is raised here; an
+        interrupt stops the workers at once.
+    """
     if workers == 1:
         results = []
-        for i, (seed, mode) in enumerate(tasks):
-            results.append(run_task(data, seed, mode))
+        for i, args in enumerate(calls):
+            results.append(fn(*args))
             if progress is not None:
-                progress(i + 1, len(tasks))
+                progress(i + 1, len(calls))
+        if meanwhile is not None:
+            meanwhile()
         return results
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    # Fresh interpreters ("spawn"): no inherited threads or solver state; each worker pays the
-    # imports once and then runs many tasks.
-    context = multiprocessing.get_context("spawn")
-    out: list[SeedResult] = []
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        futures = [pool.submit(run_task, data, seed, mode) for seed, mode in tasks]
-        for i, future in enumerate(as_completed(futures)):
-            out.append(future.result())
+    if start_method not in multiprocessing.get_all_start_methods():
+        start_method = "spawn"
+    context = multiprocessing.get_context(start_method)
+    out: list[Any] = [None] * len(calls)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    try:
+        futures = {pool.submit(fn, *args): i for i, args in enumerate(calls)}
+        if meanwhile is not None:
+            meanwhile()
+        for done, future in enumerate(as_completed(futures)):
+            out[futures[future]] = future.result()
             if progress is not None:
-                progress(i + 1, len(tasks))
+                progress(done + 1, len(calls))
+    except BaseException:
+        # Not the pool's own shutdown, which would wait for the running calls to finish; and
+        # gone before the caller cleans up what they were writing.
+        processes = list(getattr(pool, "_processes", {}).values())
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join(timeout=10.0)
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
     return out
+
+
+def _run_local(
+    data: dict[str, Any], tasks: list[tuple[int, str]], workers: int, progress: Progress | None
+) -> list[SeedResult]:
+    return map_local(run_task, [(data, seed, mode) for seed, mode in tasks], workers, progress)
 
 
 def _run_dask(

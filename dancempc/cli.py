@@ -42,7 +42,9 @@ _QUIET = False
 """Set by ``-q``: no progress bars."""
 
 
-def _progress_bar(desc: str) -> tuple[Callable[[int, int], None], Callable[[], None]]:
+def _progress_bar(
+    desc: str, unit: str = "tick"
+) -> tuple[Callable[[int, int], None], Callable[[], None]]:
     from tqdm import tqdm
 
     bar: dict[str, Any] = {}
@@ -52,7 +54,7 @@ def _progress_bar(desc: str) -> tuple[Callable[[int, int], None], Callable[[], N
             return
         if "bar" not in bar:
             bar["bar"] = tqdm(
-                total=total, desc=desc, unit="tick", leave=False, file=sys.stderr,
+                total=total, desc=desc, unit=unit, leave=False, file=sys.stderr,
                 # No bar when stderr is not a terminal (logs, make demo > file), unless
                 # DANCEMPC_PROGRESS=1 asks for one anyway.
                 disable=False if os.environ.get("DANCEMPC_PROGRESS") == "1" else None,
@@ -187,8 +189,9 @@ def run_one(experiment: Any, out_dir: Path, progress_desc: str | None = None) ->
     finally:
         close()
     values = metrics.compute(result)
-    rundir.write_run(result, values, out_dir, figures=plots.run_figures)
-    return rundir.summary(result, values)
+    run_summary = rundir.summary(result, values)
+    rundir.write_run(result, values, out_dir, figures=plots.run_figures, run_summary=run_summary)
+    return run_summary
 
 
 def _outcome_lines(columns: dict[str, dict[str, Any]]) -> list[str]:
@@ -228,9 +231,11 @@ def _seed_list(args: argparse.Namespace) -> list[int] | None:
     """The campaign's seeds from ``--seeds N`` / ``--seed-list``, or None for one compare."""
     if args.seeds is not None and args.seed_list is not None:
         raise _BadArgumentsError("give --seeds N or --seed-list, not both")
+    if args.workers is not None and args.workers < 1:
+        raise _BadArgumentsError(f"--workers must be >= 1, got {args.workers}")
     if args.seeds is None and args.seed_list is None:
-        if args.workers is not None or args.scheduler is not None:
-            raise _BadArgumentsError("--workers and --scheduler need --seeds N or --seed-list")
+        if args.scheduler is not None:
+            raise _BadArgumentsError("--scheduler needs --seeds N or --seed-list")
         return None
     if args.seed is not None:
         raise _BadArgumentsError(
@@ -238,8 +243,6 @@ def _seed_list(args: argparse.Namespace) -> list[int] | None:
         )
     if args.workers is not None and args.scheduler is not None:
         raise _BadArgumentsError("give --workers K (local processes) or --scheduler URL, not both")
-    if args.workers is not None and args.workers < 1:
-        raise _BadArgumentsError(f"--workers must be >= 1, got {args.workers}")
     if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://")):
         raise _BadArgumentsError(
             f"--scheduler must be tcp://HOST:PORT or tls://HOST:PORT, got {args.scheduler!r}"
@@ -323,12 +326,41 @@ def cmd_campaign(args: argparse.Namespace, seeds: list[int]) -> int:
     return EXIT_OK if len(failed) < len(result.results) else EXIT_FAILURE
 
 
+def _compare_mode(
+    experiment: Any, out_dir: Path, figures: bool
+) -> tuple[Any, dict[str, Any] | None, str | None]:
+    """One mode of a comparison, in a worker process: simulate and write its run directory.
+
+    Returns ``(run, summary, None)``, or ``(None, None, message)`` for a dancempc error (not
+    all its subclasses survive pickling).
+    """
+    from dancempc import metrics, rundir, simulate
+
+    try:
+        result = simulate.run(experiment)
+    except DanceMpcError as error:
+        return None, None, str(error)
+    computed = metrics.compute(result)
+    values = rundir.summary(result, computed)
+    run_figures = _import_plots().run_figures if figures else None
+    rundir.write_run(result, computed, out_dir, figures=run_figures, run_summary=values)
+    return result, values, None
+
+
+def _import_plots() -> Any:
+    """:mod:`dancempc.plots` (importing matplotlib takes a good part of a second)."""
+    from dancempc import plots
+
+    return plots
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     """``dancempc compare EXPERIMENT.yaml [--out DIR] [--seed N | --seeds N ...]``.
 
-    Paper vs MPC on the same scenario; with ``--seeds``/``--seed-list`` a campaign over seeds.
+    Every mode on the same scenario, each simulated and written by a worker process
+    (``--workers``); with ``--seeds``/``--seed-list`` a campaign over seeds.
     """
-    from dancempc import metrics, rundir, simulate
+    from dancempc import campaign, rundir, simulate  # noqa: F401 - imported before the fork
 
     if len(args.modes) < 2 or len(set(args.modes)) != len(args.modes):
         raise _BadArgumentsError(f"--modes needs two or more distinct modes of {list(MODES)}")
@@ -339,28 +371,32 @@ def cmd_compare(args: argparse.Namespace) -> int:
     out = rundir.check_output_dir(  # before simulating (issue 15)
         Path(args.out) if args.out else rundir.default_run_dir(base.name, "compare")
     )
-    if args.figures != "none":
-        from dancempc import plots
-    results = {}
-    values = {}
+    experiments = [base.with_updates({"corrector.mode": mode}) for mode in args.modes]
+    workers = args.workers or min(len(experiments), os.cpu_count() or 1)
     with rundir.atomic_directory(out) as tmp:
-        for mode in args.modes:
-            experiment = base.with_updates({"corrector.mode": mode})
-            update, close = _progress_bar(f"{base.name} [{mode}]")
-            try:
-                results[mode] = simulate.run(experiment, progress=update)
-            finally:
-                close()
-            computed = metrics.compute(results[mode])
-            run_figures = plots.run_figures if args.figures == "all" else None
-            rundir.write_run(results[mode], computed, tmp / mode, figures=run_figures)
-            values[mode] = rundir.summary(results[mode], computed)
+        calls = [(e, tmp / e.corrector.mode, args.figures == "all") for e in experiments]
+        update, close = _progress_bar(f"{base.name} modes", unit="run")
+        try:
+            # Forked workers start with this process's imports (simulate's, above) already
+            # done; meanwhile this process imports what the comparison figures need.
+            done = campaign.map_local(
+                _compare_mode, calls, workers, update, start_method="fork",
+                meanwhile=_import_plots if args.figures != "none" else None,
+            )  # fmt: skip
+        finally:
+            close()
+        for _, _, error in done:
+            if error is not None:
+                raise DanceMpcError(error)
+        results = {mode: run for mode, (run, _, _) in zip(args.modes, done, strict=True)}
+        values = {mode: summary for mode, (_, summary, _) in zip(args.modes, done, strict=True)}
         comparison = tmp / "comparison"
         comparison.mkdir()
         rundir.respect_umask(comparison)
         rundir.write_json(comparison / "comparison.json", values)
         figures = []
         if args.figures != "none":
+            plots = _import_plots()
             figures = plots.save_figures(plots.comparison_figures(results), comparison)
         (comparison / "table.txt").write_text(_table_text(values))
     _print_table(values)
@@ -481,7 +517,12 @@ def build_parser(with_modules: bool = True) -> argparse.ArgumentParser:
     )
     p.add_argument("--seed-list", default=None, metavar="S,S,...", help="a campaign on these seeds")
     p.add_argument(
-        "--workers", type=int, default=None, metavar="K", help="local worker processes (campaign)"
+        "--workers",
+        type=int,
+        default=None,
+        metavar="K",
+        help="local worker processes (default: one comparison runs its modes on min(modes, "
+        "cores) processes; a campaign runs in this process)",
     )
     p.add_argument(
         "--scheduler", default=None, metavar="tcp://HOST:PORT", help="run on a Dask cluster"

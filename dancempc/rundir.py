@@ -383,15 +383,18 @@ def write_json(path: Path, payload: dict[str, Any]) -> None:
     path.write_text(json.dumps(_json_safe(payload), indent=2, sort_keys=False) + "\n")
 
 
-def summary(run: Any, metrics: dict[str, Any]) -> dict[str, Any]:
-    """What ``metrics.json`` holds: the metrics, the run's outcome and its provenance."""
+def summary(run: Any, metrics: dict[str, Any], config_text: str | None = None) -> dict[str, Any]:
+    """What ``metrics.json`` holds: the metrics, the run's outcome and its provenance.
+
+    ``config_text`` is ``dump(run.config)`` if the caller has it already (it is not cheap).
+    """
     from dancempc.outcome import judge
     from dancempc.provenance import provenance
 
     return {
         **metrics,
         "outcome": judge(run.data, run.config.dt_s).as_dict(),
-        "provenance": provenance(dump(run.config)),
+        "provenance": provenance(dump(run.config) if config_text is None else config_text),
     }
 
 
@@ -400,19 +403,24 @@ def write_run(
     metrics: dict[str, Any],
     out_dir: str | Path,
     figures: Callable[[Any], Mapping[str, Any]] | None = None,
+    run_summary: dict[str, Any] | None = None,
 ) -> Path:
     """Write config.yaml, timeseries.csv, metrics.json, log.mcap and figures into ``out_dir``.
 
     Atomically; ``log.mcap`` is the ROS 2 log (:mod:`dancempc.runtime.mcaplog`).
 
     ``figures(run)`` returns matplotlib figures by file name (:func:`dancempc.plots.run_figures`).
+    ``run_summary`` is :func:`summary` of ``(run, metrics)`` if the caller has it already.
     """
     from dancempc.runtime.mcaplog import write_run_mcap
 
     with atomic_directory(out_dir) as tmp:
-        (tmp / "config.yaml").write_text(dump(run.config))
+        config_text = dump(run.config)
+        (tmp / "config.yaml").write_text(config_text)
         write_timeseries(tmp / "timeseries.csv", run.data)
-        write_json(tmp / "metrics.json", summary(run, metrics))
+        if run_summary is None:
+            run_summary = summary(run, metrics, config_text)
+        write_json(tmp / "metrics.json", run_summary)
         write_run_mcap(
             tmp / "log.mcap",
             run.data,

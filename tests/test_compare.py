@@ -113,3 +113,59 @@ def metrics_keys():
         "limit_violation_ticks", "jerk_rms_mps3", "beat_lag_s", "solve_time_median_s",
         "solve_time_p99_s", "fallbacks",
     ]  # fmt: skip
+
+
+def _short_compare_config(tmp_path, **updates):
+    """ccl_push for 2 s on the linear plant, with a solve budget no load can miss (so the
+    late-solve fallback, which reads the wall clock, never fires and the runs are exact)."""
+    import yaml
+
+    data = yaml.safe_load((EXPERIMENTS / "ccl_push.yaml").read_text())
+    data.update({"duration_s": 2.0, "plant": {"kind": "linear"}, "solver": {"time_budget_s": 1.0}})
+    data.update(updates)
+    path = tmp_path / "short.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_compare_in_worker_processes_gives_the_serial_results(tmp_path):
+    """--workers 2 (forked processes) writes what --workers 1 (this process) writes: the same
+    time series bit for bit and the same metrics, the machine-dependent solve times aside."""
+    from dancempc.campaign import TIMING_METRICS
+    from dancempc.rundir import read_timeseries
+
+    path = _short_compare_config(tmp_path)
+    outs = {k: tmp_path / f"cmp{k}" for k in (1, 2)}
+    for k, out in outs.items():
+        assert main(["compare", str(path), "--out", str(out), "--workers", str(k), "-q"]) == 0
+    cmp = {
+        k: json.loads((o / "comparison" / "comparison.json").read_text()) for k, o in outs.items()
+    }
+    for mode in MODES:
+        a, b = (
+            read_timeseries(outs[1] / mode / "timeseries.csv"),
+            read_timeseries(outs[2] / mode / "timeseries.csv"),
+        )
+        assert list(a) == list(b)
+        for column in a:
+            if column != "solve_time_s":
+                np.testing.assert_array_equal(a[column], b[column], err_msg=f"{mode} {column}")
+        for key in set(cmp[1][mode]) - set(TIMING_METRICS) - {"provenance"}:
+            assert cmp[1][mode][key] == cmp[2][mode][key], (mode, key)
+
+
+def test_compare_reports_a_worker_error_with_exit_2(tmp_path, capsys):
+    """A run that fails in a worker process (the plant diverges): exit 2, its message, no
+    traceback and no output directory."""
+    path = _short_compare_config(
+        tmp_path,
+        human={"kind": "scripted", "windows": [
+            {"start_s": 0.5, "duration_s": 1.0, "ramp_s": 0.1, "magnitude_n": 10_000.0,
+             "direction": [1.0, 0.0]},
+        ]},
+    )  # fmt: skip
+    out = tmp_path / "cmp"
+    assert main(["compare", str(path), "--out", str(out), "--workers", "2", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "the plant diverged at t = " in err and "Traceback" not in err
+    assert not out.exists()
