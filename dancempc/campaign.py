@@ -180,10 +180,11 @@ def map_local(
                 progress(done + 1, len(calls))
     except BaseException:
         # Not the pool's own shutdown, which would wait for the running calls to finish; and
-        # gone before the caller cleans up what they were writing.
+        # killed (a worker survives a signal that interrupts its call, to take the next call),
+        # and gone before the caller cleans up what they were writing.
         processes = list(getattr(pool, "_processes", {}).values())
         for process in processes:
-            process.terminate()
+            process.kill()
         for process in processes:
             process.join(timeout=10.0)
         pool.shutdown(wait=False, cancel_futures=True)

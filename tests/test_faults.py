@@ -335,3 +335,25 @@ def test_a_corrector_returning_garbage_never_reaches_the_drive():
     check_invariants(run)
     modes, _ = modes_and_reasons(run)
     assert "stop" in modes
+
+
+def test_an_interrupted_compare_leaves_nothing(tmp_path):
+    """SIGTERM while the worker processes simulate: exit 143, no compare directory, no
+    temporary one, and nothing written after (the workers are gone)."""
+    scenario = REPO / "experiments" / "ccl_push.yaml"
+    out = tmp_path / "out" / "cmp"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dancempc.cli", "compare", str(scenario), "--out", str(out),
+         "--workers", "2", "-q"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ}, cwd=tmp_path,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60.0
+    while not list(out.parent.glob(".cmp.tmp-*")) and time.monotonic() < deadline:
+        assert proc.poll() is None, "compare ended before it was interrupted"
+        time.sleep(0.005)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(60.0) == 128 + signal.SIGTERM
+    time.sleep(1.0)  # a surviving worker would write its run directory by now
+    assert not out.exists()
+    assert list(out.parent.iterdir()) == []
