@@ -352,8 +352,16 @@ def test_an_interrupted_compare_leaves_nothing(tmp_path):
         assert proc.poll() is None, "compare ended before it was interrupted"
         time.sleep(0.005)
     time.sleep(0.3)
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+    workers = [int(w) for w in children.read_text().split()] if children.exists() else []
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(60.0) == 128 + signal.SIGTERM
+    for pid in workers:  # killed, not left to finish their runs
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+        except FileNotFoundError:
+            continue
+        assert state == "Z", f"worker {pid} still runs (state {state})"
     time.sleep(1.0)  # a surviving worker would write its run directory by now
     assert not out.exists()
     assert list(out.parent.iterdir()) == []
