@@ -13,6 +13,7 @@ from __future__ import annotations
 import bisect
 import logging
 import math
+from typing import Any
 
 import numpy as np
 from scipy.interpolate import CubicSpline, PPoly
@@ -123,14 +124,22 @@ class Reference:
         # The scalar fast path (one tick's pose and velocity): the same arithmetic as scipy's
         # PPoly evaluation, without its per-call array handling (~25 us -> ~4 us).
         self._breaks = [float(b) for b in self._spline.x]
-        # per spline: per interval, the coefficients highest power first, as Python floats
-        self._coeffs = {
+        self._coeffs = self._coefficient_table()
+
+    def _coefficient_table(self) -> dict[int, list[list[list[float]]]]:
+        """Per spline (by id): per interval, the coefficients highest power first, as floats."""
+        return {
             id(pp): [
                 [[float(v) for v in pp.c[j, i]] for j in range(pp.c.shape[0])]
                 for i in range(pp.c.shape[1])
             ]
             for pp in (self._spline, self._d1)
         }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Unpickled (e.g. a run sent back by a worker process): the splines have new ids."""
+        self.__dict__.update(state)
+        self._coeffs = self._coefficient_table()
 
     @property
     def start_pose(self) -> np.ndarray:

@@ -115,12 +115,12 @@ def metrics_keys():
     ]  # fmt: skip
 
 
-def _short_compare_config(tmp_path, **updates):
-    """ccl_push for 2 s on the linear plant, with a solve budget no load can miss (so the
+def _short_compare_config(tmp_path, name="ccl_push", **updates):
+    """An experiment for 2 s on the linear plant, with a solve budget no load can miss (so the
     late-solve fallback, which reads the wall clock, never fires and the runs are exact)."""
     import yaml
 
-    data = yaml.safe_load((EXPERIMENTS / "ccl_push.yaml").read_text())
+    data = yaml.safe_load((EXPERIMENTS / f"{name}.yaml").read_text())
     data.update({"duration_s": 2.0, "plant": {"kind": "linear"}, "solver": {"time_budget_s": 1.0}})
     data.update(updates)
     path = tmp_path / "short.yaml"
@@ -128,13 +128,15 @@ def _short_compare_config(tmp_path, **updates):
     return path
 
 
-def test_compare_in_worker_processes_gives_the_serial_results(tmp_path):
+@pytest.mark.parametrize("name", ["ccl_push", "leading_partner"])
+def test_compare_in_worker_processes_gives_the_serial_results(tmp_path, name):
     """--workers 2 (forked processes) writes what --workers 1 (this process) writes: the same
-    time series bit for bit and the same metrics, the machine-dependent solve times aside."""
+    time series bit for bit and the same metrics, the machine-dependent solve times aside; the
+    runs sent back by the workers draw the overlays (a leading partner's path too)."""
     from dancempc.campaign import TIMING_METRICS
     from dancempc.rundir import read_timeseries
 
-    path = _short_compare_config(tmp_path)
+    path = _short_compare_config(tmp_path, name)
     outs = {k: tmp_path / f"cmp{k}" for k in (1, 2)}
     for k, out in outs.items():
         assert main(["compare", str(path), "--out", str(out), "--workers", str(k), "-q"]) == 0
@@ -152,6 +154,8 @@ def test_compare_in_worker_processes_gives_the_serial_results(tmp_path):
                 np.testing.assert_array_equal(a[column], b[column], err_msg=f"{mode} {column}")
         for key in set(cmp[1][mode]) - set(TIMING_METRICS) - {"provenance"}:
             assert cmp[1][mode][key] == cmp[2][mode][key], (mode, key)
+    for out in outs.values():
+        assert len(list((out / "comparison").glob("*.png"))) == 3
 
 
 def test_compare_reports_a_worker_error_with_exit_2(tmp_path, capsys):

@@ -101,3 +101,19 @@ def test_scalar_path_is_scipys_bit_for_bit(which: int, fraction: float) -> None:
         assert ref.velocity(t).tobytes() == (ref.velocity(clipped)[0] * inside).tobytes(), t
         assert ref.pose(t).shape == (3,)
     assert np.all(np.isnan(ref.pose(float("nan"))))  # a NaN time is not clipped to a pose
+
+
+@settings(max_examples=50, deadline=None)
+@given(which=st.integers(0, len(_ROUTINES) - 1), fraction=st.floats(-0.5, 1.5, allow_nan=False))
+def test_a_pickled_reference_evaluates_the_same(which: int, fraction: float) -> None:
+    """A reference sent to or from another process (pickled) gives the same bytes at any time,
+    on the scalar path (keyed by its splines, which get new identities) and the array one."""
+    import pickle
+
+    ref = build_reference(_ROUTINES[which])
+    copy = pickle.loads(pickle.dumps(ref))
+    t = fraction * ref.duration_s
+    for name in ("pose", "velocity", "acceleration"):
+        a, b = getattr(ref, name), getattr(copy, name)
+        assert a(t).tobytes() == b(t).tobytes(), (name, t)
+        assert a(np.array([t, 0.0])).tobytes() == b(np.array([t, 0.0])).tobytes(), (name, t)
