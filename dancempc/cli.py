@@ -385,11 +385,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
             )  # fmt: skip
         finally:
             close()
-        for _, _, error in done:
-            if error is not None:
-                raise DanceMpcError(error)
-        results = {mode: run for mode, (run, _, _) in zip(args.modes, done, strict=True)}
-        values = {mode: summary for mode, (_, summary, _) in zip(args.modes, done, strict=True)}
+        results, values = {}, {}
+        for mode, (run, summary, error) in zip(args.modes, done, strict=True):
+            if summary is None:
+                raise DanceMpcError(str(error))
+            results[mode], values[mode] = run, summary
         comparison = tmp / "comparison"
         comparison.mkdir()
         rundir.respect_umask(comparison)
