@@ -455,26 +455,28 @@ def _read_summary(path: Path) -> dict[str, Any]:
     return values
 
 
-SUBCOMMAND_MODULES = (
-    "dancempc.estimate_cli",
-    "dancempc.tune_cli",
-    "dancempc.runtime.cli",
-    "dancempc.view_cli",
-)
-"""Modules that register their own subcommand with ``add_parser(subparsers)``."""
+SUBCOMMAND_MODULES: dict[str, tuple[str, ...]] = {
+    "dancempc.estimate_cli": ("estimate",),
+    "dancempc.tune_cli": ("tune",),
+    "dancempc.runtime.cli": ("serve", "sim-robot"),
+    "dancempc.view_cli": ("view",),
+}
+"""Modules that register their own subcommands with ``add_parser(subparsers)``, and which."""
 
-
-CORE_COMMANDS = ("run", "compare")
-FIGURE_CHOICES = ("comparison", "all", "none")
-"""``compare --figures``: which figures a comparison draws."""
+CORE_COMMANDS = ("run", "compare", "plot")
 """Subcommands defined here: with one of them, the other modules are not imported at all."""
 
+FIGURE_CHOICES = ("comparison", "all", "none")
+"""``compare --figures``: which figures a comparison draws."""
 
-def build_parser(with_modules: bool = True) -> argparse.ArgumentParser:
+
+def build_parser(with_modules: bool = True, command: str | None = None) -> argparse.ArgumentParser:
     """The argument parser with every subcommand.
 
-    Without ``with_modules`` only this module's (run, compare): importing the tuner's and
-    the estimator's front ends (Optuna-side and estimator modules) is wasted start-up for them.
+    Without ``with_modules`` only this module's (run, compare, plot). With a ``command`` that a
+    module of :data:`SUBCOMMAND_MODULES` registers, only that module is imported (``serve``
+    needs neither the tuner's Optuna side nor the estimators); any other ``command`` (None, a
+    typo) imports every module, so that help and errors list every subcommand.
     """
     parser = argparse.ArgumentParser(
         prog="dancempc", description="Trajectory correction for a dance-partner robot."
@@ -538,7 +540,8 @@ def build_parser(with_modules: bool = True) -> argparse.ArgumentParser:
 
     import importlib
 
-    for name in SUBCOMMAND_MODULES if with_modules else ():
+    owners = [m for m, commands in SUBCOMMAND_MODULES.items() if command in commands]
+    for name in (owners or list(SUBCOMMAND_MODULES)) if with_modules else ():
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as error:
@@ -582,7 +585,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``dancempc`` command."""
     words = list(sys.argv[1:] if argv is None else argv)
     command = next((w for w in words if not w.startswith("-")), None)
-    parser = build_parser(with_modules=command not in CORE_COMMANDS)
+    parser = build_parser(with_modules=command not in CORE_COMMANDS, command=command)
     args = parser.parse_args(words)
     os.environ.setdefault("MPLBACKEND", "Agg")  # the command line draws to files only
     level = verbosity(args)

@@ -196,3 +196,36 @@ def test_set_reaches_subcommands_of_other_modules():
     for name in SET_COMMANDS:
         if name in sub.choices:
             assert any("--set" in a.option_strings for a in sub.choices[name]._actions), name
+
+
+def test_each_command_imports_only_its_own_module():
+    """SUBCOMMAND_MODULES is the truth (each module registers exactly the commands it lists),
+    and a command imports its own module only: ``serve`` neither the tuner (Optuna) nor the
+    estimators (VQF); ``run`` none of them; no command (help) every one."""
+    import argparse
+    import importlib
+
+    from dancempc.cli import CORE_COMMANDS, SUBCOMMAND_MODULES
+
+    for name, commands in SUBCOMMAND_MODULES.items():
+        sub = argparse.ArgumentParser().add_subparsers()
+        importlib.import_module(name).add_parser(sub)
+        assert tuple(sub.choices) == commands, name
+        assert not set(commands) & set(CORE_COMMANDS)
+    probe = (
+        "import sys; from dancempc.cli import build_parser, CORE_COMMANDS; "
+        "c = sys.argv[1] or None; build_parser(c not in CORE_COMMANDS, c); "
+        "from dancempc.cli import SUBCOMMAND_MODULES as S; "
+        "print(' '.join(sorted(m for m in sys.modules if m in S or m in ('optuna', 'vqf'))))"
+    )
+
+    def imported(command: str) -> set[str]:
+        out = subprocess.run(
+            [sys.executable, "-c", probe, command], capture_output=True, text=True, check=True
+        )
+        return set(out.stdout.split())
+
+    assert imported("serve") == {"dancempc.runtime.cli"}
+    assert imported("run") == set()
+    assert imported("tune") == {"dancempc.tune_cli"}
+    assert imported("") >= set(SUBCOMMAND_MODULES)
