@@ -4,6 +4,10 @@ For each scenario and mode: RMS and peak handle force, partner lag (if the metri
 effort, minimum port energy, music tracking and safety stops.
 
     .venv/bin/python benchmarks/partners.py [--modes paper mpc] [--out FILE.md] [--json-out FILE]
+    .venv/bin/python benchmarks/partners.py --dir benchmarks/partners_tune   # tune-only partners
+
+``experiments/partners/`` holds the scenarios the README reports (tune and check-only, see
+docs/following.md); ``benchmarks/partners_tune/`` more tune-only partners (no golden run).
 """
 
 from __future__ import annotations
@@ -38,12 +42,17 @@ def main() -> None:
     parser.add_argument(
         "--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides (YAML values)"
     )
+    parser.add_argument(
+        "--dir",
+        default=str(REPO / "experiments" / "partners"),
+        help="folder of partner scenarios (default experiments/partners)",
+    )
     parser.add_argument("--out", default=None, help="write the markdown table here")
     parser.add_argument("--json-out", default=None, help="write every metric as JSON here")
     args = parser.parse_args()
     overrides = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
     rows, everything = [], {}
-    for path in sorted((REPO / "experiments" / "partners").glob("*.yaml")):
+    for path in sorted(Path(args.dir).glob("*.yaml")):
         base = cfg.load(path).with_updates(overrides) if overrides else cfg.load(path)
         for mode in args.modes:
             values = metrics.compute(simulate.run(base.with_updates({"corrector.mode": mode})))

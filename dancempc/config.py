@@ -563,16 +563,42 @@ class FollowingConfig(_Model):
         "the twist port each keep half the reserve (an estimated torque cannot pay for the "
         "planar port)",
     )
-    observer_force: Literal["deadbanded", "raw"] = Field(
+    passivity_flow: Literal["command", "measured"] = Field(
+        "command",
+        description="command: the observer counts the corrector's command after its own "
+        "correction; measured: it counts the base's measured velocity (what the supervisor, "
+        "the wheels and the motors made of it) with the lower bound F . v - dF |v| of the power "
+        "(split ports)",
+    )
+    force_uncertainty_n: NonNegFloat = Field(
+        0.0,
+        description="measured: dF, the bound of the observer force's error the port stays passive "
+        "for [N] (dead-band, noise, the estimate's lag)",
+    )
+    storage_max_j: NonNegFloat | None = Field(
+        None,
+        description="measured: the most each port keeps of the energy the person put in (an "
+        "energy tank's upper bound) [J]; None: no bound",
+    )
+    observer_force: Literal["deadbanded", "raw", "predicted"] = Field(
         "deadbanded",
         description="force of the passivity observer and the kalman impedance estimate: the "
         "spring law of the dead-banded relative angles, or of the raw ones (sees the small "
-        "forces the dead-band hides)",
+        "forces the dead-band hides); predicted: the kalman estimate's force now (its last, "
+        "impedance_delay_s old sample carried over the base's motion since; the estimate itself "
+        "reads the dead-banded force)",
     )
-    admittance_force: Literal["eq12", "spring"] = Field(
+    admittance_force: Literal["eq12", "spring", "predicted"] = Field(
         "eq12",
         description="force into the admittance: eq. (12)'s saturating map, or the torso's "
         "spring law (linear, the physical force)",
+    )
+    admittance_about: Literal["rest", "reference"] = Field(
+        "rest",
+        description="rest: the admittance's velocity is the person's whole velocity (eq. 8 "
+        "blends it with the music's); reference: it is the deviation from the reference "
+        "velocity (a person who does not push lets the robot keep the music's pace, the force "
+        "only pays for the difference)",
     )
     phase_rate_max: Annotated[float, Field(ge=0.0, lt=1.0)] = Field(
         0.3, description="largest |ds/dt - 1| of the reference's phase [-]; 0 = music time"
@@ -603,6 +629,15 @@ class FollowingConfig(_Model):
     )
     impedance_forgetting_s: PosFloat = Field(
         5.0, description="kalman: time over which the impedance may change by its own size [s]"
+    )
+    yield_speed_mps: NonNegFloat = Field(
+        0.0,
+        description="no clamping: from yield_onset_n up, the command moves along the spring-law "
+        "force at least at this speed x the ramp up to the supervisor's quasi-static stop force "
+        "(0 = off) [m/s]",
+    )
+    yield_onset_n: NonNegFloat = Field(
+        60.0, description="force where the minimum speed along it starts to grow [N]"
     )
     stop_yield_force_n: PosFloat = Field(
         30.0, description="during a safety stop, a handle force above this moves the robot [N]"

@@ -44,6 +44,7 @@ from dancempc.following import (
     StiffnessEstimator,
     compliant_stop,
     wheel_guard,
+    yield_to_force,
 )
 from dancempc.intent import Admittance, ForceMap, IntentGate
 from dancempc.reference import Reference, build_reference
@@ -365,7 +366,12 @@ class Controller:
         self._spring_gain = _spring_gain(a_c, b_force)
         follow = self._follow = config.intent.following
         self._passivity = (
-            PassivityController(follow.reserve_j, split=follow.passivity_ports == "split")
+            PassivityController(
+                follow.reserve_j,
+                split=follow.passivity_ports == "split" or follow.passivity_flow == "measured",
+                force_uncertainty_n=follow.force_uncertainty_n,
+                storage_max_j=(math.inf if follow.storage_max_j is None else follow.storage_max_j),
+            )
             if follow.enabled
             else None
         )
@@ -392,6 +398,13 @@ class Controller:
             else None
         )  # fmt: skip
         self._damping0 = config.intent.admittance.damping_ns_per_m
+        # the supervisor's quasi-static stop force (the same spring-law force it judges)
+        qs_limit = config.safety.quasi_static_fraction * config.safety.quasi_static_force_n
+        self._yield_limit_n = (
+            qs_limit
+            if follow.enabled and follow.yield_speed_mps > 0.0 and follow.yield_onset_n < qs_limit
+            else None
+        )
         self._phase = (
             PhaseFollower(follow.phase_rate_max, follow.phase_lead_force_n, follow.phase_lead_max_s)
             if follow.enabled
@@ -509,11 +522,25 @@ class Controller:
                     follow.damping_max_ns_per_m,
                 )
             )
-        if follow.enabled and follow.admittance_force == "spring":
+        # the planar force now, the impedance estimate's sensor lag compensated (world frame)
+        force_now = (
+            self._impedance.force_now(base.pose, base.velocity)
+            if self._impedance is not None
+            and "predicted" in (follow.admittance_force, follow.observer_force)
+            else None
+        )
+        if follow.enabled and follow.admittance_force == "predicted" and force_now is not None:
+            f_in = np.array([*(rot[:2, :2] @ force_now), force_spring[2]])  # twist: spring law
+            qh_body = self._admittance.step(np.where(active, f_in, 0.0))
+        elif follow.enabled and follow.admittance_force in ("spring", "predicted"):
             qh_body = self._admittance.step(np.where(active, force_spring, 0.0))
         else:
             qh_body = self._admittance.step(accepted)
         qh_world = to_world @ qh_body
+        if follow.enabled and follow.admittance_about == "reference":
+            # the force explains the deviation from the music's velocity, not the whole motion
+            qh_world = qh_world + v_ref
+            qh_body = rot @ qh_world
         out = self.corrector.step(
             CorrectorInput(
                 t_s=t_ref,
@@ -527,7 +554,23 @@ class Controller:
         )
         cmd_corrector = out.cmd
         if self._passivity is not None:
-            cmd_corrector = self._passivity.step(to_world @ force_observed, out.cmd, dt).cmd_world
+            f_port = to_world @ force_observed
+            if follow.observer_force == "predicted" and force_now is not None:
+                f_port = np.array([force_now[0], force_now[1], f_port[2]])
+            if follow.passivity_flow == "measured":
+                # the flow of the last period as measured, then the next command bounded
+                self._passivity.observe(f_port, base.velocity, dt)
+                cmd_corrector = self._passivity.limit(f_port, out.cmd, dt).cmd_world
+            else:
+                cmd_corrector = self._passivity.step(f_port, out.cmd, dt).cmd_world
+        if self._yield_limit_n is not None:
+            cmd_corrector = yield_to_force(
+                to_world @ force_spring,
+                cmd_corrector,
+                follow.yield_onset_n,
+                self._yield_limit_n,
+                follow.yield_speed_mps,
+            )
         if phase is not None:
             phase.step(t, to_world @ accepted, v_ref, dt, bool(active[:2].any()))
         estimator = self.estimator

@@ -42,6 +42,7 @@ __all__ = [
     "StiffnessEstimator",
     "compliant_stop",
     "wheel_guard",
+    "yield_to_force",
 ]
 
 
@@ -75,16 +76,41 @@ class PassivityController:
     is spent, never more. No model of the partner, no tuning beyond ``E0``.
     """
 
-    def __init__(self, reserve_j: float, torque_arm_m: float = 0.25, split: bool = False) -> None:
+    def __init__(
+        self,
+        reserve_j: float,
+        torque_arm_m: float = 0.25,
+        split: bool = False,
+        force_uncertainty_n: float = 0.0,
+        storage_max_j: float = math.inf,
+        yield_max_mps: float = 0.5,
+    ) -> None:
         if not reserve_j >= 0.0 or not math.isfinite(reserve_j):
             raise ValueError(f"reserve_j must be a finite energy >= 0 [J], got {reserve_j!r}")
         if not torque_arm_m > 0.0:
             raise ValueError(f"torque_arm_m must be > 0 [m], got {torque_arm_m!r}")
+        if not force_uncertainty_n >= 0.0 or not math.isfinite(force_uncertainty_n):
+            raise ValueError(
+                f"force_uncertainty_n must be a finite force >= 0 [N], got {force_uncertainty_n!r}"
+            )
         self.reserve_j = float(reserve_j)
         self.torque_arm_m = float(torque_arm_m)
         self.split = bool(split)
         """Two ports, planar (F . v) and twist (tau omega), each with half the reserve: the
         energy an (estimated) torque brings in never pays for the planar port, and back."""
+        if not storage_max_j >= 0.0:
+            raise ValueError(f"storage_max_j must be >= 0 [J], got {storage_max_j!r}")
+        self.storage_max_j = float(storage_max_j)
+        """The most each port of :meth:`observe` keeps of what the person put in [J] (an energy
+        tank's upper bound): energy spent against the person at any moment is at most this plus
+        the port's reserve, so a stiff hold ``K`` sees at most ``sqrt(2 K (cap + E0 / 2))`` of
+        extra force from it."""
+        self.yield_max_mps = float(yield_max_mps)
+        """The largest planar yield :meth:`limit` adds along the force [m/s]; beyond it the
+        command is slowed down instead."""
+        self.force_uncertainty_n = float(force_uncertainty_n)
+        """``dF``: the bound of the force estimate's error [N] of :meth:`observe` and
+        :meth:`limit` (the torque's is ``dF * torque_arm_m``)."""
         self.reset()
 
     def reset(self) -> None:
@@ -137,6 +163,85 @@ class PassivityController:
                 after = after + beta * gain * dt_s
         self._energy_j = after
         return PassivityStep(v, after, beta)
+
+    # ------------------------------------------------------------ robust, measured flow
+    def _lower_power(self, f: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+        """(planar, twist) lower bounds of the true power [W] for a force error within ``dF``.
+
+        ``F_true . v >= F . v - dF |v|`` for any ``|F_true - F| <= dF`` (Cauchy-Schwarz).
+        """
+        d_f = self.force_uncertainty_n
+        planar = f[0] * v[0] + f[1] * v[1] - d_f * math.hypot(v[0], v[1])
+        twist = f[2] * v[2] - d_f * self.torque_arm_m * abs(v[2])
+        return planar, twist
+
+    def observe(self, force_world: np.ndarray, velocity_world: np.ndarray, dt_s: float) -> float:
+        """Count one tick of the *measured* port flow; return the observed energy [J].
+
+        ``E += (F . v - dF |v|) dt`` per port (planar, twist; each keeps half the reserve) with the
+        base's measured velocity ``velocity_world`` (the handle moves with the base): a lower bound
+        of the energy the person really put in whenever the force estimate is within ``dF`` of the
+        true force, whatever the supervisor, the wheels or the motors did to the command. A
+        non-finite tick is not counted.
+        """
+        f = np.asarray(force_world, dtype=float)
+        v = np.asarray(velocity_world, dtype=float)
+        if np.all(np.isfinite(f)) and np.all(np.isfinite(v)):
+            planar, twist = self._lower_power(f, v)
+            cap = self.storage_max_j
+            self._planar_j = min(self._planar_j + planar * dt_s, cap)
+            self._twist_j = min(self._twist_j + twist * dt_s, cap)
+            self._energy_j = self._planar_j + self._twist_j
+        return self._energy_j
+
+    def limit(self, force_world: np.ndarray, cmd_world: np.ndarray, dt_s: float) -> PassivityStep:
+        """The command that keeps the observed energy of the next tick >= the floor (robust).
+
+        Per port (floor ``-E0 / 2``), for the lower bound ``g(v) = F . v - dF |v|`` of the power:
+        a command with ``E + g(v) dt >= floor`` passes unchanged. Otherwise, if the force is
+        clearly there (``|F| >= 2 dF``) and ``beta = need / (|F| - dF) <= yield_max_mps``, the
+        robot yields: ``v + beta F / |F|`` (``g`` grows by at least ``beta (|F| - dF)``); else the
+        command is scaled down, ``alpha v`` with ``alpha g(v) dt = floor - E`` (``g`` is
+        positively homogeneous), down to standing still, and what is still short (only after a
+        measured deficit) is yielded along a clear force, at most ``yield_max_mps``. Standing
+        still never takes energy, so the floor holds as far as the base does what it is told;
+        the measured flow of :meth:`observe` counts what it really did. Nothing is committed.
+        """
+        f = np.asarray(force_world, dtype=float)
+        v = np.asarray(cmd_world, dtype=float).copy()
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(v))):
+            return PassivityStep(v, self._energy_j, 0.0)
+        floor = -0.5 * self.reserve_j
+        d_f = self.force_uncertainty_n
+        planar, twist = self._lower_power(f, v)
+        beta_out = 0.0
+        need = (floor - self._planar_j) / dt_s - planar  # [W] short of the floor
+        if need > 0.0:
+            mag = math.hypot(f[0], f[1])
+            clear = mag >= 2.0 * d_f and mag > 0.0
+            beta = need / (mag - d_f) if clear else math.inf
+            room = (floor - self._planar_j) / dt_s  # <= 0 while E >= floor
+            if beta > self.yield_max_mps:
+                # no small yield does it: slow down (standing still always does while E >=
+                # floor); what is still short (a measured deficit) is yielded, bounded
+                if planar < 0.0:
+                    alpha = min(max(room / planar, 0.0), 1.0)
+                    v[:2] *= alpha
+                    planar *= alpha
+                short = room - planar
+                beta = min(short / (mag - d_f), self.yield_max_mps) if clear and short > 0 else 0.0
+            if beta > 0.0:
+                v[:2] += beta * f[:2] / mag
+                beta_out = beta / mag
+        need_t = (floor - self._twist_j) / dt_s - twist
+        if need_t > 0.0:
+            arm = self.torque_arm_m
+            if abs(f[2]) >= 2.0 * d_f * arm and f[2] != 0.0:
+                v[2] += math.copysign(need_t / (abs(f[2]) - d_f * arm), f[2])
+            else:
+                room = (floor - self._twist_j) / dt_s
+                v[2] *= min(max(room / twist, 0.0), 1.0) if twist < 0.0 else 0.0
+        return PassivityStep(v, self._energy_j, beta_out)
 
     def _step_split(self, f: np.ndarray, v: np.ndarray, dt_s: float, arm2: float) -> PassivityStep:
         """Each port keeps its own energy >= -E0 / 2 (planar along the force, twist the torque)."""
@@ -289,6 +394,53 @@ def compliant_stop(
         step[:2] *= limit / size
     step[2] = float(np.clip(step[2], -limit * 4.0, limit * 4.0))  # yaw: 4 rad/s^2 per m/s^2
     return prev + step
+
+
+def yield_to_force(
+    force_world: np.ndarray,
+    cmd_world: np.ndarray,
+    onset_n: float,
+    limit_n: float,
+    speed_mps: float,
+) -> np.ndarray:
+    """The command with at least a minimum speed along a large handle force (no clamping).
+
+    The smallest change of ``cmd_world`` whose planar component along the force
+    ``F / |F|`` is at least ``v_min(|F|) = speed_mps * clip((|F| - onset_n) / (limit_n -
+    onset_n), 0, 1)``: nothing below ``onset_n``, ``speed_mps`` from ``limit_n`` up (the safety
+    supervisor's quasi-static stop force). The velocity added is along the force, so the port
+    energy only grows (``F . dv >= 0``) and it composes with :class:`PassivityController`; it is
+    at most ``speed_mps`` (a bounded extra admittance, no loop gain beyond it). A robot that keeps
+    moving along a force at that speed is not clamping the person (ISO/TS 15066's quasi-static
+    contact), whatever the corrector's reference does across the force.
+
+    Parameters
+    ----------
+    force_world
+        Estimated handle force (fx [N], fy [N], ...), world frame.
+    cmd_world
+        The command (vx [m/s], vy [m/s], omega [rad/s]), world frame.
+    onset_n, limit_n
+        Force [N] where the minimum speed starts to grow and where it reaches ``speed_mps``
+        (``0 <= onset_n < limit_n``).
+    speed_mps
+        The minimum speed along the force at ``limit_n`` and above [m/s] (>= 0).
+    """
+    if not 0.0 <= onset_n < limit_n:
+        raise ValueError(f"need 0 <= onset_n < limit_n [N], got {onset_n!r}, {limit_n!r}")
+    if not speed_mps >= 0.0:
+        raise ValueError(f"speed_mps must be >= 0 [m/s], got {speed_mps!r}")
+    v = np.asarray(cmd_world, dtype=float).copy()
+    f = np.asarray(force_world, dtype=float)[:2]
+    mag = float(np.hypot(*f)) if np.all(np.isfinite(f)) else 0.0
+    if mag <= onset_n or not np.all(np.isfinite(v)):
+        return v
+    unit = f / mag
+    need = speed_mps * min(1.0, (mag - onset_n) / (limit_n - onset_n))
+    along = float(unit @ v[:2])
+    if along < need:
+        v[:2] += (need - along) * unit
+    return v
 
 
 def wheel_guard(
@@ -619,6 +771,24 @@ class ImpedanceEstimator:
         if size > offset_max_m:
             offset = offset * (offset_max_m / size)
         return offset, v_h
+
+    def force_now(
+        self, position_world: np.ndarray, velocity_world: np.ndarray
+    ) -> np.ndarray | None:
+        """The handle force now [N], (2,) world frame, the sensor's lag compensated.
+
+        The filter's last sample (``delay_s`` old) predicted over the base's motion since
+        (:meth:`ImpedanceEstimate.predict_force`). None before the first sample or for a
+        non-finite position or velocity.
+        """
+        p = np.asarray(position_world, dtype=float)[:2]
+        v = np.asarray(velocity_world, dtype=float)[:2]
+        if self._last_p is None or not (np.isfinite(p).all() and np.isfinite(v).all()):
+            return None
+        out: np.ndarray = self.estimate.predict_force(
+            (p - self._last_p)[None, :], (v - self._last_v)[None, :], np.array([self.delay_s])
+        )[0]
+        return out
 
     @property
     def state(self) -> np.ndarray:

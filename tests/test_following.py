@@ -192,3 +192,148 @@ def test_split_ports_an_estimated_torque_cannot_pay_for_the_planar_port():
     assert j.cmd_world[0] == pytest.approx(0.3)  # 4 W in by the torque, 3 W out: passive
     assert s.cmd_world[0] == pytest.approx(0.0, abs=1e-12)  # the planar port is spent
     assert split.channel_energies_j[0] == pytest.approx(-0.25)
+
+
+# ------------------------------------------------------------------ robust, measured-flow port
+@settings(max_examples=80, deadline=None)
+@given(
+    stiffness=st.floats(min_value=30.0, max_value=2000.0),
+    damping=st.floats(min_value=2.0, max_value=80.0),
+    lead_s=st.floats(min_value=-0.6, max_value=0.6),
+    scale=st.floats(min_value=0.7, max_value=1.3),
+    resistance=st.floats(min_value=0.0, max_value=6.0),
+    uncertainty=st.floats(min_value=0.5, max_value=6.0),
+    admittance=st.floats(min_value=0.0, max_value=0.01),
+    reserve=st.floats(min_value=0.0, max_value=2.0),
+    seed=st.integers(0, 2**16),
+)
+def test_robust_port_is_passive_for_any_partner(
+    stiffness, damping, lead_s, scale, resistance, uncertainty, admittance, reserve, seed
+):
+    """The person's *true* energy stays >= -E0 (1e-9 J) for any partner the estimate is within dF
+    of: a partner of random stiffness and damping who leads (or lags) a scaled circle and resists
+    with up to 6 N, a robot that dances the music's circle plus an admittance on the estimated
+    force, an estimate off by up to dF in a random direction every tick (the dead-band, noise,
+    lag), the base doing what it is told (measured flow = command)."""
+    rng = np.random.default_rng(seed)
+    pc = PassivityController(reserve, force_uncertainty_n=uncertainty)
+    omega = 2.0 * math.pi / 5.0  # one circle of radius 0.5 m in 5 s
+
+    def circle(t, s):
+        return s * 0.5 * np.array([math.sin(omega * t), 1.0 - math.cos(omega * t)])
+
+    def circle_v(t, s):
+        return s * 0.5 * omega * np.array([math.cos(omega * t), math.sin(omega * t)])
+
+    p, true_energy = np.zeros(2), 0.0
+    v_prev = np.zeros(2)
+    for k in range(250):
+        t = k * DT
+        hand, hand_v = circle(t + lead_s, scale), circle_v(t + lead_s, scale)
+        f_true = stiffness * (hand - p) + damping * (hand_v - v_prev)
+        if np.linalg.norm(v_prev) > 0.0:  # a resistance against the robot's motion
+            f_true = f_true - resistance * v_prev / np.linalg.norm(v_prev)
+        error = rng.normal(size=2)
+        f_est = f_true + uncertainty * rng.uniform() * error / np.linalg.norm(error)
+        f3 = np.array([f_est[0], f_est[1], 0.0])
+        cmd = np.array([*(circle_v(t, 1.0) + admittance * f_est), 0.0])
+        out = pc.limit(f3, cmd, DT)
+        v = out.cmd_world[:2]
+        energy = pc.observe(f3, out.cmd_world, DT)
+        true_energy += float(f_true @ v) * DT
+        assert true_energy >= energy - 1e-9  # the observer's energy is a lower bound
+        assert energy >= -0.5 * reserve - 1e-9  # the planar port's floor holds
+        p, v_prev = p + v * DT, v
+    assert true_energy >= -reserve - 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    reserve=st.floats(min_value=0.0, max_value=5.0),
+    uncertainty=st.floats(min_value=0.0, max_value=10.0),
+    ticks=st.lists(st.tuples(finite, finite, finite, speed, speed, speed), min_size=1, max_size=80),
+)
+def test_robust_limit_keeps_each_port_above_its_floor(reserve, uncertainty, ticks):
+    """Any estimated forces and commands: after limit() and observe() of the limited command, the
+    planar and the twist lower-bound energies each stay >= -E0 / 2 (1e-9 J); a limited planar
+    command is the command scaled down or the command plus a velocity along the force."""
+    pc = PassivityController(reserve, force_uncertainty_n=uncertainty)
+    for fx, fy, tz, vx, vy, om in ticks:
+        f, v = np.array([fx, fy, tz]), np.array([vx, vy, om])
+        out = pc.limit(f, v, DT)
+        pc.observe(f, out.cmd_world, DT)
+        planar, twist = pc.channel_energies_j
+        scale = 1e-9 * (1.0 + abs(fx) + abs(fy) + abs(tz))
+        assert planar >= -reserve / 2 - scale and twist >= -reserve / 2 - scale
+        added = out.cmd_world[:2] - v[:2]
+        along = abs(added[0] * fy - added[1] * fx) <= 1e-9 * (1.0 + abs(fx) + abs(fy))
+        scaled = (
+            abs(out.cmd_world[0] * vy - out.cmd_world[1] * vx) <= 1e-12
+            and float(out.cmd_world[:2] @ v[:2]) >= -1e-15
+        )
+        assert along or scaled
+
+
+def test_robust_port_stands_still_once_a_hidden_resistance_spent_the_reserve():
+    """A force inside the uncertainty (2 N < dF = 3 N) against the motion: moving costs
+    (2 + 3) N |v|, the planar half of 1 J lasts 0.5 J / (5 N * 0.5 m/s) = 0.2 s (10 ticks and a
+    scaled-down eleventh), then the robot stands still."""
+    pc = PassivityController(1.0, force_uncertainty_n=3.0)
+    f, v = np.array([-2.0, 0.0, 0.0]), np.array([0.5, 0.0, 0.0])
+    speeds = []
+    for _ in range(40):
+        out = pc.limit(f, v, DT)
+        pc.observe(f, out.cmd_world, DT)
+        speeds.append(out.cmd_world[0])
+    moving = sum(1 for s in speeds if s > 0.0)
+    assert moving == 11 and 0.0 < speeds[10] < 0.5
+    assert speeds[-1] == 0.0
+    assert pc.channel_energies_j[0] == pytest.approx(-0.5)
+
+
+def test_robust_port_measured_flow_counts_what_the_base_did():
+    """The supervisor let the base run on against the force: observe() counts it (the command
+    the limit passed is not what is counted), and the next command yields along the force."""
+    pc = PassivityController(0.5, force_uncertainty_n=1.0)
+    f = np.array([-20.0, 0.0, 0.0])
+    pc.observe(f, np.array([0.5, 0.0, 0.0]), DT)  # -0.21 J: the floor -0.25 J is near
+    pc.observe(f, np.array([0.5, 0.0, 0.0]), DT)  # -0.42 J: below it
+    assert pc.channel_energies_j[0] == pytest.approx(-0.42)
+    out = pc.limit(f, np.array([0.0, 0.0, 0.0]), DT)
+    assert out.cmd_world[0] < 0.0 and out.cmd_world[1] == 0.0  # along the force, toward -x
+
+
+@settings(max_examples=100, deadline=None)
+@given(fx=finite, fy=finite, vx=speed, vy=speed, onset=st.floats(0.0, 100.0))
+def test_yield_to_force_moves_along_a_large_force(fx, fy, vx, vy, onset):
+    """Above the onset the command's speed along the force is >= the ramp (reaching 0.15 m/s at
+    the limit); the change is along the force (the power only grows) and at most the ramp's
+    speed plus the command's speed against the force; below the onset nothing changes."""
+    from dancempc.following import yield_to_force
+
+    limit, speed_min = onset + 12.0, 0.15
+    f, v = np.array([fx, fy, 0.0]), np.array([vx, vy, 0.3])
+    out = yield_to_force(f, v, onset, limit, speed_min)
+    mag = math.hypot(fx, fy)
+    assert out[2] == v[2]
+    if mag <= onset:
+        assert np.array_equal(out, v)
+        return
+    need = speed_min * min(1.0, (mag - onset) / (limit - onset))
+    unit = f[:2] / mag
+    assert float(unit @ out[:2]) >= need - 1e-12
+    added = out[:2] - v[:2]
+    assert float(f[:2] @ added) >= -1e-12
+    assert abs(added[0] * fy - added[1] * fx) <= 1e-9 * (1.0 + mag)
+    assert float(np.linalg.norm(added)) <= need + max(0.0, -float(unit @ v[:2])) + 1e-12
+
+
+def test_yield_to_force_bad_parameters_raise():
+    from dancempc.following import yield_to_force
+
+    with pytest.raises(ValueError, match="onset_n"):
+        yield_to_force(np.zeros(3), np.zeros(3), 100.0, 50.0, 0.1)
+    with pytest.raises(ValueError, match="speed_mps"):
+        yield_to_force(np.zeros(3), np.zeros(3), 10.0, 50.0, -0.1)
+    with pytest.raises(ValueError, match="force_uncertainty_n"):
+        PassivityController(1.0, force_uncertainty_n=-1.0)

@@ -22,10 +22,16 @@ intent:
   admittance: {damping_ns_per_m: 60.0}
   following:
     enabled: true
-    admittance_force: spring
+    admittance_force: predicted
     damping_per_stiffness_s: 0.5
     impedance_estimator: kalman
     passivity_ports: split
+    passivity_flow: measured
+    observer_force: predicted
+    force_uncertainty_n: 3.0
+    storage_max_j: 1.0
+    admittance_about: reference
+    yield_speed_mps: 0.15
     stop_yield_speed_mps: 0.6
     stop_yield_damping_ns_per_m: 100.0
     stop_yield_accel_mps2: 1.0

@@ -1,0 +1,39 @@
+# Tune-only partner scenario (issue 19; docs/following.md): not under experiments/ (no golden
+# run, not in the README table). A partner 0.3 s behind the music on a 10% larger figure (150 N/m, 40 N s/m).
+name: tune_behind
+description: "A partner 0.3 s behind the music on a 10% larger figure (150 N/m, 40 N s/m)."
+seed: 22
+reference:
+  routine:
+    - {step: CCL, duration_s: 5.0}
+    - {step: CCR, duration_s: 5.0}
+human:
+  kind: leading
+  leading:
+    stiffness_n_per_m: 150.0
+    damping_ns_per_m: 40.0
+    force_limit_n: 80.0
+    scale: 1.1
+    time_shift_s: -0.3
+corrector:
+  paper: {k1: 0.6}
+  mpc: {k1: 0.6, w_force: 0.008}
+intent:
+  admittance: {damping_ns_per_m: 60.0}
+  following:
+    enabled: true
+    admittance_force: predicted
+    damping_per_stiffness_s: 0.5
+    impedance_estimator: kalman
+    passivity_ports: split
+    passivity_flow: measured
+    observer_force: predicted
+    force_uncertainty_n: 3.0
+    storage_max_j: 1.0
+    admittance_about: reference
+    yield_speed_mps: 0.15
+    stop_yield_speed_mps: 0.6
+    stop_yield_damping_ns_per_m: 100.0
+    stop_yield_accel_mps2: 1.0
+safety:
+  quasi_static_yield_speed_mps: 0.1

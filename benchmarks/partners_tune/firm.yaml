@@ -1,0 +1,39 @@
+# Tune-only partner scenario (issue 19; docs/following.md): not under experiments/ (no golden
+# run, not in the README table). A firm partner (600 N/m, 15 N s/m), 15% larger, 0.15 s ahead.
+name: tune_firm
+description: "A firm partner (600 N/m, 15 N s/m), 15% larger, 0.15 s ahead."
+seed: 23
+reference:
+  routine:
+    - {step: CCL, duration_s: 5.0}
+    - {step: CCR, duration_s: 5.0}
+human:
+  kind: leading
+  leading:
+    stiffness_n_per_m: 600.0
+    damping_ns_per_m: 15.0
+    force_limit_n: 80.0
+    scale: 1.15
+    time_shift_s: 0.15
+corrector:
+  paper: {k1: 0.6}
+  mpc: {k1: 0.6, w_force: 0.008}
+intent:
+  admittance: {damping_ns_per_m: 60.0}
+  following:
+    enabled: true
+    admittance_force: predicted
+    damping_per_stiffness_s: 0.5
+    impedance_estimator: kalman
+    passivity_ports: split
+    passivity_flow: measured
+    observer_force: predicted
+    force_uncertainty_n: 3.0
+    storage_max_j: 1.0
+    admittance_about: reference
+    yield_speed_mps: 0.15
+    stop_yield_speed_mps: 0.6
+    stop_yield_damping_ns_per_m: 100.0
+    stop_yield_accel_mps2: 1.0
+safety:
+  quasi_static_yield_speed_mps: 0.1
