@@ -580,6 +580,12 @@ class FollowingConfig(_Model):
         description="measured: the most each port keeps of the energy the person put in (an "
         "energy tank's upper bound) [J]; None: no bound",
     )
+    brake_reserve: bool = Field(
+        False,
+        description="measured: the tank keeps the energy of braking from the command (the "
+        "partner's opposing force plus dF and their estimated stiffness over the stopping "
+        "distance at the wheels' sure deceleration)",
+    )
     observer_force: Literal["deadbanded", "raw", "predicted"] = Field(
         "deadbanded",
         description="force of the passivity observer and the kalman impedance estimate: the "

@@ -365,12 +365,22 @@ class Controller:
         self._stuck = StuckImuDetector(config.safety.detectors, config.imu.rate_hz)
         self._spring_gain = _spring_gain(a_c, b_force)
         follow = self._follow = config.intent.following
+        drive_limits = self.drive
         self._passivity = (
             PassivityController(
                 follow.reserve_j,
                 split=follow.passivity_ports == "split" or follow.passivity_flow == "measured",
                 force_uncertainty_n=follow.force_uncertainty_n,
                 storage_max_j=(math.inf if follow.storage_max_j is None else follow.storage_max_j),
+                # the braking reserve: the deceleration every direction is sure of, wheel
+                # acceleration over the largest wheel speed per unit planar body speed
+                brake_decel_mps2=(
+                    drive_limits.wheel_accel_limit_radps2
+                    / float(np.linalg.norm(drive_limits.jacobian_body[:, :2], 2))
+                    if follow.brake_reserve
+                    else math.inf
+                ),
+                brake_lag_s=config.drive.motor_time_constant_s + dt,
             )
             if follow.enabled
             else None
@@ -560,7 +570,9 @@ class Controller:
             if follow.passivity_flow == "measured":
                 # the flow of the last period as measured, then the next command bounded
                 self._passivity.observe(f_port, base.velocity, dt)
-                cmd_corrector = self._passivity.limit(f_port, out.cmd, dt).cmd_world
+                cmd_corrector = self._passivity.limit(
+                    f_port, out.cmd, dt, k_hat if k_hat is not None else 0.0
+                ).cmd_world
             else:
                 cmd_corrector = self._passivity.step(f_port, out.cmd, dt).cmd_world
         if self._yield_limit_n is not None:

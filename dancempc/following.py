@@ -84,6 +84,8 @@ class PassivityController:
         force_uncertainty_n: float = 0.0,
         storage_max_j: float = math.inf,
         yield_max_mps: float = 0.5,
+        brake_decel_mps2: float = math.inf,
+        brake_lag_s: float = 0.0,
     ) -> None:
         if not reserve_j >= 0.0 or not math.isfinite(reserve_j):
             raise ValueError(f"reserve_j must be a finite energy >= 0 [J], got {reserve_j!r}")
@@ -105,6 +107,15 @@ class PassivityController:
         tank's upper bound): energy spent against the person at any moment is at most this plus
         the port's reserve, so a stiff hold ``K`` sees at most ``sqrt(2 K (cap + E0 / 2))`` of
         extra force from it."""
+        if not brake_decel_mps2 > 0.0 or not brake_lag_s >= 0.0:
+            raise ValueError(
+                f"brake_decel_mps2 must be > 0 [m/s^2] and brake_lag_s >= 0 [s], got "
+                f"{brake_decel_mps2!r}, {brake_lag_s!r}"
+            )
+        self.brake_decel_mps2 = float(brake_decel_mps2)
+        """The deceleration the base is sure to reach [m/s^2] (inf: no braking reserve)."""
+        self.brake_lag_s = float(brake_lag_s)
+        """The time before braking starts [s] (the motors' lag and one control period)."""
         self.yield_max_mps = float(yield_max_mps)
         """The largest planar yield :meth:`limit` adds along the force [m/s]; beyond it the
         command is slowed down instead."""
@@ -194,7 +205,39 @@ class PassivityController:
             self._energy_j = self._planar_j + self._twist_j
         return self._energy_j
 
-    def limit(self, force_world: np.ndarray, cmd_world: np.ndarray, dt_s: float) -> PassivityStep:
+    def braking_energy_j(
+        self, force_world: np.ndarray, velocity_world: np.ndarray, stiffness_n_per_m: float
+    ) -> float:
+        """A bound of the energy the robot gives the person while it brakes from ``velocity`` [J].
+
+        Stopping from speed ``s`` takes the distance ``d = s (lag) + s^2 / (2 a)`` (``a`` =
+        ``brake_decel_mps2``, ``lag`` = ``brake_lag_s``). Over it the person's force against the
+        motion starts at ``f0 = -F . v / s + dF`` (negative while they pull along) and grows by
+        ``K x`` after ``x`` if their hand stops dead (``K`` = ``stiffness_n_per_m``):
+        ``B = int_0^d max(0, f0 + K x) dx``. 0 without a deceleration bound.
+        """
+        if not math.isfinite(self.brake_decel_mps2):
+            return 0.0
+        f = np.asarray(force_world, dtype=float)
+        v = np.asarray(velocity_world, dtype=float)
+        s = math.hypot(v[0], v[1])
+        if s == 0.0:
+            return 0.0
+        d = s * self.brake_lag_s + s * s / (2.0 * self.brake_decel_mps2)
+        f0 = -(f[0] * v[0] + f[1] * v[1]) / s + self.force_uncertainty_n  # < 0: a pull along
+        k = max(float(stiffness_n_per_m), 0.0)
+        if k < 1e-9:  # no stiffness (and no overflow of f0 / k)
+            return max(f0, 0.0) * d
+        x0 = min(max(-f0 / k, 0.0), d)  # where the force turns against the motion
+        return f0 * (d - x0) + 0.5 * k * (d * d - x0 * x0)
+
+    def limit(
+        self,
+        force_world: np.ndarray,
+        cmd_world: np.ndarray,
+        dt_s: float,
+        stiffness_n_per_m: float = 0.0,
+    ) -> PassivityStep:
         """The command that keeps the observed energy of the next tick >= the floor (robust).
 
         Per port (floor ``-E0 / 2``), for the lower bound ``g(v) = F . v - dF |v|`` of the power:
@@ -206,6 +249,12 @@ class PassivityController:
         measured deficit) is yielded along a clear force, at most ``yield_max_mps``. Standing
         still never takes energy, so the floor holds as far as the base does what it is told;
         the measured flow of :meth:`observe` counts what it really did. Nothing is committed.
+
+        With a deceleration bound (``brake_decel_mps2``) the planar command is then scaled down
+        until the port could still brake from it, ``E + g(v) dt - B(v) >= floor``
+        (:meth:`braking_energy_j`; ``alpha = 0`` always does while ``E >= floor``): a partner
+        who stops or turns back against the robot's momentum finds the energy of the braking
+        already in the tank.
         """
         f = np.asarray(force_world, dtype=float)
         v = np.asarray(cmd_world, dtype=float).copy()
@@ -241,6 +290,24 @@ class PassivityController:
             else:
                 room = (floor - self._twist_j) / dt_s
                 v[2] *= min(max(room / twist, 0.0), 1.0) if twist < 0.0 else 0.0
+        if math.isfinite(self.brake_decel_mps2) and self._planar_j >= floor:
+
+            def slack(alpha: float) -> float:
+                u = np.array([alpha * v[0], alpha * v[1], 0.0])
+                power = self._lower_power(f, u)[0]
+                return (
+                    self._planar_j
+                    + power * dt_s
+                    - self.braking_energy_j(f, u, stiffness_n_per_m)
+                    - floor
+                )
+
+            if slack(1.0) < 0.0:
+                lo, hi = 0.0, 1.0  # slack(lo) >= 0 > slack(hi)
+                for _ in range(30):
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if slack(mid) >= 0.0 else (lo, mid)
+                v[:2] *= lo
         return PassivityStep(v, self._energy_j, beta_out)
 
     def _step_split(self, f: np.ndarray, v: np.ndarray, dt_s: float, arm2: float) -> PassivityStep:

@@ -337,3 +337,58 @@ def test_yield_to_force_bad_parameters_raise():
         yield_to_force(np.zeros(3), np.zeros(3), 10.0, 50.0, -0.1)
     with pytest.raises(ValueError, match="force_uncertainty_n"):
         PassivityController(1.0, force_uncertainty_n=-1.0)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    speed0=st.floats(min_value=0.0, max_value=1.0),
+    along=st.floats(min_value=-60.0, max_value=60.0),
+    stiffness=st.floats(min_value=0.0, max_value=2000.0),
+    decel=st.floats(min_value=0.5, max_value=3.0),
+    lag=st.floats(min_value=0.0, max_value=0.1),
+)
+def test_braking_energy_bounds_the_work_against_a_partner_who_stops_dead(
+    speed0, along, stiffness, decel, lag
+):
+    """A robot at ``speed0`` brakes (after ``lag``, at ``decel``) while the partner's hand stops
+    dead: their force starts at ``along`` along the motion and drops by ``K x``. The work it
+    does against them (integrated at 0.1 ms, 1e-3 J + 1 % tolerance) is at most
+    braking_energy_j, for a true force within dF of the estimate."""
+    pc = PassivityController(1.0, force_uncertainty_n=2.0, brake_decel_mps2=decel, brake_lag_s=lag)
+    true_along = along - 2.0  # the worst true force within dF of the estimate
+    bound = pc.braking_energy_j(
+        np.array([along, 0.0, 0.0]), np.array([speed0, 0.0, 0.0]), stiffness
+    )
+    h, x, v, t, work = 1e-4, 0.0, speed0, 0.0, 0.0
+    while v > 0.0:
+        force = true_along - stiffness * x  # > 0: along the motion
+        work += max(0.0, -force) * v * h
+        x += v * h
+        t += h
+        if t >= lag:
+            v -= decel * h
+    assert work <= bound * 1.01 + 1e-3
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    reserve=st.floats(min_value=0.0, max_value=5.0),
+    stiffness=st.floats(min_value=0.0, max_value=2000.0),
+    ticks=st.lists(st.tuples(finite, finite, finite, speed, speed, speed), min_size=1, max_size=60),
+)
+def test_braking_reserve_is_kept_in_the_tank(reserve, stiffness, ticks):
+    """With a deceleration bound, every limited command leaves the planar port able to brake:
+    E + g(v) dt - B(v) >= floor (1e-6 J) whenever the port was at or above its floor."""
+    pc = PassivityController(
+        reserve, force_uncertainty_n=3.0, storage_max_j=1.0, brake_decel_mps2=1.0, brake_lag_s=0.05
+    )
+    for fx, fy, tz, vx, vy, om in ticks:
+        f, v = np.array([fx, fy, tz]), np.array([vx, vy, om])
+        before = pc.channel_energies_j[0]
+        out = pc.limit(f, v, DT, stiffness)
+        u = out.cmd_world
+        g = fx * u[0] + fy * u[1] - 3.0 * math.hypot(u[0], u[1])
+        if before >= -reserve / 2:
+            slack = before + g * DT - pc.braking_energy_j(f, u, stiffness) + reserve / 2
+            assert slack >= -1e-6
+        pc.observe(f, u, DT)

@@ -45,3 +45,41 @@ def test_default_partner_is_followed_in_mpc_mode():
     assert m["safety_stops"] == 0 and m["limit_violation_ticks"] == 0
     assert m["port_energy_min_j"] >= -1.0
     assert m["partner_lag_s"] <= 0.15
+
+
+def _random_partners(n, seed):
+    """``n`` partners drawn from the envelope of the issue (soft to stiff, early to late, smaller
+    to larger), none of them a scenario any choice was made on."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    return [
+        {
+            "human.leading.stiffness_n_per_m": float(np.exp(rng.uniform(np.log(40), np.log(1500)))),
+            "human.leading.damping_ns_per_m": float(rng.uniform(5.0, 60.0)),
+            "human.leading.scale": float(rng.uniform(0.75, 1.3)),
+            "human.leading.time_shift_s": float(rng.uniform(-0.5, 0.5)),
+            "human.leading.force_limit_n": 250.0,
+            "seed": int(rng.integers(100, 1000)),
+        }
+        for _ in range(n)
+    ]
+
+
+def test_random_partners_no_stop_and_a_passive_port():
+    """Two partners drawn at random (fixed seed) in MPC and paper_feedback mode: no safety stop,
+    no wheel-limit violation, the person's true port energy >= -1 J (the issue's goals)."""
+    from dancempc import config as cfg
+    from dancempc import simulate
+
+    base = cfg.load(REPO / "experiments" / "partners" / "default.yaml")
+    for partner in _random_partners(2, seed=2026):
+        for mode in ("mpc", "paper_feedback"):
+            run = simulate.run(
+                base.with_updates({**partner, "corrector.mode": mode, "solver.time_budget_s": 10.0})
+            )
+            m = metrics.compute(run)
+            label = f"{mode} {partner}"
+            assert m["safety_stops"] == 0, label
+            assert m["limit_violation_ticks"] == 0, label
+            assert m["port_energy_min_j"] >= -1.0, label

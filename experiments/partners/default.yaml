@@ -30,6 +30,7 @@ intent:
     observer_force: predicted
     force_uncertainty_n: 3.0
     storage_max_j: 1.0
+    brake_reserve: true
     admittance_about: reference
     yield_speed_mps: 0.15
     stop_yield_speed_mps: 0.6
