@@ -45,14 +45,16 @@ _QUIET = False
 def _progress_bar(
     desc: str, unit: str = "tick"
 ) -> tuple[Callable[[int, int], None], Callable[[], None]]:
-    from tqdm import tqdm
-
     bar: dict[str, Any] = {}
 
     def update(done: int, total: int) -> None:
         if _QUIET:
             return
         if "bar" not in bar:
+            from tqdm import tqdm
+
+            # No monitor thread: compare forks worker processes after its bar has started.
+            tqdm.monitor_interval = 0
             bar["bar"] = tqdm(
                 total=total, desc=desc, unit=unit, leave=False, file=sys.stderr,
                 # No bar when stderr is not a terminal (logs, make demo > file), unless
@@ -347,6 +349,12 @@ def _compare_mode(
     return result, values, None
 
 
+def _save_comparison_figure(runs: dict[str, Any], name: str, out_dir: Path) -> Path:
+    """Draw and save one comparison figure (in a worker process: they are drawn side by side)."""
+    plots = _import_plots()
+    return plots.save_figures(plots.comparison_figures(runs, [name]), out_dir)[0]
+
+
 def _import_plots() -> Any:
     """:mod:`dancempc.plots` (importing matplotlib takes a good part of a second)."""
     from dancempc import plots
@@ -396,8 +404,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
         rundir.write_json(comparison / "comparison.json", values)
         figures = []
         if args.figures != "none":
-            plots = _import_plots()
-            figures = plots.save_figures(plots.comparison_figures(results), comparison)
+            names = _import_plots().COMPARISON_FIGURES
+            figures = campaign.map_local(
+                _save_comparison_figure, [(results, name, comparison) for name in names],
+                min(workers, len(names)), start_method="fork",
+            )  # fmt: skip
         (comparison / "table.txt").write_text(_table_text(values))
     _print_table(values)
     print(f"\nrun directories: {'  '.join(str(out / mode) for mode in args.modes)}")

@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 import tempfile
 import textwrap
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -295,17 +295,32 @@ def _label(mode: str, outcome: Outcome) -> str:
     return mode if outcome.ok else f"{mode} ({outcome.status})"
 
 
-def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
-    """Overlay figures of paper vs MPC on the same scenario, by file name."""
-    figures: dict[str, Figure] = {}
-    first = next(iter(runs.values()))
-    name = first.config.name
+def comparison_figures(
+    runs: Mapping[str, Run], names: Sequence[str] = COMPARISON_FIGURES
+) -> dict[str, Figure]:
+    """Overlay figures of every mode on the same scenario, by file name (those in ``names``).
+
+    Raises
+    ------
+    ValueError
+        For a name not in :data:`COMPARISON_FIGURES`.
+    """
+    unknown = [n for n in names if n not in COMPARISON_FIGURES]
+    if unknown:
+        raise ValueError(f"no comparison figure {unknown}; there are {list(COMPARISON_FIGURES)}")
     outcomes = {mode: _outcome(r) for mode, r in runs.items()}
+    drawers = dict(zip(COMPARISON_FIGURES, _COMPARISON_DRAWERS, strict=True))
+    return {name: drawers[name](runs, outcomes) for name in names}
 
-    def suffix(width_in: float) -> str:
-        notes = [_wrap(f"{m}: {o.summary}", width_in) for m, o in outcomes.items() if not o.ok]
-        return "".join(f"\n{n}" for n in notes)
 
+def _notes(outcomes: Mapping[str, Outcome], width_in: float) -> str:
+    """The title lines of the modes that did not end well."""
+    notes = [_wrap(f"{m}: {o.summary}", width_in) for m, o in outcomes.items() if not o.ok]
+    return "".join(f"\n{n}" for n in notes)
+
+
+def _fig_top_view(runs: Mapping[str, Run], outcomes: Mapping[str, Outcome]) -> Figure:
+    first = next(iter(runs.values()))
     fig = Figure(figsize=(6, 6))
     ax = fig.subplots()
     d0 = first.data
@@ -324,15 +339,18 @@ def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
         partner = LeadingPartner(first.config.human.leading, first.reference, [])
         hp = np.array([partner.intended_position(t) for t in d0["t_s"]])
         ax.plot(hp[:, 0], hp[:, 1], ":", color="tab:green", label="partner's path")
-    text = f"Top view — {name}{suffix(_title_width_in(6))}"
+    text = f"Top view — {first.config.name}{_notes(outcomes, _title_width_in(6))}"
     ax.set(xlabel="x [m]", ylabel="y [m]")
     _set_title(ax, text)
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     _fixed_layout(fig, text)
-    figures[COMPARISON_FIGURES[0]] = fig
+    return fig
 
+
+def _fig_velocity_wheels(runs: Mapping[str, Run], outcomes: Mapping[str, Outcome]) -> Figure:
+    first = next(iter(runs.values()))
     fig = Figure(figsize=(7, 5))
     axes = fig.subplots(2, 1, sharex=True)
     for mode, r in runs.items():
@@ -344,7 +362,7 @@ def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
             r.data["t_s"], r.data["wheel_accel_ratio_max"], ":", label=f"{mode} accel", **style
         )
     axes[0].axhline(first.config.corrector.mpc.speed_limit_mps, color="k", lw=0.8, ls="--")
-    text = f"Velocity and wheels — {name}{suffix(_title_width_in(7))}"
+    text = f"Velocity and wheels — {first.config.name}{_notes(outcomes, _title_width_in(7))}"
     axes[0].set(ylabel="speed [m/s]")
     _set_title(axes[0], text)
     axes[1].axhline(1.0, color="k", lw=0.8, ls="--", label="limit")
@@ -353,8 +371,11 @@ def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     _fixed_layout(fig, text, hspace=0.1)
-    figures[COMPARISON_FIGURES[1]] = fig
+    return fig
 
+
+def _fig_force_pitch_solve(runs: Mapping[str, Run], outcomes: Mapping[str, Outcome]) -> Figure:
+    first = next(iter(runs.values()))
     fig = Figure(figsize=(8, 10))
     axes = fig.subplots(
         5, 1, sharex=True, gridspec_kw={"height_ratios": [3, 2, 2, 2, 0.9]}, squeeze=True
@@ -373,7 +394,8 @@ def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
     axes[3].set_yscale("symlog", linthresh=0.1)
     axes[3].set_ylim(bottom=0.0)
     left_in = _strip_left_in(list(runs))
-    text = f"Force, tracking, solve time — {name}{suffix(_title_width_in(8, left_in))}"
+    notes = _notes(outcomes, _title_width_in(8, left_in))
+    text = f"Force, tracking, solve time — {first.config.name}{notes}"
     axes[0].set(ylabel="handle force [N]")
     _set_title(axes[0], text)
     axes[1].set(ylabel="tracking error [cm]")
@@ -386,8 +408,11 @@ def comparison_figures(runs: Mapping[str, Run]) -> dict[str, Figure]:
     axes[4].set(xlabel="time [s]")
     _shading_legend_below(fig)
     _fixed_layout(fig, text, left_in=left_in, bottom_in=0.85, hspace=0.12)
-    figures[COMPARISON_FIGURES[2]] = fig
-    return figures
+    return fig
+
+
+_COMPARISON_DRAWERS = (_fig_top_view, _fig_velocity_wheels, _fig_force_pitch_solve)
+"""The function drawing each of :data:`COMPARISON_FIGURES`, in that order."""
 
 
 def save_figures(figures: Mapping[str, Figure], out_dir: str | Path) -> list[Path]:

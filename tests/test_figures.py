@@ -218,3 +218,12 @@ def test_titles_and_legends_stay_inside_the_figure() -> None:
 def test_plot_rejects_other_folders(tmp_path: Path, capsys) -> None:
     assert main(["plot", str(tmp_path)]) == 2
     assert "neither a run directory" in capsys.readouterr().err
+
+
+def test_comparison_figures_draw_the_named_ones() -> None:
+    """Each comparison figure can be drawn alone (compare draws them in parallel processes)."""
+    run = _stopped_run()
+    for name in plots.COMPARISON_FIGURES:
+        assert list(plots.comparison_figures({"paper": run}, [name])) == [name]
+    with pytest.raises(ValueError, match="no comparison figure"):
+        plots.comparison_figures({"paper": run}, ["fig2_attitude.png"])
