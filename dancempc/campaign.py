@@ -18,6 +18,7 @@ from __future__ import annotations
 import csv
 import logging
 import math
+import sys
 import traceback
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -139,10 +140,10 @@ def map_local(
         Called as ``progress(done, total)`` after each call.
     start_method
         ``"spawn"``: fresh interpreters, no inherited threads or solver state; each worker pays
-        the imports once and then runs many calls. ``"fork"`` (where the platform has it; else
-        spawn): workers start as copies of this process, with its imports already done, which
-        is much the cheaper start for a few calls; the caller must not have built any solver
-        or thread that a copy would share.
+        the imports once and then runs many calls. ``"fork"`` (on Linux; elsewhere spawn, as
+        macOS's system libraries are not fork-safe): workers start as copies of this process,
+        with its imports already done, which is much the cheaper start for a few calls; the
+        caller must not have built any solver or thread that a copy would share.
     meanwhile
         Called in this process while the workers run (after the calls with ``workers == 1``):
         work of its own that overlaps theirs, e.g. an import.
@@ -165,7 +166,7 @@ def map_local(
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    if start_method not in multiprocessing.get_all_start_methods():
+    if start_method == "fork" and sys.platform != "linux":
         start_method = "spawn"
     context = multiprocessing.get_context(start_method)
     out: list[Any] = [None] * len(calls)

@@ -256,3 +256,25 @@ def test_dask_cluster_gives_the_local_results(tmp_path, local_one):
             except subprocess.TimeoutExpired:
                 p.kill()
         log.close()
+
+
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+@pytest.mark.parametrize("workers", [1, 2])
+def test_map_local_keeps_the_order_and_raises(start_method, workers):
+    """map_local: the results in the order of the calls, on any engine; a call's exception is
+    raised in the caller; ``meanwhile`` runs once."""
+    import operator
+
+    from dancempc.campaign import map_local
+
+    calls = [(float(i), 4.0) for i in range(7)]
+    ran = []
+    seen = []
+    out = map_local(
+        operator.truediv, calls, workers, lambda d, n: seen.append((d, n)), start_method,
+        meanwhile=lambda: ran.append(1),
+    )  # fmt: skip
+    assert out == [i / 4.0 for i in range(7)]
+    assert ran == [1] and seen[-1] == (7, 7) and len(seen) == 7
+    with pytest.raises(ZeroDivisionError):
+        map_local(operator.truediv, [(1.0, 2.0), (1.0, 0.0)], workers, None, start_method)
