@@ -6,7 +6,8 @@ the partner's stiffness (40-2500 N/m, log-uniform), damping (2-80 N s/m, log-uni
 runs in paper, paper_feedback and mpc mode, with ``solver.time_budget_s`` 10 s (a loaded
 machine's late solve does not change the run). Printed per run: safety stops,
 ``port_energy_min_j`` (the passivity goal: >= -1 J), force RMS, ``partner_lag_s``; at the end
-the runs that miss the goals. Deterministic (no timing); ``--workers`` processes.
+the runs that miss the goals. Deterministic (no timing); ``--workers`` processes
+(:func:`dancempc.campaign.map_local`).
 
     .venv/bin/python benchmarks/partners_random.py --variants 6 --seed 4242 [--workers 2]
 """
@@ -15,12 +16,12 @@ from __future__ import annotations
 
 import argparse
 import json
-from multiprocessing import Pool
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from dancempc.campaign import map_local
 from dancempc.modes import MODES
 
 REPO = Path(__file__).resolve().parents[1]
@@ -76,20 +77,17 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--json-out", default=None, help="write every run as JSON here")
     args = parser.parse_args()
-    jobs = [(b, o, m) for b, o in variants(args.variants, args.seed) for m in MODES]
-    rows = []
-    with Pool(args.workers) as pool:
-        for row in pool.imap(_run, jobs):
-            rows.append(row)
-            print(
-                f"{row['scenario']:8s} K {row['human.leading.stiffness_n_per_m']:6.0f} "
-                f"D {row['human.leading.damping_ns_per_m']:5.1f} "
-                f"lead {row['human.leading.time_shift_s']:+.2f} "
-                f"scale {row['human.leading.scale']:.2f} seed {row['seed']:3d} {row['mode']:14s} "
-                f"stops {row['safety_stops']} port {row['port_energy_min_j']:+.3f} J "
-                f"F rms {row['force_rms_n']:.1f} N lag {row['partner_lag_s']}",
-                flush=True,
-            )
+    jobs = [((b, o, m),) for b, o in variants(args.variants, args.seed) for m in MODES]
+    rows = map_local(_run, jobs, args.workers)  # the campaign's pool (spawned workers)
+    for row in rows:
+        print(
+            f"{row['scenario']:8s} K {row['human.leading.stiffness_n_per_m']:6.0f} "
+            f"D {row['human.leading.damping_ns_per_m']:5.1f} "
+            f"lead {row['human.leading.time_shift_s']:+.2f} "
+            f"scale {row['human.leading.scale']:.2f} seed {row['seed']:3d} {row['mode']:14s} "
+            f"stops {row['safety_stops']} port {row['port_energy_min_j']:+.3f} J "
+            f"F rms {row['force_rms_n']:.1f} N lag {row['partner_lag_s']}"
+        )
     missed = [r for r in rows if r["safety_stops"] or r["port_energy_min_j"] < -1.0]
     print(f"{len(rows)} runs; {len(missed)} with a stop or port energy < -1 J")
     for r in missed:

@@ -365,7 +365,6 @@ class Controller:
         self._stuck = StuckImuDetector(config.safety.detectors, config.imu.rate_hz)
         self._spring_gain = _spring_gain(a_c, b_force)
         follow = self._follow = config.intent.following
-        drive_limits = self.drive
         self._passivity = (
             PassivityController(
                 follow.reserve_j,
@@ -375,8 +374,8 @@ class Controller:
                 # the braking reserve: the deceleration every direction is sure of, wheel
                 # acceleration over the largest wheel speed per unit planar body speed
                 brake_decel_mps2=(
-                    drive_limits.wheel_accel_limit_radps2
-                    / float(np.linalg.norm(drive_limits.jacobian_body[:, :2], 2))
+                    self.drive.wheel_accel_limit_radps2
+                    / float(np.linalg.norm(self.drive.jacobian_body[:, :2], 2))
                     if follow.brake_reserve
                     else math.inf
                 ),
@@ -407,6 +406,9 @@ class Controller:
             ) > 0.0
             else None
         )  # fmt: skip
+        # the corrector is told what the base really got (following only)
+        applied = getattr(self.corrector, "applied", None)
+        self._applied = applied if follow.enabled else None
         self._damping0 = config.intent.admittance.damping_ns_per_m
         # the supervisor's quasi-static stop force (the same spring-law force it judges)
         qs_limit = config.safety.quasi_static_fraction * config.safety.quasi_static_force_n
@@ -506,7 +508,7 @@ class Controller:
             if follow.enabled and follow.observer_force == "raw"
             else force_spring
         )
-        follow, phase = self._follow, self._phase
+        phase = self._phase
         t_ref = phase.phase_s if phase is not None else t
         v_ref = self.reference.velocity(t_ref)
         desired_speed = float(np.hypot(*v_ref[:2]))
@@ -623,9 +625,8 @@ class Controller:
             wheel_speeds = jacobian @ cmd
             self.supervisor.applied(wheel_speeds)
         self._prev_cmd = cmd
-        applied = getattr(self.corrector, "applied", None)
-        if applied is not None and follow.enabled:
-            applied(cmd)
+        if self._applied is not None:
+            self._applied(cmd)
         wheel_cmd = jacobian @ cmd
         wheel_acc = (wheel_cmd - self._prev_wheel_cmd) / dt
         # What the corrector asked the wheels for, before the supervisor bounded it.

@@ -220,12 +220,17 @@ class PassivityController:
             return 0.0
         f = np.asarray(force_world, dtype=float)
         v = np.asarray(velocity_world, dtype=float)
-        s = math.hypot(v[0], v[1])
+        return self._braking(
+            float(f[0]), float(f[1]), float(v[0]), float(v[1]), max(float(stiffness_n_per_m), 0.0)
+        )
+
+    def _braking(self, fx: float, fy: float, vx: float, vy: float, k: float) -> float:
+        """:meth:`braking_energy_j` on Python floats (``k >= 0``; a finite deceleration)."""
+        s = math.hypot(vx, vy)
         if s == 0.0:
             return 0.0
         d = s * self.brake_lag_s + s * s / (2.0 * self.brake_decel_mps2)
-        f0 = -(f[0] * v[0] + f[1] * v[1]) / s + self.force_uncertainty_n  # < 0: a pull along
-        k = max(float(stiffness_n_per_m), 0.0)
+        f0 = -(fx * vx + fy * vy) / s + self.force_uncertainty_n  # < 0: a pull along
         if k < 1e-9:  # no stiffness (and no overflow of f0 / k)
             return max(f0, 0.0) * d
         x0 = min(max(-f0 / k, 0.0), d)  # where the force turns against the motion
@@ -291,16 +296,15 @@ class PassivityController:
                 room = (floor - self._twist_j) / dt_s
                 v[2] *= min(max(room / twist, 0.0), 1.0) if twist < 0.0 else 0.0
         if math.isfinite(self.brake_decel_mps2) and self._planar_j >= floor:
+            # on Python floats (up to 31 evaluations in a tick): the same operations as
+            # _lower_power and braking_energy_j on (alpha vx, alpha vy), without an array each
+            fx, fy, vx, vy = float(f[0]), float(f[1]), float(v[0]), float(v[1])
+            k = max(float(stiffness_n_per_m), 0.0)
 
             def slack(alpha: float) -> float:
-                u = np.array([alpha * v[0], alpha * v[1], 0.0])
-                power = self._lower_power(f, u)[0]
-                return (
-                    self._planar_j
-                    + power * dt_s
-                    - self.braking_energy_j(f, u, stiffness_n_per_m)
-                    - floor
-                )
+                ux, uy = alpha * vx, alpha * vy
+                power = fx * ux + fy * uy - d_f * math.hypot(ux, uy)
+                return self._planar_j + power * dt_s - self._braking(fx, fy, ux, uy, k) - floor
 
             if slack(1.0) < 0.0:
                 lo, hi = 0.0, 1.0  # slack(lo) >= 0 > slack(hi)

@@ -454,10 +454,8 @@ class MpcCorrector:
         # the active axes integrate (no recovery rate), the released ones decay
         cols = [j for j, on in enumerate(active) if on]
         decayed[:, cols] = integrated[:, cols]
-        if isinstance(rate, np.ndarray):
+        if isinstance(rate, np.ndarray):  # without a decay there is no rate to zero
             rate[:, cols] = 0.0
-        else:
-            rate = np.zeros_like(decayed)
         return decayed, rate
 
     def _reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
