@@ -814,7 +814,9 @@ class OsqpSettings(_Model):
         "iteration): it only finds the active set, the certified polish makes the result exact",
     )
     polish_rounds: Annotated[int, Field(ge=0)] = Field(
-        4, description="active-set corrections of the certified polish"
+        25,
+        description="active-set corrections of the certified polish before ADMM runs (the "
+        "release of a push switches tens of rows at once: 13 rounds at N = 25)",
     )
 
 

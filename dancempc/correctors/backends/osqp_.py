@@ -138,6 +138,76 @@ class _ActiveSetPolish:
         else:
             upper |= self._eq
             lower &= ~upper
+        if not fixed:
+            return self._rounds(l, u, x, upper, lower, Hq, AHq, u_tol, l_tol)
+        # constant A: S = A_a H^-1 A_a' is M[act][:, act] and the active rows' part of A z is
+        # lam @ M[act] (M = A H^-1 A' is symmetric; its rows are a contiguous gather);
+        # H^-1 A_a' lam only for the certified point
+        M, eq, any_eq = self._M, self._eq, self._any_eq
+        rhs_u, rhs_l, free = -(u + AHq), -(l + AHq), -AHq
+        seen: set[bytes] = set()
+        rounds = steps = 0
+        while rounds <= self.rounds and steps <= self.rounds + u.size:
+            steps += 1
+            act = np.flatnonzero(upper | lower)
+            if act.size == 0:
+                over, under = free > u_tol, free < l_tol
+                if not (over.any() or under.any()):
+                    return -Hq, 0.0, np.zeros_like(u)
+                upper, lower = over, under
+                continue
+            up = upper[act]
+            M_a = M[act]
+            S = M_a[:, act]
+            # S = A_a H^-1 A_a' is positive definite when the active rows are independent (more
+            # rows than variables never are: the factorisation drops one at a time, as below)
+            _, lam, info = dposv(S, np.where(up, rhs_u[act], rhs_l[act]))
+            if info > 0:
+                # row info-1 depends on the rows before it (e.g. three of the octagon's faces,
+                # or four mecanum wheels): leave it out and factor again (not a round)
+                dependent = act[info - 1]
+                upper[dependent] = lower[dependent] = False
+                continue
+            if info != 0:
+                return None
+            rounds += 1
+            Az = free - lam @ M_a
+            over, under = Az > u_tol, Az < l_tol
+            if any_eq:
+                wrong = np.where(up, (lam < -tol) & ~eq[act], lam > tol)
+            else:
+                wrong = np.where(up, -lam, lam) > tol
+            bad = wrong.any()
+            if not (bad or over.any() or under.any()):
+                z = -Hq - self._AH[act].T @ lam
+                y_all = np.zeros_like(u)
+                y_all[act] = lam
+                return z, float(np.max(np.abs(lam[self._soft[act]]), initial=0.0)), y_all
+            key = act.tobytes() + up.tobytes()
+            if key in seen:  # the corrections cycle: no certificate from here
+                return None
+            seen.add(key)
+            if bad:
+                drop = act[wrong]
+                upper[drop] = lower[drop] = False
+            upper |= over
+            lower |= under
+        return None
+
+    def _rounds(
+        self,
+        l: np.ndarray,  # noqa: E741
+        u: np.ndarray,
+        x: np.ndarray,
+        upper: np.ndarray,
+        lower: np.ndarray,
+        Hq: np.ndarray,
+        AHq: np.ndarray,
+        u_tol: np.ndarray,
+        l_tol: np.ndarray,
+    ) -> tuple[np.ndarray, float, np.ndarray] | None:
+        """The active-set rounds of :meth:`solve` when ``A`` varies (nothing precomputed)."""
+        A, tol = self.A, self.tol
         rounds = steps = 0
         while rounds <= self.rounds and steps <= self.rounds + u.size:
             steps += 1
@@ -148,29 +218,19 @@ class _ActiveSetPolish:
                     return -Hq, 0.0, np.zeros_like(u)
                 upper, lower = over, under
                 continue
-            if act.size > x.size:
-                return None
             up = upper[act]
             b_a = np.where(up, u[act], l[act])
-            if fixed:
-                AH = self._AH[act]
-                M_a = self._M[:, act]
-                S = M_a[act]
-            else:
-                AH = A[act] @ self._H_inv
-                S = AH @ A[act].T
-            # S = A_a H^-1 A_a' is positive definite when the active rows are independent
+            AH = A[act] @ self._H_inv
+            S = AH @ A[act].T
             _, lam, info = dposv(S, -(b_a + AHq[act]))
-            if info > 0:
-                # row info-1 depends on the rows before it (e.g. three of the octagon's faces,
-                # or four mecanum wheels): leave it out and factor again (not a round)
+            if info > 0:  # a dependent row (see solve)
                 dependent = act[info - 1]
                 upper[dependent] = lower[dependent] = False
                 continue
             if info != 0:
                 return None
             rounds += 1
-            Az = -AHq - (M_a @ lam if fixed else A @ (AH.T @ lam))
+            Az = -AHq - A @ (AH.T @ lam)
             over, under = Az > u_tol, Az < l_tol
             wrong = np.zeros_like(upper)
             wrong[act] = np.where(up, (lam < -tol) & ~self._eq[act], lam > tol)
@@ -278,28 +338,23 @@ class _Instance:
         m = self.m
         self._l[:m] = f.l
         self._u[:m] = f.u  # infinite bounds arrive as +-1e30, OSQP's infinity
-        ext = self._ext
         if f.A_varies:
             self._ax[self._ax_pos] = f.A_nz[self._ax_src]
             if self._polish is not None:
                 self._polish.A[f._A_rows, f._A_cols] = f.A_nz
-        if ext is not None:
-            ext.update_data_vec(q=f.q, l=self._l, u=self._u)
-            if f.A_varies:
-                ext.update_data_mat(P_x=None, P_i=None, A_x=self._ax, A_i=None)
-        elif f.A_varies:
-            solver.update(q=f.q, l=self._l, u=self._u, Ax=self._ax)
-        else:
-            solver.update(q=f.q, l=self._l, u=self._u)
         if settings.warm_start and self.z is not None and self.y is not None:
             x_warm, y_warm = f.shift(self.z), self.y[self._row_shift]
             if self._polish is not None:
                 # the last tick's active set, shifted a stage, is usually this tick's: try it
-                # (with the polish's active-set corrections) before any ADMM iteration
+                # (with the polish's active-set corrections) before any ADMM iteration; OSQP
+                # gets this tick's data only when ADMM runs
                 guess = self._polish.solve(f.q, self._l, self._u, x_warm, y_warm)
                 if guess is not None and np.isfinite(guess[0]).all():
                     return _exact(*guess), 0, "certified"
+            self._update()
             solver.warm_start(x=x_warm, y=y_warm)
+        else:
+            self._update()
         res = self._solve()
         iterations = res.info.iter
         if self._polish is not None and self._certify(res):
@@ -324,6 +379,18 @@ class _Instance:
         if self._polish is not None and self._certify(res):
             return res, iterations, "refined"
         return res, iterations, "refined_admm"  # ADMM at 1/100 of the tolerances
+
+    def _update(self) -> None:
+        """Give OSQP the data of the last :meth:`_QpForm.evaluate` (``A`` only if it varies)."""
+        f, ext, solver = self.form, self._ext, self.solver
+        if ext is not None:
+            ext.update_data_vec(q=f.q, l=self._l, u=self._u)
+            if f.A_varies:
+                ext.update_data_mat(P_x=None, P_i=None, A_x=self._ax, A_i=None)
+        elif f.A_varies:
+            solver.update(q=f.q, l=self._l, u=self._u, Ax=self._ax)
+        else:
+            solver.update(q=f.q, l=self._l, u=self._u)
 
     def _certify(self, res: SimpleNamespace) -> bool:
         """Replace ADMM's ``x`` by the certified polished solution; False if there is none."""

@@ -1,0 +1,167 @@
+"""OSQP backend's certified active-set polish: exact against DAQP (an independent active-set
+solver), and no ADMM at the release of a push (issue 13).
+
+Tolerances: a certified point satisfies the KKT conditions to 1e-9 (the polish's ``tol``);
+against DAQP (primal tolerance 1e-9 here) the solutions agree to 1e-6 in the inputs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import daqp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dancempc.config import DriveConfig, MpcConfig, OsqpSettings, SolverConfig
+from dancempc.correctors.backends import make_backend
+from dancempc.correctors.backends.osqp_ import _ActiveSetPolish
+from dancempc.correctors.base import CorrectorInput
+from dancempc.correctors.mpc import MpcCorrector
+from dancempc.robot.drive import Drive
+
+DT = 0.02
+DRIVE = Drive(DriveConfig())
+
+
+class Circle:
+    """Circle of radius r [m] at rate w [rad/s], heading along the tangent."""
+
+    duration_s = 60.0
+
+    def __init__(self, radius_m: float = 0.6, rate_radps: float = 0.6) -> None:
+        self.r, self.w = radius_m, rate_radps
+
+    def pose(self, t: float | np.ndarray) -> np.ndarray:
+        a = self.w * np.asarray(t, dtype=float)
+        return np.stack([self.r * np.sin(a), self.r * (1 - np.cos(a)), a], axis=-1)
+
+    def velocity(self, t: float | np.ndarray) -> np.ndarray:
+        a = self.w * np.asarray(t, dtype=float)
+        rw = self.r * self.w
+        return np.stack([rw * np.cos(a), rw * np.sin(a), self.w + 0.0 * a], axis=-1)
+
+
+class _Recorder:
+    """Wraps a backend; keeps every (parameters, solution) it was asked."""
+
+    def __init__(self, backend):
+        self.backend, self.name = backend, backend.name
+        self.calls: list = []
+
+    def reset(self) -> None:
+        self.backend.reset()
+
+    def solve(self, p):
+        sol = self.backend.solve(p)
+        self.calls.append((p.copy(), sol))
+        return sol
+
+
+def _push_and_release(rounds: int, ticks: int = 140):
+    """``benchmarks/mpc_step.py``'s loop at N = 25: a push on every axis from 1 s to 2.5 s."""
+    solver = SolverConfig(
+        backend="osqp", osqp=OsqpSettings(polish_rounds=rounds), time_budget_s=1.0
+    )
+    c = MpcCorrector(MpcConfig(horizon=25), solver, Circle(), DRIVE, DT)
+    rec = _Recorder(c.backend)
+    c.backend = rec
+    pose, vel = np.zeros(3), np.zeros(3)
+    c.reset(pose)
+    rec.calls.clear()  # not the warm-up solve
+    gain = -math.expm1(-DT / 0.03)
+    for k in range(ticks):
+        push = 1.0 <= k * DT < 2.5
+        out = c.step(
+            CorrectorInput(
+                t_s=k * DT,
+                pose=pose.copy(),
+                velocity=vel.copy(),
+                q_human=np.array([0.5, 0.3, 0.4]) if push else np.zeros(3),
+                human_active=np.array([push] * 3),
+            )
+        )
+        vel = vel + gain * (out.cmd - vel)
+        pose = pose + DT * vel
+    return c, rec.calls
+
+
+def test_release_of_a_push_needs_no_admm_and_is_exact():
+    """The release tick (2.5 s) switches tens of rows at once; the polish finds that active set
+    from the last one, so no tick iterates, and the release's answer is DAQP's."""
+    release = int(round(2.5 / DT))
+    c, calls = _push_and_release(rounds=OsqpSettings().polish_rounds, ticks=release + 1)
+    assert [sol.iterations for _, sol in calls] == [0] * len(calls)
+    assert all("certified" in sol.raw_status for _, sol in calls)
+    p, sol = calls[release]
+    n_active = int(np.count_nonzero(c.backend.backend._hard.y))  # the release tick's
+    assert n_active > 20  # far from the push's last tick (nothing active)
+    exact = make_backend(c.qp, SolverConfig(backend="daqp")).solve(p)
+    assert exact.found
+    np.testing.assert_allclose(sol.inputs, exact.inputs, rtol=0, atol=1e-6)
+
+
+def test_few_rounds_leave_the_release_to_admm():
+    """The test above looks where it should: with 4 rounds the release tick needs ADMM."""
+    _, calls = _push_and_release(rounds=4, ticks=130)
+    iterations = [sol.iterations for _, sol in calls]
+    assert iterations[int(round(2.5 / DT))] > 0
+    assert sum(1 for i in iterations if i) == 1
+
+
+def _rate_limited_qp(n: int, target: np.ndarray, limit: float, bounds: bool, dup: bool):
+    """Track ``target`` with a velocity v_1..v_n whose steps are limited (a rate row per stage,
+    the bound ``limit``, from v_0 = 0); ``bounds`` adds |v_k| <= 1 (whose first row is the first
+    rate row's direction: nearly dependent), ``dup`` repeats half the rate rows (dependent)."""
+    D = np.eye(n) - np.eye(n, k=-1)
+    H = 2.0 * (np.eye(n) + 0.01 * D.T @ D)
+    q = -2.0 * target
+    blocks, bound = [D], [np.full(n, limit)]
+    if bounds:
+        blocks.append(np.eye(n))
+        bound.append(np.ones(n))
+    if dup:
+        blocks.append(D[: n // 2])
+        bound.append(np.full(n // 2, limit))
+    A, u = np.vstack(blocks), np.concatenate(bound)
+    return H, q, A, -u, u
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(3, 30),
+    level=st.floats(-3.0, 3.0),
+    noise=st.lists(st.floats(-1.0, 1.0), min_size=30, max_size=30),
+    limit=st.floats(0.05, 1.0),
+    bounds=st.booleans(),
+    dup=st.booleans(),
+    warm=st.booleans(),
+    varies=st.booleans(),
+)
+def test_polish_is_none_or_the_exact_solution(n, level, noise, limit, bounds, dup, warm, varies):
+    """From any guess (the unconstrained start or a random one) the polish returns nothing or a
+    point satisfying the KKT conditions: DAQP's solution, to 1e-6. On a ramp of rate limits
+    from the unconstrained start (the release's wave of saturating stages) it certifies."""
+    target = level + 0.5 * np.asarray(noise[:n])
+    H, q, A, lo, up = _rate_limited_qp(n, target, limit, bounds, dup)
+    m = A.shape[0]
+    polish = _ActiveSetPolish(H, A.copy(), varies, np.zeros(m, bool), np.ones(m, bool), 25)
+    rng = np.random.default_rng(n)
+    x0 = rng.standard_normal(n) if warm else np.zeros(n)
+    y0 = rng.standard_normal(m) if warm else np.zeros(m)
+    got = polish.solve(q, lo, up, x0, y0)
+    x_ref, _, flag, _ = daqp.solve(
+        H, q, A, up.copy(), lo.copy(), np.zeros(m, dtype=np.int32), primal_tol=1e-9
+    )
+    assert flag == 1
+    if not (warm or bounds) and n <= 25:
+        assert got is not None  # a rate ramp from the unconstrained start: within 25 rounds
+    if got is None:
+        return
+    z, _, y = got
+    Az = A @ z
+    assert np.all(Az <= up + 1e-9) and np.all(Az >= lo - 1e-9)
+    np.testing.assert_allclose(H @ z + q + A.T @ y, 0.0, atol=1e-8)  # stationarity
+    assert np.all(y[Az < up - 1e-7] <= 1e-9) and np.all(y[Az > lo + 1e-7] >= -1e-9)
+    np.testing.assert_allclose(z, x_ref, rtol=0, atol=1e-6)
