@@ -829,6 +829,12 @@ class SolverConfig(_Model):
     daqp_iter_limit: Annotated[int, Field(ge=1)] = Field(
         1000, description="DAQP active-set iteration limit"
     )
+    tick_map: Literal["numpy", "casadi", "compiled", "auto"] = Field(
+        "auto",
+        description="the MPC's per-tick arithmetic (daqp): numpy; one CasADi call (casadi: its "
+        "virtual machine; compiled: C built by the system compiler, cached; auto: compiled if a "
+        "compiler is found, else numpy); see dancempc.correctors.tickmap",
+    )
 
 
 class CorrectorFaultConfig(_Model):

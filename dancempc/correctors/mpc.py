@@ -65,6 +65,7 @@ from dancempc.correctors.base import CorrectorInput, CorrectorOutput
 from dancempc.correctors.qp import NX, MpcQp, QpParams
 from dancempc.correctors.registry import backend_spec
 from dancempc.correctors.status import SolverStatus
+from dancempc.correctors.tickmap import TickMap, params_from_full
 from dancempc.discretize import zoh
 from dancempc.errors import DanceMpcWarning
 from dancempc.reference import Reference
@@ -201,6 +202,16 @@ class MpcPlan:
         return self.states[1:, 3:6]
 
 
+class _TickParams:
+    """What a step reads of the parameters (``x0``, ``pose_ref``), as views of a full vector."""
+
+    __slots__ = ("pose_ref", "x0")
+
+    def __init__(self, full: np.ndarray, horizon: int) -> None:
+        self.x0 = full[:NX]
+        self.pose_ref = full[NX : NX + 3 * horizon].reshape(horizon, 3)
+
+
 @dataclass(frozen=True)
 class MpcStepResult:
     """What one tick decided (STYLE habit 2).
@@ -270,6 +281,9 @@ class MpcCorrector:
         Times each solve against ``solver.time_budget_s`` [s]; default
         :func:`dancempc.clock.default_clock` (the wall clock).
     """
+
+    _last_params: QpParams | None
+    _last_full: np.ndarray | None
 
     def __init__(
         self,
@@ -347,7 +361,46 @@ class MpcCorrector:
         self._two_pi = 2.0 * math.pi
         self._theta_lin0 = np.zeros(N)
         self._theta_lin0.flags.writeable = False
+        self._tick_map = self._make_tick_map(solver.tick_map)
         self.reset(np.zeros(3))
+
+    def _make_tick_map(self, mode: str) -> TickMap | None:
+        """The per-tick arithmetic as one CasADi call (``solver.tick_map``), or None.
+
+        Only backends with ``takes_evaluated`` (DAQP) take it. ``auto`` compiles where a C
+        compiler is found and falls back to NumPy otherwise (logged); ``compiled`` without a
+        compiler raises.
+        """
+        if mode == "numpy" or not getattr(self.backend, "takes_evaluated", False):
+            return None
+        form = self.backend.form  # type: ignore[attr-defined]
+        tau = self.config.recovery_time_constant_s
+        kwargs: dict[str, Any] = {
+            "dt_s": self.dt_s,
+            "decay": None if self._decay is None else self._decay[:, 0],
+            "tau_s": tau,
+            "offset_model": self.offset_model,
+            "partner": self.config.w_force > 0.0,
+        }
+        if mode == "auto":
+            try:
+                return TickMap(self.qp, form, mode="compiled", **kwargs)
+            except RuntimeError as error:
+                logger.info("tick map not compiled (%s): NumPy arithmetic", error)
+                return None
+        return TickMap(self.qp, form, mode=mode, **kwargs)
+
+    @property
+    def last_params(self) -> QpParams | None:
+        """The parameters of the last solve (decoded on demand when the tick map made them)."""
+        if self._last_params is None and self._last_full is not None:
+            self._last_params = params_from_full(self.qp, self._last_full)
+        return self._last_params
+
+    @last_params.setter
+    def last_params(self, value: QpParams | None) -> None:
+        self._last_params = value
+        self._last_full = None
 
     # ------------------------------------------------------------------------------- state
     def reset(self, pose0: np.ndarray, velocity0: np.ndarray | None = None) -> None:
@@ -362,7 +415,8 @@ class MpcCorrector:
         self.torso_state = np.zeros(0 if self._torso_d is None else self._torso_d[0].shape[0])
         self.last_plan: MpcPlan | None = None
         self.last_result: MpcStepResult | None = None
-        self.last_params: QpParams | None = None
+        self._last_params = None
+        self._last_full = None
         self._partner: tuple[np.ndarray, np.ndarray, float] | None = None
         self._plan_age = 0
         self.consecutive_failures = 0
@@ -677,13 +731,21 @@ class MpcCorrector:
         ref_pose: np.ndarray,
         ref_vel: np.ndarray,
         rot: np.ndarray,
-    ) -> tuple[QpSolution, QpParams]:
-        prm = self._params(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
-        self.last_params = prm
-        packed = self.qp.pack(prm)
+    ) -> tuple[QpSolution, QpParams | _TickParams]:
+        prm: QpParams | _TickParams
+        if self._tick_map is not None:
+            prm = self._evaluate_tick_map(pose, inp, kappa, q_human, ref_pose, ref_vel)
+            packed = self._tick_map.form.r
+        else:
+            prm = self._params(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
+            self.last_params = prm
+            packed = self.qp.pack(prm)
         start = self.clock()
         try:
-            sol = self.backend.solve(packed)
+            if self._tick_map is not None:
+                sol = self.backend.solve(packed, evaluated=True)  # type: ignore[call-arg]
+            else:
+                sol = self.backend.solve(packed)
         except Exception as error:  # a backend crash is a failed tick, not a crashed robot
             logger.warning("MPC backend %s raised %r", self.backend.name, error)
             n = self.qp.N
@@ -699,7 +761,57 @@ class MpcCorrector:
         sol.solve_time_s = self.clock() - start  # the corrector's clock judges the budget
         return sol, prm
 
-    def _acceptable(self, sol: QpSolution, prm: QpParams) -> bool:
+    def _evaluate_tick_map(
+        self,
+        pose: np.ndarray,
+        inp: CorrectorInput,
+        kappa: np.ndarray,
+        q_human: np.ndarray,
+        ref_pose: np.ndarray,
+        ref_vel: np.ndarray,
+    ) -> _TickParams:
+        """:meth:`_params` and :meth:`MpcQp.pack` and the form's update, in one CasADi call."""
+        tm = self._tick_map
+        assert tm is not None
+        raw, sl = tm.raw, tm.slices
+        cfg = self.config
+        raw[0:3] = pose
+        raw[3:6] = self.cmd_prev if cfg.velocity_state == "command" else inp.velocity
+        raw[6:9] = self.offset
+        raw[9:12] = kappa
+        raw[12:15] = q_human
+        raw[sl["ref_pose"]] = ref_pose.reshape(-1)
+        raw[sl["ref_vel"]] = ref_vel.reshape(-1)
+        raw[sl["wheel_prev"]] = self.wheel_prev
+        raw[sl["u_prev"]] = self.u_prev
+        raw[sl["speed_limit"]] = self.speed_limit_mps
+        if "theta_lin" in sl:
+            if self.heading == "plan" and self.last_plan is not None:
+                N = cfg.horizon
+                theta0 = float(pose[2])
+                idx = np.minimum(np.arange(N) + self._plan_age + 1, N)
+                theta_lin = self.last_plan.states[idx, 2] - theta0
+                theta_lin -= 2.0 * math.pi * np.round(theta_lin / (2.0 * math.pi))
+                theta_lin[0] = 0.0
+                raw[sl["theta_lin"]] = theta_lin
+                raw[sl["theta_from_ref"]] = 0.0
+            else:
+                raw[sl["theta_from_ref"]] = 1.0
+        if "partner" in sl:
+            if self._partner is not None:
+                offset, vel, w_f = self._partner
+                raw[sl["partner"]] = (*offset, *vel, w_f / self._w_position_total)
+            else:
+                raw[sl["partner"]] = 0.0
+        if "torso" in sl:
+            raw[sl["torso"]] = self.torso_state
+        tm.evaluate()
+        full = tm.P.copy()
+        self._last_params = None
+        self._last_full = full
+        return _TickParams(full, self.qp.N)
+
+    def _acceptable(self, sol: QpSolution, prm: QpParams | _TickParams) -> bool:
         if not sol.found or not sol.status.usable:
             return False
         if not np.isfinite(sol.inputs).all():

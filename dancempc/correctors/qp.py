@@ -641,6 +641,8 @@ class _QpForm:
     _aff_c: np.ndarray | None
     _buf: Any
     _eval: Any
+    _buffered_keys: list[str]
+    _buffered_fun: ca.Function | None
     _in_z: np.ndarray | None
     _in_r: np.ndarray | None
     _n_in: int
@@ -755,8 +757,11 @@ class _QpForm:
         self._aff_J = sp.vstack([affine[k][0] for k in varying], format="csr") if varying else None
         self._aff_c = np.concatenate([affine[k][1] for k in varying]) if varying else None
         self._buf = None
+        self._buffered_keys = buffered
+        self._buffered_fun = None
         if buffered:
             fun = ca.Function(f"qp_{name}", [R], [outputs[k] for k in buffered])
+            self._buffered_fun = fun
             self._buf, self._eval = fun.buffer()
             self._buf.set_arg(0, memoryview(self.r))  # type: ignore[arg-type]
             for i, key in enumerate(buffered):

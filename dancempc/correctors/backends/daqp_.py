@@ -42,6 +42,9 @@ class DaqpBackend:
     re-factorisation of its LDP form (about 1 ms at N = 25): use heading ``frozen`` for speed.
     """
 
+    takes_evaluated = True
+    """``solve(p, evaluated=True)`` skips the form's update (a tick map made it)."""
+
     name = ""
     """The registry name (set by :func:`~dancempc.correctors.backends.make_backend`)."""
 
@@ -75,11 +78,16 @@ class DaqpBackend:
         """Forget the warm start (a fresh DAQP workspace)."""
         self._setup()
 
-    def solve(self, p: np.ndarray) -> QpSolution:
-        """Update ``f``, the bounds (and ``A`` if it varies) to parameters ``p``, solve."""
+    def solve(self, p: np.ndarray, evaluated: bool = False) -> QpSolution:
+        """Update ``f``, the bounds (and ``A`` if it varies) to parameters ``p``, solve.
+
+        ``evaluated``: the form's data are already those of ``p`` (the corrector's
+        :class:`~dancempc.correctors.tickmap.TickMap` wrote them).
+        """
         t0 = time.perf_counter()
         f = self.form
-        f.evaluate(p)  # infinite bounds arrive as +-1e30, DAQP's infinity
+        if not evaluated:
+            f.evaluate(p)  # infinite bounds arrive as +-1e30, DAQP's infinity
         if f.A_varies:
             self._A[f._A_rows, f._A_cols] = f.A_nz
             self._model.update(f=f.q, A=self._A, bupper=f.u, blower=f.l)

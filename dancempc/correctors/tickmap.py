@@ -1,0 +1,360 @@
+"""The MPC corrector's per-tick arithmetic as one CasADi function, optionally compiled to C.
+
+Every tick :class:`~dancempc.correctors.mpc.MpcCorrector` turns its inputs (pose, velocity, the
+accepted offset, the human velocity and flags, the reference over the horizon, the previous wheel
+speeds and input, ...) into the QP's data (``q``, the bounds ``l``, ``u`` and, where they vary,
+the nonzeros of ``A``). In NumPy that is ~45 small-array operations of 1-25 us each: most of a
+step's time. :class:`TickMap` writes the same arithmetic once with CasADi symbols — the heading
+frame, the offset's prediction (integrated on the active axes, decayed on the released ones),
+the heading wrap, the partner's pull, the blend of eq. (8), the reduced parameters ``R`` and the
+form's affine (or buffered) map ``R -> (q, l, u, A)`` — and evaluates it with one call:
+
+- ``compiled``: CasADi generates C for it; the system C compiler (``cc``, or ``$CC``) builds a
+  shared library once, kept in a cache keyed by a hash of the generated source
+  (``$DANCEMPC_JIT_DIR``, else ``$XDG_CACHE_HOME/dancempc/jit``, else ``~/.cache/dancempc/jit``),
+  loaded with :func:`casadi.external`;
+- ``casadi``: CasADi's SX virtual machine on the same function (no compiler needed).
+
+Both are called through :meth:`casadi.Function.buffer` (no DM conversion): the inputs are one
+preallocated float vector, the outputs land in the QP form's own arrays. The results agree with
+the NumPy path to rounding (the operations are the same; a BLAS may fuse multiply-adds
+differently): tests/test_tickmap.py checks ``1e-12`` on random inputs.
+
+Layout of the raw input (``TickMap.fields``; all world frame unless said otherwise):
+``pose`` (3) x, y [m], theta [rad]; ``v0`` (3) velocity of the prediction's start [m/s, rad/s];
+``offset`` (3) accepted offset after this tick's update; ``kappa`` (3) blend factors;
+``q_human`` (3) human velocity; ``ref_pose``, ``ref_vel`` (3 (N + 1)) reference at the tick and
+its N stages, stage-major; ``wheel_prev`` (n_wheels) [rad/s]; ``u_prev`` (3) input applied last
+tick; ``speed_limit`` (1) [m/s]; with heading ``plan``: ``theta_lin`` (N) relative to theta
+and ``theta_from_ref`` (1: use the reference's heading errors instead); with a partner objective:
+``partner`` (5) offset x, y [m], velocity x, y [m/s], share of the position weight;
+with a torso model: ``torso`` (n_torso).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from dancempc.correctors.qp import NU, NX, MpcQp, QpParams, _QpForm
+
+__all__ = ["TICK_MAP_MODES", "TickMap", "jit_directory"]
+
+logger = logging.getLogger(__name__)
+
+TICK_MAP_MODES = ("numpy", "casadi", "compiled")
+"""How the corrector evaluates its per-tick arithmetic (``solver.tick_map``)."""
+
+
+def jit_directory() -> Path:
+    """Where compiled tick maps are cached (see the module docstring)."""
+    env = os.environ.get("DANCEMPC_JIT_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "dancempc" / "jit"
+
+
+def _compiler() -> str | None:
+    cc = os.environ.get("CC") or "cc"
+    return shutil.which(cc)
+
+
+def compile_function(fun: ca.Function, directory: Path | None = None) -> ca.Function:
+    """``fun`` as C, compiled once into ``directory`` (cached by source hash), loaded.
+
+    Raises RuntimeError if no C compiler is found or the compiler fails.
+    """
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError("no C compiler: set $CC or install cc (tick_map 'compiled')")
+    name = fun.name()
+    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False, "casadi_real": "double"})
+    gen.add(fun)
+    source = gen.dump()
+    digest = hashlib.sha256((source + cc).encode()).hexdigest()[:20]
+    directory = jit_directory() if directory is None else directory
+    lib = directory / f"{name}_{digest}.so"
+    if not lib.exists():
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=directory) as tmp:
+            src = Path(tmp) / f"{name}.c"
+            src.write_text(source)
+            out = Path(tmp) / lib.name
+            # -O1: straight-line code, as fast as -O2 here and compiled in half the time
+            cmd = [cc, "-O1", "-fPIC", "-shared", "-o", str(out), str(src), "-lm"]
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            if proc.returncode != 0:
+                raise RuntimeError(f"compiling the tick map failed: {proc.stderr.strip()[:2000]}")
+            os.replace(out, lib)  # atomic: a concurrent build of the same source is identical
+        logger.info("compiled %s into %s", name, lib)
+    return ca.external(name, str(lib))
+
+
+class TickMap:
+    """Raw tick inputs -> (full parameters P, reduced R, the form's varying data), one call.
+
+    Parameters
+    ----------
+    qp, form
+        The corrector's QP and the form its backend solves.
+    dt_s, tau_s
+        Control period and the offset's recovery time constant (0: kept for ever) [s].
+    decay
+        (N,) the offset's decay factors ``exp(-k dt / tau)`` at stages 1..N (the corrector's
+        own numbers), or None without a decay.
+    offset_model
+        ``"mpc"`` (offsets predicted over the horizon) or ``"paper"`` (eq. 15: held).
+    partner
+        The interaction-force objective is on (a ``partner`` field).
+    mode
+        ``"compiled"`` or ``"casadi"`` (see the module docstring).
+    """
+
+    def __init__(
+        self,
+        qp: MpcQp,
+        form: _QpForm,
+        dt_s: float,
+        decay: np.ndarray | None,
+        tau_s: float,
+        offset_model: str,
+        partner: bool,
+        mode: str = "compiled",
+    ) -> None:
+        if mode not in ("compiled", "casadi"):
+            raise ValueError(f"TickMap mode must be 'compiled' or 'casadi', got {mode!r}")
+        self.qp, self.form, self.mode = qp, form, mode
+        N, nw = qp.N, qp.n_wheels
+        self.N = N
+        fields: list[tuple[str, int]] = [
+            ("pose", 3),
+            ("v0", 3),
+            ("offset", 3),
+            ("kappa", 3),
+            ("q_human", 3),
+            ("ref_pose", 3 * (N + 1)),
+            ("ref_vel", 3 * (N + 1)),
+            ("wheel_prev", nw),
+            ("u_prev", NU),
+            ("speed_limit", 1),
+        ]
+        if qp.heading == "plan":
+            fields += [("theta_lin", N), ("theta_from_ref", 1)]
+        if partner:
+            fields.append(("partner", 5))
+        if qp.n_torso:
+            fields.append(("torso", qp.n_torso))
+        self.fields = fields
+        self.slices: dict[str, slice] = {}
+        i = 0
+        for name, size in fields:
+            self.slices[name] = slice(i, i + size)
+            i += size
+        self.n_raw = i
+        self.raw = np.zeros(self.n_raw)
+        """The input buffer: write the fields into it, then call :meth:`evaluate`."""
+        # The numbers of a configuration (period, decay factors, the form's affine map) are
+        # inputs, not constants of the generated code: the compiled library depends only on the
+        # problem's structure (horizon, wheels, heading, partner, torso, floor, sparsity) and is
+        # shared by every configuration of that structure.
+        parts: list[np.ndarray] = [
+            np.array([dt_s, tau_s if tau_s > 0.0 else 1.0]),
+            dt_s * np.arange(1, N + 1),
+        ]
+        if decay is not None:
+            parts.append(np.asarray(decay, dtype=float))
+        consts = np.concatenate(parts)
+        self._consts = consts
+        raw = ca.SX.sym("raw", self.n_raw)
+        k_sx = ca.SX.sym("consts", consts.size)
+        f = {name: raw[s] for name, s in self.slices.items()}
+        P, R = self._symbolic(f, k_sx, decay is not None, offset_model, partner)
+        # the tick's own arithmetic (a few hundred scalar operations) as SX; the form's map
+        # R -> (q, l, u) as one sparse matrix-vector product (MX: a loop over its nonzeros)
+        params = ca.Function("dancempc_tick_params", [raw, k_sx], [P, R])
+        raw_mx = ca.MX.sym("raw", self.n_raw)
+        k_mx = ca.MX.sym("consts", consts.size)
+        P_mx, R_mx = params(raw_mx, k_mx)
+        outputs, self._targets, data, data_mx = self._form_outputs(R_mx)
+        self._data = data
+        self.P = np.zeros(qp.n_p)
+        """Full parameter vector of the last evaluation (:meth:`params`)."""
+        fun = ca.Function("dancempc_tick_map", [raw_mx, k_mx, *data_mx], [P_mx, R_mx, *outputs])
+        if mode == "compiled":
+            fun = compile_function(fun)
+        self.function = fun
+        self._buf: Any
+        self._buf, self._eval = fun.buffer()
+        self._buf.set_arg(0, memoryview(self.raw))  # type: ignore[arg-type]
+        self._buf.set_arg(1, memoryview(self._consts))  # type: ignore[arg-type]
+        for k, arr in enumerate(self._data):
+            self._buf.set_arg(2 + k, memoryview(arr))  # type: ignore[arg-type]
+        self._buf.set_res(0, memoryview(self.P))  # type: ignore[arg-type]
+        self._buf.set_res(1, memoryview(form.r))  # type: ignore[arg-type]
+        for k, target in enumerate(self._targets):
+            self._buf.set_res(2 + k, memoryview(target))  # type: ignore[arg-type]
+
+    # --------------------------------------------------------------------------- symbols
+    def _symbolic(
+        self,
+        f: dict[str, ca.SX],
+        k_sx: ca.SX,
+        decays: bool,
+        offset_model: str,
+        partner: bool,
+    ) -> tuple[ca.SX, ca.SX]:
+        qp, N = self.qp, self.N
+        dt, tau = k_sx[0], k_sx[1]
+        times = k_sx[2 : 2 + N]
+        decay = k_sx[2 + N : 2 + 2 * N] if decays else None
+        pose = f["pose"]
+        theta0 = pose[2]
+        c, s = ca.cos(theta0), ca.sin(theta0)
+
+        def rot(v: Any) -> ca.SX:  # world -> heading frame, like rotation_world_to_body @ v
+            return ca.vertcat(c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2])
+
+        ref_pose = ca.reshape(f["ref_pose"], 3, N + 1)  # column k = stage k
+        ref_vel = ca.reshape(f["ref_vel"], 3, N + 1)
+        kappa, q_h = f["kappa"], f["q_human"]
+        offset_h = rot(f["offset"])
+        offsets, rates = [], []
+        if offset_model == "paper":
+            offsets = [offset_h] * N
+            rates = [ca.SX.zeros(3)] * N
+        else:
+            acc = None
+            for k in range(N):
+                step = (dt * kappa) * rot(q_h - ref_vel[:, k])
+                acc = step if acc is None else acc + step
+                integrated = offset_h + acc
+                if decay is not None:
+                    decayed = offset_h * decay[k]
+                    rate = -decayed / tau
+                else:
+                    decayed, rate = offset_h, ca.SX.zeros(3)
+                active = kappa > 0.0
+                offsets.append(ca.if_else(active, integrated, decayed))
+                rates.append(ca.if_else(active, ca.SX.zeros(3), rate))
+        xy, dth = [], []
+        for k in range(N):
+            d = ref_pose[0:2, k + 1] - pose[0:2]
+            xy.append(ca.vertcat(c * d[0] + s * d[1], -s * d[0] + c * d[1]) + offsets[k][0:2])
+            dth.append(ref_pose[2, k + 1] + offsets[k][2] - theta0)
+        two_pi = 2.0 * math.pi
+        wrap = two_pi * ca.floor(dth[0] / two_pi + 0.5)
+        dth = [d - wrap for d in dth]
+        if partner:
+            pr = f["partner"]
+            share = pr[4]
+            for k in range(N):
+                p = pr[0:2] + times[k] * pr[2:4]
+                p_star = ca.vertcat(c * p[0] + s * p[1], -s * p[0] + c * p[1])
+                xy[k] = xy[k] + share * (p_star - xy[k])
+        pose_ref = ca.vertcat(*[ca.vertcat(xy[k], dth[k]) for k in range(N)])
+        x0 = ca.vertcat(ca.SX.zeros(3), rot(f["v0"]))
+        v_des = ca.vertcat(*[rot(ref_vel[:, k + 1]) + rates[k] for k in range(N)])
+        v_human = ca.repmat(rot(q_h), N, 1)
+        kappa_n = ca.repmat(kappa, N, 1)
+        v_tgt = (1.0 - kappa_n) * v_des + kappa_n * v_human
+        tail: list[ca.SX] = []
+        if qp.heading == "plan":
+            from_ref = ca.vertcat(0.0, *dth[:-1])
+            tail.append(ca.if_else(f["theta_from_ref"][0] > 0.0, from_ref, f["theta_lin"]))
+        tail += [f["wheel_prev"], rot(f["u_prev"]), f["speed_limit"]]
+        if qp.has_floor:
+            tail.append(ca.vertcat(pose[0], pose[1], c, s))
+        if qp.n_torso:
+            tail.append(f["torso"])
+        P = ca.vertcat(x0, pose_ref, v_des, v_human, kappa, *tail)
+        R = ca.vertcat(x0, pose_ref, v_tgt, *tail)
+        assert int(P.numel()) == qp.n_p and int(R.numel()) == qp.n_r
+        return P, R
+
+    def _form_outputs(
+        self, R: ca.MX
+    ) -> tuple[list[ca.MX], list[np.ndarray], list[np.ndarray], list[ca.MX]]:
+        """The form's varying data as expressions of ``R``, and where they go.
+
+        Also the arrays they are written to and the numeric inputs they need (the affine map's
+        nonzeros and constant) with their symbols.
+        """
+        form = self.form
+        outputs: list[ca.MX] = []
+        targets: list[np.ndarray] = []
+        data: list[np.ndarray] = []
+        data_mx: list[ca.MX] = []
+        if form._aff_J is not None and form._aff_c is not None:
+            J = form._aff_J.tocsc()
+            J.sort_indices()
+            sparsity = ca.Sparsity(J.shape[0], J.shape[1], J.indptr.tolist(), J.indices.tolist())
+            J_mx = ca.MX.sym("J", sparsity)
+            c_mx = ca.MX.sym("c", J.shape[0])
+            outputs.append(ca.mtimes(J_mx, R) + c_mx)
+            targets.append(form._aff_out)
+            data += [np.ascontiguousarray(J.data, dtype=float), form._aff_c.copy()]
+            data_mx += [J_mx, c_mx]
+        if form._buffered_fun is not None:
+            called = form._buffered_fun(R)
+            exprs = list(called) if isinstance(called, tuple | list) else [called]
+            for key, expr in zip(form._buffered_keys, exprs, strict=True):
+                outputs.append(expr)
+                targets.append(getattr(form, key))
+        return outputs, targets, data, data_mx
+
+    # ------------------------------------------------------------------------------ calls
+    def evaluate(self) -> None:
+        """Evaluate the raw buffer into ``P``, the form's ``r`` and its varying data."""
+        self._eval()
+
+    def params(self) -> QpParams:
+        """The last evaluation's parameters, as :meth:`MpcCorrector._params` makes them."""
+        return params_from_full(self.qp, self.P.copy())
+
+
+def params_from_full(qp: MpcQp, P: np.ndarray) -> QpParams:
+    """Decode a full parameter vector (:meth:`MpcQp.pack_full`'s layout) into :class:`QpParams`."""
+    N, nw = qp.N, qp.n_wheels
+    i = 0
+
+    def take(n: int) -> np.ndarray:
+        nonlocal i
+        out = P[i : i + n]
+        i += n
+        return out
+
+    x0 = take(NX)
+    pose_ref = take(3 * N).reshape(N, 3)
+    v_des = take(3 * N).reshape(N, 3)
+    v_human = take(3 * N).reshape(N, 3)
+    kappa = take(3)
+    theta_lin = take(N) if qp.heading == "plan" else np.zeros(N)
+    wheel_prev = take(nw)
+    u_prev = take(NU)
+    speed = float(take(1)[0])
+    floor = take(4) if qp.has_floor else np.zeros(4)
+    torso = take(qp.n_torso) if qp.n_torso else np.zeros(0)
+    return QpParams(
+        x0=x0,
+        pose_ref=pose_ref,
+        v_des=v_des,
+        v_human=v_human,
+        kappa=kappa,
+        theta_lin=theta_lin,
+        wheel_prev=wheel_prev,
+        u_prev=u_prev,
+        speed_limit=speed,
+        floor_frame=floor,
+        torso_state=torso,
+    )

@@ -1,0 +1,253 @@
+"""The MPC's per-tick arithmetic as one CasADi call (``solver.tick_map``) against the NumPy path.
+
+Agreement with an independent implementation: for random states and inputs, in every structural
+variant (heading frozen / plan / reference, offset model mpc / paper, with and without a decay, a
+partner objective, a floor), the tick map's full and reduced parameters and the QP data it writes
+equal those of ``MpcCorrector._params`` + ``MpcQp.pack`` + the form's own update to 1e-12. Then
+the closed loop (compiled vs NumPy), the compile cache, and the fallbacks without a compiler.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dancempc.config import DriveConfig, MpcConfig, SolverConfig
+from dancempc.correctors import tickmap
+from dancempc.correctors.base import CorrectorInput
+from dancempc.correctors.mpc import MpcCorrector
+from dancempc.correctors.tickmap import TickMap, params_from_full
+from dancempc.robot.drive import Drive, rotation_world_to_body
+
+DT = 0.02
+DRIVE = Drive(DriveConfig())
+TOL = 1e-12
+"""Absolute tolerance on parameters and QP data (they are O(1..100); rounding is ~1e-15)."""
+
+
+class Wave:
+    """A wavy path whose heading winds past +-pi (so the heading wrap is exercised)."""
+
+    duration_s = 60.0
+
+    def pose(self, t: float | np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        return np.stack([0.4 * t, 0.3 * np.sin(1.3 * t), 3.0 + 1.1 * t], axis=-1)
+
+    def velocity(self, t: float | np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        return np.stack([0.4 + 0.0 * t, 0.39 * np.cos(1.3 * t), 1.1 + 0.0 * t], axis=-1)
+
+
+VARIANTS = {
+    "frozen": {},
+    "plan": {"heading_linearisation": "plan"},
+    "reference": {"heading_linearisation": "reference"},
+    "no_decay": {"recovery_time_constant_s": 0.0},
+    "partner": {"w_force": 2e-4},
+    "floor": {"floor": (-3.0, 3.0, -2.0, 2.0)},
+    "horizon_7": {"horizon": 7},
+}
+
+
+def corrector(variant: str, offset_model: str = "mpc", mode: str = "numpy") -> MpcCorrector:
+    config = MpcConfig(**VARIANTS[variant])  # type: ignore[arg-type]
+    solver = SolverConfig(backend="daqp", time_budget_s=10.0, tick_map=mode)  # type: ignore[arg-type]
+    return MpcCorrector(config, solver, Wave(), DRIVE, DT, offset_model=offset_model)
+
+
+def _state(c: MpcCorrector, rng: np.random.Generator) -> tuple[float, CorrectorInput, np.ndarray]:
+    """Random corrector state and tick input; returns (t, input, kappa)."""
+    t = float(rng.uniform(0.0, 20.0))
+    pose = np.array([rng.normal(0, 2), rng.normal(0, 2), rng.uniform(-9.0, 9.0)])
+    c.offset = rng.normal(0.0, 0.2, 3)
+    c.cmd_prev = rng.normal(0.0, 0.3, 3)
+    c.wheel_prev = rng.normal(0.0, 5.0, DRIVE.n_wheels)
+    c.u_prev = rng.normal(0.0, 1.0, 3)
+    c.reduced_speed = bool(rng.integers(2))
+    if rng.integers(2):
+        c.set_partner(rng.normal(0, 0.1, 2), rng.normal(0, 0.3, 2), float(rng.uniform(0, 900)))
+    else:
+        c.set_partner(None)
+    active = rng.integers(2, size=3).astype(bool)
+    inp = CorrectorInput(
+        t_s=t,
+        pose=pose,
+        velocity=rng.normal(0.0, 0.3, 3),
+        q_human=rng.normal(0.0, 0.4, 3),
+        human_active=active,
+    )
+    return t, inp, np.where(active, c.config.k1, 0.0)
+
+
+def _compare(c: MpcCorrector, tm: TickMap, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    t, inp, kappa = _state(c, rng)
+    if c.heading == "plan" and rng.integers(2):  # a plan of a tick before, some ticks old
+        c._tick_map = None
+        c.step(inp)
+        c._plan_age = int(rng.integers(0, 3))
+    pose = np.asarray(inp.pose, dtype=float)
+    rot = rotation_world_to_body(float(pose[2]))
+    ref_pose, ref_vel = c._reference(t)
+    prm = c._params(t, pose, inp, kappa, np.asarray(inp.q_human), ref_pose, ref_vel, rot)
+    form = tm.form
+    r = c.qp.pack(prm)
+    form.evaluate(r)
+    expected = {k: getattr(form, k).copy() for k in ("q", "l", "u", "A_nz")}
+    full = c.qp.pack_full(prm)
+    c._tick_map = tm
+    got = c._evaluate_tick_map(pose, inp, kappa, np.asarray(inp.q_human), ref_pose, ref_vel)
+    np.testing.assert_allclose(tm.P, full, rtol=0, atol=TOL)
+    np.testing.assert_allclose(form.r, r, rtol=0, atol=TOL)
+    for key, value in expected.items():
+        np.testing.assert_allclose(getattr(form, key), value, rtol=TOL, atol=TOL, err_msg=key)
+    np.testing.assert_allclose(got.x0, prm.x0, rtol=0, atol=TOL)
+    np.testing.assert_allclose(got.pose_ref, prm.pose_ref, rtol=0, atol=TOL)
+    decoded = c.last_params
+    assert decoded is not None
+    np.testing.assert_allclose(c.qp.pack_full(decoded), full, rtol=0, atol=TOL)
+
+
+_MAPS: dict[tuple[str, str], tuple[MpcCorrector, TickMap]] = {}
+
+
+def _casadi_map(variant: str, offset_model: str) -> tuple[MpcCorrector, TickMap]:
+    key = (variant, offset_model)
+    if key not in _MAPS:
+        c = corrector(variant, offset_model)
+        tm = TickMap(
+            c.qp,
+            c.backend.form,  # type: ignore[attr-defined]
+            dt_s=DT,
+            decay=None if c._decay is None else c._decay[:, 0],
+            tau_s=c.config.recovery_time_constant_s,
+            offset_model=offset_model,
+            partner=c.config.w_force > 0.0,
+            mode="casadi",
+        )
+        _MAPS[key] = (c, tm)
+    return _MAPS[key]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    variant=st.sampled_from(sorted(VARIANTS)),
+    offset_model=st.sampled_from(["mpc", "paper"]),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_tick_map_equals_numpy_path(variant: str, offset_model: str, seed: int) -> None:
+    c, tm = _casadi_map(variant, offset_model)
+    _compare(c, tm, seed)
+
+
+def test_compiled_tick_map_equals_numpy_path(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    if tickmap._compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("DANCEMPC_JIT_DIR", str(tmp_path))
+    c = corrector("horizon_7", mode="compiled")
+    assert c._tick_map is not None and c._tick_map.mode == "compiled"
+    for seed in range(20):
+        _compare(c, c._tick_map, seed)
+    libs = list(tmp_path.glob("*.so"))
+    assert len(libs) == 1 and not [p for p in tmp_path.iterdir() if p.is_dir()]  # no temp left
+
+
+def test_compiled_library_is_cached_and_shared(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A second corrector of the same structure (other weights, period) loads the library."""
+    if tickmap._compiler() is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("DANCEMPC_JIT_DIR", str(tmp_path))
+    corrector("horizon_7", mode="compiled")
+
+    def no_compiler(*args: object, **kwargs: object) -> None:
+        raise AssertionError("compiled again")
+
+    monkeypatch.setattr(tickmap.subprocess, "run", no_compiler)
+    config = MpcConfig(horizon=7, w_position=123.0, recovery_time_constant_s=0.9)
+    solver = SolverConfig(backend="daqp", time_budget_s=10.0, tick_map="compiled")
+    c = MpcCorrector(config, solver, Wave(), DRIVE, 0.01)
+    assert c._tick_map is not None
+    for seed in range(5):
+        _compare(c, c._tick_map, seed)
+
+
+def test_without_a_compiler(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setattr(tickmap, "_compiler", lambda: None)
+    with pytest.raises(RuntimeError, match="no C compiler"):
+        corrector("horizon_7", mode="compiled")
+    with caplog.at_level(logging.INFO, logger="dancempc.correctors.mpc"):
+        c = corrector("horizon_7", mode="auto")
+    assert c._tick_map is None and "NumPy" in caplog.text
+    assert corrector("horizon_7", mode="casadi")._tick_map is not None  # needs no compiler
+
+
+def test_compile_failure_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("DANCEMPC_JIT_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
+    with pytest.raises(RuntimeError, match="compiling the tick map failed"):
+        corrector("horizon_7", mode="compiled")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("variant", ["frozen", "plan", "partner"])
+def test_closed_loop_agrees(variant: str) -> None:
+    """Tick map vs NumPy in closed loop (a push on and off): commands within 1e-9 m/s."""
+    mode = "compiled" if tickmap._compiler() is not None else "casadi"
+    runs = []
+    for m in ("numpy", mode):
+        c = corrector(variant, mode=m)
+        assert (c._tick_map is None) == (m == "numpy")
+        pose, vel = np.zeros(3), np.zeros(3)
+        c.reset(pose)
+        cmds = []
+        for k in range(150):
+            t = k * DT
+            push = 0.6 <= t < 1.8
+            if variant == "partner":
+                c.set_partner(np.array([0.05, -0.02]), np.array([0.2, 0.0]), 400.0)
+            inp = CorrectorInput(
+                t_s=t,
+                pose=pose.copy(),
+                velocity=vel.copy(),
+                q_human=np.array([0.3, -0.2, 0.4]) if push else np.zeros(3),
+                human_active=np.array([push, push, False]),
+            )
+            out = c.step(inp)
+            cmds.append(out.cmd)
+            vel = vel + 0.5 * (out.cmd - vel)
+            pose = pose + DT * vel
+        assert c.n_fallbacks == 0
+        runs.append(np.array(cmds))
+    np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=1e-9)
+
+
+def test_params_from_full_round_trip() -> None:
+    c = corrector("floor")
+    rng = np.random.default_rng(3)
+    t, inp, kappa = _state(c, rng)
+    pose = np.asarray(inp.pose, dtype=float)
+    ref_pose, ref_vel = c._reference(t)
+    rot = rotation_world_to_body(float(pose[2]))
+    prm = c._params(t, pose, inp, kappa, np.asarray(inp.q_human), ref_pose, ref_vel, rot)
+    full = c.qp.pack_full(prm)
+    np.testing.assert_array_equal(c.qp.pack_full(params_from_full(c.qp, full)), full)
+
+
+def test_tick_map_rejects_unknown_mode() -> None:
+    c = corrector("horizon_7")
+    with pytest.raises(ValueError, match="'compiled' or 'casadi'"):
+        TickMap(c.qp, c.backend.form, DT, None, 0.0, "mpc", False, mode="jit")  # type: ignore[attr-defined]
+    with pytest.raises(ValueError):
+        SolverConfig(tick_map="fast")  # type: ignore[arg-type]
