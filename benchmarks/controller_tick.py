@@ -73,7 +73,7 @@ def _wrap(obj: Any, name: str, sink: list[float]) -> None:
 
 
 def _calibrated(
-    experiment: str, backend: str, horizon: int, wrap: Any = None
+    experiment: str, backend: str, horizon: int, wrap: Any = None, tick_map: str = "auto"
 ) -> tuple[Any, Any, Any, Any]:
     """``(config, plant, controller, human)``, the controller calibrated on the still plant;
     ``wrap(controller)`` runs before calibration (to put timers on its parts)."""
@@ -85,6 +85,7 @@ def _calibrated(
             "solver.backend": backend,
             "solver.time_budget_s": 1.0,
             "corrector.mpc.horizon": horizon,
+            "solver.tick_map": tick_map,
         }
     )
     plant = make_plant(config, np.random.default_rng(config.seed))
@@ -99,11 +100,11 @@ def _calibrated(
     return config, plant, ctl, human
 
 
-def parts(experiment: str, backend: str, horizon: int) -> dict[str, float]:
+def parts(experiment: str, backend: str, horizon: int, tick_map: str = "auto") -> dict[str, float]:
     """Where a tick's time goes: per-tick median of each piece [us] (a run of its own, since
     the timers add ~0.3 us per call); ``other`` is the rest of the tick (the tick's own
     arithmetic, the reference look-ups, the record, the wheel ratios, the following design)."""
-    config, plant, ctl, human = _calibrated(experiment, backend, horizon)
+    config, plant, ctl, human = _calibrated(experiment, backend, horizon, tick_map=tick_map)
     dt, reference = config.dt_s, ctl.reference
     sinks: dict[str, list[float]] = {label: [] for label, _, _ in PARTS}
     for label, attr, method in PARTS:
@@ -130,7 +131,7 @@ def parts(experiment: str, backend: str, horizon: int) -> dict[str, float]:
     return {label: float(np.median(v) * 1e6) for label, v in per_tick.items()}
 
 
-def measure(experiment: str, backend: str, horizon: int) -> dict[str, Any]:
+def measure(experiment: str, backend: str, horizon: int, tick_map: str = "auto") -> dict[str, Any]:
     """One closed-loop run; per-tick controller times [us] and the MPC step's share."""
     timers: list[_Timed] = []
 
@@ -138,7 +139,7 @@ def measure(experiment: str, backend: str, horizon: int) -> dict[str, Any]:
         timers.append(_Timed(ctl.corrector))
         ctl.corrector = timers[0]
 
-    config, plant, ctl, human = _calibrated(experiment, backend, horizon, wrap)
+    config, plant, ctl, human = _calibrated(experiment, backend, horizon, wrap, tick_map)
     timed, dt, reference = timers[0], config.dt_s, ctl.reference
     n_ticks = int(round(reference.duration_s / dt))
     tick_s, observe_s, cpu_ns = [], [], []
@@ -171,6 +172,7 @@ def measure(experiment: str, backend: str, horizon: int) -> dict[str, Any]:
         "ticks": n_ticks,
         "backend": backend,
         "horizon": horizon,
+        "tick_map": tick_map,
         "experiment": config.name,
     }
 
@@ -181,19 +183,29 @@ def main() -> None:
     parser.add_argument("--backend", default="daqp", choices=["daqp", "osqp"])
     parser.add_argument("--horizon", type=int, default=25)
     parser.add_argument("--repeats", type=int, default=3, help="runs; the median run is kept")
+    parser.add_argument(
+        "--tick-map",
+        default="auto",
+        choices=["auto", "numpy", "casadi", "compiled"],
+        help="solver.tick_map (daqp: the MPC's per-tick arithmetic)",
+    )
     parser.add_argument("--json", action="store_true", help="print JSON only")
     parser.add_argument("--json-out", default=None, help="also write the JSON to this file")
     args = parser.parse_args()
-    runs = [measure(args.experiment, args.backend, args.horizon) for _ in range(args.repeats)]
+    runs = [
+        measure(args.experiment, args.backend, args.horizon, args.tick_map)
+        for _ in range(args.repeats)
+    ]
     runs.sort(key=lambda r: r["median_us"])
     result = dict(runs[len(runs) // 2])
     result["run_medians_us"] = [r["median_us"] for r in runs]
-    result["parts_median_us"] = parts(args.experiment, args.backend, args.horizon)
+    result["parts_median_us"] = parts(args.experiment, args.backend, args.horizon, args.tick_map)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(
-            f"controller tick ({result['experiment']}, {args.backend}, N = {args.horizon}):"
+            f"controller tick ({result['experiment']}, {args.backend}, N = {args.horizon},"
+            f" tick map {args.tick_map}):"
             f" median {result['median_us']:.1f} us, p99 {result['p99_us']:.1f} us"
             f" (max {result['max_us']:.0f} us) over {result['ticks']} ticks"
             f" (thread CPU time: median {result['cpu_median_us']:.1f} us,"

@@ -7,7 +7,10 @@ first input taken as the exact answer.
 
 ``median_us``/``p99_us`` time the backend's update + solve (``QpSolution.solve_time_s``),
 ``step_median_us``/``step_p99_us`` the whole ``MpcCorrector.step()`` (wall clock, GC on), and
-``build_s`` the construction of the corrector (QP forms, solver set-up, warm-up solve).
+``build_s`` the construction of the corrector (QP forms, solver set-up, warm-up solve; the
+tick map's compiled library already in its cache), ``first_build_s`` the process's first one
+(which compiles the tick map when the cache does not have it: once per problem structure).
+``tick_map`` is how the corrector evaluated its per-tick arithmetic (``--tick-map``).
 ``iter_*`` are the backend's iterations per tick (``QpSolution.iterations``: OSQP's ADMM
 iterations, 0 when the certified polish solved the tick from the last active set; DAQP's
 active-set iterations): median, p99, max, the first tick's and the most in the ticks around the
@@ -70,8 +73,8 @@ class Recorder:
     def reset(self) -> None:
         self.backend.reset()
 
-    def solve(self, p: np.ndarray) -> Any:
-        sol = self.backend.solve(p)
+    def solve(self, p: np.ndarray, **kwargs: Any) -> Any:
+        sol = self.backend.solve(p, **kwargs)
         self.calls.append((p.copy(), sol))
         return sol
 
@@ -103,12 +106,25 @@ def closed_loop(corrector: MpcCorrector, ticks: int, dt: float) -> list[float]:
 
 
 def measure(
-    backend: str, horizon: int, ticks: int, osqp: OsqpSettings, heading: str = "auto"
+    backend: str,
+    horizon: int,
+    ticks: int,
+    osqp: OsqpSettings,
+    heading: str = "auto",
+    tick_map: str = "auto",
 ) -> dict[str, Any]:
     dt = 0.02
     drive = Drive(DriveConfig())
     config = MpcConfig(horizon=horizon, heading_linearisation=heading)  # type: ignore[arg-type]
-    solver = SolverConfig(backend=backend, osqp=osqp, time_budget_s=1.0)  # type: ignore[arg-type]
+    solver = SolverConfig(
+        backend=backend,  # type: ignore[arg-type]
+        osqp=osqp,
+        time_budget_s=1.0,
+        tick_map=tick_map,  # type: ignore[arg-type]
+    )
+    t_build = time.perf_counter()
+    MpcCorrector(config, solver, Circle(), drive, dt)  # the first build compiles a tick map
+    first_build_s = time.perf_counter() - t_build
     t_build = time.perf_counter()
     corrector = MpcCorrector(config, solver, Circle(), drive, dt)
     build_s = time.perf_counter() - t_build
@@ -146,6 +162,8 @@ def measure(
         "step_median_us": float(np.median(steps)),
         "step_p99_us": float(np.percentile(steps, 99)),
         "build_s": float(build_s),
+        "first_build_s": float(first_build_s),
+        "tick_map": "numpy" if corrector._tick_map is None else corrector._tick_map.mode,
         "fallbacks": float(corrector.n_fallbacks),
         "ticks": float(ticks),
         "heading": corrector.heading,
@@ -234,6 +252,12 @@ def main() -> None:
         choices=["auto", "plan", "frozen"],
         help="heading linearisation (auto: the backend's default, see docs/mpc.md)",
     )
+    parser.add_argument(
+        "--tick-map",
+        default="auto",
+        choices=["auto", "numpy", "casadi", "compiled"],
+        help="solver.tick_map (daqp: the per-tick arithmetic; see dancempc.correctors.tickmap)",
+    )
     parser.add_argument("--json", action="store_true", help="print JSON only")
     parser.add_argument("--json-out", default=None, help="also write the JSON to this file")
     args = parser.parse_args()
@@ -281,14 +305,15 @@ def run(args: argparse.Namespace, quiet: bool) -> dict[str, dict[str, dict[str, 
     for backend in args.backends.split(","):
         for horizon in (int(h) for h in args.horizons.split(",")):
             ticks = args.conic_ticks if backend.startswith("casadi-") else args.ticks
-            res = measure(backend, horizon, ticks, osqp, args.heading)
+            res = measure(backend, horizon, ticks, osqp, args.heading, args.tick_map)
             results.setdefault(backend, {})[str(horizon)] = res
             if not quiet:
                 print(
-                    f"{backend:15s} N={horizon:3d} [{res['heading']}]"
+                    f"{backend:15s} N={horizon:3d} [{res['heading']}, {res['tick_map']}]"
                     f" solve {res['median_us']:8.1f} / {res['p99_us']:8.1f} us"
                     f"  step {res['step_median_us']:8.1f} / {res['step_p99_us']:8.1f} us"
-                    f"  build {res['build_s']:5.2f} s  du_max {res['du_max']:.1e}"
+                    f"  build {res['build_s']:5.2f} s (first {res['first_build_s']:5.2f} s)"
+                    f"  du_max {res['du_max']:.1e}"
                     f"  ipopt {res['ipopt_median_us']:9.1f} us  ratio {res['ratio']:6.1f}"
                     f"  fallbacks {int(res['fallbacks'])}  ticks {int(res['ticks'])}"
                     f"  iterations median {res['iter_median']:.0f} p99 {res['iter_p99']:.0f}"

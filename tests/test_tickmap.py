@@ -21,7 +21,7 @@ from dancempc.config import DriveConfig, MpcConfig, SolverConfig
 from dancempc.correctors import tickmap
 from dancempc.correctors.base import CorrectorInput
 from dancempc.correctors.mpc import MpcCorrector
-from dancempc.correctors.tickmap import TickMap, params_from_full
+from dancempc.correctors.tickmap import StepTail, TickMap, params_from_full
 from dancempc.robot.drive import Drive, rotation_world_to_body
 
 DT = 0.02
@@ -156,8 +156,9 @@ def test_compiled_tick_map_equals_numpy_path(
     assert c._tick_map is not None and c._tick_map.mode == "compiled"
     for seed in range(20):
         _compare(c, c._tick_map, seed)
-    libs = list(tmp_path.glob("*.so"))
-    assert len(libs) == 1 and not [p for p in tmp_path.iterdir() if p.is_dir()]  # no temp left
+    libs = sorted(p.name.split("_")[1] for p in tmp_path.glob("*.so"))
+    assert libs == ["step", "tick"]  # the tick map and the step's tail, nothing half-written
+    assert not [p for p in tmp_path.iterdir() if p.is_dir()]
 
 
 def test_compiled_library_is_cached_and_shared(
@@ -251,3 +252,56 @@ def test_tick_map_rejects_unknown_mode() -> None:
         TickMap(c.qp, c.backend.form, DT, None, 0.0, "mpc", False, mode="jit")  # type: ignore[attr-defined]
     with pytest.raises(ValueError):
         SolverConfig(tick_map="fast")  # type: ignore[arg-type]
+
+
+_TAILS: dict[int, tuple[StepTail, tuple[np.ndarray, np.ndarray]]] = {}
+
+
+def _tail(n_torso: int) -> tuple[StepTail, tuple[np.ndarray, np.ndarray]]:
+    if n_torso not in _TAILS:
+        rng = np.random.default_rng(n_torso)
+        torso = (rng.normal(0, 0.3, (n_torso, n_torso)), rng.normal(0, 0.3, (n_torso, 3)))
+        c = corrector("horizon_7")
+        tail = StepTail(
+            c._J, c._J_pinv, c._w_max, c._a_step, DT, torso if n_torso else None, mode="casadi"
+        )
+        _TAILS[n_torso] = (tail, torso)
+    return _TAILS[n_torso]
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    n_torso=st.sampled_from([0, 6]),
+    seed=st.integers(0, 2**31 - 1),
+    scale=st.sampled_from([0.01, 1.0, 30.0]),  # inside the limits, near them, far beyond
+)
+def test_step_tail_equals_numpy_guard(n_torso: int, seed: int, scale: float) -> None:
+    """The tail's command, guard, ratios and torso state against the corrector's NumPy code."""
+    tail, (a_d, b_d) = _tail(n_torso)
+    c = corrector("horizon_7")
+    rng = np.random.default_rng(seed)
+    u0 = rng.normal(0.0, scale, 3)
+    v0h = rng.normal(0.0, 0.3, 3)
+    theta = float(rng.uniform(-7.0, 7.0))
+    c.wheel_prev = rng.uniform(-c._w_max, c._w_max, DRIVE.n_wheels)  # a guarded command
+    cmd_prev = rng.normal(0.0, 0.3, 3)
+    torso = rng.normal(0.0, 0.1, n_torso)
+    rot = rotation_world_to_body(theta)
+    cmd = rot.T @ (v0h + DT * u0)
+    wheel, clipped = c._guard(cmd, rot)
+    cmd_out = rot.T @ (c._J_pinv @ wheel)
+    u = (cmd_out - cmd_prev) / DT
+    nw = DRIVE.n_wheels
+    tail.raw[:] = np.concatenate([u0, v0h, [theta], c.wheel_prev, cmd_prev, torso])
+    tail.evaluate()
+    np.testing.assert_allclose(tail.wheel, wheel, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tail.cmd, cmd_out, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(tail.u, u, rtol=0, atol=1e-9)  # (cmd - prev) / dt: 50x
+    assert bool(tail.ratios[0]) == clipped
+    np.testing.assert_allclose(tail.ratios[1], np.abs(wheel).max() / c._w_max, rtol=1e-12)
+    accel = np.abs(wheel - c.wheel_prev).max() / c._a_step
+    np.testing.assert_allclose(tail.ratios[2], accel, rtol=1e-12)
+    assert tail.ratios[1] <= 1.0 + 1e-9 and tail.ratios[2] <= 1.0 + 1e-9  # the guard's promise
+    if n_torso:
+        np.testing.assert_allclose(tail.torso, a_d @ torso + b_d @ (rot @ u), rtol=0, atol=1e-9)
+    assert nw == tail.n_wheels

@@ -65,7 +65,7 @@ from dancempc.correctors.base import CorrectorInput, CorrectorOutput
 from dancempc.correctors.qp import NX, MpcQp, QpParams
 from dancempc.correctors.registry import backend_spec
 from dancempc.correctors.status import SolverStatus
-from dancempc.correctors.tickmap import TickMap, params_from_full
+from dancempc.correctors.tickmap import StepTail, TickMap, params_from_full
 from dancempc.discretize import zoh
 from dancempc.errors import DanceMpcWarning
 from dancempc.reference import Reference
@@ -362,6 +362,17 @@ class MpcCorrector:
         self._theta_lin0 = np.zeros(N)
         self._theta_lin0.flags.writeable = False
         self._tick_map = self._make_tick_map(solver.tick_map)
+        self._tail = None
+        if self._tick_map is not None:
+            self._tail = StepTail(
+                self._J,
+                self._J_pinv,
+                self._w_max,
+                self._a_step,
+                self.dt_s,
+                self._torso_d,
+                mode=self._tick_map.mode,
+            )
         self.reset(np.zeros(3))
 
     def _make_tick_map(self, mode: str) -> TickMap | None:
@@ -553,11 +564,26 @@ class MpcCorrector:
                 sol = forced
         accepted = sol is not None and prm is not None and self._acceptable(sol, prm)
         extras: dict[str, Any] = {}
+        tail = None
         if accepted:
             assert sol is not None and prm is not None
             u0 = sol.inputs[0]
-            cmd_h = prm.x0[3:6] + dt * u0
-            cmd = rot.T @ cmd_h
+            if self._tail is not None:  # the command, the guard and the ratios in one call
+                tail = self._tail
+                nw = tail.n_wheels
+                raw = tail.raw
+                raw[0:3] = u0
+                raw[3:6] = prm.x0[3:6]
+                raw[6] = theta0
+                raw[7 : 7 + nw] = self.wheel_prev
+                raw[7 + nw : 10 + nw] = self.cmd_prev
+                if tail.n_torso:
+                    raw[10 + nw :] = self.torso_state
+                tail.evaluate()
+                cmd = tail.cmd
+            else:
+                cmd_h = prm.x0[3:6] + dt * u0
+                cmd = rot.T @ cmd_h
             self.last_plan = MpcPlan(
                 t, self.qp, pose.copy(), prm.x0, sol.inputs.copy(), prm.pose_ref, rot
             )
@@ -582,14 +608,22 @@ class MpcCorrector:
             self.fallback_counts[fallback] += 1
             if sol is not None:
                 logger.debug("MPC tick %d: status %s, fallback %s", self.tick, sol.status, fallback)
-        wheel, clipped = self._guard(cmd, rot)
-        cmd_out = rot.T @ (self._J_pinv @ wheel)
-        if not np.isfinite(cmd_out).all():  # cannot happen; never send a NaN
-            cmd_out = np.zeros(3)
-            wheel = np.zeros_like(wheel)
-        u_applied = (cmd_out - self.cmd_prev) / dt
-        speed_ratio = float(np.abs(wheel).max()) / self._w_max
-        accel_ratio = float(np.abs(wheel - self.wheel_prev).max()) / self._a_step
+        torso_next = None
+        if tail is not None and math.isfinite(float(tail.cmd.sum())):
+            wheel, cmd_out, u_applied = tail.wheel.copy(), tail.cmd.copy(), tail.u.copy()
+            clipped_, speed_ratio, accel_ratio = tail.ratios.tolist()
+            clipped = clipped_ > 0.0
+            if tail.n_torso:
+                torso_next = tail.torso.copy()
+        else:
+            wheel, clipped = self._guard(cmd, rot)
+            cmd_out = rot.T @ (self._J_pinv @ wheel)
+            if not np.isfinite(cmd_out).all():  # cannot happen; never send a NaN
+                cmd_out = np.zeros(3)
+                wheel = np.zeros_like(wheel)
+            u_applied = (cmd_out - self.cmd_prev) / dt
+            speed_ratio = float(np.abs(wheel).max()) / self._w_max
+            accel_ratio = float(np.abs(wheel - self.wheel_prev).max()) / self._a_step
         status = SolverStatus.INVALID_INPUT if sol is None else sol.status
         self.last_result = MpcStepResult(
             found=accepted,
@@ -607,7 +641,9 @@ class MpcCorrector:
         )
         self.u_prev = u_applied
         self._theta_prev = theta0
-        if self._torso_d is not None:  # self-motion tilt of the applied acceleration
+        if torso_next is not None:
+            self.torso_state = torso_next
+        elif self._torso_d is not None:  # self-motion tilt of the applied acceleration
             a_d, b_d = self._torso_d
             self.torso_state = a_d @ self.torso_state + b_d @ (rot @ u_applied)
         self.cmd_prev = cmd_out.copy()

@@ -358,3 +358,105 @@ def params_from_full(qp: MpcQp, P: np.ndarray) -> QpParams:
         floor_frame=floor,
         torso_state=torso,
     )
+
+
+class StepTail:
+    """A solved tick's command through the wheel guard, as one CasADi call (like :class:`TickMap`).
+
+    From the first input ``u0`` (heading frame) of an accepted solve: the command
+    ``rot.T (v0 + dt u0)``, the guard of :meth:`MpcCorrector._guard` (wheel speeds scaled to
+    their limit, then their change to the acceleration limit), the command of the guarded wheel
+    speeds, the applied input, the two limit ratios and the self-motion torso state. The raw
+    input: ``u0`` (3), ``v0_h`` (3) the prediction's start velocity (heading frame), ``theta``
+    (1), ``wheel_prev`` (n_wheels), ``cmd_prev`` (3), ``torso`` (n_torso). Outputs: ``cmd``
+    (3), ``wheel`` (n_wheels), ``u`` (3), ``ratios`` (3: clipped 0/1, speed ratio, acceleration
+    ratio), ``torso`` (n_torso). The numbers (Jacobian, its pseudo-inverse, limits, period,
+    torso model) are inputs, so one library serves every drive of the same shape.
+    """
+
+    def __init__(
+        self,
+        jacobian: np.ndarray,
+        jacobian_pinv: np.ndarray,
+        wheel_speed_max: float,
+        wheel_step_max: float,
+        dt_s: float,
+        torso: tuple[np.ndarray, np.ndarray] | None,
+        mode: str = "compiled",
+    ) -> None:
+        if mode not in ("compiled", "casadi"):
+            raise ValueError(f"StepTail mode must be 'compiled' or 'casadi', got {mode!r}")
+        self.mode = mode
+        nw = int(jacobian.shape[0])
+        nt = 0 if torso is None else int(torso[0].shape[0])
+        self.n_wheels, self.n_torso = nw, nt
+        self.raw = np.zeros(3 + 3 + 1 + nw + 3 + nt)
+        consts = [
+            np.asarray(jacobian, float).ravel(order="F"),
+            np.asarray(jacobian_pinv, float).ravel(order="F"),
+            np.array([wheel_speed_max, wheel_step_max, dt_s]),
+        ]
+        if torso is not None:
+            consts += [np.asarray(torso[0], float).ravel(order="F")]
+            consts += [np.asarray(torso[1], float).ravel(order="F")]
+        self._consts = np.concatenate(consts)
+        raw = ca.SX.sym("raw", self.raw.size)
+        k = ca.SX.sym("consts", self._consts.size)
+        u0, v0h, theta = raw[0:3], raw[3:6], raw[6]
+        wheel_prev = raw[7 : 7 + nw]
+        cmd_prev = raw[7 + nw : 10 + nw]
+        torso_x = raw[10 + nw :]
+        J = ca.reshape(k[0 : 3 * nw], nw, 3)
+        J_pinv = ca.reshape(k[3 * nw : 6 * nw], 3, nw)
+        w_max, a_step, dt = k[6 * nw], k[6 * nw + 1], k[6 * nw + 2]
+        c, s = ca.cos(theta), ca.sin(theta)
+
+        def to_body(v: Any) -> ca.SX:
+            return ca.vertcat(c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2])
+
+        def to_world(v: Any) -> ca.SX:
+            return ca.vertcat(c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
+
+        cmd = to_world(v0h + dt * u0)
+        wheel = ca.mtimes(J, to_body(cmd))
+        peak = ca.mmax(ca.fabs(wheel))
+        over_speed = peak > w_max * (1.0 + 1e-12)
+        wheel = ca.if_else(over_speed, wheel * (w_max / peak), wheel)
+        delta = wheel - wheel_prev
+        peak = ca.mmax(ca.fabs(delta))
+        over_accel = peak > a_step * (1.0 + 1e-12)
+        wheel = ca.if_else(over_accel, wheel_prev + delta * (a_step / peak), wheel)
+        clipped = ca.logic_or(over_speed, over_accel)
+        cmd_out = to_world(ca.mtimes(J_pinv, wheel))
+        u = (cmd_out - cmd_prev) / dt
+        ratios = ca.vertcat(
+            clipped, ca.mmax(ca.fabs(wheel)) / w_max, ca.mmax(ca.fabs(wheel - wheel_prev)) / a_step
+        )
+        outs = [cmd_out, wheel, u, ratios]
+        self.cmd, self.wheel, self.u, self.ratios = (
+            np.zeros(3),
+            np.zeros(nw),
+            np.zeros(3),
+            np.zeros(3),
+        )
+        self.torso = np.zeros(nt)
+        if nt:
+            i = 6 * nw + 3
+            a_d = ca.reshape(k[i : i + nt * nt], nt, nt)
+            b_d = ca.reshape(k[i + nt * nt : i + nt * nt + nt * 3], nt, 3)
+            outs.append(ca.mtimes(a_d, torso_x) + ca.mtimes(b_d, to_body(u)))
+        fun = ca.Function("dancempc_step_tail", [raw, k], outs)
+        if mode == "compiled":
+            fun = compile_function(fun)
+        self.function = fun
+        self._buf: Any
+        self._buf, self._eval = fun.buffer()
+        self._buf.set_arg(0, memoryview(self.raw))  # type: ignore[arg-type]
+        self._buf.set_arg(1, memoryview(self._consts))  # type: ignore[arg-type]
+        targets = [self.cmd, self.wheel, self.u, self.ratios] + ([self.torso] if nt else [])
+        for i, target in enumerate(targets):
+            self._buf.set_res(i, memoryview(target))  # type: ignore[arg-type]
+
+    def evaluate(self) -> None:
+        """Evaluate the raw buffer into ``cmd``, ``wheel``, ``u``, ``ratios``, ``torso``."""
+        self._eval()
