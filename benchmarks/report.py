@@ -33,6 +33,10 @@ PY = ".venv/bin/python"
 COMMANDS: tuple[tuple[str, str], ...] = (
     ("mpc_step", "benchmarks/mpc_step.py --backends daqp,osqp --horizons 10,25,50,100"),
     (
+        "mpc_step_numpy",
+        "benchmarks/mpc_step.py --backends daqp --horizons 25,100 --tick-map numpy",
+    ),
+    (
         "mpc_step_conic",
         "benchmarks/mpc_step.py --backends casadi-osqp,casadi-qpoases,casadi-hpipm --horizons 25",
     ),
@@ -165,6 +169,12 @@ def summary(work: Path) -> str:
                     f" ({r100['step_median_us'] / r25['step_median_us']:.1f}x N = 25),"
                     f" build {r100['build_s']:.2f} s"
                 )
+            numpy_ = ((_read(work, "mpc_step_numpy") or {}).get(backend) or {}).get("25")
+            if numpy_ and "tick_map" in r25:
+                line += (
+                    f" (tick map {r25['tick_map']}; with the NumPy tick map"
+                    f" {numpy_['step_median_us']:.0f} µs)"
+                )
             lines.append(line)
     if tick:
         lines.append(
@@ -236,19 +246,27 @@ def render(work: Path) -> str:
     parts += [
         "`solve` is the backend's update + solve (`QpSolution.solve_time_s`), `step` the whole"
         " `MpcCorrector.step()`, `build` the corrector's construction (QP forms, solver set-up,"
-        " warm-up solve); `du_max` is the largest first-input difference to CasADi + IPOPT"
+        " warm-up solve; in brackets the process's first, which compiles DAQP's tick map when its"
+        " cache does not have the structure yet); `tick map` how DAQP's per-tick arithmetic ran"
+        " (docs/mpc.md); `du_max` is the largest first-input difference to CasADi + IPOPT"
         " (tol 1e-10) on the same QP, `ratio` IPOPT's median time over the backend's.",
         "",
         "| backend | N | solve median µs | solve p99 µs | step median µs | step p99 µs"
-        " | build s | du_max | IPOPT / backend |",
+        " | build s (first) | du_max | IPOPT / backend |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for key in ("mpc_step", "mpc_step_conic"):
+    for key in ("mpc_step", "mpc_step_numpy", "mpc_step_conic"):
         for backend, by_n in (_read(work, key) or {}).items():
             for n, r in by_n.items():
+                mode = (
+                    f", tick map {r['tick_map']}" if backend == "daqp" and "tick_map" in r else ""
+                )
+                first = r.get("first_build_s", r["build_s"])
                 parts.append(
-                    f"| {backend} ({r['heading']}) | {n} | {r['median_us']:.1f} | {r['p99_us']:.1f}"
-                    f" | {r['step_median_us']:.1f} | {r['step_p99_us']:.1f} | {r['build_s']:.2f}"
+                    f"| {backend} ({r['heading']}{mode}) | {n} | {r['median_us']:.1f}"
+                    f" | {r['p99_us']:.1f}"
+                    f" | {r['step_median_us']:.1f} | {r['step_p99_us']:.1f}"
+                    f" | {r['build_s']:.2f} ({first:.2f})"
                     f" | {r['du_max']:.1e} | {r['ratio']:.0f} |"
                 )
     parts += ["", "## Controller tick", ""]

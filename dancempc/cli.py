@@ -12,6 +12,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -356,9 +357,35 @@ def _save_comparison_figure(runs: dict[str, Any], name: str, out_dir: Path) -> P
 
 
 def _import_plots() -> Any:
-    """:mod:`dancempc.plots` (importing matplotlib takes a good part of a second)."""
-    from dancempc import plots
+    """:mod:`dancempc.plots` (importing matplotlib takes a good part of a second).
 
+    SIGTERM and SIGINT are held back while it imports (main thread): raised inside the
+    initialisation of matplotlib's C++ extension (ft2font), the interrupt made the interpreter
+    abort at exit (SIGABRT instead of a clean 143). A held signal goes to its own handler right
+    after the import, so it unwinds as usual.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        from dancempc import plots
+
+        return plots
+    pending: list[int] = []
+
+    def hold(signum: int, frame: Any) -> None:
+        pending.append(signum)
+
+    held = (signal.SIGTERM, signal.SIGINT)
+    previous = {sig: signal.signal(sig, hold) for sig in held}
+    try:
+        from dancempc import plots
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if pending:
+        handler = previous[pending[0]]
+        if callable(handler):
+            handler(pending[0], None)
+        else:  # SIG_DFL / SIG_IGN: let the system act on it as it would have
+            signal.raise_signal(pending[0])
     return plots
 
 

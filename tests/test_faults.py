@@ -337,6 +337,39 @@ def test_a_corrector_returning_garbage_never_reaches_the_drive():
     assert "stop" in modes
 
 
+def test_a_sigterm_during_the_plots_import_waits_for_it(monkeypatch):
+    """A SIGTERM that arrives while matplotlib imports is handled after the import, not inside
+    it (inside ft2font's initialisation it made the interpreter abort: exit -6, not 143).
+    Deterministic: the signal is raised from an import hook at the start of the import."""
+    from dancempc import cli
+
+    monkeypatch.delitem(sys.modules, "dancempc.plots", raising=False)
+    events: list[str] = []
+
+    class RaiseOnImport:
+        def find_spec(self, name: str, path: Any, target: Any = None) -> None:
+            if name == "dancempc.plots":
+                events.append("import starts")
+                signal.raise_signal(signal.SIGTERM)
+            return None
+
+    def handler(signum: int, frame: Any) -> None:
+        done = hasattr(sys.modules.get("dancempc.plots"), "save_figures")
+        events.append("handled after the import" if done else "handled inside the import")
+
+    finder = RaiseOnImport()
+    sys.meta_path.insert(0, finder)
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        plots = cli._import_plots()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        sys.meta_path.remove(finder)
+    assert hasattr(plots, "save_figures")
+    assert events == ["import starts", "handled after the import"]
+    assert signal.getsignal(signal.SIGTERM) is previous
+
+
 def test_an_interrupted_compare_leaves_nothing(tmp_path):
     """SIGTERM while the worker processes simulate: exit 143, no compare directory, no
     temporary one, and nothing written after (the workers are gone)."""
