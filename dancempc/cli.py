@@ -368,10 +368,10 @@ def _import_plots() -> Any:
         from dancempc import plots
 
         return plots
-    pending: list[int] = []
+    pending: list[signal.Signals] = []
 
     def hold(signum: int, frame: Any) -> None:
-        pending.append(signum)
+        pending.append(signal.Signals(signum))
 
     held = (signal.SIGTERM, signal.SIGINT)
     previous = {sig: signal.signal(sig, hold) for sig in held}
