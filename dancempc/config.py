@@ -575,6 +575,20 @@ class FollowingConfig(_Model):
         description="measured: dF, the bound of the observer force's error the port stays passive "
         "for [N] (dead-band, noise, the estimate's lag)",
     )
+    force_error_bound: Literal["fixed", "residual"] = Field(
+        "fixed",
+        description="measured, kalman: fixed: the passivity controller takes the force estimate "
+        "within force_uncertainty_n; residual: within an online bound, force_error_gain x the "
+        "largest realised error of the predicted force over force_error_window_s, never below "
+        "force_uncertainty_n (dancempc.following.ForceErrorBound; the observer keeps "
+        "force_uncertainty_n)",
+    )
+    force_error_window_s: PosFloat = Field(
+        0.5, description="residual: window of the realised errors [s]"
+    )
+    force_error_gain: PosFloat = Field(
+        1.0, description="residual: the bound over the largest realised error [-]"
+    )
     storage_max_j: NonNegFloat | None = Field(
         None,
         description="measured: the most each port keeps of the energy the person put in (an "

@@ -38,6 +38,7 @@ from dancempc.errors import DanceMpcError
 from dancempc.estimate import make_estimator
 from dancempc.estimation import Calibration, deadband
 from dancempc.following import (
+    ForceErrorBound,
     ImpedanceEstimator,
     PassivityController,
     PhaseFollower,
@@ -385,6 +386,17 @@ class Controller:
             else None
         )
         kalman = follow.enabled and follow.impedance_estimator == "kalman"
+        self._force_error = (
+            ForceErrorBound(
+                follow.impedance_delay_s,
+                dt,
+                follow.force_error_window_s,
+                follow.force_error_gain,
+                follow.force_uncertainty_n,
+            )
+            if self._passivity is not None and kalman and follow.force_error_bound == "residual"
+            else None
+        )
         self._stiffness = (
             StiffnessEstimator(follow.stiffness_time_constant_s)
             if follow.enabled and follow.damping_per_stiffness_s > 0.0 and not kalman
@@ -569,6 +581,10 @@ class Controller:
             f_port = to_world @ force_observed
             if follow.observer_force == "predicted" and force_now is not None:
                 f_port = np.array([force_now[0], force_now[1], f_port[2]])
+            if self._force_error is not None:
+                # the realised error of the force now bounds the controller's force
+                d_f = self._force_error.step((to_world @ force_observed)[:2], force_now)
+                self._passivity.set_force_error(d_f)
             if follow.passivity_flow == "measured":
                 # the flow of the last period as measured, then the next command bounded
                 self._passivity.observe(f_port, base.velocity, dt)

@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "ForceErrorBound",
     "ImpedanceEstimate",
     "ImpedanceEstimator",
     "PassivityController",
@@ -121,14 +122,29 @@ class PassivityController:
         command is slowed down instead."""
         self.force_uncertainty_n = float(force_uncertainty_n)
         """``dF``: the bound of the force estimate's error [N] of :meth:`observe` and
-        :meth:`limit` (the torque's is ``dF * torque_arm_m``)."""
+        :meth:`limit` (the torque's is ``dF * torque_arm_m``); :meth:`set_force_error` may raise
+        it tick by tick (never below this)."""
         self.reset()
+
+    def set_force_error(self, bound_n: float) -> None:
+        """The force estimate's error bound [N] :meth:`limit` assumes from now on.
+
+        At least ``force_uncertainty_n`` (a smaller or non-finite value means that). It widens
+        what :meth:`limit` must be sure of: the power's lower bound ``F . v - dF |v|`` of the
+        next command, whether a force is clear enough to yield along (``|F| >= 2 dF``) and the
+        force against the motion while braking (``f0``). The observer (:meth:`observe`) keeps
+        ``force_uncertainty_n``: counting every metre at an error of 10-40 N (what a stiff
+        partner's realised errors are) left no energy to follow with.
+        """
+        base = self.force_uncertainty_n
+        self._df_limit = max(base, bound_n) if math.isfinite(bound_n) else base
 
     def reset(self) -> None:
         """No energy exchanged yet."""
         self._energy_j = 0.0
         self._planar_j = 0.0
         self._twist_j = 0.0
+        self._df_limit = self.force_uncertainty_n
 
     @property
     def channel_energies_j(self) -> tuple[float, float]:
@@ -176,12 +192,11 @@ class PassivityController:
         return PassivityStep(v, after, beta)
 
     # ------------------------------------------------------------ robust, measured flow
-    def _lower_power(self, f: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    def _lower_power(self, f: np.ndarray, v: np.ndarray, d_f: float) -> tuple[float, float]:
         """(planar, twist) lower bounds of the true power [W] for a force error within ``dF``.
 
         ``F_true . v >= F . v - dF |v|`` for any ``|F_true - F| <= dF`` (Cauchy-Schwarz).
         """
-        d_f = self.force_uncertainty_n
         planar = f[0] * v[0] + f[1] * v[1] - d_f * math.hypot(v[0], v[1])
         twist = f[2] * v[2] - d_f * self.torque_arm_m * abs(v[2])
         return planar, twist
@@ -193,12 +208,13 @@ class PassivityController:
         base's measured velocity ``velocity_world`` (the handle moves with the base): a lower bound
         of the energy the person really put in whenever the force estimate is within ``dF`` of the
         true force, whatever the supervisor, the wheels or the motors did to the command. A
-        non-finite tick is not counted.
+        non-finite tick is not counted. ``dF`` is ``force_uncertainty_n`` here, whatever
+        :meth:`set_force_error` says (see there).
         """
         f = np.asarray(force_world, dtype=float)
         v = np.asarray(velocity_world, dtype=float)
         if np.all(np.isfinite(f)) and np.all(np.isfinite(v)):
-            planar, twist = self._lower_power(f, v)
+            planar, twist = self._lower_power(f, v, self.force_uncertainty_n)
             cap = self.storage_max_j
             self._planar_j = min(self._planar_j + planar * dt_s, cap)
             self._twist_j = min(self._twist_j + twist * dt_s, cap)
@@ -221,16 +237,23 @@ class PassivityController:
         f = np.asarray(force_world, dtype=float)
         v = np.asarray(velocity_world, dtype=float)
         return self._braking(
-            float(f[0]), float(f[1]), float(v[0]), float(v[1]), max(float(stiffness_n_per_m), 0.0)
+            float(f[0]),
+            float(f[1]),
+            float(v[0]),
+            float(v[1]),
+            max(float(stiffness_n_per_m), 0.0),
+            self._df_limit,
         )
 
-    def _braking(self, fx: float, fy: float, vx: float, vy: float, k: float) -> float:
+    def _braking(
+        self, fx: float, fy: float, vx: float, vy: float, k: float, d_f: float
+    ) -> float:
         """:meth:`braking_energy_j` on Python floats (``k >= 0``; a finite deceleration)."""
         s = math.hypot(vx, vy)
         if s == 0.0:
             return 0.0
         d = s * self.brake_lag_s + s * s / (2.0 * self.brake_decel_mps2)
-        f0 = -(fx * vx + fy * vy) / s + self.force_uncertainty_n  # < 0: a pull along
+        f0 = -(fx * vx + fy * vy) / s + d_f  # < 0: a pull along
         if k < 1e-9:  # no stiffness (and no overflow of f0 / k)
             return max(f0, 0.0) * d
         x0 = min(max(-f0 / k, 0.0), d)  # where the force turns against the motion
@@ -266,8 +289,8 @@ class PassivityController:
         if not (np.all(np.isfinite(f)) and np.all(np.isfinite(v))):
             return PassivityStep(v, self._energy_j, 0.0)
         floor = -0.5 * self.reserve_j
-        d_f = self.force_uncertainty_n
-        planar, twist = self._lower_power(f, v)
+        d_f = self._df_limit
+        planar, twist = self._lower_power(f, v, d_f)
         beta_out = 0.0
         need = (floor - self._planar_j) / dt_s - planar  # [W] short of the floor
         if need > 0.0:
@@ -304,7 +327,7 @@ class PassivityController:
             def slack(alpha: float) -> float:
                 ux, uy = alpha * vx, alpha * vy
                 power = fx * ux + fy * uy - d_f * math.hypot(ux, uy)
-                return self._planar_j + power * dt_s - self._braking(fx, fy, ux, uy, k) - floor
+                return self._planar_j + power * dt_s - self._braking(fx, fy, ux, uy, k, d_f) - floor
 
             if slack(1.0) < 0.0:
                 lo, hi = 0.0, 1.0  # slack(lo) >= 0 > slack(hi)
@@ -335,6 +358,70 @@ class PassivityController:
         self._planar_j, self._twist_j = planar, twist
         self._energy_j = planar + twist
         return PassivityStep(v, self._energy_j, max(beta_p, beta_t))
+
+
+class ForceErrorBound:
+    """An online bound of the force-now estimate's error, from its realised residuals [N].
+
+    The force estimate now (:meth:`ImpedanceEstimator.force_now`) predicts the handle force over
+    the sensor's lag ``delay_s``; the spring-law force measured ``delay_s`` later is that force
+    as the sensor saw it. Their difference, the *realised residual* ``r``, is the prediction's
+    actual error (up to the lag model's). The bound is ``max(floor_n, gain * max r)`` over the
+    last ``window_s``: it grows as soon as a stiff partner, a fast reversal or the dead-band
+    makes the estimate wrong, and decays back to ``floor_n`` a window after it is right again.
+    A fixed ``dF`` (the earlier design's 3 N) was exceeded in 65-97 % of the ticks of every
+    partner scenario.
+    """
+
+    def __init__(self, delay_s: float, dt_s: float, window_s: float, gain: float, floor_n: float):
+        if not dt_s > 0.0 or not delay_s >= 0.0 or not window_s > 0.0:
+            raise ValueError(
+                f"need dt_s > 0, delay_s >= 0 and window_s > 0 [s], got {dt_s!r}, {delay_s!r}, "
+                f"{window_s!r}"
+            )
+        if not gain > 0.0 or not floor_n >= 0.0:
+            raise ValueError(f"need gain > 0 and floor_n >= 0 [N], got {gain!r}, {floor_n!r}")
+        self.delay_ticks = max(int(round(delay_s / dt_s)), 1)
+        self.window_ticks = max(int(round(window_s / dt_s)), 1)
+        self.gain = float(gain)
+        self.floor_n = float(floor_n)
+        self.reset()
+
+    def reset(self) -> None:
+        """No residual seen yet."""
+        self._pred: collections.deque[np.ndarray | None] = collections.deque()
+        self._peak: collections.deque[tuple[int, float]] = collections.deque()  # decreasing
+        self._tick = 0
+        self._bound = self.floor_n
+
+    @property
+    def bound_n(self) -> float:
+        """The current bound [N]."""
+        return self._bound
+
+    def step(self, measured_world: np.ndarray, predicted_world: np.ndarray | None) -> float:
+        """Add one tick; return the bound for this tick's estimate [N].
+
+        ``measured_world``: the spring-law force the estimator read this tick (its sample of the
+        force ``delay_s`` ago), (fx, fy) world [N]; ``predicted_world``: the force-now estimate of
+        this tick (None: none yet). Non-finite values are skipped.
+        """
+        m = np.asarray(measured_world, dtype=float)[:2]
+        self._pred.append(None if predicted_world is None else np.array(predicted_world[:2]))
+        tick = self._tick
+        self._tick += 1
+        if len(self._pred) > self.delay_ticks:
+            old = self._pred.popleft()
+            if old is not None and np.all(np.isfinite(old)) and np.all(np.isfinite(m)):
+                r = math.hypot(float(m[0] - old[0]), float(m[1] - old[1]))
+                while self._peak and self._peak[-1][1] <= r:
+                    self._peak.pop()
+                self._peak.append((tick, r))
+        while self._peak and self._peak[0][0] <= tick - self.window_ticks:
+            self._peak.popleft()
+        peak = self._peak[0][1] if self._peak else 0.0
+        self._bound = max(self.floor_n, self.gain * peak)
+        return self._bound
 
 
 class PhaseFollower:

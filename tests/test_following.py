@@ -392,3 +392,90 @@ def test_braking_reserve_is_kept_in_the_tank(reserve, stiffness, ticks):
             slack = before + g * DT - pc.braking_energy_j(f, u, stiffness) + reserve / 2
             assert slack >= -1e-6
         pc.observe(f, u, DT)
+
+
+# ------------------------------------------------------------------ online force-error bound
+vec2 = st.tuples(finite, finite).map(np.array)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    pairs=st.lists(st.tuples(vec2, vec2), min_size=1, max_size=60),
+    delay=st.integers(1, 8),
+    window=st.integers(1, 30),
+    gain=st.floats(0.5, 3.0),
+    floor=st.floats(0.0, 10.0),
+    angle=st.floats(-math.pi, math.pi),
+)
+def test_force_error_bound_is_the_window_peak_of_the_realised_residuals(
+    pairs, delay, window, gain, floor, angle
+):
+    """The bound of tick k is max(floor, gain * max |m_j - p_(j - delay)|) over the residuals
+    realised in the last ``window`` ticks (an independent brute-force evaluation, 1e-9 N), never
+    below the floor, and the same after a rotation of the world (both forces rotated)."""
+    from dancempc.following import ForceErrorBound
+
+    bound = ForceErrorBound(delay * DT, DT, window * DT, gain, floor)
+    turned = ForceErrorBound(delay * DT, DT, window * DT, gain, floor)
+    rot = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    residual = {}
+    for k, (measured, predicted) in enumerate(pairs):
+        got = bound.step(measured, predicted)
+        got_turned = turned.step(rot @ measured, rot @ predicted)
+        if k >= delay:
+            residual[k] = float(np.linalg.norm(measured - pairs[k - delay][1]))
+        recent = [r for j, r in residual.items() if j > k - window]
+        expected = max(floor, gain * max(recent, default=0.0))
+        assert got == pytest.approx(expected, abs=1e-9) and got >= floor
+        assert got_turned == pytest.approx(got, rel=1e-9, abs=1e-9)
+
+
+def test_force_error_bound_skips_missing_predictions_and_decays_to_the_floor():
+    """No prediction yet (None) or a non-finite one: no residual; a 12 N error seen once raises
+    the bound to 12 N (gain 1) for exactly the window, then it is back at the floor."""
+    from dancempc.following import ForceErrorBound
+
+    bound = ForceErrorBound(0.06, DT, 0.2, 1.0, 3.0)  # delay 3 ticks, window 10 ticks
+    zero = np.zeros(2)
+    assert bound.step(zero, None) == 3.0
+    assert bound.step(zero, np.array([np.nan, 0.0])) == 3.0
+    assert bound.step(zero, np.array([12.0, 0.0])) == 3.0  # realised 3 ticks later
+    values = [bound.step(zero, zero) for _ in range(15)]
+    # ticks 3..14: residuals of ticks 0 (None), 1 (nan), 2 (12 N), then zeros
+    assert values[:2] == [3.0, 3.0]  # ticks 3, 4: the prediction of tick 0/1 was missing
+    assert values[2:12] == [12.0] * 10  # tick 5 realises the 12 N error; 10 ticks of window
+    assert values[12:] == [3.0] * 3
+    with pytest.raises(ValueError, match="window_s"):
+        ForceErrorBound(0.1, DT, 0.0, 1.0, 3.0)
+    with pytest.raises(ValueError, match="gain"):
+        ForceErrorBound(0.1, DT, 0.5, 0.0, 3.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    reserve=st.floats(min_value=0.0, max_value=5.0),
+    ticks=st.lists(
+        st.tuples(finite, finite, speed, speed, st.floats(0.0, 60.0)), min_size=1, max_size=60
+    ),
+)
+def test_limit_with_a_larger_error_bound_only_yields_along_a_clear_force(reserve, ticks):
+    """For any per-tick bound dF_t (set_force_error) the planar lower-bound energy at dF_t stays
+    >= -E0 / 2 for the limited command (1e-9 J), and the limit adds a velocity along the force
+    only where the force is clear of it (|F| >= 2 dF_t); elsewhere it only scales the command
+    down. A bound below force_uncertainty_n means force_uncertainty_n."""
+    pc = PassivityController(reserve, force_uncertainty_n=3.0, yield_max_mps=0.5)
+    for fx, fy, vx, vy, bound in ticks:
+        pc.set_force_error(bound)
+        d_f = max(bound, 3.0)
+        f, v = np.array([fx, fy, 0.0]), np.array([vx, vy, 0.0])
+        before = pc.channel_energies_j[0]
+        out = pc.limit(f, v, DT)
+        u = out.cmd_world[:2]
+        lower = before + (fx * u[0] + fy * u[1] - d_f * math.hypot(*u)) * DT
+        if before >= -reserve / 2:
+            assert lower >= -reserve / 2 - 1e-9 * (1.0 + abs(fx) + abs(fy))
+        if math.hypot(fx, fy) < 2.0 * d_f:
+            cross = abs(u[0] * vy - u[1] * vx)
+            assert cross <= 1e-12 and float(u @ v[:2]) >= -1e-15  # scaled down only
+            assert math.hypot(*u) <= math.hypot(vx, vy) + 1e-12
+        pc.observe(f, out.cmd_world, DT)

@@ -83,3 +83,30 @@ def test_random_partners_no_stop_and_a_passive_port():
             assert m["safety_stops"] == 0, label
             assert m["limit_violation_ticks"] == 0, label
             assert m["port_energy_min_j"] >= -1.0, label
+
+
+def test_a_stiff_partner_behind_the_music_stays_passive():
+    """The audit partner that took -1.20 J with a fixed 3 N force bound (1016 N/m, 23.8 N s/m,
+    0.19 s behind, scale 0.82, seed 865; benchmarks/partners_random.py --seed 4242): at start-up
+    the estimate lagged the true force by 10-19 N, and the controller yielded along it into the
+    partner. With the online bound of the realised errors (force_error_bound: residual) the
+    port keeps >= -1 J (-0.56 J measured), no stop, no wheel-limit violation."""
+    from dancempc import config as cfg
+    from dancempc import simulate
+
+    base = cfg.load(REPO / "experiments" / "partners" / "default.yaml")
+    assert base.intent.following.force_error_bound == "residual"
+    partner = {
+        "human.leading.stiffness_n_per_m": 1015.9908209069345,
+        "human.leading.damping_ns_per_m": 23.81178694041659,
+        "human.leading.time_shift_s": -0.18635718687601285,
+        "human.leading.scale": 0.8166498623004159,
+        "seed": 865,
+    }
+    run = simulate.run(
+        base.with_updates({**partner, "corrector.mode": "mpc", "solver.time_budget_s": 10.0})
+    )
+    m = metrics.compute(run)
+    assert m["safety_stops"] == 0
+    assert m["limit_violation_ticks"] == 0
+    assert m["port_energy_min_j"] >= -1.0

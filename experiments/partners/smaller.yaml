@@ -29,6 +29,7 @@ intent:
     passivity_flow: measured
     observer_force: predicted
     force_uncertainty_n: 3.0
+    force_error_bound: residual
     storage_max_j: 1.0
     brake_reserve: true
     admittance_about: reference
