@@ -245,9 +245,7 @@ class PassivityController:
             self._df_limit,
         )
 
-    def _braking(
-        self, fx: float, fy: float, vx: float, vy: float, k: float, d_f: float
-    ) -> float:
+    def _braking(self, fx: float, fy: float, vx: float, vy: float, k: float, d_f: float) -> float:
         """:meth:`braking_energy_j` on Python floats (``k >= 0``; a finite deceleration)."""
         s = math.hypot(vx, vy)
         if s == 0.0:
