@@ -52,13 +52,21 @@ VARIANTS = {
     "partner": {"w_force": 2e-4},
     "floor": {"floor": (-3.0, 3.0, -2.0, 2.0)},
     "horizon_7": {"horizon": 7},
+    "torso": {"torso_model": True, "w_tilt": 5.0},
 }
+
+_TORSO = (
+    np.block([[np.zeros((3, 3)), np.eye(3)], [-40.0 * np.eye(3), -3.0 * np.eye(3)]]),
+    np.vstack([np.zeros((3, 3)), np.array([[0.0, 2.0, 0.0], [-2.0, 0.0, 0.0], [0.0, 0.0, 1.0]])]),
+)
+"""A continuous torso model (roll, pitch, twist and rates; input the body acceleration)."""
 
 
 def corrector(variant: str, offset_model: str = "mpc", mode: str = "numpy") -> MpcCorrector:
     config = MpcConfig(**VARIANTS[variant])  # type: ignore[arg-type]
     solver = SolverConfig(backend="daqp", time_budget_s=10.0, tick_map=mode)  # type: ignore[arg-type]
-    return MpcCorrector(config, solver, Wave(), DRIVE, DT, offset_model=offset_model)
+    torso = _TORSO if variant == "torso" else None
+    return MpcCorrector(config, solver, Wave(), DRIVE, DT, offset_model=offset_model, torso=torso)
 
 
 def _state(c: MpcCorrector, rng: np.random.Generator) -> tuple[float, CorrectorInput, np.ndarray]:
@@ -70,6 +78,7 @@ def _state(c: MpcCorrector, rng: np.random.Generator) -> tuple[float, CorrectorI
     c.wheel_prev = rng.normal(0.0, 5.0, DRIVE.n_wheels)
     c.u_prev = rng.normal(0.0, 1.0, 3)
     c.reduced_speed = bool(rng.integers(2))
+    c.torso_state = rng.normal(0.0, 0.05, c.torso_state.size)
     if rng.integers(2):
         c.set_partner(rng.normal(0, 0.1, 2), rng.normal(0, 0.3, 2), float(rng.uniform(0, 900)))
     else:
@@ -202,7 +211,7 @@ def test_compile_failure_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Monk
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("variant", ["frozen", "plan", "partner"])
+@pytest.mark.parametrize("variant", ["frozen", "plan", "partner", "torso"])
 def test_closed_loop_agrees(variant: str) -> None:
     """Tick map vs NumPy in closed loop (a push on and off): commands within 1e-9 m/s."""
     mode = "compiled" if tickmap._compiler() is not None else "casadi"
