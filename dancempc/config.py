@@ -845,9 +845,9 @@ class SolverConfig(_Model):
     )
     tick_map: Literal["numpy", "casadi", "compiled", "auto"] = Field(
         "auto",
-        description="the MPC's per-tick arithmetic (daqp): numpy; one CasADi call (casadi: its "
-        "virtual machine; compiled: C built by the system compiler, cached; auto: compiled if a "
-        "compiler is found, else numpy); see dancempc.correctors.tickmap",
+        description="the MPC's per-tick arithmetic: numpy; or one CasADi call (casadi: its "
+        "virtual machine; compiled: C built by the system compiler, cached); auto: compiled for "
+        "daqp if a compiler is found, else numpy; see dancempc.correctors.tickmap",
     )
 
 

@@ -62,9 +62,11 @@ _TORSO = (
 """A continuous torso model (roll, pitch, twist and rates; input the body acceleration)."""
 
 
-def corrector(variant: str, offset_model: str = "mpc", mode: str = "numpy") -> MpcCorrector:
+def corrector(
+    variant: str, offset_model: str = "mpc", mode: str = "numpy", backend: str = "daqp"
+) -> MpcCorrector:
     config = MpcConfig(**VARIANTS[variant])  # type: ignore[arg-type]
-    solver = SolverConfig(backend="daqp", time_budget_s=10.0, tick_map=mode)  # type: ignore[arg-type]
+    solver = SolverConfig(backend=backend, time_budget_s=10.0, tick_map=mode)  # type: ignore[arg-type]
     torso = _TORSO if variant == "torso" else None
     return MpcCorrector(config, solver, Wave(), DRIVE, DT, offset_model=offset_model, torso=torso)
 
@@ -211,13 +213,18 @@ def test_compile_failure_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Monk
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("variant", ["frozen", "plan", "partner", "torso"])
-def test_closed_loop_agrees(variant: str) -> None:
-    """Tick map vs NumPy in closed loop (a push on and off): commands within 1e-9 m/s."""
+@pytest.mark.parametrize(
+    ("variant", "backend"),
+    [("frozen", "daqp"), ("plan", "daqp"), ("partner", "daqp"), ("torso", "daqp"),
+     ("frozen", "osqp"), ("partner", "osqp")],
+)  # fmt: skip
+def test_closed_loop_agrees(variant: str, backend: str) -> None:
+    """Tick map vs NumPy in closed loop (a push on and off): commands within 1e-9 m/s. With
+    OSQP the map ends at the parameter vector (OSQP updates its own forms)."""
     mode = "compiled" if tickmap._compiler() is not None else "casadi"
     runs = []
     for m in ("numpy", mode):
-        c = corrector(variant, mode=m)
+        c = corrector(variant, mode=m, backend=backend)
         assert (c._tick_map is None) == (m == "numpy")
         pose, vel = np.zeros(3), np.zeros(3)
         c.reset(pose)
@@ -240,7 +247,18 @@ def test_closed_loop_agrees(variant: str) -> None:
             pose = pose + DT * vel
         assert c.n_fallbacks == 0
         runs.append(np.array(cmds))
-    np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=1e-9)
+    # DAQP is exact: the paths agree to rounding. OSQP falls back to ADMM (eps 1e-5) on some
+    # ticks, and its answer there moves by ~1e-4 m/s for ANY 1e-15 change of its input (a
+    # random 1e-15 relative perturbation of the NumPy path's own vector does the same), so it
+    # is compared at its own tolerance.
+    atol = 1e-9 if backend == "daqp" else 1e-3
+    np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=atol)
+
+
+def test_auto_keeps_other_backends_on_numpy() -> None:
+    assert corrector("horizon_7", mode="auto", backend="osqp")._tick_map is None
+    c = corrector("horizon_7", mode="casadi", backend="osqp")
+    assert c._tick_map is not None and c._tick_map.form is None
 
 
 def test_params_from_full_round_trip() -> None:

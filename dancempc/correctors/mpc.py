@@ -378,13 +378,15 @@ class MpcCorrector:
     def _make_tick_map(self, mode: str) -> TickMap | None:
         """The per-tick arithmetic as one CasADi call (``solver.tick_map``), or None.
 
-        Only backends with ``takes_evaluated`` (DAQP) take it. ``auto`` compiles where a C
-        compiler is found and falls back to NumPy otherwise (logged); ``compiled`` without a
-        compiler raises.
+        Backends with ``takes_evaluated`` (DAQP) take the QP data it writes, the others its
+        parameter vectors (they update their own forms). ``auto`` compiles for DAQP where a C
+        compiler is found and falls back to NumPy otherwise (logged), and keeps the other
+        backends on NumPy; ``compiled`` without a compiler raises.
         """
-        if mode == "numpy" or not getattr(self.backend, "takes_evaluated", False):
+        if mode == "numpy":
             return None
-        form = self.backend.form  # type: ignore[attr-defined]
+        # DAQP takes the QP data themselves; the other backends take R and update their forms
+        form = self.backend.form if getattr(self.backend, "takes_evaluated", False) else None  # type: ignore[attr-defined]
         tau = self.config.recovery_time_constant_s
         kwargs: dict[str, Any] = {
             "dt_s": self.dt_s,
@@ -394,6 +396,8 @@ class MpcCorrector:
             "partner": self.config.w_force > 0.0,
         }
         if mode == "auto":
+            if form is None:  # auto keeps the other backends on NumPy (bit for bit as before)
+                return None
             try:
                 return TickMap(self.qp, form, mode="compiled", **kwargs)
             except RuntimeError as error:
@@ -771,14 +775,17 @@ class MpcCorrector:
         prm: QpParams | _TickParams
         if self._tick_map is not None:
             prm = self._evaluate_tick_map(pose, inp, kappa, q_human, ref_pose, ref_vel)
-            packed = self._tick_map.form.r
+            # the form's own r (DAQP), else a copy: a backend may keep the vector it was given
+            packed = (
+                self._tick_map.R if self._tick_map.form is not None else self._tick_map.R.copy()
+            )
         else:
             prm = self._params(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
             self.last_params = prm
             packed = self.qp.pack(prm)
         start = self.clock()
         try:
-            if self._tick_map is not None:
+            if self._tick_map is not None and self._tick_map.form is not None:
                 sol = self.backend.solve(packed, evaluated=True)  # type: ignore[call-arg]
             else:
                 sol = self.backend.solve(packed)

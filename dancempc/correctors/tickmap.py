@@ -107,7 +107,8 @@ class TickMap:
     Parameters
     ----------
     qp, form
-        The corrector's QP and the form its backend solves.
+        The corrector's QP and the form its backend solves, or None: then the map ends at the
+        parameters (``P``, ``R``) and the backend updates its forms from ``R`` itself.
     dt_s, tau_s
         Control period and the offset's recovery time constant (0: kept for ever) [s].
     decay
@@ -124,7 +125,7 @@ class TickMap:
     def __init__(
         self,
         qp: MpcQp,
-        form: _QpForm,
+        form: _QpForm | None,
         dt_s: float,
         decay: np.ndarray | None,
         tau_s: float,
@@ -186,10 +187,15 @@ class TickMap:
         raw_mx = ca.MX.sym("raw", self.n_raw)
         k_mx = ca.MX.sym("consts", consts.size)
         P_mx, R_mx = params(raw_mx, k_mx)
-        outputs, self._targets, data, data_mx = self._form_outputs(R_mx)
+        if form is not None:
+            outputs, self._targets, data, data_mx = self._form_outputs(R_mx)
+        else:  # the backend updates its own forms from R
+            outputs, self._targets, data, data_mx = [], [], [], []
         self._data = data
         self.P = np.zeros(qp.n_p)
         """Full parameter vector of the last evaluation (:meth:`params`)."""
+        self.R = form.r if form is not None else np.zeros(qp.n_r)
+        """Reduced parameter vector of the last evaluation (the form's own ``r`` with a form)."""
         fun = ca.Function("dancempc_tick_map", [raw_mx, k_mx, *data_mx], [P_mx, R_mx, *outputs])
         if mode == "compiled":
             fun = compile_function(fun)
@@ -201,7 +207,7 @@ class TickMap:
         for k, arr in enumerate(self._data):
             self._buf.set_arg(2 + k, memoryview(arr))  # type: ignore[arg-type]
         self._buf.set_res(0, memoryview(self.P))  # type: ignore[arg-type]
-        self._buf.set_res(1, memoryview(form.r))  # type: ignore[arg-type]
+        self._buf.set_res(1, memoryview(self.R))  # type: ignore[arg-type]
         for k, target in enumerate(self._targets):
             self._buf.set_res(2 + k, memoryview(target))  # type: ignore[arg-type]
 
@@ -291,6 +297,7 @@ class TickMap:
         nonzeros and constant) with their symbols.
         """
         form = self.form
+        assert form is not None
         outputs: list[ca.MX] = []
         targets: list[np.ndarray] = []
         data: list[np.ndarray] = []
