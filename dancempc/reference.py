@@ -194,6 +194,28 @@ class Reference:
         inside = self._inside(t_s)
         return v * (inside[..., None] if v.ndim > 1 else inside)
 
+    def window(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(pose(times_s), velocity(times_s))`` of a 1-D array of times, bit for bit.
+
+        The MPC's horizon every tick: scipy's PPoly evaluation called directly into
+        preallocated (n, 3) arrays, without its per-call array handling (~35 -> ~15 us), and
+        without the clip and the inside mask when every time is inside the routine (they change
+        nothing there). scipy builds without ``PPoly._evaluate`` take the public path.
+        """
+        t = np.asarray(times_s, dtype=float)
+        if t.ndim != 1 or not hasattr(self._spline, "_evaluate"):
+            return self.pose(t), self.velocity(t)
+        n = t.shape[0]
+        inside = n > 0 and float(t.min()) >= 0.0 and float(t.max()) <= self.duration_s
+        tc = np.ascontiguousarray(t if inside else self._clip(t))
+        pose = np.empty((n, 3))
+        vel = np.empty((n, 3))
+        self._spline._evaluate(tc, 0, self._spline.extrapolate, pose)
+        self._d1._evaluate(tc, 0, self._d1.extrapolate, vel)
+        if not inside:
+            vel = vel * self._inside(t)[:, None]
+        return pose, vel
+
     def acceleration(self, t_s: float | np.ndarray) -> np.ndarray:
         """Desired world-frame acceleration; zero outside the routine."""
         a = np.asarray(self._d2(self._clip(t_s)))

@@ -117,3 +117,33 @@ def test_a_pickled_reference_evaluates_the_same(which: int, fraction: float) -> 
         a, b = getattr(ref, name), getattr(copy, name)
         assert a(t).tobytes() == b(t).tobytes(), (name, t)
         assert a(np.array([t, 0.0])).tobytes() == b(np.array([t, 0.0])).tobytes(), (name, t)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    which=st.integers(0, len(_ROUTINES) - 1),
+    start=st.one_of(st.floats(-0.5, 1.5, allow_nan=False), st.sampled_from([0.0, -0.0, 1.0])),
+    n=st.integers(0, 40),
+    dt=st.sampled_from([0.001, 0.02, 0.1]),
+    shuffle=st.booleans(),
+)
+def test_window_is_pose_and_velocity_bit_for_bit(
+    which: int, start: float, n: int, dt: float, shuffle: bool
+) -> None:
+    """The MPC's horizon look-up (``window``) gives exactly the bytes of ``pose`` and
+    ``velocity`` on the same times: inside the routine, across either end, unsorted, empty;
+    tolerance 0."""
+    ref = build_reference(_ROUTINES[which])
+    times = start * ref.duration_s + dt * np.arange(n)
+    if shuffle:
+        times = np.random.default_rng(n).permutation(times)
+    pose, vel = ref.window(times)
+    assert pose.tobytes() == ref.pose(times).tobytes()
+    assert vel.tobytes() == ref.velocity(times).tobytes()
+    assert pose.shape == vel.shape == (n, 3)
+
+
+def test_window_of_a_nan_time_is_nan() -> None:
+    ref = build_reference(_ROUTINES[0])
+    pose, vel = ref.window(np.array([0.5, float("nan")]))
+    assert np.isfinite(pose[0]).all() and np.isnan(pose[1]).all() and np.isnan(vel[1]).all()

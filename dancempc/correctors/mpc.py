@@ -531,7 +531,7 @@ class MpcCorrector:
         """(N + 1, 3) reference pose and velocity at the tick and its N stages (one call each)."""
         times = t + self._times
         if self._plain_reference:  # dancempc's Reference: (n, 3) float arrays already
-            return self.reference.pose(times), self.reference.velocity(times)
+            return self.reference.window(times)
         n = times.size
         pose = np.asarray(self.reference.pose(times), dtype=float).reshape(n, 3)
         vel = np.asarray(self.reference.velocity(times), dtype=float).reshape(n, 3)
