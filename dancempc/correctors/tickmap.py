@@ -228,55 +228,56 @@ class TickMap:
         theta0 = pose[2]
         c, s = ca.cos(theta0), ca.sin(theta0)
 
-        def rot(v: Any) -> ca.SX:  # world -> heading frame, like rotation_world_to_body @ v
-            return ca.vertcat(c * v[0] + s * v[1], -s * v[0] + c * v[1], v[2])
+        def rot(v: Any) -> ca.SX:  # world -> heading frame, column by column (3 x n)
+            return ca.vertcat(c * v[0, :] + s * v[1, :], -s * v[0, :] + c * v[1, :], v[2, :])
 
-        ref_pose = ca.reshape(f["ref_pose"], 3, N + 1)  # column k = stage k
+        def rot2(v: Any) -> ca.SX:  # the same for (x, y) rows only
+            return ca.vertcat(c * v[0, :] + s * v[1, :], -s * v[0, :] + c * v[1, :])
+
+        def cols(v: Any) -> ca.SX:  # a 3-vector held over the N stages (3 x N)
+            return ca.repmat(v, 1, N)
+
+        # stage-major matrices: column k = stage k (whole-matrix operations keep the build fast)
+        ref_pose = ca.reshape(f["ref_pose"], 3, N + 1)
         ref_vel = ca.reshape(f["ref_vel"], 3, N + 1)
         kappa, q_h = f["kappa"], f["q_human"]
         offset_h = rot(f["offset"])
-        offsets, rates = [], []
         if offset_model == "paper":
-            offsets = [offset_h] * N
-            rates = [ca.SX.zeros(3)] * N
+            offsets = cols(offset_h)
+            rates = ca.SX.zeros(3, N)
         else:
-            acc = None
-            for k in range(N):
-                step = (dt * kappa) * rot(q_h - ref_vel[:, k])
-                acc = step if acc is None else acc + step
-                integrated = offset_h + acc
-                if decay is not None:
-                    decayed = offset_h * decay[k]
-                    rate = -decayed / tau
-                else:
-                    decayed, rate = offset_h, ca.SX.zeros(3)
-                active = kappa > 0.0
-                offsets.append(ca.if_else(active, integrated, decayed))
-                rates.append(ca.if_else(active, ca.SX.zeros(3), rate))
-        xy, dth = [], []
-        for k in range(N):
-            d = ref_pose[0:2, k + 1] - pose[0:2]
-            xy.append(ca.vertcat(c * d[0] + s * d[1], -s * d[0] + c * d[1]) + offsets[k][0:2])
-            dth.append(ref_pose[2, k + 1] + offsets[k][2] - theta0)
+            steps = cols(dt * kappa) * rot(cols(q_h) - ref_vel[:, 0:N])
+            running = [steps[:, 0]]
+            for k in range(1, N):  # a running sum, in the order of numpy's cumsum
+                running.append(running[-1] + steps[:, k])
+            integrated = cols(offset_h) + ca.horzcat(*running)
+            if decay is not None:
+                decayed = ca.mtimes(offset_h, decay.T)  # offset_h[j] * decay[k], one product each
+                rate = -decayed / tau
+            else:
+                decayed, rate = cols(offset_h), ca.SX.zeros(3, N)
+            active = cols(kappa > 0.0)
+            offsets = ca.if_else(active, integrated, decayed)
+            rates = ca.if_else(active, ca.SX.zeros(3, N), rate)
+        xy = rot2(ref_pose[0:2, 1:] - ca.repmat(pose[0:2], 1, N)) + offsets[0:2, :]
+        dth = ref_pose[2, 1:] + offsets[2, :] - theta0
         two_pi = 2.0 * math.pi
-        wrap = two_pi * ca.floor(dth[0] / two_pi + 0.5)
-        dth = [d - wrap for d in dth]
+        dth = dth - two_pi * ca.floor(dth[0, 0] / two_pi + 0.5)
         if partner:
             pr = f["partner"]
-            share = pr[4]
-            for k in range(N):
-                p = pr[0:2] + times[k] * pr[2:4]
-                p_star = ca.vertcat(c * p[0] + s * p[1], -s * p[0] + c * p[1])
-                xy[k] = xy[k] + share * (p_star - xy[k])
-        pose_ref = ca.vertcat(*[ca.vertcat(xy[k], dth[k]) for k in range(N)])
+            p = ca.repmat(pr[0:2], 1, N) + ca.mtimes(pr[2:4], times.T)
+            xy = xy + pr[4] * (rot2(p) - xy)
+        pose_ref = ca.vec(ca.vertcat(xy, dth))
         x0 = ca.vertcat(ca.SX.zeros(3), rot(f["v0"]))
-        v_des = ca.vertcat(*[rot(ref_vel[:, k + 1]) + rates[k] for k in range(N)])
-        v_human = ca.repmat(rot(q_h), N, 1)
-        kappa_n = ca.repmat(kappa, N, 1)
-        v_tgt = (1.0 - kappa_n) * v_des + kappa_n * v_human
+        v_des_m = rot(ref_vel[:, 1:]) + rates
+        v_human_m = cols(rot(q_h))
+        kappa_m = cols(kappa)
+        v_des = ca.vec(v_des_m)
+        v_human = ca.vec(v_human_m)
+        v_tgt = ca.vec((1.0 - kappa_m) * v_des_m + kappa_m * v_human_m)
         tail: list[ca.SX] = []
         if qp.heading == "plan":
-            from_ref = ca.vertcat(0.0, *dth[:-1])
+            from_ref = ca.vertcat(0.0, dth[0, 0 : N - 1].T)
             tail.append(ca.if_else(f["theta_from_ref"][0] > 0.0, from_ref, f["theta_lin"]))
         tail += [f["wheel_prev"], rot(f["u_prev"]), f["speed_limit"]]
         if qp.has_floor:
