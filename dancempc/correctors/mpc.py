@@ -736,10 +736,7 @@ class MpcCorrector:
         if self.heading == "frozen":  # not a QP parameter: one shared read-only zero vector
             theta_lin = self._theta_lin0
         elif self.heading == "plan" and self.last_plan is not None:
-            idx = np.minimum(np.arange(N) + self._plan_age + 1, N)
-            theta_lin = self.last_plan.states[idx, 2] - theta0
-            theta_lin -= 2.0 * math.pi * np.round(theta_lin / (2.0 * math.pi))
-            theta_lin[0] = 0.0
+            theta_lin = self._theta_from_plan(self.last_plan, theta0)
         else:  # plan (no plan yet) or reference
             theta_lin = np.zeros(N)
             theta_lin[1:] = dth[:-1]
@@ -804,6 +801,15 @@ class MpcCorrector:
         sol.solve_time_s = self.clock() - start  # the corrector's clock judges the budget
         return sol, prm
 
+    def _theta_from_plan(self, plan: MpcPlan, theta0: float) -> np.ndarray:
+        """(N,) heading linearisation from the last plan, shifted by its age, relative to theta0."""
+        N = self.config.horizon
+        idx = np.minimum(np.arange(N) + self._plan_age + 1, N)
+        theta_lin = plan.states[idx, 2] - theta0
+        theta_lin -= 2.0 * math.pi * np.round(theta_lin / (2.0 * math.pi))
+        theta_lin[0] = 0.0
+        return theta_lin
+
     def _evaluate_tick_map(
         self,
         pose: np.ndarray,
@@ -830,13 +836,7 @@ class MpcCorrector:
         raw[sl["speed_limit"]] = self.speed_limit_mps
         if "theta_lin" in sl:
             if self.heading == "plan" and self.last_plan is not None:
-                N = cfg.horizon
-                theta0 = float(pose[2])
-                idx = np.minimum(np.arange(N) + self._plan_age + 1, N)
-                theta_lin = self.last_plan.states[idx, 2] - theta0
-                theta_lin -= 2.0 * math.pi * np.round(theta_lin / (2.0 * math.pi))
-                theta_lin[0] = 0.0
-                raw[sl["theta_lin"]] = theta_lin
+                raw[sl["theta_lin"]] = self._theta_from_plan(self.last_plan, float(pose[2]))
                 raw[sl["theta_from_ref"]] = 0.0
             else:
                 raw[sl["theta_from_ref"]] = 1.0
