@@ -101,6 +101,25 @@ def compile_function(fun: ca.Function, directory: Path | None = None) -> ca.Func
     return ca.external(name, str(lib))
 
 
+def bind(
+    fun: ca.Function, mode: str, args: list[np.ndarray], results: list[np.ndarray]
+) -> tuple[ca.Function, Any, Any]:
+    """``fun`` (compiled if ``mode`` is ``"compiled"``) through a buffer bound to the arrays.
+
+    Returns the function, its buffer (which must live as long as the arrays are used) and the
+    evaluation callable that reads ``args`` and writes ``results`` in place.
+    """
+    if mode == "compiled":
+        fun = compile_function(fun)
+    buf: Any
+    buf, evaluate = fun.buffer()
+    for i, arr in enumerate(args):
+        buf.set_arg(i, memoryview(arr))  # type: ignore[arg-type]
+    for i, arr in enumerate(results):
+        buf.set_res(i, memoryview(arr))  # type: ignore[arg-type]
+    return fun, buf, evaluate
+
+
 class TickMap:
     """Raw tick inputs -> (full parameters P, reduced R, the form's varying data), one call.
 
@@ -197,19 +216,9 @@ class TickMap:
         self.R = form.r if form is not None else np.zeros(qp.n_r)
         """Reduced parameter vector of the last evaluation (the form's own ``r`` with a form)."""
         fun = ca.Function("dancempc_tick_map", [raw_mx, k_mx, *data_mx], [P_mx, R_mx, *outputs])
-        if mode == "compiled":
-            fun = compile_function(fun)
-        self.function = fun
-        self._buf: Any
-        self._buf, self._eval = fun.buffer()
-        self._buf.set_arg(0, memoryview(self.raw))  # type: ignore[arg-type]
-        self._buf.set_arg(1, memoryview(self._consts))  # type: ignore[arg-type]
-        for k, arr in enumerate(self._data):
-            self._buf.set_arg(2 + k, memoryview(arr))  # type: ignore[arg-type]
-        self._buf.set_res(0, memoryview(self.P))  # type: ignore[arg-type]
-        self._buf.set_res(1, memoryview(self.R))  # type: ignore[arg-type]
-        for k, target in enumerate(self._targets):
-            self._buf.set_res(2 + k, memoryview(target))  # type: ignore[arg-type]
+        self.function, self._buf, self._eval = bind(
+            fun, mode, [self.raw, self._consts, *self._data], [self.P, self.R, *self._targets]
+        )
 
     # --------------------------------------------------------------------------- symbols
     def _symbolic(
@@ -454,16 +463,8 @@ class StepTail:
             b_d = ca.reshape(k[i + nt * nt : i + nt * nt + nt * 3], nt, 3)
             outs.append(ca.mtimes(a_d, torso_x) + ca.mtimes(b_d, to_body(u)))
         fun = ca.Function("dancempc_step_tail", [raw, k], outs)
-        if mode == "compiled":
-            fun = compile_function(fun)
-        self.function = fun
-        self._buf: Any
-        self._buf, self._eval = fun.buffer()
-        self._buf.set_arg(0, memoryview(self.raw))  # type: ignore[arg-type]
-        self._buf.set_arg(1, memoryview(self._consts))  # type: ignore[arg-type]
         targets = [self.cmd, self.wheel, self.u, self.ratios] + ([self.torso] if nt else [])
-        for i, target in enumerate(targets):
-            self._buf.set_res(i, memoryview(target))  # type: ignore[arg-type]
+        self.function, self._buf, self._eval = bind(fun, mode, [self.raw, self._consts], targets)
 
     def evaluate(self) -> None:
         """Evaluate the raw buffer into ``cmd``, ``wheel``, ``u``, ``ratios``, ``torso``."""
