@@ -5,8 +5,10 @@ the partner's stiffness (40-2500 N/m, log-uniform), damping (2-80 N s/m, log-uni
 (-0.4 to +0.5 s), figure scale (0.7-1.35) and the experiment seed from ``--seed``; each variant
 runs in paper, paper_feedback and mpc mode, with ``solver.time_budget_s`` 10 s (a loaded
 machine's late solve does not change the run). Printed per run: safety stops,
-``port_energy_min_j`` (the passivity goal: >= -1 J), force RMS, ``partner_lag_s``; at the end
-the runs that miss the goals. Deterministic (no timing); ``--workers`` processes
+``port_energy_min_j`` (the passivity goal: >= -1 J), force RMS, ``partner_lag_s``, wheel-limit
+violation ticks; at the end the runs that miss the goals. Generator seeds looked at while
+designing (tune): 7, 101, 102, 31-34, 4242, 9002 (after its check); check-only so far: 9001,
+9003, 9101-9103 (docs/following.md). Deterministic (no timing); ``--workers`` processes
 (:func:`dancempc.campaign.map_local`).
 
     .venv/bin/python benchmarks/partners_random.py --variants 6 --seed 4242 [--workers 2]
@@ -86,10 +88,15 @@ def main() -> None:
             f"lead {row['human.leading.time_shift_s']:+.2f} "
             f"scale {row['human.leading.scale']:.2f} seed {row['seed']:3d} {row['mode']:14s} "
             f"stops {row['safety_stops']} port {row['port_energy_min_j']:+.3f} J "
-            f"F rms {row['force_rms_n']:.1f} N lag {row['partner_lag_s']}"
+            f"F rms {row['force_rms_n']:.1f} N lag {row['partner_lag_s']} "
+            f"limit ticks {row['limit_violation_ticks']}"
         )
-    missed = [r for r in rows if r["safety_stops"] or r["port_energy_min_j"] < -1.0]
-    print(f"{len(rows)} runs; {len(missed)} with a stop or port energy < -1 J")
+    missed = [
+        r
+        for r in rows
+        if r["safety_stops"] or r["port_energy_min_j"] < -1.0 or r["limit_violation_ticks"]
+    ]
+    print(f"{len(rows)} runs; {len(missed)} with a stop, a wheel-limit violation or port < -1 J")
     for r in missed:
         print("  missed:", r["scenario"], r["mode"], json.dumps({k: r[k] for k in KEEP}))
     if args.json_out:

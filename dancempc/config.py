@@ -583,6 +583,12 @@ class FollowingConfig(_Model):
         "force_uncertainty_n (dancempc.following.ForceErrorBound; the observer keeps "
         "force_uncertainty_n)",
     )
+    hand_error_fraction_max: PosFloat | None = Field(
+        None,
+        description="residual: the MPC's interaction-force objective (the partner's estimated "
+        "hand) only while the force-error bound is at most this fraction of the force now (a "
+        "wrong force or stiffness puts the hand far off); None: always",
+    )
     force_error_window_s: PosFloat = Field(
         0.5, description="residual: window of the realised errors [s]"
     )

@@ -471,6 +471,20 @@ class Controller:
             calibration.add(self._angles)
         return calibration.done
 
+    def _hand_sure(self, base: BaseState) -> bool:
+        """Whether the MPC may be told the partner's estimated hand.
+
+        Only while the force-error bound of the last tick is at most ``hand_error_fraction_max``
+        of the force now (always without the bound or the fraction).
+        """
+        fraction = self._follow.hand_error_fraction_max
+        if fraction is None or self._force_error is None or self._impedance is None:
+            return True
+        force = self._impedance.force_now(base.pose, base.velocity)
+        size = float(np.hypot(*force)) if force is not None else 0.0
+        bound = self._force_error.bound_n
+        return bool(bound <= max(fraction * size, self._follow.force_uncertainty_n))
+
     def observe(self, sample: ImuSample) -> None:
         """One IMU sample after calibration: gyro offset removed, estimator, safety health."""
         self._angles = self.estimator.update(self._gyro_zero.apply(sample))
@@ -535,7 +549,7 @@ class Controller:
             k_hat = impedance.stiffness_n_per_m
             if self._set_partner is not None:
                 hand = self._impedance.partner_hand(base.pose, base.velocity)
-                if hand is not None and bool(active[:2].any()):
+                if hand is not None and bool(active[:2].any()) and self._hand_sure(base):
                     self._set_partner(*hand, k_hat)
                 else:
                     self._set_partner(None)

@@ -110,3 +110,30 @@ def test_a_stiff_partner_behind_the_music_stays_passive():
     assert m["safety_stops"] == 0
     assert m["limit_violation_ticks"] == 0
     assert m["port_energy_min_j"] >= -1.0
+
+
+def test_a_stiff_lightly_damped_partner_is_not_chased_to_a_wrong_hand():
+    """A random partner (generator seed 9102: 2273 N/m, 8.1 N s/m, 0.27 s behind, scale 0.71,
+    seed 323) took -4.9 J in MPC mode: the stiffness estimate was far below the truth, so the
+    estimated hand (F / K) was far ahead and the interaction-force objective pulled the robot
+    past the partner. With the objective used only while the force-error bound is at most half
+    the force (hand_error_fraction_max 0.5) the port keeps >= -1 J (-0.80 J measured)."""
+    from dancempc import config as cfg
+    from dancempc import simulate
+
+    base = cfg.load(REPO / "experiments" / "partners" / "default.yaml")
+    assert base.intent.following.hand_error_fraction_max == 0.5
+    partner = {
+        "human.leading.stiffness_n_per_m": 2273.244642581661,
+        "human.leading.damping_ns_per_m": 8.096363160265112,
+        "human.leading.time_shift_s": -0.27320441135972506,
+        "human.leading.scale": 0.7116039043362685,
+        "seed": 323,
+    }
+    run = simulate.run(
+        base.with_updates({**partner, "corrector.mode": "mpc", "solver.time_budget_s": 10.0})
+    )
+    m = metrics.compute(run)
+    assert m["safety_stops"] == 0
+    assert m["limit_violation_ticks"] == 0
+    assert m["port_energy_min_j"] >= -1.0

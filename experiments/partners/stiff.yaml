@@ -30,6 +30,7 @@ intent:
     observer_force: predicted
     force_uncertainty_n: 3.0
     force_error_bound: residual
+    hand_error_fraction_max: 0.5
     storage_max_j: 1.0
     brake_reserve: true
     admittance_about: reference
