@@ -90,7 +90,7 @@ def test_a_stiff_partner_behind_the_music_stays_passive():
     0.19 s behind, scale 0.82, seed 865; benchmarks/partners_random.py --seed 4242): at start-up
     the estimate lagged the true force by 10-19 N, and the controller yielded along it into the
     partner. With the online bound of the realised errors (force_error_bound: residual) the
-    port keeps >= -1 J (-0.56 J measured), no stop, no wheel-limit violation."""
+    port keeps >= -1 J (-0.48 J measured), no stop, no wheel-limit violation."""
     from dancempc import config as cfg
     from dancempc import simulate
 
