@@ -36,7 +36,7 @@ from dancempc.correctors.status import SolverStatus
 from dancempc.detectors import StuckImuDetector
 from dancempc.errors import DanceMpcError
 from dancempc.estimate import make_estimator
-from dancempc.estimation import Calibration, deadband
+from dancempc.estimation import Calibration, deadband, deadband_vector
 from dancempc.following import (
     ForceErrorBound,
     ImpedanceEstimator,
@@ -349,6 +349,8 @@ class Controller:
             [est.deadband.roll_rad, est.deadband.pitch_rad, est.deadband.twist_rad]
         )
         self._deadband_mode = est.deadband.mode
+        deadband(np.zeros(3), self._thresholds, self._deadband_mode)  # checks them once
+        self._threshold_list = self._thresholds.tolist()
         self._force_map = ForceMap(config.intent.force_map)
         self._gate = IntentGate(config.intent.gate)
         self._admittance = Admittance(config.intent.admittance, dt)
@@ -509,7 +511,7 @@ class Controller:
         self._theta_last = theta
         rot = rotation_world_to_body(theta)  # world -> body at this tick's heading, once
         to_world = rot.T
-        jacobian = drive.jacobian_world(theta)
+        jacobian = drive.jacobian_body @ rot  # drive.jacobian_world(theta)
         # A frozen IMU while the base moves (issue 15): judged on the samples since the last tick
         # against the velocity they produced and the command that produced it.
         stuck_signs = self._stuck.tick(base.velocity, self._prev_cmd) if self.n_ticks else []
@@ -522,7 +524,7 @@ class Controller:
         if self._self_motion is not None:
             relative = relative - self._self_motion.tilt_rad
         relative_raw = relative
-        relative = deadband(relative, self._thresholds, self._deadband_mode)
+        relative = deadband_vector(relative, self._threshold_list, self._deadband_mode)
         force_est = self._force_map.force_body(relative)
         # The supervisor needs the physical force, which eq. (12) saturates by design (at
         # force_max_n, far below the ISO limits): the spring law of the linearised torso instead.

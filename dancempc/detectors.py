@@ -39,6 +39,14 @@ __all__ = ["DivergenceDetector", "StuckImuDetector"]
 log = logging.getLogger(__name__)
 
 
+def _floats(values: Any) -> list[float]:
+    """The entries of a vector as Python floats (an array's ``tolist`` when it is float64)."""
+    if type(values) is np.ndarray and values.ndim == 1 and values.dtype == np.float64:
+        out: list[float] = values.tolist()
+        return out
+    return [float(v) for v in values]
+
+
 class _FrozenRun:
     """Consecutive samples of one sensor (3 axes) that stay within ``span`` of the first.
 
@@ -116,7 +124,7 @@ class StuckImuDetector:
         if not self.config.enabled:
             return
         for name, raw in (("accelerometer", sample.acc_mps2), ("gyro", sample.gyro_radps)):
-            x, y, z = (float(v) for v in raw)
+            x, y, z = raw.tolist() if isinstance(raw, np.ndarray) else (float(v) for v in raw)
             if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
                 continue  # non-finite samples are the estimator-health rule's business
             if self._runs[name].add((x, y, z)):
@@ -135,7 +143,7 @@ class StuckImuDetector:
         if not self.config.enabled:
             return []
         cfg = self.config
-        motion = [float(v) for v in velocity_world] + [float(v) for v in cmd_world]
+        motion = _floats(velocity_world) + _floats(cmd_world)
         signs = []
         for name in self.SENSORS:
             self._motion[name].add(motion)

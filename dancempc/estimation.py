@@ -973,3 +973,21 @@ def deadband(
     if mode == "shrink":
         return np.where(outside, np.sign(x) * (np.abs(x) - p), 0.0)
     raise DanceMpcError(f"deadband: mode must be 'zero' or 'shrink', got {mode!r}")
+
+
+def deadband_vector(
+    relative_rad: np.ndarray, thresholds_rad: list[float], mode: str = "zero"
+) -> np.ndarray:
+    """:func:`deadband` of one (3,) vector on Python floats, the same values (a tick's).
+
+    ``thresholds_rad`` are checked once by the caller (with :func:`deadband`); a mode other
+    than ``"zero"`` is ``"shrink"``.
+    """
+    zero = mode == "zero"
+    out = []
+    for x, p in zip(np.asarray(relative_rad, dtype=float).tolist(), thresholds_rad, strict=True):
+        if abs(x) > p:
+            out.append(x if zero else math.copysign(abs(x) - p, x))
+        else:
+            out.append(0.0)
+    return np.array(out)

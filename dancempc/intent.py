@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import math
 from enum import IntEnum
 
 import numpy as np
@@ -28,12 +29,26 @@ class ForceMap:
         self.config = config
         self._f_max = np.array([config.force_max_n, config.force_max_n, config.torque_max_nm])
         self._theta_c = np.array([config.theta_c_rad, config.theta_c_rad, config.theta_c_twist_rad])
+        self._axes = tuple(zip(self._f_max.tolist(), self._theta_c.tolist(), strict=True))
+        self._theta_max = float(config.theta_max_rad)
 
     def force_body(self, relative_rad: np.ndarray) -> np.ndarray:
-        """Map (roll, pitch, twist) [rad] to (fx [N], fy [N], tz [N m]) in the body frame."""
-        roll, pitch, twist = np.asarray(relative_rad, dtype=float)
-        per_axis = self.axis_force(np.array([pitch, -roll, twist]))
-        return per_axis
+        """Map (roll, pitch, twist) [rad] to (fx [N], fy [N], tz [N m]) in the body frame.
+
+        :meth:`axis_force` on Python floats (once a tick: numpy's per-call cost on three
+        elements is most of the time), the same operations in the same order.
+        """
+        roll, pitch, twist = np.asarray(relative_rad, dtype=float).tolist()
+        theta_max = self._theta_max
+        out = []
+        for theta, (f_max, theta_c) in zip((pitch, -roll, twist), self._axes, strict=True):
+            if theta != theta:  # NaN stays NaN, as through numpy
+                magnitude = sign = theta
+            else:
+                magnitude = min(abs(theta), theta_max)
+                sign = 1.0 if theta > 0.0 else (-1.0 if theta < 0.0 else 0.0)
+            out.append(f_max * -math.expm1(-magnitude / theta_c) * sign)
+        return np.array(out)
 
     def axis_force(self, theta_rad: np.ndarray) -> np.ndarray:
         """Apply eq. (12) to the angles driving (fx, fy, tz)."""

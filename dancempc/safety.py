@@ -240,6 +240,8 @@ class _Tick:
     fault_active: bool = False
     stop_reason: str = ""
     mode: str = "normal"
+    rot: np.ndarray | None = None
+    """World -> body rotation at ``theta`` (computed once a tick)."""
 
 
 class SafetySupervisor:
@@ -326,7 +328,7 @@ class SafetySupervisor:
     def step(self, inp: SafetyInput) -> SafetyDecision:
         """Bound one command: the rules of the module docstring, one method each, in order."""
         theta = float(inp.theta_rad) if math.isfinite(float(inp.theta_rad)) else 0.0
-        tick = _Tick(t=float(inp.t_s), theta=theta)
+        tick = _Tick(t=float(inp.t_s), theta=theta, rot=rotation_world_to_body(theta))
         self._rule_command(inp, tick)
         self._rule_force(inp, tick)
         self._rule_estimator(inp, tick)
@@ -338,7 +340,7 @@ class SafetySupervisor:
             wheel = self._rule_stop(tick)
         else:
             target = self._rule_speed(tick)
-            wheel = self._rule_wheels(self._jac @ rotation_world_to_body(theta) @ target, tick)
+            wheel = self._rule_wheels(self._jac @ tick.rot @ target, tick)
         return self._decide(tick, wheel)
 
     # ----------------------------------------------------------------------------- rules
@@ -528,7 +530,7 @@ class SafetySupervisor:
         if tick.finite and cmd is not None and (tick.status_ok or tick.fallback):
             target = cmd  # fresh, or the corrector's own fallback (e.g. its shifted plan)
         else:
-            target = rotation_world_to_body(tick.theta).T @ (self._pinv @ self._wheel_prev)
+            target = _rot(tick).T @ (self._pinv @ self._wheel_prev)
         v_lim = cfg.reduced_speed_mps if reduced else cfg.speed_limit_mps
         w_lim = cfg.reduced_yaw_rate_radps if reduced else cfg.yaw_rate_limit_radps
         tick.mode = "reduced" if reduced else "normal"
@@ -542,7 +544,7 @@ class SafetySupervisor:
         """The supervisor is off: the command passes (a non-finite one as zero)."""
         cmd = tick.cmd
         ok = tick.finite and cmd is not None
-        j_world = self._jac @ rotation_world_to_body(tick.theta)
+        j_world = self._jac @ _rot(tick)
         wheel = j_world @ cmd if ok and cmd is not None else self._wheel_prev * 0.0
         decision = SafetyDecision(
             cmd_world=cmd if ok and cmd is not None else np.zeros(3),
@@ -555,7 +557,7 @@ class SafetySupervisor:
 
     def _decide(self, tick: _Tick, wheel: np.ndarray) -> SafetyDecision:
         """The decision of a tick from its wheel speeds; the episode log."""
-        rot_t = rotation_world_to_body(tick.theta).T
+        rot_t = _rot(tick).T
         cmd_out = rot_t @ (self._pinv @ wheel)
         if not _finite(cmd_out):  # cannot happen: every input was checked
             wheel = self._brake()
@@ -615,7 +617,7 @@ class SafetySupervisor:
 
     def _log_episodes(self, t: float, reasons: set[str], details: dict[str, str]) -> None:
         new = frozenset(reasons) - self._previous_reasons
-        for reason in _ordered(new):
+        for reason in _ordered(new) if new else ():
             detail = details.get(reason, "")
             self.events.append(SafetyEvent(t_s=t, reason=reason, detail=detail))
             level = (
@@ -627,16 +629,24 @@ class SafetySupervisor:
         self._previous_reasons = frozenset(reasons)
 
 
+def _rot(tick: _Tick) -> np.ndarray:
+    """The tick's world -> body rotation."""
+    return tick.rot if tick.rot is not None else rotation_world_to_body(tick.theta)
+
+
 def _finite(values: np.ndarray) -> bool:
     return all(map(math.isfinite, values.tolist()))
 
 
 def _peak_abs(values: Any) -> float:
     """Largest |x| of a vector (0 if empty; NaN if any entry is not finite or unreadable)."""
-    try:
-        items = np.asarray(values, dtype=float).reshape(-1).tolist()
-    except (TypeError, ValueError):
-        return math.nan
+    if type(values) is np.ndarray and values.dtype == np.float64:
+        items = values.reshape(-1).tolist()  # the usual case, without the conversion
+    else:
+        try:
+            items = np.asarray(values, dtype=float).reshape(-1).tolist()
+        except (TypeError, ValueError):
+            return math.nan
     if not items:
         return 0.0
     if not all(map(math.isfinite, items)):
@@ -645,6 +655,8 @@ def _peak_abs(values: Any) -> float:
 
 
 def _as_vec3(value: Any) -> np.ndarray | None:
+    if type(value) is np.ndarray and value.shape == (3,) and value.dtype == np.float64:
+        return value  # what the conversion below returns (a view of it)
     try:
         arr = np.asarray(value, dtype=float).reshape(-1)
     except (TypeError, ValueError):
@@ -653,6 +665,8 @@ def _as_vec3(value: Any) -> np.ndarray | None:
 
 
 def _ordered(reasons: Iterable[str]) -> tuple[str, ...]:
+    if not reasons:
+        return ()
     present = set(reasons)
     return tuple(r for r in REASONS if r in present)
 

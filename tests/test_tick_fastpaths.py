@@ -1,0 +1,62 @@
+"""The controller tick's Python-float fast paths give the numpy paths' values bit for bit.
+
+The tick runs each of them once per tick (or per IMU sample) on three elements, where numpy's
+per-call cost is most of the time (issue 13); the golden runs pin the closed loop, these pin
+each function on values the runs never meet (NaN, infinities, signed zeros, the limits).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dancempc import detectors, safety
+from dancempc.config import ForceMapConfig
+from dancempc.estimation import deadband, deadband_vector
+from dancempc.intent import ForceMap
+
+SPECIAL = [0.0, -0.0, math.nan, math.inf, -math.inf, 5e-324, -5e-324, 0.05, -0.05]
+component = st.one_of(st.floats(-2.0, 2.0), st.sampled_from(SPECIAL))
+vector = st.lists(component, min_size=3, max_size=3)
+
+
+def _same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal values, NaN where NaN, and the same sign bit of every non-NaN (so -0.0 != 0.0)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    nan = np.isnan(a)
+    return (
+        a.shape == b.shape
+        and bool(np.array_equal(nan, np.isnan(b)))
+        and bool(np.array_equal(a[~nan], b[~nan]))
+        and bool(np.array_equal(np.signbit(a[~nan]), np.signbit(b[~nan])))
+    )
+
+
+@settings(max_examples=300, deadline=None)
+@given(x=vector, p=st.lists(st.sampled_from([0.0, 0.01, 0.05, 1.0]), min_size=3, max_size=3))
+def test_deadband_vector_is_deadband(x, p):
+    for mode in ("zero", "shrink"):
+        assert _same_bits(deadband_vector(np.array(x), p, mode), deadband(np.array(x), p, mode))
+
+
+@settings(max_examples=300, deadline=None)
+@given(x=vector, theta_max=st.sampled_from([0.05, 0.3, 10.0]))
+def test_force_body_is_axis_force_of_pitch_minus_roll_twist(x, theta_max):
+    fm = ForceMap(ForceMapConfig(theta_max_rad=theta_max))
+    roll, pitch, twist = x
+    expected = fm.axis_force(np.array([pitch, -roll, twist]))
+    assert _same_bits(fm.force_body(np.array(x)), expected)
+
+
+@settings(max_examples=200, deadline=None)
+@given(x=vector)
+def test_safety_vector_helpers_fast_path_equals_the_conversion(x):
+    arr = np.array(x)
+    as_list = list(x)  # takes the general conversion
+    assert _same_bits(safety._as_vec3(arr), safety._as_vec3(as_list))
+    peak_fast, peak_slow = safety._peak_abs(arr), safety._peak_abs(as_list)
+    assert (math.isnan(peak_fast) and math.isnan(peak_slow)) or peak_fast == peak_slow
+    assert detectors._floats(arr) == [float(v) for v in as_list] or any(map(math.isnan, x))
