@@ -343,7 +343,12 @@ def test_a_sigterm_during_the_plots_import_waits_for_it(monkeypatch):
     Deterministic: the signal is raised from an import hook at the start of the import."""
     from dancempc import cli
 
+    import dancempc
+
+    # not imported yet, as in a fresh process: `from dancempc import plots` reads the package's
+    # attribute first, then sys.modules, and only then imports
     monkeypatch.delitem(sys.modules, "dancempc.plots", raising=False)
+    monkeypatch.delattr(dancempc, "plots", raising=False)
     events: list[str] = []
 
     class RaiseOnImport:
