@@ -341,9 +341,8 @@ def test_a_sigterm_during_the_plots_import_waits_for_it(monkeypatch):
     """A SIGTERM that arrives while matplotlib imports is handled after the import, not inside
     it (inside ft2font's initialisation it made the interpreter abort: exit -6, not 143).
     Deterministic: the signal is raised from an import hook at the start of the import."""
-    from dancempc import cli
-
     import dancempc
+    from dancempc import cli
 
     # not imported yet, as in a fresh process: `from dancempc import plots` reads the package's
     # attribute first, then sys.modules, and only then imports
