@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from dancempc import config as cfg
+from dancempc.correctors.tickmap import TICK_MAP_MODES
 from dancempc.human import make_human
 from dancempc.simulate import make_plant
 
@@ -186,7 +187,7 @@ def main() -> None:
     parser.add_argument(
         "--tick-map",
         default="auto",
-        choices=["auto", "numpy", "casadi", "compiled"],
+        choices=TICK_MAP_MODES,
         help="solver.tick_map (daqp: the MPC's per-tick arithmetic)",
     )
     parser.add_argument("--json", action="store_true", help="print JSON only")

@@ -41,6 +41,7 @@ from dancempc.config import DriveConfig, MpcConfig, OsqpSettings, SolverConfig
 from dancempc.correctors.base import CorrectorInput
 from dancempc.correctors.mpc import MpcCorrector
 from dancempc.correctors.registry import BACKEND_NAMES
+from dancempc.correctors.tickmap import TICK_MAP_MODES
 from dancempc.robot.drive import Drive
 
 BACKENDS = BACKEND_NAMES
@@ -255,7 +256,7 @@ def main() -> None:
     parser.add_argument(
         "--tick-map",
         default="auto",
-        choices=["auto", "numpy", "casadi", "compiled"],
+        choices=TICK_MAP_MODES,
         help="solver.tick_map (daqp: the per-tick arithmetic; see dancempc.correctors.tickmap)",
     )
     parser.add_argument("--json", action="store_true", help="print JSON only")

@@ -840,6 +840,10 @@ class OsqpSettings(_Model):
     )
 
 
+TickMapMode = Literal["numpy", "casadi", "compiled", "auto"]
+"""``solver.tick_map``: how the MPC evaluates its per-tick arithmetic (see correctors.tickmap)."""
+
+
 class SolverConfig(_Model):
     """The QP backend and its settings."""
 
@@ -849,7 +853,7 @@ class SolverConfig(_Model):
     daqp_iter_limit: Annotated[int, Field(ge=1)] = Field(
         1000, description="DAQP active-set iteration limit"
     )
-    tick_map: Literal["numpy", "casadi", "compiled", "auto"] = Field(
+    tick_map: TickMapMode = Field(
         "auto",
         description="the MPC's per-tick arithmetic: numpy; or one CasADi call (casadi: its "
         "virtual machine; compiled: C built by the system compiler, cached); auto: compiled for "

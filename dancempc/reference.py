@@ -91,6 +91,10 @@ def _compose(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
     return out
 
 
+_PPOLY_EVALUATE = hasattr(PPoly, "_evaluate")
+"""scipy's PPoly has the private ``_evaluate(x, nu, extrapolate, out)`` (it has for years)."""
+
+
 class Reference:
     """A cubic-spline reference through timed waypoints.
 
@@ -203,7 +207,7 @@ class Reference:
         nothing there). scipy builds without ``PPoly._evaluate`` take the public path.
         """
         t = np.asarray(times_s, dtype=float)
-        if t.ndim != 1 or not hasattr(self._spline, "_evaluate"):
+        if t.ndim != 1 or not _PPOLY_EVALUATE:
             return self.pose(t), self.velocity(t)
         n = t.shape[0]
         inside = n > 0 and float(t.min()) >= 0.0 and float(t.max()) <= self.duration_s

@@ -20,27 +20,10 @@ from dancempc.correctors.backends.osqp_ import _ActiveSetPolish
 from dancempc.correctors.base import CorrectorInput
 from dancempc.correctors.mpc import MpcCorrector
 from dancempc.robot.drive import Drive
+from tests.test_mpc import Circle  # the same 0.6 m circle as the MPC tests
 
 DT = 0.02
 DRIVE = Drive(DriveConfig())
-
-
-class Circle:
-    """Circle of radius r [m] at rate w [rad/s], heading along the tangent."""
-
-    duration_s = 60.0
-
-    def __init__(self, radius_m: float = 0.6, rate_radps: float = 0.6) -> None:
-        self.r, self.w = radius_m, rate_radps
-
-    def pose(self, t: float | np.ndarray) -> np.ndarray:
-        a = self.w * np.asarray(t, dtype=float)
-        return np.stack([self.r * np.sin(a), self.r * (1 - np.cos(a)), a], axis=-1)
-
-    def velocity(self, t: float | np.ndarray) -> np.ndarray:
-        a = self.w * np.asarray(t, dtype=float)
-        rw = self.r * self.w
-        return np.stack([rw * np.cos(a), rw * np.sin(a), self.w + 0.0 * a], axis=-1)
 
 
 class _Recorder:

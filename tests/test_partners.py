@@ -1,5 +1,7 @@
 """Following a leading partner in closed loop (issue 19): the modes and the partner scenarios."""
 
+from typing import Any
+
 from dancempc import metrics
 from dancempc.modes import MODES
 from tests.conftest import REPO, cached_run
@@ -85,6 +87,20 @@ def test_random_partners_no_stop_and_a_passive_port():
             assert m["port_energy_min_j"] >= -1.0, label
 
 
+def _assert_passive_in_mpc(base: Any, partner: dict[str, float]) -> None:
+    """MPC mode against ``partner`` (deterministic: time budget 10 s): no stop, no wheel-limit
+    violation, port energy >= -1 J."""
+    from dancempc import simulate
+
+    run = simulate.run(
+        base.with_updates({**partner, "corrector.mode": "mpc", "solver.time_budget_s": 10.0})
+    )
+    m = metrics.compute(run)
+    assert m["safety_stops"] == 0
+    assert m["limit_violation_ticks"] == 0
+    assert m["port_energy_min_j"] >= -1.0
+
+
 def test_a_stiff_partner_behind_the_music_stays_passive():
     """The audit partner that took -1.20 J with a fixed 3 N force bound (1016 N/m, 23.8 N s/m,
     0.19 s behind, scale 0.82, seed 865; benchmarks/partners_random.py --seed 4242): at start-up
@@ -92,7 +108,6 @@ def test_a_stiff_partner_behind_the_music_stays_passive():
     partner. With the online bound of the realised errors (force_error_bound: residual) the
     port keeps >= -1 J (-0.48 J measured), no stop, no wheel-limit violation."""
     from dancempc import config as cfg
-    from dancempc import simulate
 
     base = cfg.load(REPO / "experiments" / "partners" / "default.yaml")
     assert base.intent.following.force_error_bound == "residual"
@@ -103,13 +118,7 @@ def test_a_stiff_partner_behind_the_music_stays_passive():
         "human.leading.scale": 0.8166498623004159,
         "seed": 865,
     }
-    run = simulate.run(
-        base.with_updates({**partner, "corrector.mode": "mpc", "solver.time_budget_s": 10.0})
-    )
-    m = metrics.compute(run)
-    assert m["safety_stops"] == 0
-    assert m["limit_violation_ticks"] == 0
-    assert m["port_energy_min_j"] >= -1.0
+    _assert_passive_in_mpc(base, partner)
 
 
 def test_a_stiff_lightly_damped_partner_is_not_chased_to_a_wrong_hand():
@@ -119,7 +128,6 @@ def test_a_stiff_lightly_damped_partner_is_not_chased_to_a_wrong_hand():
     past the partner. With the objective used only while the force-error bound is at most half
     the force (hand_error_fraction_max 0.5) the port keeps >= -1 J (-0.80 J measured)."""
     from dancempc import config as cfg
-    from dancempc import simulate
 
     base = cfg.load(REPO / "experiments" / "partners" / "default.yaml")
     assert base.intent.following.hand_error_fraction_max == 0.5
@@ -130,10 +138,4 @@ def test_a_stiff_lightly_damped_partner_is_not_chased_to_a_wrong_hand():
         "human.leading.scale": 0.7116039043362685,
         "seed": 323,
     }
-    run = simulate.run(
-        base.with_updates({**partner, "corrector.mode": "mpc", "solver.time_budget_s": 10.0})
-    )
-    m = metrics.compute(run)
-    assert m["safety_stops"] == 0
-    assert m["limit_violation_ticks"] == 0
-    assert m["port_energy_min_j"] >= -1.0
+    _assert_passive_in_mpc(base, partner)

@@ -21,7 +21,7 @@ from dancempc.config import DriveConfig, MpcConfig, SolverConfig
 from dancempc.correctors import tickmap
 from dancempc.correctors.base import CorrectorInput
 from dancempc.correctors.mpc import MpcCorrector
-from dancempc.correctors.tickmap import StepTail, TickMap, params_from_full
+from dancempc.correctors.tickmap import StepTail, TickMap
 from dancempc.robot.drive import Drive, rotation_world_to_body
 
 DT = 0.02
@@ -261,7 +261,7 @@ def test_auto_keeps_other_backends_on_numpy() -> None:
     assert c._tick_map is not None and c._tick_map.form is None
 
 
-def test_params_from_full_round_trip() -> None:
+def test_unpack_full_round_trip() -> None:
     c = corrector("floor")
     rng = np.random.default_rng(3)
     t, inp, kappa = _state(c, rng)
@@ -270,7 +270,7 @@ def test_params_from_full_round_trip() -> None:
     rot = rotation_world_to_body(float(pose[2]))
     prm = c._params(t, pose, inp, kappa, np.asarray(inp.q_human), ref_pose, ref_vel, rot)
     full = c.qp.pack_full(prm)
-    np.testing.assert_array_equal(c.qp.pack_full(params_from_full(c.qp, full)), full)
+    np.testing.assert_array_equal(c.qp.pack_full(c.qp.unpack_full(full)), full)
 
 
 def test_tick_map_rejects_unknown_mode() -> None:

@@ -65,7 +65,7 @@ from dancempc.correctors.base import CorrectorInput, CorrectorOutput
 from dancempc.correctors.qp import NX, MpcQp, QpParams
 from dancempc.correctors.registry import backend_spec
 from dancempc.correctors.status import SolverStatus
-from dancempc.correctors.tickmap import StepTail, TickMap, params_from_full
+from dancempc.correctors.tickmap import StepTail, TickMap
 from dancempc.discretize import zoh
 from dancempc.errors import DanceMpcWarning
 from dancempc.reference import Reference
@@ -409,7 +409,7 @@ class MpcCorrector:
     def last_params(self) -> QpParams | None:
         """The parameters of the last solve (decoded on demand when the tick map made them)."""
         if self._last_params is None and self._last_full is not None:
-            self._last_params = params_from_full(self.qp, self._last_full)
+            self._last_params = self.qp.unpack_full(self._last_full)
         return self._last_params
 
     @last_params.setter

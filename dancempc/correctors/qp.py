@@ -285,6 +285,42 @@ class MpcQp:
             parts.append(np.zeros(self.n_torso) if prm.torso_state is None else prm.torso_state)
         return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
 
+    def unpack_full(self, P: np.ndarray) -> QpParams:
+        """:class:`QpParams` of a full vector (the inverse of :meth:`pack_full`; views of it)."""
+        N, nw = self.N, self.n_wheels
+        i = 0
+
+        def take(n: int) -> np.ndarray:
+            nonlocal i
+            out = P[i : i + n]
+            i += n
+            return out
+
+        x0 = take(NX)
+        pose_ref = take(3 * N).reshape(N, 3)
+        v_des = take(3 * N).reshape(N, 3)
+        v_human = take(3 * N).reshape(N, 3)
+        kappa = take(3)
+        theta_lin = take(N) if self.heading == "plan" else np.zeros(N)
+        wheel_prev = take(nw)
+        u_prev = take(NU)
+        speed = float(take(1)[0])
+        floor = take(4) if self.has_floor else np.zeros(4)
+        torso = take(self.n_torso) if self.n_torso else np.zeros(0)
+        return QpParams(
+            x0=x0,
+            pose_ref=pose_ref,
+            v_des=v_des,
+            v_human=v_human,
+            kappa=kappa,
+            theta_lin=theta_lin,
+            wheel_prev=wheel_prev,
+            u_prev=u_prev,
+            speed_limit=speed,
+            floor_frame=floor,
+            torso_state=torso,
+        )
+
     # ------------------------------------------------------------------------- formulation
     def _problem(self, xs: list[ca.SX], us: list[ca.SX]) -> tuple[ca.SX, _Rows]:
         """Cost (without slacks) and stage rows of states x_0..x_N and inputs (any form)."""

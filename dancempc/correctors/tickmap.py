@@ -41,18 +41,19 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import casadi as ca
 import numpy as np
 
-from dancempc.correctors.qp import NU, NX, MpcQp, QpParams, _QpForm
+from dancempc.config import TickMapMode
+from dancempc.correctors.qp import NU, MpcQp, QpParams, _QpForm
 
 __all__ = ["TICK_MAP_MODES", "TickMap", "jit_directory"]
 
 logger = logging.getLogger(__name__)
 
-TICK_MAP_MODES = ("numpy", "casadi", "compiled")
+TICK_MAP_MODES: tuple[str, ...] = get_args(TickMapMode)
 """How the corrector evaluates its per-tick arithmetic (``solver.tick_map``)."""
 
 
@@ -99,6 +100,11 @@ def compile_function(fun: ca.Function, directory: Path | None = None) -> ca.Func
             os.replace(out, lib)  # atomic: a concurrent build of the same source is identical
         logger.info("compiled %s into %s", name, lib)
     return ca.external(name, str(lib))
+
+
+def _check_mode(owner: str, mode: str) -> None:
+    if mode not in ("compiled", "casadi"):
+        raise ValueError(f"{owner} mode must be 'compiled' or 'casadi', got {mode!r}")
 
 
 def bind(
@@ -152,8 +158,7 @@ class TickMap:
         partner: bool,
         mode: str = "compiled",
     ) -> None:
-        if mode not in ("compiled", "casadi"):
-            raise ValueError(f"TickMap mode must be 'compiled' or 'casadi', got {mode!r}")
+        _check_mode("TickMap", mode)
         self.qp, self.form, self.mode = qp, form, mode
         N, nw = qp.N, qp.n_wheels
         self.N = N
@@ -337,44 +342,7 @@ class TickMap:
 
     def params(self) -> QpParams:
         """The last evaluation's parameters, as :meth:`MpcCorrector._params` makes them."""
-        return params_from_full(self.qp, self.P.copy())
-
-
-def params_from_full(qp: MpcQp, P: np.ndarray) -> QpParams:
-    """Decode a full parameter vector (:meth:`MpcQp.pack_full`'s layout) into :class:`QpParams`."""
-    N, nw = qp.N, qp.n_wheels
-    i = 0
-
-    def take(n: int) -> np.ndarray:
-        nonlocal i
-        out = P[i : i + n]
-        i += n
-        return out
-
-    x0 = take(NX)
-    pose_ref = take(3 * N).reshape(N, 3)
-    v_des = take(3 * N).reshape(N, 3)
-    v_human = take(3 * N).reshape(N, 3)
-    kappa = take(3)
-    theta_lin = take(N) if qp.heading == "plan" else np.zeros(N)
-    wheel_prev = take(nw)
-    u_prev = take(NU)
-    speed = float(take(1)[0])
-    floor = take(4) if qp.has_floor else np.zeros(4)
-    torso = take(qp.n_torso) if qp.n_torso else np.zeros(0)
-    return QpParams(
-        x0=x0,
-        pose_ref=pose_ref,
-        v_des=v_des,
-        v_human=v_human,
-        kappa=kappa,
-        theta_lin=theta_lin,
-        wheel_prev=wheel_prev,
-        u_prev=u_prev,
-        speed_limit=speed,
-        floor_frame=floor,
-        torso_state=torso,
-    )
+        return self.qp.unpack_full(self.P.copy())
 
 
 class StepTail:
@@ -401,8 +369,7 @@ class StepTail:
         torso: tuple[np.ndarray, np.ndarray] | None,
         mode: str = "compiled",
     ) -> None:
-        if mode not in ("compiled", "casadi"):
-            raise ValueError(f"StepTail mode must be 'compiled' or 'casadi', got {mode!r}")
+        _check_mode("StepTail", mode)
         self.mode = mode
         nw = int(jacobian.shape[0])
         nt = 0 if torso is None else int(torso[0].shape[0])
