@@ -125,6 +125,7 @@ def map_local(
     progress: Progress | None = None,
     start_method: str = "spawn",
     meanwhile: Callable[[], object] | None = None,
+    costs: Sequence[float] | None = None,
 ) -> list[T]:
     """``[fn(*args) for args in calls]``, in this process or in a pool of local processes.
 
@@ -147,6 +148,9 @@ def map_local(
     meanwhile
         Called in this process while the workers run (after the calls with ``workers == 1``):
         work of its own that overlaps theirs, e.g. an import.
+    costs
+        A rough cost of each call: the pool starts the costliest first, so that no long call
+        starts last (the results keep the order of ``calls``).
 
     Returns
     -------
@@ -170,9 +174,12 @@ def map_local(
         start_method = "spawn"
     context = multiprocessing.get_context(start_method)
     out: list[Any] = [None] * len(calls)
+    order = list(range(len(calls)))
+    if costs is not None:
+        order.sort(key=lambda i: -costs[i])  # stable: equal costs keep their order
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
     try:
-        futures = {pool.submit(fn, *args): i for i, args in enumerate(calls)}
+        futures = {pool.submit(fn, *calls[i]): i for i in order}
         if meanwhile is not None:
             meanwhile()
         for done, future in enumerate(as_completed(futures)):

@@ -329,6 +329,14 @@ def cmd_campaign(args: argparse.Namespace, seeds: list[int]) -> int:
     return EXIT_OK if len(failed) < len(result.results) else EXIT_FAILURE
 
 
+def _mode_cost(mode: str) -> float:
+    """Rough simulation cost of a mode (one that runs the MPC builds and solves QPs): the
+    comparison starts the costliest first."""
+    from dancempc.modes import reads
+
+    return 2.0 if reads(mode, "corrector.mpc.horizon") else 1.0
+
+
 def _compare_mode(
     experiment: Any, out_dir: Path, figures: bool
 ) -> tuple[Any, dict[str, Any] | None, str | None]:
@@ -417,6 +425,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             done = campaign.map_local(
                 _compare_mode, calls, workers, update, start_method="fork",
                 meanwhile=_import_plots if args.figures != "none" else None,
+                costs=[_mode_cost(mode) for mode in args.modes],
             )  # fmt: skip
         finally:
             close()
@@ -431,10 +440,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
         rundir.write_json(comparison / "comparison.json", values)
         figures = []
         if args.figures != "none":
-            names = _import_plots().COMPARISON_FIGURES
+            plots = _import_plots()
+            names = plots.COMPARISON_FIGURES
             figures = campaign.map_local(
                 _save_comparison_figure, [(results, name, comparison) for name in names],
                 min(workers, len(names)), start_method="fork",
+                costs=[plots.COMPARISON_FIGURE_AXES[name] for name in names],
             )  # fmt: skip
         (comparison / "table.txt").write_text(_table_text(values))
     _print_table(values)

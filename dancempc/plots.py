@@ -67,6 +67,9 @@ RUN_FIGURES = ("fig2_attitude.png", "fig3_relative.png", "fig4_trajectory.png", 
 """File names of :func:`run_figures` (a run directory's figures)."""
 COMPARISON_FIGURES = ("top_view.png", "velocity_wheels.png", "force_pitch_solve.png")
 """File names of :func:`comparison_figures` (a compare directory's ``comparison/``)."""
+COMPARISON_FIGURE_AXES = {"top_view.png": 1, "velocity_wheels.png": 2, "force_pitch_solve.png": 5}
+"""Axes of each comparison figure: roughly its drawing cost (``compare`` starts the costliest
+first)."""
 _TITLE_LINE_IN = 0.21
 """Height of one line of an axes title (12 pt, matplotlib's default "large") [in]."""
 _CHAR_IN = 0.075

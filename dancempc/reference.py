@@ -16,7 +16,7 @@ import math
 from typing import Any
 
 import numpy as np
-from scipy.interpolate import CubicSpline, PPoly
+from scipy.linalg import solve_banded
 
 from dancempc.config import ReferenceConfig
 from dancempc.errors import ConfigError
@@ -91,8 +91,108 @@ def _compose(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
     return out
 
 
-_PPOLY_EVALUATE = hasattr(PPoly, "_evaluate")
-"""scipy's PPoly has the private ``_evaluate(x, nu, extrapolate, out)`` (it has for years)."""
+class _PiecewiseCubic:
+    """A piecewise polynomial in scipy's ``PPoly`` layout, evaluated with scipy's arithmetic.
+
+    ``c[m, i, j]`` is the coefficient of ``(t - x[i])**(k - 1 - m)`` on interval ``i``, column
+    ``j``. Evaluation follows scipy's ``PPoly`` bit for bit (``tests/test_reference.py`` checks it
+    against scipy at tolerance 0): interval ``i`` with ``x[i] <= t < x[i + 1]`` (the first one
+    before ``x[0]``, the last one from ``x[-1]`` on: extrapolated), then ``0 + sum_m c[k-1-m, i]
+    * s**m`` in that order, the powers by repeated multiplication. Written here in NumPy so that
+    a command does not import ``scipy.interpolate`` (most of a second: it imports scipy.optimize,
+    scipy.special and scipy.fft).
+    """
+
+    def __init__(self, c: np.ndarray, x: np.ndarray) -> None:
+        self.c = np.ascontiguousarray(c, dtype=float)
+        self.x = np.ascontiguousarray(x, dtype=float)
+        k = self.c.shape[0]
+        # ascending powers, each (intervals, columns), for the array path's gathers
+        self._ascending = [np.ascontiguousarray(self.c[k - 1 - m]) for m in range(k)]
+        self._inner = np.ascontiguousarray(self.x[1:-1])
+        self._left = np.ascontiguousarray(self.x[:-1])
+        # per interval, the coefficients highest power first, as floats (the scalar path)
+        self.table = [
+            [[float(v) for v in self.c[m, i]] for m in range(k)] for i in range(self.c.shape[1])
+        ]
+
+    def derivative(self, nu: int = 1) -> _PiecewiseCubic:
+        """The ``nu``-th derivative (``PPoly.derivative``: each power times its rising factorial)."""
+        k = self.c.shape[0]
+        c = self.c[: k - nu].copy()
+        factor = np.array([math.prod(range(p, p + nu)) for p in range(k - nu, 0, -1)], float)
+        c *= factor[:, None, None]
+        return _PiecewiseCubic(c, self.x)
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        """Values at times of any shape: ``t.shape + (columns,)`` (``PPoly.__call__``)."""
+        t = np.asarray(t, dtype=float)
+        out = _evaluate(self._ascending, self, np.ascontiguousarray(t.ravel()))
+        return out.reshape(t.shape + self.c.shape[2:])
+
+
+def _evaluate(powers: list[np.ndarray], pp: _PiecewiseCubic, t: np.ndarray) -> np.ndarray:
+    """``sum_m powers[m][..., i, :] * s**m`` at a 1-D float64 array of times (``PPoly._evaluate``).
+
+    ``powers[m]`` holds the coefficients of ``s**m`` by interval on its second-to-last axis
+    (those of ``pp`` or several polynomials on ``pp``'s breaks stacked in front); the result
+    has the interval axis replaced by the times. The interval search of ``searchsorted`` on the
+    inner breaks is scipy's (clamped to the first and last interval, a NaN in the last: NaN).
+    """
+    i = np.searchsorted(pp._inner, t, side="right")
+    s = (t - pp._left.take(i))[:, None]
+    out = powers[0].take(i, axis=-2)
+    out += 0.0
+    z = s
+    for m in range(1, len(powers)):
+        out += powers[m].take(i, axis=-2) * z
+        if m + 1 < len(powers):
+            z = z * s
+    return out
+
+
+def clamped_cubic_spline(x: np.ndarray, y: np.ndarray) -> _PiecewiseCubic:
+    """The cubic spline through ``(x[i], y[i])`` with zero slope at both ends, by column.
+
+    scipy's ``CubicSpline(x, y, axis=0, bc_type="clamped")``, the same arithmetic in the same
+    order (its tridiagonal system for the knot slopes solved by the same LAPACK call), so the
+    coefficients are its bytes.
+
+    Raises
+    ------
+    ValueError
+        Fewer than two knots, non-finite values, or times not strictly increasing.
+    """
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if x.ndim != 1 or x.shape[0] < 2 or y.ndim != 2 or y.shape[0] != x.shape[0]:
+        raise ValueError(f"need times (n >= 2,) and values (n, m), got {x.shape} and {y.shape}")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise ValueError("spline knots must be finite")
+    dx = np.diff(x)
+    if np.any(dx <= 0):
+        raise ValueError("spline knot times must be strictly increasing")
+    n = x.shape[0]
+    dxr = dx.reshape(dx.shape[0], 1)
+    slope = np.diff(y, axis=0) / dxr
+    # knot slopes: the tridiagonal system, banded storage (upper, diagonal, lower)
+    A = np.zeros((3, n))
+    b = np.empty(y.shape)
+    A[1, 1:-1] = 2 * (dx[:-1] + dx[1:])
+    A[0, 2:] = dx[:-1]
+    A[-1, :-2] = dx[1:]
+    b[1:-1] = 3 * (dxr[1:] * slope[:-1] + dxr[:-1] * slope[1:])
+    A[1, 0] = 1
+    A[0, 1] = 0
+    b[0] = 0.0
+    A[1, -1] = 1
+    A[-1, -2] = 0
+    b[-1] = 0.0
+    s = solve_banded((1, 1), A, b, overwrite_ab=True, overwrite_b=True, check_finite=False)
+    # the Hermite cubic of each interval from its end values and slopes
+    t = (s[:-1] + s[1:] - 2 * slope) / dxr
+    c = np.stack((t / dxr, (slope - s[:-1]) / dxr - t, s[:-1], y[:-1]))
+    return _PiecewiseCubic(c, x)
 
 
 class Reference:
@@ -121,29 +221,21 @@ class Reference:
         self.waypoint_times_s = np.asarray(times_s, dtype=float)
         self.step_end_times_s = np.asarray(step_end_times_s, dtype=float)
         self.beat_period_s = float(beat_period_s)
-        self._spline = CubicSpline(self.waypoint_times_s, self.waypoints, axis=0, bc_type="clamped")
+        self._spline = clamped_cubic_spline(self.waypoint_times_s, self.waypoints)
         self._d1 = self._spline.derivative(1)
         self._d2 = self._spline.derivative(2)
         self.duration_s = float(self.waypoint_times_s[-1])
-        # The scalar fast path (one tick's pose and velocity): the same arithmetic as scipy's
-        # PPoly evaluation, without its per-call array handling (~25 us -> ~4 us).
+        # The scalar fast path (one tick's pose and velocity): the same arithmetic as the array
+        # evaluation, on Python floats, without its per-call array handling (~25 us -> ~4 us).
         self._breaks = [float(b) for b in self._spline.x]
-        self._coeffs = self._coefficient_table()
-
-    def _coefficient_table(self) -> dict[int, list[list[list[float]]]]:
-        """Per spline (by id): per interval, the coefficients highest power first, as floats."""
-        return {
-            id(pp): [
-                [[float(v) for v in pp.c[j, i]] for j in range(pp.c.shape[0])]
-                for i in range(pp.c.shape[1])
-            ]
-            for pp in (self._spline, self._d1)
-        }
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        """Unpickled (e.g. a run sent back by a worker process): the splines have new ids."""
-        self.__dict__.update(state)
-        self._coeffs = self._coefficient_table()
+        # The MPC's horizon (window): pose and velocity in one evaluation, as (2, intervals, 3)
+        # coefficients by ascending power; the velocity's cubic coefficient is zero, and adding
+        # its zero term changes no value (a sum that starts at 0.0 + c is never -0.0).
+        zero = np.zeros_like(self._spline._ascending[0])
+        self._window_powers = [
+            np.stack((pose, self._d1._ascending[m] if m < 3 else zero))
+            for m, pose in enumerate(self._spline._ascending)
+        ]
 
     @property
     def start_pose(self) -> np.ndarray:
@@ -162,16 +254,16 @@ class Reference:
         t = np.asarray(t_s, dtype=float)
         return (t >= 0.0) & (t <= self.duration_s)
 
-    def _scalar(self, pp: PPoly, t: float) -> np.ndarray:
-        """``pp(t)`` for one finite time already clipped to the routine, bit for bit as scipy.
+    def _scalar(self, pp: _PiecewiseCubic, t: float) -> np.ndarray:
+        """``pp(t)`` for one finite time already clipped to the routine, bit for bit.
 
-        scipy's ``PPoly`` evaluates ``sum_m c[k-1-m, i] * s**m`` (powers by repeated
+        The array evaluation (scipy's ``PPoly``) sums ``c[k-1-m, i] * s**m`` (powers by repeated
         multiplication, not Horner) on the interval ``i`` with ``x[i] <= t < x[i+1]`` (the last
         interval for ``t = x[-1]``); this does the same sums in the same order.
         """
         breaks = self._breaks
         i = min(max(bisect.bisect_right(breaks, t) - 1, 0), len(breaks) - 2)
-        c = self._coeffs[id(pp)][i]
+        c = pp.table[i]
         s = t - breaks[i]
         k = len(c)
         x, y, w = (0.0 + v for v in c[k - 1])
@@ -201,21 +293,18 @@ class Reference:
     def window(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(pose(times_s), velocity(times_s))`` of a 1-D array of times, bit for bit.
 
-        The MPC's horizon every tick: scipy's PPoly evaluation called directly into
-        preallocated (n, 3) arrays, without its per-call array handling (~35 -> ~15 us), and
-        without the clip and the inside mask when every time is inside the routine (they change
-        nothing there). scipy builds without ``PPoly._evaluate`` take the public path.
+        The MPC's horizon every tick: both evaluated at once (one interval search, one set of
+        powers) into two contiguous (n, 3) arrays, and without the clip and the inside mask when
+        every time is inside the routine (they change nothing there).
         """
         t = np.asarray(times_s, dtype=float)
-        if t.ndim != 1 or not _PPOLY_EVALUATE:
+        if t.ndim != 1:
             return self.pose(t), self.velocity(t)
         n = t.shape[0]
         inside = n > 0 and float(t.min()) >= 0.0 and float(t.max()) <= self.duration_s
         tc = np.ascontiguousarray(t if inside else self._clip(t))
-        pose = np.empty((n, 3))
-        vel = np.empty((n, 3))
-        self._spline._evaluate(tc, 0, self._spline.extrapolate, pose)
-        self._d1._evaluate(tc, 0, self._d1.extrapolate, vel)
+        both = _evaluate(self._window_powers, self._spline, tc)
+        pose, vel = both[0], both[1]
         if not inside:
             vel = vel * self._inside(t)[:, None]
         return pose, vel

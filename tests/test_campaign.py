@@ -278,3 +278,26 @@ def test_map_local_keeps_the_order_and_raises(start_method, workers):
     assert ran == [1] and seen[-1] == (7, 7) and len(seen) == 7
     with pytest.raises(ZeroDivisionError):
         map_local(operator.truediv, [(1.0, 2.0), (1.0, 0.0)], workers, None, start_method)
+
+
+def test_map_local_starts_the_costliest_first_and_keeps_the_order(monkeypatch):
+    """With ``costs`` the pool is handed the calls costliest first (ties in call order); the
+    results still come back in the order of the calls."""
+    import concurrent.futures
+    import operator
+
+    from dancempc.campaign import map_local
+
+    submitted = []
+
+    class Recording(concurrent.futures.ProcessPoolExecutor):
+        def submit(self, fn, /, *args, **kwargs):
+            submitted.append(args)
+            return super().submit(fn, *args, **kwargs)
+
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", Recording)
+    calls = [(float(i), 4.0) for i in range(5)]
+    costs = [1.0, 3.0, 2.0, 3.0, 0.5]
+    out = map_local(operator.truediv, calls, 2, None, "fork", costs=costs)
+    assert out == [i / 4.0 for i in range(5)]
+    assert submitted == [calls[1], calls[3], calls[2], calls[0], calls[4]]

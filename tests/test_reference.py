@@ -147,3 +147,49 @@ def test_window_of_a_nan_time_is_nan() -> None:
     ref = build_reference(_ROUTINES[0])
     pose, vel = ref.window(np.array([0.5, float("nan")]))
     assert np.isfinite(pose[0]).all() and np.isnan(pose[1]).all() and np.isnan(vel[1]).all()
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    n=st.integers(2, 40),
+    seed=st.integers(0, 2**32 - 1),
+    spread=st.sampled_from([1e-3, 1.0, 1e3]),
+    extra=st.lists(
+        st.one_of(st.floats(-2.0, 3.0, allow_nan=False), st.sampled_from([0.0, -0.0, 1.0])),
+        max_size=8,
+    ),
+)
+def test_spline_is_scipys_cubic_spline_bit_for_bit(n, seed, spread, extra) -> None:
+    """The reference's clamped spline and its two derivatives are scipy's ``CubicSpline(...,
+    bc_type="clamped")`` (an independent implementation, imported only here): the same
+    coefficient bytes, and the same bytes of value at random times, at every knot, outside the
+    knots (extrapolated) and at NaN; tolerance 0."""
+    from scipy.interpolate import CubicSpline
+
+    from dancempc.reference import clamped_cubic_spline
+
+    rng = np.random.default_rng(seed)
+    x = np.cumsum(rng.uniform(0.01, 1.0, n) * spread) - rng.uniform(0.0, 1.0) * spread
+    y = rng.normal(size=(n, 3)) * rng.choice([1e-6, 1.0, 1e4], size=3)
+    ours, theirs = clamped_cubic_spline(x, y), CubicSpline(x, y, axis=0, bc_type="clamped")
+    span = x[-1] - x[0]
+    t = np.concatenate(
+        [x, x[0] + span * rng.uniform(-0.2, 1.2, 30), x[0] + span * np.asarray(extra), [np.nan]]
+    )
+    for nu in (0, 1, 2):
+        a = ours if nu == 0 else ours.derivative(nu)
+        b = theirs if nu == 0 else theirs.derivative(nu)
+        assert a.c.tobytes() == np.ascontiguousarray(b.c).tobytes(), nu
+        assert a(t).tobytes() == b(t).tobytes(), nu
+        assert a(t.reshape(-1, 1)).shape == b(t.reshape(-1, 1)).shape
+
+
+def test_spline_rejects_bad_knots() -> None:
+    from dancempc.reference import clamped_cubic_spline
+
+    with pytest.raises(ValueError, match="strictly increasing"):
+        clamped_cubic_spline(np.array([0.0, 1.0, 1.0]), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        clamped_cubic_spline(np.array([0.0, np.nan]), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="n >= 2"):
+        clamped_cubic_spline(np.array([0.0]), np.zeros((1, 3)))
