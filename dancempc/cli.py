@@ -330,8 +330,7 @@ def cmd_campaign(args: argparse.Namespace, seeds: list[int]) -> int:
 
 
 def _mode_cost(mode: str) -> float:
-    """Rough simulation cost of a mode (one that runs the MPC builds and solves QPs): the
-    comparison starts the costliest first."""
+    """Rough simulation cost of a mode, for starting the costliest first (the MPC's build)."""
     from dancempc.modes import reads
 
     return 2.0 if reads(mode, "corrector.mpc.horizon") else 1.0

@@ -13,7 +13,6 @@ from __future__ import annotations
 import bisect
 import logging
 import math
-from typing import Any
 
 import numpy as np
 from scipy.linalg import solve_banded
@@ -117,7 +116,7 @@ class _PiecewiseCubic:
         ]
 
     def derivative(self, nu: int = 1) -> _PiecewiseCubic:
-        """The ``nu``-th derivative (``PPoly.derivative``: each power times its rising factorial)."""
+        """The ``nu``-th derivative (``PPoly.derivative``: each power times a rising factorial)."""
         k = self.c.shape[0]
         c = self.c[: k - nu].copy()
         factor = np.array([math.prod(range(p, p + nu)) for p in range(k - nu, 0, -1)], float)
