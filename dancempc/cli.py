@@ -185,6 +185,7 @@ def _load_config(
 def run_one(experiment: Any, out_dir: Path, progress_desc: str | None = None) -> dict[str, Any]:
     """Simulate one experiment and write its run directory; return its summary (metrics.json)."""
     from dancempc import metrics, plots, rundir, simulate
+    from dancempc.config import dump
 
     update, close = _progress_bar(progress_desc or experiment.name)
     try:
@@ -192,8 +193,12 @@ def run_one(experiment: Any, out_dir: Path, progress_desc: str | None = None) ->
     finally:
         close()
     values = metrics.compute(result)
-    run_summary = rundir.summary(result, values)
-    rundir.write_run(result, values, out_dir, figures=plots.run_figures, run_summary=run_summary)
+    config_text = dump(result.config)  # once, for metrics.json and config.yaml
+    run_summary = rundir.summary(result, values, config_text)
+    rundir.write_run(
+        result, values, out_dir, figures=plots.run_figures, run_summary=run_summary,
+        config_text=config_text,
+    )  # fmt: skip
     return run_summary
 
 
@@ -345,15 +350,20 @@ def _compare_mode(
     all its subclasses survive pickling).
     """
     from dancempc import metrics, rundir, simulate
+    from dancempc.config import dump
 
     try:
         result = simulate.run(experiment)
     except DanceMpcError as error:
         return None, None, str(error)
     computed = metrics.compute(result)
-    values = rundir.summary(result, computed)
+    config_text = dump(result.config)  # once, for metrics.json and config.yaml
+    values = rundir.summary(result, computed, config_text)
     run_figures = _import_plots().run_figures if figures else None
-    rundir.write_run(result, computed, out_dir, figures=run_figures, run_summary=values)
+    rundir.write_run(
+        result, computed, out_dir, figures=run_figures, run_summary=values,
+        config_text=config_text,
+    )  # fmt: skip
     return result, values, None
 
 
@@ -402,8 +412,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     Every mode on the same scenario, each simulated and written by a worker process
     (``--workers``); with ``--seeds``/``--seed-list`` a campaign over seeds.
     """
+    from dancempc import provenance
+
+    # The git provenance of every run directory (three git processes) waits on git while this
+    # thread imports; done before the fork, the workers inherit it.
+    git = threading.Thread(target=provenance.git_state, name="git-provenance", daemon=True)
+    git.start()
     from dancempc import campaign, rundir, simulate  # noqa: F401 - imported before the fork
 
+    git.join()
     if len(args.modes) < 2 or len(set(args.modes)) != len(args.modes):
         raise _BadArgumentsError(f"--modes needs two or more distinct modes of {list(MODES)}")
     seeds = _seed_list(args)

@@ -1435,10 +1435,15 @@ def load(path: str | Path) -> ExperimentConfig:
     return load_dict(read_yaml(path), source=str(path), base_dir=str(path.resolve().parent))
 
 
+_DUMPER: Any = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+"""libyaml's emitter where PyYAML has it (the same text as PyYAML's own, about 4x faster; a
+compare writes one config.yaml per mode)."""
+
+
 def dump(config: ExperimentConfig) -> str:
     """Serialise a config to YAML that :func:`load` accepts unchanged."""
     data = config.model_dump(mode="json", exclude={"base_dir"})
-    return yaml.safe_dump(data, sort_keys=False)
+    return yaml.dump(data, Dumper=_DUMPER, sort_keys=False)
 
 
 def _type_name(annotation: Any) -> str:

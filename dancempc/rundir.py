@@ -404,18 +404,21 @@ def write_run(
     out_dir: str | Path,
     figures: Callable[[Any], Mapping[str, Any]] | None = None,
     run_summary: dict[str, Any] | None = None,
+    config_text: str | None = None,
 ) -> Path:
     """Write config.yaml, timeseries.csv, metrics.json, log.mcap and figures into ``out_dir``.
 
     Atomically; ``log.mcap`` is the ROS 2 log (:mod:`dancempc.runtime.mcaplog`).
 
     ``figures(run)`` returns matplotlib figures by file name (:func:`dancempc.plots.run_figures`).
-    ``run_summary`` is :func:`summary` of ``(run, metrics)`` if the caller has it already.
+    ``run_summary`` is :func:`summary` of ``(run, metrics)`` and ``config_text`` is
+    ``dump(run.config)`` if the caller has them already.
     """
     from dancempc.runtime.mcaplog import write_run_mcap
 
     with atomic_directory(out_dir) as tmp:
-        config_text = dump(run.config)
+        if config_text is None:
+            config_text = dump(run.config)
         (tmp / "config.yaml").write_text(config_text)
         write_timeseries(tmp / "timeseries.csv", run.data)
         if run_summary is None:

@@ -92,6 +92,27 @@ def test_degrees_are_converted():
         cfg.load_dict(data)
 
 
+def test_dump_is_pyyamls_own_text():
+    """dump() (libyaml's emitter where PyYAML has it) writes exactly the text of PyYAML's
+    pure-Python SafeDumper, for every experiment and for awkward strings (long, multi-line,
+    quoted, non-ASCII, YAML keywords), so config.yaml and its provenance hash do not depend on
+    whether libyaml is installed."""
+    import yaml
+
+    configs = []
+    for path in sorted(EXPERIMENTS.rglob("*.yaml")):
+        try:
+            configs.append(cfg.load(path))
+        except ConfigError:  # not an experiment (a tuning study, a parameter file)
+            continue
+    assert len(configs) > 10
+    for text in ("x " * 70, "a\nb: c\n", "it's \"quoted\"", "Tänzer — 舞", "null", "- 1", ""):
+        configs.append(configs[0].with_updates({"description": text}))
+    for config in configs:
+        data = config.model_dump(mode="json", exclude={"base_dir"})
+        assert cfg.dump(config) == yaml.dump(data, Dumper=yaml.SafeDumper, sort_keys=False)
+
+
 def test_dump_round_trip():
     """dump() produces YAML that loads back to an equal config."""
     config = cfg.load(EXPERIMENTS / "ccl_push.yaml")
