@@ -106,7 +106,7 @@ def test_dump_is_pyyamls_own_text():
         except ConfigError:  # not an experiment (a tuning study, a parameter file)
             continue
     assert len(configs) > 10
-    for text in ("x " * 70, "a\nb: c\n", "it's \"quoted\"", "Tänzer — 舞", "null", "- 1", ""):
+    for text in ("x " * 70, "a\nb: c\n", 'it\'s "quoted"', "Tänzer — 舞", "null", "- 1", ""):
         configs.append(configs[0].with_updates({"description": text}))
     for config in configs:
         data = config.model_dump(mode="json", exclude={"base_dir"})
