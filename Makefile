@@ -18,6 +18,10 @@ $(STAMP): pyproject.toml | $(BIN)/python
 		&& $(BIN)/python -m pip install -e ".[test,dev]" >>$(VENV)/install.log 2>&1 \
 		&& $(BIN)/python -m compileall -q dancempc >>$(VENV)/install.log 2>&1 \
 		|| { tail -n 30 $(VENV)/install.log; exit 1; }
+	@# DAQP's C sources for the native DAQP call (solver.daqp_call); best effort: without them
+	@# the daqp backend calls DAQP through its Python module (the same solutions)
+	@$(BIN)/python -m dancempc.correctors.backends.daqp_native fetch >>$(VENV)/install.log 2>&1 \
+		|| echo "note: DAQP's C sources could not be fetched; daqp_call auto uses daqp.Model"
 	@touch $(STAMP)
 
 demo: $(STAMP)

@@ -1,9 +1,12 @@
 """Time the MPC tick (update + solve, as the corrector runs it) for every backend and horizon.
 
 Each (backend, N) runs its own closed loop: a circle reference with a human push, a base that
-follows the command with a 30 ms lag. At every tick the same QP (same parameter vector) is also
-solved by CasADi + IPOPT (``nlpsol`` on the same symbolic problem, tol 1e-10), timed, and its
-first input taken as the exact answer.
+follows the command with a 30 ms lag. The reference is dancempc's own spline
+(:class:`~dancempc.reference.Reference` through the circle sampled every 0.1 s), as in every
+run: the corrector reads the horizon's window from it in one call (a plain object with ``pose``
+and ``velocity`` methods would cost the step ~20-40 us more). At every tick the same QP (same
+parameter vector) is also solved by CasADi + IPOPT (``nlpsol`` on the same symbolic problem,
+tol 1e-10), timed, and its first input taken as the exact answer.
 
 ``median_us``/``p99_us`` time the backend's update + solve (``QpSolution.solve_time_s``),
 ``step_median_us``/``step_p99_us`` the whole ``MpcCorrector.step()`` (wall clock, GC on), and
@@ -33,15 +36,16 @@ import os
 import sys
 import time
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 
-from dancempc.config import DriveConfig, MpcConfig, OsqpSettings, SolverConfig
+from dancempc.config import DaqpCall, DriveConfig, MpcConfig, OsqpSettings, SolverConfig
 from dancempc.correctors.base import CorrectorInput
 from dancempc.correctors.mpc import MpcCorrector
 from dancempc.correctors.registry import BACKEND_NAMES
 from dancempc.correctors.tickmap import TICK_MAP_MODES
+from dancempc.reference import Reference
 from dancempc.robot.drive import Drive
 
 BACKENDS = BACKEND_NAMES
@@ -61,6 +65,13 @@ class Circle:
         a = self.w * np.asarray(t, dtype=float)
         rw = self.r * self.w
         return np.stack([rw * np.cos(a), rw * np.sin(a), self.w + 0.0 * a], axis=-1)
+
+
+def circle_reference(duration_s: float = 60.0) -> Reference:
+    """:class:`Circle` as dancempc's spline reference (waypoints every 0.1 s)."""
+    circle = Circle()
+    times = np.arange(0.0, duration_s + 1e-9, 0.1)
+    return Reference(circle.pose(times), times, np.array([duration_s]), 0.5)
 
 
 class Recorder:
@@ -113,6 +124,7 @@ def measure(
     osqp: OsqpSettings,
     heading: str = "auto",
     tick_map: str = "auto",
+    daqp_call: str = "auto",
 ) -> dict[str, Any]:
     dt = 0.02
     drive = Drive(DriveConfig())
@@ -122,12 +134,14 @@ def measure(
         osqp=osqp,
         time_budget_s=1.0,
         tick_map=tick_map,  # type: ignore[arg-type]
+        daqp_call=daqp_call,  # type: ignore[arg-type]
     )
     t_build = time.perf_counter()
-    MpcCorrector(config, solver, Circle(), drive, dt)  # the first build compiles a tick map
+    ref = circle_reference(ticks * dt + 5.0)
+    MpcCorrector(config, solver, ref, drive, dt)  # the first build compiles
     first_build_s = time.perf_counter() - t_build
     t_build = time.perf_counter()
-    corrector = MpcCorrector(config, solver, Circle(), drive, dt)
+    corrector = MpcCorrector(config, solver, ref, drive, dt)
     build_s = time.perf_counter() - t_build
     recorder = Recorder(corrector.backend)
     corrector.backend = recorder  # type: ignore[assignment]
@@ -165,6 +179,7 @@ def measure(
         "build_s": float(build_s),
         "first_build_s": float(first_build_s),
         "tick_map": "numpy" if corrector._tick_map is None else corrector._tick_map.mode,
+        "daqp_call": getattr(recorder.backend, "call", ""),
         "fallbacks": float(corrector.n_fallbacks),
         "ticks": float(ticks),
         "heading": corrector.heading,
@@ -259,6 +274,12 @@ def main() -> None:
         choices=TICK_MAP_MODES,
         help="solver.tick_map (daqp: the per-tick arithmetic; see dancempc.correctors.tickmap)",
     )
+    parser.add_argument(
+        "--daqp-call",
+        default="auto",
+        choices=get_args(DaqpCall),
+        help="solver.daqp_call (see dancempc.correctors.backends.daqp_native)",
+    )
     parser.add_argument("--json", action="store_true", help="print JSON only")
     parser.add_argument("--json-out", default=None, help="also write the JSON to this file")
     args = parser.parse_args()
@@ -306,11 +327,14 @@ def run(args: argparse.Namespace, quiet: bool) -> dict[str, dict[str, dict[str, 
     for backend in args.backends.split(","):
         for horizon in (int(h) for h in args.horizons.split(",")):
             ticks = args.conic_ticks if backend.startswith("casadi-") else args.ticks
-            res = measure(backend, horizon, ticks, osqp, args.heading, args.tick_map)
+            res = measure(
+                backend, horizon, ticks, osqp, args.heading, args.tick_map, args.daqp_call
+            )
             results.setdefault(backend, {})[str(horizon)] = res
             if not quiet:
                 print(
-                    f"{backend:15s} N={horizon:3d} [{res['heading']}, {res['tick_map']}]"
+                    f"{backend:15s} N={horizon:3d} [{res['heading']}, {res['tick_map']}"
+                    f"{', ' + res['daqp_call'] if res['daqp_call'] else ''}]"
                     f" solve {res['median_us']:8.1f} / {res['p99_us']:8.1f} us"
                     f"  step {res['step_median_us']:8.1f} / {res['step_p99_us']:8.1f} us"
                     f"  build {res['build_s']:5.2f} s (first {res['first_build_s']:5.2f} s)"

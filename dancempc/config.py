@@ -843,6 +843,9 @@ class OsqpSettings(_Model):
 TickMapMode = Literal["numpy", "casadi", "compiled", "auto"]
 """``solver.tick_map``: how the MPC evaluates its per-tick arithmetic (see correctors.tickmap)."""
 
+DaqpCall = Literal["auto", "python", "native"]
+"""``solver.daqp_call``: how the daqp backend calls DAQP (see correctors.backends.daqp_native)."""
+
 
 class SolverConfig(_Model):
     """The QP backend and its settings."""
@@ -858,6 +861,13 @@ class SolverConfig(_Model):
         description="the MPC's per-tick arithmetic: numpy; or one CasADi call (casadi: its "
         "virtual machine; compiled: C built by the system compiler, cached); auto: compiled for "
         "daqp if a compiler is found, else numpy; see dancempc.correctors.tickmap",
+    )
+    daqp_call: DaqpCall = Field(
+        "auto",
+        description="how the daqp backend calls DAQP: python (daqp.Model) or native (DAQP's C "
+        "API from its released sources, compiled once and cached: the same solutions without "
+        "the Python layer); auto: native if the sources and a compiler are found (make installs "
+        "the sources), else python; see dancempc.correctors.backends.daqp_native",
     )
 
 

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from dancempc.config import DriveConfig, MpcConfig, SolverConfig
 from dancempc.correctors import tickmap
+from dancempc.correctors.backends.daqp_native import DAQP_SOURCES_ENV
 from dancempc.correctors.base import CorrectorInput
 from dancempc.correctors.mpc import MpcCorrector
 from dancempc.correctors.tickmap import StepTail, TickMap
@@ -163,6 +164,7 @@ def test_compiled_tick_map_equals_numpy_path(
     if tickmap._compiler() is None:
         pytest.skip("no C compiler")
     monkeypatch.setenv("DANCEMPC_JIT_DIR", str(tmp_path))
+    monkeypatch.setenv(DAQP_SOURCES_ENV, str(tmp_path / "none"))  # only the tick map builds
     c = corrector("horizon_7", mode="compiled")
     assert c._tick_map is not None and c._tick_map.mode == "compiled"
     for seed in range(20):
@@ -179,6 +181,7 @@ def test_compiled_library_is_cached_and_shared(
     if tickmap._compiler() is None:
         pytest.skip("no C compiler")
     monkeypatch.setenv("DANCEMPC_JIT_DIR", str(tmp_path))
+    monkeypatch.setenv(DAQP_SOURCES_ENV, str(tmp_path / "none"))  # only the tick map builds
     corrector("horizon_7", mode="compiled")
 
     def no_compiler(*args: object, **kwargs: object) -> None:
@@ -207,6 +210,7 @@ def test_without_a_compiler(
 
 def test_compile_failure_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("DANCEMPC_JIT_DIR", str(tmp_path))
+    monkeypatch.setenv(DAQP_SOURCES_ENV, str(tmp_path / "none"))  # only the tick map builds
     monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
     with pytest.raises(RuntimeError, match="compiling the tick map failed"):
         corrector("horizon_7", mode="compiled")

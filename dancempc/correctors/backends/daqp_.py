@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 
 import daqp
@@ -9,10 +10,13 @@ import numpy as np
 
 from dancempc.config import SolverConfig
 from dancempc.correctors.backends.base import QpSolution
+from dancempc.correctors.backends.daqp_native import NativeDaqp, native_unavailable
 from dancempc.correctors.qp import MpcQp
 from dancempc.correctors.status import SolverStatus
 
 __all__ = ["DaqpBackend"]
+
+logger = logging.getLogger(__name__)
 
 _STATUS = {
     1: SolverStatus.SOLVED,
@@ -40,6 +44,10 @@ class DaqpBackend:
     ``f`` and the bounds are updated, and the active set carries over (warm start). If ``A``
     depends on the parameters (heading ``plan`` or a floor) it is updated too, which costs DAQP a
     re-factorisation of its LDP form (about 1 ms at N = 25): use heading ``frozen`` for speed.
+
+    ``solver.daqp_call``: ``python`` drives DAQP through ``daqp.Model``; ``native`` through its C
+    API (:mod:`~dancempc.correctors.backends.daqp_native`: the same calls without the Python
+    layer); ``auto`` is native where its sources and a compiler are found, else python (logged).
     """
 
     takes_evaluated = True
@@ -59,13 +67,47 @@ class DaqpBackend:
         cfg = qp.config
         self._w = np.full(m, cfg.w_slack)
         self._rho = np.full(m, 1.0 / (2.0 * cfg.w_slack_quadratic))
-        self._setup()
+        # the data of the first set-up, which DAQP accepted: a reset starts from them (the
+        # data of a failed tick may be ones it refuses, e.g. l > u)
+        self._nominal = (f.q.copy(), f.u.copy(), f.l.copy())
+        self.call = self._resolve_call(solver.daqp_call)
+        self._native: NativeDaqp | None = None
+        if self.call == "native":
+            for name in ("q", "l", "u"):
+                arr = getattr(f, name)
+                if arr.dtype != np.float64 or not arr.flags.c_contiguous:
+                    raise RuntimeError(f"the form's {name} is not a contiguous float64 array")
+            self._native = NativeDaqp(
+                self._H,
+                f.q,
+                self._A,
+                f.u,
+                f.l,
+                self._sense.copy(),
+                self._rho,
+                self._w,
+                self.iter_limit,
+            )
+        else:
+            self._setup()
+
+    @staticmethod
+    def _resolve_call(call: str) -> str:
+        if call == "python":
+            return call
+        reason = native_unavailable()
+        if reason is None:
+            return "native"
+        if call == "native":
+            raise RuntimeError(f"solver.daqp_call 'native' is unavailable: {reason}")
+        logger.info("DAQP through daqp.Model (solver.daqp_call auto): %s", reason)
+        return "python"
 
     def _setup(self) -> None:
-        f = self.form
         self._model = daqp.Model()
+        q0, u0, l0 = self._nominal
         flag = self._model.setup(
-            self._H, f.q.copy(), self._A, f.u.copy(), f.l.copy(), self._sense.copy()
+            self._H, q0.copy(), self._A, u0.copy(), l0.copy(), self._sense.copy()
         )
         if isinstance(flag, tuple):
             flag = flag[0]
@@ -76,7 +118,13 @@ class DaqpBackend:
 
     def reset(self) -> None:
         """Forget the warm start (a fresh DAQP workspace)."""
-        self._setup()
+        if self._native is not None:
+            f = self.form  # the native workspace reads the form's arrays: the nominal data
+            for live, nominal in zip((f.q, f.u, f.l), self._nominal, strict=True):
+                live[:] = nominal
+            self._native.reset()
+        else:
+            self._setup()
 
     def solve(self, p: np.ndarray, evaluated: bool = False) -> QpSolution:
         """Update ``f``, the bounds (and ``A`` if it varies) to parameters ``p``, solve.
@@ -90,24 +138,34 @@ class DaqpBackend:
             f.evaluate(p)  # infinite bounds arrive as +-1e30, DAQP's infinity
         if f.A_varies:
             self._A[f._A_rows, f._A_cols] = f.A_nz
-            self._model.update(f=f.q, A=self._A, bupper=f.u, blower=f.l)
+        native = self._native
+        if native is not None:
+            exitflag, iterations, _ = native.solve(f.A_varies)
+            z = native.x.copy()
         else:
-            self._model.update(f=f.q, bupper=f.u, blower=f.l)
-        x, _fval, exitflag, info = self._model.solve()
+            if f.A_varies:
+                flag = self._model.update(f=f.q, A=self._A, bupper=f.u, blower=f.l)
+            else:
+                flag = self._model.update(f=f.q, bupper=f.u, blower=f.l)
+            if flag < 0:  # the data were refused (e.g. l > u): no solve on stale data
+                exitflag, iterations, z = flag, 0, np.full(f.n, np.nan)
+            else:
+                x, _fval, exitflag, info = self._model.solve()
+                iterations = int(info.get("iterations", 0))
+                z = np.asarray(x, dtype=float)
         elapsed = time.perf_counter() - t0
         status = _STATUS.get(int(exitflag), SolverStatus.ERROR)
-        z = np.asarray(x, dtype=float)
         found = status == SolverStatus.SOLVED and bool(np.isfinite(z).all())
         if not found:
             z = np.full(f.n, np.nan)
             if status != SolverStatus.MAX_ITER:
-                self._setup()  # a failed workspace is not a good warm start
+                self.reset()  # a failed workspace is not a good warm start
         return QpSolution(
             found=found,
             z=z,
             inputs=f.inputs(z),
             status=status,
-            iterations=int(info.get("iterations", 0)),
+            iterations=iterations,
             solve_time_s=elapsed,
             raw_status=f"exitflag {int(exitflag)}",
         )

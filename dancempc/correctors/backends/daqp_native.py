@@ -1,0 +1,320 @@
+"""DAQP through its own C API: the warm-started workspace without daqp.Model's Python layer.
+
+:class:`~dancempc.correctors.backends.daqp_.DaqpBackend` updates the cost and the bounds and
+solves every tick. Through ``daqp.Model`` that is two Python calls that convert three arrays and
+build a result dict and two array copies each tick. :class:`NativeDaqp` makes the same DAQP calls
+(``daqp_native.c``: ``setup_daqp_main``, ``daqp_set_soft_weights``, ``daqp_update_ldp``,
+``daqp_solve``, in ``daqp.Model``'s order and with its masks) from C, on the QP form's own
+buffers, through one :mod:`ctypes` call per tick.
+
+The shim is compiled with DAQP's released C sources -- the ``daqp`` source distribution of the
+installed version, with the compiler flags of DAQP's own ``setup.py`` -- into one shared library,
+cached like the tick map (:func:`~dancempc.correctors.tickmap.jit_directory`, keyed by a hash of
+every source and the compiler). The sources are found at ``$DANCEMPC_DAQP_SRC`` (a directory
+with ``include/api.h`` and ``src/``), else ``<sys.prefix>/share/dancempc/daqp-<version>/csrc``,
+where ``make`` puts them (``python -m dancempc.correctors.backends.daqp_native fetch``: pip
+downloads the source distribution). Without sources or a compiler, ``solver.daqp_call: auto``
+uses ``daqp.Model`` (logged); tests/test_daqp_native.py checks both give the same solutions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import hashlib
+import logging
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from dancempc.correctors.tickmap import _compiler, jit_directory
+
+__all__ = [
+    "DAQP_SOURCES_ENV",
+    "NativeDaqp",
+    "daqp_source_dir",
+    "fetch_sources",
+    "native_library",
+    "native_unavailable",
+]
+
+logger = logging.getLogger(__name__)
+
+DAQP_SOURCES_ENV = "DANCEMPC_DAQP_SRC"
+"""Environment variable naming DAQP's C source directory (``include/``, ``src/``)."""
+
+_SHIM = Path(__file__).with_name("daqp_native.c")
+_FLAGS = (
+    # DAQP's own setup.py: the same arithmetic as the daqp extension module
+    "-O3",
+    "-DPROFILING",
+    "-fassociative-math",
+    "-fno-signed-zeros",
+    "-fno-trapping-math",
+    "-fPIC",
+    "-shared",
+)
+_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
+_INT_P = ctypes.POINTER(ctypes.c_int)
+
+
+def _daqp_version() -> str:
+    return metadata.version("daqp")
+
+
+def _default_source_dir() -> Path:
+    return Path(sys.prefix) / "share" / "dancempc" / f"daqp-{_daqp_version()}" / "csrc"
+
+
+def daqp_source_dir() -> Path | None:
+    """DAQP's C sources (``$DANCEMPC_DAQP_SRC``, else the installed copy), None if absent."""
+    env = os.environ.get(DAQP_SOURCES_ENV)
+    path = Path(env) if env else _default_source_dir()
+    if (path / "include" / "api.h").is_file() and (path / "src").is_dir():
+        return path
+    return None
+
+
+def native_unavailable() -> str | None:
+    """Why the native path cannot be built here (None: it can)."""
+    if _compiler() is None:
+        return "no C compiler (set $CC or install cc)"
+    if daqp_source_dir() is None:
+        where = os.environ.get(DAQP_SOURCES_ENV) or str(_default_source_dir())
+        return (
+            f"no DAQP C sources at {where} (make installs them: "
+            "python -m dancempc.correctors.backends.daqp_native fetch)"
+        )
+    return None
+
+
+def native_library(source_dir: Path | None = None) -> Path:
+    """The compiled shim + DAQP library (built once, cached by a hash of the sources).
+
+    Raises RuntimeError if there is no compiler, no sources or the build fails.
+    """
+    reason = native_unavailable() if source_dir is None else None
+    if reason is not None:
+        raise RuntimeError(f"DAQP native path unavailable: {reason}")
+    src = source_dir if source_dir is not None else daqp_source_dir()
+    cc = _compiler()
+    assert src is not None and cc is not None
+    sources = [_SHIM, *sorted((src / "src").glob("*.c"))]
+    digest = hashlib.sha256(cc.encode() + " ".join(_FLAGS).encode())
+    for path in [*sources, *sorted((src / "include").glob("*.h"))]:
+        digest.update(path.name.encode() + path.read_bytes())
+    directory = jit_directory()
+    lib = directory / f"dancempc_daqp_{digest.hexdigest()[:20]}.so"
+    if not lib.exists():
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=directory) as tmp:
+            out = Path(tmp) / lib.name
+            cmd = [cc, *_FLAGS, f"-I{src / 'include'}", "-o", str(out), *map(str, sources), "-lm"]
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            if proc.returncode != 0:
+                raise RuntimeError(f"compiling DAQP's C sources failed: {proc.stderr[:2000]}")
+            os.replace(out, lib)  # atomic: a concurrent build of the same sources is identical
+        logger.info("compiled DAQP's C sources and the dancempc shim into %s", lib)
+    return lib
+
+
+_LOADED: dict[Path, ctypes.CDLL] = {}
+
+
+def _load(lib: Path) -> ctypes.CDLL:
+    if lib not in _LOADED:
+        dll = ctypes.CDLL(str(lib))
+        dll.dmpc_daqp_new.restype = ctypes.c_void_p
+        dll.dmpc_daqp_new.argtypes = [
+            ctypes.c_int,
+            ctypes.c_int,
+            *([_DOUBLE_P] * 5),
+            _INT_P,
+            _DOUBLE_P,
+            _DOUBLE_P,
+            ctypes.c_int,
+            _INT_P,
+        ]
+        dll.dmpc_daqp_solve.restype = ctypes.c_int
+        dll.dmpc_daqp_solve.argtypes = [
+            ctypes.c_void_p,
+            ctypes.c_int,
+            _DOUBLE_P,
+            _DOUBLE_P,
+            _DOUBLE_P,
+            _INT_P,
+        ]
+        dll.dmpc_daqp_free.restype = None
+        dll.dmpc_daqp_free.argtypes = [ctypes.c_void_p]
+        _LOADED[lib] = dll
+    return _LOADED[lib]
+
+
+def _ptr(arr: np.ndarray, kind: type) -> object:
+    return arr.ctypes.data_as(kind)
+
+
+class NativeDaqp:
+    """One DAQP workspace on caller-owned arrays: ``solve()`` = ``Model.update`` + ``solve``.
+
+    ``H`` (n, n), ``A`` (m, n) C-contiguous; ``f`` (n), ``bupper``, ``blower`` (m) float64,
+    ``sense`` (m) intc, ``rho``, ``w`` (m) the soft rows' weights (see ``DaqpBackend``). The
+    arrays are read in place at every solve (write new data into them, do not rebind them) and
+    are kept alive by this object. ``x`` (n) and ``lam`` (m) receive the solution.
+
+    Raises RuntimeError if DAQP's set-up fails.
+    """
+
+    def __init__(
+        self,
+        H: np.ndarray,
+        f: np.ndarray,
+        A: np.ndarray,
+        bupper: np.ndarray,
+        blower: np.ndarray,
+        sense: np.ndarray,
+        rho: np.ndarray,
+        w: np.ndarray,
+        iter_limit: int,
+        library: Path | None = None,
+    ) -> None:
+        self._handle: int | None = None
+        arrays = {"H": H, "f": f, "A": A, "bupper": bupper, "blower": blower, "rho": rho, "w": w}
+        for name, arr in arrays.items():
+            if arr.dtype != np.float64 or not arr.flags.c_contiguous:
+                raise ValueError(f"{name} must be a C-contiguous float64 array")
+        if sense.dtype != np.intc or not sense.flags.c_contiguous:
+            raise ValueError("sense must be a C-contiguous intc array")
+        n, m = f.size, bupper.size
+        if H.shape != (n, n) or A.shape != (m, n) or blower.size != m or sense.size != m:
+            raise ValueError(f"inconsistent shapes: H {H.shape}, A {A.shape}, n {n}, m {m}")
+        self._dll = _load(library if library is not None else native_library())
+        self._arrays = (H, f, A, bupper, blower, sense, rho, w)  # alive as long as the handle
+        self.iter_limit = int(iter_limit)
+        self.x = np.zeros(n)
+        self.lam = np.zeros(m)
+        self._info = np.zeros(2)
+        self._iter = ctypes.c_int(0)
+        self._setup()
+        self._args = (
+            _ptr(self.x, _DOUBLE_P),
+            _ptr(self.lam, _DOUBLE_P),
+            _ptr(self._info, _DOUBLE_P),
+            ctypes.byref(self._iter),
+        )
+
+    def _setup(self) -> None:
+        H, f, A, bu, bl, sense, rho, w = self._arrays
+        flag = ctypes.c_int(0)
+        handle = self._dll.dmpc_daqp_new(
+            f.size,
+            bu.size,
+            _ptr(H, _DOUBLE_P),
+            _ptr(f, _DOUBLE_P),
+            _ptr(A, _DOUBLE_P),
+            _ptr(bu, _DOUBLE_P),
+            _ptr(bl, _DOUBLE_P),
+            _ptr(sense, _INT_P),
+            _ptr(rho, _DOUBLE_P),
+            _ptr(w, _DOUBLE_P),
+            self.iter_limit,
+            ctypes.byref(flag),
+        )
+        if not handle:
+            raise RuntimeError(f"DAQP setup failed with exit flag {flag.value}")
+        self._handle = handle
+
+    def reset(self) -> None:
+        """A fresh workspace (forget the warm start)."""
+        self.close()
+        self._setup()
+
+    def solve(self, update_A: bool = False) -> tuple[int, int, float]:
+        """Solve with the arrays' current data: (exit flag, iterations, solve time [s]).
+
+        ``update_A``: ``A`` changed too (DAQP refactors its LDP form).
+        """
+        exitflag = self._dll.dmpc_daqp_solve(self._handle, 1 if update_A else 0, *self._args)
+        return int(exitflag), self._iter.value, float(self._info[1])
+
+    def close(self) -> None:
+        """Free the workspace (also on garbage collection)."""
+        if self._handle is not None:
+            self._dll.dmpc_daqp_free(self._handle)
+            self._handle = None
+
+    def __del__(self) -> None:
+        self.close()
+
+
+def fetch_sources(dest: Path | None = None) -> Path:
+    """Download the installed daqp's source distribution (pip) and unpack its ``csrc``.
+
+    Returns the ``csrc`` directory. Writes into a temporary directory beside ``dest`` and
+    renames it into place: an interrupted fetch leaves nothing. Raises RuntimeError on failure.
+    """
+    target = dest if dest is not None else _default_source_dir()
+    if (target / "include" / "api.h").is_file():
+        return target
+    version = _daqp_version()
+    root = target.parent
+    root.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=root.parent) as tmp:
+        cmd = [
+            sys.executable,
+            "-m",
+            "pip",
+            "download",
+            "--no-deps",
+            "--no-binary",
+            ":all:",
+            f"daqp=={version}",
+            "-d",
+            tmp,
+        ]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        archives = sorted(Path(tmp).glob("daqp-*.tar.gz"))
+        if proc.returncode != 0 or not archives:
+            raise RuntimeError(f"pip could not download daqp {version}'s sources: {proc.stderr}")
+        unpacked = Path(tmp) / "unpacked"
+        with tarfile.open(archives[0]) as tar:
+            tar.extractall(unpacked, filter="data")
+        csrc = unpacked / f"daqp-{version}" / "csrc"
+        if not (csrc / "include" / "api.h").is_file():
+            raise RuntimeError(f"daqp {version}'s source distribution has no csrc/include/api.h")
+        staged = Path(tmp) / "staged"
+        staged.mkdir()
+        os.replace(csrc, staged / "csrc")
+        lic = unpacked / f"daqp-{version}" / "LICENSE"
+        if lic.is_file():
+            os.replace(lic, staged / "LICENSE")
+        if root.exists():  # a partial earlier fetch: replace it
+            os.replace(root, Path(tmp) / "old")
+        os.replace(staged, root)
+    return target
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``fetch``: install DAQP's C sources for the native path; ``check``: build it."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("action", choices=["fetch", "check"])
+    args = parser.parse_args(argv)
+    try:
+        if args.action == "fetch":
+            print(fetch_sources())
+        else:
+            print(native_library())
+    except RuntimeError as error:
+        print(f"daqp_native: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,223 @@
+"""DAQP through its C API (``solver.daqp_call: native``) against ``daqp.Model`` (``python``).
+
+Agreement with an independent implementation: the same DAQP calls through daqp's own Python
+extension. Random strictly convex QPs with soft rows, warm-started over several updates of the
+cost and the bounds (and of ``A``): the same exit flags and iterations, solutions to 1e-9. Then
+the MPC's closed loop both ways, a failed solve and its reset, and the fallbacks when the
+sources or a compiler are missing.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import daqp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dancempc.config import DriveConfig, MpcConfig, SolverConfig
+from dancempc.correctors.backends import daqp_native
+from dancempc.correctors.backends.daqp_ import DaqpBackend
+from dancempc.correctors.backends.daqp_native import NativeDaqp, native_unavailable
+from dancempc.correctors.base import CorrectorInput
+from dancempc.correctors.mpc import MpcCorrector
+from dancempc.robot.drive import Drive
+
+pytestmark = pytest.mark.skipif(
+    native_unavailable() is not None, reason=f"DAQP native path: {native_unavailable()}"
+)
+
+X_TOL = 1e-9
+"""Solution agreement [problem units, O(1)]: both are the same algorithm; only the compiler's
+rounding (DAQP's flags allow reassociation) differs."""
+
+DT = 0.02
+DRIVE = Drive(DriveConfig())
+
+
+def _problem(rng: np.random.Generator, n: int, m: int) -> dict[str, np.ndarray]:
+    M = rng.normal(size=(n, n))
+    H = np.ascontiguousarray(M @ M.T + n * np.eye(n))
+    A = np.ascontiguousarray(rng.normal(size=(m, n)))
+    x_feasible = rng.normal(size=n)  # the hard rows hold at x_feasible: the QP is feasible
+    centre = A @ x_feasible + rng.uniform(-0.05, 0.05, size=m)
+    half = rng.uniform(0.1, 2.0, size=m)
+    sense = np.where(rng.random(m) < 0.5, 8, 0).astype(np.intc)
+    return {
+        "H": H,
+        "A": A,
+        "f": rng.normal(size=n) * 5.0,
+        "bu": centre + half,
+        "bl": centre - half,
+        "sense": sense,
+        "rho": rng.uniform(1e-4, 1e-1, size=m),
+        "w": rng.uniform(0.0, 10.0, size=m),
+    }
+
+
+def _model(p: dict[str, np.ndarray]) -> daqp.Model:
+    model = daqp.Model()
+    model.setup(p["H"], p["f"].copy(), p["A"], p["bu"].copy(), p["bl"].copy(), p["sense"].copy())
+    model.soft_weights(rho_l=p["rho"], rho_u=p["rho"], w_l=p["w"], w_u=p["w"])
+    model.settings = {"iter_limit": 1000}
+    return model
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    n=st.integers(1, 12),
+    m=st.integers(1, 30),
+    vary_A=st.booleans(),
+)
+def test_native_equals_daqp_model_over_warm_started_updates(
+    seed: int, n: int, m: int, vary_A: bool
+) -> None:
+    rng = np.random.default_rng(seed)
+    p = _problem(rng, n, m)
+    model = _model(p)
+    f, bu, bl, A = p["f"].copy(), p["bu"].copy(), p["bl"].copy(), p["A"].copy()
+    native = NativeDaqp(p["H"], f, A, bu, bl, p["sense"].copy(), p["rho"], p["w"], 1000)
+    half = 0.5 * (bu - bl)
+    for _ in range(5):  # warm start: the active set carries over between the solves
+        f[:] = f + rng.normal(size=n)
+        if vary_A:
+            A[:] = A + 0.1 * rng.normal(size=A.shape)
+        centre = A @ rng.normal(size=n)  # a new feasible point
+        bu[:] = centre + half
+        bl[:] = centre - half
+        if vary_A:
+            model.update(f=f, A=A, bupper=bu, blower=bl)
+        else:
+            model.update(f=f, bupper=bu, blower=bl)
+        x, _, flag, info = model.solve()
+        n_flag, n_iter, _ = native.solve(update_A=vary_A)
+        assert n_flag == flag
+        assert n_iter == info["iterations"]
+        if flag > 0:
+            np.testing.assert_allclose(native.x, x, rtol=0.0, atol=X_TOL)
+
+
+def test_native_rejects_arrays_it_cannot_read_in_place() -> None:
+    p = _problem(np.random.default_rng(1), 3, 4)
+    args = [p["H"], p["f"], p["A"], p["bu"], p["bl"], p["sense"], p["rho"], p["w"]]
+    bad = list(args)
+    bad[2] = np.asfortranarray(p["A"])  # not C-contiguous: DAQP would read it transposed
+    with pytest.raises(ValueError, match="A must be a C-contiguous float64"):
+        NativeDaqp(*bad, 100)
+    bad = list(args)
+    bad[5] = p["sense"].astype(np.int64)
+    with pytest.raises(ValueError, match="sense must be a C-contiguous intc"):
+        NativeDaqp(*bad, 100)
+    bad = list(args)
+    bad[3] = np.zeros(5)
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        NativeDaqp(*bad, 100)
+
+
+class _Circle:
+    duration_s = 1e3
+
+    def pose(self, t: float | np.ndarray) -> np.ndarray:
+        a = 0.6 * np.asarray(t, dtype=float)
+        return np.stack([0.6 * np.sin(a), 0.6 * (1.0 - np.cos(a)), 1.0 + a], axis=-1)
+
+    def velocity(self, t: float | np.ndarray) -> np.ndarray:
+        a = 0.6 * np.asarray(t, dtype=float)
+        return np.stack([0.36 * np.cos(a), 0.36 * np.sin(a), 0.6 + 0.0 * a], axis=-1)
+
+
+def _corrector(call: str, **mpc: object) -> MpcCorrector:
+    return MpcCorrector(
+        MpcConfig(horizon=12, **mpc),  # type: ignore[arg-type]
+        SolverConfig(backend="daqp", time_budget_s=10.0, daqp_call=call),  # type: ignore[arg-type]
+        _Circle(),
+        DRIVE,
+        DT,
+    )
+
+
+@pytest.mark.parametrize("heading", ["frozen", "plan"])  # plan: A changes every tick
+def test_closed_loop_native_equals_python(heading: str) -> None:
+    a = _corrector("python", heading_linearisation=heading)
+    b = _corrector("native", heading_linearisation=heading)
+    assert (a.backend.call, b.backend.call) == ("python", "native")  # type: ignore[attr-defined]
+    pose = np.array([0.0, 0.0, 1.0])
+    vel = np.zeros(3)
+    a.reset(pose)
+    b.reset(pose)
+    gain = -math.expm1(-DT / 0.03)
+    for k in range(150):
+        t = k * DT
+        push = 0.6 <= t < 1.6
+        inp = CorrectorInput(
+            t_s=t,
+            pose=pose.copy(),
+            velocity=vel.copy(),
+            q_human=np.array([0.5, -0.3, 0.4]) if push else np.zeros(3),
+            human_active=np.array([push] * 3),
+        )
+        out_a, out_b = a.step(inp), b.step(inp)
+        assert out_a.status == out_b.status
+        assert out_a.iterations == out_b.iterations
+        np.testing.assert_allclose(out_b.cmd, out_a.cmd, rtol=0.0, atol=1e-10)
+        vel = vel + gain * (out_a.cmd - vel)
+        pose = pose + DT * vel
+    assert a.n_fallbacks == b.n_fallbacks == 0
+
+
+@pytest.mark.parametrize("call", ["python", "native"])
+def test_refused_data_fail_the_solve_and_reset_the_workspace(call: str) -> None:
+    """A hard row with l > u: DAQP refuses the update; no solve on the stale data, the
+    workspace starts over (both ways of calling DAQP)."""
+    corr = _corrector(call)
+    backend = corr.backend
+    assert isinstance(backend, DaqpBackend)
+    form = backend.form
+    hard = np.flatnonzero(~form.soft)
+    assert hard.size, "the MPC has hard rows"
+    form.evaluate(np.zeros(form.r.size))
+    form.l[hard[0]], form.u[hard[0]] = 5.0, -5.0  # l > u: no point satisfies the row
+    resets: list[int] = []
+    original = backend.reset
+    backend.reset = lambda: (resets.append(1), original())[1]  # type: ignore[method-assign]
+    sol = backend.solve(form.r.copy(), evaluated=True)
+    assert not sol.found and np.isnan(sol.z).all()
+    assert sol.status.name in ("INFEASIBLE", "ERROR"), sol.status
+    assert resets == [1]
+    form.evaluate(np.zeros(form.r.size))  # sane data again: the fresh workspace solves
+    assert backend.solve(form.r.copy(), evaluated=True).found
+
+
+def test_auto_falls_back_to_daqp_model_without_sources(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: object, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setenv(daqp_native.DAQP_SOURCES_ENV, str(tmp_path))
+    reason = native_unavailable()
+    assert reason is not None and str(tmp_path) in reason and "fetch" in reason
+    with caplog.at_level(logging.INFO, logger="dancempc.correctors.backends.daqp_"):
+        corr = _corrector("auto")
+    assert corr.backend.call == "python"  # type: ignore[attr-defined]
+    assert "daqp.Model" in caplog.text and str(tmp_path) in caplog.text
+    with pytest.raises(RuntimeError, match="daqp_call 'native' is unavailable"):
+        _corrector("native")
+
+
+def test_auto_falls_back_without_a_compiler(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    monkeypatch.setattr(daqp_native, "_compiler", lambda: None)
+    assert native_unavailable() == "no C compiler (set $CC or install cc)"
+    assert DaqpBackend._resolve_call("auto") == "python"
+    assert DaqpBackend._resolve_call("python") == "python"
+
+
+def test_fetch_is_a_no_op_when_the_sources_are_there(tmp_path: object) -> None:
+    from pathlib import Path
+
+    csrc = Path(str(tmp_path)) / "daqp" / "csrc"
+    (csrc / "include").mkdir(parents=True)
+    (csrc / "include" / "api.h").write_text("/* present */")
+    assert daqp_native.fetch_sources(csrc) == csrc  # no download attempted (no network here)
