@@ -32,10 +32,7 @@ PY = ".venv/bin/python"
 # (key, command line) in the order they run
 COMMANDS: tuple[tuple[str, str], ...] = (
     ("mpc_step", "benchmarks/mpc_step.py --backends daqp,osqp --horizons 10,25,50,100"),
-    (
-        "mpc_step_numpy",
-        "benchmarks/mpc_step.py --backends daqp --horizons 25,100 --tick-map numpy",
-    ),
+    ("step_ab", "benchmarks/step_ab.py --backend daqp --horizon 25"),
     (
         "mpc_step_conic",
         "benchmarks/mpc_step.py --backends casadi-osqp,casadi-qpoases,casadi-hpipm --horizons 25",
@@ -169,13 +166,21 @@ def summary(work: Path) -> str:
                     f" ({r100['step_median_us'] / r25['step_median_us']:.1f}x N = 25),"
                     f" build {r100['build_s']:.2f} s"
                 )
-            numpy_ = ((_read(work, "mpc_step_numpy") or {}).get(backend) or {}).get("25")
-            if numpy_ and "tick_map" in r25:
-                line += (
-                    f" (tick map {r25['tick_map']}; with the NumPy tick map"
-                    f" {numpy_['step_median_us']:.0f} µs)"
-                )
+            if "tick_map" in r25 and backend == "daqp":
+                line += f" (tick map {r25['tick_map']}, DAQP call {r25.get('daqp_call', '?')})"
             lines.append(line)
+    ab = _read(work, "step_ab")
+    if ab:
+        variants = [k for k, v in ab.items() if isinstance(v, dict)]
+        lines.append(
+            f"- the same `{ab['backend']}` ticks (N = {ab['horizon']}), the evaluation paths"
+            " interleaved in one process, thread CPU time of `step()`: "
+            + ", ".join(
+                f"`{v}` {ab[v]['cpu_median_us']:.0f} µs (p99 {ab[v]['cpu_p99_us']:.0f})"
+                for v in variants
+            )
+            + " (tick map / DAQP call; docs/mpc.md)"
+        )
     if tick:
         lines.append(
             f"- whole controller tick (IMU samples, estimator, intent, MPC, safety), N = 25,"
@@ -255,7 +260,7 @@ def render(work: Path) -> str:
         " | build s (first) | du_max | IPOPT / backend |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    for key in ("mpc_step", "mpc_step_numpy", "mpc_step_conic"):
+    for key in ("mpc_step", "mpc_step_conic"):
         for backend, by_n in (_read(work, key) or {}).items():
             for n, r in by_n.items():
                 mode = (
@@ -268,6 +273,27 @@ def render(work: Path) -> str:
                     f" | {r['step_median_us']:.1f} | {r['step_p99_us']:.1f}"
                     f" | {r['build_s']:.2f} ({first:.2f})"
                     f" | {r['du_max']:.1e} | {r['ratio']:.0f} |"
+                )
+    ab = _read(work, "step_ab")
+    if ab:
+        parts += [
+            "",
+            "## The step's evaluation paths, interleaved",
+            "",
+            f"`benchmarks/step_ab.py`: `{ab['backend']}`, N = {ab['horizon']}, {ab['ticks']}"
+            " ticks; every tick steps each variant (tick map / DAQP call, docs/mpc.md) on the"
+            " same input, in alternating order, in one process, so the machine's drift is"
+            " shared; thread CPU time of `MpcCorrector.step()`. `|cmd - first|` is the largest"
+            " command difference to the first variant.",
+            "",
+            "| variant | step CPU median µs | step CPU p99 µs | \\|cmd - first\\| |",
+            "|---|---|---|---|",
+        ]
+        for variant, r in ab.items():
+            if isinstance(r, dict):
+                parts.append(
+                    f"| `{variant}` | {r['cpu_median_us']:.1f} | {r['cpu_p99_us']:.1f}"
+                    f" | {r['cmd_max_diff']:.1e} |"
                 )
     parts += ["", "## Controller tick", ""]
     if not any(_read(work, f"controller_tick_{b}") for b in ("daqp", "osqp")):

@@ -89,3 +89,30 @@ def test_served_loop_renders(tmp_path):
     page = report.render(tmp_path)
     assert "| mpc-50Hz-grid | 500 | 812 | 2400 | 5100 | 3 | 20.000 | 0.40 |" in page
     assert "tick median 812 µs, p99 2400 µs, 3 deadline misses in 500 ticks" in page
+
+
+def test_interleaved_step_paths_render(tmp_path):
+    """benchmarks/step_ab.py's JSON becomes a summary line and a table row per variant."""
+    report = _report()
+    row = {"cpu_median_us": 150.0, "cpu_p99_us": 300.0, "cmd_max_diff": 8e-16}
+    (tmp_path / "step_ab.json").write_text(
+        json.dumps(
+            {
+                "backend": "daqp", "horizon": 25, "ticks": 1500,
+                "numpy/python": dict(row, cpu_median_us=260.0, cmd_max_diff=0.0),
+                "compiled/native": row,
+            }
+        )
+    )  # fmt: skip
+    (tmp_path / "log.json").write_text(
+        json.dumps(
+            {
+                "started": "s", "finished": "f", "machine": "m",
+                "runs": {"step_ab": {"command": "x", "load_before": "1", "load_after": "1",
+                                     "wall_s": 1.0}},
+            }
+        )
+    )  # fmt: skip
+    page = report.render(tmp_path)
+    assert "`numpy/python` 260 µs (p99 300)" in page
+    assert "| `compiled/native` | 150.0 | 300.0 | 8.0e-16 |" in page
