@@ -606,6 +606,23 @@ class FollowingConfig(_Model):
         "partner's opposing force plus dF and their estimated stiffness over the stopping "
         "distance at the wheels' sure deceleration)",
     )
+    brake_stiffness_min_n_per_m: NonNegFloat = Field(
+        0.0,
+        description="brake_reserve: the stiffness the braking reserve assumes is at least this "
+        "[N/m] (the estimate of a stiff partner can collapse while they lead away); 0: the "
+        "estimate",
+    )
+    brake_stiffness_sigmas: NonNegFloat = Field(
+        0.0,
+        description="brake_reserve, kalman: the braking reserve's stiffness is at least the "
+        "estimate plus this many of its standard deviations (counted up to the estimator's "
+        "prior stiffness) [-]",
+    )
+    brake_stiffness_memory_s: NonNegFloat = Field(
+        0.0,
+        description="brake_reserve: the braking reserve's stiffness is at least the largest "
+        "estimate of the last this many seconds [s] (0: the current one)",
+    )
     observer_force: Literal["deadbanded", "raw", "predicted"] = Field(
         "deadbanded",
         description="force of the passivity observer and the kalman impedance estimate: the "

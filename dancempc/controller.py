@@ -38,6 +38,7 @@ from dancempc.errors import DanceMpcError
 from dancempc.estimate import make_estimator
 from dancempc.estimation import Calibration, deadband, deadband_vector
 from dancempc.following import (
+    BrakingStiffness,
     ForceErrorBound,
     ImpedanceEstimator,
     PassivityController,
@@ -388,6 +389,14 @@ class Controller:
             else None
         )
         kalman = follow.enabled and follow.impedance_estimator == "kalman"
+        self._brake_stiffness = BrakingStiffness(
+            follow.brake_stiffness_min_n_per_m,
+            follow.brake_stiffness_sigmas if kalman else 0.0,
+            follow.brake_stiffness_memory_s,
+            dt,
+            # the estimator's prior standard deviation (its prior stiffness)
+            std_max_n_per_m=ImpedanceEstimator().prior[0],
+        )
         self._force_error = (
             ForceErrorBound(
                 follow.impedance_delay_s,
@@ -542,6 +551,7 @@ class Controller:
         desired_speed = float(np.hypot(*v_ref[:2]))
         accepted, active = self._gate.update(force_est, desired_speed, dt)
         k_hat = None
+        k_std = 0.0
         if self._stiffness is not None:
             k_hat = self._stiffness.step(to_world @ force_spring, base.velocity, dt)
         elif self._impedance is not None:
@@ -549,6 +559,7 @@ class Controller:
                 to_world @ force_observed, base.pose, base.velocity, dt
             )
             k_hat = impedance.stiffness_n_per_m
+            k_std = impedance.stiffness_std_n_per_m
             if self._set_partner is not None:
                 hand = self._impedance.partner_hand(base.pose, base.velocity)
                 if hand is not None and bool(active[:2].any()) and self._hand_sure(base):
@@ -604,9 +615,8 @@ class Controller:
             if follow.passivity_flow == "measured":
                 # the flow of the last period as measured, then the next command bounded
                 self._passivity.observe(f_port, base.velocity, dt)
-                cmd_corrector = self._passivity.limit(
-                    f_port, out.cmd, dt, k_hat if k_hat is not None else 0.0
-                ).cmd_world
+                k_brake = self._brake_stiffness.step(k_hat if k_hat is not None else 0.0, k_std)
+                cmd_corrector = self._passivity.limit(f_port, out.cmd, dt, k_brake).cmd_world
             else:
                 cmd_corrector = self._passivity.step(f_port, out.cmd, dt).cmd_world
         if self._yield_limit_n is not None:

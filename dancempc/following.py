@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "BrakingStiffness",
     "ForceErrorBound",
     "ImpedanceEstimate",
     "ImpedanceEstimator",
@@ -420,6 +421,73 @@ class ForceErrorBound:
         peak = self._peak[0][1] if self._peak else 0.0
         self._bound = max(self.floor_n, self.gain * peak)
         return self._bound
+
+
+class BrakingStiffness:
+    """The partner stiffness the braking reserve assumes [N/m]: one that does not collapse.
+
+    ``max(floor, K + n sigma, max of K over the last memory_s)`` with ``K`` and ``sigma`` the
+    impedance estimate's stiffness and its standard deviation. A stiff, lightly damped partner
+    who leads away while the robot follows makes the Kalman estimate of ``K`` collapse (the
+    force grows while the robot moves toward it, which the filter explains by the partner's
+    own motion): the braking reserve, computed with the collapsed value, then lets the robot
+    run past the partner's hand. A partner's stiffness changes slowly (the estimate's forgetting
+    is seconds), so the largest recent estimate and the estimate's upper confidence bound are
+    what the braking energy is sure of.
+    """
+
+    def __init__(
+        self,
+        floor_n_per_m: float,
+        sigmas: float,
+        memory_s: float,
+        dt_s: float,
+        std_max_n_per_m: float = math.inf,
+    ):
+        if not (
+            floor_n_per_m >= 0.0
+            and sigmas >= 0.0
+            and memory_s >= 0.0
+            and dt_s > 0.0
+            and std_max_n_per_m >= 0.0
+        ):
+            raise ValueError(
+                f"need floor_n_per_m >= 0, sigmas >= 0, memory_s >= 0, dt_s > 0 and "
+                f"std_max_n_per_m >= 0, got {floor_n_per_m!r}, {sigmas!r}, {memory_s!r}, "
+                f"{dt_s!r}, {std_max_n_per_m!r}"
+            )
+        self.floor_n_per_m = float(floor_n_per_m)
+        self.sigmas = float(sigmas)
+        self.std_max_n_per_m = float(std_max_n_per_m)
+        """The standard deviation counted at most [N/m]: the filter's bounded forgetting lets it
+        grow to the estimate itself, which would double a stiff partner's braking stiffness."""
+        self.window_ticks = int(round(memory_s / dt_s))
+        self.reset()
+
+    def reset(self) -> None:
+        """No estimate seen yet."""
+        self._peak: collections.deque[tuple[int, float]] = collections.deque()  # decreasing
+        self._tick = 0
+
+    def step(self, stiffness_n_per_m: float, std_n_per_m: float = 0.0) -> float:
+        """Add this tick's estimate (``K``, its standard deviation); return the bound [N/m].
+
+        Non-finite values count as 0 (the floor still holds).
+        """
+        k = float(stiffness_n_per_m) if math.isfinite(stiffness_n_per_m) else 0.0
+        sd = float(std_n_per_m) if math.isfinite(std_n_per_m) else 0.0
+        k = max(k, 0.0)
+        tick = self._tick
+        self._tick += 1
+        out = max(self.floor_n_per_m, k + self.sigmas * min(max(sd, 0.0), self.std_max_n_per_m))
+        if self.window_ticks > 0:
+            while self._peak and self._peak[-1][1] <= k:
+                self._peak.pop()
+            self._peak.append((tick, k))
+            while self._peak[0][0] <= tick - self.window_ticks:
+                self._peak.popleft()
+            out = max(out, self._peak[0][1])
+        return out
 
 
 class PhaseFollower:

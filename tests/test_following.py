@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dancempc.following import PassivityController, PhaseFollower
+from dancempc.following import BrakingStiffness, PassivityController, PhaseFollower
 
 DT = 0.02
 finite = st.floats(min_value=-200.0, max_value=200.0, allow_nan=False)
@@ -479,3 +479,108 @@ def test_limit_with_a_larger_error_bound_only_yields_along_a_clear_force(reserve
             assert cross <= 1e-12 and float(u @ v[:2]) >= -1e-15  # scaled down only
             assert math.hypot(*u) <= math.hypot(vx, vy) + 1e-12
         pc.observe(f, out.cmd_world, DT)
+
+
+# ------------------------------------------------------------------ braking stiffness (issue 19)
+def _circle(t, s, omega):
+    return s * 0.5 * np.array([math.sin(omega * t), 1.0 - math.cos(omega * t)])
+
+
+def _circle_v(t, s, omega):
+    return s * 0.5 * omega * np.array([math.cos(omega * t), math.sin(omega * t)])
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    stiffness=st.one_of(
+        st.floats(min_value=30.0, max_value=1500.0), st.floats(min_value=1500.0, max_value=2500.0)
+    ),
+    damping=st.floats(min_value=2.0, max_value=80.0),
+    lead_s=st.floats(min_value=-0.6, max_value=0.6),
+    scale=st.floats(min_value=0.7, max_value=1.35),
+    stop_s=st.floats(min_value=0.2, max_value=5.0),
+    admittance=st.floats(min_value=0.0, max_value=0.02),
+    collapse=st.floats(min_value=0.0, max_value=1.0),
+    seed=st.integers(0, 2**16),
+)
+def test_a_collapsed_stiffness_estimate_cannot_drive_the_robot_past_a_stiff_partner(
+    stiffness, damping, lead_s, scale, stop_s, admittance, collapse, seed
+):
+    """The mechanism of the -5.0 J random partner (generator seed 9002): a stiff, lightly damped
+    partner leads, the stiffness *estimate* collapses (here: to ``collapse`` x the truth, from
+    the first tick), the robot runs on an admittance and cannot stop at once (acceleration
+    bounded at the braking reserve's deceleration, one period of lag), and the partner's hand
+    then stops dead at ``stop_s``. With the braking reserve computed from
+    :class:`BrakingStiffness` (the estimate's upper confidence bound, its standard deviation
+    being the truth's distance from the estimate) the person's true energy stays >= -E0
+    (tolerance 2 % of the largest spring energy the tank may hold + 1e-3 J: the discrete
+    braking against the continuous bound). Partners 30-2500 N/m, 2-80 N s/m, lead +-0.6 s,
+    scale 0.7-1.35, force estimate within dF in a random direction."""
+    rng = np.random.default_rng(seed)
+    reserve, d_f, decel, lag = 0.5, 3.0, 1.0, DT
+    pc = PassivityController(
+        reserve,
+        force_uncertainty_n=d_f,
+        storage_max_j=1.0,
+        brake_decel_mps2=decel,
+        brake_lag_s=lag,
+    )
+    k_est = collapse * stiffness
+    bound = BrakingStiffness(0.0, 1.0, 1.0, DT)  # K + 1 sigma, sigma = |K_true - K_est|
+    omega = 2.0 * math.pi / 5.0
+    p, v, cmd_prev, true_energy, lowest = np.zeros(2), np.zeros(2), np.zeros(2), 0.0, 0.0
+    for k in range(300):
+        t = k * DT
+        th = min(t, stop_s)  # the hand stops dead at stop_s
+        hand = _circle(th + lead_s, scale, omega) - _circle(lead_s, scale, omega)
+        hand_v = _circle_v(th + lead_s, scale, omega) if t < stop_s else np.zeros(2)
+        f_true = stiffness * (hand - p) + damping * (hand_v - v)
+        error = rng.normal(size=2)
+        f_est = f_true + d_f * rng.uniform() * error / np.linalg.norm(error)
+        f3 = np.array([f_est[0], f_est[1], 0.0])
+        pc.observe(f3, np.array([*v, 0.0]), DT)
+        k_brake = bound.step(k_est, stiffness - k_est)
+        cmd = np.array([*(_circle_v(t, 1.0, omega) + admittance * f_est), 0.0])
+        cmd = pc.limit(f3, cmd, DT, k_brake).cmd_world[:2]
+        # the base: last period's command (the lag), reached within the acceleration bound
+        dv = cmd_prev - v
+        n = float(np.linalg.norm(dv))
+        v_new = v + (dv if n <= decel * DT else dv * (decel * DT / n))
+        cmd_prev = cmd
+        true_energy += float(f_true @ v_new) * DT
+        lowest = min(lowest, true_energy)
+        p, v = p + v_new * DT, v_new
+    spring = 1.0 + reserve  # the tank's cap plus the reserve
+    assert lowest >= -reserve - 0.02 * spring - 1e-3
+
+
+def test_braking_stiffness_does_not_collapse():
+    """The bound is at least the floor, the estimate plus n standard deviations (counted up to
+    std_max) and the largest estimate of the last memory_s; a collapse is held for memory_s."""
+    b = BrakingStiffness(100.0, 2.0, 0.1, DT, std_max_n_per_m=50.0)  # 5 ticks of memory
+    assert b.step(40.0, 10.0) == pytest.approx(100.0)  # the floor
+    assert b.step(1500.0, 200.0) == pytest.approx(1600.0)  # 1500 + 2 x min(200, 50)
+    for _ in range(4):  # collapsed: the peak held over the window (5 ticks)
+        assert b.step(0.0, 0.0) == pytest.approx(1500.0)
+    assert b.step(0.0, 0.0) == pytest.approx(100.0)  # forgotten after memory_s
+    assert b.step(math.nan, math.inf) == pytest.approx(100.0)  # non-finite: the floor
+    with pytest.raises(ValueError):
+        BrakingStiffness(-1.0, 0.0, 0.0, DT)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    ks=st.lists(st.tuples(st.floats(0.0, 3000.0), st.floats(0.0, 500.0)), min_size=1, max_size=40),
+    memory_ticks=st.integers(0, 10),
+    sigmas=st.floats(0.0, 3.0),
+)
+def test_braking_stiffness_is_the_window_peak_or_the_confidence_bound(ks, memory_ticks, sigmas):
+    """Against a direct evaluation (1e-9 relative): max(floor, K + n min(sd, cap), max K over
+    the last memory ticks)."""
+    b = BrakingStiffness(10.0, sigmas, memory_ticks * DT, DT, std_max_n_per_m=150.0)
+    for i, (k, sd) in enumerate(ks):
+        got = b.step(k, sd)
+        want = max(10.0, k + sigmas * min(sd, 150.0))
+        if memory_ticks:
+            want = max(want, max(kk for kk, _ in ks[max(0, i - memory_ticks + 1) : i + 1]))
+        assert got == pytest.approx(want, rel=1e-9)

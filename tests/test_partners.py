@@ -87,13 +87,13 @@ def test_random_partners_no_stop_and_a_passive_port():
             assert m["port_energy_min_j"] >= -1.0, label
 
 
-def _assert_passive_in_mpc(base: Any, partner: dict[str, float]) -> None:
-    """MPC mode against ``partner`` (deterministic: time budget 10 s): no stop, no wheel-limit
-    violation, port energy >= -1 J."""
+def _assert_passive_in_mpc(base: Any, partner: dict[str, float], mode: str = "mpc") -> None:
+    """``mode`` (MPC by default) against ``partner`` (deterministic: time budget 10 s): no stop,
+    no wheel-limit violation, port energy >= -1 J."""
     from dancempc import simulate
 
     run = simulate.run(
-        base.with_updates({**partner, "corrector.mode": "mpc", "solver.time_budget_s": 10.0})
+        base.with_updates({**partner, "corrector.mode": mode, "solver.time_budget_s": 10.0})
     )
     m = metrics.compute(run)
     assert m["safety_stops"] == 0
@@ -139,3 +139,43 @@ def test_a_stiff_lightly_damped_partner_is_not_chased_to_a_wrong_hand():
         "seed": 323,
     }
     _assert_passive_in_mpc(base, partner)
+
+
+def test_a_stiff_partner_whose_stiffness_estimate_collapses_is_not_overtaken():
+    """A random partner (generator seed 9002: 1838 N/m, 6.1 N s/m, in time with the music,
+    scale 1.15, seed 866) took -5.0 J in MPC mode: while the partner led away the stiffness
+    estimate fell from the prior to 0 N/m, the braking reserve computed with it let the robot
+    run to 0.6 m/s past the partner's hand and the force turned to -65 N. With the braking
+    stiffness of BrakingStiffness (the estimate + 1.5 sigma, the largest estimate of the last
+    1 s) the port keeps >= -1 J (0.00 J measured)."""
+    from dancempc import config as cfg
+
+    base = cfg.load(REPO / "experiments" / "partners" / "default.yaml")
+    assert base.intent.following.brake_stiffness_sigmas == 1.5
+    partner = {
+        "human.leading.stiffness_n_per_m": 1837.8438918564643,
+        "human.leading.damping_ns_per_m": 6.144997578602383,
+        "human.leading.time_shift_s": -0.0020049785291195166,
+        "human.leading.scale": 1.1542585918468242,
+        "seed": 866,
+    }
+    _assert_passive_in_mpc(base, partner)
+
+
+def test_a_corner_partner_stays_passive_in_paper_feedback_mode():
+    """A corner of the random envelope (2500 N/m, 80 N s/m, 0.4 s behind, scale 0.7), in
+    paper_feedback mode: -3.56 J with the collapsing estimate (at 3.3 s the estimate fell from
+    about 1700 N/m to 0 within 0.5 s, the robot ran past the partner's hand at 0.4 m/s); with the
+    largest estimate of the last second held for braking >= -1 J (-0.53 J measured: the
+    start-up, when the partner cannot be felt yet)."""
+    from dancempc import config as cfg
+
+    base = cfg.load(REPO / "experiments" / "partners" / "default.yaml")
+    assert base.intent.following.brake_stiffness_memory_s == 1.0
+    partner = {
+        "human.leading.stiffness_n_per_m": 2500.0,
+        "human.leading.damping_ns_per_m": 80.0,
+        "human.leading.time_shift_s": -0.4,
+        "human.leading.scale": 0.7,
+    }
+    _assert_passive_in_mpc(base, partner, mode="paper_feedback")

@@ -33,6 +33,8 @@ intent:
     hand_error_fraction_max: 0.5
     storage_max_j: 1.0
     brake_reserve: true
+    brake_stiffness_memory_s: 1.0
+    brake_stiffness_sigmas: 1.5
     admittance_about: reference
     yield_speed_mps: 0.15
     stop_yield_speed_mps: 0.6
