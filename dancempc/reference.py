@@ -131,20 +131,20 @@ class _PiecewiseCubic:
 
 
 def _evaluate(powers: list[np.ndarray], pp: _PiecewiseCubic, t: np.ndarray) -> np.ndarray:
-    """``sum_m powers[m][..., i, :] * s**m`` at a 1-D float64 array of times (``PPoly._evaluate``).
+    """``sum_m powers[m][i] * s**m`` at a 1-D float64 array of times (``PPoly._evaluate``).
 
-    ``powers[m]`` holds the coefficients of ``s**m`` by interval on its second-to-last axis
-    (those of ``pp`` or several polynomials on ``pp``'s breaks stacked in front); the result
-    has the interval axis replaced by the times. The interval search of ``searchsorted`` on the
-    inner breaks is scipy's (clamped to the first and last interval, a NaN in the last: NaN).
+    ``powers[m]`` holds the coefficients of ``s**m``, (intervals, columns): those of ``pp``, or
+    of several polynomials on ``pp``'s breaks side by side; the result is (times, columns).
+    The interval search (``searchsorted`` on the inner breaks) is scipy's: clamped to the first
+    and last interval, a NaN in the last (giving NaN).
     """
     i = np.searchsorted(pp._inner, t, side="right")
     s = (t - pp._left.take(i))[:, None]
-    out = powers[0].take(i, axis=-2)
+    out = powers[0].take(i, axis=0)
     out += 0.0
     z = s
     for m in range(1, len(powers)):
-        out += powers[m].take(i, axis=-2) * z
+        out += powers[m].take(i, axis=0) * z
         if m + 1 < len(powers):
             z = z * s
     return out
@@ -227,12 +227,12 @@ class Reference:
         # The scalar fast path (one tick's pose and velocity): the same arithmetic as the array
         # evaluation, on Python floats, without its per-call array handling (~25 us -> ~4 us).
         self._breaks = [float(b) for b in self._spline.x]
-        # The MPC's horizon (window): pose and velocity in one evaluation, as (2, intervals, 3)
+        # The MPC's horizon (window): pose and velocity in one evaluation, as (intervals, 6)
         # coefficients by ascending power; the velocity's cubic coefficient is zero, and adding
         # its zero term changes no value (a sum that starts at 0.0 + c is never -0.0).
         zero = np.zeros_like(self._spline._ascending[0])
         self._window_powers = [
-            np.stack((pose, self._d1._ascending[m] if m < 3 else zero))
+            np.ascontiguousarray(np.hstack((pose, self._d1._ascending[m] if m < 3 else zero)))
             for m, pose in enumerate(self._spline._ascending)
         ]
 
@@ -294,7 +294,9 @@ class Reference:
 
         The MPC's horizon every tick: both evaluated at once (one interval search, one set of
         powers) into two contiguous (n, 3) arrays, and without the clip and the inside mask when
-        every time is inside the routine (they change nothing there).
+        every time is inside the routine (they change nothing there). About 1.5x the time of
+        scipy's compiled ``PPoly`` evaluation (NumPy calls on (n, 6) arrays); the price of not
+        importing ``scipy.interpolate``.
         """
         t = np.asarray(times_s, dtype=float)
         if t.ndim != 1:
@@ -303,7 +305,7 @@ class Reference:
         inside = n > 0 and float(t.min()) >= 0.0 and float(t.max()) <= self.duration_s
         tc = np.ascontiguousarray(t if inside else self._clip(t))
         both = _evaluate(self._window_powers, self._spline, tc)
-        pose, vel = both[0], both[1]
+        pose, vel = both[:, :3].copy(), both[:, 3:].copy()
         if not inside:
             vel = vel * self._inside(t)[:, None]
         return pose, vel
