@@ -876,8 +876,8 @@ class SolverConfig(_Model):
     tick_map: TickMapMode = Field(
         "auto",
         description="the MPC's per-tick arithmetic: numpy; or one CasADi call (casadi: its "
-        "virtual machine; compiled: C built by the system compiler, cached); auto: compiled for "
-        "daqp if a compiler is found, else numpy; see dancempc.correctors.tickmap",
+        "virtual machine; compiled: C built by the system compiler, cached); auto: compiled if "
+        "a compiler is found, else numpy; see dancempc.correctors.tickmap",
     )
     daqp_call: DaqpCall = Field(
         "auto",

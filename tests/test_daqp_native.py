@@ -221,3 +221,26 @@ def test_fetch_is_a_no_op_when_the_sources_are_there(tmp_path: object) -> None:
     (csrc / "include").mkdir(parents=True)
     (csrc / "include" / "api.h").write_text("/* present */")
     assert daqp_native.fetch_sources(csrc) == csrc  # no download attempted (no network here)
+
+
+def test_an_unwritable_cache_falls_back_everywhere(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: object
+) -> None:
+    """A cache path that cannot be a directory (a file): nothing can be built there, so ``auto``
+    runs the NumPy tick map and daqp.Model (and says so), and ``native`` raises, naming it."""
+    from pathlib import Path
+
+    blocker = Path(str(tmp_path)) / "not-a-directory"
+    blocker.write_text("")
+    monkeypatch.setenv("DANCEMPC_JIT_DIR", str(blocker / "jit"))
+    corr = _corrector("auto")
+    assert corr._tick_map is None
+    assert corr.backend.call == "python"  # type: ignore[attr-defined]
+    with pytest.raises(RuntimeError, match="cannot build the DAQP library"):
+        MpcCorrector(
+            MpcConfig(horizon=12),
+            SolverConfig(backend="daqp", daqp_call="native", tick_map="numpy"),
+            _Circle(),
+            DRIVE,
+            DT,
+        )

@@ -259,8 +259,13 @@ def test_closed_loop_agrees(variant: str, backend: str) -> None:
     np.testing.assert_allclose(runs[1], runs[0], rtol=0, atol=atol)
 
 
-def test_auto_keeps_other_backends_on_numpy() -> None:
-    assert corrector("horizon_7", mode="auto", backend="osqp")._tick_map is None
+def test_auto_compiles_for_every_backend() -> None:
+    """OSQP too: the map ends at its parameter vector (it updates its own two forms)."""
+    if tickmap._compiler() is None:
+        pytest.skip("no C compiler")
+    c = corrector("horizon_7", mode="auto", backend="osqp")
+    assert c._tick_map is not None and c._tick_map.mode == "compiled"
+    assert c._tick_map.form is None
     c = corrector("horizon_7", mode="casadi", backend="osqp")
     assert c._tick_map is not None and c._tick_map.form is None
 

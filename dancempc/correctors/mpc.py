@@ -379,9 +379,9 @@ class MpcCorrector:
         """The per-tick arithmetic as one CasADi call (``solver.tick_map``), or None.
 
         Backends with ``takes_evaluated`` (DAQP) take the QP data it writes, the others its
-        parameter vectors (they update their own forms). ``auto`` compiles for DAQP where a C
-        compiler is found and falls back to NumPy otherwise (logged), and keeps the other
-        backends on NumPy; ``compiled`` without a compiler raises.
+        parameter vectors (they update their own forms). ``auto`` compiles where a C compiler
+        is found and falls back to NumPy otherwise (logged); ``compiled`` without a compiler
+        raises.
         """
         if mode == "numpy":
             return None
@@ -396,8 +396,6 @@ class MpcCorrector:
             "partner": self.config.w_force > 0.0,
         }
         if mode == "auto":
-            if form is None:  # auto keeps the other backends on NumPy (bit for bit as before)
-                return None
             try:
                 return TickMap(self.qp, form, mode="compiled", **kwargs)
             except RuntimeError as error:

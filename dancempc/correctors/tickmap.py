@@ -87,17 +87,22 @@ def compile_function(fun: ca.Function, directory: Path | None = None) -> ca.Func
     directory = jit_directory() if directory is None else directory
     lib = directory / f"{name}_{digest}.so"
     if not lib.exists():
-        directory.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=directory) as tmp:
-            src = Path(tmp) / f"{name}.c"
-            src.write_text(source)
-            out = Path(tmp) / lib.name
-            # -O1: straight-line code, as fast as -O2 here and compiled in half the time
-            cmd = [cc, "-O1", "-fPIC", "-shared", "-o", str(out), str(src), "-lm"]
-            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-            if proc.returncode != 0:
-                raise RuntimeError(f"compiling the tick map failed: {proc.stderr.strip()[:2000]}")
-            os.replace(out, lib)  # atomic: a concurrent build of the same source is identical
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=directory) as tmp:
+                src = Path(tmp) / f"{name}.c"
+                src.write_text(source)
+                out = Path(tmp) / lib.name
+                # -O1: straight-line code, as fast as -O2 here and compiled in half the time
+                cmd = [cc, "-O1", "-fPIC", "-shared", "-o", str(out), str(src), "-lm"]
+                proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+                if proc.returncode != 0:
+                    raise RuntimeError(
+                        f"compiling the tick map failed: {proc.stderr.strip()[:2000]}"
+                    )
+                os.replace(out, lib)  # atomic: a concurrent build of the same source is identical
+        except OSError as error:  # e.g. a read-only cache: the caller may fall back
+            raise RuntimeError(f"cannot build the tick map in {directory}: {error}") from error
         logger.info("compiled %s into %s", name, lib)
     return ca.external(name, str(lib))
 

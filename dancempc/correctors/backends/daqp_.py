@@ -73,23 +73,26 @@ class DaqpBackend:
         self.call = self._resolve_call(solver.daqp_call)
         self._native: NativeDaqp | None = None
         if self.call == "native":
-            for name in ("q", "l", "u"):
-                arr = getattr(f, name)
-                if arr.dtype != np.float64 or not arr.flags.c_contiguous:
-                    raise RuntimeError(f"the form's {name} is not a contiguous float64 array")
-            self._native = NativeDaqp(
-                self._H,
-                f.q,
-                self._A,
-                f.u,
-                f.l,
-                self._sense.copy(),
-                self._rho,
-                self._w,
-                self.iter_limit,
-            )
-        else:
+            try:
+                self._native = self._make_native()
+            except RuntimeError as error:  # the library could not be built or loaded
+                if solver.daqp_call == "native":
+                    raise
+                logger.info("DAQP through daqp.Model (solver.daqp_call auto): %s", error)
+                self.call = "python"
+        if self._native is None:
             self._setup()
+
+    def _make_native(self) -> NativeDaqp:
+        """DAQP's C workspace on the form's own arrays (read in place every solve)."""
+        f = self.form
+        for name in ("q", "l", "u"):
+            arr = getattr(f, name)
+            if arr.dtype != np.float64 or not arr.flags.c_contiguous:
+                raise RuntimeError(f"the form's {name} is not a contiguous float64 array")
+        return NativeDaqp(
+            self._H, f.q, self._A, f.u, f.l, self._sense.copy(), self._rho, self._w, self.iter_limit
+        )
 
     @staticmethod
     def _resolve_call(call: str) -> str:

@@ -112,14 +112,18 @@ def native_library(source_dir: Path | None = None) -> Path:
     directory = jit_directory()
     lib = directory / f"dancempc_daqp_{digest.hexdigest()[:20]}.so"
     if not lib.exists():
-        directory.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=directory) as tmp:
-            out = Path(tmp) / lib.name
-            cmd = [cc, *_FLAGS, f"-I{src / 'include'}", "-o", str(out), *map(str, sources), "-lm"]
-            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-            if proc.returncode != 0:
-                raise RuntimeError(f"compiling DAQP's C sources failed: {proc.stderr[:2000]}")
-            os.replace(out, lib)  # atomic: a concurrent build of the same sources is identical
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=directory) as tmp:
+                out = Path(tmp) / lib.name
+                include = f"-I{src / 'include'}"
+                cmd = [cc, *_FLAGS, include, "-o", str(out), *map(str, sources), "-lm"]
+                proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+                if proc.returncode != 0:
+                    raise RuntimeError(f"compiling DAQP's C sources failed: {proc.stderr[:2000]}")
+                os.replace(out, lib)  # atomic: a concurrent build of the same sources is identical
+        except OSError as error:  # e.g. a read-only cache
+            raise RuntimeError(f"cannot build the DAQP library in {directory}: {error}") from error
         logger.info("compiled DAQP's C sources and the dancempc shim into %s", lib)
     return lib
 
