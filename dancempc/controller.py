@@ -394,8 +394,9 @@ class Controller:
             follow.brake_stiffness_sigmas if kalman else 0.0,
             follow.brake_stiffness_memory_s,
             dt,
-            # the estimator's prior standard deviation (its prior stiffness)
-            std_max_n_per_m=ImpedanceEstimator().prior[0],
+            # the estimator's prior standard deviation (its prior stiffness); not an instance,
+            # whose filter imports filterpy (and scipy.stats: ~0.6 s) in every process
+            std_max_n_per_m=ImpedanceEstimator.PRIOR_STIFFNESS_N_PER_M,
         )
         self._force_error = (
             ForceErrorBound(

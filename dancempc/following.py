@@ -842,9 +842,12 @@ class ImpedanceEstimator:
     _G = (5, 6)
     _H = (7, 8)
 
+    PRIOR_STIFFNESS_N_PER_M = 150.0
+    """The default prior stiffness (and its standard deviation) [N/m]."""
+
     def __init__(
         self,
-        prior_stiffness_n_per_m: float = 150.0,
+        prior_stiffness_n_per_m: float = PRIOR_STIFFNESS_N_PER_M,
         prior_damping_ns_per_m: float = 20.0,
         prior_mass_kg: float = 5.0,
         force_noise_n: float = 1.0,

@@ -584,3 +584,24 @@ def test_braking_stiffness_is_the_window_peak_or_the_confidence_bound(ks, memory
         if memory_ticks:
             want = max(want, max(kk for kk, _ in ks[max(0, i - memory_ticks + 1) : i + 1]))
         assert got == pytest.approx(want, rel=1e-9)
+
+
+def test_a_controller_without_the_kalman_estimate_does_not_import_filterpy() -> None:
+    """filterpy's package imports scipy.stats (~0.6 s of every compare worker): only a
+    controller that runs the impedance estimate may pay for it (a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, numpy as np\n"
+        "from dancempc import config as cfg\n"
+        "from dancempc.simulate import make_plant\n"
+        "from dancempc.controller import Controller\n"
+        "c = cfg.load('experiments/ccl_push.yaml').with_updates({'corrector.mode': 'mpc'})\n"
+        "Controller(c, make_plant(c, np.random.default_rng(0)))\n"
+        "print('filterpy' in sys.modules)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300
+    )
+    assert out.stdout.strip().splitlines()[-1] == "False"
