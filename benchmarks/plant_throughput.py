@@ -2,7 +2,9 @@
 
 Each run simulates a 6 s experiment at the plant rate (1 kHz) the way the closed-loop runner
 drives it: one ``plant.step`` per control tick (50 Hz) with a moving world-frame command (a
-dance-like curve, heading turning) and a 30 N push from behind for 2 s, IMU at 200 Hz.
+dance-like curve, heading turning) and a 30 N push from behind for 2 s, IMU at 200 Hz. The
+plants' runs are interleaved (one run of each in turn), so that their ratio does not depend on
+which plant ran in one of this machine's fast minutes.
 
     .venv/bin/python benchmarks/plant_throughput.py                 # pinocchio, semi-implicit
     .venv/bin/python benchmarks/plant_throughput.py --plant all     # + rk4 and the linear plant
@@ -91,12 +93,16 @@ def _main() -> None:
     }[args.plant]
     for kind, integrator in cases:
         one_run(kind, integrator, 0.2, 0)  # warm-up (imports, first calls)
-        rates, cpu_rates, walls = [], [], []
-        for run in range(args.runs):
-            wall, cpu, steps = one_run(kind, integrator, args.seconds, run)
-            rates.append(steps / wall)
-            cpu_rates.append(steps / cpu)
-            walls.append(wall)
+    # the cases' runs interleaved (run 0 of each, then run 1, ...): this machine's speed drifts
+    # within minutes, and the ratio of two plants must not depend on which ran in a fast minute
+    timings: dict[tuple[str, str], list[tuple[float, float, int]]] = {c: [] for c in cases}
+    for run in range(args.runs):
+        for case in cases:
+            timings[case].append(one_run(*case, args.seconds, run))
+    for kind, integrator in cases:
+        rates = [steps / wall for wall, _, steps in timings[(kind, integrator)]]
+        cpu_rates = [steps / cpu for _, cpu, steps in timings[(kind, integrator)]]
+        walls = [wall for wall, _, _ in timings[(kind, integrator)]]
         label = kind if kind == "linear" else f"{kind} ({integrator})"
         median = statistics.median(rates)
         results[label] = {
