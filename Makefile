@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 		|| { tail -n 30 $(VENV)/install.log; exit 1; }
 	@# DAQP's C sources for the native DAQP call (solver.daqp_call); best effort: without them
 	@# the daqp backend calls DAQP through its Python module (the same solutions)
-	@$(BIN)/python -m dancempc.correctors.backends.daqp_native fetch >>$(VENV)/install.log 2>&1 \
+	@$(BIN)/dancempc daqp-sources fetch >>$(VENV)/install.log 2>&1 \
 		|| echo "note: DAQP's C sources could not be fetched; daqp_call auto uses daqp.Model"
 	@touch $(STAMP)
 

@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from typing import Any
 
 import numpy as np
+from _out import write_json
 
 from dancempc import config as cfg
 from dancempc.correctors.tickmap import TICK_MAP_MODES
@@ -219,10 +219,7 @@ def main() -> None:
         for label, us in result["parts_median_us"].items():
             print(f"  {label:32s} {us:8.1f} us")
     if args.json_out:
-        tmp = f"{args.json_out}.tmp"
-        with open(tmp, "w") as handle:
-            json.dump(result, handle, indent=2)
-        os.replace(tmp, args.json_out)
+        write_json(args.json_out, result)
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ from collections.abc import Iterator
 from typing import Any, get_args
 
 import numpy as np
+from _out import write_json
 
 from dancempc.config import DaqpCall, DriveConfig, MpcConfig, OsqpSettings, SolverConfig
 from dancempc.correctors.base import CorrectorInput
@@ -290,10 +291,7 @@ def main() -> None:
     else:
         results = run(args, quiet=False)
     if args.json_out:
-        tmp = f"{args.json_out}.tmp"
-        with open(tmp, "w") as handle:
-            json.dump(results, handle, indent=2)
-        os.replace(tmp, args.json_out)
+        write_json(args.json_out, results)
 
 
 @contextlib.contextmanager

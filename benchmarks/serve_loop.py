@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from _out import write_json
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -187,9 +188,7 @@ def main() -> None:
     drift = pacer_drift()
     result = {"served": rows, "mcap": cost, "pacer_drift": drift, "duration_s": args.duration}
     if args.json_out:
-        tmp_out = Path(f"{args.json_out}.tmp")
-        tmp_out.write_text(json.dumps(result, indent=2))
-        tmp_out.replace(args.json_out)
+        write_json(args.json_out, result)
     if args.json:
         print(json.dumps(result, indent=2))
         return

@@ -26,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
+from _out import write_json  # noqa: E402
 from mpc_step import circle_reference  # noqa: E402
 
 from dancempc.config import DriveConfig, MpcConfig, SolverConfig  # noqa: E402
@@ -68,7 +69,6 @@ def measure(
             q_human=np.array([0.5, 0.3, 0.4]) if push else np.zeros(3),
             human_active=np.array([push, push, push]),
         )
-        first = None
         order = range(len(correctors)) if k % 2 == 0 else reversed(range(len(correctors)))
         outs: dict[int, Any] = {}
         for i in order:  # alternate the order: neither variant always runs on a warm cache
@@ -117,10 +117,7 @@ def main() -> None:
                 f" |cmd - first| <= {r['cmd_max_diff']:.1e}, fallbacks {r['fallbacks']}"
             )
     if args.json_out:
-        tmp = f"{args.json_out}.tmp"
-        with open(tmp, "w") as handle:
-            json.dump(res, handle, indent=2)
-        os.replace(tmp, args.json_out)
+        write_json(args.json_out, res)
 
 
 if __name__ == "__main__":

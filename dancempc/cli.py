@@ -525,6 +525,7 @@ SUBCOMMAND_MODULES: dict[str, tuple[str, ...]] = {
     "dancempc.tune_cli": ("tune",),
     "dancempc.runtime.cli": ("serve", "sim-robot"),
     "dancempc.view_cli": ("view",),
+    "dancempc.daqp_cli": ("daqp-sources",),
 }
 """Modules that register their own subcommands with ``add_parser(subparsers)``, and which."""
 

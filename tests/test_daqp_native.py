@@ -244,3 +244,15 @@ def test_an_unwritable_cache_falls_back_everywhere(
             DRIVE,
             DT,
         )
+
+
+def test_the_cli_says_why_the_native_library_cannot_be_built(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: object, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``dancempc daqp-sources check`` without sources: exit 1, the reason on stderr."""
+    from dancempc import cli
+
+    monkeypatch.setenv(daqp_native.DAQP_SOURCES_ENV, str(tmp_path))
+    assert cli.main(["daqp-sources", "check"]) == 1
+    err = capsys.readouterr().err
+    assert "daqp-sources check" in err and str(tmp_path) in err and "fetch" in err

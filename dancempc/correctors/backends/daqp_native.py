@@ -12,14 +12,13 @@ installed version, with the compiler flags of DAQP's own ``setup.py`` -- into on
 cached like the tick map (:func:`~dancempc.correctors.tickmap.jit_directory`, keyed by a hash of
 every source and the compiler). The sources are found at ``$DANCEMPC_DAQP_SRC`` (a directory
 with ``include/api.h`` and ``src/``), else ``<sys.prefix>/share/dancempc/daqp-<version>/csrc``,
-where ``make`` puts them (``python -m dancempc.correctors.backends.daqp_native fetch``: pip
+where ``make`` puts them (``dancempc daqp-sources fetch``, :mod:`dancempc.daqp_cli`: pip
 downloads the source distribution). Without sources or a compiler, ``solver.daqp_call: auto``
 uses ``daqp.Model`` (logged); tests/test_daqp_native.py checks both give the same solutions.
 """
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import hashlib
 import logging
@@ -87,10 +86,7 @@ def native_unavailable() -> str | None:
         return "no C compiler (set $CC or install cc)"
     if daqp_source_dir() is None:
         where = os.environ.get(DAQP_SOURCES_ENV) or str(_default_source_dir())
-        return (
-            f"no DAQP C sources at {where} (make installs them: "
-            "python -m dancempc.correctors.backends.daqp_native fetch)"
-        )
+        return f"no DAQP C sources at {where} (make installs them: dancempc daqp-sources fetch)"
     return None
 
 
@@ -135,25 +131,18 @@ def _load(lib: Path) -> ctypes.CDLL:
     if lib not in _LOADED:
         dll = ctypes.CDLL(str(lib))
         dll.dmpc_daqp_new.restype = ctypes.c_void_p
+        # n, m, H, f, A, bupper, blower, sense, rho, w, iter_limit, flag
         dll.dmpc_daqp_new.argtypes = [
-            ctypes.c_int,
-            ctypes.c_int,
-            *([_DOUBLE_P] * 5),
+            *[ctypes.c_int] * 2,
+            *[_DOUBLE_P] * 5,
             _INT_P,
-            _DOUBLE_P,
-            _DOUBLE_P,
+            *[_DOUBLE_P] * 2,
             ctypes.c_int,
             _INT_P,
         ]
         dll.dmpc_daqp_solve.restype = ctypes.c_int
-        dll.dmpc_daqp_solve.argtypes = [
-            ctypes.c_void_p,
-            ctypes.c_int,
-            _DOUBLE_P,
-            _DOUBLE_P,
-            _DOUBLE_P,
-            _INT_P,
-        ]
+        # handle, update_A, x, lam, info, iterations
+        dll.dmpc_daqp_solve.argtypes = [ctypes.c_void_p, ctypes.c_int, *[_DOUBLE_P] * 3, _INT_P]
         dll.dmpc_daqp_free.restype = None
         dll.dmpc_daqp_free.argtypes = [ctypes.c_void_p]
         _LOADED[lib] = dll
@@ -302,23 +291,3 @@ def fetch_sources(dest: Path | None = None) -> Path:
             os.replace(root, Path(tmp) / "old")
         os.replace(staged, root)
     return target
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``fetch``: install DAQP's C sources for the native path; ``check``: build it."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("action", choices=["fetch", "check"])
-    args = parser.parse_args(argv)
-    try:
-        if args.action == "fetch":
-            print(fetch_sources())
-        else:
-            print(native_library())
-    except RuntimeError as error:
-        print(f"daqp_native: {error}", file=sys.stderr)
-        return 1
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
