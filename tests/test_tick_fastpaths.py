@@ -60,3 +60,22 @@ def test_safety_vector_helpers_fast_path_equals_the_conversion(x):
     peak_fast, peak_slow = safety._peak_abs(arr), safety._peak_abs(as_list)
     assert (math.isnan(peak_fast) and math.isnan(peak_slow)) or peak_fast == peak_slow
     assert detectors._floats(arr) == [float(v) for v in as_list] or any(map(math.isnan, x))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    values=st.lists(
+        st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from(SPECIAL)),
+        min_size=0,
+        max_size=80,
+    )
+)
+def test_all_finite_is_isfinite_all(values):
+    """``all_finite`` (a loop on a few numbers) is ``np.isfinite(a).all()``."""
+    from dancempc.correctors.backends.base import all_finite, all_finite_list
+
+    a = np.array(values, dtype=float)
+    expected = bool(np.isfinite(a).all())
+    assert all_finite(a) is expected
+    assert all_finite(a.reshape(-1, 1)) is expected
+    assert all_finite_list(values) is expected

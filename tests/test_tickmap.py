@@ -212,7 +212,7 @@ def test_compile_failure_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Monk
     monkeypatch.setenv("DANCEMPC_JIT_DIR", str(tmp_path))
     monkeypatch.setenv(DAQP_SOURCES_ENV, str(tmp_path / "none"))  # only the tick map builds
     monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
-    with pytest.raises(RuntimeError, match="compiling the tick map failed"):
+    with pytest.raises(RuntimeError, match="compiling dancempc_tick_map failed"):
         corrector("horizon_7", mode="compiled")
     assert list(tmp_path.iterdir()) == []
 

@@ -61,11 +61,14 @@ import numpy as np
 from dancempc import clock as clocks
 from dancempc.config import MpcConfig, SolverConfig
 from dancempc.correctors.backends import QpSolution, make_backend
+from dancempc.correctors.backends.base import all_finite as _all_finite
+from dancempc.correctors.backends.base import all_finite_list as _all_finite_list
 from dancempc.correctors.base import CorrectorInput, CorrectorOutput
 from dancempc.correctors.qp import NX, MpcQp, QpParams
 from dancempc.correctors.registry import backend_spec
 from dancempc.correctors.status import SolverStatus
 from dancempc.correctors.tickmap import StepTail, TickMap
+from dancempc.correctors.window import CompiledWindow
 from dancempc.discretize import zoh
 from dancempc.errors import DanceMpcWarning
 from dancempc.reference import Reference
@@ -362,6 +365,7 @@ class MpcCorrector:
         self._theta_lin0 = np.zeros(N)
         self._theta_lin0.flags.writeable = False
         self._tick_map = self._make_tick_map(solver.tick_map)
+        self._window = self._make_window()
         self._tail = None
         if self._tick_map is not None:
             self._tail = StepTail(
@@ -402,6 +406,24 @@ class MpcCorrector:
                 logger.info("tick map not compiled (%s): NumPy arithmetic", error)
                 return None
         return TickMap(self.qp, form, mode=mode, **kwargs)
+
+    def _make_window(self) -> CompiledWindow | None:
+        """The reference window as one C call writing into the compiled tick map's input.
+
+        None without a compiled tick map, for another reference type or without a compiler
+        (then :meth:`Reference.window`).
+        """
+        tm = self._tick_map
+        if tm is None or tm.mode != "compiled" or not self._plain_reference:
+            return None
+        n = self.config.horizon + 1
+        pose = tm.raw[tm.slices["ref_pose"]].reshape(n, 3)
+        vel = tm.raw[tm.slices["ref_vel"]].reshape(n, 3)
+        try:
+            return CompiledWindow(self.reference, self._times, pose, vel)
+        except RuntimeError as error:
+            logger.info("reference window not compiled (%s): Reference.window", error)
+            return None
 
     @property
     def last_params(self) -> QpParams | None:
@@ -472,18 +494,27 @@ class MpcCorrector:
 
     # ----------------------------------------------------------------------- human offset
     def _update_offset(
-        self, kappa: np.ndarray, q_human: np.ndarray, v_des: np.ndarray, rot: np.ndarray
+        self,
+        kappa: np.ndarray,
+        q_human: np.ndarray,
+        v_des: np.ndarray,
+        rot: np.ndarray,
+        flags: list[float] | None = None,
     ) -> None:
         """Advance the accepted offset (world frame) by one tick.
 
         ``kappa`` flags body axes (x, y, twist), so the increment ``kappa (q_human - v_des)`` and
         the decay of the released axes are taken in the body frame at the current heading
-        (``rot``: world to body) and the result is rotated back once.
+        (``rot``: world to body) and the result is rotated back once. ``flags``: ``kappa`` as
+        a list (the step has it).
         """
-        active = kappa > 0.0
-        if not active.any():  # every axis released: a uniform decay, the same in any frame
+        if flags is None:
+            flags = kappa.tolist()
+        if not (flags[0] > 0.0 or flags[1] > 0.0 or flags[2] > 0.0):
+            # every axis released: a uniform decay, the same in any frame
             self.offset = self.offset * self._offset_decay
             return
+        active = kappa > 0.0
         offset_b = rot @ self.offset
         grown = offset_b + self.dt_s * kappa * (rot @ (q_human - v_des))
         self.offset = rot.T @ np.where(active, grown, offset_b * self._offset_decay)
@@ -526,7 +557,14 @@ class MpcCorrector:
         return decayed, rate
 
     def _reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(N + 1, 3) reference pose and velocity at the tick and its N stages (one call each)."""
+        """(N + 1, 3) reference pose and velocity at the tick and its N stages (one call each).
+
+        With the compiled window these are views of the tick map's input, rewritten every tick.
+        """
+        window = self._window
+        if window is not None:
+            window(t)
+            return window.pose, window.vel
         times = t + self._times
         if self._plain_reference:  # dancempc's Reference: (n, 3) float arrays already
             return self.reference.window(times)
@@ -538,23 +576,27 @@ class MpcCorrector:
     # -------------------------------------------------------------------------------- step
     def step(self, inp: CorrectorInput) -> CorrectorOutput:
         """One control tick: update the offset, solve the QP, fall back if needed."""
+        # 3-vector checks and flags on Python floats (a NumPy call on 3 numbers costs ~1-3 us)
         cfg, dt = self.config, self.dt_s
         t = float(inp.t_s)
         pose = np.asarray(inp.pose, dtype=float)
         q_human = np.asarray(inp.q_human, dtype=float)
         active = np.asarray(inp.human_active, dtype=bool)
-        if not np.isfinite(q_human).all():
+        if _all_finite(q_human):
+            k1 = float(cfg.k1)
+            flags = [k1 if on else 0.0 for on in active.tolist()]
+        else:
             q_human = np.zeros(3)
-            active = np.zeros(3, dtype=bool)
-        kappa = np.where(active, cfg.k1, 0.0)
+            flags = [0.0, 0.0, 0.0]
+        kappa = np.array(flags)
         ref_pose, ref_vel = self._reference(t)
-        measured_ok = bool(np.isfinite(pose).all()) and (
-            cfg.velocity_state == "command"
-            or bool(np.isfinite(np.asarray(inp.velocity, dtype=float)).all())
+        pose_list = pose.tolist()
+        measured_ok = _all_finite_list(pose_list) and (
+            cfg.velocity_state == "command" or _all_finite(np.asarray(inp.velocity, dtype=float))
         )
-        theta0 = float(pose[2]) if measured_ok else self._theta_prev
+        theta0 = pose_list[2] if measured_ok else self._theta_prev
         rot = rotation_world_to_body(theta0)
-        self._update_offset(kappa, q_human, ref_vel[0], rot)
+        self._update_offset(kappa, q_human, ref_vel[0], rot, flags)
         pose_ref_now = ref_pose[0] + self.offset
         if measured_ok:
             sol, prm = self._solve(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
@@ -827,8 +869,10 @@ class MpcCorrector:
         raw[6:9] = self.offset
         raw[9:12] = kappa
         raw[12:15] = q_human
-        raw[sl["ref_pose"]] = ref_pose.reshape(-1)
-        raw[sl["ref_vel"]] = ref_vel.reshape(-1)
+        window = self._window
+        if window is None or ref_pose is not window.pose or ref_vel is not window.vel:
+            raw[sl["ref_pose"]] = ref_pose.reshape(-1)
+            raw[sl["ref_vel"]] = ref_vel.reshape(-1)
         raw[sl["wheel_prev"]] = self.wheel_prev
         raw[sl["u_prev"]] = self.u_prev
         raw[sl["speed_limit"]] = self.speed_limit_mps
@@ -855,7 +899,7 @@ class MpcCorrector:
     def _acceptable(self, sol: QpSolution, prm: QpParams | _TickParams) -> bool:
         if not sol.found or not sol.status.usable:
             return False
-        if not np.isfinite(sol.inputs).all():
+        if not _all_finite(sol.inputs):
             return False
         if sol.solve_time_s > self.solver_config.time_budget_s:
             return False

@@ -49,7 +49,7 @@ import numpy as np
 from dancempc.config import TickMapMode
 from dancempc.correctors.qp import NU, MpcQp, QpParams, _QpForm
 
-__all__ = ["TICK_MAP_MODES", "TickMap", "jit_directory"]
+__all__ = ["TICK_MAP_MODES", "TickMap", "compile_source", "jit_directory"]
 
 logger = logging.getLogger(__name__)
 
@@ -76,14 +76,26 @@ def compile_function(fun: ca.Function, directory: Path | None = None) -> ca.Func
 
     Raises RuntimeError if no C compiler is found or the compiler fails.
     """
-    cc = _compiler()
-    if cc is None:
-        raise RuntimeError("no C compiler: set $CC or install cc (tick_map 'compiled')")
     name = fun.name()
     gen = ca.CodeGenerator(f"{name}.c", {"with_header": False, "casadi_real": "double"})
     gen.add(fun)
-    source = gen.dump()
-    digest = hashlib.sha256((source + cc).encode()).hexdigest()[:20]
+    # -O1: straight-line code, as fast as -O2 here and compiled in half the time
+    lib = compile_source(name, gen.dump(), ("-O1",), directory)
+    return ca.external(name, str(lib))
+
+
+def compile_source(
+    name: str, source: str, flags: tuple[str, ...], directory: Path | None = None
+) -> Path:
+    """The path of a C ``source``'s shared library, built once into ``directory``.
+
+    Cached by a hash of the source, the compiler and ``flags``. Raises RuntimeError if no C
+    compiler is found, the compiler fails or the cache cannot be written.
+    """
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError(f"no C compiler: set $CC or install cc (building {name})")
+    digest = hashlib.sha256((source + cc + " ".join(flags)).encode()).hexdigest()[:20]
     directory = jit_directory() if directory is None else directory
     lib = directory / f"{name}_{digest}.so"
     if not lib.exists():
@@ -93,18 +105,15 @@ def compile_function(fun: ca.Function, directory: Path | None = None) -> ca.Func
                 src = Path(tmp) / f"{name}.c"
                 src.write_text(source)
                 out = Path(tmp) / lib.name
-                # -O1: straight-line code, as fast as -O2 here and compiled in half the time
-                cmd = [cc, "-O1", "-fPIC", "-shared", "-o", str(out), str(src), "-lm"]
+                cmd = [cc, *flags, "-fPIC", "-shared", "-o", str(out), str(src), "-lm"]
                 proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
                 if proc.returncode != 0:
-                    raise RuntimeError(
-                        f"compiling the tick map failed: {proc.stderr.strip()[:2000]}"
-                    )
+                    raise RuntimeError(f"compiling {name} failed: {proc.stderr.strip()[:2000]}")
                 os.replace(out, lib)  # atomic: a concurrent build of the same source is identical
         except OSError as error:  # e.g. a read-only cache: the caller may fall back
-            raise RuntimeError(f"cannot build the tick map in {directory}: {error}") from error
+            raise RuntimeError(f"cannot build {name} in {directory}: {error}") from error
         logger.info("compiled %s into %s", name, lib)
-    return ca.external(name, str(lib))
+    return lib
 
 
 def _check_mode(owner: str, mode: str) -> None:

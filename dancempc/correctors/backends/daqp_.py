@@ -9,7 +9,7 @@ import daqp
 import numpy as np
 
 from dancempc.config import SolverConfig
-from dancempc.correctors.backends.base import QpSolution
+from dancempc.correctors.backends.base import QpSolution, all_finite
 from dancempc.correctors.backends.daqp_native import NativeDaqp, native_unavailable
 from dancempc.correctors.qp import MpcQp
 from dancempc.correctors.status import SolverStatus
@@ -29,6 +29,17 @@ _STATUS = {
     -6: SolverStatus.ERROR,  # overdetermined initial active set
     -7: SolverStatus.TIME_LIMIT,
 }
+
+_RAW_STATUS: dict[int, str] = {}
+
+
+def _raw_status(exitflag: int) -> str:
+    """``"exitflag <n>"``, made once per flag (a string per tick costs ~0.5 us)."""
+    text = _RAW_STATUS.get(exitflag)
+    if text is None:
+        text = _RAW_STATUS[exitflag] = f"exitflag {exitflag}"
+    return text
+
 
 _SOFT = 8
 """DAQP's sense flag of a soft constraint."""
@@ -158,7 +169,7 @@ class DaqpBackend:
                 z = np.asarray(x, dtype=float)
         elapsed = time.perf_counter() - t0
         status = _STATUS.get(int(exitflag), SolverStatus.ERROR)
-        found = status == SolverStatus.SOLVED and bool(np.isfinite(z).all())
+        found = status == SolverStatus.SOLVED and all_finite(z)
         if not found:
             z = np.full(f.n, np.nan)
             if status != SolverStatus.MAX_ITER:
@@ -170,5 +181,5 @@ class DaqpBackend:
             status=status,
             iterations=iterations,
             solve_time_s=elapsed,
-            raw_status=f"exitflag {int(exitflag)}",
+            raw_status=_raw_status(int(exitflag)),
         )
