@@ -21,6 +21,7 @@ from dancempc.config import DriveConfig, MpcConfig, SolverConfig
 from dancempc.correctors import tickmap
 from dancempc.correctors.backends.daqp_native import DAQP_SOURCES_ENV
 from dancempc.correctors.base import CorrectorInput
+from dancempc.correctors.formcache import cache_directory
 from dancempc.correctors.mpc import MpcCorrector
 from dancempc.correctors.tickmap import StepTail, TickMap
 from dancempc.robot.drive import Drive, rotation_world_to_body
@@ -171,7 +172,8 @@ def test_compiled_tick_map_equals_numpy_path(
         _compare(c, c._tick_map, seed)
     libs = sorted(p.name.split("_")[1] for p in tmp_path.glob("*.so"))
     assert libs == ["step", "tick"]  # the tick map and the step's tail, nothing half-written
-    assert not [p for p in tmp_path.iterdir() if p.is_dir()]
+    # no compiler's temporary directory left (qp/ is the form cache's, tests/test_formcache.py)
+    assert not [p for p in tmp_path.iterdir() if p.is_dir() and p != cache_directory()]
 
 
 def test_compiled_library_is_cached_and_shared(
@@ -214,7 +216,7 @@ def test_compile_failure_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Monk
     monkeypatch.setenv("CC", "false")  # a "compiler" that always fails
     with pytest.raises(RuntimeError, match="compiling dancempc_tick_map failed"):
         corrector("horizon_7", mode="compiled")
-    assert list(tmp_path.iterdir()) == []
+    assert [p for p in tmp_path.iterdir() if p != cache_directory()] == []  # qp/: the form cache
 
 
 @pytest.mark.parametrize(

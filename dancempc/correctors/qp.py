@@ -57,6 +57,7 @@ The headings ``th_k`` of stage ``k >= 1`` are parameters (the linearisation poin
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -202,6 +203,8 @@ class MpcQp:
         self._dense: _QpForm | None = None
         self._dense_soft: _QpForm | None = None
         self._velocity_hard: _QpForm | None = None
+        self._sparse_nlp: tuple[ca.SX, ca.SX, _Rows] | None = None
+        """The sparse form's symbols (decision vector, cost, rows), for the IPOPT reference."""
 
     # ----------------------------------------------------------------------------- symbols
     def _build_params(self) -> None:
@@ -407,14 +410,14 @@ class MpcQp:
     def sparse(self) -> _QpForm:
         """Sparse form with explicit slacks, ``z = [x0, u0, s0, ..., u_{N-1}, s_{N-1}, xN]``."""
         if self._sparse is None:
-            self._sparse = self._build_sparse()
+            self._sparse = self._cached("sparse", lambda: self._build_sparse())
         return self._sparse
 
     @property
     def dense(self) -> _QpForm:
         """Condensed form with explicit slacks, ``z = [u0, s0, ..., u_{N-1}, s_{N-1}]``."""
         if self._dense is None:
-            self._dense = self._build_dense(explicit_slack=True)
+            self._dense = self._cached("dense", lambda: self._build_dense(explicit_slack=True))
         return self._dense
 
     @property
@@ -425,7 +428,9 @@ class MpcQp:
         (DAQP) with ``w_slack s + w_slack_quadratic s^2`` per row, which is the same QP.
         """
         if self._dense_soft is None:
-            self._dense_soft = self._build_dense(explicit_slack=False)
+            self._dense_soft = self._cached(
+                "dense_soft", lambda: self._build_dense(explicit_slack=False)
+            )
         return self._dense_soft
 
     @property
@@ -443,8 +448,37 @@ class MpcQp:
         solution).
         """
         if self._velocity_hard is None:
-            self._velocity_hard = self._build_velocity()
+            self._velocity_hard = self._cached("velocity_hard", lambda: self._build_velocity())
         return self._velocity_hard
+
+    def _cached(self, name: str, build: Callable[[], _QpForm]) -> _QpForm:
+        """The form ``name`` from the disk cache, else ``build()`` (and then stored).
+
+        The key (:mod:`~dancempc.correctors.formcache`) holds everything the build reads: the
+        configuration, the drive, the period, the heading mode, the torso model, the terminal cost.
+        """
+        from dancempc.correctors import formcache
+
+        def arrays(values: Sequence[np.ndarray] | np.ndarray | None) -> bytes:
+            if values is None:
+                return b"none"
+            items = [values] if isinstance(values, np.ndarray) else list(values)
+            return b"".join(
+                repr(np.shape(a)).encode() + np.ascontiguousarray(a, dtype=float).tobytes()
+                for a in items
+            )
+
+        parts: list[str | bytes] = [
+            name,
+            self.config.model_dump_json(),
+            type(self.drive).__qualname__,
+            self.drive.config.model_dump_json(),
+            repr(self.dt_s),
+            self.heading,
+            arrays(self.torso),
+            arrays(self.terminal),
+        ]
+        return formcache.cached_form(parts, build)
 
     def _build_velocity(self) -> _QpForm:
         N, dt = self.N, self.dt_s
@@ -585,7 +619,9 @@ class MpcQp:
             "ipopt.max_iter": 500,
         }
         opts.update({f"ipopt.{k}": v for k, v in options.items()})
-        self.sparse  # noqa: B018 - builds the symbolic problem
+        if self._sparse_nlp is None:  # the form came from the disk cache: build its symbols
+            self._build_sparse()
+        assert self._sparse_nlp is not None
         z, cost, rows = self._sparse_nlp
         blend = (ca.vec(self.p_v_tgt), ca.vec(self.v_tgt_of_P))
         cost = ca.substitute(cost, *blend)
@@ -792,16 +828,11 @@ class _QpForm:
             self.A_nz = A_const.data.copy()
         self._aff_J = sp.vstack([affine[k][0] for k in varying], format="csr") if varying else None
         self._aff_c = np.concatenate([affine[k][1] for k in varying]) if varying else None
-        self._buf = None
         self._buffered_keys = buffered
         self._buffered_fun = None
         if buffered:
-            fun = ca.Function(f"qp_{name}", [R], [outputs[k] for k in buffered])
-            self._buffered_fun = fun
-            self._buf, self._eval = fun.buffer()
-            self._buf.set_arg(0, memoryview(self.r))  # type: ignore[arg-type]
-            for i, key in enumerate(buffered):
-                self._buf.set_res(i, memoryview(getattr(self, key)))
+            self._buffered_fun = ca.Function(f"qp_{name}", [R], [outputs[k] for k in buffered])
+        self._bind()
         rows_, cols_ = self.A_sparsity.get_triplet()
         self._A_rows = np.asarray(rows_)
         self._A_cols = np.asarray(cols_)
@@ -836,6 +867,15 @@ class _QpForm:
         self.row_shift = row_shift
         self.evaluate(np.zeros(n_r))
         return self
+
+    def _bind(self) -> None:
+        """Bind the buffered outputs' CasADi function to the form's own arrays (in place)."""
+        self._buf = self._eval = None
+        if self._buffered_fun is not None:
+            self._buf, self._eval = self._buffered_fun.buffer()
+            self._buf.set_arg(0, memoryview(self.r))  # type: ignore[arg-type]
+            for i, key in enumerate(self._buffered_keys):
+                self._buf.set_res(i, memoryview(getattr(self, key)))
 
     def evaluate(self, r: np.ndarray) -> None:
         """Evaluate q, l, u and the nonzeros of A for a reduced parameter vector."""
