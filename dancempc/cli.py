@@ -418,7 +418,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     # thread imports; done before the fork, the workers inherit it.
     git = threading.Thread(target=provenance.git_state, name="git-provenance", daemon=True)
     git.start()
-    from dancempc import campaign, rundir, simulate  # noqa: F401 - imported before the fork
+    from dancempc import campaign, rundir, simulate  # imported before the fork
 
     git.join()
     if len(args.modes) < 2 or len(set(args.modes)) != len(args.modes):
@@ -432,6 +432,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     )
     experiments = [base.with_updates({"corrector.mode": mode}) for mode in args.modes]
     workers = args.workers or min(len(experiments), os.cpu_count() or 1)
+    simulate.preload(experiments)  # once here, not in every forked worker (~0.25 s CPU each)
     with rundir.atomic_directory(out) as tmp:
         calls = [(e, tmp / e.corrector.mode, args.figures == "all") for e in experiments]
         update, close = _progress_bar(f"{base.name} modes", unit="run")

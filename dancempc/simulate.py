@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -57,6 +57,7 @@ __all__ = [
     "corrected_waypoints",
     "make_corrector",
     "make_plant",
+    "preload",
     "run",
 ]
 
@@ -186,6 +187,36 @@ def corrected_waypoints(reference: Reference, data: dict[str, np.ndarray]) -> np
 def _streams(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
     sensor, human = np.random.SeedSequence(seed).spawn(2)
     return np.random.default_rng(sensor), np.random.default_rng(human)
+
+
+def preload(experiments: Iterable[ExperimentConfig]) -> list[str]:
+    """Import the modules that :func:`run` of these experiments loads lazily; their names.
+
+    The plant's module (Pinocchio's is 0.1-0.2 s to import), the MPC corrector and its QP
+    backend for the modes that build one, and the MCAP writer of the run directory. A process
+    that forks workers for several runs (``dancempc compare``) imports them once before the
+    fork instead of once in every worker.
+    """
+    import importlib
+
+    from dancempc.correctors.registry import backend_spec
+    from dancempc.modes import reads
+
+    # the run directory's writers (rundir imports them when it writes)
+    names = ["dancempc.outcome", "dancempc.provenance", "dancempc.runtime.mcaplog"]
+    names += ["mcap.writer", "mcap.well_known"]
+    for config in experiments:
+        if config.plant.kind == "linear":
+            names.append("dancempc.robot.linear")
+        else:
+            names += ["dancempc.robot.model", "dancempc.robot.pinocchio_plant"]
+        if reads(config.corrector.mode, "corrector.mpc.horizon"):
+            names += ["dancempc.correctors.mpc", "dancempc.correctors.formcache"]
+            names.append(backend_spec(config.solver.backend).target.partition(":")[0])
+    names = list(dict.fromkeys(names))
+    for name in names:
+        importlib.import_module(name)
+    return names
 
 
 def run(

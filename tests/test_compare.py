@@ -173,3 +173,33 @@ def test_compare_reports_a_worker_error_with_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "the plant diverged at t = " in err and "Traceback" not in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "experiment_name", ["ccl_push", "leading_partner", "faults/gyro_bias_step"]
+)
+def test_preload_leaves_the_workers_nothing_to_import(experiment_name, tmp_path):
+    """compare imports before it forks what each mode's run loads (simulate.preload): after
+    it, simulating and writing every mode imports no further module of dancempc or of the
+    heavy libraries (a fresh interpreter, so that nothing was imported before)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from dancempc import config as cfg, metrics, rundir, simulate\n"
+        f"base = cfg.load({str(EXPERIMENTS / (experiment_name + '.yaml'))!r})\n"
+        "modes = ('paper', 'paper_feedback', 'mpc')\n"
+        "runs = [base.with_updates({'corrector.mode': m}) for m in modes]\n"
+        "simulate.preload(runs)\n"
+        "before = set(sys.modules)\n"
+        "for i, e in enumerate(runs):\n"
+        "    r = simulate.run(e)\n"
+        f"    rundir.write_run(r, metrics.compute(r), {str(tmp_path)!r} + f'/run{{i}}')\n"
+        "heavy = ('dancempc', 'casadi', 'pinocchio', 'osqp', 'daqp', 'mcap', 'scipy', 'filterpy')\n"
+        "print(sorted(m for m in set(sys.modules) - before if m.split('.')[0] in heavy))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=600
+    )
+    assert out.stdout.strip().splitlines()[-1] == "[]"
