@@ -623,6 +623,28 @@ class FollowingConfig(_Model):
         description="brake_reserve: the braking reserve's stiffness is at least the largest "
         "estimate of the last this many seconds [s] (0: the current one)",
     )
+    startup_stiffness_n_per_m: PosFloat | None = Field(
+        None,
+        description="start-up guard: K_max, the stiffest partner the start-up is bounded for "
+        "[N/m]; until the sensed force points away from the start by startup_release_force_n "
+        "the robot stays within sqrt(2 startup_energy_j / K_max) of its start, stopping "
+        "distance included (dancempc.following.StartupGuard); None: off",
+    )
+    startup_energy_j: NonNegFloat = Field(
+        0.25,
+        description="start-up guard: E_s, the spring energy a partner at rest at the start may "
+        "take [J]",
+    )
+    startup_release_force_n: NonNegFloat = Field(
+        8.0,
+        description="start-up guard: the robot is released once the sensed force is this far "
+        "from every force a hand at rest at the start could make [N] (above the sensing error)",
+    )
+    startup_damping_ns_per_m: NonNegFloat = Field(
+        80.0,
+        description="start-up guard: D_max, the largest damping of a hand at rest at the start "
+        "[N s/m]",
+    )
     observer_force: Literal["deadbanded", "raw", "predicted"] = Field(
         "deadbanded",
         description="force of the passivity observer and the kalman impedance estimate: the "

@@ -43,6 +43,7 @@ from dancempc.following import (
     ImpedanceEstimator,
     PassivityController,
     PhaseFollower,
+    StartupGuard,
     StiffnessEstimator,
     compliant_stop,
     wheel_guard,
@@ -446,6 +447,22 @@ class Controller:
             if follow.enabled
             else None
         )
+        self._startup = (
+            StartupGuard(
+                follow.startup_stiffness_n_per_m,
+                follow.startup_energy_j,
+                follow.startup_release_force_n,
+                # the deceleration every direction is sure of (as the braking reserve's)
+                self.drive.wheel_accel_limit_radps2
+                / float(np.linalg.norm(self.drive.jacobian_body[:, :2], 2)),
+                config.drive.motor_time_constant_s + dt,
+                follow.impedance_delay_s,
+                dt,
+                follow.startup_damping_ns_per_m,
+            )
+            if follow.enabled and follow.startup_stiffness_n_per_m is not None
+            else None
+        )
         self._prev_cmd = np.zeros(3)
         self._angles = np.zeros(3)
         self._theta_last = float(self.reference.start_pose[2])
@@ -620,6 +637,10 @@ class Controller:
                 cmd_corrector = self._passivity.limit(f_port, out.cmd, dt, k_brake).cmd_world
             else:
                 cmd_corrector = self._passivity.step(f_port, out.cmd, dt).cmd_world
+        if self._startup is not None:
+            cmd_corrector = self._startup.step(
+                base.pose[:2], base.velocity[:2], cmd_corrector, (to_world @ force_spring)[:2]
+            )
         if self._yield_limit_n is not None:
             cmd_corrector = yield_to_force(
                 to_world @ force_spring,

@@ -41,6 +41,7 @@ __all__ = [
     "PassivityController",
     "PassivityStep",
     "PhaseFollower",
+    "StartupGuard",
     "StiffnessEstimator",
     "compliant_stop",
     "wheel_guard",
@@ -572,6 +573,172 @@ class PhaseFollower:
         s = min(max(s, t_next - self.lead_max_s), t_next + self.lead_max_s)
         self._s = max(s, 0.0)
         return self._s
+
+
+class StartupGuard:
+    """Until the partner is felt leading, the robot stays near its start: a start-up with a bound.
+
+    At the start the partner cannot be felt for about 0.2 s (the dead-band, the torso's and the
+    attitude filter's lag), so neither the passivity observer nor the braking reserve sees a
+    partner who has not started: a robot that moves with the music walks into their hand
+    unpaid. Against a hand at rest where the robot starts, of stiffness ``K <= K_max`` and
+    damping ``D``, the energy the robot gives the person over a motion that stays within
+    ``|p - p0| <= x_s`` is exactly ``K |p - p0|^2 / 2 + D int |v|^2 dt`` (the spring is
+    conservative), so with ``x_s = sqrt(2 E_s / K_max)`` it is at most
+    ``E_s + D int |v|^2 dt``, whatever the force estimate says.
+
+    The guard keeps the planar distance from the start plus the stopping distance from the
+    larger of the commanded and the measured speed, ``|p - p0| + s lag + s^2 / (2 a)``, within
+    ``x_s``: the command is scaled down (to standing still) until it is. It releases the robot
+    for good once the sensed force, ``delay_s`` old, is farther than ``release_force_n`` from
+    every force a hand at rest at the start could have made then,
+    ``{-K r - D v : 0 <= K <= K_max, 0 <= D <= D_max}`` (``r``, ``v`` the robot's offset from
+    its start and its velocity when the force was sensed; a parallelogram): so with a sensing
+    error below ``release_force_n`` a partner who has not started never releases it, and one
+    who leads away does as soon as their force leaves that set (at the latest once it exceeds
+    ``K_max x_s + D_max s_max + release_force_n``; at once when they pull away from the start).
+    """
+
+    def __init__(
+        self,
+        stiffness_max_n_per_m: float,
+        energy_j: float,
+        release_force_n: float,
+        decel_mps2: float,
+        lag_s: float,
+        delay_s: float,
+        dt_s: float,
+        damping_max_ns_per_m: float = 80.0,
+    ) -> None:
+        if not (
+            damping_max_ns_per_m >= 0.0
+            and stiffness_max_n_per_m > 0.0
+            and energy_j >= 0.0
+            and release_force_n >= 0.0
+            and decel_mps2 > 0.0
+            and lag_s >= 0.0
+            and delay_s >= 0.0
+            and dt_s > 0.0
+        ) or not all(map(math.isfinite, (stiffness_max_n_per_m, energy_j, decel_mps2))):
+            raise ValueError(
+                "need stiffness_max_n_per_m > 0, energy_j >= 0, release_force_n >= 0, "
+                "decel_mps2 > 0 (finite), lag_s >= 0, delay_s >= 0, dt_s > 0 and "
+                f"damping_max_ns_per_m >= 0, got {stiffness_max_n_per_m!r}, {energy_j!r}, "
+                f"{release_force_n!r}, {decel_mps2!r}, {lag_s!r}, {delay_s!r}, {dt_s!r}, "
+                f"{damping_max_ns_per_m!r}"
+            )
+        self.stiffness_max_n_per_m = float(stiffness_max_n_per_m)
+        self.damping_max_ns_per_m = float(damping_max_ns_per_m)
+        self.radius_m = math.sqrt(2.0 * energy_j / stiffness_max_n_per_m)
+        """``x_s``: how far from its start the robot may be (with its stopping distance) [m]."""
+        self.release_force_n = float(release_force_n)
+        self.decel_mps2 = float(decel_mps2)
+        self.lag_s = float(lag_s)
+        self.delay_ticks = int(round(delay_s / dt_s))
+        self.reset(None)
+
+    def reset(self, start_xy: np.ndarray | None) -> None:
+        """A new start at ``start_xy`` (x, y) [m] (None: the first :meth:`step`'s position)."""
+        self._start = None if start_xy is None else np.array(start_xy[:2], dtype=float)
+        self._offsets: collections.deque[tuple[np.ndarray, np.ndarray]] = collections.deque()
+        self.released = False
+        """True once the partner was felt leading away (for the rest of the run)."""
+        self.release_tick: int | None = None
+        """The tick (count of :meth:`step` calls before it) of the release, or None."""
+        self._tick = 0
+
+    def speed_max_mps(self, distance_m: float) -> float:
+        """The largest speed [m/s] whose stopping distance fits within ``x_s - distance_m``."""
+        room = self.radius_m - distance_m
+        if room <= 0.0:
+            return 0.0
+        a, lag = self.decel_mps2, self.lag_s
+        # s lag + s^2 / (2 a) = room
+        return a * (math.sqrt(lag * lag + 2.0 * room / a) - lag)
+
+    def distance_from_rest_n(
+        self, force: np.ndarray, offset: np.ndarray, velocity: np.ndarray
+    ) -> float:
+        """How far [N] ``force`` is from ``{-K r - D v : 0 <= K <= K_max, 0 <= D <= D_max}``.
+
+        ``r`` = ``offset`` [m] from the start, ``v`` = ``velocity`` [m/s]: every force a hand at
+        rest at the start, of stiffness up to ``K_max`` and damping up to ``D_max``, makes on a
+        robot there. A parallelogram (a segment or a point when ``r`` and ``v`` are parallel).
+        """
+        fx, fy = float(force[0]), float(force[1])
+        ax, ay = (
+            -self.stiffness_max_n_per_m * float(offset[0]),
+            -self.stiffness_max_n_per_m * float(offset[1]),
+        )
+        bx, by = (
+            -self.damping_max_ns_per_m * float(velocity[0]),
+            -self.damping_max_ns_per_m * float(velocity[1]),
+        )
+        det = ax * by - ay * bx
+        scale = max(abs(ax), abs(ay), abs(bx), abs(by), 1e-300)
+        if abs(det) > 1e-12 * scale * scale:
+            k = (fx * by - fy * bx) / det  # f = k a + d b
+            d = (ax * fy - ay * fx) / det
+            if 0.0 <= k <= 1.0 and 0.0 <= d <= 1.0:
+                return 0.0
+        corners = ((0.0, 0.0), (ax, ay), (ax + bx, ay + by), (bx, by))
+        best = math.inf
+        for i in range(4):
+            (x0, y0), (x1, y1) = corners[i], corners[(i + 1) % 4]
+            ex, ey = x1 - x0, y1 - y0
+            n2 = ex * ex + ey * ey
+            t = 0.0 if n2 == 0.0 else min(max(((fx - x0) * ex + (fy - y0) * ey) / n2, 0.0), 1.0)
+            best = min(best, math.hypot(fx - x0 - t * ex, fy - y0 - t * ey))
+        return best
+
+    def step(
+        self,
+        position_xy: np.ndarray,
+        velocity_xy: np.ndarray,
+        cmd_world: np.ndarray,
+        force_sensed_xy: np.ndarray,
+    ) -> np.ndarray:
+        """One tick: return the command (vx [m/s], vy [m/s], omega [rad/s]) after the guard.
+
+        ``position_xy``, ``velocity_xy``: the base's measured planar position [m] and velocity
+        [m/s]; ``force_sensed_xy``: the sensed (spring-law) handle force [N], world frame, which
+        shows the force of ``delay_s`` ago. The yaw rate passes unchanged. Non-finite inputs
+        stop the planar command while not released.
+        """
+        tick = self._tick
+        self._tick += 1
+        v = np.asarray(cmd_world, dtype=float).copy()
+        if self.released:
+            return v
+        p = np.asarray(position_xy, dtype=float)[:2]
+        if self._start is None:
+            self._start = p.copy()
+        r = p - self._start
+        vel = np.asarray(velocity_xy, dtype=float)[:2]
+        self._offsets.append((r, vel))
+        r_sensed, v_sensed = self._offsets[0]
+        if len(self._offsets) > self.delay_ticks:
+            self._offsets.popleft()
+        f = np.asarray(force_sensed_xy, dtype=float)[:2]
+        if (
+            np.all(np.isfinite(f))
+            and np.all(np.isfinite(r_sensed))
+            and np.all(np.isfinite(v_sensed))
+            and self.distance_from_rest_n(f, r_sensed, v_sensed) >= self.release_force_n
+        ):
+            self.released = True
+            self.release_tick = tick
+            return v
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(vel)) and np.all(np.isfinite(v))):
+            v[:2] = 0.0
+            return v
+        s_max = self.speed_max_mps(math.hypot(float(r[0]), float(r[1])))
+        speed = math.hypot(float(v[0]), float(v[1]))
+        if math.hypot(float(vel[0]), float(vel[1])) > s_max:
+            v[:2] = 0.0  # already too fast to stop within x_s: brake
+        elif speed > s_max:
+            v[:2] *= s_max / speed
+        return v
 
 
 def compliant_stop(

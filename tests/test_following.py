@@ -7,7 +7,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dancempc.following import BrakingStiffness, PassivityController, PhaseFollower
+from dancempc.following import (
+    BrakingStiffness,
+    PassivityController,
+    PhaseFollower,
+    StartupGuard,
+)
 
 DT = 0.02
 finite = st.floats(min_value=-200.0, max_value=200.0, allow_nan=False)
@@ -605,3 +610,127 @@ def test_a_controller_without_the_kalman_estimate_does_not_import_filterpy() -> 
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300
     )
     assert out.stdout.strip().splitlines()[-1] == "False"
+
+
+# ------------------------------------------------------------------------ start-up guard
+def _guard(k_max=2500.0, energy=0.25, release=8.0, decel=1.0, lag=0.05, delay=0.12):
+    return StartupGuard(k_max, energy, release, decel, lag, delay, DT, 80.0)
+
+
+def test_startup_guard_radius_and_speed():
+    """x_s = sqrt(2 E_s / K_max); the largest speed's stopping distance is the room left."""
+    g = _guard()
+    assert g.radius_m == pytest.approx(math.sqrt(0.5 / 2500.0), rel=1e-12)
+    for used in (0.0, 0.004, 0.01):
+        s = g.speed_max_mps(used)
+        assert s * 0.05 + s * s / 2.0 == pytest.approx(g.radius_m - used, rel=1e-9)
+    assert g.speed_max_mps(g.radius_m) == 0.0
+    assert g.speed_max_mps(1.0) == 0.0
+
+
+def test_startup_guard_bad_parameters_raise():
+    with pytest.raises(ValueError, match="stiffness_max_n_per_m"):
+        StartupGuard(0.0, 0.25, 12.0, 1.0, 0.05, 0.12, DT)
+    with pytest.raises(ValueError, match="decel_mps2"):
+        StartupGuard(2500.0, 0.25, 12.0, math.inf, 0.05, 0.12, DT)
+    with pytest.raises(ValueError):
+        StartupGuard(2500.0, -1.0, 12.0, 1.0, 0.05, 0.12, DT)
+
+
+def _base_step(v, cmd_prev, decel):
+    """The test base: last period's command (one period of lag), within an acceleration bound."""
+    dv = cmd_prev - v
+    n = float(np.linalg.norm(dv))
+    return v + (dv if n <= decel * DT else dv * (decel * DT / n))
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    stiffness=st.floats(min_value=30.0, max_value=2500.0),
+    damping=st.floats(min_value=0.0, max_value=80.0),
+    error_n=st.floats(min_value=0.0, max_value=3.0),
+    deadband_n=st.floats(min_value=0.0, max_value=8.0),
+    seed=st.integers(0, 2**16),
+)
+def test_startup_guard_bounds_the_energy_against_a_partner_at_rest(
+    stiffness, damping, error_n, deadband_n, seed
+):
+    """A partner whose hand is at rest where the robot starts (one behind the music), of any
+    stiffness up to K_max and damping up to 80 N s/m; the sensed force is the true force
+    0.12 s late, dead-banded and off by up to 3 N in any direction; the robot is commanded
+    anything up to 0.6 m/s; the base lags a period and decelerates at most at the guard's
+    bound. The guard never releases, keeps the robot within x_s of its start (tolerance one
+    period's travel at its speed bound: the discrete base) and the person's true energy stays
+    >= -(E_s + D int |v|^2 dt) (1e-3 J: the discrete sum)."""
+    rng = np.random.default_rng(seed)
+    decel = 1.0
+    g = _guard(decel=decel)
+    delay = 6  # ticks: 0.12 s
+    p, v, cmd_prev = np.zeros(2), np.zeros(2), np.zeros(2)
+    true_energy, lowest, dissipated = 0.0, 0.0, 0.0
+    history: list[np.ndarray] = []
+    for _ in range(150):
+        f_true = stiffness * (0.0 - p) + damping * (0.0 - v)
+        history.append(f_true)
+        sensed = history[-1 - delay] if len(history) > delay else np.zeros(2)
+        e = rng.normal(size=2)
+        sensed = sensed + error_n * rng.uniform() * e / np.linalg.norm(e)
+        if np.linalg.norm(sensed) < deadband_n:
+            sensed = np.zeros(2)
+        cmd = rng.uniform(-0.6, 0.6, size=2)
+        cmd = g.step(p, v, np.array([*cmd, 0.3]), sensed)
+        assert cmd[2] == 0.3  # the yaw rate passes
+        v_new = _base_step(v, cmd_prev, decel)
+        cmd_prev = cmd[:2]
+        f_next = stiffness * (0.0 - p) + damping * (0.0 - v_new)
+        true_energy += float(f_next @ v_new) * DT
+        dissipated += damping * float(v_new @ v_new) * DT
+        lowest = min(lowest, true_energy)
+        p, v = p + v_new * DT, v_new
+        assert float(np.linalg.norm(p)) <= g.radius_m + g.speed_max_mps(0.0) * DT
+    assert not g.released
+    assert lowest >= -(0.25 * stiffness / 2500.0 * 1.1 + dissipated) - 1e-3
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    stiffness=st.floats(min_value=30.0, max_value=2500.0),
+    damping=st.floats(min_value=0.0, max_value=80.0),
+    hand_speed=st.floats(min_value=0.1, max_value=0.6),
+    angle=st.floats(min_value=-math.pi, max_value=math.pi),
+    seed=st.integers(0, 2**16),
+)
+def test_startup_guard_releases_a_partner_who_leads_away(
+    stiffness, damping, hand_speed, angle, seed
+):
+    """A partner who walks away from the start at ``hand_speed`` in any direction (the robot
+    commanded anything, so it may sit in the guard's disc on the far side) is felt and releases
+    the robot, at the latest once their force, 0.12 s late, exceeds what a hand at rest could
+    make (K_max x_s + D_max s_max) plus the release force, the 3 N error and what the robot's
+    own offset and speed take off (K x_s + D s_max): t <= 0.12 s + 2 periods + that / (K v_h).
+    Once released, commands pass unchanged."""
+    rng = np.random.default_rng(seed)
+    g = _guard()
+    delay = 6
+    u = np.array([math.cos(angle), math.sin(angle)])
+    s_max = g.speed_max_mps(0.0)
+    need = (2500.0 + stiffness) * g.radius_m + (80.0 + damping) * s_max + 8.0 + 3.0
+    bound = 0.12 + 2 * DT + need / (stiffness * hand_speed)
+    p, v, cmd_prev = np.zeros(2), np.zeros(2), np.zeros(2)
+    history: list[np.ndarray] = []
+    for k in range(int(bound / DT) + 2):
+        hand = hand_speed * k * DT * u
+        history.append(stiffness * (hand - p) + damping * (hand_speed * u - v))
+        sensed = history[-1 - delay] if len(history) > delay else np.zeros(2)
+        e = rng.normal(size=2)
+        sensed = sensed + 3.0 * rng.uniform() * e / np.linalg.norm(e)
+        cmd = g.step(p, v, np.array([*rng.uniform(-0.6, 0.6, size=2), 0.0]), sensed)
+        v_new = _base_step(v, cmd_prev, 1.0)
+        cmd_prev = cmd[:2]
+        p, v = p + v_new * DT, v_new
+        if g.released:
+            break
+    assert g.released
+    assert g.release_tick is not None and g.release_tick * DT <= bound
+    free = np.array([0.7, -0.4, 0.1])
+    assert np.array_equal(g.step(p, v, free, np.zeros(2)), free)

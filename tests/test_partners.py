@@ -179,3 +179,34 @@ def test_a_corner_partner_stays_passive_in_paper_feedback_mode():
         "human.leading.scale": 0.7,
     }
     _assert_passive_in_mpc(base, partner, mode="paper_feedback")
+
+
+def test_the_start_up_guard_bounds_the_start_against_a_stiff_partner_behind_the_music():
+    """The envelope corner 2500 N/m, 80 N s/m, 0.4 s behind the music, scale 0.7, MPC mode: at
+    start-up the robot walked into a hand it could not feel yet (-0.54 J measured without the
+    guard). With the start-up guard (K_max 2500 N/m, E_s 0.25 J: the robot stays within
+    sqrt(2 E_s / K_max) = 14 mm of its start until the partner is felt leading away) the port
+    keeps >= -(E_s + 0.14 J) (the spring's E_s plus the damping's D int |v|^2 dt <= D_max
+    s_max x_s = 80 * 0.126 * 0.014 J for one straight run to the disc's edge; -0.31 J
+    measured); without it < -0.45 J (-0.54 J measured)."""
+    from dancempc import config as cfg
+    from dancempc import simulate
+
+    base = cfg.load(REPO / "experiments" / "partners" / "default.yaml")
+    follow = base.intent.following
+    assert follow.startup_stiffness_n_per_m == 2500.0 and follow.startup_energy_j == 0.25
+    partner = {
+        "human.leading.stiffness_n_per_m": 2500.0,
+        "human.leading.damping_ns_per_m": 80.0,
+        "human.leading.time_shift_s": -0.4,
+        "human.leading.scale": 0.7,
+        "corrector.mode": "mpc",
+        "solver.time_budget_s": 10.0,
+        "duration_s": 2.0,
+    }
+    lowest = {}
+    for guard in (2500.0, None):
+        config = base.with_updates({**partner, "intent.following.startup_stiffness_n_per_m": guard})
+        lowest[guard] = metrics.compute(simulate.run(config))["port_energy_min_j"]
+    assert lowest[2500.0] >= -(0.25 + 0.14)
+    assert lowest[None] < -0.45

@@ -35,6 +35,7 @@ intent:
     brake_reserve: true
     brake_stiffness_memory_s: 1.0
     brake_stiffness_sigmas: 1.5
+    startup_stiffness_n_per_m: 2500.0
     admittance_about: reference
     yield_speed_mps: 0.15
     stop_yield_speed_mps: 0.6
