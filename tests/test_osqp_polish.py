@@ -36,8 +36,16 @@ class _Recorder:
     def reset(self) -> None:
         self.backend.reset()
 
-    def solve(self, p):
-        sol = self.backend.solve(p)
+    @property
+    def form(self):
+        return self.backend.form
+
+    @property
+    def takes_evaluated(self):
+        return self.backend.takes_evaluated
+
+    def solve(self, p, evaluated=False):
+        sol = self.backend.solve(p, evaluated)
         self.calls.append((p.copy(), sol))
         return sol
 

@@ -262,14 +262,20 @@ def test_closed_loop_agrees(variant: str, backend: str) -> None:
 
 
 def test_auto_compiles_for_every_backend() -> None:
-    """OSQP too: the map ends at its parameter vector (it updates its own two forms)."""
+    """OSQP too: the map ends at the data of the hard form, which OSQP solves first every tick
+    (the soft form updates itself from the parameters on the ticks that need it)."""
     if tickmap._compiler() is None:
         pytest.skip("no C compiler")
-    c = corrector("horizon_7", mode="auto", backend="osqp")
-    assert c._tick_map is not None and c._tick_map.mode == "compiled"
-    assert c._tick_map.form is None
-    c = corrector("horizon_7", mode="casadi", backend="osqp")
-    assert c._tick_map is not None and c._tick_map.form is None
+    for mode in ("auto", "casadi"):
+        c = corrector("horizon_7", mode=mode, backend="osqp")
+        assert c._tick_map is not None
+        assert c._tick_map.mode == ("compiled" if mode == "auto" else "casadi")
+        hard = c.backend._hard  # type: ignore[attr-defined]
+        assert c._tick_map.form is hard.form is c.backend.form  # type: ignore[attr-defined]
+    solver = SolverConfig(backend="osqp", time_budget_s=10.0, tick_map="casadi")
+    solver = solver.model_copy(update={"osqp": solver.osqp.model_copy(update={"hard_first": False})})
+    c = MpcCorrector(MpcConfig(horizon=7), solver, Wave(), DRIVE, 0.01)
+    assert c._tick_map is not None and c._tick_map.form is None  # the soft QP only: R
 
 
 def test_unpack_full_round_trip() -> None:

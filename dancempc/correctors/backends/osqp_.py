@@ -325,8 +325,11 @@ class _Instance:
         self.z = None
         self.y = None
 
-    def solve(self, p: np.ndarray) -> tuple[SimpleNamespace, int, str]:
+    def solve(self, p: np.ndarray, evaluated: bool = False) -> tuple[SimpleNamespace, int, str]:
         """Update to ``p``, warm start from the shifted last solution, solve, polish.
+
+        ``evaluated``: the form's data are already those of ``p`` (the corrector's compiled
+        tick map wrote them).
 
         Returns OSQP's result (``x`` replaced by the polished solution when certified), the
         iterations and how the answer was found: ``certified``, ``refined`` (certified after
@@ -334,7 +337,8 @@ class _Instance:
         polish succeeded), ``admm`` (polish off) or ``uncertified``.
         """
         f, settings, solver = self.form, self.settings, self.solver
-        f.evaluate(p)
+        if not evaluated:
+            f.evaluate(p)
         m = self.m
         self._l[:m] = f.l
         self._u[:m] = f.u  # infinite bounds arrive as +-1e30, OSQP's infinity
@@ -448,7 +452,6 @@ class OsqpBackend:
         self.w_slack = float(qp.config.w_slack)
         # the soft QP (rare: a start above a limit): the sparse form with OSQP's own polish
         self._soft = _Instance(qp.sparse, s, certify=False)
-        self.form = self._soft.form
         self._hard: _Instance | None = None
         if s.hard_first and s.polish:  # the exact-penalty check needs the certified multipliers
             # ADMM only has to find the active set: loose tolerances, checked every iteration
@@ -463,6 +466,10 @@ class OsqpBackend:
             )
         self._use_soft = False  # the last tick needed the slacks: start with the soft QP
         self._slacks = np.flatnonzero(np.isfinite(self._soft.form.lbz))
+        self.form = (self._hard or self._soft).form
+        """The form a corrector's tick map evaluates (:attr:`takes_evaluated`): the hard one,
+        which every tick solves first; the soft one updates itself from ``p`` when it runs."""
+        self.takes_evaluated = self._hard is not None
 
     def reset(self) -> None:
         """Forget the warm start."""
@@ -471,13 +478,16 @@ class OsqpBackend:
             self._hard.reset()
         self._use_soft = False
 
-    def solve(self, p: np.ndarray) -> QpSolution:
-        """Update to parameters ``p``, warm start from the shifted last solution, solve."""
+    def solve(self, p: np.ndarray, evaluated: bool = False) -> QpSolution:
+        """Update to parameters ``p``, warm start from the shifted last solution, solve.
+
+        ``evaluated``: :attr:`form` (the hard form) already holds the data of ``p``.
+        """
         t0 = time.perf_counter()
         iterations = 0
         hard = self._hard
         if hard is not None and not self._use_soft:
-            res, iterations, how = hard.solve(p)
+            res, iterations, how = hard.solve(p, evaluated)
             if how in ("certified", "refined"):
                 hard.keep(res)
                 if res.soft_multiplier <= self.w_slack:  # exact penalty: every slack is zero
