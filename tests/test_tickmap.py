@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dancempc.config import DriveConfig, MpcConfig, SolverConfig
+from dancempc.config import DriveConfig, MpcConfig, OsqpSettings, SolverConfig
 from dancempc.correctors import tickmap
 from dancempc.correctors.backends.daqp_native import DAQP_SOURCES_ENV
 from dancempc.correctors.base import CorrectorInput
@@ -272,8 +272,8 @@ def test_auto_compiles_for_every_backend() -> None:
         assert c._tick_map.mode == ("compiled" if mode == "auto" else "casadi")
         hard = c.backend._hard  # type: ignore[attr-defined]
         assert c._tick_map.form is hard.form is c.backend.form  # type: ignore[attr-defined]
-    solver = SolverConfig(backend="osqp", time_budget_s=10.0, tick_map="casadi")
-    solver = solver.model_copy(update={"osqp": solver.osqp.model_copy(update={"hard_first": False})})
+    soft_only = OsqpSettings(hard_first=False)
+    solver = SolverConfig(backend="osqp", time_budget_s=10.0, tick_map="casadi", osqp=soft_only)
     c = MpcCorrector(MpcConfig(horizon=7), solver, Wave(), DRIVE, 0.01)
     assert c._tick_map is not None and c._tick_map.form is None  # the soft QP only: R
 
