@@ -10,9 +10,11 @@ tol 1e-10), timed, and its first input taken as the exact answer.
 
 ``median_us``/``p99_us`` time the backend's update + solve (``QpSolution.solve_time_s``),
 ``step_median_us``/``step_p99_us`` the whole ``MpcCorrector.step()`` (wall clock, GC on), and
-``build_s`` the construction of the corrector (QP forms, solver set-up, warm-up solve; the
-tick map's compiled library already in its cache), ``first_build_s`` the process's first one
-(which compiles the tick map when the cache does not have it: once per problem structure).
+``build_s`` the construction of the corrector (QP forms built, not loaded from their disk
+cache; solver set-up, warm-up solve; the tick map's compiled library already in its cache),
+``cached_build_s`` the same with the forms loaded from the cache (what every later process pays,
+:mod:`dancempc.correctors.formcache`), ``first_build_s`` the process's first one (which
+compiles the tick map when the cache does not have it: once per problem structure).
 ``tick_map`` is how the corrector evaluated its per-tick arithmetic (``--tick-map``).
 ``iter_*`` are the backend's iterations per tick (``QpSolution.iterations``: OSQP's ADMM
 iterations, 0 when the certified polish solved the tick from the last active set; DAQP's
@@ -66,6 +68,22 @@ class Circle:
         a = self.w * np.asarray(t, dtype=float)
         rw = self.r * self.w
         return np.stack([rw * np.cos(a), rw * np.sin(a), self.w + 0.0 * a], axis=-1)
+
+
+@contextlib.contextmanager
+def _form_cache_off() -> Iterator[None]:
+    """The QP forms' disk cache off (``DANCEMPC_QP_CACHE=0``) inside the block."""
+    from dancempc.correctors.formcache import CACHE_ENV
+
+    before = os.environ.get(CACHE_ENV)
+    os.environ[CACHE_ENV] = "0"
+    try:
+        yield
+    finally:
+        if before is None:
+            del os.environ[CACHE_ENV]
+        else:
+            os.environ[CACHE_ENV] = before
 
 
 def circle_reference(duration_s: float = 60.0) -> Reference:
@@ -141,9 +159,13 @@ def measure(
     ref = circle_reference(ticks * dt + 5.0)
     MpcCorrector(config, solver, ref, drive, dt)  # the first build compiles
     first_build_s = time.perf_counter() - t_build
+    with _form_cache_off():  # the build itself, not a load of the stored forms
+        t_build = time.perf_counter()
+        corrector = MpcCorrector(config, solver, ref, drive, dt)
+        build_s = time.perf_counter() - t_build
     t_build = time.perf_counter()
-    corrector = MpcCorrector(config, solver, ref, drive, dt)
-    build_s = time.perf_counter() - t_build
+    MpcCorrector(config, solver, ref, drive, dt)  # the forms from the disk cache
+    cached_build_s = time.perf_counter() - t_build
     recorder = Recorder(corrector.backend)
     corrector.backend = recorder  # type: ignore[assignment]
     step_s = closed_loop(corrector, ticks, dt)
@@ -179,6 +201,7 @@ def measure(
         "step_p99_us": float(np.percentile(steps, 99)),
         "build_s": float(build_s),
         "first_build_s": float(first_build_s),
+        "cached_build_s": float(cached_build_s),
         "tick_map": "numpy" if corrector._tick_map is None else corrector._tick_map.mode,
         "daqp_call": getattr(recorder.backend, "call", ""),
         "fallbacks": float(corrector.n_fallbacks),
@@ -335,7 +358,8 @@ def run(args: argparse.Namespace, quiet: bool) -> dict[str, dict[str, dict[str, 
                     f"{', ' + res['daqp_call'] if res['daqp_call'] else ''}]"
                     f" solve {res['median_us']:8.1f} / {res['p99_us']:8.1f} us"
                     f"  step {res['step_median_us']:8.1f} / {res['step_p99_us']:8.1f} us"
-                    f"  build {res['build_s']:5.2f} s (first {res['first_build_s']:5.2f} s)"
+                    f"  build {res['build_s']:5.2f} s (first {res['first_build_s']:5.2f} s,"
+                    f" cached forms {res['cached_build_s']:5.2f} s)"
                     f"  du_max {res['du_max']:.1e}"
                     f"  ipopt {res['ipopt_median_us']:9.1f} us  ratio {res['ratio']:6.1f}"
                     f"  fallbacks {int(res['fallbacks'])}  ticks {int(res['ticks'])}"

@@ -160,6 +160,8 @@ def summary(work: Path) -> str:
                 f" µs, p99 {r25['step_p99_us']:.0f} µs (update + solve {r25['median_us']:.0f} µs);"
                 f" QP build {r25['build_s']:.2f} s"
             )
+            if "cached_build_s" in r25:
+                line += f" ({r25['cached_build_s']:.2f} s with the forms' disk cache)"
             if r100:
                 line += (
                     f"; N = 100: step {r100['step_median_us']:.0f} µs"
@@ -250,15 +252,17 @@ def render(work: Path) -> str:
     parts += ["", "## MPC tick per backend and horizon", ""]
     parts += [
         "`solve` is the backend's update + solve (`QpSolution.solve_time_s`), `step` the whole"
-        " `MpcCorrector.step()`, `build` the corrector's construction (QP forms, solver set-up,"
-        " warm-up solve; in brackets the process's first, which compiles DAQP's tick map when its"
-        " cache does not have the structure yet); `tick map` how DAQP's per-tick arithmetic ran"
-        " (docs/mpc.md); `du_max` is the largest first-input difference to CasADi + IPOPT"
-        " (tol 1e-10) on the same QP, `ratio` IPOPT's median time over the backend's.",
+        " `MpcCorrector.step()`, `build` the corrector's construction (QP forms built, not"
+        " loaded from their disk cache; solver set-up, warm-up solve; in brackets the process's"
+        " first, which compiles the tick map when its cache does not have the structure yet;"
+        " `cached` the same with the forms loaded from their cache); `tick map` how DAQP's"
+        " per-tick arithmetic ran (docs/mpc.md); `du_max` is the largest first-input difference"
+        " to CasADi + IPOPT (tol 1e-10) on the same QP, `ratio` IPOPT's median time over the"
+        " backend's.",
         "",
         "| backend | N | solve median µs | solve p99 µs | step median µs | step p99 µs"
-        " | build s (first) | du_max | IPOPT / backend |",
-        "|---|---|---|---|---|---|---|---|---|",
+        " | build s (first) | cached s | du_max | IPOPT / backend |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key in ("mpc_step", "mpc_step_conic"):
         for backend, by_n in (_read(work, key) or {}).items():
@@ -272,6 +276,7 @@ def render(work: Path) -> str:
                     f" | {r['p99_us']:.1f}"
                     f" | {r['step_median_us']:.1f} | {r['step_p99_us']:.1f}"
                     f" | {r['build_s']:.2f} ({first:.2f})"
+                    f" | {r.get('cached_build_s', float('nan')):.2f}"
                     f" | {r['du_max']:.1e} | {r['ratio']:.0f} |"
                 )
     ab = _read(work, "step_ab")

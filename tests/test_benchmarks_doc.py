@@ -56,6 +56,13 @@ def test_render_and_readme_update_round_trip(tmp_path):
     )  # fmt: skip
     page = report.render(tmp_path)
     assert "N = 100: step 150 µs (3.0x N = 25)" in page
+    assert "| 0.30 (0.30) | nan |" in page  # no cached build measured: not made up
+    (tmp_path / "mpc_step.json").write_text(
+        json.dumps({"daqp": {"25": dict(step, cached_build_s=0.04)}})
+    )
+    cached = report.render(tmp_path)
+    assert "QP build 0.30 s (0.04 s with the forms' disk cache)" in cached
+    assert "| 0.30 (0.30) | 0.04 |" in cached
     readme = tmp_path / "README.md"
     readme.write_text(f"intro\n\n{report.BEGIN}\nold\n{report.END}\n\nrest\n")
     assert report.update_readme(page, readme)
