@@ -10,8 +10,8 @@ milliseconds.
 Key: a SHA-256 of everything the build reads — the form's name, the MPC configuration, the drive
 (its class and configuration), the period, the heading mode, the torso model and the terminal
 cost — together with the sources of the modules that do the build (``qp.py``, ``drive.py``, this
-module) and the versions of CasADi and NumPy. A change to any of them is a new key; an old entry
-is never read again (delete the directory to reclaim the space).
+module) and the versions of CasADi, NumPy and SciPy. A change to any of them is a new key; an old
+entry is never read again (delete the directory to reclaim the space).
 
 Where: ``<jit directory>/qp`` (:func:`~dancempc.correctors.tickmap.jit_directory`, i.e.
 ``$DANCEMPC_JIT_DIR``, else ``$XDG_CACHE_HOME/dancempc/jit``, else ``~/.cache/dancempc/jit``).
@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Any
 
 import casadi as ca
 import numpy as np
+import scipy
 import scipy.sparse as sp
 
 if TYPE_CHECKING:
@@ -79,7 +80,8 @@ def _sources_digest() -> str:
         for module in (qp, drive):
             h.update(Path(str(module.__file__)).read_bytes())
         h.update(Path(__file__).read_bytes())
-        h.update(f"casadi {ca.CasadiMeta.version()} numpy {np.__version__}".encode())
+        versions = (ca.CasadiMeta.version(), np.__version__, scipy.__version__)
+        h.update("casadi {} numpy {} scipy {}".format(*versions).encode())
         _SOURCES_DIGEST = h.hexdigest()
     return _SOURCES_DIGEST
 
