@@ -712,6 +712,9 @@ class StartupGuard:
             return v
         p = np.asarray(position_xy, dtype=float)[:2]
         if self._start is None:
+            if not np.all(np.isfinite(p)):  # no start yet: wait for good odometry
+                v[:2] = 0.0
+                return v
             self._start = p.copy()
         r = p - self._start
         vel = np.asarray(velocity_xy, dtype=float)[:2]

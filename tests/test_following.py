@@ -734,3 +734,17 @@ def test_startup_guard_releases_a_partner_who_leads_away(
     assert g.release_tick is not None and g.release_tick * DT <= bound
     free = np.array([0.7, -0.4, 0.1])
     assert np.array_equal(g.step(p, v, free, np.zeros(2)), free)
+
+
+def test_startup_guard_stops_on_non_finite_odometry_and_passes_the_yaw_rate():
+    """Not released, a non-finite position or velocity stops the planar command (the yaw rate
+    passes), a non-finite first position is not taken as the start, and a non-finite force
+    does not release it."""
+    g = _guard()
+    cmd = np.array([0.05, 0.0, 0.2])
+    out = g.step(np.array([math.nan, 0.0]), np.zeros(2), cmd, np.array([math.nan, 50.0]))
+    assert np.array_equal(out, [0.0, 0.0, 0.2]) and not g.released
+    out = g.step(np.zeros(2), np.array([0.0, math.inf]), cmd, np.zeros(2))
+    assert np.array_equal(out, [0.0, 0.0, 0.2]) and not g.released
+    # the start is the first finite position: a slow command passes from there
+    assert np.array_equal(g.step(np.zeros(2), np.zeros(2), cmd, np.zeros(2)), cmd)
