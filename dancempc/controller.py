@@ -37,6 +37,7 @@ from dancempc.detectors import StuckImuDetector
 from dancempc.errors import DanceMpcError
 from dancempc.estimate import make_estimator
 from dancempc.estimation import Calibration, deadband, deadband_vector
+from dancempc.floats import all_finite, peak_abs
 from dancempc.following import (
     BrakingStiffness,
     ForceErrorBound,
@@ -545,7 +546,7 @@ class Controller:
         if self._self_motion is not None and self.n_ticks:
             # the base acceleration over the last period (measured after it); unknown: held
             accel = np.asarray(base.accel, dtype=float)
-            if np.isfinite(accel).all():
+            if all_finite(accel):
                 self._self_motion.step(rot @ accel)
         relative = self._calibration.relative(self._angles)
         if self._self_motion is not None:
@@ -566,7 +567,8 @@ class Controller:
         phase = self._phase
         t_ref = phase.phase_s if phase is not None else t
         v_ref = self.reference.velocity(t_ref)
-        desired_speed = float(np.hypot(*v_ref[:2]))
+        vx_ref, vy_ref, _ = v_ref.tolist()
+        desired_speed = float(np.hypot(vx_ref, vy_ref))
         accepted, active = self._gate.update(force_est, desired_speed, dt)
         k_hat = None
         k_std = 0.0
@@ -694,7 +696,10 @@ class Controller:
         wheel_cmd = jacobian @ cmd
         wheel_acc = (wheel_cmd - self._prev_wheel_cmd) / dt
         # What the corrector asked the wheels for, before the supervisor bounded it.
-        demand = jacobian @ np.where(np.isfinite(out.cmd), out.cmd, 0.0)
+        cmd_out = out.cmd
+        demand = jacobian @ (
+            cmd_out if all_finite(cmd_out) else np.where(np.isfinite(cmd_out), cmd_out, 0.0)
+        )
         demand_acc = (demand - self._prev_wheel_cmd) / dt
         self._prev_wheel_cmd = wheel_cmd
         record = TickRecord(
@@ -711,10 +716,10 @@ class Controller:
             force_accepted=np.array(accepted, dtype=float),
             q_human_body=qh_body,
             active=active.astype(float),
-            wheel_speed_ratio_max=float(abs(wheel_cmd).max()) / self._w_max,
-            wheel_accel_ratio_max=float(abs(wheel_acc).max()) / self._a_max,
-            demand_speed_ratio_max=float(abs(demand).max()) / self._w_max,
-            demand_accel_ratio_max=float(abs(demand_acc).max()) / self._a_max,
+            wheel_speed_ratio_max=peak_abs(wheel_cmd) / self._w_max,
+            wheel_accel_ratio_max=peak_abs(wheel_acc) / self._a_max,
+            demand_speed_ratio_max=peak_abs(demand) / self._w_max,
+            demand_accel_ratio_max=peak_abs(demand_acc) / self._a_max,
             solve_time_s=out.solve_time_s,
             solver_status=out.status,
             iterations=out.iterations,

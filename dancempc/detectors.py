@@ -86,8 +86,9 @@ class _Range:
 
     def add(self, values: list[float]) -> None:
         if all(map(math.isfinite, values)):
-            self.lo = [v if v < lo else lo for v, lo in zip(values, self.lo, strict=True)]
-            self.hi = [v if v > hi else hi for v, hi in zip(values, self.hi, strict=True)]
+            # min(lo, v) is ``v if v < lo else lo`` (the bound kept on ties), max(hi, v) alike
+            self.lo = list(map(min, self.lo, values))
+            self.hi = list(map(max, self.hi, values))
 
     def span(self) -> list[float]:
         return [hi - lo if hi >= lo else 0.0 for lo, hi in zip(self.lo, self.hi, strict=True)]

@@ -358,22 +358,18 @@ class AttitudeEstimator:
         """Process one sample; return (roll, pitch, twist) [rad]."""
         g = sample.gyro_radps
         a = sample.acc_mps2
-        if self.config.self_motion_compensation:
+        cfg = self.config
+        if cfg.self_motion_compensation:
             a = np.asarray(a, dtype=float) - sample.base_accel_body_mps2
-        self._base_still = not self.config.robot_aware_rest or base_still(
+        self._base_still = not cfg.robot_aware_rest or base_still(
             sample.base_yaw_rate_radps, sample.base_accel_body_mps2
         )
+        gx, gy, gz = _three_floats(g)
+        ax, ay, az = _three_floats(a)
         self._flags = self._step(
-            float(sample.t_s),
-            float(g[0]),
-            float(g[1]),
-            float(g[2]),
-            float(a[0]),
-            float(a[1]),
-            float(a[2]),
-            float(sample.base_yaw_rate_radps),
+            float(sample.t_s), gx, gy, gz, ax, ay, az, float(sample.base_yaw_rate_radps)
         )
-        return self.angles_rad
+        return np.array([self._roll._angle, self._pitch._angle, self._twist])
 
     def estimate(
         self,
@@ -840,6 +836,14 @@ def base_still_mask(yaw: np.ndarray, base_accel_body_mps2: np.ndarray | None, n:
             acc = np.asarray(base_accel_body_mps2, dtype=float).reshape(n, 3)
             still &= ~np.any(np.abs(acc) > BASE_STILL_EPS, axis=1)
     return still
+
+
+def _three_floats(v: Any) -> tuple[float, float, float]:
+    """``(float(v[0]), float(v[1]), float(v[2]))``; a float64 array's ``tolist`` (usually)."""
+    if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (3,):
+        x, y, z = v.tolist()
+        return x, y, z
+    return float(v[0]), float(v[1]), float(v[2])
 
 
 def base_still(yaw_rate: float, base_accel_body_mps2: np.ndarray) -> bool:

@@ -72,10 +72,57 @@ def test_safety_vector_helpers_fast_path_equals_the_conversion(x):
 )
 def test_all_finite_is_isfinite_all(values):
     """``all_finite`` (a loop on a few numbers) is ``np.isfinite(a).all()``."""
-    from dancempc.correctors.backends.base import all_finite, all_finite_list
+    from dancempc.floats import all_finite, all_finite_list
 
     a = np.array(values, dtype=float)
     expected = bool(np.isfinite(a).all())
     assert all_finite(a) is expected
     assert all_finite(a.reshape(-1, 1)) is expected
     assert all_finite_list(values) is expected
+
+
+@settings(max_examples=300, deadline=None)
+@given(values=st.lists(component, min_size=1, max_size=8))
+def test_peak_abs_is_numpy_abs_max(values):
+    """``peak_abs`` is ``float(np.abs(a).max())``: the same value, NaN where NumPy gives NaN."""
+    from dancempc.floats import peak_abs
+
+    a = np.array(values, dtype=float)
+    assert _same_bits(np.array(peak_abs(a)), np.array(float(np.abs(a).max())))
+
+
+@settings(max_examples=300, deadline=None)
+@given(theta=st.one_of(st.floats(-100.0, 100.0), st.sampled_from([0.0, -0.0, math.nan])), x=vector)
+def test_rotation_is_the_nested_list_matrix(theta, x):
+    """``rotation_world_to_body`` is the nested-list matrix: its bytes, its layout, and so the
+    same products (NumPy's matmul takes the same path for the same layout)."""
+    from dancempc.robot.drive import rotation_world_to_body
+
+    c, s = math.cos(theta), math.sin(theta)
+    expected = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    rot = rotation_world_to_body(theta)
+    assert rot.flags.c_contiguous and rot.flags.writeable and rot.shape == (3, 3)
+    assert _same_bits(rot, expected)
+    v = np.array(x)
+    assert _same_bits(rot @ v, expected @ v) and _same_bits(rot.T @ v, expected.T @ v)
+    assert rotation_world_to_body(theta) is not rot  # a fresh array every call
+
+
+@settings(max_examples=200, deadline=None)
+@given(rows=st.lists(st.lists(component, min_size=6, max_size=6), min_size=1, max_size=6))
+def test_range_is_the_comprehension(rows):
+    """The stuck-IMU detector's running min/max (``map(min/max)``) keeps the bounds of the
+    comparison form it replaced, ties (and so the signs of zeros) included."""
+    rng = detectors._Range(6)
+    lo, hi = [math.inf] * 6, [-math.inf] * 6
+    for row in rows:
+        rng.add(row)
+        if all(map(math.isfinite, row)):
+            lo = [v if v < b else b for v, b in zip(row, lo, strict=True)]
+            hi = [v if v > b else b for v, b in zip(row, hi, strict=True)]
+        assert _same_bits(np.array(rng.lo), np.array(lo))
+        assert _same_bits(np.array(rng.hi), np.array(hi))
+    assert _same_bits(
+        np.array(rng.span()),
+        np.array([h - m if h >= m else 0.0 for m, h in zip(lo, hi, strict=True)]),
+    )

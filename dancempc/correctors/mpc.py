@@ -61,8 +61,6 @@ import numpy as np
 from dancempc import clock as clocks
 from dancempc.config import MpcConfig, SolverConfig
 from dancempc.correctors.backends import QpSolution, make_backend
-from dancempc.correctors.backends.base import all_finite as _all_finite
-from dancempc.correctors.backends.base import all_finite_list as _all_finite_list
 from dancempc.correctors.base import CorrectorInput, CorrectorOutput
 from dancempc.correctors.qp import NX, MpcQp, QpParams
 from dancempc.correctors.registry import backend_spec
@@ -71,6 +69,7 @@ from dancempc.correctors.tickmap import StepTail, TickMap
 from dancempc.correctors.window import CompiledWindow
 from dancempc.discretize import zoh
 from dancempc.errors import DanceMpcWarning
+from dancempc.floats import all_finite, all_finite_list
 from dancempc.reference import Reference
 from dancempc.robot.drive import Drive, rotation_world_to_body
 
@@ -582,7 +581,7 @@ class MpcCorrector:
         pose = np.asarray(inp.pose, dtype=float)
         q_human = np.asarray(inp.q_human, dtype=float)
         active = np.asarray(inp.human_active, dtype=bool)
-        if _all_finite(q_human):
+        if all_finite(q_human):
             k1 = float(cfg.k1)
             flags = [k1 if on else 0.0 for on in active.tolist()]
         else:
@@ -591,8 +590,8 @@ class MpcCorrector:
         kappa = np.array(flags)
         ref_pose, ref_vel = self._reference(t)
         pose_list = pose.tolist()
-        measured_ok = _all_finite_list(pose_list) and (
-            cfg.velocity_state == "command" or _all_finite(np.asarray(inp.velocity, dtype=float))
+        measured_ok = all_finite_list(pose_list) and (
+            cfg.velocity_state == "command" or all_finite(np.asarray(inp.velocity, dtype=float))
         )
         theta0 = pose_list[2] if measured_ok else self._theta_prev
         rot = rotation_world_to_body(theta0)
@@ -899,7 +898,7 @@ class MpcCorrector:
     def _acceptable(self, sol: QpSolution, prm: QpParams | _TickParams) -> bool:
         if not sol.found or not sol.status.usable:
             return False
-        if not _all_finite(sol.inputs):
+        if not all_finite(sol.inputs):
             return False
         if sol.solve_time_s > self.solver_config.time_budget_s:
             return False

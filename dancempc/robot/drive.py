@@ -26,10 +26,20 @@ from dancempc.config import DriveConfig
 __all__ = ["Drive", "MotorModel", "rotation_world_to_body"]
 
 
+_EYE3 = np.eye(3)
+
+
 def rotation_world_to_body(theta_rad: float) -> np.ndarray:
     """3x3 map of a world-frame twist (vx, vy, omega) to the body frame at heading theta [rad]."""
     c, s = math.cos(theta_rad), math.sin(theta_rad)
-    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    # a copy of the identity with four entries set: the nested-list constructor's values and
+    # layout (C order) at a third of its cost; every tick builds a few of these
+    rot = _EYE3.copy()
+    rot[0, 0] = c
+    rot[0, 1] = s
+    rot[1, 0] = -s
+    rot[1, 1] = c
+    return rot
 
 
 class Drive:

@@ -5,7 +5,6 @@ The backends are listed, and built by name, in :mod:`dancempc.correctors.registr
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -13,26 +12,10 @@ import numpy as np
 
 from dancempc.correctors.status import SolverStatus
 
-__all__ = ["BIG", "QpBackend", "QpSolution", "all_finite", "all_finite_list"]
+__all__ = ["BIG", "QpBackend", "QpSolution"]
 
 BIG = 1e30
 """Stand-in for an infinite bound where a solver wants a finite number."""
-
-
-def all_finite_list(values: list[float]) -> bool:
-    """Every value finite (a Python loop: faster than NumPy for a few numbers)."""
-    isfinite = math.isfinite
-    for v in values:
-        if not isfinite(v):
-            return False
-    return True
-
-
-def all_finite(a: np.ndarray) -> bool:
-    """Every entry of a float array finite: ``np.isfinite(a).all()``, a few numbers by a loop."""
-    if a.size <= 8:
-        return all_finite_list(a.ravel().tolist())
-    return bool(np.isfinite(a).all())
 
 
 @dataclass

@@ -9,10 +9,11 @@ import daqp
 import numpy as np
 
 from dancempc.config import SolverConfig
-from dancempc.correctors.backends.base import QpSolution, all_finite
+from dancempc.correctors.backends.base import QpSolution
 from dancempc.correctors.backends.daqp_native import NativeDaqp, native_unavailable
 from dancempc.correctors.qp import MpcQp
 from dancempc.correctors.status import SolverStatus
+from dancempc.floats import all_finite
 
 __all__ = ["DaqpBackend"]
 
