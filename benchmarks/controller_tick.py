@@ -61,6 +61,16 @@ PARTS: tuple[tuple[str, str, str], ...] = (
 )
 
 
+# (label, attribute path on the MPC corrector, method): the pieces of MpcCorrector.step()
+MPC_PARTS: tuple[tuple[str, str, str], ...] = (
+    ("reference window", "", "_reference"),
+    ("offset update", "", "_update_offset"),
+    ("tick map (fill, evaluate)", "", "_evaluate_tick_map"),
+    ("backend.solve (DAQP call, result)", "backend", "solve"),
+    ("step tail (command, guard)", "_tail", "evaluate"),
+)
+
+
 def _wrap(obj: Any, name: str, sink: list[float]) -> None:
     inner = getattr(obj, name)
 
@@ -101,22 +111,36 @@ def _calibrated(
     return config, plant, ctl, human
 
 
-def parts(experiment: str, backend: str, horizon: int, tick_map: str = "auto") -> dict[str, float]:
+def parts(
+    experiment: str, backend: str, horizon: int, tick_map: str = "auto"
+) -> tuple[dict[str, float], dict[str, float]]:
     """Where a tick's time goes: per-tick median of each piece [us] (a run of its own, since
     the timers add ~0.3 us per call); ``other`` is the rest of the tick (the tick's own
-    arithmetic, the reference look-ups, the record, the wheel ratios, the following design)."""
+    arithmetic, the reference look-ups, the record, the wheel ratios, the following design).
+    Second, the same for the pieces of ``MpcCorrector.step()`` (:data:`MPC_PARTS`; ``step's own
+    Python`` is the rest of the step, their timers included)."""
     config, plant, ctl, human = _calibrated(experiment, backend, horizon, tick_map=tick_map)
     dt, reference = config.dt_s, ctl.reference
     sinks: dict[str, list[float]] = {label: [] for label, _, _ in PARTS}
+    mpc_sinks: dict[str, list[float]] = {}
+    for label, attr, method in MPC_PARTS:  # before the step's own timer: inside it
+        owner = getattr(ctl.corrector, attr) if attr else ctl.corrector
+        if owner is not None and hasattr(owner, method):
+            mpc_sinks[label] = []
+            _wrap(owner, method, mpc_sinks[label])
     for label, attr, method in PARTS:
         _wrap(getattr(ctl, attr), method, sinks[label])
     per_tick: dict[str, list[float]] = {label: [] for label in sinks}
     per_tick["other"] = []
+    mpc_tick: dict[str, list[float]] = {label: [] for label in mpc_sinks}
+    mpc_tick["step's own Python"] = []
+    step_label = "MpcCorrector.step()"
     samples: list[Any] = []
     for k in range(int(round(reference.duration_s / dt))):
         t = k * dt
         state = plant.state
         marks = {label: len(v) for label, v in sinks.items()}
+        mpc_marks = {label: len(v) for label, v in mpc_sinks.items()}
         t0 = time.perf_counter()
         for sample in samples:
             ctl.observe(sample)
@@ -128,8 +152,16 @@ def parts(experiment: str, backend: str, horizon: int, tick_map: str = "auto") -
             per_tick[label].append(spent)
             accounted += spent
         per_tick["other"].append(total - accounted)
+        in_step = 0.0
+        for label, values in mpc_sinks.items():
+            spent = sum(values[mpc_marks[label] :])
+            mpc_tick[label].append(spent)
+            in_step += spent
+        mpc_tick["step's own Python"].append(per_tick[step_label][-1] - in_step)
         samples = plant.step(command.velocity_world, human.force_body(t, state), dt)
-    return {label: float(np.median(v) * 1e6) for label, v in per_tick.items()}
+    medians = {label: float(np.median(v) * 1e6) for label, v in per_tick.items()}
+    mpc_medians = {label: float(np.median(v) * 1e6) for label, v in mpc_tick.items() if v}
+    return medians, mpc_medians
 
 
 def measure(experiment: str, backend: str, horizon: int, tick_map: str = "auto") -> dict[str, Any]:
@@ -200,7 +232,9 @@ def main() -> None:
     runs.sort(key=lambda r: r["median_us"])
     result = dict(runs[len(runs) // 2])
     result["run_medians_us"] = [r["median_us"] for r in runs]
-    result["parts_median_us"] = parts(args.experiment, args.backend, args.horizon, args.tick_map)
+    result["parts_median_us"], result["mpc_parts_median_us"] = parts(
+        args.experiment, args.backend, args.horizon, args.tick_map
+    )
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -218,6 +252,9 @@ def main() -> None:
         print("where a tick's time goes (per-tick medians, a separate run with timers):")
         for label, us in result["parts_median_us"].items():
             print(f"  {label:32s} {us:8.1f} us")
+        print("where MpcCorrector.step()'s time goes (same run):")
+        for label, us in result["mpc_parts_median_us"].items():
+            print(f"  {label:36s} {us:8.1f} us")
     if args.json_out:
         write_json(args.json_out, result)
 

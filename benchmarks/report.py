@@ -326,6 +326,16 @@ def render(work: Path) -> str:
                 ]
                 parts += [f"| {k} | {v:.1f} |" for k, v in r["parts_median_us"].items()]
                 parts.append("")
+            if r.get("mpc_parts_median_us"):
+                parts += [
+                    "Where its `MpcCorrector.step()` time goes (the same run; `step's own"
+                    " Python` is the rest of the step, the timers included):",
+                    "",
+                    "| piece of the step | µs per tick |",
+                    "|---|---|",
+                ]
+                parts += [f"| {k} | {v:.1f} |" for k, v in r["mpc_parts_median_us"].items()]
+                parts.append("")
     served = _read(work, "serve_loop")
     if served:
         parts += [

@@ -117,19 +117,27 @@ class StuckImuDetector:
         }
         # Excitation (velocity and command ranges) since each sensor's run began.
         self._motion = {name: _Range(6) for name in self.SENSORS}
+        # the same objects by attribute: observe() runs for every IMU sample
+        self._enabled = bool(config.enabled)
+        self._acc_run, self._gyro_run = self._runs["accelerometer"], self._runs["gyro"]
+        self._acc_motion = self._motion["accelerometer"]
+        self._gyro_motion = self._motion["gyro"]
         self.stuck: dict[str, bool] = dict.fromkeys(self.SENSORS, False)
         """Whether each sensor is judged frozen now."""
 
     def observe(self, sample: ImuSample) -> None:
         """One IMU sample (before or after the gyro offset: only changes matter)."""
-        if not self.config.enabled:
+        if not self._enabled:
             return
-        for name, raw in (("accelerometer", sample.acc_mps2), ("gyro", sample.gyro_radps)):
+        for run, motion, raw in (
+            (self._acc_run, self._acc_motion, sample.acc_mps2),
+            (self._gyro_run, self._gyro_motion, sample.gyro_radps),
+        ):
             x, y, z = raw.tolist() if isinstance(raw, np.ndarray) else (float(v) for v in raw)
             if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
                 continue  # non-finite samples are the estimator-health rule's business
-            if self._runs[name].add((x, y, z)):
-                self._motion[name].reset()
+            if run.add((x, y, z)):
+                motion.reset()
 
     def tick(self, velocity_world: Any, cmd_world: Any) -> list[str]:
         """Update with this tick's measured and commanded velocity; return the fault signs.

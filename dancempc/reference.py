@@ -265,11 +265,12 @@ class Reference:
         c = pp.table[i]
         s = t - breaks[i]
         k = len(c)
-        x, y, w = (0.0 + v for v in c[k - 1])
+        x0, y0, w0 = c[k - 1]
+        x, y, w = 0.0 + x0, 0.0 + y0, 0.0 + w0
         z = 1.0
-        for m in range(1, k):
+        for m in range(k - 2, -1, -1):  # the powers s, s**2, ... and their coefficients
             z *= s
-            cx, cy, cw = c[k - 1 - m]
+            cx, cy, cw = c[m]
             x, y, w = x + cx * z, y + cy * z, w + cw * z
         return np.array((x, y, w))
 
@@ -284,7 +285,8 @@ class Reference:
         if isinstance(t_s, (float, int)) and math.isfinite(t_s):
             t = float(t_s)
             v1 = self._scalar(self._d1, min(max(t, 0.0), self.duration_s))
-            return v1 * (0.0 <= t <= self.duration_s)
+            # inside, the mask's product (times 1.0) changes no value: skipped
+            return v1 if 0.0 <= t <= self.duration_s else v1 * False
         v = np.asarray(self._d1(self._clip(t_s)))
         inside = self._inside(t_s)
         return v * (inside[..., None] if v.ndim > 1 else inside)

@@ -123,3 +123,24 @@ def test_interleaved_step_paths_render(tmp_path):
     page = report.render(tmp_path)
     assert "`numpy/python` 260 µs (p99 300)" in page
     assert "| `compiled/native` | 150.0 | 300.0 | 8.0e-16 |" in page
+
+
+def test_controller_tick_parts_render(tmp_path):
+    """benchmarks/controller_tick.py's JSON: the tick's pieces and the MPC step's pieces become
+    two tables."""
+    report = _report()
+    tick = {
+        "horizon": 25, "experiment": "ccl_push", "median_us": 300.0, "p99_us": 400.0,
+        "max_us": 900.0, "ticks": 300, "cpu_median_us": 301.0, "cpu_p99_us": 390.0,
+        "observe_median_us": 70.0, "mpc_step_median_us": 100.0, "run_medians_us": [300.0],
+        "parts_median_us": {"MpcCorrector.step()": 101.0, "other": 99.0},
+        "mpc_parts_median_us": {"reference window": 2.5, "step's own Python": 41.0},
+    }  # fmt: skip
+    (tmp_path / "controller_tick_daqp.json").write_text(json.dumps(tick))
+    (tmp_path / "log.json").write_text(
+        json.dumps({"started": "s", "finished": "f", "machine": "m", "runs": {}})
+    )
+    page = report.render(tmp_path)
+    assert "| MpcCorrector.step() | 101.0 |" in page and "| other | 99.0 |" in page
+    assert "| piece of the step | µs per tick |" in page
+    assert "| reference window | 2.5 |" in page and "| step's own Python | 41.0 |" in page

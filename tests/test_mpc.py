@@ -547,3 +547,26 @@ def test_reduced_speed_limit_holds():
     speed = np.hypot(cmds[:, 0], cmds[:, 1])
     assert speed.max() <= 0.25 + 1e-6
     assert speed[-1] >= 0.25 * math.cos(math.pi / 8) - 1e-3  # and it goes as fast as allowed
+
+
+def test_last_result_is_the_step_made_when_read():
+    """``last_result`` (built on first read) reports the tick the step returned: the same command,
+    status, iterations and fallback, the plan in use; one object per tick; None after a reset."""
+    c = corrector("daqp", Line(0.4))
+    first = 30
+    c.fault_injector = force_failure(range(first, 40))
+    _, _, outs = closed_loop(c, 45)
+    res = c.last_result
+    assert res is not None and res is c.last_result  # made once
+    out = outs[-1]
+    np.testing.assert_array_equal(res.cmd, out.cmd)
+    assert (res.status, res.iterations, res.fallback) == (out.status, out.iterations, out.fallback)
+    assert res.found and res.plan is c.last_plan and res.solve_time_s == out.solve_time_s
+    assert res.cmd is not out.cmd  # its own copy
+    c.reset(np.zeros(3))
+    assert c.last_result is None
+    for k in (first, first + 5):  # a failed tick: not found, the fallback named
+        c.fault_injector = force_failure([k])
+        _, _, outs = closed_loop(c, k + 1)
+        res = c.last_result
+        assert res is not None and not res.found and res.fallback == outs[-1].fallback != ""

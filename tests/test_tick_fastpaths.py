@@ -104,7 +104,8 @@ def test_rotation_is_the_nested_list_matrix(theta, x):
     assert rot.flags.c_contiguous and rot.flags.writeable and rot.shape == (3, 3)
     assert _same_bits(rot, expected)
     v = np.array(x)
-    assert _same_bits(rot @ v, expected @ v) and _same_bits(rot.T @ v, expected.T @ v)
+    with np.errstate(invalid="ignore"):  # inf * 0 in a product: NaN, on both sides
+        assert _same_bits(rot @ v, expected @ v) and _same_bits(rot.T @ v, expected.T @ v)
     assert rotation_world_to_body(theta) is not rot  # a fresh array every call
 
 

@@ -448,7 +448,8 @@ class MpcCorrector:
         self._theta_prev = float(pose0[2])
         self.torso_state = np.zeros(0 if self._torso_d is None else self._torso_d[0].shape[0])
         self.last_plan: MpcPlan | None = None
-        self.last_result: MpcStepResult | None = None
+        self._last_result: MpcStepResult | None = None
+        self._last_result_fields: tuple[Any, ...] | None = None
         self._last_params = None
         self._last_full = None
         self._partner: tuple[np.ndarray, np.ndarray, float] | None = None
@@ -668,20 +669,14 @@ class MpcCorrector:
             speed_ratio = float(np.abs(wheel).max()) / self._w_max
             accel_ratio = float(np.abs(wheel - self.wheel_prev).max()) / self._a_step
         status = SolverStatus.INVALID_INPUT if sol is None else sol.status
-        self.last_result = MpcStepResult(
-            found=accepted,
-            u=u_applied,
-            cmd=cmd_out.copy(),
-            plan=self.last_plan,
-            status=status,
-            solve_time_s=0.0 if sol is None else sol.solve_time_s,
-            iterations=0 if sol is None else sol.iterations,
-            fallback=fallback,
-            clipped=clipped,
-            wheel_speed_ratio_max=speed_ratio,
-            wheel_accel_ratio_max=accel_ratio,
-            extras=extras,
-        )
+        solve_time_s = 0.0 if sol is None else sol.solve_time_s
+        iterations = 0 if sol is None else sol.iterations
+        # the result object is made when read (most runs never read it): its fields' order
+        self._last_result = None
+        self._last_result_fields = (
+            accepted, u_applied, cmd_out.copy(), self.last_plan, status, solve_time_s,
+            iterations, fallback, clipped, speed_ratio, accel_ratio, extras,
+        )  # fmt: skip
         self.u_prev = u_applied
         self._theta_prev = theta0
         if torso_next is not None:
@@ -692,14 +687,14 @@ class MpcCorrector:
         self.cmd_prev = cmd_out.copy()
         self.wheel_prev = wheel.copy()
         self.tick += 1
-        return CorrectorOutput(
-            cmd=cmd_out,
-            pose_ref=pose_ref_now,
-            solve_time_s=self.last_result.solve_time_s,
-            status=status,
-            iterations=self.last_result.iterations,
-            fallback=fallback,
-        )
+        return CorrectorOutput(cmd_out, pose_ref_now, solve_time_s, status, iterations, fallback)
+
+    @property
+    def last_result(self) -> MpcStepResult | None:
+        """What the last tick decided (None before the first; made on first read)."""
+        if self._last_result is None and self._last_result_fields is not None:
+            self._last_result = MpcStepResult(*self._last_result_fields)
+        return self._last_result
 
     # ----------------------------------------------------------------------------- pieces
     def applied(self, cmd_world: np.ndarray) -> None:
@@ -874,7 +869,9 @@ class MpcCorrector:
             raw[sl["ref_vel"]] = ref_vel.reshape(-1)
         raw[sl["wheel_prev"]] = self.wheel_prev
         raw[sl["u_prev"]] = self.u_prev
-        raw[sl["speed_limit"]] = self.speed_limit_mps
+        raw[sl["speed_limit"].start] = (
+            cfg.reduced_speed_mps if self.reduced_speed else cfg.speed_limit_mps
+        )  # speed_limit_mps
         if "theta_lin" in sl:
             if self.heading == "plan" and self.last_plan is not None:
                 raw[sl["theta_lin"]] = self._theta_from_plan(self.last_plan, float(pose[2]))
