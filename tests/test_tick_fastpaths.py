@@ -127,3 +127,70 @@ def test_range_is_the_comprehension(rows):
         np.array(rng.span()),
         np.array([h - m if h >= m else 0.0 for m, h in zip(lo, hi, strict=True)]),
     )
+
+
+class _LoopRest:
+    """RestDetector.step as it was before the unrolling (the reference)."""
+
+    def __init__(self, det) -> None:
+        self.d = det
+
+    def step(self, gyr, acc, dt_s, base_still=True):
+        d = self.d
+        if d._gyr_lp is None:
+            d._gyr_lp = list(gyr)
+            if acc is not None:
+                d._acc_lp = list(acc)
+        al = d._alpha
+        glp, alp = d._gyr_lp, d._acc_lp
+        dg = 0.0
+        for k in range(3):
+            glp[k] += al * (gyr[k] - glp[k])
+            dg += (gyr[k] - glp[k]) ** 2
+        still = dg < d._th_g2 and max(abs(glp[0]), abs(glp[1]), abs(glp[2])) <= d._clip
+        if acc is None or not base_still:
+            still = False
+        else:
+            da = 0.0
+            for k in range(3):
+                alp[k] += al * (acc[k] - alp[k])
+                da += (acc[k] - alp[k]) ** 2
+            still = still and da < d._th_a2 and base_still
+        d._rest_t = d._rest_t + dt_s if still else 0.0
+        d.rest = d._rest_t >= d._min_t
+        if d.rest:
+            d.bias_radps = list(glp)
+        return d.rest
+
+
+small = st.one_of(st.floats(-0.05, 0.05), st.sampled_from([0.0, -0.0, math.nan, math.inf]))
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    samples=st.lists(
+        st.tuples(
+            st.lists(small, min_size=3, max_size=3),
+            st.one_of(st.none(), st.lists(small, min_size=3, max_size=3)),
+            st.booleans(),
+        ),
+        min_size=1,
+        max_size=40,
+    )
+)
+def test_rest_detector_unrolled_is_the_loop(samples):
+    """The unrolled rest detector: the loop form's low-passes, rest flags and bias bit for bit
+    (NaN and infinite readings, unusable accelerometer samples, a moving base)."""
+    from dancempc.twist import RestDetector
+
+    args = (0.005, 0.02, 0.03, 0.01, 0.5, 0.02)  # short times: rest is reached in a few samples
+    new, old = RestDetector(*args), RestDetector(*args)
+    ref = _LoopRest(old)
+    for gyr, acc, still in samples:
+        g = [v + 0.001 * k for k, v in enumerate(gyr)]
+        a = None if acc is None else [acc[0], acc[1], 9.81 + acc[2]]
+        assert new.step(list(g), a, 0.005, still) == ref.step(list(g), a, 0.005, still)
+        for x, y in ((new._gyr_lp, old._gyr_lp), (new._acc_lp, old._acc_lp)):
+            assert _same_bits(np.array(x), np.array(y))
+        assert _same_bits(np.array(new.bias_radps), np.array(old.bias_radps))
+        assert new._rest_t == old._rest_t or (math.isnan(new._rest_t) and math.isnan(old._rest_t))
