@@ -280,6 +280,36 @@ def test_map_local_keeps_the_order_and_raises(start_method, workers):
         map_local(operator.truediv, [(1.0, 2.0), (1.0, 0.0)], workers, None, start_method)
 
 
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_an_interrupted_map_local_exits_with_calls_still_queued(start_method, tmp_path):
+    """An interrupt while calls wait in the pool's queue (arguments larger than a pipe holds,
+    every worker busy for 600 s) ends the caller at once: the workers are killed, and neither
+    the pool's clean-up nor the interpreter's exit waits for the calls still queued. The
+    interrupt is deterministic: raised by ``meanwhile`` right after the calls are submitted."""
+    code = (
+        "import sys, time\n"
+        "from dancempc.campaign import map_local\n"
+        "def slow(payload, seconds):\n"
+        "    time.sleep(seconds)\n"
+        "def interrupt():\n"
+        "    raise KeyboardInterrupt\n"
+        "if __name__ == '__main__':\n"
+        "    calls = [(bytes(4_000_000), 600.0) for _ in range(6)]  # 4 MB each: > a pipe\n"
+        "    try:\n"
+        f"        map_local(slow, calls, 2, start_method={start_method!r}, meanwhile=interrupt)\n"
+        "    except KeyboardInterrupt:\n"
+        "        print('interrupted', flush=True)\n"
+    )
+    script = tmp_path / "interrupted.py"  # a file: spawned workers import their function
+    script.write_text(code)
+    # a hang is the failure; 120 s is far above the ~1 s this takes on a loaded machine
+    out = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert out.stdout.strip() == "interrupted", out.stderr[-2000:]
+    assert out.returncode == 0
+
+
 def test_map_local_starts_the_costliest_first_and_keeps_the_order(monkeypatch):
     """With ``costs`` the pool is handed the calls costliest first (ties in call order); the
     results still come back in the order of the calls."""
