@@ -626,9 +626,10 @@ class FollowingConfig(_Model):
     startup_stiffness_n_per_m: PosFloat | None = Field(
         None,
         description="start-up guard: K_max, the stiffest partner the start-up is bounded for "
-        "[N/m]; until the sensed force points away from the start by startup_release_force_n "
-        "the robot stays within sqrt(2 startup_energy_j / K_max) of its start, stopping "
-        "distance included (dancempc.following.StartupGuard); None: off",
+        "[N/m]; until the sensed force is startup_release_force_n away from every force a hand "
+        "at rest at the start could make, the robot stays within sqrt(2 startup_energy_j / "
+        "K_max) of its start, stopping distance included (dancempc.following.StartupGuard); "
+        "None: off",
     )
     startup_energy_j: NonNegFloat = Field(
         0.25,
