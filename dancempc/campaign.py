@@ -15,12 +15,15 @@ bootstrap CI, resampling seeds) and the two-sided Wilcoxon signed-rank p-value o
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import logging
 import math
+import signal
 import sys
+import threading
 import traceback
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -177,9 +180,16 @@ def map_local(
     order = list(range(len(calls)))
     if costs is not None:
         order.sort(key=lambda i: -costs[i])  # stable: equal costs keep their order
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=context, initializer=_release_interrupts
+    )
     try:
-        futures = {pool.submit(fn, *calls[i]): i for i in order}
+        # The workers are started (forked) inside submit. An interrupt handled between a fork
+        # and the pool's record of the new process left that worker unknown to the clean-up
+        # below, alive after this process ended (and running its call): the interrupts wait
+        # until every worker is recorded, then arrive here. The workers unblock them first.
+        with _interrupts_held():
+            futures = {pool.submit(fn, *calls[i]): i for i in order}
         if meanwhile is not None:
             meanwhile()
         for done, future in enumerate(as_completed(futures)):
@@ -199,6 +209,32 @@ def map_local(
         raise
     pool.shutdown()
     return out
+
+
+_INTERRUPTS = ("SIGINT", "SIGTERM")
+
+
+@contextlib.contextmanager
+def _interrupts_held() -> Iterator[None]:
+    """SIGINT and SIGTERM blocked inside the block (main thread, POSIX); delivered at its end."""
+    names = [n for n in _INTERRUPTS if hasattr(signal, n)]
+    if threading.current_thread() is not threading.main_thread() or not hasattr(
+        signal, "pthread_sigmask"
+    ):
+        yield
+        return
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, [getattr(signal, n) for n in names])
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def _release_interrupts() -> None:
+    """In a new worker: unblock SIGINT and SIGTERM (a worker inherits the blocked mask)."""
+    if hasattr(signal, "pthread_sigmask"):
+        names = [n for n in _INTERRUPTS if hasattr(signal, n)]
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, [getattr(signal, n) for n in names])
 
 
 def _run_local(

@@ -310,6 +310,55 @@ def test_an_interrupted_map_local_exits_with_calls_still_queued(start_method, tm
     assert out.returncode == 0
 
 
+def test_an_interrupt_right_after_a_workers_fork_leaves_no_worker(tmp_path):
+    """SIGTERM delivered in the parent just after a worker's fork (deterministic: os.fork is
+    wrapped to send it there), before the pool records the new process: every worker is gone
+    when map_local has raised. Without the interrupts held over the pool's start the worker
+    of that fork survived its parent, running its call."""
+    code = (
+        "import os, signal, time\n"
+        "from dancempc.campaign import map_local\n"
+        "def slow(x):\n"
+        "    time.sleep(600)\n"
+        "def terminated(signum, frame):\n"
+        "    raise KeyboardInterrupt\n"
+        "if __name__ == '__main__':\n"
+        "    signal.signal(signal.SIGTERM, terminated)\n"
+        "    forked, real_fork = [], os.fork\n"
+        "    def fork():\n"
+        "        pid = real_fork()\n"
+        "        if pid:\n"
+        "            forked.append(pid)\n"
+        "            os.kill(os.getpid(), signal.SIGTERM)\n"
+        "        return pid\n"
+        "    os.fork = fork\n"
+        "    try:\n"
+        "        map_local(slow, [(1,), (2,), (3,)], 2, start_method='fork')\n"
+        "    except KeyboardInterrupt:\n"
+        "        pass\n"
+        "    alive = []\n"
+        "    for pid in forked:\n"
+        "        try:\n"
+        "            state = open(f'/proc/{pid}/stat').read().split(')')[-1].split()[0]\n"
+        "        except FileNotFoundError:\n"
+        "            continue\n"
+        "        if state != 'Z':\n"
+        "            alive.append(pid)\n"
+        "            os.kill(pid, signal.SIGKILL)  # do not leave it behind when this fails\n"
+        "    print(len(forked), alive, flush=True)\n"
+    )
+    if not Path("/proc/self/stat").exists() or sys.platform != "linux":
+        pytest.skip("needs Linux's /proc and fork")
+    script = tmp_path / "forked.py"
+    script.write_text(code)
+    out = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    n_forked, alive = out.stdout.split(maxsplit=1)
+    assert int(n_forked) >= 1 and alive.strip() == "[]"
+
+
 def test_map_local_starts_the_costliest_first_and_keeps_the_order(monkeypatch):
     """With ``costs`` the pool is handed the calls costliest first (ties in call order); the
     results still come back in the order of the calls."""
