@@ -39,12 +39,14 @@ import sys
 import time
 from collections.abc import Iterator
 from typing import Any, get_args
+from unittest import mock
 
 import numpy as np
 from _out import write_json
 
 from dancempc.config import DaqpCall, DriveConfig, MpcConfig, OsqpSettings, SolverConfig
 from dancempc.correctors.base import CorrectorInput
+from dancempc.correctors.formcache import CACHE_ENV
 from dancempc.correctors.mpc import MpcCorrector
 from dancempc.correctors.registry import BACKEND_NAMES
 from dancempc.correctors.tickmap import TICK_MAP_MODES
@@ -68,22 +70,6 @@ class Circle:
         a = self.w * np.asarray(t, dtype=float)
         rw = self.r * self.w
         return np.stack([rw * np.cos(a), rw * np.sin(a), self.w + 0.0 * a], axis=-1)
-
-
-@contextlib.contextmanager
-def _form_cache_off() -> Iterator[None]:
-    """The QP forms' disk cache off (``DANCEMPC_QP_CACHE=0``) inside the block."""
-    from dancempc.correctors.formcache import CACHE_ENV
-
-    before = os.environ.get(CACHE_ENV)
-    os.environ[CACHE_ENV] = "0"
-    try:
-        yield
-    finally:
-        if before is None:
-            del os.environ[CACHE_ENV]
-        else:
-            os.environ[CACHE_ENV] = before
 
 
 def circle_reference(duration_s: float = 60.0) -> Reference:
@@ -159,7 +145,8 @@ def measure(
     ref = circle_reference(ticks * dt + 5.0)
     MpcCorrector(config, solver, ref, drive, dt)  # the first build compiles
     first_build_s = time.perf_counter() - t_build
-    with _form_cache_off():  # the build itself, not a load of the stored forms
+    # the build itself, not a load of the stored forms (the disk cache off in the block)
+    with mock.patch.dict(os.environ, {CACHE_ENV: "0"}):
         t_build = time.perf_counter()
         corrector = MpcCorrector(config, solver, ref, drive, dt)
         build_s = time.perf_counter() - t_build

@@ -211,19 +211,17 @@ def map_local(
     return out
 
 
-_INTERRUPTS = ("SIGINT", "SIGTERM")
+_INTERRUPTS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM") if hasattr(signal, n))
+_MASKS = hasattr(signal, "pthread_sigmask")  # POSIX
 
 
 @contextlib.contextmanager
 def _interrupts_held() -> Iterator[None]:
     """SIGINT and SIGTERM blocked inside the block (main thread, POSIX); delivered at its end."""
-    names = [n for n in _INTERRUPTS if hasattr(signal, n)]
-    if threading.current_thread() is not threading.main_thread() or not hasattr(
-        signal, "pthread_sigmask"
-    ):
+    if not _MASKS or threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, [getattr(signal, n) for n in names])
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, _INTERRUPTS)
     try:
         yield
     finally:
@@ -232,9 +230,8 @@ def _interrupts_held() -> Iterator[None]:
 
 def _release_interrupts() -> None:
     """In a new worker: unblock SIGINT and SIGTERM (a worker inherits the blocked mask)."""
-    if hasattr(signal, "pthread_sigmask"):
-        names = [n for n in _INTERRUPTS if hasattr(signal, n)]
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, [getattr(signal, n) for n in names])
+    if _MASKS:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, _INTERRUPTS)
 
 
 def _run_local(

@@ -74,6 +74,10 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+_NO_FORCE = np.zeros(3)
+"""The world-frame forces' stand-in when following is off (nothing reads them then)."""
+_NO_FORCE.flags.writeable = False
+
 
 class PlantModel(Protocol):
     """What the controller needs of a model of the robot: the torso linearised about upright."""
@@ -564,6 +568,13 @@ class Controller:
             if follow.enabled and follow.observer_force == "raw"
             else force_spring
         )
+        # both in the world frame, once a tick: only the following design reads them
+        spring_world = observed_world = _NO_FORCE
+        if follow.enabled:
+            spring_world = to_world @ force_spring
+            observed_world = (
+                spring_world if force_observed is force_spring else to_world @ force_observed
+            )
         phase = self._phase
         t_ref = phase.phase_s if phase is not None else t
         v_ref = self.reference.velocity(t_ref)
@@ -573,11 +584,9 @@ class Controller:
         k_hat = None
         k_std = 0.0
         if self._stiffness is not None:
-            k_hat = self._stiffness.step(to_world @ force_spring, base.velocity, dt)
+            k_hat = self._stiffness.step(spring_world, base.velocity, dt)
         elif self._impedance is not None:
-            impedance = self._impedance.step(
-                to_world @ force_observed, base.pose, base.velocity, dt
-            )
+            impedance = self._impedance.step(observed_world, base.pose, base.velocity, dt)
             k_hat = impedance.stiffness_n_per_m
             k_std = impedance.stiffness_std_n_per_m
             if self._set_partner is not None:
@@ -625,12 +634,12 @@ class Controller:
         )
         cmd_corrector = out.cmd
         if self._passivity is not None:
-            f_port = to_world @ force_observed
+            f_port = observed_world
             if follow.observer_force == "predicted" and force_now is not None:
                 f_port = np.array([force_now[0], force_now[1], f_port[2]])
             if self._force_error is not None:
                 # the realised error of the force now bounds the controller's force
-                d_f = self._force_error.step((to_world @ force_observed)[:2], force_now)
+                d_f = self._force_error.step(observed_world[:2], force_now)
                 self._passivity.set_force_error(d_f)
             if follow.passivity_flow == "measured":
                 # the flow of the last period as measured, then the next command bounded
@@ -641,11 +650,11 @@ class Controller:
                 cmd_corrector = self._passivity.step(f_port, out.cmd, dt).cmd_world
         if self._startup is not None:
             cmd_corrector = self._startup.step(
-                base.pose[:2], base.velocity[:2], cmd_corrector, (to_world @ force_spring)[:2]
+                base.pose[:2], base.velocity[:2], cmd_corrector, spring_world[:2]
             )
         if self._yield_limit_n is not None:
             cmd_corrector = yield_to_force(
-                to_world @ force_spring,
+                spring_world,
                 cmd_corrector,
                 follow.yield_onset_n,
                 self._yield_limit_n,
@@ -672,7 +681,7 @@ class Controller:
         wheel_speeds = safety.wheel_cmd_radps
         if follow.enabled and safety.state.startswith("stop"):
             cmd = compliant_stop(
-                to_world @ force_spring,
+                spring_world,
                 self._prev_cmd,
                 dt,
                 follow.stop_yield_force_n,

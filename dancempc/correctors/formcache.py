@@ -23,7 +23,6 @@ form is built as without a cache: the cache only ever saves time.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import logging
 import os
@@ -146,7 +145,7 @@ def form_from_arrays(data: dict[str, np.ndarray] | Any) -> _QpForm:
 
     form = _QpForm()
     meta: dict[str, Any] = json.loads(str(data["meta"]))
-    for key in data.files if hasattr(data, "files") else data:
+    for key in data:  # an NpzFile is a mapping too
         if key.startswith("a."):
             setattr(form, key[2:], np.array(data[key]))
     for name, entry in meta.items():
@@ -197,12 +196,10 @@ def cached_form(parts: Iterable[str | bytes], build: Callable[[], _QpForm]) -> _
 def _store(path: Path, arrays: dict[str, np.ndarray]) -> None:
     """Write ``arrays`` to ``path`` whole or not at all (a temp file renamed over it)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)  # type: ignore[arg-type]
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=".npz.tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(buffer.getvalue())
+            np.savez(f, **arrays)  # type: ignore[arg-type]
         os.replace(tmp, path)  # atomic; a concurrent writer stores the same bytes
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -869,9 +869,7 @@ class MpcCorrector:
             raw[sl["ref_vel"]] = ref_vel.reshape(-1)
         raw[sl["wheel_prev"]] = self.wheel_prev
         raw[sl["u_prev"]] = self.u_prev
-        raw[sl["speed_limit"].start] = (
-            cfg.reduced_speed_mps if self.reduced_speed else cfg.speed_limit_mps
-        )  # speed_limit_mps
+        raw[sl["speed_limit"].start] = self.speed_limit_mps
         if "theta_lin" in sl:
             if self.heading == "plan" and self.last_plan is not None:
                 raw[sl["theta_lin"]] = self._theta_from_plan(self.last_plan, float(pose[2]))

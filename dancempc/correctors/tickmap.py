@@ -40,6 +40,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, get_args
 
@@ -96,23 +97,49 @@ def compile_source(
     if cc is None:
         raise RuntimeError(f"no C compiler: set $CC or install cc (building {name})")
     digest = hashlib.sha256((source + cc + " ".join(flags)).encode()).hexdigest()[:20]
+
+    def arguments(tmp: Path) -> list[str]:
+        src = tmp / f"{name}.c"
+        src.write_text(source)
+        return [*flags, "-fPIC", "-shared", str(src), "-lm"]
+
+    return build_library(f"{name}_{digest}", arguments, name, directory)
+
+
+def build_library(
+    stem: str,
+    arguments: Callable[[Path], list[str]],
+    what: str,
+    directory: Path | None = None,
+) -> Path:
+    """``<directory>/<stem>.so``, built once by the C compiler; the caller's ``stem`` holds a hash.
+
+    The hash must cover everything the build reads. ``arguments(tmp)`` gives the compiler's
+    arguments (sources, flags, libraries; not ``-o``) and may write sources into ``tmp``.
+
+    The library is compiled in a temporary directory beside it and renamed into place, so a
+    concurrent or interrupted build never leaves a half-written one. Raises RuntimeError
+    (naming ``what``) if there is no compiler, the compiler fails or the cache is not writable.
+    """
+    cc = _compiler()
+    if cc is None:
+        raise RuntimeError(f"no C compiler: set $CC or install cc (building {what})")
     directory = jit_directory() if directory is None else directory
-    lib = directory / f"{name}_{digest}.so"
-    if not lib.exists():
-        try:
-            directory.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=directory) as tmp:
-                src = Path(tmp) / f"{name}.c"
-                src.write_text(source)
-                out = Path(tmp) / lib.name
-                cmd = [cc, *flags, "-fPIC", "-shared", "-o", str(out), str(src), "-lm"]
-                proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-                if proc.returncode != 0:
-                    raise RuntimeError(f"compiling {name} failed: {proc.stderr.strip()[:2000]}")
-                os.replace(out, lib)  # atomic: a concurrent build of the same source is identical
-        except OSError as error:  # e.g. a read-only cache: the caller may fall back
-            raise RuntimeError(f"cannot build {name} in {directory}: {error}") from error
-        logger.info("compiled %s into %s", name, lib)
+    lib = directory / f"{stem}.so"
+    if lib.exists():
+        return lib
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=directory) as tmp:
+            out = Path(tmp) / lib.name
+            cmd = [cc, *arguments(Path(tmp)), "-o", str(out)]
+            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+            if proc.returncode != 0:
+                raise RuntimeError(f"compiling {what} failed: {proc.stderr.strip()[:2000]}")
+            os.replace(out, lib)  # atomic: a concurrent build of the same inputs is identical
+    except OSError as error:  # e.g. a read-only cache: the caller may fall back
+        raise RuntimeError(f"cannot build {what} in {directory}: {error}") from error
+    logger.info("compiled %s into %s", what, lib)
     return lib
 
 

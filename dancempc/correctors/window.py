@@ -63,10 +63,10 @@ void dmpc_window(const double *t0, const double *offsets, int n, double t_end,
             for (int col = 0; col < 6; ++col) out[col] = out[col] + cm[col] * z;
             if (m + 1 < k) z = z * s;
         }
-        double gate = inside ? 1.0 : 0.0;
         for (int col = 0; col < 3; ++col) {
             pose[3 * j + col] = out[col];
-            vel[3 * j + col] = inside ? out[3 + col] : out[3 + col] * gate;
+            /* outside the routine: velocity * 0 (NumPy's gate: NaN stays NaN, -0 for < 0) */
+            vel[3 * j + col] = inside ? out[3 + col] : out[3 + col] * 0.0;
         }
     }
 }

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dancempc.correctors.tickmap import _compiler, jit_directory
+from dancempc.correctors.tickmap import _compiler, build_library
 
 __all__ = [
     "DAQP_SOURCES_ENV",
@@ -105,23 +105,12 @@ def native_library(source_dir: Path | None = None) -> Path:
     digest = hashlib.sha256(cc.encode() + " ".join(_FLAGS).encode())
     for path in [*sources, *sorted((src / "include").glob("*.h"))]:
         digest.update(path.name.encode() + path.read_bytes())
-    directory = jit_directory()
-    lib = directory / f"dancempc_daqp_{digest.hexdigest()[:20]}.so"
-    if not lib.exists():
-        try:
-            directory.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=directory) as tmp:
-                out = Path(tmp) / lib.name
-                include = f"-I{src / 'include'}"
-                cmd = [cc, *_FLAGS, include, "-o", str(out), *map(str, sources), "-lm"]
-                proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-                if proc.returncode != 0:
-                    raise RuntimeError(f"compiling DAQP's C sources failed: {proc.stderr[:2000]}")
-                os.replace(out, lib)  # atomic: a concurrent build of the same sources is identical
-        except OSError as error:  # e.g. a read-only cache
-            raise RuntimeError(f"cannot build the DAQP library in {directory}: {error}") from error
-        logger.info("compiled DAQP's C sources and the dancempc shim into %s", lib)
-    return lib
+    include = f"-I{src / 'include'}"
+    return build_library(
+        f"dancempc_daqp_{digest.hexdigest()[:20]}",
+        lambda tmp: [*_FLAGS, include, *map(str, sources), "-lm"],
+        "the DAQP library (DAQP's C sources and the dancempc shim)",
+    )
 
 
 _LOADED: dict[Path, ctypes.CDLL] = {}
