@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import gc
 import logging
 import math
 import signal
@@ -183,32 +184,53 @@ def map_local(
     pool = ProcessPoolExecutor(
         max_workers=workers, mp_context=context, initializer=_release_interrupts
     )
+    with _heap_frozen(start_method == "fork"):
+        try:
+            # The workers are started (forked) inside submit. An interrupt handled between a fork
+            # and the pool's record of the new process left that worker unknown to the clean-up
+            # below, alive after this process ended (and running its call): the interrupts wait
+            # until every worker is recorded, then arrive here. The workers unblock them first.
+            with _interrupts_held():
+                futures = {pool.submit(fn, *calls[i]): i for i in order}
+            if meanwhile is not None:
+                meanwhile()
+            for done, future in enumerate(as_completed(futures)):
+                out[futures[future]] = future.result()
+                if progress is not None:
+                    progress(done + 1, len(calls))
+        except BaseException:
+            # Not the pool's own shutdown, which would wait for the running calls to finish; and
+            # killed (a worker survives a signal that interrupts its call, to take the next call),
+            # and gone before the caller cleans up what they were writing.
+            processes = list(getattr(pool, "_processes", {}).values())
+            for process in processes:
+                process.kill()
+            for process in processes:
+                process.join(timeout=10.0)
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
+        return out
+
+
+@contextlib.contextmanager
+def _heap_frozen(frozen: bool) -> Iterator[None]:
+    """The objects of this process moved out of the garbage collector's sight inside the block.
+
+    Forked workers then start with them frozen (``gc.freeze``): a collection in a worker (or in
+    this process meanwhile, e.g. importing matplotlib) traverses only the objects made since,
+    not every module, config and plant model already loaded (tens of milliseconds each full
+    collection), and does not write to the pages the workers share with this process. The
+    objects are handed back to the collector at the end.
+    """
+    if not frozen:
+        yield
+        return
+    gc.freeze()
     try:
-        # The workers are started (forked) inside submit. An interrupt handled between a fork
-        # and the pool's record of the new process left that worker unknown to the clean-up
-        # below, alive after this process ended (and running its call): the interrupts wait
-        # until every worker is recorded, then arrive here. The workers unblock them first.
-        with _interrupts_held():
-            futures = {pool.submit(fn, *calls[i]): i for i in order}
-        if meanwhile is not None:
-            meanwhile()
-        for done, future in enumerate(as_completed(futures)):
-            out[futures[future]] = future.result()
-            if progress is not None:
-                progress(done + 1, len(calls))
-    except BaseException:
-        # Not the pool's own shutdown, which would wait for the running calls to finish; and
-        # killed (a worker survives a signal that interrupts its call, to take the next call),
-        # and gone before the caller cleans up what they were writing.
-        processes = list(getattr(pool, "_processes", {}).values())
-        for process in processes:
-            process.kill()
-        for process in processes:
-            process.join(timeout=10.0)
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
-    return out
+        yield
+    finally:
+        gc.unfreeze()
 
 
 _INTERRUPTS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM") if hasattr(signal, n))

@@ -341,6 +341,18 @@ def _mode_cost(mode: str) -> float:
     return 2.0 if reads(mode, "corrector.mpc.horizon") else 1.0
 
 
+def _compare_workers(runs: int, cores: int) -> int:
+    """Default worker processes of one comparison: one per run when there are cores to share.
+
+    The runs take unequal times (the MPC's about twice the paper mode's, and three modes on two
+    cores): with fewer workers than runs the last run starts when a worker frees up and runs on
+    alone while the other cores idle. One process per run lets the system share the cores
+    between all of them until each ends (the total CPU time is the same); on one core they run
+    in this process, one after the other.
+    """
+    return runs if cores > 1 else 1
+
+
 def _compare_mode(
     experiment: Any, out_dir: Path, figures: bool
 ) -> tuple[Any, dict[str, Any] | None, str | None]:
@@ -431,7 +443,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         Path(args.out) if args.out else rundir.default_run_dir(base.name, "compare")
     )
     experiments = [base.with_updates({"corrector.mode": mode}) for mode in args.modes]
-    workers = args.workers or min(len(experiments), os.cpu_count() or 1)
+    workers = args.workers or _compare_workers(len(experiments), os.cpu_count() or 1)
     simulate.preload(experiments)  # once here, not in every forked worker (~0.25 s CPU each)
     with rundir.atomic_directory(out) as tmp:
         calls = [(e, tmp / e.corrector.mode, args.figures == "all") for e in experiments]
@@ -461,7 +473,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             names = plots.COMPARISON_FIGURES
             figures = campaign.map_local(
                 _save_comparison_figure, [(results, name, comparison) for name in names],
-                min(workers, len(names)), start_method="fork",
+                min(workers, os.cpu_count() or 1, len(names)), start_method="fork",
                 costs=[plots.COMPARISON_FIGURE_AXES[name] for name in names],
             )  # fmt: skip
         (comparison / "table.txt").write_text(_table_text(values))
@@ -590,8 +602,8 @@ def build_parser(with_modules: bool = True, command: str | None = None) -> argpa
         type=int,
         default=None,
         metavar="K",
-        help="local worker processes (default: one comparison runs its modes on min(modes, "
-        "cores) processes; a campaign runs in this process)",
+        help="local worker processes (default: one comparison runs each mode in its own "
+        "process, or all in this process on one core; a campaign runs in this process)",
     )
     p.add_argument(
         "--scheduler", default=None, metavar="tcp://HOST:PORT", help="run on a Dask cluster"

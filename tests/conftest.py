@@ -24,9 +24,12 @@ REPO = Path(__file__).resolve().parents[1]
 # Property tests: `make test` (and CI) draws the same examples every run, so its verdict does not
 # depend on luck; `make fuzz` explores new ones (HYPOTHESIS_PROFILE=explore, more examples). A
 # counterexample found there is printed with its @reproduce_failure blob: add it as an
-# @example to the test.
-settings.register_profile("deterministic", derandomize=True, print_blob=True)
-settings.register_profile("explore", derandomize=False, max_examples=400, print_blob=True)
+# @example to the test. No deadline: a verdict never depends on the machine's speed or load
+# (a first example that imports a module took 0.6 s on a loaded machine, over the 0.2 s default).
+settings.register_profile("deterministic", derandomize=True, print_blob=True, deadline=None)
+settings.register_profile(
+    "explore", derandomize=False, max_examples=400, print_blob=True, deadline=None
+)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
 EXPERIMENTS = REPO / "experiments"
 SHARED_DATA_ENV = "DANCEMPC_SHARED_DATA"

@@ -380,3 +380,34 @@ def test_map_local_starts_the_costliest_first_and_keeps_the_order(monkeypatch):
     out = map_local(operator.truediv, calls, 2, None, "fork", costs=costs)
     assert out == [i / 4.0 for i in range(5)]
     assert submitted == [calls[1], calls[3], calls[2], calls[0], calls[4]]
+
+
+def _freeze_count(_: int) -> int:
+    import gc
+
+    return gc.get_freeze_count()
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="fork workers on Linux only")
+def test_forked_workers_start_with_the_heap_frozen_and_the_caller_gets_it_back():
+    """With fork, the workers start with this process's objects frozen out of the garbage
+    collector (a collection there traverses only what the worker makes); ``meanwhile`` runs
+    with them frozen too; afterwards this process's freeze count is what it was, also when a
+    call raises. A spawned worker starts with nothing frozen."""
+    import gc
+    import operator
+
+    from dancempc.campaign import map_local
+
+    before = gc.get_freeze_count()
+    during = []
+    counts = map_local(
+        _freeze_count, [(i,) for i in range(3)], 2, None, "fork",
+        meanwhile=lambda: during.append(gc.get_freeze_count()),
+    )  # fmt: skip
+    assert min(counts) > 1000 and during[0] > 1000
+    assert gc.get_freeze_count() == before
+    with pytest.raises(ZeroDivisionError):
+        map_local(operator.truediv, [(1.0, 0.0), (1.0, 2.0)], 2, None, "fork")
+    assert gc.get_freeze_count() == before
+    assert map_local(_freeze_count, [(0,), (1,)], 2, None, "spawn") == [0, 0]

@@ -203,3 +203,27 @@ def test_preload_leaves_the_workers_nothing_to_import(experiment_name, tmp_path)
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=600
     )
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+@pytest.mark.parametrize(("cores", "expected"), [(1, 1), (2, 3), (8, 3)])
+def test_compare_runs_each_mode_in_its_own_process_by_default(tmp_path, monkeypatch, cores,
+                                                               expected):  # fmt: skip
+    """Without --workers the three modes run on three processes when there is more than one
+    core (unequal runs: none waits for a worker to free up while a core idles), in this process
+    on one core; the comparison's figures (their costs known, no waiting) on at most one process
+    a core."""
+    from dancempc import campaign
+
+    seen = []
+    real = campaign.map_local
+
+    def recording(fn, calls, workers, *args, **kwargs):
+        seen.append((fn.__name__, len(calls), workers))
+        return real(fn, calls, workers, *args, **kwargs)
+
+    monkeypatch.setattr(campaign, "map_local", recording)
+    monkeypatch.setattr("os.cpu_count", lambda: cores)
+    out = tmp_path / "cmp"
+    assert main(["compare", str(_short_compare_config(tmp_path)), "--out", str(out), "-q"]) == 0
+    assert seen[0] == ("_compare_mode", 3, expected)
+    assert seen[1] == ("_save_comparison_figure", 3, min(expected, cores))

@@ -5,9 +5,12 @@ from __future__ import annotations
 import math
 from functools import cache
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.linalg import expm
 
 from dancempc.config import ExperimentConfig, load_dict
@@ -405,3 +408,66 @@ def test_experiment_may_point_to_its_own_model_files(tmp_path):
     override = config.with_updates({"plant.pinocchio.damping_nms_per_rad": [1.0, 2.0, 3.0]})
     plant = PinocchioPlant(override, np.random.default_rng(0))
     np.testing.assert_array_equal(plant.torso_parameters().damping_nms_per_rad, [1, 2, 3])
+
+
+def _substeps_counted(plant: PinocchioPlant) -> list[int]:
+    count = [0]
+    substep = plant._substep
+
+    def counted(*args):
+        count[0] += 1
+        return substep(*args)
+
+    plant._substep = counted
+    return count
+
+
+_SEGMENTS = {
+    "still": ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+    "negative zeros": ((-0.0, 0.0, -0.0), (0.0, -0.0, 0.0)),
+    "driven": ((0.3, -0.1, 0.4), (0.0, 0.0, 0.0)),
+    "pushed": ((0.0, 0.0, 0.0), (25.0, -5.0, 1.0)),
+}
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    segments=st.lists(
+        st.tuples(st.sampled_from(sorted(_SEGMENTS)), st.integers(1, 6)), min_size=1, max_size=6
+    ),
+    tilt=st.booleans(),
+)
+def test_standing_still_skips_substeps_and_changes_no_bit(segments, tilt):
+    """A plant that skips the substeps of a tick whose first substep changed no bit of the
+    state (standing still, untouched) gives bit for bit the samples and states of one that runs
+    every substep, on any sequence of still, driven and pushed ticks, from rest or from a
+    tilted, swinging torso (not still: nothing may be skipped). With the calibration pre-roll
+    first, ticks are skipped."""
+    from dancempc.robot import pinocchio_plant
+
+    imu = {"gyro_noise_radps": 0.01, "acc_noise_mps2": 0.05}
+    fast, slow = _plant(imu=imu, seed=3), _plant(imu=imu, seed=3)
+    for plant in (fast, slow):
+        plant.reset(np.array([0.4, -0.2, 0.7]))
+        if tilt:
+            plant.set_torso_state(np.array([0.02, -0.03, 0.01]), np.array([0.1, 0.0, -0.2]))
+    ran_fast, ran_slow = _substeps_counted(fast), _substeps_counted(slow)
+    plan = [("still", 5), *segments]
+    a = [(k, fast.step(np.array(c), np.array(f), 0.02)) for k, n in plan for c, f in
+         [_SEGMENTS[k]] * n]  # fmt: skip
+    with mock.patch.object(pinocchio_plant, "_same_bits", lambda x, y: False):
+        b = [(k, slow.step(np.array(c), np.array(f), 0.02)) for k, n in plan for c, f in
+             [_SEGMENTS[k]] * n]  # fmt: skip
+    for (_, sa), (_, sb) in zip(a, b, strict=True):
+        assert len(sa) == len(sb)
+        for x, y in zip(sa, sb, strict=True):
+            assert x.t_s == y.t_s
+            assert x.gyro_radps.tobytes() == y.gyro_radps.tobytes()
+            assert x.acc_mps2.tobytes() == y.acc_mps2.tobytes()
+    for name in ("pose", "velocity", "accel", "torso_rad", "torso_rate_radps",
+                 "wheel_speeds_radps", "wheel_accels_radps2"):  # fmt: skip
+        assert getattr(fast.state, name).tobytes() == getattr(slow.state, name).tobytes(), name
+    assert fast.t_s == slow.t_s and ran_slow[0] == 20 * len(a)
+    if not tilt:  # the pre-roll from rest: after the first tick (which sets the motors' last
+        # step length), one substep of each of its four other ticks ran
+        assert ran_fast[0] <= ran_slow[0] - 4 * 19

@@ -155,6 +155,10 @@ class MotorModel:
         """Wheel accelerations over the last step [rad/s^2]."""
         return (np.array(self._speeds) - np.array(self._previous)) / self._last_dt
 
+    def state(self) -> tuple[float, ...]:
+        """Every number a step reads and writes: speeds and previous speeds [rad/s], last dt [s]."""
+        return (*self._speeds, *self._previous, self._last_dt)
+
     def reset(self, speeds_radps: np.ndarray | None = None) -> None:
         """Set the wheel speeds (default: at rest), saturated to the limit."""
         n = self.drive.n_wheels

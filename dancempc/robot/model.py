@@ -462,6 +462,11 @@ class DancerModel:
             else:
                 self._fext[self._handle_joint] = self._zero_force
 
+    @property
+    def handle_force_list(self) -> list[float]:
+        """The force :meth:`set_handle_force` set: fx [N], fy [N], tz [N m] (base frame)."""
+        return list(self._force_base_list)
+
     def torso_acceleration(
         self,
         q_t: np.ndarray,

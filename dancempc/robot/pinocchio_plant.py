@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import operator
+import struct
 from collections.abc import Callable
 
 import numpy as np
@@ -173,8 +174,17 @@ class PinocchioPlant:
         samples: list[ImuSample] = []
         vel_start = list(self._vel_world)
         rk4 = self.integrator == "rk4"
-        for _ in range(n):
-            self._substep(cmd, rk4)
+        # Standing still, untouched (the calibration pre-roll): if one substep leaves every bit
+        # of the state as it was, so does each of the others (a substep is a function of the
+        # state and the step's inputs alone), so only the clock and the IMU samples go on.
+        still = not any(cmd) and not any(self.model.handle_force_list)
+        for i in range(n):
+            if still and i == 0:
+                before = self._substep_state()
+                self._substep(cmd, rk4)
+                still = _same_bits(before, self._substep_state())
+            elif not still:
+                self._substep(cmd, rk4)
             self._k += 1
             if self._k % self._imu_every == 0:
                 sample = self._measure()
@@ -223,6 +233,13 @@ class PinocchioPlant:
         self._vel_world = [c1 * new[0] - s1 * new[1], s1 * new[0] + c1 * new[1], new[2]]
         self._vel_body = new
         self._acc_body = acc
+
+    def _substep_state(self) -> tuple[float, ...]:
+        """Every number a substep reads from the plant and writes (the motors' included)."""
+        return (
+            *self._pose, *self._vel_world, *self._vel_body, *self._acc_body, *self._q_t,
+            *self._v_t, *self._a_t, *self.motors.state(),
+        )  # fmt: skip
 
     def _torso_verlet(self, v_b_old: list[float], v_b_new: list[float], a_b: list[float]) -> None:
         dt = self.dt_s
@@ -274,6 +291,11 @@ class PinocchioPlant:
             base_yaw_rate_radps=vel[2],
             base_accel_body_mps2=base_accel_body,
         )
+
+
+def _same_bits(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    """Equal bit for bit (``0.0`` and ``-0.0`` differ; a NaN is never equal)."""
+    return a == b and struct.pack(f"<{len(a)}d", *a) == struct.pack(f"<{len(b)}d", *b)
 
 
 def _linear_map(rows: list[tuple[float, ...]]) -> Callable[[list[float]], list[float]]:

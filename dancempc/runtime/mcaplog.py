@@ -207,6 +207,42 @@ _U32 = struct.Struct("<I")
 _TIME_S = struct.Struct("<iI")
 
 
+_ENCAPSULATION = b"\x00\x01\x00\x00"  # CDR little-endian
+_PADS = tuple(bytes(n) for n in range(8))
+
+
+def _stamp(t_s: float) -> bytes:
+    """``builtin_interfaces/Time`` from seconds (at offset 0: aligned)."""
+    sec, nanosec = divmod(int(round(t_s * 1e9)), 1_000_000_000)
+    return _TIME_S.pack(sec, nanosec)
+
+
+_FRAMES: dict[str, bytes] = {}
+
+
+def _frame_tail(frame: str) -> bytes:
+    """The header's ``frame_id`` after its stamp, padded so that float64 fields follow aligned.
+
+    A header is always at the start of the message (offset 0 after the encapsulation): its
+    bytes, and so the padding after it, depend on the frame alone (what :meth:`Cdr.header`
+    followed by :meth:`Cdr.f64` writes).
+    """
+    tail = _FRAMES.get(frame)
+    if tail is None:
+        c = Cdr()
+        c.header(0.0, frame)
+        c._align(8)
+        tail = _FRAMES[frame] = bytes(c.buf[12:])
+    return tail
+
+
+def _fixed_message(t_s: float, frame: str, values: Sequence[float]) -> bytes:
+    """A header and float64 fields: the bytes :class:`Cdr` writes, in one join."""
+    return b"".join(
+        (_ENCAPSULATION, _stamp(t_s), _frame_tail(frame), struct.pack(f"<{len(values)}d", *values))
+    )
+
+
 def encode_imu(
     t_s: float,
     frame: str,
@@ -218,33 +254,41 @@ def encode_imu(
     linear_acceleration_covariance: Sequence[float],
 ) -> bytes:
     """``sensor_msgs/msg/Imu``; the orientation as x, y, z, w."""
-    c = Cdr()
-    c.header(t_s, frame)
-    c.f64(
+    return _fixed_message(
+        t_s, frame,
         (*orientation, *orientation_covariance, *angular_velocity, *angular_velocity_covariance,
-         *linear_acceleration, *linear_acceleration_covariance)
+         *linear_acceleration, *linear_acceleration_covariance),
     )  # fmt: skip
-    return bytes(c.buf)
 
 
 def encode_twist_stamped(
     t_s: float, frame: str, linear: Sequence[float], angular: Sequence[float]
 ) -> bytes:
     """``geometry_msgs/msg/TwistStamped``."""
-    c = Cdr()
-    c.header(t_s, frame)
-    c.f64((*linear, *angular))
-    return bytes(c.buf)
+    return _fixed_message(t_s, frame, (*linear, *angular))
 
 
 def encode_pose_stamped(
     t_s: float, frame: str, position: Sequence[float], orientation: Sequence[float]
 ) -> bytes:
     """``geometry_msgs/msg/PoseStamped``; the orientation as x, y, z, w."""
-    c = Cdr()
-    c.header(t_s, frame)
-    c.f64((*position, *orientation))
-    return bytes(c.buf)
+    return _fixed_message(t_s, frame, (*position, *orientation))
+
+
+_STRINGS: dict[str, bytes] = {}
+"""CDR strings (length with the NUL, bytes, NUL) by text: the names, keys and states repeat."""
+
+
+def _put_string(buf: bytearray, text: str) -> None:
+    """:meth:`Cdr.string` into ``buf`` (a message whose encapsulation header is 4 bytes)."""
+    encoded = _STRINGS.get(text)
+    if encoded is None:
+        data = text.encode("utf-8")
+        encoded = _U32.pack(len(data) + 1) + data + b"\x00"
+        if len(_STRINGS) < 4096:
+            _STRINGS[text] = encoded
+    buf += _PADS[-len(buf) % 4]
+    buf += encoded
 
 
 @dataclass(frozen=True)
@@ -260,19 +304,22 @@ class Status:
 
 def encode_diagnostic_array(t_s: float, frame: str, statuses: Sequence[Status]) -> bytes:
     """``diagnostic_msgs/msg/DiagnosticArray``."""
-    c = Cdr()
-    c.header(t_s, frame)
-    c.u32(len(statuses))
+    buf = bytearray(_ENCAPSULATION)
+    buf += _stamp(t_s)
+    _put_string(buf, frame)
+    buf += _PADS[-len(buf) % 4]
+    buf += _U32.pack(len(statuses))
     for st in statuses:
-        c.u8(st.level)
-        c.string(st.name)
-        c.string(st.message)
-        c.string(st.hardware_id)
-        c.u32(len(st.values))
+        buf.append(st.level & 0xFF)
+        _put_string(buf, st.name)
+        _put_string(buf, st.message)
+        _put_string(buf, st.hardware_id)
+        buf += _PADS[-len(buf) % 4]
+        buf += _U32.pack(len(st.values))
         for key, value in st.values:
-            c.string(key)
-            c.string(value)
-    return bytes(c.buf)
+            _put_string(buf, key)
+            _put_string(buf, value)
+    return bytes(buf)
 
 
 class McapLog:
