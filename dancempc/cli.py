@@ -418,6 +418,11 @@ def _import_plots() -> Any:
     return plots
 
 
+def _import_and_warm_plots() -> None:
+    """:func:`_import_plots`, then :func:`dancempc.plots.warm_up` (for the figure workers)."""
+    _import_plots().warm_up()
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     """``dancempc compare EXPERIMENT.yaml [--out DIR] [--seed N | --seeds N ...]``.
 
@@ -453,7 +458,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             # done; meanwhile this process imports what the comparison figures need.
             done = campaign.map_local(
                 _compare_mode, calls, workers, update, start_method="fork",
-                meanwhile=_import_plots if args.figures != "none" else None,
+                meanwhile=_import_and_warm_plots if args.figures != "none" else None,
                 costs=[_mode_cost(mode) for mode in args.modes],
             )  # fmt: skip
         finally:
@@ -690,6 +695,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+        if argv is None:
+            _before_exit()
+
+
+def _before_exit() -> None:
+    """The command is done and the process ends: its objects out of the collector's sight.
+
+    The interpreter's finalisation runs full garbage collections over every object while it
+    takes the modules apart, a heap the system frees at once anyway: 0.1-0.3 s of CPU after a
+    ``compare`` (matplotlib, Pinocchio, CasADi, the runs), on the command's wall time. Frozen
+    (``gc.freeze``), they are skipped; only for the command line (``argv`` None), never for a
+    caller of :func:`main` that goes on.
+    """
+    import gc
+
+    gc.freeze()
 
 
 class _Terminated(KeyboardInterrupt):

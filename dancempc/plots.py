@@ -12,6 +12,7 @@ stop) and mark the corrector's fallback ticks; a run that did not end well says 
 
 from __future__ import annotations
 
+import io
 import os
 import tempfile
 import textwrap
@@ -42,6 +43,7 @@ __all__ = [
     "run_figures",
     "save_figures",
     "tracking_error_m",
+    "warm_up",
 ]
 
 SIGN_NOTE = (
@@ -416,6 +418,26 @@ def _fig_force_pitch_solve(runs: Mapping[str, Run], outcomes: Mapping[str, Outco
 
 _COMPARISON_DRAWERS = (_fig_top_view, _fig_velocity_wheels, _fig_force_pitch_solve)
 """The function drawing each of :data:`COMPARISON_FIGURES`, in that order."""
+
+
+def warm_up() -> None:
+    """Load what a process's first figure loads, without drawing a figure of its own to disk.
+
+    The fonts at the sizes these figures use (found and opened once a process), mathtext's
+    parser (built on the first symlog tick label, a tenth of a second) and the text metrics:
+    ``dancempc compare`` calls it while its runs go, so that the figure workers it forks next
+    start with them instead of each paying for them again. Changes no figure drawn later.
+    """
+    fig = Figure(figsize=(2.0, 2.0))
+    ax = fig.subplots()
+    ax.plot([0.0, 1.0], [0.0, 20.0], label="warm-up")
+    ax.set_yscale("symlog", linthresh=0.1)
+    ax.set(xlabel="time [s]", ylabel="solve time [ms]")
+    _set_title(ax, "warm-up")
+    ax.legend(fontsize=7)
+    ax.text(0.0, 0.0, "7 pt", fontsize=7)
+    ax.text(0.5, 0.5, "8 pt", fontsize=8)
+    fig.savefig(io.BytesIO(), dpi=DPI)  # an Agg draw and a PNG, in memory
 
 
 def save_figures(figures: Mapping[str, Figure], out_dir: str | Path) -> list[Path]:

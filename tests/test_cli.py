@@ -229,3 +229,26 @@ def test_each_command_imports_only_its_own_module():
     assert imported("run") == set()
     assert imported("tune") == {"dancempc.tune_cli"}
     assert imported("") >= set(SUBCOMMAND_MODULES)
+
+
+def test_the_command_line_freezes_its_heap_before_exit_and_a_caller_keeps_its_own(tmp_path):
+    """The command (``argv`` None: the console script, ``python -m dancempc.cli``) ends with
+    its objects frozen out of the collector, so the interpreter's finalisation does not collect
+    them one by one, also when the command fails; ``main(argv)`` called by a program leaves
+    the program's collector as it was."""
+    import gc
+
+    code = (
+        "import gc, sys\n"
+        "from dancempc.cli import main\n"
+        "sys.argv = ['dancempc', 'plot', sys.argv[1]]\n"
+        "code = main()\n"
+        "print(code, gc.get_freeze_count() > 1000)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split() == ["2", "True"]  # an empty folder is no run directory: exit 2
+    before = gc.get_freeze_count()
+    assert main(["plot", str(tmp_path)]) == 2
+    assert gc.get_freeze_count() == before

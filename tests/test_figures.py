@@ -227,3 +227,38 @@ def test_comparison_figures_draw_the_named_ones() -> None:
         assert list(plots.comparison_figures({"paper": run}, [name])) == [name]
     with pytest.raises(ValueError, match="no comparison figure"):
         plots.comparison_figures({"paper": run}, ["fig2_attitude.png"])
+
+
+def test_warming_up_loads_the_first_figures_costs_and_changes_no_pixel(tmp_path: Path) -> None:
+    """plots.warm_up (compare calls it before forking its figure workers) builds mathtext's
+    parser (the symlog tick labels) and finds the fonts; the comparison figures drawn after it
+    in a fresh process are pixel for pixel those of a process that did not warm up."""
+    import pickle
+
+    runs = tmp_path / "runs.pkl"
+    runs.write_bytes(pickle.dumps({"paper": _stopped_run(), "mpc": _stopped_run()}))
+    code = (
+        "import hashlib, pickle, sys\n"
+        "from matplotlib.backends.backend_agg import FigureCanvasAgg\n"
+        "from matplotlib import font_manager\n"
+        "from matplotlib.mathtext import MathTextParser\n"
+        "from dancempc import plots\n"
+        "runs = pickle.loads(open(sys.argv[1], 'rb').read())\n"
+        "if sys.argv[2] == 'warm':\n"
+        "    plots.warm_up()\n"
+        "    fonts = font_manager.fontManager._findfont_cached.cache_info().currsize\n"
+        "    print(MathTextParser._parser is not None, fonts > 0)\n"
+        "for name, fig in plots.comparison_figures(runs).items():\n"
+        "    canvas = FigureCanvasAgg(fig)\n"
+        "    canvas.draw()\n"
+        "    print(name, hashlib.sha256(bytes(canvas.buffer_rgba())).hexdigest())\n"
+    )
+    out = {
+        how: subprocess.run(
+            [sys.executable, "-c", code, str(runs), how], capture_output=True, text=True,
+            check=True, timeout=300,
+        ).stdout.splitlines()
+        for how in ("cold", "warm")
+    }  # fmt: skip
+    assert out["warm"][0] == "True True"
+    assert out["warm"][1:] == out["cold"] and len(out["cold"]) == len(plots.COMPARISON_FIGURES)
