@@ -500,14 +500,16 @@ class DancerModel:
         self, q_t: list[float], v_t: list[float], v_b: list[float], a_b: list[float]
     ) -> list[float]:
         """:meth:`torso_acceleration` on plain lists (the plant's hot path)."""
-        self._q[4:7] = q_t
-        self._v[:] = v_b + v_t
-        self._a[0:3] = a_b
+        # Element by element: numpy converts a list assigned to a slice first (twice the time).
+        q, v, a = self._q, self._v, self._a
+        q[4], q[5], q[6] = q_t
+        v[0], v[1], v[2], v[3], v[4], v[5] = v_b[0], v_b[1], v_b[2], v_t[0], v_t[1], v_t[2]
+        a[0], a[1], a[2] = a_b
         # M_tt^-1 on the fixed-base torso model (whose mass matrix is the torso block).
         m_inv = pin.computeMinverse(self.torso_model, self.torso_data, self._q_torso_view)
         if self._force_active:
             self._update_handle_wrench()
-        tau = pin.rnea(self.model, self.data, self._q, self._v, self._a, self._fext).tolist()
+        tau = pin.rnea(self.model, self.data, q, v, a, self._fext).tolist()
         k, d = self._stiffness, self._damping
         r0 = -k[0] * q_t[0] - d[0] * v_t[0] - tau[3]
         r1 = -k[1] * q_t[1] - d[1] * v_t[1] - tau[4]
@@ -542,7 +544,8 @@ class DancerModel:
         ay = rot[2][1] * tz + rz * lx - rx * lz
         az = rot[2][2] * tz + rx * ly - ry * lx
         if self._views_ok:
-            self._wrench_view[:] = (lx, ly, lz, ax, ay, az)
+            w = self._wrench_view
+            w[0], w[1], w[2], w[3], w[4], w[5] = lx, ly, lz, ax, ay, az
         else:
             self._fext[self._handle_joint] = pin.Force(np.array([lx, ly, lz, ax, ay, az]))
 
@@ -561,13 +564,13 @@ class DancerModel:
         """
         model, data = self.model, self.data
         q, v, a = self._q, self._v, self._a
-        q[4:7] = q_t
-        v[0:3] = base_velocity_body
-        v[3:6] = v_t
-        a[0:3] = base_accel_body
-        a[3:6] = a_t
+        q[4], q[5], q[6] = q_t
+        v[0], v[1], v[2] = base_velocity_body
+        v[3], v[4], v[5] = v_t
+        a[0], a[1], a[2] = base_accel_body
+        a[3], a[4], a[5] = a_t
         pin.forwardKinematics(model, data, q, v, a)
-        a[3:6] = 0.0
+        a[3] = a[4] = a[5] = 0.0
         fid = self.imu_frame_id
         gyro = pin.getFrameVelocity(model, data, fid, pin.LOCAL).angular
         acc = pin.getFrameClassicalAcceleration(model, data, fid, pin.LOCAL).linear.tolist()
