@@ -450,7 +450,13 @@ def cmd_compare(args: argparse.Namespace) -> int:
     experiments = [base.with_updates({"corrector.mode": mode}) for mode in args.modes]
     workers = args.workers or _compare_workers(len(experiments), os.cpu_count() or 1)
     simulate.preload(experiments)  # once here, not in every forked worker (~0.25 s CPU each)
-    with rundir.atomic_directory(out) as tmp:
+    from threadpoolctl import threadpool_limits
+
+    # One BLAS thread here and in the forked workers: their BLAS calls are small (the QP's
+    # matrices), and after each one OpenBLAS's other threads spin, waiting for the next, on the
+    # cores the runs share (5 % of the command's CPU time, perf). The same results: OpenBLAS
+    # splits a product's rows or columns among its threads, not the sums.
+    with threadpool_limits(limits=1, user_api="blas"), rundir.atomic_directory(out) as tmp:
         calls = [(e, tmp / e.corrector.mode, args.figures == "all") for e in experiments]
         update, close = _progress_bar(f"{base.name} modes", unit="run")
         try:

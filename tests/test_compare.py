@@ -227,3 +227,29 @@ def test_compare_runs_each_mode_in_its_own_process_by_default(tmp_path, monkeypa
     assert main(["compare", str(_short_compare_config(tmp_path)), "--out", str(out), "-q"]) == 0
     assert seen[0] == ("_compare_mode", 3, expected)
     assert seen[1] == ("_save_comparison_figure", 3, min(expected, cores))
+
+
+def test_compare_runs_with_one_blas_thread_and_gives_it_back(tmp_path, monkeypatch):
+    """compare's processes use one BLAS thread (OpenBLAS's idle threads spin after each small
+    product, on the cores the runs share) while it forks its workers; the caller's limits are
+    back after it."""
+    from threadpoolctl import threadpool_info
+
+    from dancempc import campaign
+
+    def blas_threads():
+        return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+    seen = []
+    real = campaign.map_local
+
+    def recording(fn, calls, workers, *args, **kwargs):
+        seen.append(blas_threads())
+        return real(fn, calls, workers, *args, **kwargs)
+
+    monkeypatch.setattr(campaign, "map_local", recording)
+    before = blas_threads()
+    out = tmp_path / "cmp"
+    assert main(["compare", str(_short_compare_config(tmp_path)), "--out", str(out), "-q"]) == 0
+    assert len(seen) == 2 and all(threads and set(threads) == {1} for threads in seen)
+    assert blas_threads() == before
