@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import math
+import platform
 
 import daqp
 import numpy as np
@@ -256,3 +257,43 @@ def test_the_cli_says_why_the_native_library_cannot_be_built(
     assert cli.main(["daqp-sources", "check"]) == 1
     err = capsys.readouterr().err
     assert "daqp-sources check" in err and str(tmp_path) in err and "fetch" in err
+
+
+def _stems(monkeypatch: pytest.MonkeyPatch, refuse_host: bool = False) -> list[str]:
+    """The library names ``native_library`` asks for (nothing compiled): the ones it built."""
+    asked: list[str] = []
+
+    def fake_build(stem: str, arguments: object, what: str) -> object:
+        from pathlib import Path
+
+        flags = arguments(Path("."))  # type: ignore[operator]
+        if refuse_host and "-march=native" in flags:
+            raise RuntimeError("compiling failed: unrecognized '-march=native'")
+        asked.append(stem)
+        return Path(stem)
+
+    monkeypatch.setattr(daqp_native, "build_library", fake_build)
+    daqp_native.native_library()
+    return asked
+
+
+def test_the_library_for_this_cpu_is_named_by_the_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A cache shared by machines never loads a library built for another CPU's instructions."""
+    assert platform.machine() in daqp_native._host_cpu()
+    monkeypatch.setattr(daqp_native, "_host_cpu", lambda: "cpu a")
+    a = _stems(monkeypatch)
+    monkeypatch.setattr(daqp_native, "_host_cpu", lambda: "cpu b")
+    b = _stems(monkeypatch)
+    assert len(a) == len(b) == 1 and a != b
+
+
+def test_a_compiler_refusing_the_cpu_flag_builds_the_portable_library(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setattr(daqp_native, "_host_cpu", lambda: "cpu a")
+    with caplog.at_level(logging.INFO, logger="dancempc.correctors.backends.daqp_native"):
+        a = _stems(monkeypatch, refuse_host=True)
+    monkeypatch.setattr(daqp_native, "_host_cpu", lambda: "cpu b")
+    b = _stems(monkeypatch, refuse_host=True)
+    assert len(a) == 1 and a == b  # built without the flag: the same for every CPU
+    assert "without -march=native" in caplog.text

@@ -23,6 +23,7 @@ import ctypes
 import hashlib
 import logging
 import os
+import platform
 import subprocess
 import sys
 import tarfile
@@ -59,6 +60,13 @@ _FLAGS = (
     "-fPIC",
     "-shared",
 )
+_HOST_FLAGS = ("-march=native",)
+"""Also for this machine's vector units (AVX2 and FMA on the benchmark machine): DAQP's dense
+``m n`` loops (the update of ``d``, the solve's constraint checks) are most of a tick at large N
+(update + solve 290 -> 180 µs at N = 100; docs/mpc.md). Results then differ from the ``daqp``
+extension's in the last bits (fused multiply-adds, wider reductions). The library's hash covers
+the CPU (:func:`_host_cpu`), so a cache shared between machines never loads one built for
+another; where the compiler refuses the flag, the library is built without it (logged)."""
 _DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 _INT_P = ctypes.POINTER(ctypes.c_int)
 
@@ -90,6 +98,17 @@ def native_unavailable() -> str | None:
     return None
 
 
+def _host_cpu() -> str:
+    """The CPU's identity for the library's hash: model and instruction-set flags."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        text = ""
+    keys = ("model name", "flags", "Features", "CPU part", "CPU implementer")
+    lines = [ln for ln in text.split("\n\n", 1)[0].splitlines() if ln.split(":")[0].strip() in keys]
+    return "\n".join([platform.machine(), platform.processor(), *lines])
+
+
 def native_library(source_dir: Path | None = None) -> Path:
     """The compiled shim + DAQP library (built once, cached by a hash of the sources).
 
@@ -102,15 +121,32 @@ def native_library(source_dir: Path | None = None) -> Path:
     cc = _compiler()
     assert src is not None and cc is not None
     sources = [_SHIM, *sorted((src / "src").glob("*.c"))]
-    digest = hashlib.sha256(cc.encode() + " ".join(_FLAGS).encode())
-    for path in [*sources, *sorted((src / "include").glob("*.h"))]:
-        digest.update(path.name.encode() + path.read_bytes())
     include = f"-I{src / 'include'}"
-    return build_library(
-        f"dancempc_daqp_{digest.hexdigest()[:20]}",
-        lambda tmp: [*_FLAGS, include, *map(str, sources), "-lm"],
-        "the DAQP library (DAQP's C sources and the dancempc shim)",
-    )
+    error: RuntimeError | None = None
+    for host in (_HOST_FLAGS, ()):
+        flags = (*_FLAGS, *host)
+        digest = hashlib.sha256(cc.encode() + " ".join(flags).encode())
+        if host:
+            digest.update(_host_cpu().encode())
+        for path in [*sources, *sorted((src / "include").glob("*.h"))]:
+            digest.update(path.name.encode() + path.read_bytes())
+        arguments = [*flags, include, *map(str, sources), "-lm"]
+
+        def args(tmp: Path, arguments: list[str] = arguments) -> list[str]:
+            return arguments
+
+        try:
+            return build_library(
+                f"dancempc_daqp_{digest.hexdigest()[:20]}",
+                args,
+                "the DAQP library (DAQP's C sources and the dancempc shim)",
+            )
+        except RuntimeError as failed:
+            if error is None:
+                logger.info("the DAQP library without %s: %s", " ".join(host), failed)
+            error = failed
+    assert error is not None
+    raise error
 
 
 _LOADED: dict[Path, ctypes.CDLL] = {}
