@@ -207,6 +207,14 @@ def map_local(
                 process.kill()
             for process in processes:
                 process.join(timeout=10.0)
+            # A worker killed while it wrote its result leaves the pool's reader thread waiting
+            # for the rest of that message, and the interpreter's exit joins that thread: it
+            # hung for good. With this process's own end of the result pipe closed (the
+            # workers' ends died with them) the read ends at EOF, and the thread winds up as
+            # for a broken pool.
+            writer = getattr(getattr(pool, "_result_queue", None), "_writer", None)
+            if writer is not None:
+                writer.close()
             pool.shutdown(wait=False, cancel_futures=True)
             raise
         pool.shutdown()

@@ -310,6 +310,48 @@ def test_an_interrupted_map_local_exits_with_calls_still_queued(start_method, tm
     assert out.returncode == 0
 
 
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_an_interrupt_while_a_result_is_half_written_exits(start_method, tmp_path):
+    """A worker killed while it writes its result leaves half a message in the result pipe
+    (found by interrupting ``compare`` at random times: 1 run in 25 never exited). Made
+    deterministic: ``meanwhile`` writes a message header and part of its body into the pool's
+    result pipe, then interrupts. The caller must still exit; before the fix the pool's reader
+    thread waited for the rest of the message for ever, and the interpreter's exit joined it."""
+    code = (
+        "import os, struct, time\n"
+        "import concurrent.futures\n"
+        "from dancempc.campaign import map_local\n"
+        "pools = []\n"
+        "real_init = concurrent.futures.ProcessPoolExecutor.__init__\n"
+        "def init(self, *args, **kwargs):\n"
+        "    real_init(self, *args, **kwargs)\n"
+        "    pools.append(self)\n"
+        "concurrent.futures.ProcessPoolExecutor.__init__ = init\n"
+        "def slow(x):\n"
+        "    time.sleep(600)\n"
+        "def half_a_result():\n"
+        "    fd = pools[0]._result_queue._writer.fileno()\n"
+        "    os.write(fd, struct.pack('!i', 1000) + bytes(10))  # 10 of 1000 bytes\n"
+        "    raise KeyboardInterrupt\n"
+        "if __name__ == '__main__':\n"
+        "    try:\n"
+        f"        map_local(slow, [(1,), (2,)], 2, start_method={start_method!r},\n"
+        "                  meanwhile=half_a_result)\n"
+        "    except KeyboardInterrupt:\n"
+        "        print('interrupted', flush=True)\n"
+    )
+    script = tmp_path / "half.py"
+    script.write_text(code)
+    try:  # a hang is the failure; 120 s is far above the ~1 s this takes on a loaded machine
+        out = subprocess.run(
+            [sys.executable, str(script)], capture_output=True, text=True, timeout=120, check=False
+        )
+    except subprocess.TimeoutExpired:
+        pytest.fail("the interrupted caller never exited (the pool's reader thread waits)")
+    assert out.stdout.strip() == "interrupted", out.stderr[-2000:]
+    assert out.returncode == 0
+
+
 def test_an_interrupt_right_after_a_workers_fork_leaves_no_worker(tmp_path):
     """SIGTERM delivered in the parent just after a worker's fork (deterministic: os.fork is
     wrapped to send it there), before the pool records the new process: every worker is gone
