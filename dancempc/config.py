@@ -673,6 +673,13 @@ class FollowingConfig(_Model):
         15.0, description="force along the path that asks for phase_rate_max [N]"
     )
     phase_lead_max_s: NonNegFloat = Field(1.0, description="bound of |phase - music time| [s]")
+    phase_force: Literal["accepted", "predicted"] = Field(
+        "accepted",
+        description="the phase's force: accepted: the intent gate's accepted force (eq. 12), the "
+        "phase returning to the music while the gate is released; predicted (kalman): the "
+        "impedance estimate's force now, the sensor lag compensated, never released (a small "
+        "force holds the phase: the partner is followed in time)",
+    )
     damping_per_stiffness_s: NonNegFloat = Field(
         0.0,
         description="variable admittance: planar damping = max(admittance damping, this x the "

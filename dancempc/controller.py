@@ -47,6 +47,7 @@ from dancempc.following import (
     StartupGuard,
     StiffnessEstimator,
     compliant_stop,
+    sure_deceleration_mps2,
     wheel_guard,
     yield_to_force,
 )
@@ -381,11 +382,11 @@ class Controller:
                 split=follow.passivity_ports == "split" or follow.passivity_flow == "measured",
                 force_uncertainty_n=follow.force_uncertainty_n,
                 storage_max_j=(math.inf if follow.storage_max_j is None else follow.storage_max_j),
-                # the braking reserve: the deceleration every direction is sure of, wheel
-                # acceleration over the largest wheel speed per unit planar body speed
+                # the braking reserve: the deceleration every direction is sure of
                 brake_decel_mps2=(
-                    self.drive.wheel_accel_limit_radps2
-                    / float(np.linalg.norm(self.drive.jacobian_body[:, :2], 2))
+                    sure_deceleration_mps2(
+                        self.drive.jacobian_body, self.drive.wheel_accel_limit_radps2
+                    )
                     if follow.brake_reserve
                     else math.inf
                 ),
@@ -458,8 +459,9 @@ class Controller:
                 follow.startup_energy_j,
                 follow.startup_release_force_n,
                 # the deceleration every direction is sure of (as the braking reserve's)
-                self.drive.wheel_accel_limit_radps2
-                / float(np.linalg.norm(self.drive.jacobian_body[:, :2], 2)),
+                sure_deceleration_mps2(
+                    self.drive.jacobian_body, self.drive.wheel_accel_limit_radps2
+                ),
                 config.drive.motor_time_constant_s + dt,
                 follow.impedance_delay_s,
                 dt,
@@ -606,7 +608,7 @@ class Controller:
         force_now = (
             self._impedance.force_now(base.pose, base.velocity)
             if self._impedance is not None
-            and "predicted" in (follow.admittance_force, follow.observer_force)
+            and "predicted" in (follow.admittance_force, follow.observer_force, follow.phase_force)
             else None
         )
         if follow.enabled and follow.admittance_force == "predicted" and force_now is not None:
@@ -661,7 +663,12 @@ class Controller:
                 follow.yield_speed_mps,
             )
         if phase is not None:
-            phase.step(t, to_world @ accepted, v_ref, dt, bool(active[:2].any()))
+            if follow.phase_force == "predicted" and force_now is not None:
+                # the partner's timing from the force now, held while it is small (following
+                # well), never returned to the music by a release of the intent gate
+                phase.step(t, force_now, v_ref, dt, True)
+            else:
+                phase.step(t, to_world @ accepted, v_ref, dt, bool(active[:2].any()))
         estimator = self.estimator
         safety = self.supervisor.step(
             SafetyInput(

@@ -44,6 +44,7 @@ __all__ = [
     "StartupGuard",
     "StiffnessEstimator",
     "compliant_stop",
+    "sure_deceleration_mps2",
     "wheel_guard",
     "yield_to_force",
 ]
@@ -742,6 +743,29 @@ class StartupGuard:
         elif speed > s_max:
             v[:2] *= s_max / speed
         return v
+
+
+def sure_deceleration_mps2(jacobian_body: np.ndarray, wheel_accel_limit_radps2: float) -> float:
+    """The planar deceleration [m/s^2] a base is sure of in every direction, at any heading.
+
+    A wheel ``i`` turns at ``J_i . v`` for a planar body velocity ``v`` (``J_i`` the planar part
+    of the Jacobian's row ``i``), so braking along the unit direction ``u`` at ``a`` asks wheel
+    ``i`` for ``a |J_i . u|``, at most ``a |J_i|``: every wheel stays within its acceleration
+    limit ``A`` in every direction (and whatever the heading does while braking) for
+    ``a = A / max_i |J_i|`` (the largest row norm, the largest wheel speed per unit planar body
+    speed). The spectral norm of ``J`` is the largest Euclidean norm of the *vector* of wheel
+    speeds, larger than every row's: ``A / ||J||_2`` understates it (omni3: 1.02 instead of
+    1.25 m/s^2 with the default drive). The yaw channel's own acceleration is not counted (the
+    braking of the planar port leaves the yaw command as it is).
+    """
+    rows = np.asarray(jacobian_body, dtype=float)[:, :2]
+    peak = float(np.max(np.hypot(rows[:, 0], rows[:, 1])))
+    if not (peak > 0.0 and wheel_accel_limit_radps2 > 0.0):
+        raise ValueError(
+            f"need a Jacobian with a planar part and a positive acceleration limit, got row "
+            f"norm {peak!r}, {wheel_accel_limit_radps2!r}"
+        )
+    return float(wheel_accel_limit_radps2) / peak
 
 
 def compliant_stop(

@@ -748,3 +748,78 @@ def test_startup_guard_stops_on_non_finite_odometry_and_passes_the_yaw_rate():
     assert np.array_equal(out, [0.0, 0.0, 0.2]) and not g.released
     # the start is the first finite position: a slow command passes from there
     assert np.array_equal(g.step(np.zeros(2), np.zeros(2), cmd, np.zeros(2)), cmd)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    kind=st.sampled_from(["omni3", "mecanum4", "differential"]),
+    direction=st.floats(min_value=-math.pi, max_value=math.pi),
+    fraction=st.floats(min_value=0.0, max_value=1.0),
+    omega_fraction=st.floats(min_value=-0.5, max_value=0.5),
+)
+def test_sure_deceleration_stops_the_motor_model_within_the_braking_distance(
+    kind, direction, fraction, omega_fraction
+):
+    """The motors of the plants (MotorModel, 1 kHz) brake the planar velocity from any direction
+    and speed the wheels allow (the yaw rate held) to rest within the braking reserve's distance
+    ``s (tau + dt) + s^2 / (2 a)`` with ``a = sure_deceleration_mps2`` (1e-4 m); the spectral
+    norm's deceleration is never larger, and some direction needs the whole wheel limit."""
+    from dancempc.config import DriveConfig
+    from dancempc.following import sure_deceleration_mps2
+    from dancempc.robot.drive import Drive, MotorModel
+
+    drive = Drive(DriveConfig(kind=kind))
+    jac = drive.jacobian_body
+    accel = drive.wheel_accel_limit_radps2
+    a = sure_deceleration_mps2(jac, accel)
+    assert a >= accel / float(np.linalg.norm(jac[:, :2], 2)) - 1e-12
+    rows = np.hypot(jac[:, 0], jac[:, 1])
+    i = int(np.argmax(rows))  # braking along this wheel's row asks it for exactly the limit
+    assert a * rows[i] == pytest.approx(accel, rel=1e-12)
+    u = np.array([math.cos(direction), math.sin(direction)])
+    if not drive.holonomic:
+        u = np.array([1.0 if u[0] >= 0.0 else -1.0, 0.0])
+    omega = omega_fraction * drive.wheel_speed_limit_radps / max(abs(jac[:, 2]).max(), 1e-9)
+    w_planar = jac[:, :2] @ u
+    room = drive.wheel_speed_limit_radps - np.abs(jac[:, 2] * omega)
+    s = fraction * float(np.min(room / np.maximum(np.abs(w_planar), 1e-12)))
+    motors = MotorModel(drive)
+    motors.reset(jac @ np.array([*(s * u), omega]))
+    tau, h = drive.config.motor_time_constant_s, 1e-3
+    hold = np.array([0.0, 0.0, omega])
+    distance = 0.0
+    for _ in range(5000):
+        body = drive.body_twist(motors.step(jac @ hold, h))
+        distance += math.hypot(body[0], body[1]) * h
+    assert math.hypot(*drive.body_twist(motors.speeds_radps)[:2]) < 1e-6
+    dt = 0.02
+    assert distance <= s * (tau + dt) + s * s / (2.0 * a) + 1e-4
+
+
+@pytest.mark.parametrize("kind", ["omni3", "mecanum4", "differential"])
+def test_sure_deceleration_is_the_largest_every_direction_allows(kind):
+    """Braking along the direction of the Jacobian's largest planar row from the wheels' speed
+    limit, the MotorModel needs at least ``s^2 / (2 a)``: no deceleration above
+    sure_deceleration_mps2 is sure in every direction (the spectral norm's 1.02 m/s^2 for omni3
+    is below it: 1.25 m/s^2)."""
+    from dancempc.config import DriveConfig
+    from dancempc.following import sure_deceleration_mps2
+    from dancempc.robot.drive import Drive, MotorModel
+
+    drive = Drive(DriveConfig(kind=kind))
+    jac = drive.jacobian_body
+    a = sure_deceleration_mps2(jac, drive.wheel_accel_limit_radps2)
+    rows = np.hypot(jac[:, 0], jac[:, 1])
+    u = jac[int(np.argmax(rows)), :2] / rows.max()
+    s = 0.999 * drive.wheel_speed_limit_radps / float(np.max(np.abs(jac[:, :2] @ u)))
+    motors = MotorModel(drive)
+    motors.reset(jac @ np.array([*(s * u), 0.0]))
+    distance = 0.0
+    for _ in range(5000):
+        body = drive.body_twist(motors.step(np.zeros(drive.n_wheels), 1e-3))
+        distance += math.hypot(body[0], body[1]) * 1e-3
+    assert distance >= s * s / (2.0 * a) * (1.0 - 1e-3)
+    if kind == "omni3":
+        assert a == pytest.approx(1.25, rel=1e-12)
+    with pytest.raises(ValueError, match="acceleration limit"):
+        sure_deceleration_mps2(jac, 0.0)

@@ -34,8 +34,8 @@ def test_paper_feedback_keeps_the_offset_and_respects_the_limits():
 def test_default_partner_is_followed_in_mpc_mode():
     """experiments/partners/default.yaml (the leading_partner partner, following on), MPC: the
     force goal (<= 23.6 N RMS, half of the 47.2 N with the defaults), no safety stop, no wheel
-    limit violation, a passive port (>= -1 J) and a lag well below the defaults' 0.525 s
-    (<= 0.15 s here; 0.12 s measured, README)."""
+    limit violation, a passive port (>= -1 J) and the lag goal (<= 0.10 s; 0.525 s with the
+    defaults; 0.08 s measured, README)."""
     from dancempc import config as cfg
     from dancempc import metrics, simulate
 
@@ -46,7 +46,21 @@ def test_default_partner_is_followed_in_mpc_mode():
     assert m["force_rms_n"] <= 23.6
     assert m["safety_stops"] == 0 and m["limit_violation_ticks"] == 0
     assert m["port_energy_min_j"] >= -1.0
-    assert m["partner_lag_s"] <= 0.15
+    assert m["partner_lag_s"] <= 0.10
+
+
+def test_a_soft_partner_is_followed_in_time_by_the_predicted_force():
+    """partners/soft (50 N/m, 0.3 s ahead), MPC: with ``phase_force: predicted`` the phase is
+    driven by the impedance estimate's force now and is never returned to the music, so a soft
+    partner whose force often drops below the intent gate's release (2 N) keeps the lead it
+    gave: lag <= 0.15 s (0.10 s measured) and no safety stop, a passive port. With the gate's
+    accepted force (``accepted``, the earlier design) the phase falls back to the music at every
+    release: lag > 0.15 s (0.21 s measured)."""
+    predicted = _m("partners/soft", "mpc")
+    accepted = _m("partners/soft", "mpc", ("intent.following.phase_force", "accepted"))
+    assert predicted["partner_lag_s"] <= 0.15
+    assert predicted["safety_stops"] == 0 and predicted["port_energy_min_j"] >= -1.0
+    assert accepted["partner_lag_s"] > 0.15
 
 
 def _random_partners(n, seed):

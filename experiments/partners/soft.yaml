@@ -31,7 +31,9 @@ intent:
     force_uncertainty_n: 3.0
     force_error_bound: residual
     hand_error_fraction_max: 0.5
-    storage_max_j: 1.0
+    storage_max_j: 2.0
+    phase_force: predicted
+    phase_rate_max: 0.5
     brake_reserve: true
     brake_stiffness_memory_s: 1.0
     brake_stiffness_sigmas: 1.5
