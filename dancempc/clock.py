@@ -1,6 +1,8 @@
 """Clocks: what measures a solve against ``solver.time_budget_s``.
 
-A clock is any ``() -> float`` of seconds that only grows (default :func:`time.perf_counter`).
+A clock is any ``() -> float`` of seconds that only grows: ``solver.budget_clock`` picks the
+solving thread's CPU time (``thread``, :func:`time.thread_time`, the default) or real time
+(``wall``, :func:`time.perf_counter`).
 The MPC corrector takes one (``MpcCorrector(clock=...)``), so tests decide what "late" means
 instead of the machine's load: :class:`StepClock` advances by a fixed amount per reading, so a
 solve "takes" exactly one step whatever the CPU is doing.
@@ -13,13 +15,27 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-__all__ = ["Clock", "StepClock", "default_clock", "using_clock", "wall_clock"]
+__all__ = [
+    "CLOCKS",
+    "Clock",
+    "StepClock",
+    "default_clock",
+    "thread_clock",
+    "using_clock",
+    "wall_clock",
+]
 
 Clock = Callable[[], float]
 """A monotonic clock [s]."""
 
 wall_clock: Clock = time.perf_counter
 """The real clock (monotonic, high resolution)."""
+
+thread_clock: Clock = time.thread_time
+"""The calling thread's CPU time: what a solve costs, not the time other processes ran."""
+
+CLOCKS: dict[str, Clock] = {"wall": wall_clock, "thread": thread_clock}
+"""The clocks ``solver.budget_clock`` names."""
 
 
 class StepClock:
@@ -44,19 +60,18 @@ class StepClock:
         return now
 
 
-def _wall() -> Clock:
-    return wall_clock
+_factory: Callable[[], Clock] | None = None
 
 
-_factory: Callable[[], Clock] = _wall
+def default_clock(kind: str = "wall") -> Clock:
+    """The clock a corrector uses when it is given none: ``CLOCKS[kind]`` (``solver.budget_clock``).
 
-
-def default_clock() -> Clock:
-    """The clock a corrector uses when it is given none.
-
-    :data:`wall_clock`, unless inside :func:`using_clock`.
+    Inside :func:`using_clock`, the block's clock whatever ``kind`` says (the test suite's seam).
+    Raises ValueError for an unknown ``kind``.
     """
-    return _factory()
+    if kind not in CLOCKS:
+        raise ValueError(f"unknown clock {kind!r}; allowed: {', '.join(CLOCKS)}")
+    return CLOCKS[kind] if _factory is None else _factory()
 
 
 @contextmanager

@@ -891,6 +891,9 @@ TickMapMode = Literal["numpy", "casadi", "compiled", "auto"]
 """``solver.tick_map``: how the MPC evaluates its per-tick arithmetic (see correctors.tickmap)."""
 
 DaqpCall = Literal["auto", "python", "native"]
+
+BudgetClock = Literal["thread", "wall"]
+"""What measures a solve against ``solver.time_budget_s`` (see :mod:`dancempc.clock`)."""
 """``solver.daqp_call``: how the daqp backend calls DAQP (see correctors.backends.daqp_native)."""
 
 
@@ -900,6 +903,13 @@ class SolverConfig(_Model):
     backend: BackendName = "osqp"
     osqp: OsqpSettings = OsqpSettings()
     time_budget_s: PosFloat = Field(0.015, description="a solve slower than this is late [s]")
+    budget_clock: BudgetClock = Field(
+        "thread",
+        description="what times a solve against time_budget_s: thread (the solving thread's "
+        "CPU time: time the system gives to other processes does not count, so a simulation "
+        "on a busy machine runs as on a quiet one) or wall (real time, preemption included: "
+        "for a controller that must finish within its period in real time)",
+    )
     daqp_iter_limit: Annotated[int, Field(ge=1)] = Field(
         1000, description="DAQP active-set iteration limit"
     )

@@ -4,6 +4,7 @@ soft constraints, and the fallback path."""
 from __future__ import annotations
 
 import math
+import time
 from functools import cache
 
 import numpy as np
@@ -570,3 +571,63 @@ def test_last_result_is_the_step_made_when_read():
         _, _, outs = closed_loop(c, k + 1)
         res = c.last_result
         assert res is not None and not res.found and res.fallback == outs[-1].fallback != ""
+
+
+class _Sleepy:
+    """A backend wrapper whose solve waits ``wait_s`` off the CPU (as if preempted) first."""
+
+    def __init__(self, inner, wait_s: float) -> None:
+        self.inner, self.wait_s, self.name = inner, wait_s, inner.name
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def solve(self, *args, **kwargs):
+        time.sleep(self.wait_s)
+        return self.inner.solve(*args, **kwargs)
+
+
+@pytest.mark.parametrize("budget_clock", ["thread", "wall"])
+def test_the_budget_clock_decides_whether_time_off_the_cpu_is_late(budget_clock: str) -> None:
+    """``solver.budget_clock``: a solve that waits 0.6 s off the CPU (the system running other
+    processes) against a 0.5 s budget is late on the wall clock, in time on the thread's CPU
+    clock (the solve's own CPU time is ~0.1 ms; 0.5 s leaves a margin of thousands). The real
+    clocks here, not the test suite's fake one: what is tested is which clock is read."""
+    from dancempc import clock as clocks
+
+    solver = SolverConfig(backend="daqp", time_budget_s=0.5, budget_clock=budget_clock)
+    c = MpcCorrector(
+        MpcConfig(horizon=10),
+        solver,
+        Line(0.3),
+        DRIVE,
+        DT,
+        clock=clocks.CLOCKS[budget_clock],
+    )
+    c.backend = _Sleepy(c.backend, 0.6)  # type: ignore[assignment]
+    _poses, _cmds, outs = closed_loop(c, 3)
+    if budget_clock == "wall":
+        assert all(o.solve_time_s >= 0.6 and o.fallback != "" for o in outs)
+    else:
+        assert all(o.solve_time_s < 0.5 and o.fallback == "" for o in outs)
+
+
+def test_the_default_clock_is_the_configured_one_outside_the_test_seam() -> None:
+    from dancempc import clock as clocks
+
+    assert SolverConfig().budget_clock == "thread"
+    with clocks.using_clock(lambda: clocks.StepClock(0.0)):  # the suite's seam wins inside
+        assert isinstance(clocks.default_clock("wall"), clocks.StepClock)
+    previous = clocks._factory
+    clocks._factory = None  # outside every using_clock block (as in a simulation)
+    try:
+        assert clocks.default_clock("thread") is time.thread_time
+        assert clocks.default_clock("wall") is time.perf_counter
+        with pytest.raises(ValueError, match="unknown clock 'cpu'; allowed: wall, thread"):
+            clocks.default_clock("cpu")
+        c = MpcCorrector(
+            MpcConfig(horizon=10), SolverConfig(budget_clock="wall"), Line(0.3), DRIVE, DT
+        )
+        assert c.clock is time.perf_counter
+    finally:
+        clocks._factory = previous

@@ -32,8 +32,9 @@ the stage-0 feasibility check), or is over ``solver.time_budget_s``, uses the pr
 shifted by the ticks since it was made, for at most ``max_fallback_ticks`` ticks; after that the
 commanded wheel speeds are scaled down at the maximum deceleration to a stop. A command is never
 non-finite. ``fallback_counts`` counts the ticks of each kind. The solve time is read on the
-corrector's ``clock`` (default :func:`dancempc.clock.default_clock`, the wall clock); tests pass
-a :class:`~dancempc.clock.StepClock` so "late" never depends on the machine's load.
+corrector's ``clock`` (default: the clock ``solver.budget_clock`` names, the solving thread's CPU
+time, so a simulation on a busy machine is not late where a quiet one is not; ``wall`` for real
+time); tests pass a :class:`~dancempc.clock.StepClock` so "late" never depends on the machine.
 
 ``reset`` solves the problem of music time 0 once, untimed, so the first tick starts warm.
 
@@ -281,7 +282,8 @@ class MpcCorrector:
         penalises ``w_tilt`` times the tilt its own accelerations excite.
     clock
         Times each solve against ``solver.time_budget_s`` [s]; default
-        :func:`dancempc.clock.default_clock` (the wall clock).
+        :func:`dancempc.clock.default_clock` of ``solver.budget_clock`` (the solving thread's
+        CPU time unless it says ``wall``).
     """
 
     _last_params: QpParams | None
@@ -338,7 +340,7 @@ class MpcCorrector:
         )
         self.backend = make_backend(self.qp, solver)
         self.fault_injector = fault_injector
-        self.clock = clock if clock is not None else clocks.default_clock()
+        self.clock = clock if clock is not None else clocks.default_clock(solver.budget_clock)
         if self._torso_d is None and (config.torso_model or config.w_tilt > 0.0):
             warnings.warn(
                 "corrector.mpc.torso_model needs the torso linearisation (MpcCorrector(torso=...))"
