@@ -376,6 +376,12 @@ class Controller:
         self._stuck = StuckImuDetector(config.safety.detectors, config.imu.rate_hz)
         self._spring_gain = _spring_gain(a_c, b_force)
         follow = self._follow = config.intent.following
+        # the planar deceleration every direction is sure of (braking reserve, start-up guard)
+        sure_decel = (
+            sure_deceleration_mps2(self.drive.jacobian_body, self.drive.wheel_accel_limit_radps2)
+            if follow.enabled
+            else math.inf
+        )
         self._passivity = (
             PassivityController(
                 follow.reserve_j,
@@ -383,13 +389,7 @@ class Controller:
                 force_uncertainty_n=follow.force_uncertainty_n,
                 storage_max_j=(math.inf if follow.storage_max_j is None else follow.storage_max_j),
                 # the braking reserve: the deceleration every direction is sure of
-                brake_decel_mps2=(
-                    sure_deceleration_mps2(
-                        self.drive.jacobian_body, self.drive.wheel_accel_limit_radps2
-                    )
-                    if follow.brake_reserve
-                    else math.inf
-                ),
+                brake_decel_mps2=sure_decel if follow.brake_reserve else math.inf,
                 brake_lag_s=config.drive.motor_time_constant_s + dt,
             )
             if follow.enabled
@@ -458,10 +458,7 @@ class Controller:
                 follow.startup_stiffness_n_per_m,
                 follow.startup_energy_j,
                 follow.startup_release_force_n,
-                # the deceleration every direction is sure of (as the braking reserve's)
-                sure_deceleration_mps2(
-                    self.drive.jacobian_body, self.drive.wheel_accel_limit_radps2
-                ),
+                sure_decel,  # as the braking reserve's
                 config.drive.motor_time_constant_s + dt,
                 follow.impedance_delay_s,
                 dt,

@@ -190,27 +190,14 @@ class RestDetector:
             self._gyr_lp = list(gyr)
             if acc is not None:
                 self._acc_lp = list(acc)
-        al = self._alpha
-        glp, alp = self._gyr_lp, self._acc_lp
-        # per axis, unrolled (it runs for every IMU sample): the low-pass, then the squared
-        # deviations summed in axis order (0.0 + e0 is e0 for e0 = x**2 >= 0 or NaN)
-        g0, g1, g2 = gyr
-        l0 = glp[0] + al * (g0 - glp[0])
-        l1 = glp[1] + al * (g1 - glp[1])
-        l2 = glp[2] + al * (g2 - glp[2])
-        glp[0], glp[1], glp[2] = l0, l1, l2
-        dg = (g0 - l0) ** 2 + (g1 - l1) ** 2 + (g2 - l2) ** 2
-        still = dg < self._th_g2 and max(abs(l0), abs(l1), abs(l2)) <= self._clip
+        glp = self._gyr_lp
+        dg = _low_pass_deviation(glp, gyr, self._alpha)
+        still = dg < self._th_g2 and max(abs(glp[0]), abs(glp[1]), abs(glp[2])) <= self._clip
         if acc is None or not base_still:
             still = False
         else:
-            a0, a1, a2 = acc
-            m0 = alp[0] + al * (a0 - alp[0])
-            m1 = alp[1] + al * (a1 - alp[1])
-            m2 = alp[2] + al * (a2 - alp[2])
-            alp[0], alp[1], alp[2] = m0, m1, m2
-            da = (a0 - m0) ** 2 + (a1 - m1) ** 2 + (a2 - m2) ** 2
-            still = still and da < self._th_a2 and base_still
+            da = _low_pass_deviation(self._acc_lp, acc, self._alpha)
+            still = still and da < self._th_a2
         self._rest_t = self._rest_t + dt_s if still else 0.0
         self.rest = self._rest_t >= self._min_t
         if self.rest:
@@ -258,3 +245,18 @@ class RestDetector:
         self.rest = bool(rest[-1])
         self.bias_radps = bias[-1].tolist()
         return rest, bias
+
+
+def _low_pass_deviation(lp: list[float], x: list[float], alpha: float) -> float:
+    """Low-pass the 3-vector ``x`` into ``lp`` (in place); the squared deviation ``|x - lp|^2``.
+
+    Per axis, unrolled (it runs for every IMU sample): the low-pass, then the squared deviations
+    summed in axis order (``0.0 + e0`` is ``e0`` for ``e0 = x**2 >= 0`` or NaN, so this is the
+    loop's sum bit for bit).
+    """
+    x0, x1, x2 = x
+    l0 = lp[0] + alpha * (x0 - lp[0])
+    l1 = lp[1] + alpha * (x1 - lp[1])
+    l2 = lp[2] + alpha * (x2 - lp[2])
+    lp[0], lp[1], lp[2] = l0, l1, l2
+    return (x0 - l0) ** 2 + (x1 - l1) ** 2 + (x2 - l2) ** 2
