@@ -673,12 +673,18 @@ class FollowingConfig(_Model):
         15.0, description="force along the path that asks for phase_rate_max [N]"
     )
     phase_lead_max_s: NonNegFloat = Field(1.0, description="bound of |phase - music time| [s]")
-    phase_force: Literal["accepted", "predicted"] = Field(
+    phase_force: Literal["accepted", "predicted", "motion"] = Field(
         "accepted",
         description="the phase's force: accepted: the intent gate's accepted force (eq. 12), the "
         "phase returning to the music while the gate is released; predicted (kalman): the "
         "impedance estimate's force now, the sensor lag compensated, never released (a small "
-        "force holds the phase: the partner is followed in time)",
+        "force holds the phase: the partner is followed in time); motion (kalman): no force, "
+        "the partner's lead estimated from their motion (the time shift at which the "
+        "reference's velocity best matches the partner's over phase_window_s, "
+        "dancempc.following.PartnerPhase), the phase moving toward it at phase_rate_max",
+    )
+    phase_window_s: PosFloat = Field(
+        2.0, description="phase_force motion: how much of the partner's motion is compared [s]"
     )
     damping_per_stiffness_s: NonNegFloat = Field(
         0.0,
@@ -724,6 +730,15 @@ class FollowingConfig(_Model):
     stop_yield_accel_mps2: PosFloat = Field(
         0.8, description="acceleration bound of the stopped robot's yield [m/s^2]"
     )
+
+    @model_validator(mode="after")
+    def _phase_needs_kalman(self) -> FollowingConfig:
+        if self.phase_force == "motion" and self.impedance_estimator != "kalman":
+            raise ValueError(
+                "phase_force 'motion' needs impedance_estimator 'kalman' (the partner's motion "
+                "comes from its estimate); allowed with 'ratio': accepted, predicted"
+            )
+        return self
 
 
 class IntentConfig(_Model):

@@ -42,6 +42,7 @@ from dancempc.following import (
     BrakingStiffness,
     ForceErrorBound,
     ImpedanceEstimator,
+    PartnerPhase,
     PassivityController,
     PhaseFollower,
     StartupGuard,
@@ -78,6 +79,8 @@ log = logging.getLogger(__name__)
 _NO_FORCE = np.zeros(3)
 """The world-frame forces' stand-in when following is off (nothing reads them then)."""
 _NO_FORCE.flags.writeable = False
+PHASE_STIFFNESS_MIN_N_PER_M = 30.0
+"""phase_force motion: the partner's hand is ``p + F / max(K, this)`` (as the MPC's hand)."""
 
 
 class PlantModel(Protocol):
@@ -448,11 +451,20 @@ class Controller:
             if follow.enabled and follow.yield_speed_mps > 0.0 and follow.yield_onset_n < qs_limit
             else None
         )
-        self._phase = (
-            PhaseFollower(follow.phase_rate_max, follow.phase_lead_force_n, follow.phase_lead_max_s)
-            if follow.enabled
-            else None
-        )
+        self._phase: PhaseFollower | PartnerPhase | None = None
+        if follow.enabled and follow.phase_force == "motion":
+            self._phase = PartnerPhase(
+                self.reference.velocity,
+                self.reference.duration_s,
+                config.dt_s,
+                follow.phase_rate_max,
+                follow.phase_lead_max_s,
+                follow.phase_window_s,
+            )
+        elif follow.enabled:
+            self._phase = PhaseFollower(
+                follow.phase_rate_max, follow.phase_lead_force_n, follow.phase_lead_max_s
+            )
         self._startup = (
             StartupGuard(
                 follow.startup_stiffness_n_per_m,
@@ -605,7 +617,10 @@ class Controller:
         force_now = (
             self._impedance.force_now(base.pose, base.velocity)
             if self._impedance is not None
-            and "predicted" in (follow.admittance_force, follow.observer_force, follow.phase_force)
+            and (
+                follow.phase_force in ("predicted", "motion")
+                or "predicted" in (follow.admittance_force, follow.observer_force)
+            )
             else None
         )
         if follow.enabled and follow.admittance_force == "predicted" and force_now is not None:
@@ -659,7 +674,14 @@ class Controller:
                 self._yield_limit_n,
                 follow.yield_speed_mps,
             )
-        if phase is not None:
+        if isinstance(phase, PartnerPhase):
+            # the partner's hand: where their spring would rest, p + F_now / K (world frame)
+            hand_now = None
+            if force_now is not None and self._impedance is not None:
+                k = max(self._impedance.estimate.stiffness_n_per_m, PHASE_STIFFNESS_MIN_N_PER_M)
+                hand_now = base.pose[:2] + force_now / k
+            phase.step(t, hand_now)
+        elif phase is not None:
             if follow.phase_force == "predicted" and force_now is not None:
                 # the partner's timing from the force now, held while it is small (following
                 # well), never returned to the music by a release of the intent gate

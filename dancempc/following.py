@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import collections
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,7 @@ __all__ = [
     "ImpedanceEstimator",
     "PassivityController",
     "PassivityStep",
+    "PartnerPhase",
     "PhaseFollower",
     "StartupGuard",
     "StiffnessEstimator",
@@ -572,6 +574,170 @@ class PhaseFollower:
         s = self._s + (1.0 + rate) * dt_s
         t_next = t_s + dt_s
         s = min(max(s, t_next - self.lead_max_s), t_next + self.lead_max_s)
+        self._s = max(s, 0.0)
+        return self._s
+
+
+class PartnerPhase:
+    """The partner's lead in time, from their motion: the phase converges to it (no integrator).
+
+    :class:`PhaseFollower` integrates the force along the path, so its phase settles wherever
+    that force averages zero: the partner's lead *plus* everything else that makes the robot
+    lag them (its own tracking lag, a start-up hold, a larger figure), and a force transient is
+    kept for good. With an MPC that tracks the partner's estimated hand the force hardly depends
+    on the phase, and the phase drifts: on ``default`` it sat at its 1 s bound for a partner
+    0.3 s ahead, and a partner 0.3 s *behind* the music got a phase 0.3-0.6 s *ahead*.
+
+    Here the lead is estimated: the partner's velocity ``v_h`` over the last ``window_s`` is
+    compared with the reference's at every lead ``L`` in ``+-lead_max_s`` (one tick apart),
+    ``C(L) = sum_i v_h(t_i) . v_r(t_i + L) / sqrt(sum_i |v_r(t_i + L)|^2)``, and the lead is the
+    peak (refined by a parabola). ``C`` is invariant under a rotation of the world and under a
+    scale of the partner's velocity (a larger or smaller figure, an unknown stiffness), so a
+    larger figure does not read as a lead. The partner's velocity is the difference over a tick
+    of their estimated hand, ``p + F / K`` (the force now and the impedance estimate's
+    stiffness: where the partner's spring would be at rest; its error ``(D / K) (v_h - v)`` is
+    small while the robot follows). The phase
+    moves toward ``t + L`` at most at ``rate_max``: ``|ds/dt - 1| <= rate_max``.
+
+    Parameters
+    ----------
+    reference_velocity
+        ``f(t) -> (n, >=2)`` the reference's velocity at the times ``t`` [m/s] (vectorised,
+        e.g. :meth:`dancempc.reference.Reference.velocity`).
+    duration_s
+        The reference's duration [s]; it is sampled once on the tick grid up to
+        ``duration_s + lead_max_s``.
+    dt_s
+        Control period [s].
+    rate_max
+        Largest ``|ds/dt - 1|`` [-].
+    lead_max_s
+        Bound of ``|s - t|`` and of the lead searched [s].
+    window_s
+        Length of the comparison [s].
+    min_speed_mps
+        The partner's RMS speed over the window [m/s] below which the lead is held (no motion,
+        no timing).
+    """
+
+    def __init__(
+        self,
+        reference_velocity: Callable[[np.ndarray], np.ndarray],
+        duration_s: float,
+        dt_s: float,
+        rate_max: float = 0.5,
+        lead_max_s: float = 1.0,
+        window_s: float = 2.0,
+        min_speed_mps: float = 0.05,
+    ) -> None:
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0 [s], got {dt_s!r}")
+        if not 0.0 <= rate_max < 1.0:
+            raise ValueError(f"rate_max must be in [0, 1), got {rate_max!r}")
+        if not lead_max_s >= 0.0:
+            raise ValueError(f"lead_max_s must be >= 0 [s], got {lead_max_s!r}")
+        if not window_s >= 2.0 * dt_s:
+            raise ValueError(f"window_s must be >= 2 periods [s], got {window_s!r}")
+        self.dt_s = float(dt_s)
+        self.rate_max = float(rate_max)
+        self.lead_max_s = float(lead_max_s)
+        self.min_speed_mps = float(min_speed_mps)
+        self._n_lag = int(math.floor(lead_max_s / dt_s + 1e-9))
+        self._n_win = int(round(window_s / dt_s))
+        n_ref = int(math.ceil(max(duration_s, 0.0) / dt_s)) + 2 * self._n_lag + self._n_win + 2
+        # tick k of the grid is time (k - n_lag) dt: leads down to -lead_max_s before t = 0
+        times = (np.arange(n_ref) - self._n_lag) * dt_s
+        self._v_ref = np.asarray(reference_velocity(times), dtype=float)[:, :2]
+        self._lags = np.arange(-self._n_lag, self._n_lag + 1)
+        self._ahead = float(np.sum(self._v_ref[:, 0] ** 2 + self._v_ref[:, 1] ** 2))  # > 0 moves
+        self.reset()
+
+    def reset(self, t0_s: float = 0.0) -> None:
+        """Phase equal to music time ``t0_s``, no history, lead 0."""
+        self._s = float(t0_s)
+        self._lead = 0.0
+        self._last: tuple[int, np.ndarray] | None = None
+        self._v: collections.deque[tuple[int, float, float]] = collections.deque(maxlen=self._n_win)
+
+    @property
+    def phase_s(self) -> float:
+        """The phase time at which the reference is read [s]."""
+        return self._s
+
+    @property
+    def lead_s(self) -> float:
+        """The partner's estimated lead over the music [s] (> 0: ahead)."""
+        return self._lead
+
+    def estimate_lead(self) -> float | None:
+        """The lead that best aligns the window's partner velocity with the reference's [s].
+
+        None while the window holds fewer than two samples, the partner hardly moves or the
+        reference does not move over the window.
+        """
+        if len(self._v) < 2:
+            return None
+        hist = np.array(self._v, dtype=float)
+        ticks = hist[:, 0].astype(int)
+        v_h = hist[:, 1:3]
+        if float(np.sqrt(np.mean(np.sum(v_h * v_h, axis=1)))) < self.min_speed_mps:
+            return None
+        idx = ticks[:, None] + self._n_lag + self._lags[None, :]
+        np.clip(idx, 0, len(self._v_ref) - 1, out=idx)
+        v_r = self._v_ref[idx]  # (window, lags, 2)
+        num = np.einsum("ij,ikj->k", v_h, v_r)
+        den = np.sqrt(np.einsum("ikj,ikj->k", v_r, v_r))
+        if not np.any(den > 1e-9):
+            return None
+        corr = np.where(den > 1e-9, num / np.maximum(den, 1e-12), -np.inf)
+        j = int(np.argmax(corr))
+        shift = 0.0
+        if 0 < j < len(corr) - 1 and np.all(np.isfinite(corr[j - 1 : j + 2])):
+            c0, c1, c2 = corr[j - 1], corr[j], corr[j + 1]
+            curvature = c0 - 2.0 * c1 + c2
+            if curvature < 0.0:
+                shift = 0.5 * (c0 - c2) / curvature
+        return float((self._lags[j] + shift) * self.dt_s)
+
+    def step(
+        self,
+        t_s: float,
+        partner_position_world: np.ndarray | None,
+        sample_shift_s: float = 0.0,
+    ) -> float:
+        """Advance one tick; return the phase time for the next tick [s].
+
+        Parameters
+        ----------
+        t_s
+            Music time of this tick [s] (on the tick grid).
+        partner_position_world
+            The partner's estimated hand now (x [m], y [m]), world frame; None or non-finite: no
+            sample this tick. Its velocity is the difference of consecutive ticks: inside the
+            correlation a position noise only meets the reference's change over a tick.
+        sample_shift_s
+            The sample is the partner's position at ``t_s + sample_shift_s`` [s]; subtracted
+            from the peak.
+        """
+        dt = self.dt_s
+        tick = int(round(t_s / dt))
+        p = None if partner_position_world is None else np.asarray(partner_position_world)[:2]
+        if p is not None and np.all(np.isfinite(p)):
+            last = self._last
+            if last is not None and last[0] == tick - 1:
+                v = (p - last[1]) / dt
+                self._v.append((tick, float(v[0]), float(v[1])))
+            self._last = (tick, p.astype(float).copy())
+        else:
+            self._last = None
+        lead = self.estimate_lead()
+        if lead is not None and math.isfinite(sample_shift_s):
+            self._lead = min(max(lead - sample_shift_s, -self.lead_max_s), self.lead_max_s)
+        t_next = t_s + dt
+        # toward t + lead, at most rate_max away from the music's rate
+        lo, hi = (1.0 - self.rate_max) * dt, (1.0 + self.rate_max) * dt
+        step = min(max(t_next + self._lead - self._s, lo), hi)
+        s = min(max(self._s + step, t_next - self.lead_max_s), t_next + self.lead_max_s)
         self._s = max(s, 0.0)
         return self._s
 
@@ -1192,6 +1358,11 @@ class ImpedanceEstimator:
         if size > offset_max_m:
             offset = offset * (offset_max_m / size)
         return offset, v_h
+
+    @property
+    def has_sample(self) -> bool:
+        """Whether the filter has taken its first sample (its estimate describes a partner)."""
+        return self._last_p is not None
 
     def force_now(
         self, position_world: np.ndarray, velocity_world: np.ndarray

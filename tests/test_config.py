@@ -135,3 +135,16 @@ def test_readme_config_reference_is_current(repo):
     text = (repo / "README.md").read_text()
     block = text.split(cfg.README_START, 1)[1].split(cfg.README_END, 1)[0]
     assert block.strip() == cfg.config_reference().strip()
+
+
+def test_the_motion_phase_needs_the_kalman_impedance_estimate():
+    """phase_force motion reads the partner's hand from the Kalman estimate: with the ratio
+    estimate it is refused, naming the section and what is allowed; with kalman it loads."""
+    data = _base()
+    data["intent"] = {"following": {"enabled": True, "phase_force": "motion"}}
+    with pytest.raises(ConfigError) as info:
+        cfg.load_dict(data)
+    assert info.value.keys == ["intent.following"]
+    assert "impedance_estimator 'kalman'" in str(info.value)
+    data["intent"]["following"]["impedance_estimator"] = "kalman"
+    assert cfg.load_dict(data).intent.following.phase_force == "motion"

@@ -823,3 +823,103 @@ def test_sure_deceleration_is_the_largest_every_direction_allows(kind):
         assert a == pytest.approx(1.25, rel=1e-12)
     with pytest.raises(ValueError, match="acceleration limit"):
         sure_deceleration_mps2(jac, 0.0)
+
+
+def _routine_reference():
+    """The partner scenarios' routine (CCL + CCR, 10 s)."""
+    from dancempc import config as cfg
+    from dancempc.reference import build_reference
+    from tests.conftest import REPO
+
+    return build_reference(cfg.load(REPO / "experiments" / "partners" / "default.yaml").reference)
+
+
+def _rotation(phi):
+    c, s = math.cos(phi), math.sin(phi)
+    return np.array([[c, -s], [s, c]])
+
+
+def _run_partner_phase(ref, lead, scale, phi, offset, noise_m, seed, lead_max=1.0, rate_max=0.5):
+    """A partner on the routine scaled by ``scale`` about its start, ``lead`` s ahead, hand seen
+    with white noise; the whole world rotated by ``phi`` and shifted by ``offset``."""
+    from dancempc.following import PartnerPhase
+
+    rot = _rotation(phi)
+    o = ref.start_pose[:2]
+    ph = PartnerPhase(
+        lambda t: ref.velocity(t)[:, :2] @ rot.T, ref.duration_s, DT, rate_max, lead_max, 2.0
+    )
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(int(round(ref.duration_s / DT))):
+        t = k * DT
+        p = o + scale * (ref.pose(t + lead)[:2] - o)
+        hand = rot @ p + offset + rng.normal(0.0, noise_m, 2)
+        s = ph.step(t, hand)
+        out.append((t, s - (t + DT), ph.lead_s))
+    return np.array(out)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    lead=st.floats(min_value=-0.6, max_value=0.6),
+    scale=st.floats(min_value=0.7, max_value=1.35),
+    phi=st.floats(min_value=-math.pi, max_value=math.pi),
+    offset=st.tuples(st.floats(-5.0, 5.0), st.floats(-5.0, 5.0)),
+    noise_m=st.floats(min_value=0.0, max_value=0.002),
+    seed=st.integers(0, 2**16),
+)
+def test_partner_phase_converges_to_the_true_lead(lead, scale, phi, offset, noise_m, seed):
+    """Any lead in +-0.6 s, a figure 0.7-1.35 times the music's, any rigid motion of the world,
+    a hand seen with up to 2 mm of white noise: once the 2 s window is full and the phase had
+    time to slew (|lead| / 0.5 s), while the reference moves (t in [3, 8.5] s), the lead
+    estimate is within 0.05 s of the truth and the phase within 0.06 s of t + lead; the phase
+    never comes within 0.3 s of its 1 s bound (the force-integrating PhaseFollower sat there
+    for a partner 0.3 s ahead)."""
+    ref = _routine_reference()
+    r = _run_partner_phase(ref, lead, scale, phi, np.array(offset), noise_m, seed)
+    settled = (r[:, 0] >= 3.0) & (r[:, 0] <= 8.5)
+    assert np.max(np.abs(r[settled, 2] - lead)) <= 0.05
+    assert np.max(np.abs(r[settled, 1] - lead)) <= 0.06
+    assert np.max(np.abs(r[:, 1])) <= 1.0 - 0.3
+
+
+def test_partner_phase_is_invariant_under_scale_and_rigid_motion():
+    """Noise-free: a larger figure, a rotated and shifted world give the same estimates
+    (1e-9 s); the correlation's peak does not depend on the partner's speed or frame."""
+    ref = _routine_reference()
+    a = _run_partner_phase(ref, 0.25, 1.0, 0.0, np.zeros(2), 0.0, 0)
+    b = _run_partner_phase(ref, 0.25, 1.3, 2.0, np.array([3.0, -1.0]), 0.0, 0)
+    np.testing.assert_allclose(a[:, 1:], b[:, 1:], atol=1e-9)
+
+
+def test_partner_phase_rate_and_lead_are_bounded_and_it_holds_without_motion():
+    """A partner far ahead of the search (2 s) cannot push the phase past 1 s or faster than
+    1 +- r_max; a partner unseen leaves the lead where it was (exactly); one standing still
+    gives no timing: the phase stays on the music."""
+    from dancempc.following import PartnerPhase
+
+    ref = _routine_reference()
+    r = _run_partner_phase(ref, 2.0, 1.0, 0.0, np.zeros(2), 0.0, 0, lead_max=1.0, rate_max=0.3)
+    assert np.max(np.abs(r[:, 1])) <= 1.0 + 1e-12
+    rates = np.diff(r[:, 1]) / DT
+    assert np.all(np.abs(rates) <= 0.3 + 1e-9)
+
+    def make():
+        return PartnerPhase(lambda t: ref.velocity(t)[:, :2], ref.duration_s, DT, 0.5, 1.0, 2.0)
+
+    ph = make()
+    o = ref.start_pose[:2]
+    for k in range(150):
+        ph.step(k * DT, o + (ref.pose(k * DT + 0.4)[:2] - o))
+    held = ph.lead_s
+    assert held == pytest.approx(0.4, abs=0.05)
+    for k in range(150, 250):
+        ph.step(k * DT, None)
+    assert ph.lead_s == held
+    still = make()
+    for k in range(200):
+        s = still.step(k * DT, o)
+    assert still.lead_s == 0.0 and s == pytest.approx(200 * DT, abs=1e-9)
+    with pytest.raises(ValueError, match="window_s"):
+        PartnerPhase(lambda t: ref.velocity(t)[:, :2], 1.0, DT, window_s=DT)

@@ -224,3 +224,60 @@ def test_the_start_up_guard_bounds_the_start_against_a_stiff_partner_behind_the_
         lowest[guard] = metrics.compute(simulate.run(config))["port_energy_min_j"]
     assert lowest[2500.0] >= -(0.25 + 0.14)
     assert lowest[None] < -0.45
+
+
+def test_the_partner_phase_follows_the_partners_lead_in_closed_loop(monkeypatch):
+    """partners/default (150 N/m, 40 N s/m, 25 % larger), MPC, ``phase_force: motion``, the
+    partner 0.3 s ahead of and 0.3 s behind the music: the phase's median lead over the moving
+    part (3-8.5 s) is within 0.15 s of the partner's (0.35 / -0.20 s measured), the phase never
+    comes within 0.2 s of its 1 s bound (0.64 / 0.56 s measured), no stop and a passive port.
+    The force-integrating ``predicted`` phase, for the partner behind, leads the music (median
+    > +0.2 s: its equilibrium is where the force along the path averages zero, not the
+    partner's timing)."""
+    import numpy as np
+
+    from dancempc import config as cfg
+    from dancempc import simulate
+    from dancempc.following import PartnerPhase, PhaseFollower
+
+    leads: list[tuple[float, float]] = []
+
+    def record(cls):
+        step = cls.step
+
+        def recording(self, t_s, *args, **kwargs):
+            s0 = self.phase_s
+            out = step(self, t_s, *args, **kwargs)
+            leads.append((t_s, s0 - t_s))
+            return out
+
+        monkeypatch.setattr(cls, "step", recording)
+
+    record(PartnerPhase)
+    record(PhaseFollower)
+    base = cfg.load(REPO / "experiments" / "partners" / "default.yaml")
+
+    def median_lead(shift, phase_force):
+        leads.clear()
+        run = simulate.run(
+            base.with_updates(
+                {
+                    "corrector.mode": "mpc",
+                    "solver.time_budget_s": 10.0,
+                    "intent.following.phase_force": phase_force,
+                    "human.leading.time_shift_s": shift,
+                }
+            )
+        )
+        r = np.array(leads)
+        moving = (r[:, 0] >= 3.0) & (r[:, 0] <= 8.5)
+        return float(np.median(r[moving, 1])), float(np.max(np.abs(r[:, 1]))), run
+
+    for shift in (0.3, -0.3):
+        median, peak, run = median_lead(shift, "motion")
+        m = metrics.compute(run)
+        assert abs(median - shift) <= 0.15, (shift, median)
+        assert peak <= 1.0 - 0.2, (shift, peak)
+        assert m["safety_stops"] == 0 and m["port_energy_min_j"] >= -1.0, shift
+    integrated, _, _ = median_lead(-0.3, "predicted")
+    assert integrated > 0.2
