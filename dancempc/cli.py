@@ -15,10 +15,13 @@ import sys
 import threading
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dancempc.errors import DanceMpcError
 from dancempc.modes import MODES
+
+if TYPE_CHECKING:
+    from dancempc.figure_process import FigureProcess
 
 __all__ = ["main"]
 
@@ -429,18 +432,44 @@ def cmd_compare(args: argparse.Namespace) -> int:
     Every mode on the same scenario, each simulated and written by a worker process
     (``--workers``); with ``--seeds``/``--seed-list`` a campaign over seeds.
     """
+    if len(args.modes) < 2 or len(set(args.modes)) != len(args.modes):
+        raise _BadArgumentsError(f"--modes needs two or more distinct modes of {list(MODES)}")
+    seeds = _seed_list(args)
+    from dancempc.figure_process import COMPARISON_FIGURES, FigureProcess
+
+    workers = args.workers or _compare_workers(len(args.modes), os.cpu_count() or 1)
+    lanes = min(workers, os.cpu_count() or 1, len(COMPARISON_FIGURES))
+    # With worker processes, the comparison figures are drawn by a process forked now, before
+    # this one imports anything heavy: it imports matplotlib on another core while this one
+    # imports the simulation's modules (one core), instead of alongside the runs later.
+    drawer = None
+    if seeds is None and args.figures != "none" and workers > 1:
+        drawer = FigureProcess(lanes)
+    try:
+        return _compare(args, seeds, workers, lanes, drawer)
+    finally:
+        if drawer is not None:
+            drawer.close()
+
+
+def _compare(
+    args: argparse.Namespace,
+    seeds: list[int] | None,
+    workers: int,
+    lanes: int,
+    drawer: FigureProcess | None,
+) -> int:
+    """:func:`cmd_compare` after the checks, its figures drawn by ``drawer`` if given."""
     from dancempc import provenance
 
     # The git provenance of every run directory (three git processes) waits on git while this
     # thread imports; done before the fork, the workers inherit it.
     git = threading.Thread(target=provenance.git_state, name="git-provenance", daemon=True)
     git.start()
-    from dancempc import campaign, rundir, simulate  # imported before the fork
+    # imported before the fork (campaign: the runs' metrics and the pool)
+    from dancempc import campaign, rundir, simulate  # noqa: F401
 
     git.join()
-    if len(args.modes) < 2 or len(set(args.modes)) != len(args.modes):
-        raise _BadArgumentsError(f"--modes needs two or more distinct modes of {list(MODES)}")
-    seeds = _seed_list(args)
     if seeds is not None:
         return cmd_campaign(args, seeds)
     base = _load_config(args.experiment, None, args.seed, args.overrides)
@@ -448,7 +477,6 @@ def cmd_compare(args: argparse.Namespace) -> int:
         Path(args.out) if args.out else rundir.default_run_dir(base.name, "compare")
     )
     experiments = [base.with_updates({"corrector.mode": mode}) for mode in args.modes]
-    workers = args.workers or _compare_workers(len(experiments), os.cpu_count() or 1)
     simulate.preload(experiments)  # once here, not in every forked worker (~0.25 s CPU each)
     from threadpoolctl import threadpool_limits
 
@@ -457,37 +485,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     # cores the runs share (5 % of the command's CPU time, perf). The same results: OpenBLAS
     # splits a product's rows or columns among its threads, not the sums.
     with threadpool_limits(limits=1, user_api="blas"), rundir.atomic_directory(out) as tmp:
-        calls = [(e, tmp / e.corrector.mode, args.figures == "all") for e in experiments]
-        update, close = _progress_bar(f"{base.name} modes", unit="run")
         try:
-            # Forked workers start with this process's imports (simulate's, above) already
-            # done; meanwhile this process imports what the comparison figures need.
-            done = campaign.map_local(
-                _compare_mode, calls, workers, update, start_method="fork",
-                meanwhile=_import_and_warm_plots if args.figures != "none" else None,
-                costs=[_mode_cost(mode) for mode in args.modes],
-            )  # fmt: skip
+            values, figures = _compare_into(args, experiments, workers, lanes, drawer, tmp)
         finally:
-            close()
-        results, values = {}, {}
-        for mode, (run, summary, error) in zip(args.modes, done, strict=True):
-            if summary is None:
-                raise DanceMpcError(str(error))
-            results[mode], values[mode] = run, summary
-        comparison = tmp / "comparison"
-        comparison.mkdir()
-        rundir.respect_umask(comparison)
-        rundir.write_json(comparison / "comparison.json", values)
-        figures = []
-        if args.figures != "none":
-            plots = _import_plots()
-            names = plots.COMPARISON_FIGURES
-            figures = campaign.map_local(
-                _save_comparison_figure, [(results, name, comparison) for name in names],
-                min(workers, os.cpu_count() or 1, len(names)), start_method="fork",
-                costs=[plots.COMPARISON_FIGURE_AXES[name] for name in names],
-            )  # fmt: skip
-        (comparison / "table.txt").write_text(_table_text(values))
+            if drawer is not None:  # every lane gone before an interrupt removes tmp
+                drawer.close()
     _print_table(values)
     print(f"\nrun directories: {'  '.join(str(out / mode) for mode in args.modes)}")
     if figures:
@@ -495,6 +497,63 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.figures != "all":
         print(f"(each run's Fig. 2-5: dancempc plot {out}, or compare --figures all)")
     return EXIT_OK
+
+
+def _compare_into(
+    args: argparse.Namespace,
+    experiments: list[Any],
+    workers: int,
+    lanes: int,
+    drawer: FigureProcess | None,
+    tmp: Path,
+) -> tuple[dict[str, dict[str, Any]], list[Path]]:
+    """Simulate every mode into ``tmp`` and draw the comparison; the summaries, the figures."""
+    from dancempc import campaign, rundir
+    from dancempc.figure_process import (
+        COMPARISON_FIGURE_AXES,
+        COMPARISON_FIGURES,
+        assign_lanes,
+        figure_runs,
+    )
+
+    calls = [(e, tmp / e.corrector.mode, args.figures == "all") for e in experiments]
+    update, close = _progress_bar(f"{experiments[0].name} modes", unit="run")
+    try:
+        # Forked workers start with this process's imports (simulate's, above) already
+        # done; meanwhile this process imports what the comparison figures need (unless the
+        # figure process does).
+        done = campaign.map_local(
+            _compare_mode, calls, workers, update, start_method="fork",
+            meanwhile=(
+                _import_and_warm_plots if args.figures != "none" and drawer is None else None
+            ),
+            costs=[_mode_cost(mode) for mode in args.modes],
+        )  # fmt: skip
+    finally:
+        close()
+    results, values = {}, {}
+    for mode, (run, summary, error) in zip(args.modes, done, strict=True):
+        if summary is None:
+            raise DanceMpcError(str(error))
+        results[mode], values[mode] = run, summary
+    comparison = tmp / "comparison"
+    comparison.mkdir()
+    rundir.respect_umask(comparison)
+    rundir.write_json(comparison / "comparison.json", values)
+    figures: list[Path] = []
+    if args.figures != "none":
+        names = COMPARISON_FIGURES
+        if drawer is not None:
+            groups = assign_lanes({n: COMPARISON_FIGURE_AXES[n] for n in names}, lanes)
+            saved = drawer.draw(figure_runs(results), groups, comparison)
+            figures = [saved[name] for name in names]
+        else:
+            figures = campaign.map_local(
+                _save_comparison_figure, [(results, name, comparison) for name in names],
+                lanes, start_method="fork", costs=[COMPARISON_FIGURE_AXES[n] for n in names],
+            )  # fmt: skip
+    (comparison / "table.txt").write_text(_table_text(values))
+    return values, figures
 
 
 def _table_text(values: dict[str, dict[str, Any]]) -> str:

@@ -11,8 +11,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from dancempc.safety import STOP_REASONS, parse_state
-
 __all__ = ["DEGRADING_REASONS", "Outcome", "judge"]
 
 DEGRADING_REASONS = ("estimator_fault", "stale_command", "nonfinite_command")
@@ -95,6 +93,9 @@ def _spans(t: np.ndarray, mask: np.ndarray, dt: float) -> list[tuple[float, floa
 
 def judge(data: dict[str, np.ndarray], dt_s: float) -> Outcome:
     """Judge a run from its time series (``t_s``, ``safety_state``, ``fallback`` columns)."""
+    # Imported here: a figure process unpickles outcomes with matplotlib only (no configs).
+    from dancempc.safety import STOP_REASONS, parse_state
+
     t = np.asarray(data["t_s"], dtype=float)
     if t.size == 0:
         return Outcome("ok", "no ticks")

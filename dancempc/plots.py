@@ -25,6 +25,7 @@ from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
+from dancempc.figure_process import COMPARISON_FIGURES, FigureRun, figure_runs
 from dancempc.outcome import Outcome, judge
 
 if TYPE_CHECKING:
@@ -67,11 +68,6 @@ _FALLBACK_COLOUR = "#9467bd"
 DPI = 110
 RUN_FIGURES = ("fig2_attitude.png", "fig3_relative.png", "fig4_trajectory.png", "fig5_timeline.png")
 """File names of :func:`run_figures` (a run directory's figures)."""
-COMPARISON_FIGURES = ("top_view.png", "velocity_wheels.png", "force_pitch_solve.png")
-"""File names of :func:`comparison_figures` (a compare directory's ``comparison/``)."""
-COMPARISON_FIGURE_AXES = {"top_view.png": 1, "velocity_wheels.png": 2, "force_pitch_solve.png": 5}
-"""Axes of each comparison figure: roughly its drawing cost (``compare`` starts the costliest
-first)."""
 _TITLE_LINE_IN = 0.21
 """Height of one line of an axes title (12 pt, matplotlib's default "large") [in]."""
 _CHAR_IN = 0.075
@@ -301,9 +297,13 @@ def _label(mode: str, outcome: Outcome) -> str:
 
 
 def comparison_figures(
-    runs: Mapping[str, Run], names: Sequence[str] = COMPARISON_FIGURES
+    runs: Mapping[str, Run | FigureRun], names: Sequence[str] = COMPARISON_FIGURES
 ) -> dict[str, Figure]:
     """Overlay figures of every mode on the same scenario, by file name (those in ``names``).
+
+    ``runs`` are runs or their figure data (:class:`~dancempc.figure_process.FigureRun`, which a
+    process without the simulation's modules unpickles); the top view draws the first run's
+    leading partner, if any.
 
     Raises
     ------
@@ -313,9 +313,10 @@ def comparison_figures(
     unknown = [n for n in names if n not in COMPARISON_FIGURES]
     if unknown:
         raise ValueError(f"no comparison figure {unknown}; there are {list(COMPARISON_FIGURES)}")
-    outcomes = {mode: _outcome(r) for mode, r in runs.items()}
+    views = figure_runs(runs)
+    outcomes = {mode: r.outcome for mode, r in views.items()}
     drawers = dict(zip(COMPARISON_FIGURES, _COMPARISON_DRAWERS, strict=True))
-    return {name: drawers[name](runs, outcomes) for name in names}
+    return {name: drawers[name](views, outcomes) for name in names}
 
 
 def _notes(outcomes: Mapping[str, Outcome], width_in: float) -> str:
@@ -324,13 +325,13 @@ def _notes(outcomes: Mapping[str, Outcome], width_in: float) -> str:
     return "".join(f"\n{n}" for n in notes)
 
 
-def _fig_top_view(runs: Mapping[str, Run], outcomes: Mapping[str, Outcome]) -> Figure:
+def _fig_top_view(runs: Mapping[str, FigureRun], outcomes: Mapping[str, Outcome]) -> Figure:
     first = next(iter(runs.values()))
     fig = Figure(figsize=(6, 6))
     ax = fig.subplots()
     d0 = first.data
     ax.plot(d0["x_des_m"], d0["y_des_m"], "k--", label="desired (music-timed)")
-    wp = first.reference.waypoints
+    wp = first.waypoints
     ax.plot(wp[:, 0], wp[:, 1], "ko", ms=4, label="waypoints")
     for mode, r in runs.items():
         style = _MODE_STYLE.get(mode, {})
@@ -338,13 +339,10 @@ def _fig_top_view(runs: Mapping[str, Run], outcomes: Mapping[str, Outcome]) -> F
         if outcomes[mode].stop_time_s is not None:
             k = int(np.argmax(np.asarray(r.data["t_s"]) >= outcomes[mode].stop_time_s))
             ax.plot(r.data["x_m"][k], r.data["y_m"][k], "X", ms=10, **style)
-    if first.config.human.kind == "leading" and first.config.human.leading is not None:
-        from dancempc.human import LeadingPartner
-
-        partner = LeadingPartner(first.config.human.leading, first.reference, [])
-        hp = np.array([partner.intended_position(t) for t in d0["t_s"]])
+    hp = first.partner_path_m
+    if hp is not None:
         ax.plot(hp[:, 0], hp[:, 1], ":", color="tab:green", label="partner's path")
-    text = f"Top view — {first.config.name}{_notes(outcomes, _title_width_in(6))}"
+    text = f"Top view — {first.name}{_notes(outcomes, _title_width_in(6))}"
     ax.set(xlabel="x [m]", ylabel="y [m]")
     _set_title(ax, text)
     ax.set_aspect("equal", adjustable="datalim")
@@ -354,7 +352,7 @@ def _fig_top_view(runs: Mapping[str, Run], outcomes: Mapping[str, Outcome]) -> F
     return fig
 
 
-def _fig_velocity_wheels(runs: Mapping[str, Run], outcomes: Mapping[str, Outcome]) -> Figure:
+def _fig_velocity_wheels(runs: Mapping[str, FigureRun], outcomes: Mapping[str, Outcome]) -> Figure:
     first = next(iter(runs.values()))
     fig = Figure(figsize=(7, 5))
     axes = fig.subplots(2, 1, sharex=True)
@@ -366,8 +364,8 @@ def _fig_velocity_wheels(runs: Mapping[str, Run], outcomes: Mapping[str, Outcome
         axes[1].plot(
             r.data["t_s"], r.data["wheel_accel_ratio_max"], ":", label=f"{mode} accel", **style
         )
-    axes[0].axhline(first.config.corrector.mpc.speed_limit_mps, color="k", lw=0.8, ls="--")
-    text = f"Velocity and wheels — {first.config.name}{_notes(outcomes, _title_width_in(7))}"
+    axes[0].axhline(first.speed_limit_mps, color="k", lw=0.8, ls="--")
+    text = f"Velocity and wheels — {first.name}{_notes(outcomes, _title_width_in(7))}"
     axes[0].set(ylabel="speed [m/s]")
     _set_title(axes[0], text)
     axes[1].axhline(1.0, color="k", lw=0.8, ls="--", label="limit")
@@ -379,7 +377,9 @@ def _fig_velocity_wheels(runs: Mapping[str, Run], outcomes: Mapping[str, Outcome
     return fig
 
 
-def _fig_force_pitch_solve(runs: Mapping[str, Run], outcomes: Mapping[str, Outcome]) -> Figure:
+def _fig_force_pitch_solve(
+    runs: Mapping[str, FigureRun], outcomes: Mapping[str, Outcome]
+) -> Figure:
     first = next(iter(runs.values()))
     fig = Figure(figsize=(8, 10))
     axes = fig.subplots(
@@ -394,13 +394,13 @@ def _fig_force_pitch_solve(runs: Mapping[str, Run], outcomes: Mapping[str, Outco
         axes[2].plot(r.data["t_s"], np.rad2deg(r.data["pitch_rel_rad"]), label=mode, **style)
         axes[3].plot(r.data["t_s"], 1e3 * np.asarray(r.data["solve_time_s"], float),
                      lw=0.8, label=mode, **style)  # fmt: skip
-    budget = first.config.solver.time_budget_s
+    budget = first.time_budget_s
     axes[3].axhline(1e3 * budget, color="k", ls="--", lw=1.0, label=f"budget {1e3 * budget:g} ms")
     axes[3].set_yscale("symlog", linthresh=0.1)
     axes[3].set_ylim(bottom=0.0)
     left_in = _strip_left_in(list(runs))
     notes = _notes(outcomes, _title_width_in(8, left_in))
-    text = f"Force, tracking, solve time — {first.config.name}{notes}"
+    text = f"Force, tracking, solve time — {first.name}{notes}"
     axes[0].set(ylabel="handle force [N]")
     _set_title(axes[0], text)
     axes[1].set(ylabel="tracking error [cm]")

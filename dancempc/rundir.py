@@ -31,7 +31,6 @@ from typing import Any
 
 import numpy as np
 
-from dancempc.config import dump
 from dancempc.errors import OutputError
 
 __all__ = [
@@ -388,6 +387,7 @@ def summary(run: Any, metrics: dict[str, Any], config_text: str | None = None) -
 
     ``config_text`` is ``dump(run.config)`` if the caller has it already (it is not cheap).
     """
+    from dancempc.config import dump
     from dancempc.outcome import judge
     from dancempc.provenance import provenance
 
@@ -414,6 +414,7 @@ def write_run(
     ``run_summary`` is :func:`summary` of ``(run, metrics)`` and ``config_text`` is
     ``dump(run.config)`` if the caller has them already.
     """
+    from dancempc.config import dump
     from dancempc.runtime.mcaplog import write_run_mcap
 
     with atomic_directory(out_dir) as tmp:

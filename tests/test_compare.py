@@ -211,22 +211,29 @@ def test_compare_runs_each_mode_in_its_own_process_by_default(tmp_path, monkeypa
     """Without --workers the three modes run on three processes when there is more than one
     core (unequal runs: none waits for a worker to free up while a core idles), in this process
     on one core; the comparison's figures (their costs known, no waiting) on at most one process
-    a core."""
-    from dancempc import campaign
+    a core: the figure process's lanes with worker processes, else in this process."""
+    from dancempc import campaign, figure_process
 
     seen = []
     real = campaign.map_local
+    real_draw = figure_process.FigureProcess.draw
 
     def recording(fn, calls, workers, *args, **kwargs):
         seen.append((fn.__name__, len(calls), workers))
         return real(fn, calls, workers, *args, **kwargs)
 
+    def drawing(self, runs, groups, out_dir):
+        seen.append(("FigureProcess.draw", sum(len(g) for g in groups), len(groups)))
+        return real_draw(self, runs, groups, out_dir)
+
     monkeypatch.setattr(campaign, "map_local", recording)
+    monkeypatch.setattr(figure_process.FigureProcess, "draw", drawing)
     monkeypatch.setattr("os.cpu_count", lambda: cores)
     out = tmp_path / "cmp"
     assert main(["compare", str(_short_compare_config(tmp_path)), "--out", str(out), "-q"]) == 0
     assert seen[0] == ("_compare_mode", 3, expected)
-    assert seen[1] == ("_save_comparison_figure", 3, min(expected, cores))
+    drawn_by = "_save_comparison_figure" if expected == 1 else "FigureProcess.draw"
+    assert seen[1] == (drawn_by, 3, min(expected, cores))
 
 
 def test_compare_runs_with_one_blas_thread_and_gives_it_back(tmp_path, monkeypatch):
@@ -235,7 +242,7 @@ def test_compare_runs_with_one_blas_thread_and_gives_it_back(tmp_path, monkeypat
     back after it."""
     from threadpoolctl import threadpool_info
 
-    from dancempc import campaign
+    from dancempc import campaign, plots
 
     def blas_threads():
         return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
@@ -248,8 +255,17 @@ def test_compare_runs_with_one_blas_thread_and_gives_it_back(tmp_path, monkeypat
         return real(fn, calls, workers, *args, **kwargs)
 
     monkeypatch.setattr(campaign, "map_local", recording)
+    figure_process = tmp_path / "figure_process_blas.json"
+
+    def warm_up():  # in the figure process (forked): record its BLAS threads
+        figure_process.write_text(json.dumps(blas_threads()))
+
+    monkeypatch.setattr(plots, "warm_up", warm_up)
     before = blas_threads()
     out = tmp_path / "cmp"
-    assert main(["compare", str(_short_compare_config(tmp_path)), "--out", str(out), "-q"]) == 0
-    assert len(seen) == 2 and all(threads and set(threads) == {1} for threads in seen)
+    for workers in ("1", "2"):  # figures drawn in this process / in the figure process
+        args = ["compare", str(_short_compare_config(tmp_path)), "--out", str(out / workers)]
+        assert main([*args, "--workers", workers, "-q"]) == 0
+    seen.append(json.loads(figure_process.read_text()))
+    assert len(seen) == 4 and all(threads and set(threads) == {1} for threads in seen)
     assert blas_threads() == before
