@@ -941,6 +941,13 @@ class SolverConfig(_Model):
         "the Python layer); auto: native if the sources and a compiler are found (make installs "
         "the sources), else python; see dancempc.correctors.backends.daqp_native",
     )
+    native_step: StrictBool = Field(
+        True,
+        description="with DAQP called natively, a compiled tick map and a constant A (heading "
+        "frozen or reference, no floor): the tick map, the solve and the step tail in one C "
+        "call (the same numbers; the solve's time then includes the map and the tail); False: "
+        "three calls from Python; see dancempc.correctors.backends.daqp_native.NativeStep",
+    )
 
 
 class CorrectorFaultConfig(_Model):

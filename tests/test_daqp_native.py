@@ -297,3 +297,170 @@ def test_a_compiler_refusing_the_cpu_flag_builds_the_portable_library(
     b = _stems(monkeypatch, refuse_host=True)
     assert len(a) == 1 and a == b  # built without the flag: the same for every CPU
     assert "without -march=native" in caplog.text
+
+
+def _torso() -> tuple[np.ndarray, np.ndarray]:
+    """A spring-mounted torso's tilt per axis (6 states), driven by the base's acceleration."""
+    a = np.zeros((6, 6))
+    a[0:3, 3:6] = np.eye(3)
+    a[3:6, 0:3] = np.diag([-120.0, -120.0, -130.0])
+    a[3:6, 3:6] = np.diag([-12.0, -12.0, -10.0])
+    b = np.zeros((6, 3))
+    b[3, 1], b[4, 0], b[5, 2] = 2.2, -2.2, -0.2
+    return a, b
+
+
+def _pair(native_step: bool, torso: bool, iter_limit: int = 1000, **mpc: object) -> MpcCorrector:
+    return MpcCorrector(
+        MpcConfig(horizon=12, torso_model=torso, **mpc),  # type: ignore[arg-type]
+        SolverConfig(
+            backend="daqp",
+            time_budget_s=10.0,
+            daqp_call="native",
+            native_step=native_step,
+            daqp_iter_limit=iter_limit,
+        ),
+        _Circle(),
+        DRIVE,
+        DT,
+        torso=_torso() if torso else None,
+    )
+
+
+STEP_CASES = {
+    "default": {},
+    "torso and partner": {"torso": True, "w_force": 0.002},
+    "measured velocity": {"velocity_state": "measured"},
+    "paper offset": {"offset_model": "paper"},
+}
+
+
+@pytest.mark.parametrize("case", list(STEP_CASES))
+def test_the_native_step_is_the_three_calls_bit_for_bit(case: str) -> None:
+    """The tick map, DAQP and the step tail in one C call give the very bytes of the three
+    calls from Python (tolerance 0): commands, references, statuses, iterations, fallbacks,
+    the applied input, the guard's ratios and the corrector's state, over a closed loop with
+    random pushes, a partner objective, NaN human velocities, NaN odometry (no solve) and
+    wheel-limit clipping."""
+    opts = dict(STEP_CASES[case])
+    torso = bool(opts.pop("torso", False))
+    offset_model = str(opts.pop("offset_model", "mpc"))
+    pair = []
+    for native_step in (False, True):
+        c = _pair(native_step, torso, **opts)
+        if offset_model == "paper":
+            c = MpcCorrector(
+                c.config,
+                c.solver_config,
+                c.reference,
+                DRIVE,
+                DT,
+                torso=_torso() if torso else None,
+                offset_model="paper",
+            )
+        pair.append(c)
+    a, b = pair
+    assert a._native_step is None and b._native_step is not None
+    rng = np.random.default_rng(7)
+    pose = np.array([0.1, -0.2, 2.5])
+    vel = np.zeros(3)
+    for c in pair:
+        c.reset(pose)
+    gain = -math.expm1(-DT / 0.03)
+    for k in range(240):
+        t = k * DT
+        push = rng.random() < 0.4
+        q_human = rng.normal(0.0, 0.6, 3) if push else np.zeros(3)
+        if k % 37 == 5:
+            q_human[rng.integers(3)] = math.nan
+        if k % 60 == 30:  # a hard shove: the wheel guard clips
+            q_human = np.array([3.0, -3.0, 4.0])
+        odometry = pose.copy()
+        if k % 53 == 20:
+            odometry[rng.integers(3)] = math.nan
+        if opts.get("w_force") and k % 11 == 0:
+            partner = (rng.normal(0.0, 0.1, 2), rng.normal(0.0, 0.3, 2), 150.0)
+            for c in pair:
+                c.set_partner(*partner)
+        inp = CorrectorInput(
+            t_s=t,
+            pose=odometry,
+            velocity=vel.copy(),
+            q_human=q_human,
+            human_active=rng.random(3) < 0.6,
+        )
+        out_a, out_b = a.step(inp), b.step(inp)
+        assert out_b.cmd.tobytes() == out_a.cmd.tobytes(), k
+        assert out_b.pose_ref.tobytes() == out_a.pose_ref.tobytes(), k
+        assert (out_b.status, out_b.iterations, out_b.fallback) == (
+            out_a.status,
+            out_a.iterations,
+            out_a.fallback,
+        ), k
+        ra, rb = a.last_result, b.last_result
+        assert ra is not None and rb is not None
+        assert rb.u.tobytes() == ra.u.tobytes(), k
+        assert (rb.clipped, rb.wheel_speed_ratio_max, rb.wheel_accel_ratio_max) == (
+            ra.clipped,
+            ra.wheel_speed_ratio_max,
+            ra.wheel_accel_ratio_max,
+        ), k
+        for name in ("offset", "cmd_prev", "wheel_prev", "u_prev", "torso_state"):
+            assert getattr(b, name).tobytes() == getattr(a, name).tobytes(), (k, name)
+        vel = vel + gain * (out_a.cmd - vel)
+        pose = pose + DT * vel
+    assert a.n_fallbacks == b.n_fallbacks
+
+
+def test_the_native_step_is_not_used_where_it_does_not_apply() -> None:
+    """Not with A changing every tick (heading plan or reference), not when switched off, not
+    with daqp.Model; and a fault injector takes the three calls (it replaces the solution)."""
+    for heading in ("plan", "reference"):
+        assert _pair(True, False, heading_linearisation=heading)._native_step is None
+    assert _pair(False, False)._native_step is None
+    python = MpcCorrector(
+        MpcConfig(horizon=12),
+        SolverConfig(backend="daqp", time_budget_s=10.0, daqp_call="python"),
+        _Circle(),
+        DRIVE,
+        DT,
+    )
+    assert python._native_step is None
+    c = _pair(True, False)
+    assert c._native_step is not None
+    seen: list[int] = []
+
+    def inject(tick: int, solution: object) -> None:
+        seen.append(tick)
+        return None
+
+    c.fault_injector = inject  # type: ignore[assignment]
+    c.reset(np.zeros(3))
+    calls: list[int] = []
+    run = c._native_step.run
+    c._native_step.run = lambda: (calls.append(1), run())[1]  # type: ignore[method-assign]
+    for k in range(3):
+        c.step(CorrectorInput(k * DT, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, bool)))
+    assert seen == [0, 1, 2] and calls == []
+    c.fault_injector = None
+    c.step(CorrectorInput(3 * DT, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3, bool)))
+    assert calls == [1]
+
+
+def test_a_failed_native_step_resets_the_workspace_like_the_three_calls() -> None:
+    """One DAQP iteration per solve: some ticks stop at the limit (MAX_ITER keeps the warm
+    start), the fallbacks run; both paths take the same ones, bit for bit."""
+    a, b = (_pair(flag, False, iter_limit=1) for flag in (False, True))
+    pose = np.array([0.0, 0.0, 0.3])
+    for c in (a, b):
+        c.reset(pose)
+    statuses = set()
+    for k in range(60):
+        inp = CorrectorInput(
+            k * DT, pose, np.zeros(3), np.array([0.8, 0.0, 0.0]), np.array([k > 10, 0, 0], bool)
+        )
+        out_a, out_b = a.step(inp), b.step(inp)
+        assert out_b.cmd.tobytes() == out_a.cmd.tobytes(), k
+        assert (out_b.status, out_b.fallback) == (out_a.status, out_a.fallback), k
+        statuses.add(out_a.status.name)
+    assert "MAX_ITER" in statuses, statuses

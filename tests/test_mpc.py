@@ -586,6 +586,10 @@ class _Sleepy:
         time.sleep(self.wait_s)
         return self.inner.solve(*args, **kwargs)
 
+    def solve_step(self, *args, **kwargs):  # DAQP's native step (map, solve, tail in one call)
+        time.sleep(self.wait_s)
+        return self.inner.solve_step(*args, **kwargs)
+
 
 @pytest.mark.parametrize("budget_clock", ["thread", "wall"])
 def test_the_budget_clock_decides_whether_time_off_the_cpu_is_late(budget_clock: str) -> None:

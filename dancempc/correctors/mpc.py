@@ -55,7 +55,7 @@ import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from functools import cached_property
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -73,6 +73,9 @@ from dancempc.errors import DanceMpcWarning
 from dancempc.floats import all_finite, all_finite_list
 from dancempc.reference import Reference
 from dancempc.robot.drive import Drive, rotation_world_to_body
+
+if TYPE_CHECKING:
+    from dancempc.correctors.backends.daqp_native import NativeStep
 
 __all__ = [
     "FaultInjector",
@@ -378,6 +381,13 @@ class MpcCorrector:
                 self._torso_d,
                 mode=self._tick_map.mode,
             )
+        self._tail_done = False
+        """The native step evaluated the tail on this tick's solution."""
+        self._native_step: NativeStep | None = None
+        make_step = getattr(self.backend, "native_step", None)
+        if solver.native_step and self._tail is not None and make_step is not None:
+            assert self._tick_map is not None
+            self._native_step = make_step(self._tick_map, self._tail)
         self.reset(np.zeros(3))
 
     def _make_tick_map(self, mode: str) -> TickMap | None:
@@ -616,16 +626,13 @@ class MpcCorrector:
             u0 = sol.inputs[0]
             if self._tail is not None:  # the command, the guard and the ratios in one call
                 tail = self._tail
-                nw = tail.n_wheels
-                raw = tail.raw
-                raw[0:3] = u0
-                raw[3:6] = prm.x0[3:6]
-                raw[6] = theta0
-                raw[7 : 7 + nw] = self.wheel_prev
-                raw[7 + nw : 10 + nw] = self.cmd_prev
-                if tail.n_torso:
-                    raw[10 + nw :] = self.torso_state
-                tail.evaluate()
+                if not self._tail_done:  # (the native step evaluated it on this solve)
+                    raw = tail.raw
+                    raw[0:3] = u0
+                    raw[3:6] = prm.x0[3:6]
+                    raw[6] = theta0
+                    self._fill_tail()
+                    tail.evaluate()
                 cmd = tail.cmd
             else:
                 cmd_h = prm.x0[3:6] + dt * u0
@@ -655,7 +662,7 @@ class MpcCorrector:
             if sol is not None:
                 logger.debug("MPC tick %d: status %s, fallback %s", self.tick, sol.status, fallback)
         torso_next = None
-        if tail is not None and math.isfinite(float(tail.cmd.sum())):
+        if tail is not None and all_finite_list(tail.cmd.tolist()):
             wheel, cmd_out, u_applied = tail.wheel.copy(), tail.cmd.copy(), tail.u.copy()
             clipped_, speed_ratio, accel_ratio = tail.ratios.tolist()
             clipped = clipped_ > 0.0
@@ -805,8 +812,16 @@ class MpcCorrector:
         ref_vel: np.ndarray,
         rot: np.ndarray,
     ) -> tuple[QpSolution, QpParams | _TickParams]:
-        prm: QpParams | _TickParams
-        if self._tick_map is not None:
+        prm: QpParams | _TickParams | None
+        self._tail_done = False
+        step = self._native_step if self.fault_injector is None else None
+        packed: np.ndarray | None = None
+        if step is not None:
+            # the tick map, DAQP and the step tail in one C call (the same numbers): their
+            # inputs here, the parameters copied after it
+            self._evaluate_tick_map(pose, inp, kappa, q_human, ref_pose, ref_vel, evaluate=False)
+            self._fill_tail()
+        elif self._tick_map is not None:
             prm = self._evaluate_tick_map(pose, inp, kappa, q_human, ref_pose, ref_vel)
             # the form's own r (DAQP), else a copy: a backend may keep the vector it was given
             packed = (
@@ -816,11 +831,14 @@ class MpcCorrector:
             prm = self._params(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
             self.last_params = prm
             packed = self.qp.pack(prm)
-        start = self.clock()
+        start = self.clock()  # with the native step, the map and the tail are timed too
         try:
-            if self._tick_map is not None and self._tick_map.form is not None:
-                sol = self.backend.solve(packed, evaluated=True)  # type: ignore[call-arg]
+            if step is not None:
+                sol, self._tail_done = self.backend.solve_step(step)  # type: ignore[attr-defined]
+            elif self._tick_map is not None and self._tick_map.form is not None:
+                sol = self.backend.solve(packed, evaluated=True)  # type: ignore[call-arg,arg-type]
             else:
+                assert packed is not None
                 sol = self.backend.solve(packed)
         except Exception as error:  # a backend crash is a failed tick, not a crashed robot
             logger.warning("MPC backend %s raised %r", self.backend.name, error)
@@ -835,6 +853,9 @@ class MpcCorrector:
                 raw_status=repr(error),
             )
         sol.solve_time_s = self.clock() - start  # the corrector's clock judges the budget
+        if step is not None:
+            prm = self._tick_params()
+        assert prm is not None
         return sol, prm
 
     def _theta_from_plan(self, plan: MpcPlan, theta0: float) -> np.ndarray:
@@ -854,8 +875,12 @@ class MpcCorrector:
         q_human: np.ndarray,
         ref_pose: np.ndarray,
         ref_vel: np.ndarray,
-    ) -> _TickParams:
-        """:meth:`_params` and :meth:`MpcQp.pack` and the form's update, in one CasADi call."""
+        evaluate: bool = True,
+    ) -> _TickParams | None:
+        """:meth:`_params` and :meth:`MpcQp.pack` and the form's update, in one CasADi call.
+
+        ``evaluate`` False: only the map's input is written (a :class:`NativeStep` evaluates it).
+        """
         tm = self._tick_map
         assert tm is not None
         raw, sl = tm.raw, tm.slices
@@ -886,8 +911,25 @@ class MpcCorrector:
                 raw[sl["partner"]] = 0.0
         if "torso" in sl:
             raw[sl["torso"]] = self.torso_state
-        tm.evaluate()
-        full = tm.P.copy()
+        if evaluate:
+            tm.evaluate()
+            return self._tick_params()
+        return None
+
+    def _fill_tail(self) -> None:
+        """The step tail's inputs of the corrector's state (previous wheels, command, torso)."""
+        tail = self._tail
+        assert tail is not None
+        nw, raw = tail.n_wheels, tail.raw
+        raw[7 : 7 + nw] = self.wheel_prev
+        raw[7 + nw : 10 + nw] = self.cmd_prev
+        if tail.n_torso:
+            raw[10 + nw :] = self.torso_state
+
+    def _tick_params(self) -> _TickParams:
+        """The parameters of the tick map's last evaluation (a copy: the next one overwrites)."""
+        assert self._tick_map is not None
+        full = self._tick_map.P.copy()
         self._last_params = None
         self._last_full = full
         return _TickParams(full, self.qp.N)

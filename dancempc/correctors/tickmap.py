@@ -33,6 +33,7 @@ with a torso model: ``torso`` (n_torso).
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import logging
 import math
@@ -77,12 +78,63 @@ def compile_function(fun: ca.Function, directory: Path | None = None) -> ca.Func
 
     Raises RuntimeError if no C compiler is found or the compiler fails.
     """
+    return _compile(fun, directory)[0]
+
+
+def _compile(fun: ca.Function, directory: Path | None = None) -> tuple[ca.Function, Path]:
+    """:func:`compile_function` and the shared library it loaded."""
     name = fun.name()
     gen = ca.CodeGenerator(f"{name}.c", {"with_header": False, "casadi_real": "double"})
     gen.add(fun)
     # -O1: straight-line code, as fast as -O2 here and compiled in half the time
     lib = compile_source(name, gen.dump(), ("-O1",), directory)
-    return ca.external(name, str(lib))
+    return ca.external(name, str(lib)), lib
+
+
+class CCall(ctypes.Structure):
+    """A compiled CasADi function's C entry point bound to arrays (``dmpc_casadi_call``).
+
+    ``fn(arg, res, iw, w, 0)`` is the generated code's own signature; ``arg``/``res`` hold the
+    arrays' addresses (then the generated code's scratch slots), ``iw``/``w`` its work arrays.
+    A C caller (:mod:`~dancempc.correctors.backends.daqp_native`) evaluates it with the same
+    code, on the same arrays, as :meth:`casadi.Function.buffer` does.
+    """
+
+    _fields_ = [
+        ("fn", ctypes.c_void_p),
+        ("arg", ctypes.c_void_p),
+        ("res", ctypes.c_void_p),
+        ("iw", ctypes.c_void_p),
+        ("w", ctypes.c_void_p),
+    ]
+
+
+def c_call(
+    library: Path, name: str, args: list[np.ndarray], results: list[np.ndarray]
+) -> tuple[CCall, tuple[Any, ...]]:
+    """A :class:`CCall` of the generated function ``name`` in ``library`` on these arrays.
+
+    Returns it and what must stay alive while it is used (the library and the work arrays).
+    The arrays must be C-contiguous float64, each of its argument's or result's size.
+    """
+    for arr in (*args, *results):
+        if arr.dtype != np.float64 or not arr.flags.c_contiguous:
+            raise ValueError(f"{name}: its arrays must be C-contiguous float64")
+    dll = ctypes.CDLL(str(library))
+    sizes = [ctypes.c_longlong(0) for _ in range(4)]
+    work = getattr(dll, f"{name}_work")
+    if work(*(ctypes.byref(v) for v in sizes)) != 0:
+        raise RuntimeError(f"{name}_work failed")
+    n_arg, n_res, n_iw, n_w = (max(int(v.value), 1) for v in sizes)
+    if len(args) > n_arg or len(results) > n_res:
+        raise ValueError(f"{name}: {len(args)} arguments, {len(results)} results do not fit")
+    arg = (ctypes.c_void_p * n_arg)(*(a.ctypes.data for a in args))
+    res = (ctypes.c_void_p * n_res)(*(r.ctypes.data for r in results))
+    iw = np.zeros(n_iw, dtype=np.int64)
+    w = np.zeros(n_w)
+    fn = ctypes.cast(getattr(dll, name), ctypes.c_void_p).value
+    call = CCall(fn, ctypes.addressof(arg), ctypes.addressof(res), iw.ctypes.data, w.ctypes.data)
+    return call, (dll, arg, res, iw, w, *args, *results)
 
 
 def compile_source(
@@ -150,21 +202,23 @@ def _check_mode(owner: str, mode: str) -> None:
 
 def bind(
     fun: ca.Function, mode: str, args: list[np.ndarray], results: list[np.ndarray]
-) -> tuple[ca.Function, Any, Any]:
+) -> tuple[ca.Function, Any, Any, Path | None]:
     """``fun`` (compiled if ``mode`` is ``"compiled"``) through a buffer bound to the arrays.
 
-    Returns the function, its buffer (which must live as long as the arrays are used) and the
-    evaluation callable that reads ``args`` and writes ``results`` in place.
+    Returns the function, its buffer (which must live as long as the arrays are used), the
+    evaluation callable that reads ``args`` and writes ``results`` in place, and the compiled
+    library (None in ``casadi`` mode).
     """
+    lib = None
     if mode == "compiled":
-        fun = compile_function(fun)
+        fun, lib = _compile(fun)
     buf: Any
     buf, evaluate = fun.buffer()
     for i, arr in enumerate(args):
         buf.set_arg(i, memoryview(arr))  # type: ignore[arg-type]
     for i, arr in enumerate(results):
         buf.set_res(i, memoryview(arr))  # type: ignore[arg-type]
-    return fun, buf, evaluate
+    return fun, buf, evaluate, lib
 
 
 class TickMap:
@@ -262,8 +316,10 @@ class TickMap:
         self.R = form.r if form is not None else np.zeros(qp.n_r)
         """Reduced parameter vector of the last evaluation (the form's own ``r`` with a form)."""
         fun = ca.Function("dancempc_tick_map", [raw_mx, k_mx, *data_mx], [P_mx, R_mx, *outputs])
-        self.function, self._buf, self._eval = bind(
-            fun, mode, [self.raw, self._consts, *self._data], [self.P, self.R, *self._targets]
+        self._args = [self.raw, self._consts, *self._data]
+        self._results = [self.P, self.R, *self._targets]
+        self.function, self._buf, self._eval, self.library = bind(
+            fun, mode, self._args, self._results
         )
 
     # --------------------------------------------------------------------------- symbols
@@ -385,6 +441,12 @@ class TickMap:
         """The last evaluation's parameters, as :meth:`MpcCorrector._params` makes them."""
         return self.qp.unpack_full(self.P.copy())
 
+    def c_call(self) -> tuple[CCall, tuple[Any, ...]] | None:
+        """:meth:`evaluate` as a C entry point on the same arrays (None unless compiled)."""
+        if self.library is None:
+            return None
+        return c_call(self.library, self.function.name(), self._args, self._results)
+
 
 class StepTail:
     """A solved tick's command through the wheel guard, as one CasADi call (like :class:`TickMap`).
@@ -472,8 +534,15 @@ class StepTail:
             outs.append(ca.mtimes(a_d, torso_x) + ca.mtimes(b_d, to_body(u)))
         fun = ca.Function("dancempc_step_tail", [raw, k], outs)
         targets = [self.cmd, self.wheel, self.u, self.ratios] + ([self.torso] if nt else [])
-        self.function, self._buf, self._eval = bind(fun, mode, [self.raw, self._consts], targets)
+        self._args, self._results = [self.raw, self._consts], targets
+        self.function, self._buf, self._eval, self.library = bind(fun, mode, self._args, targets)
 
     def evaluate(self) -> None:
         """Evaluate the raw buffer into ``cmd``, ``wheel``, ``u``, ``ratios``, ``torso``."""
         self._eval()
+
+    def c_call(self) -> tuple[CCall, tuple[Any, ...]] | None:
+        """:meth:`evaluate` as a C entry point on the same arrays (None unless compiled)."""
+        if self.library is None:
+            return None
+        return c_call(self.library, self.function.name(), self._args, self._results)

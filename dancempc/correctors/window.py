@@ -70,7 +70,45 @@ void dmpc_window(const double *t0, const double *offsets, int n, double t_end,
         }
     }
 }
+
+/* The same with its arguments in one struct: a ctypes call costs ~0.25 us per argument. */
+typedef struct {
+    const double *t0, *offsets;
+    int n;
+    double t_end;
+    const double *inner;
+    int n_inner;
+    const double *left, *powers;
+    int k, n_intervals;
+    double *pose, *vel;
+} dmpc_window_args;
+
+void dmpc_window_packed(const dmpc_window_args *a)
+{
+    dmpc_window(a->t0, a->offsets, a->n, a->t_end, a->inner, a->n_inner, a->left, a->powers,
+                a->k, a->n_intervals, a->pose, a->vel);
+}
 """
+
+
+class _WindowArgs(ctypes.Structure):
+    """``dmpc_window_args``: the arguments of ``dmpc_window`` in its order."""
+
+    _fields_ = [
+        ("t0", ctypes.c_void_p),
+        ("offsets", ctypes.c_void_p),
+        ("n", ctypes.c_int),
+        ("t_end", ctypes.c_double),
+        ("inner", ctypes.c_void_p),
+        ("n_inner", ctypes.c_int),
+        ("left", ctypes.c_void_p),
+        ("powers", ctypes.c_void_p),
+        ("k", ctypes.c_int),
+        ("n_intervals", ctypes.c_int),
+        ("pose", ctypes.c_void_p),
+        ("vel", ctypes.c_void_p),
+    ]
+
 
 _FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math")
 
@@ -100,8 +138,9 @@ class CompiledWindow:
                 raise ValueError(f"{name} must be a C-contiguous ({n}, 3) float64 array")
         lib = compile_source("dancempc_window", _SOURCE, _FLAGS)
         dll = ctypes.CDLL(str(lib))
-        fn = dll.dmpc_window
+        fn = dll.dmpc_window_packed
         fn.restype = None
+        fn.argtypes = [ctypes.c_void_p]
         self._dll = dll
         self._fn = fn
         spline = reference._spline
@@ -115,23 +154,23 @@ class CompiledWindow:
         inner = np.ascontiguousarray(spline._inner, dtype=float)
         left = np.ascontiguousarray(spline._left, dtype=float)
         self._keep = (powers, inner, left)
-        ptr = ctypes.c_void_p
-        self._args = (
-            ptr(self.t0.ctypes.data),
-            ptr(self.offsets.ctypes.data),
-            ctypes.c_int(n),
-            ctypes.c_double(reference.duration_s),
-            ptr(inner.ctypes.data),
-            ctypes.c_int(inner.size),
-            ptr(left.ctypes.data),
-            ptr(powers.ctypes.data),
-            ctypes.c_int(k),
-            ctypes.c_int(n_intervals),
-            ptr(pose.ctypes.data),
-            ptr(vel.ctypes.data),
+        self._args = _WindowArgs(
+            self.t0.ctypes.data,
+            self.offsets.ctypes.data,
+            n,
+            reference.duration_s,
+            inner.ctypes.data,
+            inner.size,
+            left.ctypes.data,
+            powers.ctypes.data,
+            k,
+            n_intervals,
+            pose.ctypes.data,
+            vel.ctypes.data,
         )
+        self._address = ctypes.addressof(self._args)
 
     def __call__(self, t_s: float) -> None:
         """Evaluate the window of the tick at music time ``t_s`` [s] into ``pose``, ``vel``."""
         self.t0[0] = t_s
-        self._fn(*self._args)
+        self._fn(self._address)

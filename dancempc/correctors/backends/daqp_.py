@@ -10,9 +10,10 @@ import numpy as np
 
 from dancempc.config import SolverConfig
 from dancempc.correctors.backends.base import QpSolution
-from dancempc.correctors.backends.daqp_native import NativeDaqp, native_unavailable
+from dancempc.correctors.backends.daqp_native import NativeDaqp, NativeStep, native_unavailable
 from dancempc.correctors.qp import MpcQp
 from dancempc.correctors.status import SolverStatus
+from dancempc.correctors.tickmap import StepTail, TickMap
 from dancempc.floats import all_finite
 
 __all__ = ["DaqpBackend"]
@@ -168,8 +169,16 @@ class DaqpBackend:
                 x, _fval, exitflag, info = self._model.solve()
                 iterations = int(info.get("iterations", 0))
                 z = np.asarray(x, dtype=float)
+        return self._solution(int(exitflag), iterations, z, t0)
+
+    def _solution(self, exitflag: int, iterations: int, z: np.ndarray, t0: float) -> QpSolution:
+        """The solve's outcome from DAQP's exit flag and ``x`` (timed from ``t0``, perf_counter).
+
+        A failed solve (not MAX_ITER) resets the workspace: it is not a good warm start.
+        """
         elapsed = time.perf_counter() - t0
-        status = _STATUS.get(int(exitflag), SolverStatus.ERROR)
+        f = self.form
+        status = _STATUS.get(exitflag, SolverStatus.ERROR)
         found = status == SolverStatus.SOLVED and all_finite(z)
         if not found:
             z = np.full(f.n, np.nan)
@@ -182,5 +191,41 @@ class DaqpBackend:
             status=status,
             iterations=iterations,
             solve_time_s=elapsed,
-            raw_status=_raw_status(int(exitflag)),
+            raw_status=_raw_status(exitflag),
         )
+
+    def native_step(self, tick_map: TickMap, tail: StepTail) -> NativeStep | None:
+        """The tick map, this backend's solve and the step tail as one C call, or None.
+
+        Only through DAQP's C API (``daqp_call`` native), with both maps compiled, on a form
+        whose ``A`` is constant and whose solution starts with the first input.
+        """
+        f = self.form
+        if self._native is None or f.A_varies or tick_map.form is not f:
+            return None
+        if f._in_z is not None or not f._u_leading:  # x does not start with the inputs
+            return None
+        map_call, tail_call = tick_map.c_call(), tail.c_call()
+        if map_call is None or tail_call is None:
+            return None
+        return NativeStep(
+            self._native,
+            map_call[0],
+            tail_call[0],
+            tick_map.raw,
+            tick_map.P,
+            tail.raw,
+            keep=(map_call[1], tail_call[1]),
+        )
+
+    def solve_step(self, step: NativeStep) -> tuple[QpSolution, bool]:
+        """:meth:`solve` of the data the step's tick map writes, in ``step``'s one call.
+
+        Returns the solution and whether the step tail was evaluated on it.
+        """
+        t0 = time.perf_counter()
+        exitflag, iterations, tail_done = step.run()
+        native = self._native
+        assert native is not None
+        sol = self._solution(exitflag, iterations, native.x.copy(), t0)
+        return sol, tail_done and sol.found

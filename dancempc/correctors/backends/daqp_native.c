@@ -7,6 +7,7 @@
  * (H, A, the cost f, the bounds, sense) are the caller's (NumPy) buffers and must outlive the
  * handle. Nothing here allocates per solve.
  */
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -20,6 +21,9 @@ typedef struct {
     int *sense;        /* the caller's sense flags (setup copies them into the workspace) */
     int *sense_copy;   /* setup's own copy, as daqp.Model keeps one */
     int has_solved;
+    /* where dmpc_daqp_run writes (dmpc_daqp_bind): the caller's buffers */
+    double *x, *lam, *info;
+    int *iter;
 } dmpc_daqp;
 
 /* Set up (or set up again) the handle: daqp.Model.setup, .soft_weights and .settings. */
@@ -117,4 +121,75 @@ int dmpc_daqp_solve(void *handle, int update_A, double *x, double *lam, double *
     info_out[1] = res.solve_time;
     *iter_out = res.iter;
     return res.exitflag;
+}
+
+/*
+ * The output buffers of dmpc_daqp_run, kept in the handle (a ctypes call costs ~0.25 us per
+ * argument, so the per-tick call passes two): x (n), lam (m), info (2), iterations (1).
+ */
+void dmpc_daqp_bind(void *handle, double *x, double *lam, double *info, int *iter) {
+    dmpc_daqp *h = (dmpc_daqp *)handle;
+    h->x = x;
+    h->lam = lam;
+    h->info = info;
+    h->iter = iter;
+}
+
+/* dmpc_daqp_solve into the buffers of dmpc_daqp_bind (which must have been called). */
+int dmpc_daqp_run(void *handle, int update_A) {
+    dmpc_daqp *h = (dmpc_daqp *)handle;
+    return dmpc_daqp_solve(handle, update_A, h->x, h->lam, h->info, h->iter);
+}
+
+/*
+ * A compiled CasADi function bound to its arrays (dancempc.correctors.tickmap.CCall): the
+ * generated code's entry point fn(arg, res, iw, w, mem).
+ */
+typedef long long int dmpc_cint; /* CasADi's casadi_int */
+typedef int (*dmpc_casadi_fn)(const double **arg, double **res, dmpc_cint *iw, double *w, int mem);
+typedef struct {
+    void *fn;
+    const double **arg;
+    double **res;
+    dmpc_cint *iw;
+    double *w;
+} dmpc_casadi_call;
+
+static int dmpc_casadi_eval(const dmpc_casadi_call *c) {
+    return ((dmpc_casadi_fn)c->fn)(c->arg, c->res, c->iw, c->w, 0);
+}
+
+/*
+ * One MPC tick's compiled part in one call (NativeStep): the tick map (raw -> the QP's data,
+ * the parameters P), DAQP's update and solve (dmpc_daqp_run), and, if DAQP solved (exit flag
+ * 1 or 2) to a finite x, the step tail on u0 = x[0:3] (the inputs lead x), v0 = P[3:6] (the
+ * state's velocity, heading frame) and theta = raw[2] (the pose's heading), whose other inputs
+ * the caller wrote. The same compiled functions on the same arrays, in the same order, as the
+ * Python calls they replace: the same numbers.
+ */
+typedef struct {
+    void *daqp;
+    dmpc_casadi_call map;
+    dmpc_casadi_call tail;
+    const double *raw;  /* the tick map's input */
+    const double *P;    /* the tick map's full parameters */
+    double *tail_raw;   /* the tail's input */
+    int *done;          /* out: 1 if the tail was evaluated on this solve's x */
+} dmpc_step;
+
+/* DAQP's exit flag, or -200 if the tick map failed (nothing solved). */
+int dmpc_step_run(const dmpc_step *s) {
+    dmpc_daqp *h = (dmpc_daqp *)s->daqp;
+    int flag, i, n = h->qp.n;
+    *s->done = 0;
+    if (dmpc_casadi_eval(&s->map) != 0) return -200;
+    flag = dmpc_daqp_run(s->daqp, 0);
+    if (flag != 1 && flag != 2) return flag;
+    for (i = 0; i < n; ++i)
+        if (!isfinite(h->x[i])) return flag;
+    memcpy(s->tail_raw, h->x, 3 * sizeof(double));
+    memcpy(s->tail_raw + 3, s->P + 3, 3 * sizeof(double));
+    s->tail_raw[6] = s->raw[2];
+    if (dmpc_casadi_eval(&s->tail) == 0) *s->done = 1;
+    return flag;
 }

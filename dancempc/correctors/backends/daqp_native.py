@@ -33,11 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-from dancempc.correctors.tickmap import _compiler, build_library
+from dancempc.correctors.tickmap import CCall, _compiler, build_library
 
 __all__ = [
     "DAQP_SOURCES_ENV",
     "NativeDaqp",
+    "NativeStep",
     "daqp_source_dir",
     "fetch_sources",
     "native_library",
@@ -168,6 +169,12 @@ def _load(lib: Path) -> ctypes.CDLL:
         dll.dmpc_daqp_solve.restype = ctypes.c_int
         # handle, update_A, x, lam, info, iterations
         dll.dmpc_daqp_solve.argtypes = [ctypes.c_void_p, ctypes.c_int, *[_DOUBLE_P] * 3, _INT_P]
+        dll.dmpc_daqp_bind.restype = None
+        dll.dmpc_daqp_bind.argtypes = [ctypes.c_void_p, *[_DOUBLE_P] * 3, _INT_P]
+        dll.dmpc_daqp_run.restype = ctypes.c_int
+        dll.dmpc_daqp_run.argtypes = [ctypes.c_void_p, ctypes.c_int]
+        dll.dmpc_step_run.restype = ctypes.c_int
+        dll.dmpc_step_run.argtypes = [ctypes.c_void_p]
         dll.dmpc_daqp_free.restype = None
         dll.dmpc_daqp_free.argtypes = [ctypes.c_void_p]
         _LOADED[lib] = dll
@@ -219,13 +226,14 @@ class NativeDaqp:
         self.lam = np.zeros(m)
         self._info = np.zeros(2)
         self._iter = ctypes.c_int(0)
-        self._setup()
-        self._args = (
+        self._outputs = (
             _ptr(self.x, _DOUBLE_P),
             _ptr(self.lam, _DOUBLE_P),
             _ptr(self._info, _DOUBLE_P),
             ctypes.byref(self._iter),
         )
+        self._run = self._dll.dmpc_daqp_run
+        self._setup()
 
     def _setup(self) -> None:
         H, f, A, bu, bl, sense, rho, w = self._arrays
@@ -246,6 +254,7 @@ class NativeDaqp:
         )
         if not handle:
             raise RuntimeError(f"DAQP setup failed with exit flag {flag.value}")
+        self._dll.dmpc_daqp_bind(handle, *self._outputs)  # where every solve writes
         self._handle = handle
 
     def reset(self) -> None:
@@ -258,7 +267,7 @@ class NativeDaqp:
 
         ``update_A``: ``A`` changed too (DAQP refactors its LDP form).
         """
-        exitflag = self._dll.dmpc_daqp_solve(self._handle, 1 if update_A else 0, *self._args)
+        exitflag = self._run(self._handle, 1 if update_A else 0)
         return int(exitflag), self._iter.value, float(self._info[1])
 
     def close(self) -> None:
@@ -269,6 +278,73 @@ class NativeDaqp:
 
     def __del__(self) -> None:
         self.close()
+
+
+class _StepArgs(ctypes.Structure):
+    """``dmpc_step`` (daqp_native.c)."""
+
+    _fields_ = [
+        ("daqp", ctypes.c_void_p),
+        ("map", CCall),
+        ("tail", CCall),
+        ("raw", ctypes.c_void_p),
+        ("P", ctypes.c_void_p),
+        ("tail_raw", ctypes.c_void_p),
+        ("done", ctypes.c_void_p),
+    ]
+
+
+class NativeStep:
+    """A tick's compiled part in one C call: tick map, DAQP's update and solve, step tail.
+
+    ``daqp`` solves the form the tick map (``tick_map``: its :class:`CCall` on its arrays)
+    writes; ``raw`` is the map's input (the pose's heading at ``raw[2]``), ``P`` its full
+    parameters (the state's heading-frame velocity at ``P[3:6]``), ``tail`` the step tail's
+    call and ``tail_raw`` its input. :meth:`run` evaluates the map, solves and, when DAQP solved
+    to a finite ``x`` (whose first three entries are the first input), evaluates the tail on
+    ``u0 = x[0:3]``, ``v0 = P[3:6]``, ``theta = raw[2]`` and the rest of ``tail_raw`` as the
+    caller wrote it. The same compiled code on the same arrays as the separate calls, so the
+    same numbers (tests/test_daqp_native.py); one call instead of a dozen lines of Python.
+    ``keep`` holds what the calls need alive. The map must not vary ``A`` (DAQP is told only
+    ``f`` and the bounds changed).
+    """
+
+    def __init__(
+        self,
+        daqp: NativeDaqp,
+        tick_map: CCall,
+        tail: CCall,
+        raw: np.ndarray,
+        P: np.ndarray,
+        tail_raw: np.ndarray,
+        keep: tuple[object, ...] = (),
+    ) -> None:
+        for name, arr, size in (("raw", raw, 3), ("P", P, 6), ("tail_raw", tail_raw, 7)):
+            if arr.dtype != np.float64 or not arr.flags.c_contiguous or arr.size < size:
+                raise ValueError(f"{name} must be a C-contiguous float64 array of >= {size}")
+        if daqp.x.size < 3:
+            raise ValueError("DAQP's x must start with the first input (3 entries)")
+        self.daqp = daqp
+        self._done = np.zeros(1, dtype=np.intc)
+        self._keep = (keep, raw, P, tail_raw)
+        self._struct = _StepArgs(
+            daqp._handle,
+            tick_map,
+            tail,
+            raw.ctypes.data,
+            P.ctypes.data,
+            tail_raw.ctypes.data,
+            self._done.ctypes.data,
+        )
+        self._address = ctypes.addressof(self._struct)
+        self._run = daqp._dll.dmpc_step_run
+
+    def run(self) -> tuple[int, int, bool]:
+        """(DAQP's exit flag (-200: the map failed), iterations, the tail was evaluated)."""
+        daqp = self.daqp
+        self._struct.daqp = daqp._handle  # a reset makes a new workspace
+        exitflag = self._run(self._address)
+        return exitflag, daqp._iter.value, bool(self._done[0])
 
 
 def fetch_sources(dest: Path | None = None) -> Path:
