@@ -108,14 +108,22 @@ def _compare(c: MpcCorrector, tm: TickMap, seed: int) -> None:
     pose = np.asarray(inp.pose, dtype=float)
     rot = rotation_world_to_body(float(pose[2]))
     ref_pose, ref_vel = c._reference(t)
-    prm = c._params(t, pose, inp, kappa, np.asarray(inp.q_human), ref_pose, ref_vel, rot)
+    # the map updates the offset itself: NumPy's update, then the parameters of the result
+    before = c.offset.copy()
+    q_human = np.asarray(inp.q_human)
+    c._update_offset(kappa, q_human, ref_vel[0], rot)
+    after = c.offset.copy()
+    prm = c._params(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
+    c.offset = before
     form = tm.form
     r = c.qp.pack(prm)
     form.evaluate(r)
     expected = {k: getattr(form, k).copy() for k in ("q", "l", "u", "A_nz")}
     full = c.qp.pack_full(prm)
     c._tick_map = tm
-    got = c._evaluate_tick_map(pose, inp, kappa, np.asarray(inp.q_human), ref_pose, ref_vel)
+    got = c._evaluate_tick_map(pose, inp, kappa, q_human, ref_pose, ref_vel)
+    np.testing.assert_allclose(tm.offset_out[0:3], after, rtol=0, atol=TOL)
+    np.testing.assert_allclose(tm.offset_out[3:6], ref_pose[0] + after, rtol=0, atol=TOL)
     np.testing.assert_allclose(tm.P, full, rtol=0, atol=TOL)
     np.testing.assert_allclose(form.r, r, rtol=0, atol=TOL)
     for key, value in expected.items():

@@ -165,9 +165,11 @@ class MpcPlan:
         x0: np.ndarray,
         inputs_h: np.ndarray,
         pose_ref_h: np.ndarray,
-        rot: np.ndarray,
+        theta_rad: float,
+        rot: np.ndarray | None = None,
     ) -> None:
-        # the solve's own numbers (heading frame); the world frame is made on demand, since
+        # the solve's own numbers (heading frame, at heading theta_rad; ``rot`` its world ->
+        # heading rotation if the caller has it); the world frame is made on demand, since
         # most ticks never read it (the fallback and the ``plan`` heading do)
         self.t_s = t_s
         self._qp = qp
@@ -175,7 +177,13 @@ class MpcPlan:
         self._x0 = x0
         self._inputs_h = inputs_h
         self._pose_ref_h = pose_ref_h
-        self._rot = rot
+        self._theta = theta_rad
+        if rot is not None:
+            self._rot = rot
+
+    @cached_property
+    def _rot(self) -> np.ndarray:
+        return rotation_world_to_body(self._theta)
 
     @cached_property
     def states(self) -> np.ndarray:
@@ -590,6 +598,7 @@ class MpcCorrector:
         """One control tick: update the offset, solve the QP, fall back if needed."""
         # 3-vector checks and flags on Python floats (a NumPy call on 3 numbers costs ~1-3 us)
         cfg, dt = self.config, self.dt_s
+        self._tail_done = False  # (the native step sets it)
         t = float(inp.t_s)
         pose = np.asarray(inp.pose, dtype=float)
         q_human = np.asarray(inp.q_human, dtype=float)
@@ -607,13 +616,28 @@ class MpcCorrector:
             cfg.velocity_state == "command" or all_finite(np.asarray(inp.velocity, dtype=float))
         )
         theta0 = pose_list[2] if measured_ok else self._theta_prev
-        rot = rotation_world_to_body(theta0)
-        self._update_offset(kappa, q_human, ref_vel[0], rot, flags)
-        pose_ref_now = ref_pose[0] + self.offset
-        if measured_ok:
-            sol, prm = self._solve(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
+        tm = self._tick_map
+        rot: np.ndarray | None = None  # world -> body at theta0, made where it is needed
+        if measured_ok and tm is not None:
+            # the tick map updates the offset (from this one) and shifts the reference now
+            sol, prm = self._solve(t, pose, inp, kappa, q_human, ref_pose, ref_vel, None)
+            native = self._native_step
+            if native is not None and native.map_failed:  # cannot happen; no stale offset
+                rot = rotation_world_to_body(theta0)
+                self._update_offset(kappa, q_human, ref_vel[0], rot, flags)
+                pose_ref_now = ref_pose[0] + self.offset
+            else:
+                out = tm.offset_out
+                self.offset = out[0:3].copy()
+                pose_ref_now = out[3:6].copy()
         else:
-            sol, prm = None, None
+            rot = rotation_world_to_body(theta0)
+            self._update_offset(kappa, q_human, ref_vel[0], rot, flags)
+            pose_ref_now = ref_pose[0] + self.offset
+            if measured_ok:
+                sol, prm = self._solve(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
+            else:
+                sol, prm = None, None
         if self.fault_injector is not None and sol is not None:
             forced = self.fault_injector(self.tick, sol)
             if forced is not None:
@@ -636,9 +660,12 @@ class MpcCorrector:
                 cmd = tail.cmd
             else:
                 cmd_h = prm.x0[3:6] + dt * u0
+                assert rot is not None  # (no tail: no tick map)
                 cmd = rot.T @ cmd_h
+            # (the native step's inputs are a view of a fresh copy of DAQP's x)
+            inputs = sol.inputs if self._tail_done else sol.inputs.copy()
             self.last_plan = MpcPlan(
-                t, self.qp, pose.copy(), prm.x0, sol.inputs.copy(), prm.pose_ref, rot
+                t, self.qp, pose.copy(), prm.x0, inputs, prm.pose_ref, theta0, rot
             )
             self._plan_age = 0
             self.consecutive_failures = 0
@@ -669,6 +696,8 @@ class MpcCorrector:
             if tail.n_torso:
                 torso_next = tail.torso.copy()
         else:
+            if rot is None:
+                rot = rotation_world_to_body(theta0)
             wheel, clipped = self._guard(cmd, rot)
             cmd_out = rot.T @ (self._J_pinv @ wheel)
             if not np.isfinite(cmd_out).all():  # cannot happen; never send a NaN
@@ -692,6 +721,8 @@ class MpcCorrector:
             self.torso_state = torso_next
         elif self._torso_d is not None:  # self-motion tilt of the applied acceleration
             a_d, b_d = self._torso_d
+            if rot is None:
+                rot = rotation_world_to_body(theta0)
             self.torso_state = a_d @ self.torso_state + b_d @ (rot @ u_applied)
         self.cmd_prev = cmd_out.copy()
         self.wheel_prev = wheel.copy()
@@ -810,10 +841,9 @@ class MpcCorrector:
         q_human: np.ndarray,
         ref_pose: np.ndarray,
         ref_vel: np.ndarray,
-        rot: np.ndarray,
+        rot: np.ndarray | None,
     ) -> tuple[QpSolution, QpParams | _TickParams]:
         prm: QpParams | _TickParams | None
-        self._tail_done = False
         step = self._native_step if self.fault_injector is None else None
         packed: np.ndarray | None = None
         if step is not None:
@@ -828,6 +858,7 @@ class MpcCorrector:
                 self._tick_map.R if self._tick_map.form is not None else self._tick_map.R.copy()
             )
         else:
+            assert rot is not None  # (the NumPy path's rotation)
             prm = self._params(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
             self.last_params = prm
             packed = self.qp.pack(prm)
@@ -937,7 +968,7 @@ class MpcCorrector:
     def _acceptable(self, sol: QpSolution, prm: QpParams | _TickParams) -> bool:
         if not sol.found or not sol.status.usable:
             return False
-        if not all_finite(sol.inputs):
+        if not self._tail_done and not all_finite(sol.inputs):  # (the native step checked)
             return False
         if sol.solve_time_s > self.solver_config.time_budget_s:
             return False

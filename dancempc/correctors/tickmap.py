@@ -22,7 +22,9 @@ differently): tests/test_tickmap.py checks ``1e-12`` on random inputs.
 
 Layout of the raw input (``TickMap.fields``; all world frame unless said otherwise):
 ``pose`` (3) x, y [m], theta [rad]; ``v0`` (3) velocity of the prediction's start [m/s, rad/s];
-``offset`` (3) accepted offset after this tick's update; ``kappa`` (3) blend factors;
+``offset`` (3) accepted offset before this tick's update (the map updates it, as
+:meth:`~dancempc.correctors.mpc.MpcCorrector._update_offset` does, into ``offset_out``);
+``kappa`` (3) blend factors;
 ``q_human`` (3) human velocity; ``ref_pose``, ``ref_vel`` (3 (N + 1)) reference at the tick and
 its N stages, stage-major; ``wheel_prev`` (n_wheels) [rad/s]; ``u_prev`` (3) input applied last
 tick; ``speed_limit`` (1) [m/s]; with heading ``plan``: ``theta_lin`` (N) relative to theta
@@ -294,18 +296,20 @@ class TickMap:
         ]
         if decay is not None:
             parts.append(np.asarray(decay, dtype=float))
+        # the accepted offset's decay over one tick (MpcCorrector's own number)
+        parts.append(np.array([math.exp(-dt_s / tau_s) if tau_s > 0.0 else 1.0]))
         consts = np.concatenate(parts)
         self._consts = consts
         raw = ca.SX.sym("raw", self.n_raw)
         k_sx = ca.SX.sym("consts", consts.size)
         f = {name: raw[s] for name, s in self.slices.items()}
-        P, R = self._symbolic(f, k_sx, decay is not None, offset_model, partner)
+        P, R, offset_out = self._symbolic(f, k_sx, decay is not None, offset_model, partner)
         # the tick's own arithmetic (a few hundred scalar operations) as SX; the form's map
         # R -> (q, l, u) as one sparse matrix-vector product (MX: a loop over its nonzeros)
-        params = ca.Function("dancempc_tick_params", [raw, k_sx], [P, R])
+        params = ca.Function("dancempc_tick_params", [raw, k_sx], [P, R, offset_out])
         raw_mx = ca.MX.sym("raw", self.n_raw)
         k_mx = ca.MX.sym("consts", consts.size)
-        P_mx, R_mx = params(raw_mx, k_mx)
+        P_mx, R_mx, offset_mx = params(raw_mx, k_mx)
         if form is not None:
             outputs, self._targets, data, data_mx = self._form_outputs(R_mx)
         else:  # the backend updates its own forms from R
@@ -315,9 +319,14 @@ class TickMap:
         """Full parameter vector of the last evaluation (:meth:`params`)."""
         self.R = form.r if form is not None else np.zeros(qp.n_r)
         """Reduced parameter vector of the last evaluation (the form's own ``r`` with a form)."""
-        fun = ca.Function("dancempc_tick_map", [raw_mx, k_mx, *data_mx], [P_mx, R_mx, *outputs])
+        self.offset_out = np.zeros(6)
+        """The accepted offset after this tick's update (3) and the reference pose now shifted
+        by it (3), world frame, of the last evaluation."""
+        fun = ca.Function(
+            "dancempc_tick_map", [raw_mx, k_mx, *data_mx], [P_mx, R_mx, offset_mx, *outputs]
+        )
         self._args = [self.raw, self._consts, *self._data]
-        self._results = [self.P, self.R, *self._targets]
+        self._results = [self.P, self.R, self.offset_out, *self._targets]
         self.function, self._buf, self._eval, self.library = bind(
             fun, mode, self._args, self._results
         )
@@ -330,17 +339,21 @@ class TickMap:
         decays: bool,
         offset_model: str,
         partner: bool,
-    ) -> tuple[ca.SX, ca.SX]:
+    ) -> tuple[ca.SX, ca.SX, ca.SX]:
         qp, N = self.qp, self.N
         dt, tau = k_sx[0], k_sx[1]
         times = k_sx[2 : 2 + N]
         decay = k_sx[2 + N : 2 + 2 * N] if decays else None
+        offset_decay = k_sx[k_sx.numel() - 1]
         pose = f["pose"]
         theta0 = pose[2]
         c, s = ca.cos(theta0), ca.sin(theta0)
 
         def rot(v: Any) -> ca.SX:  # world -> heading frame, column by column (3 x n)
             return ca.vertcat(c * v[0, :] + s * v[1, :], -s * v[0, :] + c * v[1, :], v[2, :])
+
+        def unrot(v: Any) -> ca.SX:  # heading -> world frame (a 3-vector)
+            return ca.vertcat(c * v[0] - s * v[1], s * v[0] + c * v[1], v[2])
 
         def rot2(v: Any) -> ca.SX:  # the same for (x, y) rows only
             return ca.vertcat(c * v[0, :] + s * v[1, :], -s * v[0, :] + c * v[1, :])
@@ -352,7 +365,17 @@ class TickMap:
         ref_pose = ca.reshape(f["ref_pose"], 3, N + 1)
         ref_vel = ca.reshape(f["ref_vel"], 3, N + 1)
         kappa, q_h = f["kappa"], f["q_human"]
-        offset_h = rot(f["offset"])
+        # This tick's update of the accepted offset (MpcCorrector._update_offset, the same
+        # operations): on the active body axes it grows by dt kappa (q_human - v_des), the
+        # released ones decay; with every axis released a uniform decay in the world frame.
+        before = f["offset"]
+        before_h = rot(before)
+        grown = before_h + (dt * kappa) * rot(q_h - ref_vel[:, 0])
+        kept = ca.if_else(kappa > 0.0, grown, before_h * offset_decay)
+        any_active = ca.logic_or(ca.logic_or(kappa[0] > 0.0, kappa[1] > 0.0), kappa[2] > 0.0)
+        offset = ca.if_else(any_active, unrot(kept), before * offset_decay)
+        offset_out = ca.vertcat(offset, ref_pose[:, 0] + offset)
+        offset_h = rot(offset)
         if offset_model == "paper":
             offsets = cols(offset_h)
             rates = ca.SX.zeros(3, N)
@@ -398,7 +421,7 @@ class TickMap:
         P = ca.vertcat(x0, pose_ref, v_des, v_human, kappa, *tail)
         R = ca.vertcat(x0, pose_ref, v_tgt, *tail)
         assert int(P.numel()) == qp.n_p and int(R.numel()) == qp.n_r
-        return P, R
+        return P, R, offset_out
 
     def _form_outputs(
         self, R: ca.MX

@@ -171,15 +171,18 @@ class DaqpBackend:
                 z = np.asarray(x, dtype=float)
         return self._solution(int(exitflag), iterations, z, t0)
 
-    def _solution(self, exitflag: int, iterations: int, z: np.ndarray, t0: float) -> QpSolution:
+    def _solution(
+        self, exitflag: int, iterations: int, z: np.ndarray, t0: float, finite: bool = False
+    ) -> QpSolution:
         """The solve's outcome from DAQP's exit flag and ``x`` (timed from ``t0``, perf_counter).
 
-        A failed solve (not MAX_ITER) resets the workspace: it is not a good warm start.
+        ``finite``: ``z`` is known to be finite (else it is checked). A failed solve (not
+        MAX_ITER) resets the workspace: it is not a good warm start.
         """
         elapsed = time.perf_counter() - t0
         f = self.form
         status = _STATUS.get(exitflag, SolverStatus.ERROR)
-        found = status == SolverStatus.SOLVED and all_finite(z)
+        found = status == SolverStatus.SOLVED and (finite or all_finite(z))
         if not found:
             z = np.full(f.n, np.nan)
             if status != SolverStatus.MAX_ITER:
@@ -227,5 +230,6 @@ class DaqpBackend:
         exitflag, iterations, tail_done = step.run()
         native = self._native
         assert native is not None
-        sol = self._solution(exitflag, iterations, native.x.copy(), t0)
+        # the step checked x finite before it evaluated the tail
+        sol = self._solution(exitflag, iterations, native.x.copy(), t0, finite=tail_done)
         return sol, tail_done and sol.found

@@ -174,7 +174,8 @@ typedef struct {
     const double *raw;  /* the tick map's input */
     const double *P;    /* the tick map's full parameters */
     double *tail_raw;   /* the tail's input */
-    int *done;          /* out: 1 if the tail was evaluated on this solve's x */
+    int *done;          /* out: 1 if the tail was evaluated on this solve's x, -1 if the
+                           tick map failed (nothing evaluated or solved), else 0 */
 } dmpc_step;
 
 /* DAQP's exit flag, or -200 if the tick map failed (nothing solved). */
@@ -182,7 +183,10 @@ int dmpc_step_run(const dmpc_step *s) {
     dmpc_daqp *h = (dmpc_daqp *)s->daqp;
     int flag, i, n = h->qp.n;
     *s->done = 0;
-    if (dmpc_casadi_eval(&s->map) != 0) return -200;
+    if (dmpc_casadi_eval(&s->map) != 0) {
+        *s->done = -1;
+        return -200;
+    }
     flag = dmpc_daqp_run(s->daqp, 0);
     if (flag != 1 && flag != 2) return flag;
     for (i = 0; i < n; ++i)

@@ -326,6 +326,8 @@ class NativeStep:
             raise ValueError("DAQP's x must start with the first input (3 entries)")
         self.daqp = daqp
         self._done = np.zeros(1, dtype=np.intc)
+        self.map_failed = False
+        """The last :meth:`run`'s tick map failed."""
         self._keep = (keep, raw, P, tail_raw)
         self._struct = _StepArgs(
             daqp._handle,
@@ -340,11 +342,16 @@ class NativeStep:
         self._run = daqp._dll.dmpc_step_run
 
     def run(self) -> tuple[int, int, bool]:
-        """(DAQP's exit flag (-200: the map failed), iterations, the tail was evaluated)."""
+        """(DAQP's exit flag (-200: the map failed), iterations, the tail was evaluated).
+
+        ``map_failed`` tells whether the tick map failed (then nothing was evaluated).
+        """
         daqp = self.daqp
         self._struct.daqp = daqp._handle  # a reset makes a new workspace
         exitflag = self._run(self._address)
-        return exitflag, daqp._iter.value, bool(self._done[0])
+        done = int(self._done[0])
+        self.map_failed = done < 0
+        return exitflag, daqp._iter.value, done > 0
 
 
 def fetch_sources(dest: Path | None = None) -> Path:
