@@ -68,7 +68,11 @@ MPC_PARTS: tuple[tuple[str, str, str], ...] = (
     ("tick map (fill, evaluate)", "", "_evaluate_tick_map"),
     ("backend.solve (DAQP call, result)", "backend", "solve"),
     ("step tail (command, guard)", "_tail", "evaluate"),
+    ("native step: map, DAQP, tail (C)", "_native_step", "run"),
 )
+"""With DAQP's native step (``solver.native_step``) the map, the solve and the tail are one C
+call: the offset update, the map's evaluation, ``backend.solve`` and the tail's evaluation then
+do not run (they are left out of the table), and the map's fill is the rest of its line."""
 
 
 def _wrap(obj: Any, name: str, sink: list[float]) -> None:
@@ -160,7 +164,7 @@ def parts(
         mpc_tick["step's own Python"].append(per_tick[step_label][-1] - in_step)
         samples = plant.step(command.velocity_world, human.force_body(t, state), dt)
     medians = {label: float(np.median(v) * 1e6) for label, v in per_tick.items()}
-    mpc_medians = {label: float(np.median(v) * 1e6) for label, v in mpc_tick.items() if v}
+    mpc_medians = {label: float(np.median(v) * 1e6) for label, v in mpc_tick.items() if any(v)}
     return medians, mpc_medians
 
 

@@ -8,7 +8,9 @@ and ``velocity`` methods would cost the step ~20-40 us more). At every tick the 
 parameter vector) is also solved by CasADi + IPOPT (``nlpsol`` on the same symbolic problem,
 tol 1e-10), timed, and its first input taken as the exact answer.
 
-``median_us``/``p99_us`` time the backend's update + solve (``QpSolution.solve_time_s``),
+``median_us``/``p99_us`` time the backend's update + solve (``QpSolution.solve_time_s``; for
+daqp's native step, ``solver.native_step``, the one C call that also evaluates the tick map and
+the step tail),
 ``step_median_us``/``step_p99_us`` the whole ``MpcCorrector.step()`` (wall clock, GC on), and
 ``build_s`` the construction of the corrector (QP forms built, not loaded from their disk
 cache; solver set-up, warm-up solve; the tick map's compiled library already in its cache),
@@ -94,6 +96,12 @@ class Recorder:
         sol = self.backend.solve(p, **kwargs)
         self.calls.append((p.copy(), sol))
         return sol
+
+    def solve_step(self, step: Any) -> Any:
+        """DAQP's native step (tick map, solve, tail in one call): its tick map wrote ``r``."""
+        sol, tail_done = self.backend.solve_step(step)
+        self.calls.append((self.backend.form.r.copy(), sol))
+        return sol, tail_done
 
 
 def closed_loop(corrector: MpcCorrector, ticks: int, dt: float) -> list[float]:
