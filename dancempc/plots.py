@@ -66,6 +66,9 @@ SAFETY_COLOURS: dict[str, str] = {
 """Shading of each supervisor mode (``normal`` is not shaded)."""
 _FALLBACK_COLOUR = "#9467bd"
 DPI = 110
+PNG_COMPRESS_LEVEL = 3
+"""zlib level of the saved PNGs: the same pixels as Pillow's default (6), written in about 55 %
+of its time (force_pitch_solve.png 72 -> 40 ms) for about 10 % more bytes."""
 RUN_FIGURES = ("fig2_attitude.png", "fig3_relative.png", "fig4_trajectory.png", "fig5_timeline.png")
 """File names of :func:`run_figures` (a run directory's figures)."""
 _TITLE_LINE_IN = 0.21
@@ -437,7 +440,8 @@ def warm_up() -> None:
     ax.legend(fontsize=7)
     ax.text(0.0, 0.0, "7 pt", fontsize=7)
     ax.text(0.5, 0.5, "8 pt", fontsize=8)
-    fig.savefig(io.BytesIO(), dpi=DPI)  # an Agg draw and a PNG, in memory
+    # an Agg draw and a PNG, in memory
+    fig.savefig(io.BytesIO(), dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
 
 
 def save_figures(figures: Mapping[str, Figure], out_dir: str | Path) -> list[Path]:
@@ -451,7 +455,10 @@ def save_figures(figures: Mapping[str, Figure], out_dir: str | Path) -> list[Pat
         fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=path.suffix, dir=out_dir)
         os.close(fd)
         try:
-            fig.savefig(tmp, dpi=DPI)
+            if path.suffix == ".png":
+                fig.savefig(tmp, dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
+            else:
+                fig.savefig(tmp, dpi=DPI)
             respect_umask(tmp)
             os.replace(tmp, path)
         except BaseException:

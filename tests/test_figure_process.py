@@ -11,6 +11,7 @@ import time
 from functools import cache
 from pathlib import Path
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -214,3 +215,27 @@ def test_compare_leaves_matplotlib_to_the_figure_process(tmp_path: Path) -> None
     assert sorted(p.name for p in (tmp_path / "cmp" / "comparison").glob("*.png")) == sorted(
         COMPARISON_FIGURES
     )
+
+
+def test_saved_figures_hold_the_drawn_pixels(tmp_path: Path) -> None:
+    """save_figures' PNGs (zlib level plots.PNG_COMPRESS_LEVEL) decode to exactly the pixels
+    Agg drew, alpha included; and to those of Pillow's default level."""
+    import io
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from PIL import Image
+
+    runs = _stopped_leading_runs()
+    saved = plots.save_figures(plots.comparison_figures(runs), tmp_path)
+    for path, fig in zip(saved, plots.comparison_figures(runs).values(), strict=True):
+        canvas = FigureCanvasAgg(fig)
+        fig.set_dpi(plots.DPI)
+        canvas.draw()
+        drawn = np.asarray(canvas.buffer_rgba())
+        with Image.open(path) as image:
+            assert image.mode == "RGBA", path.name
+            written = np.asarray(image)
+        assert np.array_equal(written, drawn), path.name
+        default = io.BytesIO()
+        Image.fromarray(drawn).save(default, "png")
+        assert np.array_equal(np.asarray(Image.open(default)), written), path.name
