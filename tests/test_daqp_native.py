@@ -464,3 +464,30 @@ def test_a_failed_native_step_resets_the_workspace_like_the_three_calls() -> Non
         assert (out_b.status, out_b.fallback) == (out_a.status, out_a.fallback), k
         statuses.add(out_a.status.name)
     assert "MAX_ITER" in statuses, statuses
+
+
+def test_a_native_step_that_cannot_be_made_leaves_the_three_calls(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Arrays the C code cannot read in place (or a library without the entry point): the
+    corrector says so and steps with the three calls, to the same commands."""
+    from dancempc.correctors import tickmap
+
+    def refuse(self: object) -> None:
+        raise ValueError("dancempc_tick_map: its arrays must be C-contiguous float64")
+
+    monkeypatch.setattr(tickmap.TickMap, "c_call", refuse)
+    with caplog.at_level(logging.INFO, logger="dancempc.correctors.backends.daqp_"):
+        c = _pair(True, False)
+    assert c._native_step is None and "three calls" in caplog.text
+    monkeypatch.undo()
+    ref = _pair(True, False)
+    assert ref._native_step is not None
+    pose = np.array([0.0, 0.0, 0.4])
+    for x in (c, ref):
+        x.reset(pose)
+    for k in range(30):
+        inp = CorrectorInput(
+            k * DT, pose, np.zeros(3), np.array([0.4, 0.1, 0.0]), np.array([k > 5, k > 5, 0], bool)
+        )
+        assert c.step(inp).cmd.tobytes() == ref.step(inp).cmd.tobytes(), k

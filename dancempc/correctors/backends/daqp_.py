@@ -208,18 +208,23 @@ class DaqpBackend:
             return None
         if f._in_z is not None or not f._u_leading:  # x does not start with the inputs
             return None
-        map_call, tail_call = tick_map.c_call(), tail.c_call()
-        if map_call is None or tail_call is None:
+        try:
+            map_call, tail_call = tick_map.c_call(), tail.c_call()
+            if map_call is None or tail_call is None:
+                return None
+            return NativeStep(
+                self._native,
+                map_call[0],
+                tail_call[0],
+                tick_map.raw,
+                tick_map.P,
+                tail.raw,
+                keep=(map_call[1], tail_call[1]),
+            )
+        except (OSError, RuntimeError, ValueError, AttributeError) as error:
+            # e.g. arrays the C code cannot read in place, a library without the entry point
+            logger.info("DAQP's native step unavailable (three calls instead): %s", error)
             return None
-        return NativeStep(
-            self._native,
-            map_call[0],
-            tail_call[0],
-            tick_map.raw,
-            tick_map.P,
-            tail.raw,
-            keep=(map_call[1], tail_call[1]),
-        )
 
     def solve_step(self, step: NativeStep) -> tuple[QpSolution, bool]:
         """:meth:`solve` of the data the step's tick map writes, in ``step``'s one call.
