@@ -491,3 +491,47 @@ def test_a_native_step_that_cannot_be_made_leaves_the_three_calls(
             k * DT, pose, np.zeros(3), np.array([0.4, 0.1, 0.0]), np.array([k > 5, k > 5, 0], bool)
         )
         assert c.step(inp).cmd.tobytes() == ref.step(inp).cmd.tobytes(), k
+
+
+def test_a_failed_tick_map_in_the_native_step_is_a_failed_tick_with_the_offset_updated() -> None:
+    """If the generated map returned an error (it cannot; the C code checks), nothing is solved:
+    the tick fails (ERROR, the corrector's fallback) and the offset is updated in NumPy, as the
+    NumPy path updates it."""
+    from dancempc.correctors.status import SolverStatus
+
+    c = _pair(True, False)
+    step = c._native_step
+    assert step is not None
+    run = step.run
+    fail_at = {8, 9}
+    tick = [0]
+
+    def failing() -> tuple[int, int, bool]:
+        if tick[0] in fail_at:
+            step.map_failed = True
+            return -200, 0, False
+        return run()
+
+    step.run = failing  # type: ignore[method-assign]
+    numpy_path = MpcCorrector(
+        MpcConfig(horizon=12),
+        SolverConfig(backend="daqp", time_budget_s=10.0, tick_map="numpy"),
+        _Circle(),
+        DRIVE,
+        DT,
+    )
+    pose = np.array([0.2, 0.1, 0.7])
+    for x in (c, numpy_path):
+        x.reset(pose)
+    for k in range(12):
+        tick[0] = k
+        inp = CorrectorInput(
+            k * DT, pose, np.zeros(3), np.array([0.3, -0.2, 0.1]), np.array([True, k % 2, 0], bool)
+        )
+        out, expected = c.step(inp), numpy_path.step(inp)
+        np.testing.assert_allclose(c.offset, numpy_path.offset, rtol=0, atol=1e-12)
+        if k in fail_at:
+            assert out.status == SolverStatus.ERROR and out.fallback != "", k
+            np.testing.assert_allclose(out.pose_ref, expected.pose_ref, rtol=0, atol=1e-12)
+        else:
+            assert out.fallback == "", k

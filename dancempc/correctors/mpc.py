@@ -391,6 +391,8 @@ class MpcCorrector:
             )
         self._tail_done = False
         """The native step evaluated the tail on this tick's solution."""
+        self._map_evaluated = False
+        """The last solve's tick map was evaluated (its ``offset_out`` is this tick's)."""
         self._native_step: NativeStep | None = None
         make_step = getattr(self.backend, "native_step", None)
         if solver.native_step and self._tail is not None and make_step is not None:
@@ -621,8 +623,7 @@ class MpcCorrector:
         if measured_ok and tm is not None:
             # the tick map updates the offset (from this one) and shifts the reference now
             sol, prm = self._solve(t, pose, inp, kappa, q_human, ref_pose, ref_vel, None)
-            native = self._native_step
-            if native is not None and native.map_failed:  # cannot happen; no stale offset
+            if not self._map_evaluated:  # (the native step's map failed: cannot happen)
                 rot = rotation_world_to_body(theta0)
                 self._update_offset(kappa, q_human, ref_vel[0], rot, flags)
                 pose_ref_now = ref_pose[0] + self.offset
@@ -846,6 +847,7 @@ class MpcCorrector:
         prm: QpParams | _TickParams | None
         step = self._native_step if self.fault_injector is None else None
         packed: np.ndarray | None = None
+        self._map_evaluated = self._tick_map is not None  # (the native step may say otherwise)
         if step is not None:
             # the tick map, DAQP and the step tail in one C call (the same numbers): their
             # inputs here, the parameters copied after it
@@ -886,6 +888,7 @@ class MpcCorrector:
         sol.solve_time_s = self.clock() - start  # the corrector's clock judges the budget
         if step is not None:
             prm = self._tick_params()
+            self._map_evaluated = not step.map_failed
         assert prm is not None
         return sol, prm
 
