@@ -444,6 +444,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     # imports the simulation's modules (one core), instead of alongside the runs later.
     drawer = None
     if seeds is None and args.figures != "none" and workers > 1:
+        import numpy  # noqa: F401  (both processes need it: imported once, before the fork)
+
         drawer = FigureProcess(lanes)
     try:
         return _compare(args, seeds, workers, lanes, drawer)

@@ -198,10 +198,17 @@ def test_compare_draws_in_the_figure_process_what_it_draws_in_process(tmp_path: 
 
 def test_compare_leaves_matplotlib_to_the_figure_process(tmp_path: Path) -> None:
     """With worker processes, the command's own process never imports matplotlib (the figure
-    process forked at its start does), and no lane outlives it."""
+    process forked at its start does), and numpy, which both need, is imported before the
+    fork (once, not in each)."""
     code = (
         "import sys\n"
+        "from dancempc import figure_process\n"
         "from dancempc.cli import main\n"
+        "start = figure_process.FigureProcess.__init__\n"
+        "def recording(self, lanes):\n"
+        "    print('numpy before the fork', 'numpy' in sys.modules)\n"
+        "    start(self, lanes)\n"
+        "figure_process.FigureProcess.__init__ = recording\n"
         "assert main(sys.argv[1:]) == 0\n"
         "print('matplotlib' in sys.modules)\n"
     )
@@ -212,6 +219,7 @@ def test_compare_leaves_matplotlib_to_the_figure_process(tmp_path: Path) -> None
         cwd=REPO, timeout=600,
     )  # fmt: skip
     assert out.stdout.strip().splitlines()[-1] == "False"
+    assert "numpy before the fork True" in out.stdout.splitlines()
     assert sorted(p.name for p in (tmp_path / "cmp" / "comparison").glob("*.png")) == sorted(
         COMPARISON_FIGURES
     )
