@@ -606,6 +606,13 @@ class FollowingConfig(_Model):
         "partner's opposing force plus dF and their estimated stiffness over the stopping "
         "distance at the wheels' sure deceleration)",
     )
+    brake_force_max_n: PosFloat | None = Field(
+        None,
+        description="brake_reserve: the largest force the partner can put on the handle [N]; "
+        "set, the braking reserve is this x the stopping distance whatever the partner's "
+        "stiffness and damping (passive with any partner whose force stays below it; the "
+        "stiffness estimate is not used); None: the estimated stiffness's reserve",
+    )
     brake_stiffness_min_n_per_m: NonNegFloat = Field(
         0.0,
         description="brake_reserve: the stiffness the braking reserve assumes is at least this "

@@ -394,6 +394,9 @@ class Controller:
                 # the braking reserve: the deceleration every direction is sure of
                 brake_decel_mps2=sure_decel if follow.brake_reserve else math.inf,
                 brake_lag_s=config.drive.motor_time_constant_s + dt,
+                brake_force_max_n=(
+                    math.inf if follow.brake_force_max_n is None else follow.brake_force_max_n
+                ),
             )
             if follow.enabled
             else None

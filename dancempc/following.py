@@ -92,6 +92,7 @@ class PassivityController:
         yield_max_mps: float = 0.5,
         brake_decel_mps2: float = math.inf,
         brake_lag_s: float = 0.0,
+        brake_force_max_n: float = math.inf,
     ) -> None:
         if not reserve_j >= 0.0 or not math.isfinite(reserve_j):
             raise ValueError(f"reserve_j must be a finite energy >= 0 [J], got {reserve_j!r}")
@@ -122,6 +123,12 @@ class PassivityController:
         """The deceleration the base is sure to reach [m/s^2] (inf: no braking reserve)."""
         self.brake_lag_s = float(brake_lag_s)
         """The time before braking starts [s] (the motors' lag and one control period)."""
+        if not brake_force_max_n > 0.0:
+            raise ValueError(f"brake_force_max_n must be > 0 [N], got {brake_force_max_n!r}")
+        self.brake_force_max_n = float(brake_force_max_n)
+        """The largest force the person can put on the handle [N] (inf: unknown). Finite, the
+        braking reserve is ``F_max d`` whatever the stiffness: passive with any partner whose
+        force stays below it."""
         self.yield_max_mps = float(yield_max_mps)
         """The largest planar yield :meth:`limit` adds along the force [m/s]; beyond it the
         command is slowed down instead."""
@@ -235,7 +242,11 @@ class PassivityController:
         ``brake_decel_mps2``, ``lag`` = ``brake_lag_s``). Over it the person's force against the
         motion starts at ``f0 = -F . v / s + dF`` (negative while they pull along) and grows by
         ``K x`` after ``x`` if their hand stops dead (``K`` = ``stiffness_n_per_m``):
-        ``B = int_0^d max(0, f0 + K x) dx``. 0 without a deceleration bound.
+        ``B = int_0^d max(0, f0 + K x) dx``. 0 without a deceleration bound. With a bound of
+        the person's force (``brake_force_max_n``) ``B = F_max d``: the force against the motion
+        never exceeds ``F_max`` and, for a stiffness without bound, reaches it at once, so this
+        is the least bound that holds for every stiffness and damping (``stiffness_n_per_m``
+        and the force now are not used).
         """
         if not math.isfinite(self.brake_decel_mps2):
             return 0.0
@@ -256,6 +267,8 @@ class PassivityController:
         if s == 0.0:
             return 0.0
         d = s * self.brake_lag_s + s * s / (2.0 * self.brake_decel_mps2)
+        if self.brake_force_max_n < math.inf:
+            return self.brake_force_max_n * d  # any stiffness: the whole force at once
         f0 = -(fx * vx + fy * vy) / s + d_f  # < 0: a pull along
         if k < 1e-9:  # no stiffness (and no overflow of f0 / k)
             return max(f0, 0.0) * d

@@ -342,6 +342,8 @@ def test_yield_to_force_bad_parameters_raise():
         yield_to_force(np.zeros(3), np.zeros(3), 10.0, 50.0, -0.1)
     with pytest.raises(ValueError, match="force_uncertainty_n"):
         PassivityController(1.0, force_uncertainty_n=-1.0)
+    with pytest.raises(ValueError, match="brake_force_max_n"):
+        PassivityController(1.0, brake_force_max_n=0.0)
 
 
 @settings(max_examples=80, deadline=None)
@@ -923,3 +925,85 @@ def test_partner_phase_rate_and_lead_are_bounded_and_it_holds_without_motion():
     assert still.lead_s == 0.0 and s == pytest.approx(200 * DT, abs=1e-9)
     with pytest.raises(ValueError, match="window_s"):
         PartnerPhase(lambda t: ref.velocity(t)[:, :2], 1.0, DT, window_s=DT)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    log_k=st.floats(min_value=1.0, max_value=5.0),
+    log_d=st.floats(min_value=0.0, max_value=3.0),
+    force_max=st.floats(min_value=20.0, max_value=250.0),
+    lead_s=st.floats(min_value=-0.6, max_value=0.6),
+    scale=st.floats(min_value=0.7, max_value=1.35),
+    stop_s=st.floats(min_value=0.2, max_value=5.0),
+    admittance=st.floats(min_value=0.0, max_value=0.02),
+    k_est=st.floats(min_value=0.0, max_value=1e5),
+    seed=st.integers(0, 2**16),
+)
+def test_a_force_bounded_braking_reserve_is_passive_with_a_partner_of_any_stiffness(
+    log_k, log_d, force_max, lead_s, scale, stop_s, admittance, k_est, seed
+):
+    """``brake_force_max_n``: partners of 10 to 1e5 N/m and 1 to 1000 N s/m (log-uniform), whose
+    force saturates at ``F_max`` (20-250 N), lead +-0.6 s, scale 0.7-1.35; the stiffness the
+    controller is told is anything (0 to 1e5 N/m, unused); the robot runs on an admittance with
+    one period of lag at a bounded acceleration; the partner's hand stops dead at ``stop_s``.
+    The person's true energy stays >= -E0 (tolerance 1e-6 J: with the force bound the
+    per-tick invariant is exact, the base's discrete braking is covered by the lag of two
+    periods, one for the command's delay, one for the discrete ramp's half-period and margin).
+    The stiffness-based reserve with a collapsed estimate fails the same test (below)."""
+    stiffness, damping = 10.0**log_k, 10.0**log_d
+    lowest = _force_bounded_partner_run(
+        stiffness, damping, force_max, lead_s, scale, stop_s, admittance, k_est, seed, True
+    )
+    assert lowest >= -0.5 - 1e-6
+
+
+def _force_bounded_partner_run(
+    stiffness, damping, force_max, lead_s, scale, stop_s, admittance, k_est, seed, bounded
+):
+    """The lowest true energy the person put in [J] (the closed loop of the test above)."""
+    rng = np.random.default_rng(seed)
+    reserve, d_f, decel = 0.5, 3.0, 1.0
+    pc = PassivityController(
+        reserve,
+        force_uncertainty_n=d_f,
+        storage_max_j=2.0,
+        brake_decel_mps2=decel,
+        brake_lag_s=2.0 * DT,
+        brake_force_max_n=force_max if bounded else math.inf,
+    )
+    omega = 2.0 * math.pi / 5.0
+    p, v, cmd_prev, true_energy, lowest = np.zeros(2), np.zeros(2), np.zeros(2), 0.0, 0.0
+    for k in range(300):
+        t = k * DT
+        th = min(t, stop_s)  # the hand stops dead at stop_s
+        hand = _circle(th + lead_s, scale, omega) - _circle(lead_s, scale, omega)
+        hand_v = _circle_v(th + lead_s, scale, omega) if t < stop_s else np.zeros(2)
+        f_true = stiffness * (hand - p) + damping * (hand_v - v)
+        size = float(np.linalg.norm(f_true))
+        if size > force_max:
+            f_true = f_true * (force_max / size)
+        error = rng.normal(size=2)
+        f_est = f_true + d_f * rng.uniform() * error / np.linalg.norm(error)
+        f3 = np.array([f_est[0], f_est[1], 0.0])
+        pc.observe(f3, np.array([*v, 0.0]), DT)
+        cmd = np.array([*(_circle_v(t, 1.0, omega) + admittance * f_est), 0.0])
+        cmd = pc.limit(f3, cmd, DT, k_est).cmd_world[:2]
+        dv = cmd_prev - v
+        n = float(np.linalg.norm(dv))
+        v_new = v + (dv if n <= decel * DT else dv * (decel * DT / n))
+        cmd_prev = cmd
+        true_energy += float(f_true @ v_new) * DT
+        lowest = min(lowest, true_energy)
+        p, v = p + v_new * DT, v_new
+    return lowest
+
+
+def test_the_stiffness_based_reserve_is_not_passive_with_any_partner():
+    """The same closed loop (seed 1), a partner of 202 N/m and 380 N s/m whose force saturates at
+    184 N, 0.42 s behind, scale 0.77, the hand stopping dead at 1.03 s: the stiffness-based
+    reserve, told the *true* stiffness, lets the person's energy fall below -E0 (-7.8 J
+    measured: it has no term for the damping, whose force ``D v`` meets the robot at once when
+    the hand stops); the force-bounded one keeps it >= -E0 (the test above could fail)."""
+    args = (202.544, 380.296, 184.192, -0.421, 0.772, 1.032, 0.008, 202.544, 1)
+    assert _force_bounded_partner_run(*args, False) < -0.5 - 1.0
+    assert _force_bounded_partner_run(*args, True) >= -0.5 - 1e-6

@@ -96,6 +96,7 @@ def _everything_set() -> cfg.ExperimentConfig:
             "estimator.twist_leak_time_constant_s": 1.0,
             "safety.quasi_static_yield_speed_mps": 0.1,
             "intent.following.startup_stiffness_n_per_m": 2500.0,
+            "intent.following.brake_force_max_n": 250.0,
             "safety.inject": {"status": "max_iter", "start_s": 1.0, "duration_s": 0.5},
         },
     )
