@@ -741,9 +741,11 @@ class FollowingConfig(_Model):
     @model_validator(mode="after")
     def _phase_needs_kalman(self) -> FollowingConfig:
         if self.phase_force == "motion" and self.impedance_estimator != "kalman":
-            raise ValueError(
-                "phase_force 'motion' needs impedance_estimator 'kalman' (the partner's motion "
-                "comes from its estimate); allowed with 'ratio': accepted, predicted"
+            raise _CrossFieldError(
+                "phase_force",
+                self.phase_force,
+                "needs impedance_estimator 'kalman' (the partner's motion comes from its "
+                "estimate); allowed with 'ratio': accepted, predicted",
             )
         return self
 
@@ -951,7 +953,7 @@ class SolverConfig(_Model):
     native_step: StrictBool = Field(
         True,
         description="with DAQP called natively, a compiled tick map and a constant A (heading "
-        "frozen or reference, no floor): the tick map, the solve and the step tail in one C "
+        "frozen, no floor): the tick map, the solve and the step tail in one C "
         "call (the same numbers; the solve's time then includes the map and the tail); False: "
         "three calls from Python; see dancempc.correctors.backends.daqp_native.NativeStep",
     )

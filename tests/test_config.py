@@ -144,7 +144,7 @@ def test_the_motion_phase_needs_the_kalman_impedance_estimate():
     data["intent"] = {"following": {"enabled": True, "phase_force": "motion"}}
     with pytest.raises(ConfigError) as info:
         cfg.load_dict(data)
-    assert info.value.keys == ["intent.following"]
+    assert info.value.keys == ["intent.following.phase_force"]
     assert "impedance_estimator 'kalman'" in str(info.value)
     data["intent"]["following"]["impedance_estimator"] = "kalman"
     assert cfg.load_dict(data).intent.following.phase_force == "motion"
