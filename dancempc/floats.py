@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-__all__ = ["all_finite", "all_finite_list", "peak_abs"]
+__all__ = ["all_finite", "all_finite_list", "parabolic_peak", "peak_abs"]
 
 
 def all_finite_list(values: list[float]) -> bool:
@@ -36,3 +36,19 @@ def peak_abs(a: np.ndarray) -> float:
     if all_finite_list(values):
         return max(map(abs, values))
     return float(np.abs(a).max())
+
+
+def parabolic_peak(corr: np.ndarray) -> tuple[int, float]:
+    """The peak of ``corr`` at ``j + shift``: the index of its largest value, then a fraction.
+
+    ``shift`` comes from the parabola through the peak and its two neighbours; it is 0.0 at an
+    end, next to a non-finite value, or where the three are not curved down.
+    """
+    j = int(np.argmax(corr))
+    shift = 0.0
+    if 0 < j < len(corr) - 1 and np.all(np.isfinite(corr[j - 1 : j + 2])):
+        c0, c1, c2 = corr[j - 1], corr[j], corr[j + 1]
+        curvature = c0 - 2.0 * c1 + c2
+        if curvature < 0.0:
+            shift = 0.5 * (c0 - c2) / curvature
+    return j, shift

@@ -34,6 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dancempc.floats import parabolic_peak
+
 __all__ = [
     "BrakingStiffness",
     "ForceErrorBound",
@@ -703,13 +705,7 @@ class PartnerPhase:
         if not np.any(den > 1e-9):
             return None
         corr = np.where(den > 1e-9, num / np.maximum(den, 1e-12), -np.inf)
-        j = int(np.argmax(corr))
-        shift = 0.0
-        if 0 < j < len(corr) - 1 and np.all(np.isfinite(corr[j - 1 : j + 2])):
-            c0, c1, c2 = corr[j - 1], corr[j], corr[j + 1]
-            curvature = c0 - 2.0 * c1 + c2
-            if curvature < 0.0:
-                shift = 0.5 * (c0 - c2) / curvature
+        j, shift = parabolic_peak(corr)  # the partner-lag metric's refinement
         return float((self._lags[j] + shift) * self.dt_s)
 
     def step(

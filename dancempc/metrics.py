@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 
 from dancempc import safety
+from dancempc.floats import parabolic_peak
 from dancempc.human import LeadingPartner
 
 if TYPE_CHECKING:
@@ -460,13 +461,7 @@ def partner_lag(
         rb = b[: n - k] if k >= 0 else b[-k:]
         den = math.sqrt(float(np.sum(ra * ra)) * float(np.sum(rb * rb)))
         corr[j] = float(np.sum(ra * rb)) / den if den > 0.0 else -math.inf
-    j = int(np.argmax(corr))
-    shift = 0.0
-    if 0 < j < len(lags) - 1 and np.all(np.isfinite(corr[j - 1 : j + 2])):
-        c0, c1, c2 = corr[j - 1], corr[j], corr[j + 1]
-        curvature = c0 - 2.0 * c1 + c2
-        if curvature < 0.0:
-            shift = 0.5 * (c0 - c2) / curvature
+    j, shift = parabolic_peak(corr)
     return float((lags[j] + shift) * dt_s)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -194,3 +195,25 @@ def test_rest_detector_unrolled_is_the_loop(samples):
             assert _same_bits(np.array(x), np.array(y))
         assert _same_bits(np.array(new.bias_radps), np.array(old.bias_radps))
         assert new._rest_t == old._rest_t or (math.isnan(new._rest_t) and math.isnan(old._rest_t))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    peak=st.floats(min_value=1.5, max_value=8.5),
+    width=st.floats(min_value=1.0, max_value=5.0),
+    height=st.floats(min_value=0.1, max_value=10.0),
+)
+def test_parabolic_peak_finds_a_parabola_s_vertex(peak, width, height):
+    """Sampled on integers, a downward parabola's vertex is recovered exactly (to rounding,
+    1e-9); at an end of the samples, or next to a non-finite one, the refinement is 0."""
+    from dancempc.floats import parabolic_peak
+
+    x = np.arange(11.0)
+    corr = height - ((x - peak) / width) ** 2
+    j, shift = parabolic_peak(corr)
+    assert j == int(np.argmax(corr))
+    assert j + shift == pytest.approx(peak, abs=1e-9)
+    rising = np.arange(5.0)
+    assert parabolic_peak(rising) == (4, 0.0)
+    corr[j - 1] = math.nan
+    assert parabolic_peak(corr)[1] == 0.0
