@@ -65,14 +65,15 @@ PARTS: tuple[tuple[str, str, str], ...] = (
 MPC_PARTS: tuple[tuple[str, str, str], ...] = (
     ("reference window", "", "_reference"),
     ("offset update", "", "_update_offset"),
-    ("tick map (fill, evaluate)", "", "_evaluate_tick_map"),
+    ("tick map, its input", "", "_fill_tick_map"),
+    ("tick map, evaluate", "_tick_map", "evaluate"),
     ("backend.solve (DAQP call, result)", "backend", "solve"),
     ("step tail (command, guard)", "_tail", "evaluate"),
     ("native step: map, DAQP, tail (C)", "_native_step", "run"),
 )
 """With DAQP's native step (``solver.native_step``) the map, the solve and the tail are one C
 call: the offset update, the map's evaluation, ``backend.solve`` and the tail's evaluation then
-do not run (they are left out of the table), and the map's fill is the rest of its line."""
+do not run (they are left out of the table)."""
 
 
 def _wrap(obj: Any, name: str, sink: list[float]) -> None:

@@ -63,7 +63,7 @@ class StepClock:
 _factory: Callable[[], Clock] | None = None
 
 
-def default_clock(kind: str = "wall") -> Clock:
+def default_clock(kind: str) -> Clock:
     """The clock a corrector uses when it is given none: ``CLOCKS[kind]`` (``solver.budget_clock``).
 
     Inside :func:`using_clock`, the block's clock whatever ``kind`` says (the test suite's seam).

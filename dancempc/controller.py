@@ -39,6 +39,7 @@ from dancempc.estimate import make_estimator
 from dancempc.estimation import Calibration, deadband, deadband_vector
 from dancempc.floats import all_finite, peak_abs
 from dancempc.following import (
+    HAND_STIFFNESS_MIN_N_PER_M,
     BrakingStiffness,
     ForceErrorBound,
     ImpedanceEstimator,
@@ -79,8 +80,6 @@ log = logging.getLogger(__name__)
 _NO_FORCE = np.zeros(3)
 """The world-frame forces' stand-in when following is off (nothing reads them then)."""
 _NO_FORCE.flags.writeable = False
-PHASE_STIFFNESS_MIN_N_PER_M = 30.0
-"""phase_force motion: the partner's hand is ``p + F / max(K, this)`` (as the MPC's hand)."""
 
 
 class PlantModel(Protocol):
@@ -681,7 +680,7 @@ class Controller:
             # the partner's hand: where their spring would rest, p + F_now / K (world frame)
             hand_now = None
             if force_now is not None and self._impedance is not None:
-                k = max(self._impedance.estimate.stiffness_n_per_m, PHASE_STIFFNESS_MIN_N_PER_M)
+                k = max(self._impedance.estimate.stiffness_n_per_m, HAND_STIFFNESS_MIN_N_PER_M)
                 hand_now = base.pose[:2] + force_now / k
             phase.step(t, hand_now)
         elif phase is not None:

@@ -37,6 +37,7 @@ import numpy as np
 from dancempc.floats import parabolic_peak
 
 __all__ = [
+    "HAND_STIFFNESS_MIN_N_PER_M",
     "BrakingStiffness",
     "ForceErrorBound",
     "ImpedanceEstimate",
@@ -64,6 +65,12 @@ class PassivityStep:
     """The observed port energy after this tick [J] (>= -reserve by construction)."""
     added_admittance: float
     """The added velocity per unit force of this tick [m/(N s)] (0: the command was passive)."""
+
+
+HAND_STIFFNESS_MIN_N_PER_M = 30.0
+"""The least stiffness the partner's hand ``p + F / K`` is worked out with [N/m] (a soft or
+not yet estimated partner would put it far away): the MPC's hand objective
+(:meth:`ImpedanceEstimator.partner_hand`) and the motion phase's hand (the controller)."""
 
 
 class PassivityController:
@@ -712,7 +719,6 @@ class PartnerPhase:
         self,
         t_s: float,
         partner_position_world: np.ndarray | None,
-        sample_shift_s: float = 0.0,
     ) -> float:
         """Advance one tick; return the phase time for the next tick [s].
 
@@ -724,9 +730,6 @@ class PartnerPhase:
             The partner's estimated hand now (x [m], y [m]), world frame; None or non-finite: no
             sample this tick. Its velocity is the difference of consecutive ticks: inside the
             correlation a position noise only meets the reference's change over a tick.
-        sample_shift_s
-            The sample is the partner's position at ``t_s + sample_shift_s`` [s]; subtracted
-            from the peak.
         """
         dt = self.dt_s
         tick = int(round(t_s / dt))
@@ -740,8 +743,8 @@ class PartnerPhase:
         else:
             self._last = None
         lead = self.estimate_lead()
-        if lead is not None and math.isfinite(sample_shift_s):
-            self._lead = min(max(lead - sample_shift_s, -self.lead_max_s), self.lead_max_s)
+        if lead is not None:
+            self._lead = min(max(lead, -self.lead_max_s), self.lead_max_s)
         t_next = t_s + dt
         # toward t + lead, at most rate_max away from the music's rate
         lo, hi = (1.0 - self.rate_max) * dt, (1.0 + self.rate_max) * dt
@@ -1336,7 +1339,7 @@ class ImpedanceEstimator:
         self,
         position_world: np.ndarray,
         velocity_world: np.ndarray,
-        stiffness_min_n_per_m: float = 30.0,
+        stiffness_min_n_per_m: float = HAND_STIFFNESS_MIN_N_PER_M,
         offset_max_m: float = 0.5,
         speed_max_mps: float = 1.0,
     ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -1367,11 +1370,6 @@ class ImpedanceEstimator:
         if size > offset_max_m:
             offset = offset * (offset_max_m / size)
         return offset, v_h
-
-    @property
-    def has_sample(self) -> bool:
-        """Whether the filter has taken its first sample (its estimate describes a partner)."""
-        return self._last_p is not None
 
     def force_now(
         self, position_world: np.ndarray, velocity_world: np.ndarray

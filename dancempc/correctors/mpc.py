@@ -166,11 +166,9 @@ class MpcPlan:
         inputs_h: np.ndarray,
         pose_ref_h: np.ndarray,
         theta_rad: float,
-        rot: np.ndarray | None = None,
     ) -> None:
-        # the solve's own numbers (heading frame, at heading theta_rad; ``rot`` its world ->
-        # heading rotation if the caller has it); the world frame is made on demand, since
-        # most ticks never read it (the fallback and the ``plan`` heading do)
+        # the solve's own numbers (heading frame, at heading theta_rad); the world frame is made
+        # on demand, since most ticks never read it (the fallback and the ``plan`` heading do)
         self.t_s = t_s
         self._qp = qp
         self._pose = pose
@@ -178,11 +176,10 @@ class MpcPlan:
         self._inputs_h = inputs_h
         self._pose_ref_h = pose_ref_h
         self._theta = theta_rad
-        if rot is not None:
-            self._rot = rot
 
     @cached_property
     def _rot(self) -> np.ndarray:
+        """World -> heading frame at the solve's heading."""
         return rotation_world_to_body(self._theta)
 
     @cached_property
@@ -390,9 +387,7 @@ class MpcCorrector:
                 mode=self._tick_map.mode,
             )
         self._tail_done = False
-        """The native step evaluated the tail on this tick's solution."""
-        self._map_evaluated = False
-        """The last solve's tick map was evaluated (its ``offset_out`` is this tick's)."""
+        """The last solve was the native step's, which evaluated the tail on its solution."""
         self._native_step: NativeStep | None = None
         make_step = getattr(self.backend, "native_step", None)
         if solver.native_step and self._tail is not None and make_step is not None:
@@ -600,7 +595,6 @@ class MpcCorrector:
         """One control tick: update the offset, solve the QP, fall back if needed."""
         # 3-vector checks and flags on Python floats (a NumPy call on 3 numbers costs ~1-3 us)
         cfg, dt = self.config, self.dt_s
-        self._tail_done = False  # (the native step sets it)
         t = float(inp.t_s)
         pose = np.asarray(inp.pose, dtype=float)
         q_human = np.asarray(inp.q_human, dtype=float)
@@ -623,14 +617,9 @@ class MpcCorrector:
         if measured_ok and tm is not None:
             # the tick map updates the offset (from this one) and shifts the reference now
             sol, prm = self._solve(t, pose, inp, kappa, q_human, ref_pose, ref_vel, None)
-            if not self._map_evaluated:  # (the native step's map failed: cannot happen)
-                rot = rotation_world_to_body(theta0)
-                self._update_offset(kappa, q_human, ref_vel[0], rot, flags)
-                pose_ref_now = ref_pose[0] + self.offset
-            else:
-                out = tm.offset_out
-                self.offset = out[0:3].copy()
-                pose_ref_now = out[3:6].copy()
+            out = tm.offset_out
+            self.offset = out[0:3].copy()
+            pose_ref_now = out[3:6].copy()
         else:
             rot = rotation_world_to_body(theta0)
             self._update_offset(kappa, q_human, ref_vel[0], rot, flags)
@@ -665,9 +654,7 @@ class MpcCorrector:
                 cmd = rot.T @ cmd_h
             # (the native step's inputs are a view of a fresh copy of DAQP's x)
             inputs = sol.inputs if self._tail_done else sol.inputs.copy()
-            self.last_plan = MpcPlan(
-                t, self.qp, pose.copy(), prm.x0, inputs, prm.pose_ref, theta0, rot
-            )
+            self.last_plan = MpcPlan(t, self.qp, pose.copy(), prm.x0, inputs, prm.pose_ref, theta0)
             self._plan_age = 0
             self.consecutive_failures = 0
             fallback = ""
@@ -707,6 +694,9 @@ class MpcCorrector:
             u_applied = (cmd_out - self.cmd_prev) / dt
             speed_ratio = float(np.abs(wheel).max()) / self._w_max
             accel_ratio = float(np.abs(wheel - self.wheel_prev).max()) / self._a_step
+            if self._torso_d is not None:  # self-motion tilt of the applied acceleration
+                a_d, b_d = self._torso_d  # (the tail does this with its own command)
+                torso_next = a_d @ self.torso_state + b_d @ (rot @ u_applied)
         status = SolverStatus.INVALID_INPUT if sol is None else sol.status
         solve_time_s = 0.0 if sol is None else sol.solve_time_s
         iterations = 0 if sol is None else sol.iterations
@@ -720,11 +710,6 @@ class MpcCorrector:
         self._theta_prev = theta0
         if torso_next is not None:
             self.torso_state = torso_next
-        elif self._torso_d is not None:  # self-motion tilt of the applied acceleration
-            a_d, b_d = self._torso_d
-            if rot is None:
-                rot = rotation_world_to_body(theta0)
-            self.torso_state = a_d @ self.torso_state + b_d @ (rot @ u_applied)
         self.cmd_prev = cmd_out.copy()
         self.wheel_prev = wheel.copy()
         self.tick += 1
@@ -844,21 +829,20 @@ class MpcCorrector:
         ref_vel: np.ndarray,
         rot: np.ndarray | None,
     ) -> tuple[QpSolution, QpParams | _TickParams]:
-        prm: QpParams | _TickParams | None
+        prm: QpParams | _TickParams
+        packed: np.ndarray
+        tm = self._tick_map
         step = self._native_step if self.fault_injector is None else None
-        packed: np.ndarray | None = None
-        self._map_evaluated = self._tick_map is not None  # (the native step may say otherwise)
+        self._tail_done = False
         if step is not None:
             # the tick map, DAQP and the step tail in one C call (the same numbers): their
             # inputs here, the parameters copied after it
-            self._evaluate_tick_map(pose, inp, kappa, q_human, ref_pose, ref_vel, evaluate=False)
+            self._fill_tick_map(pose, inp, kappa, q_human, ref_pose, ref_vel)
             self._fill_tail()
-        elif self._tick_map is not None:
+        elif tm is not None:
             prm = self._evaluate_tick_map(pose, inp, kappa, q_human, ref_pose, ref_vel)
             # the form's own r (DAQP), else a copy: a backend may keep the vector it was given
-            packed = (
-                self._tick_map.R if self._tick_map.form is not None else self._tick_map.R.copy()
-            )
+            packed = tm.R if tm.form is not None else tm.R.copy()
         else:
             assert rot is not None  # (the NumPy path's rotation)
             prm = self._params(t, pose, inp, kappa, q_human, ref_pose, ref_vel, rot)
@@ -868,10 +852,9 @@ class MpcCorrector:
         try:
             if step is not None:
                 sol, self._tail_done = self.backend.solve_step(step)  # type: ignore[attr-defined]
-            elif self._tick_map is not None and self._tick_map.form is not None:
-                sol = self.backend.solve(packed, evaluated=True)  # type: ignore[call-arg,arg-type]
+            elif tm is not None and tm.form is not None:
+                sol = self.backend.solve(packed, evaluated=True)  # type: ignore[call-arg]
             else:
-                assert packed is not None
                 sol = self.backend.solve(packed)
         except Exception as error:  # a backend crash is a failed tick, not a crashed robot
             logger.warning("MPC backend %s raised %r", self.backend.name, error)
@@ -887,9 +870,14 @@ class MpcCorrector:
             )
         sol.solve_time_s = self.clock() - start  # the corrector's clock judges the budget
         if step is not None:
+            if step.map_failed:  # (cannot happen) the offset as NumPy updates it, where the
+                # map would have put it: nothing was solved, the tick falls back
+                rot = rotation_world_to_body(float(pose[2]))
+                self._update_offset(kappa, q_human, ref_vel[0], rot)
+                assert tm is not None
+                tm.offset_out[0:3] = self.offset
+                tm.offset_out[3:6] = ref_pose[0] + self.offset
             prm = self._tick_params()
-            self._map_evaluated = not step.map_failed
-        assert prm is not None
         return sol, prm
 
     def _theta_from_plan(self, plan: MpcPlan, theta0: float) -> np.ndarray:
@@ -909,12 +897,23 @@ class MpcCorrector:
         q_human: np.ndarray,
         ref_pose: np.ndarray,
         ref_vel: np.ndarray,
-        evaluate: bool = True,
-    ) -> _TickParams | None:
-        """:meth:`_params` and :meth:`MpcQp.pack` and the form's update, in one CasADi call.
+    ) -> _TickParams:
+        """:meth:`_params` and :meth:`MpcQp.pack` and the form's update, in one CasADi call."""
+        self._fill_tick_map(pose, inp, kappa, q_human, ref_pose, ref_vel)
+        assert self._tick_map is not None
+        self._tick_map.evaluate()
+        return self._tick_params()
 
-        ``evaluate`` False: only the map's input is written (a :class:`NativeStep` evaluates it).
-        """
+    def _fill_tick_map(
+        self,
+        pose: np.ndarray,
+        inp: CorrectorInput,
+        kappa: np.ndarray,
+        q_human: np.ndarray,
+        ref_pose: np.ndarray,
+        ref_vel: np.ndarray,
+    ) -> None:
+        """The tick map's input of this tick (:meth:`_evaluate_tick_map`, or the native step)."""
         tm = self._tick_map
         assert tm is not None
         raw, sl = tm.raw, tm.slices
@@ -945,10 +944,6 @@ class MpcCorrector:
                 raw[sl["partner"]] = 0.0
         if "torso" in sl:
             raw[sl["torso"]] = self.torso_state
-        if evaluate:
-            tm.evaluate()
-            return self._tick_params()
-        return None
 
     def _fill_tail(self) -> None:
         """The step tail's inputs of the corrector's state (previous wheels, command, torso)."""

@@ -223,7 +223,22 @@ def bind(
     return fun, buf, evaluate, lib
 
 
-class TickMap:
+class _CompiledCall:
+    """What :class:`TickMap` and :class:`StepTail` share: their function bound to arrays."""
+
+    function: ca.Function
+    library: Path | None
+    _args: list[np.ndarray]
+    _results: list[np.ndarray]
+
+    def c_call(self) -> tuple[CCall, tuple[Any, ...]] | None:
+        """The evaluation as a C entry point on the same arrays (None unless compiled)."""
+        if self.library is None:
+            return None
+        return c_call(self.library, self.function.name(), self._args, self._results)
+
+
+class TickMap(_CompiledCall):
     """Raw tick inputs -> (full parameters P, reduced R, the form's varying data), one call.
 
     Parameters
@@ -464,14 +479,8 @@ class TickMap:
         """The last evaluation's parameters, as :meth:`MpcCorrector._params` makes them."""
         return self.qp.unpack_full(self.P.copy())
 
-    def c_call(self) -> tuple[CCall, tuple[Any, ...]] | None:
-        """:meth:`evaluate` as a C entry point on the same arrays (None unless compiled)."""
-        if self.library is None:
-            return None
-        return c_call(self.library, self.function.name(), self._args, self._results)
 
-
-class StepTail:
+class StepTail(_CompiledCall):
     """A solved tick's command through the wheel guard, as one CasADi call (like :class:`TickMap`).
 
     From the first input ``u0`` (heading frame) of an accepted solve: the command
@@ -563,9 +572,3 @@ class StepTail:
     def evaluate(self) -> None:
         """Evaluate the raw buffer into ``cmd``, ``wheel``, ``u``, ``ratios``, ``torso``."""
         self._eval()
-
-    def c_call(self) -> tuple[CCall, tuple[Any, ...]] | None:
-        """:meth:`evaluate` as a C entry point on the same arrays (None unless compiled)."""
-        if self.library is None:
-            return None
-        return c_call(self.library, self.function.name(), self._args, self._results)

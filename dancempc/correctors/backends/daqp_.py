@@ -235,6 +235,6 @@ class DaqpBackend:
         exitflag, iterations, tail_done = step.run()
         native = self._native
         assert native is not None
-        # the step checked x finite before it evaluated the tail
+        # the step evaluated the tail only on a solved (exit flag 1 or 2), finite x: found
         sol = self._solution(exitflag, iterations, native.x.copy(), t0, finite=tail_done)
-        return sol, tail_done and sol.found
+        return sol, tail_done

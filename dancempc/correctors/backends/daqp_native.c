@@ -168,7 +168,7 @@ static int dmpc_casadi_eval(const dmpc_casadi_call *c) {
  * Python calls they replace: the same numbers.
  */
 typedef struct {
-    void *daqp;
+    void **daqp;        /* where the caller keeps the dmpc_daqp handle (a reset replaces it) */
     dmpc_casadi_call map;
     dmpc_casadi_call tail;
     const double *raw;  /* the tick map's input */
@@ -180,14 +180,14 @@ typedef struct {
 
 /* DAQP's exit flag, or -200 if the tick map failed (nothing solved). */
 int dmpc_step_run(const dmpc_step *s) {
-    dmpc_daqp *h = (dmpc_daqp *)s->daqp;
+    dmpc_daqp *h = (dmpc_daqp *)*s->daqp;
     int flag, i, n = h->qp.n;
     *s->done = 0;
     if (dmpc_casadi_eval(&s->map) != 0) {
         *s->done = -1;
         return -200;
     }
-    flag = dmpc_daqp_run(s->daqp, 0);
+    flag = dmpc_daqp_run(h, 0);
     if (flag != 1 && flag != 2) return flag;
     for (i = 0; i < n; ++i)
         if (!isfinite(h->x[i])) return flag;

@@ -209,7 +209,8 @@ class NativeDaqp:
         iter_limit: int,
         library: Path | None = None,
     ) -> None:
-        self._handle: int | None = None
+        # the workspace's address, in a box a NativeStep reads it from (a reset makes a new one)
+        self._box = ctypes.c_void_p(None)
         arrays = {"H": H, "f": f, "A": A, "bupper": bupper, "blower": blower, "rho": rho, "w": w}
         for name, arr in arrays.items():
             if arr.dtype != np.float64 or not arr.flags.c_contiguous:
@@ -255,7 +256,7 @@ class NativeDaqp:
         if not handle:
             raise RuntimeError(f"DAQP setup failed with exit flag {flag.value}")
         self._dll.dmpc_daqp_bind(handle, *self._outputs)  # where every solve writes
-        self._handle = handle
+        self._box.value = handle
 
     def reset(self) -> None:
         """A fresh workspace (forget the warm start)."""
@@ -267,14 +268,14 @@ class NativeDaqp:
 
         ``update_A``: ``A`` changed too (DAQP refactors its LDP form).
         """
-        exitflag = self._run(self._handle, 1 if update_A else 0)
+        exitflag = self._run(self._box, 1 if update_A else 0)
         return int(exitflag), self._iter.value, float(self._info[1])
 
     def close(self) -> None:
         """Free the workspace (also on garbage collection)."""
-        if self._handle is not None:
-            self._dll.dmpc_daqp_free(self._handle)
-            self._handle = None
+        if self._box.value is not None:
+            self._dll.dmpc_daqp_free(self._box)
+            self._box.value = None
 
     def __del__(self) -> None:
         self.close()
@@ -284,7 +285,7 @@ class _StepArgs(ctypes.Structure):
     """``dmpc_step`` (daqp_native.c)."""
 
     _fields_ = [
-        ("daqp", ctypes.c_void_p),
+        ("daqp", ctypes.c_void_p),  # the address of the NativeDaqp's box of its workspace
         ("map", CCall),
         ("tail", CCall),
         ("raw", ctypes.c_void_p),
@@ -330,7 +331,7 @@ class NativeStep:
         """The last :meth:`run`'s tick map failed."""
         self._keep = (keep, raw, P, tail_raw)
         self._struct = _StepArgs(
-            daqp._handle,
+            ctypes.addressof(daqp._box),
             tick_map,
             tail,
             raw.ctypes.data,
@@ -346,12 +347,10 @@ class NativeStep:
 
         ``map_failed`` tells whether the tick map failed (then nothing was evaluated).
         """
-        daqp = self.daqp
-        self._struct.daqp = daqp._handle  # a reset makes a new workspace
         exitflag = self._run(self._address)
         done = int(self._done[0])
         self.map_failed = done < 0
-        return exitflag, daqp._iter.value, done > 0
+        return exitflag, self.daqp._iter.value, done > 0
 
 
 def fetch_sources(dest: Path | None = None) -> Path:
