@@ -50,8 +50,8 @@ class _Timed:
 
 # (label, attribute path on the Controller, method): the pieces of a tick, timed in a separate run
 PARTS: tuple[tuple[str, str, str], ...] = (
-    ("estimator.update, samples", "estimator", "update"),
-    ("stuck-IMU detector, samples", "_stuck", "observe"),
+    ("estimator, samples", "estimator", "update_values"),
+    ("stuck-IMU detector, samples", "_stuck", "observe_values"),
     ("stuck-IMU detector, tick", "_stuck", "tick"),
     ("force map (12)", "_force_map", "force_body"),
     ("state judgement", "_gate", "update"),

@@ -36,8 +36,13 @@ from dancempc.correctors.status import SolverStatus
 from dancempc.detectors import StuckImuDetector
 from dancempc.errors import DanceMpcError
 from dancempc.estimate import make_estimator
-from dancempc.estimation import Calibration, deadband, deadband_vector
-from dancempc.floats import all_finite, peak_abs
+from dancempc.estimation import (
+    AttitudeEstimator,
+    Calibration,
+    deadband,
+    deadband_vector,
+)
+from dancempc.floats import all_finite, peak_abs_list, three_floats
 from dancempc.following import (
     HAND_STIFFNESS_MIN_N_PER_M,
     BrakingStiffness,
@@ -300,6 +305,8 @@ class _GyroZero:
         self._sum = np.zeros(3)
         self._count = 0
         self.offset_radps = np.zeros(3)
+        self.offset_values = (0.0, 0.0, 0.0)
+        """:attr:`offset_radps` as floats (the per-sample path subtracts them one by one)."""
 
     @property
     def done(self) -> bool:
@@ -311,6 +318,8 @@ class _GyroZero:
             self._count += 1
             if self.done:
                 self.offset_radps = self._sum / self._count
+                x, y, z = self.offset_radps.tolist()
+                self.offset_values = (x, y, z)
 
     def apply(self, sample: ImuSample) -> ImuSample:
         # the constructor, not dataclasses.replace (the same sample, a third of the time)
@@ -353,6 +362,10 @@ class Controller:
         self.drive = Drive(config.drive)
         est = config.estimator
         self.estimator = make_estimator(est.kind, est, 1.0 / config.imu.rate_hz)
+        self._paper_estimator = (
+            self.estimator if isinstance(self.estimator, AttitudeEstimator) else None
+        )
+        """The estimator when it is the paper's (its per-sample path takes floats), else None."""
         self._calibration = Calibration(est.calibration_samples)
         self._gyro_zero = _GyroZero(est.calibration_samples)
         self._thresholds = np.array(
@@ -534,9 +547,23 @@ class Controller:
 
     def observe(self, sample: ImuSample) -> None:
         """One IMU sample after calibration: gyro offset removed, estimator, safety health."""
-        self._angles = self.estimator.update(self._gyro_zero.apply(sample))
-        self.supervisor.observe_sample(self.estimator.last_flags)
-        self._stuck.observe(sample)
+        paper = self._paper_estimator
+        if paper is None:
+            self._angles = self.estimator.update(self._gyro_zero.apply(sample))
+            self.supervisor.observe_sample(self.estimator.last_flags)
+            self._stuck.observe(sample)
+            return
+        # The paper's estimator on the sample's floats: the offset subtracted axis by axis (what
+        # the array subtraction of _GyroZero.apply does), no sample or array made per sample.
+        gx, gy, gz = three_floats(sample.gyro_radps)
+        ax, ay, az = three_floats(sample.acc_mps2)
+        ox, oy, oz = self._gyro_zero.offset_values
+        flags = paper.update_values(
+            sample.t_s, gx - ox, gy - oy, gz - oz, ax, ay, az,
+            sample.base_yaw_rate_radps, sample.base_accel_body_mps2,
+        )  # fmt: skip
+        self.supervisor.observe_sample(flags)
+        self._stuck.observe_values(ax, ay, az, gx, gy, gz)
 
     # ------------------------------------------------------------------------------- tick
     def tick(self, t_s: float, base: BaseState) -> Command:
@@ -565,6 +592,8 @@ class Controller:
             accel = np.asarray(base.accel, dtype=float)
             if all_finite(accel):
                 self._self_motion.step(rot @ accel)
+        if self._paper_estimator is not None:  # observe() leaves the estimate in the estimator
+            self._angles = self._paper_estimator.angles_rad
         relative = self._calibration.relative(self._angles)
         if self._self_motion is not None:
             relative = relative - self._self_motion.tilt_rad
@@ -731,13 +760,16 @@ class Controller:
         if self._applied is not None:
             self._applied(cmd)
         wheel_cmd = jacobian @ cmd
-        wheel_acc = (wheel_cmd - self._prev_wheel_cmd) / dt
         # What the corrector asked the wheels for, before the supervisor bounded it.
         cmd_out = out.cmd
         demand = jacobian @ (
             cmd_out if all_finite(cmd_out) else np.where(np.isfinite(cmd_out), cmd_out, 0.0)
         )
-        demand_acc = (demand - self._prev_wheel_cmd) / dt
+        # the ratios' speeds and accelerations (w - w_prev) / dt on floats (numpy's operations)
+        wheels, demands = wheel_cmd.tolist(), demand.tolist()
+        prev = self._prev_wheel_cmd.tolist()
+        wheel_acc = [(w - p) / dt for w, p in zip(wheels, prev, strict=True)]
+        demand_acc = [(w - p) / dt for w, p in zip(demands, prev, strict=True)]
         self._prev_wheel_cmd = wheel_cmd
         record = TickRecord(
             t_s=t,
@@ -753,10 +785,10 @@ class Controller:
             force_accepted=np.array(accepted, dtype=float),
             q_human_body=qh_body,
             active=active.astype(float),
-            wheel_speed_ratio_max=peak_abs(wheel_cmd) / self._w_max,
-            wheel_accel_ratio_max=peak_abs(wheel_acc) / self._a_max,
-            demand_speed_ratio_max=peak_abs(demand) / self._w_max,
-            demand_accel_ratio_max=peak_abs(demand_acc) / self._a_max,
+            wheel_speed_ratio_max=peak_abs_list(wheels) / self._w_max,
+            wheel_accel_ratio_max=peak_abs_list(wheel_acc) / self._a_max,
+            demand_speed_ratio_max=peak_abs_list(demands) / self._w_max,
+            demand_accel_ratio_max=peak_abs_list(demand_acc) / self._a_max,
             solve_time_s=out.solve_time_s,
             solver_status=out.status,
             iterations=out.iterations,

@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from dancempc.config import DetectorsConfig
+from dancempc.floats import FLOAT64
 from dancempc.types import ImuSample
 
 __all__ = ["DivergenceDetector", "StuckImuDetector"]
@@ -41,7 +42,7 @@ log = logging.getLogger(__name__)
 
 def _floats(values: Any) -> list[float]:
     """The entries of a vector as Python floats (an array's ``tolist`` when it is float64)."""
-    if type(values) is np.ndarray and values.ndim == 1 and values.dtype == np.float64:
+    if type(values) is np.ndarray and values.dtype is FLOAT64 and values.ndim == 1:
         out: list[float] = values.tolist()
         return out
     return [float(v) for v in values]
@@ -78,17 +79,20 @@ class _Range:
 
     def __init__(self, n: int) -> None:
         self.n = n
+        self._empty_lo = (math.inf,) * n
+        self._empty_hi = (-math.inf,) * n
         self.reset()
 
     def reset(self) -> None:
-        self.lo = [math.inf] * self.n
-        self.hi = [-math.inf] * self.n
+        # shared tuples, never changed: add() makes new ones (reset runs for most IMU samples)
+        self.lo: tuple[float, ...] = self._empty_lo
+        self.hi: tuple[float, ...] = self._empty_hi
 
     def add(self, values: list[float]) -> None:
         if all(map(math.isfinite, values)):
             # min(lo, v) is ``v if v < lo else lo`` (the bound kept on ties), max(hi, v) alike
-            self.lo = list(map(min, self.lo, values))
-            self.hi = list(map(max, self.hi, values))
+            self.lo = tuple(map(min, self.lo, values))
+            self.hi = tuple(map(max, self.hi, values))
 
     def span(self) -> list[float]:
         return [hi - lo if hi >= lo else 0.0 for lo, hi in zip(self.lo, self.hi, strict=True)]
@@ -138,6 +142,21 @@ class StuckImuDetector:
                 continue  # non-finite samples are the estimator-health rule's business
             if run.add((x, y, z)):
                 motion.reset()
+
+    def observe_values(
+        self, ax: float, ay: float, az: float, gx: float, gy: float, gz: float
+    ) -> None:
+        """:meth:`observe` of a sample given as its floats (the controller's per-sample path).
+
+        Specific force ``ax, ay, az`` [m/s^2] and gyro ``gx, gy, gz`` [rad/s], as read.
+        """
+        if not self._enabled:
+            return
+        isfinite = math.isfinite
+        if isfinite(ax) and isfinite(ay) and isfinite(az) and self._acc_run.add((ax, ay, az)):
+            self._acc_motion.reset()
+        if isfinite(gx) and isfinite(gy) and isfinite(gz) and self._gyro_run.add((gx, gy, gz)):
+            self._gyro_motion.reset()
 
     def tick(self, velocity_world: Any, cmd_world: Any) -> list[str]:
         """Update with this tick's measured and commanded velocity; return the fault signs.

@@ -69,6 +69,7 @@ import scipy.linalg
 
 from dancempc.config import EstimatorConfig
 from dancempc.errors import DanceMpcError
+from dancempc.floats import three_floats
 from dancempc.twist import RestDetector, TwistChannel
 from dancempc.types import ImuSample
 
@@ -108,6 +109,10 @@ class EstimateFlag(IntFlag):
     REJECTED = 32
     """A value beyond ``reject_factor`` x the saturation threshold (no sensor reports it, e.g. a
     1e6 rad/s spike or 1e308): not used, like a NaN."""
+
+
+_NO_FLAGS = EstimateFlag.NONE
+"""``EstimateFlag.NONE`` by a global name (an enum member's look-up costs ~1 us per sample)."""
 
 
 def accelerometer_angles(acc_mps2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -356,20 +361,43 @@ class AttitudeEstimator:
     # ---------------------------------------------------------------------------- update
     def update(self, sample: ImuSample) -> np.ndarray:
         """Process one sample; return (roll, pitch, twist) [rad]."""
-        g = sample.gyro_radps
-        a = sample.acc_mps2
-        cfg = self.config
-        if cfg.self_motion_compensation:
-            a = np.asarray(a, dtype=float) - sample.base_accel_body_mps2
-        self._base_still = not cfg.robot_aware_rest or base_still(
-            sample.base_yaw_rate_radps, sample.base_accel_body_mps2
-        )
-        gx, gy, gz = _three_floats(g)
-        ax, ay, az = _three_floats(a)
-        self._flags = self._step(
-            float(sample.t_s), gx, gy, gz, ax, ay, az, float(sample.base_yaw_rate_radps)
-        )
+        gx, gy, gz = three_floats(sample.gyro_radps)
+        ax, ay, az = three_floats(sample.acc_mps2)
+        self.update_values(
+            sample.t_s, gx, gy, gz, ax, ay, az,
+            sample.base_yaw_rate_radps, sample.base_accel_body_mps2,
+        )  # fmt: skip
         return np.array([self._roll._angle, self._pitch._angle, self._twist])
+
+    def update_values(
+        self,
+        t_s: float,
+        gx: float,
+        gy: float,
+        gz: float,
+        ax: float,
+        ay: float,
+        az: float,
+        base_yaw_rate_radps: float,
+        base_accel_body_mps2: Any,
+    ) -> EstimateFlag:
+        """:meth:`update` of one sample given as its numbers; return its flags.
+
+        Gyro ``gx, gy, gz`` [rad/s] and specific force ``ax, ay, az`` [m/s^2] as floats, the
+        other arguments as the :class:`~dancempc.types.ImuSample` fields of the same names. The
+        controller's per-sample path (no sample or array is made); :attr:`angles_rad` then holds
+        the estimate.
+        """
+        cfg = self.config
+        if cfg.self_motion_compensation:  # np.asarray(acc) - base_accel, element by element
+            bx, by, bz = three_floats(base_accel_body_mps2)
+            ax, ay, az = ax - bx, ay - by, az - bz
+        self._base_still = not cfg.robot_aware_rest or base_still(
+            base_yaw_rate_radps, base_accel_body_mps2
+        )
+        flags = self._step(float(t_s), gx, gy, gz, ax, ay, az, float(base_yaw_rate_radps))
+        self._flags = flags
+        return flags
 
     def estimate(
         self,
@@ -596,7 +624,7 @@ class AttitudeEstimator:
         yaw_rate: float,
     ) -> EstimateFlag:
         """One sample of the estimator, shared by :meth:`update` and :meth:`estimate`."""
-        flags = EstimateFlag.NONE
+        flags = _NO_FLAGS
         self._count += 1
         # ---- interval
         if not math.isfinite(t):
@@ -838,14 +866,6 @@ def base_still_mask(yaw: np.ndarray, base_accel_body_mps2: np.ndarray | None, n:
     return still
 
 
-def _three_floats(v: Any) -> tuple[float, float, float]:
-    """``(float(v[0]), float(v[1]), float(v[2]))``; a float64 array's ``tolist`` (usually)."""
-    if type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (3,):
-        x, y, z = v.tolist()
-        return x, y, z
-    return float(v[0]), float(v[1]), float(v[2])
-
-
 def base_still(yaw_rate: float, base_accel_body_mps2: np.ndarray) -> bool:
     """One sample's :func:`base_still_mask`."""
     a = base_accel_body_mps2
@@ -949,7 +969,10 @@ class Calibration:
 
     def relative(self, angles: np.ndarray) -> np.ndarray:
         """Angles relative to the baseline, ``angles - baseline`` [rad] (any shape (..., 3))."""
-        return np.asarray(angles, dtype=float) - self.baseline
+        baseline = self._baseline
+        if baseline is None:
+            return self.baseline  # raises: not calibrated
+        return np.asarray(angles, dtype=float) - baseline
 
 
 def deadband(

@@ -8,10 +8,32 @@ The control tick runs these on three to a few dozen numbers, where NumPy's per-c
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
-__all__ = ["all_finite", "all_finite_list", "parabolic_peak", "peak_abs"]
+__all__ = [
+    "FLOAT64",
+    "all_finite",
+    "all_finite_list",
+    "parabolic_peak",
+    "peak_abs",
+    "peak_abs_list",
+    "three_floats",
+]
+
+
+FLOAT64 = np.dtype(np.float64)
+"""The native float64 dtype: ``a.dtype is FLOAT64`` is ``a.dtype == np.float64`` for every
+native-order array, at a fifth of its cost (a non-native one takes a general path)."""
+
+
+def three_floats(v: Any) -> tuple[float, float, float]:
+    """``(float(v[0]), float(v[1]), float(v[2]))``; a float64 array's ``tolist`` (usually)."""
+    if type(v) is np.ndarray and v.dtype is FLOAT64 and v.shape == (3,):
+        x, y, z = v.tolist()
+        return x, y, z
+    return float(v[0]), float(v[1]), float(v[2])
 
 
 def all_finite_list(values: list[float]) -> bool:
@@ -32,10 +54,14 @@ def all_finite(a: np.ndarray) -> bool:
 
 def peak_abs(a: np.ndarray) -> float:
     """``float(np.abs(a).max())`` of a non-empty float array (NaN if any entry is NaN)."""
-    values = a.ravel().tolist()
+    return peak_abs_list(a.ravel().tolist())
+
+
+def peak_abs_list(values: list[float]) -> float:
+    """:func:`peak_abs` of the array of a non-empty list of floats."""
     if all_finite_list(values):
         return max(map(abs, values))
-    return float(np.abs(a).max())
+    return float(np.abs(np.array(values)).max())
 
 
 def parabolic_peak(corr: np.ndarray) -> tuple[int, float]:

@@ -18,6 +18,7 @@ from enum import IntEnum
 import numpy as np
 
 from dancempc.config import AdmittanceConfig, ForceMapConfig, GateConfig
+from dancempc.floats import three_floats
 
 __all__ = ["Admittance", "AxisState", "ForceMap", "IntentGate"]
 
@@ -38,7 +39,7 @@ class ForceMap:
         :meth:`axis_force` on Python floats (once a tick: numpy's per-call cost on three
         elements is most of the time), the same operations in the same order.
         """
-        roll, pitch, twist = np.asarray(relative_rad, dtype=float).tolist()
+        roll, pitch, twist = three_floats(relative_rad)
         theta_max = self._theta_max
         out = []
         for theta, (f_max, theta_c) in zip((pitch, -roll, twist), self._axes, strict=True):
@@ -125,7 +126,8 @@ class IntentGate:
             Control period [s].
         """
         cfg = self.config
-        magnitude = [abs(float(f)) for f in force_body]
+        forces = three_floats(force_body)
+        magnitude = [abs(forces[0]), abs(forces[1]), abs(forces[2])]
         states, dwell_s = self._state, self._dwell_s
         static = desired_speed_mps < cfg.static_speed_mps and _ACTIVE not in states
         dwell = self._dwell_static if static else self._dwell_moving
@@ -144,8 +146,12 @@ class IntentGate:
             else:
                 states[axis] = _IDLE
                 dwell_s[axis] = 0.0
-        active = self.active
-        return np.where(active, force_body, 0.0), active
+        # np.where(active, force_body, 0.0) and active, on the three floats
+        a0, a1, a2 = states[0] == _ACTIVE, states[1] == _ACTIVE, states[2] == _ACTIVE
+        accepted = np.array(
+            (forces[0] if a0 else 0.0, forces[1] if a1 else 0.0, forces[2] if a2 else 0.0)
+        )
+        return accepted, np.array((a0, a1, a2))
 
 
 class Admittance:
@@ -166,11 +172,17 @@ class Admittance:
         self._mass = mass
         self.time_constant_s = mass / self.damping
         self._a = np.exp(-dt_s / self.time_constant_s)
-        self._velocity = np.zeros(3)
+        self._coefficients()
+        self._velocity = [0.0, 0.0, 0.0]
+
+    def _coefficients(self) -> None:
+        """Per axis ``(a, 1 - a, D)`` as floats, for :meth:`step`."""
+        a = self._a.tolist()
+        self._axes = tuple(zip(a, (1.0 - self._a).tolist(), self.damping.tolist(), strict=True))
 
     def reset(self) -> None:
         """Human velocity back to zero."""
-        self._velocity = np.zeros(3)
+        self._velocity = [0.0, 0.0, 0.0]
 
     def set_planar_damping(self, damping_ns_per_m: float) -> None:
         """Change the x and y damping [N s/m]: a variable admittance.
@@ -182,17 +194,26 @@ class Admittance:
         self.damping[:2] = damping_ns_per_m
         self.time_constant_s = self._mass / self.damping
         self._a = np.exp(-self.dt_s / self.time_constant_s)
+        self._coefficients()
 
     @property
     def velocity_body(self) -> np.ndarray:
         """Current human velocity (vx [m/s], vy [m/s], omega [rad/s]), body frame."""
-        return self._velocity.copy()
+        return np.array(self._velocity)
 
     def step(self, force_body: np.ndarray) -> np.ndarray:
-        """Advance one period under ``force_body``; return the new human velocity."""
-        force = np.asarray(force_body, dtype=float)
-        self._velocity = self._a * self._velocity + (1.0 - self._a) * force / self.damping
-        return self._velocity.copy()
+        """Advance one period under ``force_body``; return the new human velocity.
+
+        ``a v + (1 - a) F / D`` per axis on Python floats: numpy's element-wise operations, in
+        the same order, at a third of their cost on three elements.
+        """
+        self._velocity = [
+            a * v + one_minus_a * f / d
+            for (a, one_minus_a, d), v, f in zip(
+                self._axes, self._velocity, three_floats(force_body), strict=True
+            )
+        ]
+        return np.array(self._velocity)
 
     def steady_velocity(self, force_body: np.ndarray) -> np.ndarray:
         """Velocity the admittance settles at under a constant force: F / D."""

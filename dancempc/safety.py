@@ -46,6 +46,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Iterable
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -53,6 +54,7 @@ import numpy as np
 
 from dancempc.config import SafetyConfig
 from dancempc.correctors.status import SolverStatus
+from dancempc.floats import FLOAT64
 from dancempc.robot.drive import Drive, rotation_world_to_body
 
 __all__ = [
@@ -111,6 +113,7 @@ _FLAG_SATURATED = 4
 _FLAG_NAN = 2
 _FLAG_REJECTED = 32  # EstimateFlag.REJECTED: an impossible value, not used (like NaN)
 _FLAG_RESET = 16
+_FLAG_UNUSABLE = _FLAG_NAN | _FLAG_SATURATED | _FLAG_REJECTED
 _MARGIN = 1.0 - 1e-9
 """Limits are applied with this factor, so rounding never lands a value above its limit."""
 _MATERIAL = 1.0 + 1e-6
@@ -268,6 +271,7 @@ class SafetySupervisor:
         self._w_max = drive.wheel_speed_limit_radps * _MARGIN
         self._a_step = drive.wheel_accel_limit_radps2 * self.dt_s * _MARGIN
         self._qs_ticks = int(math.floor(config.quasi_static_time_s / self.dt_s + 1e-9))
+        self._qs_limit_n = config.quasi_static_fraction * config.quasi_static_force_n
         self.reset()
 
     # ------------------------------------------------------------------------------ state
@@ -299,7 +303,7 @@ class SafetySupervisor:
         self._latch: _Latch | None = None
         self._release_since_s: float | None = None
         self._reduced_until_s = -math.inf
-        self._previous_reasons: frozenset[str] = frozenset()
+        self._previous_reasons: AbstractSet[str] = frozenset()
         self._previous_mode = "normal"
         self.events: list[SafetyEvent] = []
         """The first tick of every intervention episode."""
@@ -321,8 +325,9 @@ class SafetySupervisor:
         """Record one IMU sample the estimator processed, with its flags (``EstimateFlag``)."""
         h = self._health
         h.n_samples += 1
-        h.flags |= int(flags)
-        if not int(flags) & (_FLAG_NAN | _FLAG_SATURATED | _FLAG_REJECTED):
+        bits = int(flags)
+        h.flags |= bits
+        if not bits & _FLAG_UNUSABLE:
             h.n_usable += 1
 
     def step(self, inp: SafetyInput) -> SafetyDecision:
@@ -380,7 +385,7 @@ class SafetySupervisor:
         tick.force_ok = force_ok = force is not None and _finite(force)
         f_planar = float(math.hypot(force[0], force[1])) if force_ok and force is not None else 0.0
         tick.f_planar = f_planar
-        qs_limit = cfg.quasi_static_fraction * cfg.quasi_static_force_n
+        qs_limit = self._qs_limit_n
         over = f_planar > qs_limit
         if over and cfg.quasi_static_yield_speed_mps is not None and force is not None:
             # A force the robot is moving away from, along it, is not a clamp (ISO/TS 15066's
@@ -418,14 +423,15 @@ class SafetySupervisor:
         """Rule 3, estimator health: signs of a fault, reduced speed, a stop if it lasts."""
         cfg, t = self.config, tick.t
         h = self._health
-        self._health = _Health()
-        self._since_usable_s = 0.0 if h.n_usable else self._since_usable_s + self.dt_s
+        n_usable, flags = h.n_usable, h.flags
+        h.n_samples = h.n_usable = h.flags = 0  # the next tick's samples
+        self._since_usable_s = 0.0 if n_usable else self._since_usable_s + self.dt_s
         signs = []
         if not inp.estimator_healthy:
             signs.append("filter not finite / not positive definite")
-        if h.flags & _FLAG_RESET:
+        if flags & _FLAG_RESET:
             signs.append("covariance reset")
-        if h.flags & _FLAG_SATURATED:
+        if flags & _FLAG_SATURATED:
             signs.append("saturated sample")
         if self._since_usable_s > cfg.sample_timeout_s + 1e-12:
             signs.append(f"no usable IMU sample for {self._since_usable_s:.2f} s")
@@ -616,7 +622,7 @@ class SafetySupervisor:
         return wheel
 
     def _log_episodes(self, t: float, reasons: set[str], details: dict[str, str]) -> None:
-        new = frozenset(reasons) - self._previous_reasons
+        new = reasons - self._previous_reasons if reasons else reasons
         for reason in _ordered(new) if new else ():
             detail = details.get(reason, "")
             self.events.append(SafetyEvent(t_s=t, reason=reason, detail=detail))
@@ -626,7 +632,7 @@ class SafetySupervisor:
                 else logging.INFO
             )
             log.log(level, "safety: %s at t=%.2f s%s", reason, t, f": {detail}" if detail else "")
-        self._previous_reasons = frozenset(reasons)
+        self._previous_reasons = reasons  # the tick's own set, not changed after its decision
 
 
 def _rot(tick: _Tick) -> np.ndarray:
@@ -640,8 +646,9 @@ def _finite(values: np.ndarray) -> bool:
 
 def _peak_abs(values: Any) -> float:
     """Largest |x| of a vector (0 if empty; NaN if any entry is not finite or unreadable)."""
-    if type(values) is np.ndarray and values.dtype == np.float64:
-        items = values.reshape(-1).tolist()  # the usual case, without the conversion
+    if type(values) is np.ndarray and values.dtype is FLOAT64:
+        # the usual case, without the conversion
+        items = values.tolist() if values.ndim == 1 else values.reshape(-1).tolist()
     else:
         try:
             items = np.asarray(values, dtype=float).reshape(-1).tolist()
@@ -655,7 +662,7 @@ def _peak_abs(values: Any) -> float:
 
 
 def _as_vec3(value: Any) -> np.ndarray | None:
-    if type(value) is np.ndarray and value.shape == (3,) and value.dtype == np.float64:
+    if type(value) is np.ndarray and value.dtype is FLOAT64 and value.shape == (3,):
         return value  # what the conversion below returns (a view of it)
     try:
         arr = np.asarray(value, dtype=float).reshape(-1)

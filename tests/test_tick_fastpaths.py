@@ -217,3 +217,142 @@ def test_parabolic_peak_finds_a_parabola_s_vertex(peak, width, height):
     assert parabolic_peak(rising) == (4, 0.0)
     corr[j - 1] = math.nan
     assert parabolic_peak(corr)[1] == 0.0
+
+
+# ---------------------------------------------------------------- the per-sample and tick floats
+
+reading = st.one_of(
+    st.floats(-2.0, 2.0),
+    st.floats(-2.0, 2.0),
+    st.floats(-2.0, 2.0),
+    st.sampled_from([0.0, -0.0, math.nan, math.inf, 40.0, 1e6, -1e308]),
+)
+triple = st.lists(reading, min_size=3, max_size=3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    samples=st.lists(
+        st.tuples(triple, triple, reading, triple, st.sampled_from([0.005, 0.0, -0.01, 0.2])),
+        min_size=1,
+        max_size=30,
+    ),
+    offset=st.lists(st.floats(-0.05, 0.05), min_size=3, max_size=3),
+    compensate=st.booleans(),
+    aware=st.booleans(),
+)
+def test_estimator_update_values_is_update_of_the_offset_sample(samples, offset, compensate, aware):
+    """The controller's per-sample path (the gyro offset subtracted from the floats, then
+    ``update_values``) leaves the estimator where the array form it replaced does (the offset
+    removed from the array, the base acceleration subtracted as an array): the same angles,
+    bias, flags and health, bit for bit (NaN, infinite, impossible readings, repeated, backwards
+    and long intervals, with and without self-motion compensation)."""
+    from dancempc.config import EstimatorConfig
+    from dancempc.estimation import AttitudeEstimator, base_still
+    from dancempc.floats import three_floats
+
+    cfg = EstimatorConfig.model_validate(
+        {"self_motion_compensation": compensate, "robot_aware_rest": aware}
+    )
+    by_arrays, by_values = AttitudeEstimator(cfg, 0.005), AttitudeEstimator(cfg, 0.005)
+    offset_array = np.array(offset)
+    ox, oy, oz = three_floats(offset_array)
+    t = 0.0
+    for gyro, acc, yaw, base_acc, dt in samples:
+        t += dt
+        g = np.array(gyro) * 0.01
+        a = np.array([acc[0], acc[1], 9.81 + acc[2]])
+        b = np.array(base_acc) * 0.01
+        with np.errstate(invalid="ignore", over="ignore"):
+            # the array form (update before it took floats, after _GyroZero.apply)
+            g_arr = g - offset_array
+            a_arr = a - b if compensate else a
+            by_arrays._base_still = not aware or base_still(yaw, b)
+            expected_flags = by_arrays._step(t, *g_arr.tolist(), *a_arr.tolist(), float(yaw))
+        gx, gy, gz = three_floats(g)
+        ax, ay, az = three_floats(a)
+        flags = by_values.update_values(t, gx - ox, gy - oy, gz - oz, ax, ay, az, yaw, b)
+        assert flags == expected_flags == by_values.last_flags
+        assert _same_bits(by_values.angles_rad, by_arrays.angles_rad)
+        assert _same_bits(by_values.bias_radps, by_arrays.bias_radps)
+        assert by_values.healthy == by_arrays.healthy
+
+
+@settings(max_examples=100, deadline=None)
+@given(samples=st.lists(st.tuples(triple, triple), min_size=1, max_size=40), repeat=st.booleans())
+def test_stuck_detector_observe_values_is_observe(samples, repeat):
+    """``observe_values`` (the sample's floats) moves the frozen-run counts, references and
+    excitation ranges as ``observe`` of the sample does (repeated and non-finite readings)."""
+    from dancempc.config import DetectorsConfig
+    from dancempc.types import ImuSample
+
+    cfg = DetectorsConfig()
+    by_sample, by_values = (
+        detectors.StuckImuDetector(cfg, 200.0),
+        detectors.StuckImuDetector(cfg, 200.0),
+    )
+    for k, (acc, gyro) in enumerate(samples):
+        if repeat and k % 3:
+            acc, gyro = samples[0]  # frozen runs
+        by_sample.observe(ImuSample(0.005 * k, np.array(gyro), np.array(acc), 0.0))
+        by_values.observe_values(*acc, *gyro)
+        motion = np.array([0.1 * k, 0.0, 0.0, 0.0, 0.0, 0.01 * k])
+        assert by_sample.tick(motion[:3], motion[3:]) == by_values.tick(motion[:3], motion[3:])
+        for a, b in (
+            (by_sample._acc_run, by_values._acc_run),
+            (by_sample._gyro_run, by_values._gyro_run),
+        ):
+            assert a.count == b.count
+            assert _same_bits(np.array(a.ref or ()), np.array(b.ref or ()))
+        for a, b in ((by_sample._acc_motion, by_values._acc_motion),):
+            assert _same_bits(np.array(a.lo), np.array(b.lo))
+            assert _same_bits(np.array(a.hi), np.array(b.hi))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    forces=st.lists(triple, min_size=1, max_size=20),
+    damping=st.one_of(st.none(), st.floats(1.0, 500.0)),
+)
+def test_admittance_floats_are_the_array_update(forces, damping):
+    """``Admittance.step`` on floats is ``a v + (1 - a) F / D`` on arrays, bit for bit, also
+    after a change of the planar damping (NaN and infinite forces included)."""
+    from dancempc.config import AdmittanceConfig
+    from dancempc.intent import Admittance
+
+    adm = Admittance(AdmittanceConfig(), 0.02)
+    if damping is not None:
+        adm.set_planar_damping(damping)
+    v = np.zeros(3)
+    for f in forces:
+        force = np.array(f)
+        with np.errstate(invalid="ignore", over="ignore"):
+            v = adm._a * v + (1.0 - adm._a) * force / adm.damping
+            out = adm.step(force)
+        assert _same_bits(out, v)
+        assert _same_bits(adm.velocity_body, v)
+
+
+@settings(max_examples=200, deadline=None)
+@given(forces=st.lists(triple, min_size=1, max_size=20), speed=st.sampled_from([0.0, 0.5]))
+def test_gate_accepts_the_array_where(forces, speed):
+    """The gate's accepted force is ``np.where(active, force, 0.0)`` of its active flags."""
+    from dancempc.config import GateConfig
+    from dancempc.intent import IntentGate
+
+    gate = IntentGate(GateConfig())
+    for f in forces:
+        force = np.array(f) * 0.5
+        accepted, active = gate.update(force, speed, 0.05)
+        assert active.dtype == bool and _same_bits(active, gate.active)
+        assert _same_bits(accepted, np.where(active, force, 0.0))
+
+
+@settings(max_examples=300, deadline=None)
+@given(values=st.lists(component, min_size=1, max_size=8))
+def test_peak_abs_list_is_numpy_abs_max(values):
+    """``peak_abs_list`` is ``float(np.abs(np.array(values)).max())``, NaN and inf included."""
+    from dancempc.floats import peak_abs_list
+
+    expected = float(np.abs(np.array(values, dtype=float)).max())
+    assert _same_bits(np.array(peak_abs_list(values)), np.array(expected))
