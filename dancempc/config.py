@@ -613,6 +613,14 @@ class FollowingConfig(_Model):
         "stiffness and damping (passive with any partner whose force stays below it; the "
         "stiffness estimate is not used); None: the estimated stiffness's reserve",
     )
+    brake_damping: bool = Field(
+        False,
+        description="brake_reserve, kalman: the braking reserve also holds the work of the "
+        "partner's damping against the braking base, D (s^2 lag + s^3 / (3 a)), with D the "
+        "estimate bounded as the stiffness is (brake_stiffness_sigmas of its standard deviation, "
+        "counted up to the prior damping, and the largest estimate of the last "
+        "brake_stiffness_memory_s); false: no damping term",
+    )
     brake_stiffness_min_n_per_m: NonNegFloat = Field(
         0.0,
         description="brake_reserve: the stiffness the braking reserve assumes is at least this "
@@ -746,6 +754,13 @@ class FollowingConfig(_Model):
                 self.phase_force,
                 "needs impedance_estimator 'kalman' (the partner's motion comes from its "
                 "estimate); allowed with 'ratio': accepted, predicted",
+            )
+        if self.brake_damping and not (self.brake_reserve and self.impedance_estimator == "kalman"):
+            raise _CrossFieldError(
+                "brake_damping",
+                self.brake_damping,
+                "needs brake_reserve true and impedance_estimator 'kalman' (the damping comes "
+                "from its estimate); allowed otherwise: false",
             )
         return self
 

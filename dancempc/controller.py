@@ -423,6 +423,18 @@ class Controller:
             # whose filter imports filterpy (and scipy.stats: ~0.6 s) in every process
             std_max_n_per_m=ImpedanceEstimator.PRIOR_STIFFNESS_N_PER_M,
         )
+        # the damping the braking reserve assumes: the estimate with the stiffness's margins
+        self._brake_damping = (
+            BrakingStiffness(
+                0.0,
+                follow.brake_stiffness_sigmas,
+                follow.brake_stiffness_memory_s,
+                dt,
+                std_max_n_per_m=ImpedanceEstimator.PRIOR_DAMPING_NS_PER_M,
+            )
+            if kalman and follow.brake_reserve and follow.brake_damping
+            else None
+        )
         self._force_error = (
             ForceErrorBound(
                 follow.impedance_delay_s,
@@ -625,12 +637,14 @@ class Controller:
         accepted, active = self._gate.update(force_est, desired_speed, dt)
         k_hat = None
         k_std = 0.0
+        d_hat, d_std = 0.0, 0.0
         if self._stiffness is not None:
             k_hat = self._stiffness.step(spring_world, base.velocity, dt)
         elif self._impedance is not None:
             impedance = self._impedance.step(observed_world, base.pose, base.velocity, dt)
             k_hat = impedance.stiffness_n_per_m
             k_std = impedance.stiffness_std_n_per_m
+            d_hat, d_std = impedance.damping_ns_per_m, impedance.damping_std_ns_per_m
             if self._set_partner is not None:
                 hand = self._impedance.partner_hand(base.pose, base.velocity)
                 if hand is not None and bool(active[:2].any()) and self._hand_sure(base):
@@ -690,7 +704,14 @@ class Controller:
                 # the flow of the last period as measured, then the next command bounded
                 self._passivity.observe(f_port, base.velocity, dt)
                 k_brake = self._brake_stiffness.step(k_hat if k_hat is not None else 0.0, k_std)
-                cmd_corrector = self._passivity.limit(f_port, out.cmd, dt, k_brake).cmd_world
+                d_brake = (
+                    self._brake_damping.step(d_hat, d_std)
+                    if self._brake_damping is not None
+                    else 0.0
+                )
+                cmd_corrector = self._passivity.limit(
+                    f_port, out.cmd, dt, k_brake, d_brake
+                ).cmd_world
             else:
                 cmd_corrector = self._passivity.step(f_port, out.cmd, dt).cmd_world
         if self._startup is not None:

@@ -243,15 +243,23 @@ class PassivityController:
         return self._energy_j
 
     def braking_energy_j(
-        self, force_world: np.ndarray, velocity_world: np.ndarray, stiffness_n_per_m: float
+        self,
+        force_world: np.ndarray,
+        velocity_world: np.ndarray,
+        stiffness_n_per_m: float,
+        damping_ns_per_m: float = 0.0,
     ) -> float:
         """A bound of the energy the robot gives the person while it brakes from ``velocity`` [J].
 
         Stopping from speed ``s`` takes the distance ``d = s (lag) + s^2 / (2 a)`` (``a`` =
         ``brake_decel_mps2``, ``lag`` = ``brake_lag_s``). Over it the person's force against the
         motion starts at ``f0 = -F . v / s + dF`` (negative while they pull along) and grows by
-        ``K x`` after ``x`` if their hand stops dead (``K`` = ``stiffness_n_per_m``):
-        ``B = int_0^d max(0, f0 + K x) dx``. 0 without a deceleration bound. With a bound of
+        ``K x`` after ``x`` if their hand stops dead (``K`` = ``stiffness_n_per_m``), and their
+        damping ``D`` (``damping_ns_per_m``) meets the robot's velocity ``u(t)`` with ``D u``:
+        ``B = int_0^d max(0, f0 + K x) dx + D int u^2 dt`` with
+        ``int u^2 dt = s^2 lag + s^3 / (3 a)`` (``s`` for the lag, then ``s - a t`` for
+        ``s / a``; ``max(0, x + y) <= max(0, x) + y`` for ``y >= 0``, so the sum bounds the
+        work of the force ``f0 + K x + D u``). 0 without a deceleration bound. With a bound of
         the person's force (``brake_force_max_n``) ``B = F_max d``: the force against the motion
         never exceeds ``F_max`` and, for a stiffness without bound, reaches it at once, so this
         is the least bound that holds for every stiffness and damping (``stiffness_n_per_m``
@@ -268,21 +276,27 @@ class PassivityController:
             float(v[1]),
             max(float(stiffness_n_per_m), 0.0),
             self._df_limit,
+            max(float(damping_ns_per_m), 0.0),
         )
 
-    def _braking(self, fx: float, fy: float, vx: float, vy: float, k: float, d_f: float) -> float:
-        """:meth:`braking_energy_j` on Python floats (``k >= 0``; a finite deceleration)."""
+    def _braking(
+        self, fx: float, fy: float, vx: float, vy: float, k: float, d_f: float, b: float = 0.0
+    ) -> float:
+        """:meth:`braking_energy_j` on Python floats (``k, b >= 0``; a finite deceleration)."""
         s = math.hypot(vx, vy)
         if s == 0.0:
             return 0.0
-        d = s * self.brake_lag_s + s * s / (2.0 * self.brake_decel_mps2)
+        lag, a = self.brake_lag_s, self.brake_decel_mps2
+        d = s * lag + s * s / (2.0 * a)
         if self.brake_force_max_n < math.inf:
             return self.brake_force_max_n * d  # any stiffness: the whole force at once
+        # the damping's work against the braking base: D int u^2 dt
+        damped = b * s * s * (lag + s / (3.0 * a)) if b > 0.0 else 0.0
         f0 = -(fx * vx + fy * vy) / s + d_f  # < 0: a pull along
         if k < 1e-9:  # no stiffness (and no overflow of f0 / k)
-            return max(f0, 0.0) * d
+            return max(f0, 0.0) * d + damped
         x0 = min(max(-f0 / k, 0.0), d)  # where the force turns against the motion
-        return f0 * (d - x0) + 0.5 * k * (d * d - x0 * x0)
+        return f0 * (d - x0) + 0.5 * k * (d * d - x0 * x0) + damped
 
     def limit(
         self,
@@ -290,6 +304,7 @@ class PassivityController:
         cmd_world: np.ndarray,
         dt_s: float,
         stiffness_n_per_m: float = 0.0,
+        damping_ns_per_m: float = 0.0,
     ) -> PassivityStep:
         """The command that keeps the observed energy of the next tick >= the floor (robust).
 
@@ -305,7 +320,8 @@ class PassivityController:
 
         With a deceleration bound (``brake_decel_mps2``) the planar command is then scaled down
         until the port could still brake from it, ``E + g(v) dt - B(v) >= floor``
-        (:meth:`braking_energy_j`; ``alpha = 0`` always does while ``E >= floor``): a partner
+        (:meth:`braking_energy_j` with ``stiffness_n_per_m`` and ``damping_ns_per_m``;
+        ``alpha = 0`` always does while ``E >= floor``): a partner
         who stops or turns back against the robot's momentum finds the energy of the braking
         already in the tank.
         """
@@ -348,11 +364,13 @@ class PassivityController:
             # _lower_power and braking_energy_j on (alpha vx, alpha vy), without an array each
             fx, fy, vx, vy = float(f[0]), float(f[1]), float(v[0]), float(v[1])
             k = max(float(stiffness_n_per_m), 0.0)
+            b = max(float(damping_ns_per_m), 0.0) if math.isfinite(damping_ns_per_m) else 0.0
 
             def slack(alpha: float) -> float:
                 ux, uy = alpha * vx, alpha * vy
                 power = fx * ux + fy * uy - d_f * math.hypot(ux, uy)
-                return self._planar_j + power * dt_s - self._braking(fx, fy, ux, uy, k, d_f) - floor
+                brake = self._braking(fx, fy, ux, uy, k, d_f, b)
+                return self._planar_j + power * dt_s - brake - floor
 
             if slack(1.0) < 0.0:
                 lo, hi = 0.0, 1.0  # slack(lo) >= 0 > slack(hi)
@@ -1132,6 +1150,8 @@ class ImpedanceEstimate:
     """``M``: the apparent mass in the measured force [kg] (>= 0)."""
     stiffness_std_n_per_m: float
     """Standard deviation of the stiffness estimate [N/m]."""
+    damping_std_ns_per_m: float
+    """Standard deviation of the damping estimate [N s/m]."""
     force_n: np.ndarray
     """(2,) the filtered handle force of the last sample [N]."""
     force_rate_n_per_s: np.ndarray
@@ -1216,11 +1236,13 @@ class ImpedanceEstimator:
 
     PRIOR_STIFFNESS_N_PER_M = 150.0
     """The default prior stiffness (and its standard deviation) [N/m]."""
+    PRIOR_DAMPING_NS_PER_M = 20.0
+    """The default prior damping (and its standard deviation) [N s/m]."""
 
     def __init__(
         self,
         prior_stiffness_n_per_m: float = PRIOR_STIFFNESS_N_PER_M,
-        prior_damping_ns_per_m: float = 20.0,
+        prior_damping_ns_per_m: float = PRIOR_DAMPING_NS_PER_M,
         prior_mass_kg: float = 5.0,
         force_noise_n: float = 1.0,
         estimate_mass: bool = False,
@@ -1331,6 +1353,7 @@ class ImpedanceEstimator:
             damping_ns_per_m=d,
             mass_kg=float(x[2]),
             stiffness_std_n_per_m=float(math.sqrt(max(self._kf.P[0, 0], 0.0))),
+            damping_std_ns_per_m=float(math.sqrt(max(self._kf.P[1, 1], 0.0))),
             force_n=force,
             force_rate_n_per_s=x[5:7].copy(),
         )

@@ -148,3 +148,20 @@ def test_the_motion_phase_needs_the_kalman_impedance_estimate():
     assert "impedance_estimator 'kalman'" in str(info.value)
     data["intent"]["following"]["impedance_estimator"] = "kalman"
     assert cfg.load_dict(data).intent.following.phase_force == "motion"
+
+
+def test_the_damping_braking_term_needs_the_braking_reserve_and_the_kalman_estimate():
+    """brake_damping takes the damping from the Kalman estimate into the braking reserve: without
+    the reserve or with the ratio estimate it is refused under its own key, naming what it
+    needs; with both it loads."""
+    data = _base()
+    data["intent"] = {"following": {"enabled": True, "brake_damping": True}}
+    with pytest.raises(ConfigError) as info:
+        cfg.load_dict(data)
+    assert info.value.keys == ["intent.following.brake_damping"]
+    assert "brake_reserve" in str(info.value) and "kalman" in str(info.value)
+    data["intent"]["following"]["impedance_estimator"] = "kalman"
+    with pytest.raises(ConfigError):
+        cfg.load_dict(data)
+    data["intent"]["following"]["brake_reserve"] = True
+    assert cfg.load_dict(data).intent.following.brake_damping is True

@@ -353,50 +353,71 @@ def test_yield_to_force_bad_parameters_raise():
     stiffness=st.floats(min_value=0.0, max_value=2000.0),
     decel=st.floats(min_value=0.5, max_value=3.0),
     lag=st.floats(min_value=0.0, max_value=0.1),
+    damping=st.one_of(st.just(0.0), st.floats(min_value=0.0, max_value=1000.0)),
 )
 def test_braking_energy_bounds_the_work_against_a_partner_who_stops_dead(
-    speed0, along, stiffness, decel, lag
+    speed0, along, stiffness, decel, lag, damping
 ):
     """A robot at ``speed0`` brakes (after ``lag``, at ``decel``) while the partner's hand stops
-    dead: their force starts at ``along`` along the motion and drops by ``K x``. The work it
-    does against them (integrated at 0.1 ms, 1e-3 J + 1 % tolerance) is at most
-    braking_energy_j, for a true force within dF of the estimate."""
+    dead: their force starts at ``along`` along the motion and drops by ``K x`` and by their
+    damping's ``D v`` against the robot's velocity. The work it does against them (integrated
+    at 0.1 ms, 1e-3 J + 1 % tolerance) is at most braking_energy_j, for a true force within dF
+    of the estimate; without the damping term it is not (for a damping that matters)."""
     pc = PassivityController(1.0, force_uncertainty_n=2.0, brake_decel_mps2=decel, brake_lag_s=lag)
     true_along = along - 2.0  # the worst true force within dF of the estimate
-    bound = pc.braking_energy_j(
-        np.array([along, 0.0, 0.0]), np.array([speed0, 0.0, 0.0]), stiffness
-    )
+    f, u = np.array([along, 0.0, 0.0]), np.array([speed0, 0.0, 0.0])
+    bound = pc.braking_energy_j(f, u, stiffness, damping)
     h, x, v, t, work = 1e-4, 0.0, speed0, 0.0, 0.0
     while v > 0.0:
-        force = true_along - stiffness * x  # > 0: along the motion
+        force = true_along - stiffness * x - damping * v  # > 0: along the motion
         work += max(0.0, -force) * v * h
         x += v * h
         t += h
         if t >= lag:
             v -= decel * h
     assert work <= bound * 1.01 + 1e-3
+    # the damping term is the work of D v alone: D (s^2 lag + s^3 / (3 a))
+    extra = bound - pc.braking_energy_j(f, u, stiffness)
+    assert extra == pytest.approx(
+        damping * speed0**2 * (lag + speed0 / (3.0 * decel)), rel=1e-12, abs=1e-12
+    )
+
+
+def test_braking_energy_without_the_damping_term_misses_the_damper():
+    """A partner of 500 N s/m and no stiffness, in time with the robot (no force now), whose hand
+    stops dead while the robot is at 0.5 m/s: the damper takes 500 x 0.5^2 x (0.05 + 0.5 / 3)
+    = 27.1 J against the braking robot; the bound without the damping term says 2 N x d."""
+    pc = PassivityController(1.0, force_uncertainty_n=2.0, brake_decel_mps2=1.0, brake_lag_s=0.05)
+    f, u = np.zeros(3), np.array([0.5, 0.0, 0.0])
+    d = 0.5 * 0.05 + 0.25 / 2.0
+    assert pc.braking_energy_j(f, u, 0.0) == pytest.approx(2.0 * d, rel=1e-12)
+    with_d = pc.braking_energy_j(f, u, 0.0, 500.0)
+    assert with_d == pytest.approx(2.0 * d + 500.0 * 0.25 * (0.05 + 0.5 / 3.0), rel=1e-12)
 
 
 @settings(max_examples=60, deadline=None)
 @given(
     reserve=st.floats(min_value=0.0, max_value=5.0),
     stiffness=st.floats(min_value=0.0, max_value=2000.0),
+    damping=st.one_of(st.just(0.0), st.floats(min_value=0.0, max_value=1000.0)),
     ticks=st.lists(st.tuples(finite, finite, finite, speed, speed, speed), min_size=1, max_size=60),
 )
-def test_braking_reserve_is_kept_in_the_tank(reserve, stiffness, ticks):
+def test_braking_reserve_is_kept_in_the_tank(reserve, stiffness, damping, ticks):
     """With a deceleration bound, every limited command leaves the planar port able to brake:
-    E + g(v) dt - B(v) >= floor (1e-6 J) whenever the port was at or above its floor."""
+    E + g(v) dt - B(v) >= floor (1e-6 J) whenever the port was at or above its floor (B with
+    the stiffness and the damping)."""
     pc = PassivityController(
         reserve, force_uncertainty_n=3.0, storage_max_j=1.0, brake_decel_mps2=1.0, brake_lag_s=0.05
     )
     for fx, fy, tz, vx, vy, om in ticks:
         f, v = np.array([fx, fy, tz]), np.array([vx, vy, om])
         before = pc.channel_energies_j[0]
-        out = pc.limit(f, v, DT, stiffness)
+        out = pc.limit(f, v, DT, stiffness, damping)
         u = out.cmd_world
         g = fx * u[0] + fy * u[1] - 3.0 * math.hypot(u[0], u[1])
         if before >= -reserve / 2:
-            slack = before + g * DT - pc.braking_energy_j(f, u, stiffness) + reserve / 2
+            brake = pc.braking_energy_j(f, u, stiffness, damping)
+            slack = before + g * DT - brake + reserve / 2
             assert slack >= -1e-6
         pc.observe(f, u, DT)
 
@@ -957,10 +978,47 @@ def test_a_force_bounded_braking_reserve_is_passive_with_a_partner_of_any_stiffn
     assert lowest >= -0.5 - 1e-6
 
 
-def _force_bounded_partner_run(
-    stiffness, damping, force_max, lead_s, scale, stop_s, admittance, k_est, seed, bounded
+@settings(max_examples=80, deadline=None)
+@given(
+    log_k=st.floats(min_value=1.0, max_value=5.0),
+    log_d=st.floats(min_value=0.0, max_value=3.0),
+    force_max=st.one_of(st.just(math.inf), st.floats(min_value=20.0, max_value=250.0)),
+    lead_s=st.floats(min_value=-0.6, max_value=0.6),
+    scale=st.floats(min_value=0.7, max_value=1.35),
+    stop_s=st.floats(min_value=0.2, max_value=5.0),
+    admittance=st.floats(min_value=0.0, max_value=0.02),
+    seed=st.integers(0, 2**16),
+)
+def test_a_braking_reserve_with_the_damping_is_passive_with_a_partner_of_any_impedance(
+    log_k, log_d, force_max, lead_s, scale, stop_s, admittance, seed
 ):
-    """The lowest true energy the person put in [J] (the closed loop of the test above)."""
+    """The stiffness-based reserve with its damping term (``D (s^2 lag + s^3 / (3 a))``), told
+    the partner's stiffness and damping: partners of 10 to 1e5 N/m and 1 to 1000 N s/m
+    (log-uniform), unbounded or saturating at 20-250 N, lead +-0.6 s, scale 0.7-1.35, the hand
+    stopping dead at ``stop_s``, the closed loop of the test above. The person's true energy
+    stays >= -E0 (tolerance 1e-6 J: the base's discrete braking is covered by the lag of two
+    periods). Without the damping term the partner of the test below takes -7.8 J."""
+    stiffness, damping = 10.0**log_k, 10.0**log_d
+    args = (stiffness, damping, force_max, lead_s, scale, stop_s, admittance, stiffness, seed)
+    lowest = _force_bounded_partner_run(*args, False, d_est=damping)
+    assert lowest >= -0.5 - 1e-6
+
+
+def _force_bounded_partner_run(
+    stiffness,
+    damping,
+    force_max,
+    lead_s,
+    scale,
+    stop_s,
+    admittance,
+    k_est,
+    seed,
+    bounded,
+    d_est=0.0,
+):
+    """The lowest true energy the person put in [J] (the closed loop of the test above; the
+    reserve is told the stiffness ``k_est`` and the damping ``d_est``)."""
     rng = np.random.default_rng(seed)
     reserve, d_f, decel = 0.5, 3.0, 1.0
     pc = PassivityController(
@@ -987,7 +1045,7 @@ def _force_bounded_partner_run(
         f3 = np.array([f_est[0], f_est[1], 0.0])
         pc.observe(f3, np.array([*v, 0.0]), DT)
         cmd = np.array([*(_circle_v(t, 1.0, omega) + admittance * f_est), 0.0])
-        cmd = pc.limit(f3, cmd, DT, k_est).cmd_world[:2]
+        cmd = pc.limit(f3, cmd, DT, k_est, d_est).cmd_world[:2]
         dv = cmd_prev - v
         n = float(np.linalg.norm(dv))
         v_new = v + (dv if n <= decel * DT else dv * (decel * DT / n))
@@ -998,12 +1056,14 @@ def _force_bounded_partner_run(
     return lowest
 
 
-def test_the_stiffness_based_reserve_is_not_passive_with_any_partner():
+def test_the_stiffness_based_reserve_without_the_damping_is_not_passive_with_any_partner():
     """The same closed loop (seed 1), a partner of 202 N/m and 380 N s/m whose force saturates at
     184 N, 0.42 s behind, scale 0.77, the hand stopping dead at 1.03 s: the stiffness-based
-    reserve, told the *true* stiffness, lets the person's energy fall below -E0 (-7.8 J
-    measured: it has no term for the damping, whose force ``D v`` meets the robot at once when
-    the hand stops); the force-bounded one keeps it >= -E0 (the test above could fail)."""
+    reserve without its damping term, told the *true* stiffness, lets the person's energy fall
+    below -E0 (-7.8 J measured: the damping's force ``D v`` meets the robot at once when the
+    hand stops); with the damping term, or force-bounded, it stays >= -E0 (so the tests above
+    could fail)."""
     args = (202.544, 380.296, 184.192, -0.421, 0.772, 1.032, 0.008, 202.544, 1)
     assert _force_bounded_partner_run(*args, False) < -0.5 - 1.0
+    assert _force_bounded_partner_run(*args, False, d_est=380.296) >= -0.5 - 1e-6
     assert _force_bounded_partner_run(*args, True) >= -0.5 - 1e-6

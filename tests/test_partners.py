@@ -281,3 +281,41 @@ def test_the_partner_phase_follows_the_partners_lead_in_closed_loop(monkeypatch)
         assert m["safety_stops"] == 0 and m["port_energy_min_j"] >= -1.0, shift
     integrated, _, _ = median_lead(-0.3, "predicted")
     assert integrated > 0.2
+
+
+def test_the_braking_reserve_is_told_the_estimated_damping_with_its_margins(monkeypatch):
+    """partners/default, MPC, 1.5 s, ``brake_damping`` on: every tick's braking reserve gets the
+    damping estimate bounded as the stiffness is, ``max(D + 1.5 min(sigma_D, D0), the largest
+    D of the last 1 s)`` with ``D0`` the estimator's prior damping (20 N s/m), so at least the
+    estimate and above 0; off (the scenario as it is), it gets 0."""
+    from dancempc import config as cfg
+    from dancempc import following, simulate
+
+    seen: list[tuple[float, float, float]] = []  # (damping told, D_hat, sigma_D)
+    limit = following.PassivityController.limit
+    estimate_of = following.ImpedanceEstimator.estimate.fget
+    last: list[Any] = [None]
+
+    def spy_estimate(self):
+        last[0] = estimate_of(self)
+        return last[0]
+
+    def spy_limit(self, f, cmd, dt, stiffness=0.0, damping=0.0):
+        e = last[0]
+        seen.append((damping, e.damping_ns_per_m, e.damping_std_ns_per_m))
+        return limit(self, f, cmd, dt, stiffness, damping)
+
+    monkeypatch.setattr(following.ImpedanceEstimator, "estimate", property(spy_estimate))
+    monkeypatch.setattr(following.PassivityController, "limit", spy_limit)
+    base = cfg.load(REPO / "experiments" / "partners" / "default.yaml").with_updates(
+        {"corrector.mode": "mpc", "solver.time_budget_s": 10.0, "duration_s": 1.5}
+    )
+    simulate.run(base.with_updates({"intent.following.brake_damping": True}))
+    assert len(seen) == 75
+    prior = following.ImpedanceEstimator.PRIOR_DAMPING_NS_PER_M
+    for told, d_hat, sd in seen:
+        assert told >= d_hat + 1.5 * min(sd, prior) - 1e-9
+        assert told > 0.0
+    seen.clear()
+    simulate.run(base)
+    assert len(seen) == 75 and all(told == 0.0 for told, _, _ in seen)
