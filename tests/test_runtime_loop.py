@@ -232,7 +232,8 @@ packets_per_read = st.lists(st.lists(st.sampled_from("IO"), max_size=4), min_siz
     ticks=packets_per_read,
 )
 def test_replay_of_a_recording_returns_each_read_exactly(tmp_path_factory, calibration, ticks):
-    """What the live loop consumed in each read, replay returns in the same read (bit-exact)."""
+    """What the live loop consumed in each read, replay returns in the same read (bit-exact),
+    up to the last read, also when the last reads got nothing."""
     path = tmp_path_factory.mktemp("rec") / "uplink.csv"
     rec = UplinkRecorder(path)
     seq = {"I": 0, "O": 0}
@@ -266,6 +267,8 @@ def test_replay_of_a_recording_returns_each_read_exactly(tmp_path_factory, calib
 
     source = ReplaySource(path, 0.02)
     assert source.recorded
+    # every tick read is replayed, also trailing ones that received nothing (the end row)
+    assert source.last_tick == len(ticks) - 1
     seen: list = []
 
     class Seen:
@@ -287,6 +290,23 @@ def test_replay_of_a_recording_returns_each_read_exactly(tmp_path_factory, calib
         assert [repr(p) for p in seen] == [repr(p) for p in batch]
         assert len(samples) == sum(p.kind == "I" for p in batch)
         seen.clear()
+
+
+def test_a_row_after_the_end_row_is_refused_with_its_line(tmp_path):
+    """A recording appended to after it was closed is not a recording: LogFormatError names the
+    line (a run directory's files are written once)."""
+    from dancempc.errors import LogFormatError
+
+    path = tmp_path / "uplink.csv"
+    rec = UplinkRecorder(path)
+    rec.start_read(0)
+    rec(wire.ImuPacket(0, 0.001, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81)))
+    rec.close()
+    lines = path.read_text().splitlines()
+    assert lines[-1].split(",")[:2] == ["0", "end"]
+    path.write_text("\n".join([*lines, lines[1]]) + "\n")
+    with pytest.raises(LogFormatError, match="line 4.*after the 'end' row"):
+        ReplaySource(path, 0.02)
 
 
 def test_replay_of_an_imu_log_falls_into_ticks_by_time(tmp_path):

@@ -7,7 +7,9 @@ consumed in: ``tick`` is the control tick (0, 1, ...) or, for the calibration be
 ``-B .. -1`` (one number per calibration read that returned packets). Columns
 :data:`UPLINK_COLUMNS`; an ``I`` row fills ``gyr_*``/``acc_*``, an ``O`` row the odometry columns
 (pose in ``odom``, twist and acceleration in the body frame); the others are empty. Numbers are
-written with ``repr``, so the file reproduces the stream bit for bit.
+written with ``repr``, so the file reproduces the stream bit for bit. The last row, of kind
+``end`` (its other cells empty), holds the last tick read: a run whose last ticks received
+nothing is replayed to its end, not to its last packet.
 
 ``replay:PATH``
 ---------------
@@ -96,9 +98,11 @@ class UplinkRecorder:
         self.rows += 1
 
     def close(self) -> None:
-        """Flush any calibration batches still buffered and close the file."""
+        """Flush any calibration batches still buffered, write the ``end`` row, close."""
         if self._calibration:
             self.start_read(0)
+        if self._tick is not None:
+            self._writer.writerow([self._tick, _END, *[""] * (len(UPLINK_COLUMNS) - 2)])
         self._handle.close()
 
 
@@ -111,9 +115,17 @@ def _is_uplink_csv(path: Path) -> bool:
     return header == list(UPLINK_COLUMNS)
 
 
-def _read_uplink(path: Path) -> tuple[list[list[wire.Packet]], dict[int, list[wire.Packet]]]:
+_END = "end"
+"""The kind of ``uplink.csv``'s last row: the last tick read."""
+
+
+def _read_uplink(
+    path: Path,
+) -> tuple[list[list[wire.Packet]], dict[int, list[wire.Packet]], int | None]:
+    """Calibration batches, each tick's packets, and the ``end`` row's tick (None: none)."""
     calibration: dict[int, list[wire.Packet]] = {}
     ticks: dict[int, list[wire.Packet]] = {}
+    end: int | None = None
     with path.open("r", newline="") as handle:
         reader = csv.reader(handle)
         next(reader)
@@ -121,6 +133,11 @@ def _read_uplink(path: Path) -> tuple[list[list[wire.Packet]], dict[int, list[wi
             try:
                 if len(row) != len(UPLINK_COLUMNS):
                     raise ValueError(f"{len(row)} fields, expected {len(UPLINK_COLUMNS)}")
+                if row[1] == _END:
+                    end = int(row[0])
+                    continue
+                if end is not None:
+                    raise ValueError(f"a row after the {_END!r} row")
                 tick, kind, seq, t_s = int(row[0]), row[1], int(row[2]), float(row[3])
                 if kind == "I":
                     v = [float(x) for x in row[4:10]]
@@ -133,13 +150,13 @@ def _read_uplink(path: Path) -> tuple[list[list[wire.Packet]], dict[int, list[wi
                         seq, t_s, (v[0], v[1], v[2]), (v[3], v[4], v[5]), (v[6], v[7], v[8])
                     )
                 else:
-                    raise ValueError(f"kind {kind!r}, expected I or O")
+                    raise ValueError(f"kind {kind!r}, expected I, O or {_END}")
                 if not math.isfinite(t_s):
                     raise ValueError(f"t_s {row[3]!r} is not finite")
             except ValueError as error:
                 raise LogFormatError(str(path), line, str(error)) from None
             (calibration if tick < 0 else ticks).setdefault(tick, []).append(packet)
-    return [calibration[k] for k in sorted(calibration)], ticks
+    return [calibration[k] for k in sorted(calibration)], ticks, end
 
 
 class ReplaySource(Uplink):
@@ -163,8 +180,9 @@ class ReplaySource(Uplink):
             raise LogFormatError(str(self.path), None, "no such file")
         self.recorded = _is_uplink_csv(self.path)
         if self.recorded:
-            self._calibration, self._ticks = _read_uplink(self.path)
-            self.last_tick: int | None = max(self._ticks, default=-1)
+            self._calibration, self._ticks, end = _read_uplink(self.path)
+            # the end row (a recording before it: the last tick with a packet)
+            self.last_tick: int | None = end if end is not None else max(self._ticks, default=-1)
         else:
             from dancempc.logs import open_log
 
