@@ -480,13 +480,13 @@ def _compare(
     )
     experiments = [base.with_updates({"corrector.mode": mode}) for mode in args.modes]
     simulate.preload(experiments)  # once here, not in every forked worker (~0.25 s CPU each)
-    from threadpoolctl import threadpool_limits
+    from dancempc.clock import one_blas_thread
 
-    # One BLAS thread here and in the forked workers: their BLAS calls are small (the QP's
-    # matrices), and after each one OpenBLAS's other threads spin, waiting for the next, on the
-    # cores the runs share (5 % of the command's CPU time, perf). The same results: OpenBLAS
-    # splits a product's rows or columns among its threads, not the sums.
-    with threadpool_limits(limits=1, user_api="blas"), rundir.atomic_directory(out) as tmp:
+    # One BLAS thread here and in the forked workers, as in every simulation (simulate.run):
+    # their BLAS calls are small (the QP's matrices), and after each one OpenBLAS's other
+    # threads spin, waiting for the next, on the cores the runs share (5 % of the command's CPU
+    # time, perf).
+    with one_blas_thread(), rundir.atomic_directory(out) as tmp:
         try:
             values, figures = _compare_into(args, experiments, workers, lanes, drawer, tmp)
         finally:

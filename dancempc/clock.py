@@ -20,6 +20,7 @@ __all__ = [
     "Clock",
     "StepClock",
     "default_clock",
+    "one_blas_thread",
     "thread_clock",
     "using_clock",
     "wall_clock",
@@ -89,3 +90,23 @@ def using_clock(factory: Callable[[], Clock]) -> Iterator[None]:
         yield
     finally:
         _factory = previous
+
+
+@contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """BLAS (OpenBLAS, MKL...) on the calling thread only, inside the block (threadpoolctl).
+
+    For a control loop: its products are small (the QP's matrices, tens to hundreds of rows),
+    and a multi-threaded BLAS hands part of each to helper threads, which then spin waiting for
+    the next. The thread clock (``solver.budget_clock: thread``) does not count the helpers'
+    share but does count the caller's spinning while they are descheduled: on a loaded 2-core
+    machine one certified OSQP polish measured 1.25 s of thread CPU (3.6 s wall) instead of
+    ~1 ms. On one thread a solve's time is its own work, whatever else runs, and the results do
+    not depend on the machine's core count: a multi-threaded OpenBLAS splits some products'
+    sums among its threads (eight golden runs changed in their last bits, 1e-12 relative, when
+    the simulation moved to one thread).
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield

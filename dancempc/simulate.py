@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from dancempc import faults, variability
+from dancempc import clock, faults, variability
 from dancempc.config import ExperimentConfig
 from dancempc.controller import (
     STRING_FIELDS,
@@ -234,7 +234,21 @@ def run(
         Called as ``progress(tick, n_ticks)`` now and then (for a progress bar).
     corrector
         Use this corrector instead of building the one the config names (tests, fault injection).
+
+    BLAS runs on this thread alone meanwhile (:func:`~dancempc.clock.one_blas_thread`), so a
+    solve's measured time is its own work whatever else the machine runs, and the entry point
+    (``run``, ``compare``, a campaign) does not change which solves are late.
     """
+    with clock.one_blas_thread():
+        return _run(config, progress, corrector)
+
+
+def _run(
+    config: ExperimentConfig,
+    progress: Callable[[int, int], None] | None,
+    corrector: Corrector | None,
+) -> Run:
+    """:func:`run`'s loop."""
     wall0 = time.perf_counter()
     config = variability.resolve(config)
     dt = config.dt_s

@@ -8,6 +8,7 @@ against DAQP (primal tolerance 1e-9 here) the solutions agree to 1e-6 in the inp
 from __future__ import annotations
 
 import math
+from unittest import mock
 
 import daqp
 import numpy as np
@@ -15,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dancempc.config import DriveConfig, MpcConfig, OsqpSettings, SolverConfig
-from dancempc.correctors.backends import make_backend
+from dancempc.correctors.backends import make_backend, osqp_
 from dancempc.correctors.backends.osqp_ import _ActiveSetPolish
 from dancempc.correctors.base import CorrectorInput
 from dancempc.correctors.mpc import MpcCorrector
@@ -137,7 +138,7 @@ def test_polish_is_none_or_the_exact_solution(n, level, noise, limit, bounds, du
     target = level + 0.5 * np.asarray(noise[:n])
     H, q, A, lo, up = _rate_limited_qp(n, target, limit, bounds, dup)
     m = A.shape[0]
-    polish = _ActiveSetPolish(H, A.copy(), varies, np.zeros(m, bool), np.ones(m, bool), 25)
+    polish = _ActiveSetPolish(H, A.copy(), varies, np.zeros(m, bool), np.ones(m, bool), 25, m)
     rng = np.random.default_rng(n)
     x0 = rng.standard_normal(n) if warm else np.zeros(n)
     y0 = rng.standard_normal(m) if warm else np.zeros(m)
@@ -156,3 +157,48 @@ def test_polish_is_none_or_the_exact_solution(n, level, noise, limit, bounds, du
     np.testing.assert_allclose(H @ z + q + A.T @ y, 0.0, atol=1e-8)  # stationarity
     assert np.all(y[Az < up - 1e-7] <= 1e-9) and np.all(y[Az > lo + 1e-7] >= -1e-9)
     np.testing.assert_allclose(z, x_ref, rtol=0, atol=1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    n=st.integers(4, 24),
+    copies=st.integers(1, 6),
+    max_drops=st.integers(0, 40),
+    level=st.floats(1.0, 3.0),
+    varies=st.booleans(),
+)
+def test_dependent_rows_cost_at_most_max_drops_factorisations(n, copies, max_drops, level, varies):
+    """Every rate row repeated ``copies`` more times (dependent), all of them guessed active: the
+    polish factors at most ``max_drops`` + its rounds + 1 times, and returns nothing or the exact
+    solution (DAQP's, 1e-6); with ``max_drops`` at least the dependent rows it certifies as an
+    unbounded polish does. (Unbounded, a stiff partner's infeasible hard QP took ~300
+    factorisations, ~20 ms, per tick at N = 25.)"""
+    D = np.eye(n) - np.eye(n, k=-1)
+    H = 2.0 * (np.eye(n) + 0.01 * D.T @ D)
+    q = -2.0 * np.full(n, level)  # far beyond what the rate limit lets the ramp reach: all active
+    A = np.vstack([D] * (copies + 1))
+    m = A.shape[0]
+    up = np.full(m, 0.1)
+    calls = []
+    real = osqp_.dposv
+
+    def counting(S, b):
+        calls.append(S.shape[0])
+        return real(S, b)
+
+    rounds = 25
+    polish = _ActiveSetPolish(
+        H, A.copy(), varies, np.zeros(m, bool), np.ones(m, bool), rounds, max_drops
+    )
+    with mock.patch.object(osqp_, "dposv", counting):
+        got = polish.solve(q, -up, up, np.zeros(n), np.full(m, 1.0))  # every row guessed active
+    assert len(calls) <= max_drops + rounds + 2
+    dependent = copies * n
+    if max_drops >= dependent:
+        assert got is not None
+    if got is not None:
+        x_ref, _, flag, _ = daqp.solve(
+            H, q, A, up.copy(), -up.copy(), np.zeros(m, dtype=np.int32), primal_tol=1e-9
+        )
+        assert flag == 1
+        np.testing.assert_allclose(got[0], x_ref, rtol=0, atol=1e-6)

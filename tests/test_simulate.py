@@ -96,3 +96,42 @@ def test_mpc_torso_model_excites_the_torso_less():
         dev = np.hypot(run["x_m"] - run["x_des_m"], run["y_m"] - run["y_des_m"])
         assert np.max(dev) < 0.1
     assert peaks[True] < 0.7 * peaks[False]
+
+
+class _BlasThreadsSeen:
+    """A corrector that stands still and records how many threads each BLAS library may use."""
+
+    def __init__(self) -> None:
+        self.seen: set[int] = set()
+
+    def reset(self, pose0: np.ndarray) -> None:
+        """Nothing to reset."""
+
+    def step(self, inp):
+        from threadpoolctl import threadpool_info
+
+        from dancempc.correctors.base import CorrectorOutput
+
+        for pool in threadpool_info():
+            if pool["user_api"] == "blas":
+                self.seen.add(int(pool["num_threads"]))
+        return CorrectorOutput(cmd=np.zeros(3), pose_ref=np.asarray(inp.pose), status="none")
+
+
+def test_the_closed_loop_runs_blas_on_one_thread_and_restores_it_after():
+    """Every tick of simulate.run sees one BLAS thread (so a solve's thread-CPU time is its own
+    work and the bits do not depend on the core count: clock.one_blas_thread); afterwards the
+    process's own setting is back."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads() -> set[int]:
+        return {int(p["num_threads"]) for p in threadpool_info() if p["user_api"] == "blas"}
+
+    if not blas_threads():
+        pytest.skip("no BLAS library that threadpoolctl can see")
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = blas_threads()
+        corrector = _BlasThreadsSeen()
+        simulate.run(experiment("ccl_push", duration_s=0.2), corrector=corrector)
+        assert corrector.seen == {1}
+        assert blas_threads() == before

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from dancempc import rundir
+from dancempc.clock import one_blas_thread
 from dancempc.config import ExperimentConfig, dump
 from dancempc.metrics import MetricSpec, limit_violation_ticks, solve_time_stats, track_rms
 from dancempc.runtime.links import Uplink, open_controller_links
@@ -159,7 +160,7 @@ def serve(
         The run directory to create (must not exist or be empty).
     duration_s
         Music time to run [s]; default ``config.duration_s`` or the routine's length (a replay of
-        ``uplink.csv`` stops at its last recorded tick).
+        ``uplink.csv`` stops at the last tick the recorded run read).
     speed
         Pacing: the loop runs ``speed`` times faster than real time; ``inf``: as fast as possible.
     pacer_kind
@@ -198,13 +199,14 @@ def serve(
             source.recorder = recorder
             result = LoopResult()
             try:
-                run_loop(
-                    controller, source, sink, n_ticks, dt,
-                    lambda command: ctl.record_row(command.record),
-                    pacer=pacer, clock=clock, pose0=controller.reference.start_pose,
-                    calibration_timeout_s=calibration_timeout_s, imu_wait_s=imu_wait_s,
-                    result=result,
-                )  # fmt: skip
+                with one_blas_thread():  # the loop's small products on its own thread
+                    run_loop(
+                        controller, source, sink, n_ticks, dt,
+                        lambda command: ctl.record_row(command.record),
+                        pacer=pacer, clock=clock, pose0=controller.reference.start_pose,
+                        calibration_timeout_s=calibration_timeout_s, imu_wait_s=imu_wait_s,
+                        result=result,
+                    )  # fmt: skip
             finally:
                 recorder.close()
             data = _columns(columns, result.rows)

@@ -66,6 +66,12 @@ def osqp_settings(settings: OsqpSettings) -> dict[str, object]:
     }
 
 
+DEPENDENT_ROWS_PER_STAGE = 2
+"""How many dependent active rows a stage may bring before the polish gives up (see
+:class:`_ActiveSetPolish`): a degenerate vertex of one stage has one or two (three octagon faces
+meeting, or a fourth mecanum wheel, with the body-speed rows)."""
+
+
 class _ActiveSetPolish:
     """OSQP's polish step in numpy, with an optimality certificate.
 
@@ -77,6 +83,14 @@ class _ActiveSetPolish:
     ``tol``), every multiplier of the right sign. A wrong guess is corrected by a few primal-dual
     active-set steps (add the violated rows, drop those with a multiplier of the wrong sign).
     Only a certified point is returned, and then it is the exact solution of the QP.
+
+    A row that depends on the active rows before it (a degenerate vertex: three octagon faces,
+    four mecanum wheels) is left out and the rest factored again. More than ``max_drops`` such
+    rows (:data:`DEPENDENT_ROWS_PER_STAGE` a stage) mean the corrections go round, adding violated
+    rows that depend on the active ones and dropping them again: typically the QP with its soft
+    rows hard is infeasible, so there is no certificate to find, and each drop cost a
+    factorisation (up to 300 of them, ~20 ms, at N = 25 on the stiff partner). The polish then
+    gives up (ADMM, or the soft QP, answers).
     """
 
     def __init__(
@@ -87,6 +101,7 @@ class _ActiveSetPolish:
         eq: np.ndarray,
         soft: np.ndarray,
         rounds: int,
+        max_drops: int,
         tol: float = 1e-9,
     ) -> None:
         self._H_inv = np.linalg.inv(H)
@@ -103,6 +118,7 @@ class _ActiveSetPolish:
         self._any_eq = bool(eq.any())
         self._soft = soft
         self.rounds = rounds
+        self.max_drops = max_drops
         self.tol = tol
 
     def solve(
@@ -146,7 +162,7 @@ class _ActiveSetPolish:
         M, eq, any_eq = self._M, self._eq, self._any_eq
         rhs_u, rhs_l, free = -(u + AHq), -(l + AHq), -AHq
         seen: set[bytes] = set()
-        rounds = steps = 0
+        rounds = steps = drops = 0
         while rounds <= self.rounds and steps <= self.rounds + u.size:
             steps += 1
             act = np.flatnonzero(upper | lower)
@@ -165,6 +181,9 @@ class _ActiveSetPolish:
             if info > 0:
                 # row info-1 depends on the rows before it (e.g. three of the octagon's faces,
                 # or four mecanum wheels): leave it out and factor again (not a round)
+                drops += 1
+                if drops > self.max_drops:  # the corrections go round: no certificate
+                    return None
                 dependent = act[info - 1]
                 upper[dependent] = lower[dependent] = False
                 continue
@@ -208,7 +227,7 @@ class _ActiveSetPolish:
     ) -> tuple[np.ndarray, float, np.ndarray] | None:
         """The active-set rounds of :meth:`solve` when ``A`` varies (nothing precomputed)."""
         A, tol = self.A, self.tol
-        rounds = steps = 0
+        rounds = steps = drops = 0
         while rounds <= self.rounds and steps <= self.rounds + u.size:
             steps += 1
             act = np.flatnonzero(upper | lower)
@@ -224,6 +243,9 @@ class _ActiveSetPolish:
             S = AH @ A[act].T
             _, lam, info = dposv(S, -(b_a + AHq[act]))
             if info > 0:  # a dependent row (see solve)
+                drops += 1
+                if drops > self.max_drops:
+                    return None
                 dependent = act[info - 1]
                 upper[dependent] = lower[dependent] = False
                 continue
@@ -317,6 +339,7 @@ class _Instance:
                 np.concatenate([f.eq, no]),
                 np.concatenate([f.soft, no]),
                 settings.polish_rounds,
+                DEPENDENT_ROWS_PER_STAGE * int(np.unique(f.row_stage[f.row_stage >= 0]).size),
             )
         self.z: np.ndarray | None = None
         self.y: np.ndarray | None = None
