@@ -90,9 +90,13 @@ class _Range:
 
     def add(self, values: list[float]) -> None:
         if all(map(math.isfinite, values)):
-            # min(lo, v) is ``v if v < lo else lo`` (the bound kept on ties), max(hi, v) alike
-            self.lo = tuple(map(min, self.lo, values))
-            self.hi = tuple(map(max, self.hi, values))
+            self.add_finite(values)
+
+    def add_finite(self, values: list[float]) -> None:
+        """:meth:`add` of values known to be finite."""
+        # min(lo, v) is ``v if v < lo else lo`` (the bound kept on ties), max(hi, v) alike
+        self.lo = tuple(map(min, self.lo, values))
+        self.hi = tuple(map(max, self.hi, values))
 
     def span(self) -> list[float]:
         return [hi - lo if hi >= lo else 0.0 for lo, hi in zip(self.lo, self.hi, strict=True)]
@@ -126,6 +130,7 @@ class StuckImuDetector:
         self._acc_run, self._gyro_run = self._runs["accelerometer"], self._runs["gyro"]
         self._acc_motion = self._motion["accelerometer"]
         self._gyro_motion = self._motion["gyro"]
+        self._sensors = tuple((name, self._runs[name], self._motion[name]) for name in self.SENSORS)
         self.stuck: dict[str, bool] = dict.fromkeys(self.SENSORS, False)
         """Whether each sensor is judged frozen now."""
 
@@ -172,13 +177,15 @@ class StuckImuDetector:
             return []
         cfg = self.config
         motion = _floats(velocity_world) + _floats(cmd_world)
+        finite = all(map(math.isfinite, motion))
+        hypot = math.hypot
         signs = []
-        for name in self.SENSORS:
-            self._motion[name].add(motion)
-            run = self._runs[name]
-            span = self._motion[name].span()
-            dv = float(max(math.hypot(span[0], span[1]), math.hypot(span[3], span[4])))
-            dw = float(max(span[2], span[5]))
+        for name, run, motion_range in self._sensors:
+            if finite:
+                motion_range.add_finite(motion)
+            span = motion_range.span()
+            dv = max(hypot(span[0], span[1]), hypot(span[3], span[4]))
+            dw = max(span[2], span[5])
             excited = dv > cfg.stuck_excitation_mps or dw > cfg.stuck_excitation_radps
             frozen = run.count >= self._window and excited
             if frozen and not self.stuck[name]:

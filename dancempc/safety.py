@@ -121,7 +121,7 @@ _MATERIAL = 1.0 + 1e-6
 corrector that already respects the limit is clipped by the margin alone, silently)."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class SafetyDecision:
     """The supervisor's output for one tick.
 
@@ -181,7 +181,7 @@ class _Latch:
     details: dict[str, str] = field(default_factory=dict)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class SafetyInput:
     """What the supervisor judges at one control tick.
 
@@ -224,7 +224,7 @@ class SafetyInput:
     fault_signs: tuple[str, ...] = ()
 
 
-@dataclass
+@dataclass(slots=True)
 class _Tick:
     """What the rules found so far in one tick (scratch, one per :meth:`SafetySupervisor.step`)."""
 
@@ -613,10 +613,11 @@ class SafetySupervisor:
             wheel = wheel * (self._w_max / peak)
             if peak > self._w_max * _MATERIAL:
                 reasons.add("wheel_speed")
-        delta = wheel - self._wheel_prev
-        peak = _peak_abs(delta)
+        # the change's peak on floats (the array difference's values); the array when it is used
+        prev = self._wheel_prev
+        peak = _peak_abs_items([w - p for w, p in zip(wheel.tolist(), prev.tolist(), strict=True)])
         if peak > self._a_step:
-            wheel = self._wheel_prev + delta * (self._a_step / peak)
+            wheel = prev + (wheel - prev) * (self._a_step / peak)
             if peak > self._a_step * _MATERIAL:
                 reasons.add("wheel_accel")
         return wheel
@@ -654,6 +655,11 @@ def _peak_abs(values: Any) -> float:
             items = np.asarray(values, dtype=float).reshape(-1).tolist()
         except (TypeError, ValueError):
             return math.nan
+    return _peak_abs_items(items)
+
+
+def _peak_abs_items(items: list[float]) -> float:
+    """:func:`_peak_abs` of a list of floats."""
     if not items:
         return 0.0
     if not all(map(math.isfinite, items)):

@@ -12,7 +12,7 @@ from dancempc.correctors.status import SolverStatus
 __all__ = ["Corrector", "CorrectorInput", "CorrectorOutput", "blend_velocity"]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class CorrectorInput:
     """What a corrector sees at one control tick (world frame unless named otherwise).
 
@@ -43,7 +43,7 @@ class CorrectorInput:
     torso_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class CorrectorOutput:
     """A corrector's decision for one tick.
 
