@@ -94,11 +94,18 @@ class _Range:
 
     def add_finite(self, values: list[float]) -> None:
         """:meth:`add` of values known to be finite."""
+        if self.lo is self._empty_lo:
+            # the first values since the reset are both bounds (min(inf, v) and max(-inf, v)
+            # are v): a working IMU's reading changes every sample, so this is the usual case
+            self.lo = self.hi = tuple(values)
+            return
         # min(lo, v) is ``v if v < lo else lo`` (the bound kept on ties), max(hi, v) alike
         self.lo = tuple(map(min, self.lo, values))
         self.hi = tuple(map(max, self.hi, values))
 
     def span(self) -> list[float]:
+        if self.lo is self.hi:  # one set of finite values: hi - lo is 0.0 for each
+            return [0.0] * self.n
         return [hi - lo if hi >= lo else 0.0 for lo, hi in zip(self.lo, self.hi, strict=True)]
 
 

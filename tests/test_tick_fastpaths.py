@@ -111,23 +111,33 @@ def test_rotation_is_the_nested_list_matrix(theta, x):
 
 
 @settings(max_examples=200, deadline=None)
-@given(rows=st.lists(st.lists(component, min_size=6, max_size=6), min_size=1, max_size=6))
+@given(
+    rows=st.lists(
+        st.tuples(st.lists(component, min_size=6, max_size=6), st.booleans()),
+        min_size=1,
+        max_size=8,
+    )
+)
 def test_range_is_the_comprehension(rows):
-    """The stuck-IMU detector's running min/max (``map(min/max)``) keeps the bounds of the
-    comparison form it replaced, ties (and so the signs of zeros) included."""
+    """The stuck-IMU detector's running min/max (``map(min/max)``, and the first values after
+    a reset taken as both bounds) keeps the bounds and spans of the comparison form it
+    replaced, ties (and so the signs of zeros) included, across resets."""
     rng = detectors._Range(6)
     lo, hi = [math.inf] * 6, [-math.inf] * 6
-    for row in rows:
+    for row, reset in rows:
+        if reset:
+            rng.reset()
+            lo, hi = [math.inf] * 6, [-math.inf] * 6
         rng.add(row)
         if all(map(math.isfinite, row)):
             lo = [v if v < b else b for v, b in zip(row, lo, strict=True)]
             hi = [v if v > b else b for v, b in zip(row, hi, strict=True)]
         assert _same_bits(np.array(rng.lo), np.array(lo))
         assert _same_bits(np.array(rng.hi), np.array(hi))
-    assert _same_bits(
-        np.array(rng.span()),
-        np.array([h - m if h >= m else 0.0 for m, h in zip(lo, hi, strict=True)]),
-    )
+        assert _same_bits(
+            np.array(rng.span()),
+            np.array([h - m if h >= m else 0.0 for m, h in zip(lo, hi, strict=True)]),
+        )
 
 
 class _LoopRest:
