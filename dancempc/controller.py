@@ -125,7 +125,7 @@ def column_field(names: str, units: str, description: str) -> Any:
     )
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: a frozen __init__ costs 2x (issue 13)
 class TickRecord:
     """What one control tick saw and decided: one row of the log (world frame unless named).
 
@@ -223,7 +223,7 @@ def record_row(record: Any) -> list[Any]:
     return out
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: a frozen __init__ costs 2x (issue 13)
 class Command:
     """The controller's decision for one tick, for the drive.
 

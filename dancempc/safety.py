@@ -121,7 +121,7 @@ _MATERIAL = 1.0 + 1e-6
 corrector that already respects the limit is clipped by the margin alone, silently)."""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: a frozen __init__ costs 2x (issue 13)
 class SafetyDecision:
     """The supervisor's output for one tick.
 
@@ -181,7 +181,7 @@ class _Latch:
     details: dict[str, str] = field(default_factory=dict)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: a frozen __init__ costs 2x (issue 13)
 class SafetyInput:
     """What the supervisor judges at one control tick.
 

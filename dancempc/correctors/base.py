@@ -12,7 +12,7 @@ from dancempc.correctors.status import SolverStatus
 __all__ = ["Corrector", "CorrectorInput", "CorrectorOutput", "blend_velocity"]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: a frozen __init__ costs 2x (issue 13)
 class CorrectorInput:
     """What a corrector sees at one control tick (world frame unless named otherwise).
 
@@ -43,7 +43,7 @@ class CorrectorInput:
     torso_rad: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: a frozen __init__ costs 2x (issue 13)
 class CorrectorOutput:
     """A corrector's decision for one tick.
 
