@@ -595,15 +595,17 @@ class SafetySupervisor:
     def _limit_body(
         self, cmd: np.ndarray, v_lim: float, w_lim: float, reasons: set[str]
     ) -> np.ndarray:
-        speed = math.hypot(cmd[0], cmd[1])
+        vx, vy, omega = cmd.tolist()  # (a float (3,) array) the limits on floats
+        speed = math.hypot(vx, vy)
         scale = 1.0
         if speed > v_lim:
             scale = v_lim / speed
             if speed > v_lim * _MATERIAL:
                 reasons.add("body_speed")
-        if abs(cmd[2]) > w_lim:
-            scale = min(scale, w_lim / abs(cmd[2]))
-            if abs(cmd[2]) > w_lim * _MATERIAL:
+        yaw = abs(omega)
+        if yaw > w_lim:
+            scale = min(scale, w_lim / yaw)
+            if yaw > w_lim * _MATERIAL:
                 reasons.add("yaw_rate")
         return cmd * scale if scale < 1.0 else cmd
 
