@@ -28,7 +28,7 @@ from pydantic import (
 )
 
 from dancempc import units, variability
-from dancempc.correctors.registry import BACKEND_NAMES
+from dancempc.correctors.registry import BACKEND_NAMES, BACKENDS
 from dancempc.errors import ConfigError
 from dancempc.modes import CorrectorMode
 from dancempc.variability import Distribution
@@ -939,7 +939,7 @@ BudgetClock = Literal["thread", "wall"]
 class SolverConfig(_Model):
     """The QP backend and its settings."""
 
-    backend: BackendName = "osqp"
+    backend: BackendName = BACKENDS[0].name  # the registry names the default
     osqp: OsqpSettings = OsqpSettings()
     time_budget_s: PosFloat = Field(0.015, description="a solve slower than this is late [s]")
     budget_clock: BudgetClock = Field(

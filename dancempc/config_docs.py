@@ -84,7 +84,8 @@ FIELD_DOCS: dict[str, str] = {
     "OsqpSettings.polish": "OSQP solution polishing",
     "OsqpSettings.warm_start": "start from the previous tick's solution",
     "OsqpSettings.scaling": "OSQP Ruiz scaling iterations (0 = none)",
-    "SolverConfig.backend": "QP solver: OSQP or DAQP directly, or through CasADi's conic interface",
+    "SolverConfig.backend": "QP solver: DAQP (default: the condensed QP, exact active set) or "
+    "OSQP directly, or through CasADi's conic interface (docs/mpc.md, Backends)",
     "ExperimentConfig.name": "experiment name (letters, digits, _ . -); names the run folder",
     "ExperimentConfig.description": "free text",
     "ExperimentConfig.seed": "seed of every random stream (sensor noise, human); both modes of "

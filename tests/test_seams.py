@@ -50,7 +50,7 @@ def test_every_registered_backend_resolves_to_a_class(spec):
 
 
 def test_unknown_backend_is_named_in_the_error():
-    with pytest.raises(KeyError, match="known: \\['osqp'"):
+    with pytest.raises(KeyError, match="known: \\['daqp', 'osqp'"):
         registry.backend_spec("gurobi")
 
 

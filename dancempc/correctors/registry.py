@@ -38,16 +38,16 @@ class BackendSpec:
 
 BACKENDS: tuple[BackendSpec, ...] = (
     BackendSpec(
-        "osqp",
-        "dancempc.correctors.backends.osqp_:OsqpBackend",
-        True,
-        "OSQP directly, velocity form, certified polish",
-    ),
-    BackendSpec(
         "daqp",
         "dancempc.correctors.backends.daqp_:DaqpBackend",
         True,
         "DAQP dense active-set",
+    ),
+    BackendSpec(
+        "osqp",
+        "dancempc.correctors.backends.osqp_:OsqpBackend",
+        True,
+        "OSQP directly, velocity form, certified polish",
     ),
     BackendSpec(
         "casadi-osqp",
@@ -68,7 +68,7 @@ BACKENDS: tuple[BackendSpec, ...] = (
         "HPIPM through CasADi",
     ),
 )
-"""Every backend, the default (``osqp``) first."""
+"""Every backend, the default (``daqp``, docs/mpc.md: Backends) first."""
 
 BACKEND_NAMES: tuple[str, ...] = tuple(b.name for b in BACKENDS)
 """The names ``solver.backend`` accepts."""
