@@ -246,3 +246,52 @@ def test_ccl_push_from_the_left_vs_its_mirror(mode):
     a, b = _metrics(config), _metrics(mirrored(config))
     _assert_same_metrics(a, b, f"left push {mode}")
     assert a["force_rms_n"] > 5.0  # the push is really there
+
+
+# ----------------------------------------------------------------- partner scenarios (issue 19)
+
+_PARTNERS = EXPERIMENTS / "partners"
+
+
+def _partner(name: str, **updates: Any) -> ExperimentConfig:
+    from dancempc import config as cfg
+
+    return cfg.load(_PARTNERS / f"{name}.yaml").with_updates({"duration_s": 4.0, **updates})
+
+
+@pytest.mark.parametrize("name", ["default", "late", "stiff"])
+@pytest.mark.parametrize("mode", ["paper", "paper_feedback", "mpc"])
+def test_partner_scenario_mirror_gives_the_same_metrics(name, mode):
+    """A leading partner (impedance estimate, energy tank, phase) and its mirror image, every
+    mode, the default backend: the same metrics (noise off, symmetric drive). With osqp the
+    soft QP's ADMM-only ticks made late and stiff (MPC) differ by ~1e-6 relative, over RTOL;
+    daqp (the default) is exact on every tick."""
+    config = noise_free(_partner(name), **_MIRROR, **{"corrector.mode": mode})
+    assert mirror_defined(config) is None
+    _assert_same_metrics(_metrics(config), _metrics(mirrored(config)), f"{name} {mode}")
+
+
+_PARTNER_BASE: dict[str, dict[str, Any]] = {}
+
+
+def _partner_base(mode: str) -> dict[str, Any]:
+    """Metrics of partners/stiff at its own start pose (linear plant), once per mode."""
+    if mode not in _PARTNER_BASE:
+        _PARTNER_BASE[mode] = _metrics(_partner("stiff", **_LINEAR, **{"corrector.mode": mode}))
+    return _PARTNER_BASE[mode]
+
+
+@_SETTINGS
+@given(
+    heading=st.floats(-math.pi, math.pi),
+    dx=st.floats(-10.0, 10.0),
+    dy=st.floats(-10.0, 10.0),
+    mode=st.sampled_from(["paper_feedback", "mpc"]),
+)
+def test_partner_scenario_metrics_invariant_under_a_rigid_motion(heading, dx, dy, mode):
+    """partners/stiff (the stiffest partner, the braking reserve at work) moved anywhere: every
+    metric unchanged (linear plant)."""
+    config = _partner("stiff", **_LINEAR, **{"corrector.mode": mode})
+    _assert_same_metrics(
+        _partner_base(mode), _metrics(moved(config, dx, dy, heading)), f"stiff {mode}"
+    )
