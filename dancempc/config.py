@@ -583,6 +583,13 @@ class FollowingConfig(_Model):
         "force_uncertainty_n (dancempc.following.ForceErrorBound; the observer keeps "
         "force_uncertainty_n)",
     )
+    observer_credit: Literal["nominal", "sure"] = Field(
+        "nominal",
+        description="measured: nominal: the observer counts every flow at force_uncertainty_n; "
+        "sure: a flow into the planar port is credited only with max(0, F . v - dF_t |v|), dF_t "
+        "the controller's force-error bound (residual), so the tank keeps no energy an estimate "
+        "known to be that far off made up (flows out still at force_uncertainty_n)",
+    )
     hand_error_fraction_max: PosFloat | None = Field(
         None,
         description="residual: the MPC's interaction-force objective (the partner's estimated "

@@ -409,6 +409,7 @@ class Controller:
                 brake_force_max_n=(
                     math.inf if follow.brake_force_max_n is None else follow.brake_force_max_n
                 ),
+                credit_sure=follow.observer_credit == "sure",
             )
             if follow.enabled
             else None

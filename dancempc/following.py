@@ -102,6 +102,7 @@ class PassivityController:
         brake_decel_mps2: float = math.inf,
         brake_lag_s: float = 0.0,
         brake_force_max_n: float = math.inf,
+        credit_sure: bool = False,
     ) -> None:
         if not reserve_j >= 0.0 or not math.isfinite(reserve_j):
             raise ValueError(f"reserve_j must be a finite energy >= 0 [J], got {reserve_j!r}")
@@ -138,6 +139,10 @@ class PassivityController:
         """The largest force the person can put on the handle [N] (inf: unknown). Finite, the
         braking reserve is ``F_max d`` whatever the stiffness: passive with any partner whose
         force stays below it."""
+        self.credit_sure = bool(credit_sure)
+        """:meth:`observe` credits the planar port only with what is sure under the controller's
+        force-error bound (:meth:`set_force_error`): ``max(0, F . v - dF_t |v|)`` where the
+        nominal lower bound ``F . v - dF |v|`` is positive; flows out are counted at ``dF``."""
         self.yield_max_mps = float(yield_max_mps)
         """The largest planar yield :meth:`limit` adds along the force [m/s]; beyond it the
         command is slowed down instead."""
@@ -230,12 +235,19 @@ class PassivityController:
         of the energy the person really put in whenever the force estimate is within ``dF`` of the
         true force, whatever the supervisor, the wheels or the motors did to the command. A
         non-finite tick is not counted. ``dF`` is ``force_uncertainty_n`` here, whatever
-        :meth:`set_force_error` says (see there).
+        :meth:`set_force_error` says (see there), except for what the planar port is credited
+        with ``credit_sure``: a positive planar flow counts only ``max(0, F . v - dF_t |v|)``
+        with ``dF_t`` the bound :meth:`set_force_error` set, the energy the person put in
+        for every force within ``dF_t`` of the estimate. The tank then never holds energy that
+        an estimate the controller knows to be off by ``dF_t`` made up.
         """
         f = np.asarray(force_world, dtype=float)
         v = np.asarray(velocity_world, dtype=float)
         if np.all(np.isfinite(f)) and np.all(np.isfinite(v)):
             planar, twist = self._lower_power(f, v, self.force_uncertainty_n)
+            if self.credit_sure and planar > 0.0:
+                excess = self._df_limit - self.force_uncertainty_n  # >= 0
+                planar = max(planar - excess * math.hypot(float(v[0]), float(v[1])), 0.0)
             cap = self.storage_max_j
             self._planar_j = min(self._planar_j + planar * dt_s, cap)
             self._twist_j = min(self._twist_j + twist * dt_s, cap)

@@ -1067,3 +1067,62 @@ def test_the_stiffness_based_reserve_without_the_damping_is_not_passive_with_any
     assert _force_bounded_partner_run(*args, False) < -0.5 - 1.0
     assert _force_bounded_partner_run(*args, False, d_est=380.296) >= -0.5 - 1e-6
     assert _force_bounded_partner_run(*args, True) >= -0.5 - 1e-6
+
+
+# ------------------------------------------------------------------ sure credit (session 9)
+@settings(max_examples=80, deadline=None)
+@given(
+    bound=st.floats(min_value=0.0, max_value=40.0),
+    ticks=st.lists(
+        st.tuples(finite, finite, speed, speed, st.floats(0.0, 1.0), st.floats(-math.pi, math.pi)),
+        min_size=1,
+        max_size=60,
+    ),
+)
+def test_sure_credit_never_credits_energy_a_force_within_the_bound_could_not_have_put_in(
+    bound, ticks
+):
+    """``credit_sure``: whenever a tick raises the planar port's energy, the rise is at most the
+    true energy ``F_true . v dt`` of *every* force within ``dF_t`` (the controller's bound) of
+    the estimate (checked at the worst one, 1e-9 J); a flow out is counted as the nominal
+    observer counts it; and the sure port never holds more than the nominal one (1e-9 J)."""
+    d_f = 3.0
+    sure = PassivityController(1.0, force_uncertainty_n=d_f, storage_max_j=2.0, credit_sure=True)
+    nominal = PassivityController(1.0, force_uncertainty_n=d_f, storage_max_j=2.0)
+    for pc in (sure, nominal):
+        pc.set_force_error(bound)
+    d_t = max(bound, d_f)
+    for fx, fy, vx, vy, size, angle in ticks:
+        f, v = np.array([fx, fy, 0.0]), np.array([vx, vy, 0.0])
+        before = sure.channel_energies_j[0]
+        after = sure.observe(f, v, DT) - sure.channel_energies_j[1]
+        nominal_flow = (fx * vx + fy * vy - d_f * math.hypot(vx, vy)) * DT
+        if after > before + 1e-12:
+            speed_ = math.hypot(vx, vy)
+            worst = (fx * vx + fy * vy - d_t * speed_) * DT  # the force d_t against the motion
+            assert after - before <= worst + 1e-9
+            # any other force within the bound (size, angle): no less energy than the worst
+            e = size * d_t * np.array([math.cos(angle), math.sin(angle)])
+            assert after - before <= ((fx + e[0]) * vx + (fy + e[1]) * vy) * DT + 1e-9
+        elif nominal_flow < 0.0:
+            assert after == pytest.approx(before + nominal_flow, abs=1e-12)
+        nominal.observe(f, v, DT)
+        assert after <= nominal.channel_energies_j[0] + 1e-9
+
+
+def test_sure_credit_is_the_nominal_observer_while_the_bound_is_its_own():
+    """With the controller's bound at ``dF`` (or never set) the sure credit is the nominal
+    observer exactly; a larger bound credits less and never below 0 for a positive flow."""
+    a = PassivityController(1.0, force_uncertainty_n=3.0, storage_max_j=2.0, credit_sure=True)
+    b = PassivityController(1.0, force_uncertainty_n=3.0, storage_max_j=2.0)
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        f = np.array([*rng.normal(0.0, 20.0, 2), 0.0])
+        v = np.array([*rng.normal(0.0, 0.4, 2), 0.0])
+        assert a.observe(f, v, DT) == b.observe(f, v, DT)
+    c = PassivityController(1.0, force_uncertainty_n=3.0, storage_max_j=2.0, credit_sure=True)
+    c.set_force_error(20.0)
+    assert c.observe(np.array([10.0, 0.0, 0.0]), np.array([0.5, 0.0, 0.0]), DT) == 0.0
+    c.set_force_error(5.0)
+    e = c.observe(np.array([10.0, 0.0, 0.0]), np.array([0.5, 0.0, 0.0]), DT)
+    assert e == pytest.approx((10.0 - 5.0) * 0.5 * DT, rel=1e-12)

@@ -35,7 +35,7 @@ def test_default_partner_is_followed_in_mpc_mode():
     """experiments/partners/default.yaml (the leading_partner partner, following on), MPC: the
     force goal (<= 23.6 N RMS, half of the 47.2 N with the defaults), no safety stop, no wheel
     limit violation, a passive port (>= -1 J) and the lag goal (<= 0.10 s; 0.525 s with the
-    defaults; 0.08 s measured, README)."""
+    defaults; 0.09 s measured, README)."""
     from dancempc import config as cfg
     from dancempc import metrics, simulate
 
@@ -319,3 +319,25 @@ def test_the_braking_reserve_is_told_the_estimated_damping_with_its_margins(monk
     seen.clear()
     simulate.run(base)
     assert len(seen) == 75 and all(told == 0.0 for told, _, _ in seen)
+
+
+def test_a_partner_behind_the_music_is_not_paid_with_made_up_energy():
+    """partners/default's partner on the music's own figure (scale 1.0), 0.3 s behind it, MPC.
+    The phase reads the reference ahead, the robot runs ahead of the partner, who resists by a
+    few newtons; the force now (its realised error 9-22 N there) says they pull along by
+    12-17 N, and the nominal observer, counting it within a fixed 3 N, fills the tank with
+    energy the partner never put in: -2.22 J measured. With ``observer_credit: sure`` the
+    tank is credited only with what is sure under the controller's force-error bound: >= -1 J
+    (-0.05 J measured); the scenario with the nominal observer stays < -1 J (so this could
+    fail)."""
+    behind = (
+        ("human.leading.time_shift_s", -0.3),
+        ("human.leading.scale", 1.0),
+        ("intent.following.observer_credit", "sure"),
+    )
+    m = _m("partners/default", "mpc", *behind)
+    assert m["port_energy_min_j"] >= -1.0 and m["safety_stops"] == 0
+    nominal = _m(
+        "partners/default", "mpc", *behind[:2], ("intent.following.observer_credit", "nominal")
+    )
+    assert nominal["port_energy_min_j"] < -1.0

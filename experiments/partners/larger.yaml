@@ -28,6 +28,7 @@ intent:
     passivity_ports: split
     passivity_flow: measured
     observer_force: predicted
+    observer_credit: sure
     force_uncertainty_n: 3.0
     force_error_bound: residual
     hand_error_fraction_max: 0.5
