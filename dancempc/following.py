@@ -245,9 +245,8 @@ class PassivityController:
         v = np.asarray(velocity_world, dtype=float)
         if np.all(np.isfinite(f)) and np.all(np.isfinite(v)):
             planar, twist = self._lower_power(f, v, self.force_uncertainty_n)
-            if self.credit_sure and planar > 0.0:
-                excess = self._df_limit - self.force_uncertainty_n  # >= 0
-                planar = max(planar - excess * math.hypot(float(v[0]), float(v[1])), 0.0)
+            if self.credit_sure and planar > 0.0:  # the same bound at dF_t (>= dF)
+                planar = max(self._lower_power(f, v, self._df_limit)[0], 0.0)
             cap = self.storage_max_j
             self._planar_j = min(self._planar_j + planar * dt_s, cap)
             self._twist_j = min(self._twist_j + twist * dt_s, cap)
