@@ -631,8 +631,13 @@ class Controller:
                 spring_world if force_observed is force_spring else to_world @ force_observed
             )
         phase = self._phase
-        t_ref = phase.phase_s if phase is not None else t
-        v_ref = self.reference.velocity(t_ref)
+        if phase is None:  # the music's time: the record's pose from the same interval search
+            t_ref = t
+            pose_desired, v_ref = self.reference.pose_velocity(t)
+        else:
+            t_ref = phase.phase_s
+            v_ref = self.reference.velocity(t_ref)
+            pose_desired = self.reference.pose(t)
         vx_ref, vy_ref, _ = v_ref.tolist()
         desired_speed = float(np.hypot(vx_ref, vy_ref))
         accepted, active = self._gate.update(force_est, desired_speed, dt)
@@ -754,6 +759,8 @@ class Controller:
                 bias_radps=estimator.bias_radps,
                 torso_rad=relative,
                 fault_signs=tuple(stuck_signs),
+                rot_world_to_body=rot,  # this tick's, at theta (finite)
+                jacobian_world=jacobian,
             )
         )
         cmd = safety.cmd_world
@@ -797,7 +804,7 @@ class Controller:
             t_s=t,
             pose=np.array(base.pose, dtype=float),
             velocity=np.array(base.velocity, dtype=float),
-            pose_desired=self.reference.pose(t),
+            pose_desired=pose_desired,
             pose_ref=np.array(out.pose_ref, dtype=float),
             cmd=cmd,
             angles=np.array(self._angles, dtype=float),

@@ -187,14 +187,18 @@ class StuckImuDetector:
         finite = all(map(math.isfinite, motion))
         hypot = math.hypot
         signs = []
+        window = self._window
         for name, run, motion_range in self._sensors:
             if finite:
                 motion_range.add_finite(motion)
+            if run.count < window:  # not frozen whatever the motion (a working IMU's case)
+                self.stuck[name] = False
+                continue
             span = motion_range.span()
             dv = max(hypot(span[0], span[1]), hypot(span[3], span[4]))
             dw = max(span[2], span[5])
             excited = dv > cfg.stuck_excitation_mps or dw > cfg.stuck_excitation_radps
-            frozen = run.count >= self._window and excited
+            frozen = excited  # (run.count >= window)
             if frozen and not self.stuck[name]:
                 log.warning(
                     "IMU %s frozen at %s for %d samples while the base velocity changed by "

@@ -194,6 +194,41 @@ def clamped_cubic_spline(x: np.ndarray, y: np.ndarray) -> _PiecewiseCubic:
     return _PiecewiseCubic(c, x)
 
 
+def _sums(c: list[list[float]], s: float) -> tuple[float, float, float]:
+    """``sum_m c[k-1-m] * s**m`` by column of one interval's coefficients ``c``.
+
+    ``c`` has the highest power first (``k`` = 2..4); the sums are ``_evaluate``'s: from ``0.0``,
+    the powers by repeated multiplication (``1.0 * s`` is ``s``), in ascending order.
+    """
+    k = len(c)
+    if k == 4:  # the pose (cubic), written out
+        (x3, y3, w3), (x2, y2, w2), (x1, y1, w1), (x0, y0, w0) = c
+        s2 = s * s
+        s3 = s2 * s
+        return (
+            0.0 + x0 + x1 * s + x2 * s2 + x3 * s3,
+            0.0 + y0 + y1 * s + y2 * s2 + y3 * s3,
+            0.0 + w0 + w1 * s + w2 * s2 + w3 * s3,
+        )
+    if k == 3:  # the velocity (quadratic)
+        (x2, y2, w2), (x1, y1, w1), (x0, y0, w0) = c
+        s2 = s * s
+        return (
+            0.0 + x0 + x1 * s + x2 * s2,
+            0.0 + y0 + y1 * s + y2 * s2,
+            0.0 + w0 + w1 * s + w2 * s2,
+        )
+    x0, y0, w0 = c[k - 1]
+    x, y, w = 0.0 + x0, 0.0 + y0, 0.0 + w0
+    z = s
+    for m in range(k - 2, -1, -1):  # the powers s, s**2, ... and their coefficients
+        cx, cy, cw = c[m]
+        x, y, w = x + cx * z, y + cy * z, w + cw * z
+        if m:
+            z = z * s
+    return x, y, w
+
+
 class Reference:
     """A cubic-spline reference through timed waypoints.
 
@@ -260,19 +295,26 @@ class Reference:
         multiplication, not Horner) on the interval ``i`` with ``x[i] <= t < x[i+1]`` (the last
         interval for ``t = x[-1]``); this does the same sums in the same order.
         """
+        i, start = self._interval(t)
+        return np.array(_sums(pp.table[i], t - start))
+
+    def _interval(self, t: float) -> tuple[int, float]:
+        """The interval of a finite clipped time (``_PiecewiseCubic``'s) and its start [s]."""
         breaks = self._breaks
         i = min(max(bisect.bisect_right(breaks, t) - 1, 0), len(breaks) - 2)
-        c = pp.table[i]
-        s = t - breaks[i]
-        k = len(c)
-        x0, y0, w0 = c[k - 1]
-        x, y, w = 0.0 + x0, 0.0 + y0, 0.0 + w0
-        z = 1.0
-        for m in range(k - 2, -1, -1):  # the powers s, s**2, ... and their coefficients
-            z *= s
-            cx, cy, cw = c[m]
-            x, y, w = x + cx * z, y + cy * z, w + cw * z
-        return np.array((x, y, w))
+        return i, breaks[i]
+
+    def pose_velocity(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(pose(t_s), velocity(t_s))`` of one time [s], bit for bit (one interval search)."""
+        if not (isinstance(t_s, (float, int)) and math.isfinite(t_s)):
+            return self.pose(t_s), self.velocity(t_s)
+        t = float(t_s)
+        tc = min(max(t, 0.0), self.duration_s)
+        i, start = self._interval(tc)
+        s = tc - start
+        pose = np.array(_sums(self._spline.table[i], s))
+        vel = np.array(_sums(self._d1.table[i], s))
+        return pose, (vel if 0.0 <= t <= self.duration_s else vel * False)
 
     def pose(self, t_s: float | np.ndarray) -> np.ndarray:
         """Desired pose at time(s) t [s]: (3,) or (N, 3); held at the ends outside the routine."""

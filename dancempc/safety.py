@@ -210,6 +210,12 @@ class SafetyInput:
     fault_signs
         Signs of a sensor fault found outside the estimator (e.g. by a stuck-sensor detector),
         one sentence each; each counts like an estimator-fault sign (rule 3).
+    rot_world_to_body
+        The caller's (3, 3) world -> body rotation at ``theta_rad`` (a finite heading), if it has
+        it; else the supervisor makes it (the same numbers: :func:`rotation_world_to_body`).
+    jacobian_world
+        The caller's (n_wheels, 3) ``drive.jacobian_body @ rot_world_to_body``, if it has it
+        (with ``rot_world_to_body`` only); else the supervisor makes it.
     """
 
     t_s: float
@@ -222,6 +228,8 @@ class SafetyInput:
     bias_radps: Any = None
     torso_rad: Any = None
     fault_signs: tuple[str, ...] = ()
+    rot_world_to_body: np.ndarray | None = None
+    jacobian_world: np.ndarray | None = None
 
 
 @dataclass(slots=True)
@@ -333,7 +341,10 @@ class SafetySupervisor:
     def step(self, inp: SafetyInput) -> SafetyDecision:
         """Bound one command: the rules of the module docstring, one method each, in order."""
         theta = float(inp.theta_rad) if math.isfinite(float(inp.theta_rad)) else 0.0
-        tick = _Tick(t=float(inp.t_s), theta=theta, rot=rotation_world_to_body(theta))
+        rot, jac_world = inp.rot_world_to_body, inp.jacobian_world
+        if rot is None or theta != inp.theta_rad:  # none given, or not at this heading
+            rot, jac_world = rotation_world_to_body(theta), None
+        tick = _Tick(t=float(inp.t_s), theta=theta, rot=rot)
         self._rule_command(inp, tick)
         self._rule_force(inp, tick)
         self._rule_estimator(inp, tick)
@@ -345,7 +356,9 @@ class SafetySupervisor:
             wheel = self._rule_stop(tick)
         else:
             target = self._rule_speed(tick)
-            wheel = self._rule_wheels(self._jac @ tick.rot @ target, tick)
+            if jac_world is None:
+                jac_world = self._jac @ rot
+            wheel = self._rule_wheels(jac_world @ target, tick)
         return self._decide(tick, wheel)
 
     # ----------------------------------------------------------------------------- rules

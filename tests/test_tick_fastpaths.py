@@ -366,3 +366,89 @@ def test_peak_abs_list_is_numpy_abs_max(values):
 
     expected = float(np.abs(np.array(values, dtype=float)).max())
     assert _same_bits(np.array(peak_abs_list(values)), np.array(expected))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    which=st.integers(0, 1),
+    t=st.one_of(st.floats(-5.0, 30.0), st.sampled_from([0.0, -0.0, math.nan, math.inf, -math.inf])),
+)
+def test_reference_pose_velocity_is_pose_and_velocity(which, t):
+    """``Reference.pose_velocity`` (the tick's one interval search) gives the bytes of ``pose``
+    and ``velocity`` at any time: inside, outside (held / zero), at a waypoint, not finite."""
+    from dancempc.config import ReferenceConfig
+    from dancempc.reference import build_reference
+
+    ref = build_reference(
+        ReferenceConfig(routine=[{"step": s} for s in ("CCL", "NT", "WHISK")])
+        if which == 0
+        else ReferenceConfig(routine=[{"step": "CHASSE", "scale": 1.3}], start_pose=(0.4, -1, 2))
+    )
+    for time_s in (t, *map(float, ref.waypoint_times_s)):
+        pose, vel = ref.pose_velocity(time_s)
+        assert _same_bits(pose, ref.pose(time_s)) and _same_bits(vel, ref.velocity(time_s))
+        assert pose.shape == vel.shape == (3,)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    ticks=st.lists(
+        st.tuples(
+            st.one_of(st.floats(-4.0, 4.0), st.just(math.nan)), vector, vector, st.booleans()
+        ),
+        min_size=1,
+        max_size=12,
+    )
+)
+def test_supervisor_given_the_rotation_decides_as_without(ticks):
+    """``SafetyInput.rot_world_to_body`` / ``jacobian_world`` (the controller's, at the heading)
+    change no decision: the same commands, wheels, modes and events as the supervisor's own
+    (a rotation at a non-finite heading is not used: the supervisor's heading is then 0)."""
+    from dancempc.config import DriveConfig, SafetyConfig
+    from dancempc.robot.drive import Drive, rotation_world_to_body
+
+    drive = Drive(DriveConfig())
+    own, given_ = (safety.SafetySupervisor(SafetyConfig(), drive, 0.02) for _ in range(2))
+    for k, (theta, cmd, force, fallback) in enumerate(ticks):
+        args = dict(
+            t_s=0.02 * k, theta_rad=theta, cmd_world=np.array(cmd), status="solved",
+            fallback="shifted_plan" if fallback else "", force_body=np.array(force),
+        )  # fmt: skip
+        rot = rotation_world_to_body(theta)
+        a = own.step(safety.SafetyInput(**args))  # type: ignore[arg-type]
+        b = given_.step(
+            safety.SafetyInput(  # type: ignore[arg-type]
+                **args, rot_world_to_body=rot, jacobian_world=drive.jacobian_body @ rot
+            )
+        )
+        assert _same_bits(a.cmd_world, b.cmd_world) and _same_bits(
+            a.wheel_cmd_radps, b.wheel_cmd_radps
+        )
+        assert a.state == b.state
+    assert own.events == given_.events
+
+
+@settings(max_examples=100, deadline=None)
+@given(motions=st.lists(st.tuples(vector, vector), min_size=1, max_size=30))
+def test_stuck_detector_is_frozen_run_and_excitation(motions):
+    """A sensor is judged frozen exactly when its run is a window long and the base's velocity
+    or command ranged over the excitation since the run began (an independent account)."""
+    from dancempc.config import DetectorsConfig
+
+    cfg = DetectorsConfig(stuck_window_s=0.02)  # 4 samples at 200 Hz
+    det = detectors.StuckImuDetector(cfg, 200.0)
+    lo, hi = [math.inf] * 6, [-math.inf] * 6
+    for k, (vel, cmd) in enumerate(motions):
+        det.observe_values(0.0, 0.0, 9.81, 0.0, 0.0, 0.0)  # both sensors frozen from sample 0
+        motion = [*vel, *cmd]
+        if all(map(math.isfinite, motion)):
+            lo, hi = list(map(min, lo, motion)), list(map(max, hi, motion))
+        signs = det.tick(np.array(vel), np.array(cmd))
+        span = [max(h - l_, 0.0) if h >= l_ else 0.0 for l_, h in zip(lo, hi, strict=True)]
+        dv = max(math.hypot(span[0], span[1]), math.hypot(span[3], span[4]))
+        excited = (
+            dv > cfg.stuck_excitation_mps or max(span[2], span[5]) > cfg.stuck_excitation_radps
+        )
+        frozen = k + 1 >= det._window and excited
+        assert det.stuck == {"accelerometer": frozen, "gyro": frozen}
+        assert len(signs) == 2 * frozen
