@@ -7,10 +7,14 @@ MPC's own ``step()`` is timed inside the same ticks, so the table says where the
 ``solver.time_budget_s`` is raised to 1 s so that a preempted solve (a loaded machine) does not
 change the closed loop. ``median_us``/``p99_us`` are wall clock, ``cpu_median_us``/``cpu_p99_us``
 the thread's CPU time of the same ticks (a loaded machine's preemption is not in it).
+``build`` says what ran: ``pure Python`` or the dancempc modules loaded as compiled extensions
+(``compiled_modules``); ``budget_clock`` the clock the MPC reads twice a tick (``thread``, the
+default, is a system call each time; ``--budget-clock wall`` shows what those calls cost).
 
     .venv/bin/python benchmarks/controller_tick.py                       # daqp, N = 25
     .venv/bin/python benchmarks/controller_tick.py --backend osqp --json-out FILE
     .venv/bin/python benchmarks/controller_tick.py --json                # only the JSON
+    .venv/bin/python benchmarks/controller_tick.py --budget-clock wall   # solver.budget_clock
 """
 
 from __future__ import annotations
@@ -29,6 +33,19 @@ from dancempc.human import make_human
 from dancempc.simulate import make_plant
 
 _ZERO = np.zeros(3)
+
+
+def compiled_modules() -> list[str]:
+    """The dancempc modules loaded now from compiled extensions (not ``.py`` sources)."""
+    import sys
+
+    return sorted(
+        name
+        for name, module in list(sys.modules.items())
+        if (name == "dancempc" or name.startswith("dancempc."))
+        and not str(getattr(module, "__file__", "") or "").endswith(".py")
+        and getattr(module, "__file__", None) is not None
+    )
 
 
 class _Timed:
@@ -89,7 +106,12 @@ def _wrap(obj: Any, name: str, sink: list[float]) -> None:
 
 
 def _calibrated(
-    experiment: str, backend: str, horizon: int, wrap: Any = None, tick_map: str = "auto"
+    experiment: str,
+    backend: str,
+    horizon: int,
+    wrap: Any = None,
+    tick_map: str = "auto",
+    budget_clock: str | None = None,
 ) -> tuple[Any, Any, Any, Any]:
     """``(config, plant, controller, human)``, the controller calibrated on the still plant;
     ``wrap(controller)`` runs before calibration (to put timers on its parts)."""
@@ -103,6 +125,7 @@ def _calibrated(
             "corrector.mpc.horizon": horizon,
             "solver.tick_map": tick_map,
         }
+        | ({"solver.budget_clock": budget_clock} if budget_clock else {})
     )
     plant = make_plant(config, np.random.default_rng(config.seed))
     ctl = Controller(config, plant)
@@ -117,14 +140,20 @@ def _calibrated(
 
 
 def parts(
-    experiment: str, backend: str, horizon: int, tick_map: str = "auto"
+    experiment: str,
+    backend: str,
+    horizon: int,
+    tick_map: str = "auto",
+    budget_clock: str | None = None,
 ) -> tuple[dict[str, float], dict[str, float]]:
     """Where a tick's time goes: per-tick median of each piece [us] (a run of its own, since
     the timers add ~0.3 us per call); ``other`` is the rest of the tick (the tick's own
     arithmetic, the reference look-ups, the record, the wheel ratios, the following design).
     Second, the same for the pieces of ``MpcCorrector.step()`` (:data:`MPC_PARTS`; ``step's own
     Python`` is the rest of the step, their timers included)."""
-    config, plant, ctl, human = _calibrated(experiment, backend, horizon, tick_map=tick_map)
+    config, plant, ctl, human = _calibrated(
+        experiment, backend, horizon, tick_map=tick_map, budget_clock=budget_clock
+    )
     dt, reference = config.dt_s, ctl.reference
     sinks: dict[str, list[float]] = {label: [] for label, _, _ in PARTS}
     mpc_sinks: dict[str, list[float]] = {}
@@ -169,7 +198,13 @@ def parts(
     return medians, mpc_medians
 
 
-def measure(experiment: str, backend: str, horizon: int, tick_map: str = "auto") -> dict[str, Any]:
+def measure(
+    experiment: str,
+    backend: str,
+    horizon: int,
+    tick_map: str = "auto",
+    budget_clock: str | None = None,
+) -> dict[str, Any]:
     """One closed-loop run; per-tick controller times [us] and the MPC step's share."""
     timers: list[_Timed] = []
 
@@ -177,7 +212,9 @@ def measure(experiment: str, backend: str, horizon: int, tick_map: str = "auto")
         timers.append(_Timed(ctl.corrector))
         ctl.corrector = timers[0]
 
-    config, plant, ctl, human = _calibrated(experiment, backend, horizon, wrap, tick_map)
+    config, plant, ctl, human = _calibrated(
+        experiment, backend, horizon, wrap, tick_map, budget_clock
+    )
     timed, dt, reference = timers[0], config.dt_s, ctl.reference
     n_ticks = int(round(reference.duration_s / dt))
     tick_s, observe_s, cpu_ns = [], [], []
@@ -211,6 +248,7 @@ def measure(experiment: str, backend: str, horizon: int, tick_map: str = "auto")
         "backend": backend,
         "horizon": horizon,
         "tick_map": tick_map,
+        "budget_clock": config.solver.budget_clock,
         "experiment": config.name,
     }
 
@@ -227,25 +265,35 @@ def main() -> None:
         choices=TICK_MAP_MODES,
         help="solver.tick_map (daqp: the MPC's per-tick arithmetic)",
     )
+    parser.add_argument(
+        "--budget-clock",
+        default=None,
+        choices=["thread", "wall"],
+        help="solver.budget_clock (default: the experiment's)",
+    )
     parser.add_argument("--json", action="store_true", help="print JSON only")
     parser.add_argument("--json-out", default=None, help="also write the JSON to this file")
     args = parser.parse_args()
     runs = [
-        measure(args.experiment, args.backend, args.horizon, args.tick_map)
+        measure(args.experiment, args.backend, args.horizon, args.tick_map, args.budget_clock)
         for _ in range(args.repeats)
     ]
     runs.sort(key=lambda r: r["median_us"])
     result = dict(runs[len(runs) // 2])
     result["run_medians_us"] = [r["median_us"] for r in runs]
+    compiled = compiled_modules()
+    result["build"] = "compiled" if compiled else "pure Python"
+    result["compiled_modules"] = compiled
     result["parts_median_us"], result["mpc_parts_median_us"] = parts(
-        args.experiment, args.backend, args.horizon, args.tick_map
+        args.experiment, args.backend, args.horizon, args.tick_map, args.budget_clock
     )
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(
             f"controller tick ({result['experiment']}, {args.backend}, N = {args.horizon},"
-            f" tick map {args.tick_map}):"
+            f" tick map {args.tick_map}, {result['build']}, budget clock"
+            f" {result['budget_clock']}):"
             f" median {result['median_us']:.1f} us, p99 {result['p99_us']:.1f} us"
             f" (max {result['max_us']:.0f} us) over {result['ticks']} ticks"
             f" (thread CPU time: median {result['cpu_median_us']:.1f} us,"

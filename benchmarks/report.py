@@ -307,7 +307,9 @@ def render(work: Path) -> str:
         r = _read(work, f"controller_tick_{backend}")
         if r:
             parts.append(
-                f"- `{backend}`, N = {r['horizon']}, {r['experiment']}: median {r['median_us']:.1f}"
+                f"- `{backend}`, N = {r['horizon']}, {r['experiment']}"
+                f" ({r.get('build', 'pure Python')}, budget clock"
+                f" {r.get('budget_clock', 'thread')}): median {r['median_us']:.1f}"
                 f" µs, p99 {r['p99_us']:.1f} µs, max {r['max_us']:.0f} µs over {r['ticks']}"
                 f" ticks (thread CPU time: median {r.get('cpu_median_us', float('nan')):.1f} µs,"
                 f" p99 {r.get('cpu_p99_us', float('nan')):.1f} µs); of which the tick's IMU"

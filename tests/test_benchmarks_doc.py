@@ -135,12 +135,14 @@ def test_controller_tick_parts_render(tmp_path):
         "observe_median_us": 70.0, "mpc_step_median_us": 100.0, "run_medians_us": [300.0],
         "parts_median_us": {"MpcCorrector.step()": 101.0, "other": 99.0},
         "mpc_parts_median_us": {"reference window": 2.5, "step's own Python": 41.0},
+        "build": "pure Python", "budget_clock": "thread",
     }  # fmt: skip
     (tmp_path / "controller_tick_daqp.json").write_text(json.dumps(tick))
     (tmp_path / "log.json").write_text(
         json.dumps({"started": "s", "finished": "f", "machine": "m", "runs": {}})
     )
     page = report.render(tmp_path)
+    assert "ccl_push (pure Python, budget clock thread): median 300.0" in page
     assert "| MpcCorrector.step() | 101.0 |" in page and "| other | 99.0 |" in page
     assert "| piece of the step | µs per tick |" in page
     assert "| reference window | 2.5 |" in page and "| step's own Python | 41.0 |" in page

@@ -374,6 +374,8 @@ class MpcCorrector:
         self._theta_lin0 = np.zeros(N)
         self._theta_lin0.flags.writeable = False
         self._tick_map = self._make_tick_map(solver.tick_map)
+        self._map_slices_of: TickMap | None = None
+        self._map_slices: tuple[Any, ...] = ()
         self._window = self._make_window()
         self._tail = None
         if self._tick_map is not None:
@@ -916,34 +918,44 @@ class MpcCorrector:
         """The tick map's input of this tick (:meth:`_evaluate_tick_map`, or the native step)."""
         tm = self._tick_map
         assert tm is not None
-        raw, sl = tm.raw, tm.slices
-        cfg = self.config
+        raw = tm.raw
+        if self._map_slices_of is not tm:  # the map's input layout, looked up once
+            sl = tm.slices
+            self._map_slices = (
+                sl["ref_pose"], sl["ref_vel"], sl["wheel_prev"], sl["u_prev"],
+                sl["speed_limit"].start, sl.get("theta_lin"), sl.get("theta_from_ref"),
+                sl.get("partner"), sl.get("torso"),
+            )  # fmt: skip
+            self._map_slices_of = tm
+        (
+            sl_pose, sl_vel, sl_wheel, sl_u, i_speed, sl_theta, sl_from_ref, sl_partner, sl_torso
+        ) = self._map_slices  # fmt: skip
         raw[0:3] = pose
-        raw[3:6] = self.cmd_prev if cfg.velocity_state == "command" else inp.velocity
+        raw[3:6] = self.cmd_prev if self.config.velocity_state == "command" else inp.velocity
         raw[6:9] = self.offset
         raw[9:12] = kappa
         raw[12:15] = q_human
         window = self._window
         if window is None or ref_pose is not window.pose or ref_vel is not window.vel:
-            raw[sl["ref_pose"]] = ref_pose.reshape(-1)
-            raw[sl["ref_vel"]] = ref_vel.reshape(-1)
-        raw[sl["wheel_prev"]] = self.wheel_prev
-        raw[sl["u_prev"]] = self.u_prev
-        raw[sl["speed_limit"].start] = self.speed_limit_mps
-        if "theta_lin" in sl:
+            raw[sl_pose] = ref_pose.reshape(-1)
+            raw[sl_vel] = ref_vel.reshape(-1)
+        raw[sl_wheel] = self.wheel_prev
+        raw[sl_u] = self.u_prev
+        raw[i_speed] = self.speed_limit_mps
+        if sl_theta is not None:
             if self.heading == "plan" and self.last_plan is not None:
-                raw[sl["theta_lin"]] = self._theta_from_plan(self.last_plan, float(pose[2]))
-                raw[sl["theta_from_ref"]] = 0.0
+                raw[sl_theta] = self._theta_from_plan(self.last_plan, float(pose[2]))
+                raw[sl_from_ref] = 0.0
             else:
-                raw[sl["theta_from_ref"]] = 1.0
-        if "partner" in sl:
+                raw[sl_from_ref] = 1.0
+        if sl_partner is not None:
             if self._partner is not None:
                 offset, vel, w_f = self._partner
-                raw[sl["partner"]] = (*offset, *vel, w_f / self._w_position_total)
+                raw[sl_partner] = (*offset, *vel, w_f / self._w_position_total)
             else:
-                raw[sl["partner"]] = 0.0
-        if "torso" in sl:
-            raw[sl["torso"]] = self.torso_state
+                raw[sl_partner] = 0.0
+        if sl_torso is not None:
+            raw[sl_torso] = self.torso_state
 
     def _fill_tail(self) -> None:
         """The step tail's inputs of the corrector's state (previous wheels, command, torso)."""

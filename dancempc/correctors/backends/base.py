@@ -18,7 +18,7 @@ BIG = 1e30
 """Stand-in for an infinite bound where a solver wants a finite number."""
 
 
-@dataclass
+@dataclass(slots=True)  # one a tick (issue 13)
 class QpSolution:
     """The outcome of one QP solve.
 
