@@ -1170,21 +1170,17 @@ class ExperimentConfig(_Model):
 
     @model_validator(mode="after")
     def _rates(self) -> ExperimentConfig:
-        ratio_plant = self.plant.rate_hz / self.control.rate_hz
-        ratio_imu = self.imu.rate_hz / self.control.rate_hz
-        if abs(ratio_plant - round(ratio_plant)) > 1e-9 or round(ratio_plant) < 1:
-            raise ValueError(
-                "plant.rate_hz must be an integer multiple of control.rate_hz "
-                f"(got {self.plant.rate_hz} and {self.control.rate_hz})"
-            )
-        if abs(ratio_imu - round(ratio_imu)) > 1e-9 or round(ratio_imu) < 1:
-            raise ValueError(
-                "imu.rate_hz must be an integer multiple of control.rate_hz "
-                f"(got {self.imu.rate_hz} and {self.control.rate_hz})"
-            )
-        ratio = self.plant.rate_hz / self.imu.rate_hz
-        if abs(ratio - round(ratio)) > 1e-9:
-            raise ValueError("plant.rate_hz must be an integer multiple of imu.rate_hz")
+        control = self.control.rate_hz
+        for key, rate, of, base in (
+            ("plant.rate_hz", self.plant.rate_hz, "control.rate_hz", control),
+            ("imu.rate_hz", self.imu.rate_hz, "control.rate_hz", control),
+            ("plant.rate_hz", self.plant.rate_hz, "imu.rate_hz", self.imu.rate_hz),
+        ):
+            ratio = rate / base
+            if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+                raise _CrossFieldError(
+                    key, rate, f"an integer multiple (1, 2, ...) of {of} = {base:g} Hz"
+                )
         return self
 
     @model_validator(mode="after")
@@ -1336,6 +1332,13 @@ def _index(node: list[Any], part: str, key: str) -> int:
     return index
 
 
+class _Section:
+    """Stands for a whole section's mapping in an error message (its key names it)."""
+
+    def __repr__(self) -> str:
+        return "{...}"
+
+
 def _problems(error: ValidationError) -> list[tuple[str, Any, str]]:
     problems = []
     for item in error.errors():
@@ -1343,6 +1346,8 @@ def _problems(error: ValidationError) -> list[tuple[str, Any, str]]:
         message = item["msg"].removeprefix("Value error, ")
         value = item.get("input")
         cause = (item.get("ctx") or {}).get("error")
+        if isinstance(value, dict):  # a whole section (a model's own check): not its contents
+            value = _Section()
         if isinstance(cause, _CrossFieldError):
             key = cause.key if key == "(top level)" else f"{key}.{cause.key}"
             value, message = cause.value, cause.allowed

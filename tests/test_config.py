@@ -72,6 +72,32 @@ def test_rates_must_be_consistent():
         cfg.load_dict(data)
 
 
+@pytest.mark.parametrize(
+    ("sections", "key", "allowed"),
+    [
+        ({"imu": {"rate_hz": 130.0}}, "imu.rate_hz", "control.rate_hz = 50 Hz"),
+        ({"plant": {"rate_hz": 500.0}}, "plant.rate_hz", "imu.rate_hz = 200 Hz"),
+        ({"control": {"rate_hz": 300.0}}, "plant.rate_hz", "control.rate_hz = 300 Hz"),
+    ],
+)
+def test_rate_errors_name_the_key_and_the_rate_it_must_divide(sections, key, allowed):
+    """A rate that is no integer multiple names itself and the rate it must be a multiple of."""
+    data = {**_base(), **sections}
+    with pytest.raises(ConfigError) as info:
+        cfg.load_dict(data)
+    assert info.value.keys == [key]
+    assert allowed in str(info.value) and "integer multiple" in str(info.value)
+
+
+def test_a_sections_own_check_does_not_print_the_section():
+    """A check across a section's keys names the section, not its whole contents."""
+    data = {**_base(), "safety": {"reduced_speed_mps": 5.0}}
+    with pytest.raises(ConfigError) as info:
+        cfg.load_dict(data)
+    assert info.value.keys == ["safety"]
+    assert "safety = {...}: reduced_speed_mps must be <= speed_limit_mps" in str(info.value)
+
+
 def test_stiffness_positive():
     """Spring stiffness must be > 0."""
     data = _base()
