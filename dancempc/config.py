@@ -1532,7 +1532,12 @@ def read_yaml(path: str | Path) -> Any:
             ],
             str(path),
         )
-    loader = _BoundedLoader(_decode(raw, path))
+    text = _decode(raw, path)
+    try:
+        # the reader checks every character as it is made (a control character raises here)
+        loader = _BoundedLoader(text)
+    except yaml.YAMLError as error:
+        raise ConfigError([("(yaml)", str(path), f"valid YAML: {error}")], str(path)) from None
     try:
         node = loader.get_single_node()
         if node is None:

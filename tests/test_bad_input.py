@@ -101,6 +101,36 @@ def test_nesting_at_the_limit_loads(tmp_path):
     assert cfg.load(path).expect["x"] is not None
 
 
+def _imu_log(tmp_path):
+    """A short, valid IMU log (CSV, still, 200 Hz)."""
+    rows = "".join(f"{0.005 * i:.3f},0,0,0,0,0,9.81\n" for i in range(50))
+    return _write(tmp_path, "t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n" + rows, "imu.csv")
+
+
+@pytest.mark.parametrize("char", ["\x01", "\x07", "\x1b", "\x7f", "\ufffe"])
+@pytest.mark.parametrize("command", ["run", "tune", "estimate"])
+def test_a_control_character_is_a_yaml_error_for_every_file_read(tmp_path, char, command):
+    """Valid UTF-8 that YAML refuses (a control character): exit 2 naming the file.
+
+    PyYAML checks the characters while its reader is made, before the parse; that check was
+    outside the error handling, so a tuning spec or an experiment with a stray control
+    character ended in a traceback (found by tests/test_hostile_cli.py's raw spec bytes).
+    """
+    path = _write(tmp_path, BASE.replace("name: ccl_push", f"name: ccl{char}push"))
+    key, value, allowed = _only(_error(path)) if command == "run" else ("(yaml)", None, "")
+    assert key == "(yaml)"
+    argv = {
+        "run": ["run", str(path), "--out", str(tmp_path / "out")],
+        "tune": ["tune", str(path), "--out", str(tmp_path / "out"), "--trials", "1"],
+        "estimate": [
+            "estimate", str(_imu_log(tmp_path)), "--config", str(path),
+            "--out", str(tmp_path / "a.csv"), "--no-figure",
+        ],
+    }[command]  # fmt: skip
+    assert main(argv) == 2
+    assert not (tmp_path / "out").exists() and not (tmp_path / "a.csv").exists()
+
+
 @pytest.mark.parametrize(
     ("encode", "hint"),
     [
