@@ -1055,6 +1055,12 @@ class SafetyConfig(_Model):
         description="design: also stop when the estimated force extrapolated by its rate "
         "over this horizon exceeds transient_force_n (the torso lags a shove) [s]; 0 = off",
     )
+    transient_rate_window_s: PosFloat = Field(
+        0.02,
+        description="design: the force's rate for the lookahead is its change over this long "
+        "(rounded to whole control ticks, at least one), so that it does not grow with "
+        "control.rate_hz: a dead-band step over one 1 ms tick is not a shove [s]",
+    )
     release_force_n: NonNegFloat = Field(
         20.0, description="design: a force stop releases below this estimated force [N] ..."
     )

@@ -15,7 +15,8 @@ with their sources there and in ``docs/safety.md``):
 2. **Force limits** (ISO/TS 15066 Annex A) on the *estimated* planar human force
    ``hypot(fx, fy)``: above ``transient_force_n`` at any tick (or about to be: the estimate
    extrapolated by its rate over ``transient_lookahead_s`` above it, since the torso's tilt, and
-   so the estimate, lags a shove by ~0.2 s), or above
+   so the estimate, lags a shove by ~0.2 s; the rate is the change over
+   ``transient_rate_window_s``, whatever the control rate), or above
    ``quasi_static_fraction x quasi_static_force_n`` for more than ``quasi_static_time_s``, the
    robot stops (latched). The stop releases once the estimate has stayed below
    ``release_force_n``, with no estimator fault and fresh commands, for ``restart_hold_s``.
@@ -45,6 +46,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from collections.abc import Iterable
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
@@ -279,6 +281,9 @@ class SafetySupervisor:
         self._w_max = drive.wheel_speed_limit_radps * _MARGIN
         self._a_step = drive.wheel_accel_limit_radps2 * self.dt_s * _MARGIN
         self._qs_ticks = int(math.floor(config.quasi_static_time_s / self.dt_s + 1e-9))
+        # the force's rate over a fixed time, not over one tick (rule 2)
+        self._rate_ticks = max(1, int(round(config.transient_rate_window_s / self.dt_s)))
+        self._rate_window_s = self._rate_ticks * self.dt_s
         self._qs_limit_n = config.quasi_static_fraction * config.quasi_static_force_n
         self.reset()
 
@@ -305,7 +310,8 @@ class SafetySupervisor:
         self._fault_last_sign_s: float | None = None
         self._fault_since_s: float | None = None
         self._over_ticks = 0
-        self._f_prev = 0.0
+        # the planar force estimates of the last _rate_ticks ticks, oldest first (0 before start)
+        self._f_history: deque[float] = deque([0.0] * self._rate_ticks, self._rate_ticks)
         self._stale_ticks = 0
         self._solver_fault_ticks = 0
         self._latch: _Latch | None = None
@@ -407,8 +413,11 @@ class SafetySupervisor:
             along = (v_body[0] * force[0] + v_body[1] * force[1]) / f_planar
             over = along < cfg.quasi_static_yield_speed_mps
         self._over_ticks = self._over_ticks + 1 if over else 0
-        rate = (f_planar - self._f_prev) / dt if force_ok else 0.0
-        self._f_prev = f_planar
+        # over a fixed time window: over one tick, the rate of a step (a dead-band edge, one
+        # noisy sample) grows with the control rate and at 1 kHz tripped a 30 N push
+        history = self._f_history
+        rate = (f_planar - history[0]) / self._rate_window_s if force_ok else 0.0
+        history.append(f_planar)
         predicted = f_planar + max(rate, 0.0) * cfg.transient_lookahead_s
         if f_planar > cfg.transient_force_n:
             self._trip(

@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dancempc.config import DriveConfig, SafetyConfig
 from dancempc.robot.drive import Drive
@@ -211,6 +213,42 @@ def test_a_fast_rising_force_trips_the_transient_limit_early():
         if d.mode == "stop" and first_stop is None:
             first_stop = force
     assert first_stop == 240.0
+
+
+def _first_stop_force(rate_hz: int, force_at, seconds: float = 2.0) -> float | None:
+    """The force at the first stop of a supervisor at ``rate_hz`` fed ``force_at(k, t)``."""
+    dt = 1.0 / rate_hz
+    sup = SafetySupervisor(SafetyConfig(), Drive(DriveConfig()), dt)
+    cmd = np.zeros(3)
+    for k in range(int(round(seconds * rate_hz))):
+        t = k * dt
+        force = force_at(k, t)
+        if tick(sup, t, 0.0, cmd, force_body=(force, 0.0, 0.0)).mode == "stop":
+            return force
+    return None
+
+
+@settings(max_examples=12, deadline=None)
+@given(rate_hz=st.one_of(st.sampled_from([25, 50, 100, 200, 500, 1000]), st.integers(20, 1000)))
+def test_the_transient_lookahead_does_not_depend_on_the_control_rate(rate_hz: int) -> None:
+    """The force's rate is taken over ``transient_rate_window_s``, not over one tick.
+
+    A 30 N push whose estimate starts with a dead-band step (4.8 N: 0.004 rad x ~1200 N/rad) and
+    dithers by +-2 N from tick to tick (sensor noise through the dead-band) never stops the robot,
+    at any control rate; a shove rising at 2000 N/s stops it at every rate before the estimate
+    reaches 200 N (at most 80 N, where 0.1 s x 2000 N/s reaches 280 N, plus one rate window and
+    one tick at 2000 N/s; 25 Hz: 160 N), so the lookahead still works. Before: the rate was a
+    one-tick difference, 4.8 N / 1 ms = 4800 N/s at 1 kHz, predicting 480 N: a stop.
+    """
+
+    def push(k: int, t: float) -> float:
+        if t < 0.6:
+            return 0.0
+        return 4.8 + 30.0 * min(1.0, (t - 0.6) / 0.3) + (2.0 if k % 2 else -2.0)
+
+    assert _first_stop_force(rate_hz, push) is None
+    first = _first_stop_force(rate_hz, lambda k, t: max(0.0, 2000.0 * (t - 0.6)))
+    assert first is not None and first <= 200.0
 
 
 def test_quasi_static_force_stops_after_half_a_second():
