@@ -10,9 +10,11 @@ except the routine's ``reference.start_pose``, the leading partner's ``offset_m`
 dance ``floor``, which are world frame; :func:`moved` transforms exactly those.
 
 :func:`mirrored` reflects about the world x axis (y -> -y): the start pose, the routine (each step
-by its mirror, :data:`MIRROR_STEPS`), the force windows (``fy`` and the torque change sign), the
-partner's offset, the floor, and the IMU biases (a reflection flips the axial vector of the gyro:
-``(wx, wy, wz) -> (-wx, wy, -wz)``; the accelerometer ``(ax, ay, az) -> (ax, -ay, az)``). It cannot
+by its mirror, :data:`MIRROR_STEPS`), the force windows (``fy`` and the torque change sign; a
+distribution of a window's direction angle or torque is drawn with its sign flipped, so every
+seed's person is mirrored too), the partner's offset, the floor, and the IMU biases (a
+reflection flips the axial vector of the gyro: ``(wx, wy, wz) -> (-wx, wy, -wz)``; the
+accelerometer ``(ax, ay, az) -> (ax, -ay, az)``). It cannot
 mirror the IMU's *noise realisation* (each axis draws its own samples), so a mirror is exact only
 with the noise off (:func:`noise_free`); and the ``omni3`` drive (wheels at 90, 210, 330 deg) is
 not left-right symmetric (its mirror is the same drive turned by 180 deg), so wheel-space numbers
@@ -22,6 +24,7 @@ differ under a mirror unless the drive is ``mecanum4`` or ``differential``.
 from __future__ import annotations
 
 import math
+import re
 from typing import Any
 
 from dancempc.config import ExperimentConfig, load_dict
@@ -43,6 +46,10 @@ MIRROR_SYMMETRIC_DRIVES: frozenset[str] = frozenset({"mecanum4", "differential"}
 """Drives whose wheel layout is its own left-right mirror image."""
 
 _RIGHT_ANGLE_TOL = 1e-12
+
+_MIRROR_SIGNED = re.compile(r"human\.windows\.\d+\.(direction|torque_nm)$")
+"""Keys of ``variability`` whose draw changes sign in the mirror image (the direction's angle
+from body +x, the torque about z)."""
 
 
 class SymmetryError(ValueError):
@@ -130,6 +137,9 @@ def mirrored(config: ExperimentConfig) -> ExperimentConfig:
     floor = data["corrector"]["mpc"].get("floor")
     if floor is not None:
         data["corrector"]["mpc"]["floor"] = [floor[0], floor[1], -floor[3], -floor[2]]
+    for key, dist in data["variability"].items():
+        if _MIRROR_SIGNED.match(key):  # a drawn angle or torque: the same draw, sign flipped
+            dist["negated"] = not dist.get("negated", False)
     imu = data["imu"]
     for key in ("gyro_bias_radps", "fault_bias_step_radps"):
         bx, by, bz = imu[key]

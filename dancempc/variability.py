@@ -75,6 +75,12 @@ class Distribution(BaseModel):
     std: float | None = Field(None, ge=0.0, description="normal: standard deviation")
     low: float | None = Field(None, description="lower bound (uniform: required)")
     high: float | None = Field(None, description="upper bound (uniform: required)")
+    negated: bool = Field(
+        False,
+        description="draw -X instead of X (the same realisation per seed, sign flipped; mean, "
+        "std, low and high describe X): the mirror image of an angle or a torque "
+        "(dancempc.symmetry.mirrored)",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Distribution:
@@ -102,30 +108,40 @@ class Distribution(BaseModel):
         """The value the config holds in place: the clipped mean, or a uniform's middle."""
         if self.dist == "uniform":
             assert self.low is not None and self.high is not None
-            return 0.5 * (self.low + self.high)
-        assert self.mean is not None
-        lo = -math.inf if self.low is None else self.low
-        hi = math.inf if self.high is None else self.high
-        return float(min(max(self.mean, lo), hi))
+            value = 0.5 * (self.low + self.high)
+        else:
+            assert self.mean is not None
+            lo = -math.inf if self.low is None else self.low
+            hi = math.inf if self.high is None else self.high
+            value = float(min(max(self.mean, lo), hi))
+        return -value if self.negated else value
 
     def support(self) -> tuple[float, float]:
         """The extreme values a draw can take (a normal without bounds: mean +- 6 std)."""
         if self.dist == "uniform":
             assert self.low is not None and self.high is not None
-            return self.low, self.high
-        assert self.mean is not None and self.std is not None
-        lo = self.mean - 6.0 * self.std if self.low is None else self.low
-        hi = self.mean + 6.0 * self.std if self.high is None else self.high
-        return float(lo), float(hi)
+            lo, hi = self.low, self.high
+        else:
+            assert self.mean is not None and self.std is not None
+            lo = self.mean - 6.0 * self.std if self.low is None else self.low
+            hi = self.mean + 6.0 * self.std if self.high is None else self.high
+        return (-float(hi), -float(lo)) if self.negated else (float(lo), float(hi))
 
     def sample(self, rng: np.random.Generator) -> float:
-        """One draw."""
+        """One draw (of -X if :attr:`negated`)."""
+        value = self._sample(rng)
+        return -value if self.negated else value
+
+    def _sample(self, rng: np.random.Generator) -> float:
+        """One draw of X."""
         if self.dist == "uniform":
             assert self.low is not None and self.high is not None
             return float(rng.uniform(self.low, self.high))
         assert self.mean is not None and self.std is not None
         if self.std == 0.0:
-            return self.nominal
+            lo = -math.inf if self.low is None else self.low
+            hi = math.inf if self.high is None else self.high
+            return float(min(max(self.mean, lo), hi))
         lo = -math.inf if self.low is None else self.low
         hi = math.inf if self.high is None else self.high
         for _ in range(10_000):

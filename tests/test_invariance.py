@@ -248,6 +248,49 @@ def test_ccl_push_from_the_left_vs_its_mirror(mode):
     assert a["force_rms_n"] > 5.0  # the push is really there
 
 
+# ------------------------------------------------------------- a population (distributions)
+
+_TWISTING = {"human.windows.0.torque_nm": {"dist": "normal", "mean": 1.0, "std": 2.0, "low": -4.0}}
+"""population/ccl_push with a drawn torque too (its direction's angle is drawn already)."""
+
+
+def _population(**updates: Any) -> ExperimentConfig:
+    return experiment("population/ccl_push", duration_s=3.0, **updates)
+
+
+@settings(max_examples=6, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_the_mirror_of_a_population_mirrors_each_seeds_person(seed):
+    """Seed by seed, the mirror's drawn person is the mirror of the original's: the push's
+    direction with y negated and the torque negated, bit for bit, the rest unchanged. Before,
+    the mirror drew the same direction angle and torque as the original (the distributions kept
+    their sign), so a population's mirror was a different population, person by person."""
+    from dancempc import variability
+
+    config = _population(**_TWISTING)
+    mirror = mirrored(config)
+    a, b = variability.resolve(config, seed), variability.resolve(mirror, seed)
+    wa, wb = a.human.windows[0], b.human.windows[0]
+    assert wb.direction == (wa.direction[0], -wa.direction[1])
+    assert wb.torque_nm == -wa.torque_nm
+    assert (wb.start_s, wb.duration_s, wb.magnitude_n) == (
+        wa.start_s,
+        wa.duration_s,
+        wa.magnitude_n,
+    )
+    assert mirrored(mirror).variability == config.variability
+
+
+@pytest.mark.parametrize("seed", [9901, 9902])
+def test_population_mirror_gives_the_same_metrics_per_seed(seed):
+    """A drawn person (push direction drawn) and the mirror image of that person:
+    the same metrics (noise off, symmetric drive, paper mode). Check-only seeds 9901, 9902."""
+    config = noise_free(_population(seed=seed), **_MIRROR, **{"corrector.mode": "paper"})
+    a, b = _metrics(config), _metrics(mirrored(config))
+    _assert_same_metrics(a, b, f"population seed {seed}")
+    assert a["force_rms_n"] > 5.0  # the drawn push is really there
+
+
 # ----------------------------------------------------------------- partner scenarios (issue 19)
 
 _PARTNERS = EXPERIMENTS / "partners"
