@@ -42,7 +42,7 @@ from dancempc.estimation import (
     deadband,
     deadband_vector,
 )
-from dancempc.floats import all_finite, peak_abs_list, three_floats
+from dancempc.floats import FLOAT64, all_finite, peak_abs_list, three_floats
 from dancempc.following import (
     HAND_STIFFNESS_MIN_N_PER_M,
     BrakingStiffness,
@@ -295,6 +295,13 @@ def _spring_gain(a_c: np.ndarray, b_force: np.ndarray) -> np.ndarray:
     ``F = -Bf2^-1 A21 th`` (the spring law, about (K - m g l) / h per axis).
     """
     return -np.linalg.solve(b_force[3:, :], a_c[3:, :3])
+
+
+def _float_copy(value: Any) -> np.ndarray:
+    """``np.array(value, dtype=float)``: a float64 array's copy without the conversion."""
+    if type(value) is np.ndarray and value.dtype is FLOAT64:
+        return value.copy()
+    return np.array(value, dtype=float)
 
 
 class _GyroZero:
@@ -802,16 +809,16 @@ class Controller:
         self._prev_wheel_cmd = wheel_cmd
         record = TickRecord(
             t_s=t,
-            pose=np.array(base.pose, dtype=float),
-            velocity=np.array(base.velocity, dtype=float),
+            pose=_float_copy(base.pose),
+            velocity=_float_copy(base.velocity),
             pose_desired=pose_desired,
-            pose_ref=np.array(out.pose_ref, dtype=float),
+            pose_ref=_float_copy(out.pose_ref),
             cmd=cmd,
-            angles=np.array(self._angles, dtype=float),
+            angles=_float_copy(self._angles),
             relative=relative,
             force_est=force_est,
             force_spring=force_spring,
-            force_accepted=np.array(accepted, dtype=float),
+            force_accepted=_float_copy(accepted),
             q_human_body=qh_body,
             active=active.astype(float),
             wheel_speed_ratio_max=peak_abs_list(wheels) / self._w_max,

@@ -452,3 +452,24 @@ def test_stuck_detector_is_frozen_run_and_excitation(motions):
         frozen = k + 1 >= det._window and excited
         assert det.stuck == {"accelerometer": frozen, "gyro": frozen}
         assert len(signs) == 2 * frozen
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    x=st.lists(component, min_size=6, max_size=6),
+    kind=st.sampled_from(["f8", "view", "2d", "f4", "list"]),
+)
+def test_record_copy_is_the_float_conversion(x, kind):
+    """The record's copies (``controller._float_copy``) are ``np.array(v, dtype=float)``: the
+    same bytes, shape and layout, a new array, for float64 arrays (views too) and anything else."""
+    from dancempc.controller import _float_copy
+
+    base = np.array(x)
+    value = {
+        "f8": base, "view": base[::2], "2d": base.reshape(2, 3),
+        "f4": base.astype(np.float32), "list": list(x),
+    }[kind]  # fmt: skip
+    got, expected = _float_copy(value), np.array(value, dtype=float)
+    assert got.dtype == expected.dtype and got.shape == expected.shape
+    assert got.tobytes() == expected.tobytes() and got.flags.c_contiguous
+    assert got is not value and not np.shares_memory(got, base)
