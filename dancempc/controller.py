@@ -186,7 +186,9 @@ class TickRecord:
     demand_accel_ratio_max: float = column_field(
         "demand_accel_ratio_max", "1", "the corrector's wheel-accel demand / limit, pre-safety"
     )
-    solve_time_s: float = column_field("solve_time_s", "s", "corrector solve time (wall clock)")
+    solve_time_s: float = column_field(
+        "solve_time_s", "s", "corrector solve time, on solver.budget_clock (default thread CPU)"
+    )
     solver_status: SolverStatus = column_field(
         "solver_status", "-", "corrector status (SolverStatus)"
     )

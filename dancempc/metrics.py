@@ -158,7 +158,8 @@ METRICS: tuple[MetricSpec, ...] = (
     MetricSpec(
         "solve_time_median_s",
         "s",
-        "median corrector solve time per tick",
+        "median corrector solve time per tick, on solver.budget_clock (default: the solving "
+        "thread's CPU time)",
         "lower",
         timing=True,
         summary=True,
@@ -166,12 +167,18 @@ METRICS: tuple[MetricSpec, ...] = (
     MetricSpec(
         "solve_time_p99_s",
         "s",
-        "99th percentile corrector solve time",
+        "99th percentile corrector solve time (solver.budget_clock)",
         "lower",
         timing=True,
         summary=True,
     ),
-    MetricSpec("solve_time_max_s", "s", "largest corrector solve time", "lower", timing=True),
+    MetricSpec(
+        "solve_time_max_s",
+        "s",
+        "largest corrector solve time (solver.budget_clock)",
+        "lower",
+        timing=True,
+    ),
     MetricSpec(
         "fallbacks",
         "ticks",
@@ -221,7 +228,7 @@ def metrics_reference() -> str:
     """The README's table of every metric (markdown), generated from :data:`METRICS`."""
     rows = ["| metric | unit | better | what it measures |", "|---|---|---|---|"]
     for m in METRICS:
-        note = " Wall clock: not deterministic." if m.timing else ""
+        note = " Measures the machine: not deterministic." if m.timing else ""
         text = m.description.replace("|", "\\|")  # a pipe would end the cell
         rows.append(f"| `{m.name}` | {m.unit} | {_BETTER[m.better]} | {text}.{note} |")
     return "\n".join(rows)
