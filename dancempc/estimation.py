@@ -11,9 +11,10 @@ Axis conventions (used everywhere in dancempc)
   ``R = Rz(twist) Ry(pitch) Rx(roll)``).
 - Angles are radians, rates rad/s, times s, specific force m/s^2.
 
-With ``config.self_motion_compensation`` the base's known acceleration in the body frame
-(``ImuSample.base_accel_body_mps2``) is subtracted from the specific force before the accelerometer
-angles are computed: without it, a base acceleration of 0.04 m/s^2 already reads as 0.004 rad.
+With ``config.self_motion_compensation`` the base's known planar acceleration in the body frame
+(``ax, ay`` of ``ImuSample.base_accel_body_mps2``; its third entry is the yaw acceleration, not
+subtracted) is subtracted from the specific force before the accelerometer angles are computed:
+without it, a base acceleration of 0.04 m/s^2 already reads as 0.004 rad.
 
 The filter (DESIGN section 3, eqs. 1-7)
 ---------------------------------------
@@ -80,6 +81,7 @@ __all__ = [
     "EstimateFlag",
     "accelerometer_angles",
     "base_still",
+    "planar_acceleration",
     "base_still_mask",
     "check_rates",
     "clean_samples",
@@ -389,9 +391,9 @@ class AttitudeEstimator:
         the estimate.
         """
         cfg = self.config
-        if cfg.self_motion_compensation:  # np.asarray(acc) - base_accel, element by element
-            bx, by, bz = three_floats(base_accel_body_mps2)
-            ax, ay, az = ax - bx, ay - by, az - bz
+        if cfg.self_motion_compensation:  # the base's planar acceleration (not its alpha)
+            bx, by, _ = three_floats(base_accel_body_mps2)
+            ax, ay = ax - bx, ay - by
         self._base_still = not cfg.robot_aware_rest or base_still(
             base_yaw_rate_radps, base_accel_body_mps2
         )
@@ -431,8 +433,9 @@ class AttitudeEstimator:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Like :meth:`estimate`, also returning the per-sample flags (N,) as integers.
 
-        ``base_accel_body_mps2`` (N, 3) [m/s^2] is subtracted from the specific force when
-        ``config.self_motion_compensation`` is set (as :meth:`update` does with the sample's).
+        ``base_accel_body_mps2`` (N, 3): its planar part (ax, ay) [m/s^2] is subtracted from the
+        specific force when ``config.self_motion_compensation`` is set (as :meth:`update` does
+        with the sample's); the third entry, alpha [rad/s^2], is not.
         """
         return run_batch(
             self, self._gyro_limit, self._acc_limit,
@@ -802,7 +805,7 @@ def run_batch(
     if not estimator.config.robot_aware_rest:
         still[:] = True
     if base_accel_body_mps2 is not None and estimator.config.self_motion_compensation:
-        acc = acc - np.asarray(base_accel_body_mps2, dtype=float).reshape(acc.shape)
+        acc = acc - planar_acceleration(base_accel_body_mps2).reshape(acc.shape)
     out = np.empty((n, 3))
     flags = np.zeros(n, dtype=np.int64)
     if n == 0:
@@ -854,6 +857,18 @@ def clean_samples(
 
 BASE_STILL_EPS = 1e-6
 """|base acceleration| [m/s^2] and |base yaw rate| [rad/s] below which the base is still."""
+
+
+def planar_acceleration(base_accel_body_mps2: Any) -> np.ndarray:
+    """The specific force a base acceleration ``(ax, ay, alpha)`` adds: ``(ax, ay, 0)`` [m/s^2].
+
+    For self-motion compensation. The third entry of ``ImuSample.base_accel_body_mps2`` is the
+    yaw acceleration alpha [rad/s^2] (a wheeled base does not accelerate vertically), so it is
+    never subtracted from the specific force's z.
+    """
+    out = np.array(base_accel_body_mps2, dtype=float)
+    out[..., 2] = 0.0
+    return out
 
 
 def base_still_mask(yaw: np.ndarray, base_accel_body_mps2: np.ndarray | None, n: int) -> np.ndarray:

@@ -24,8 +24,10 @@ class ImuSample:
     base_yaw_rate_radps
         The base's own yaw rate from odometry [rad/s], for the twist channel.
     base_accel_body_mps2
-        The base's commanded/known acceleration in the body frame (3,) [m/s^2], for optional
-        self-motion compensation; zeros if unknown.
+        The base's commanded/known acceleration in the body frame (3,): ax, ay [m/s^2] and the
+        yaw acceleration alpha [rad/s^2] (as ``BaseState.accel`` and the odometry packet), for
+        self-motion compensation (which subtracts ax, ay only) and robot-aware rest; zeros if
+        unknown.
     """
 
     t_s: float

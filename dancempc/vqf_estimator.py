@@ -13,8 +13,9 @@ What dancempc adds around it (the same for every estimator, see :mod:`dancempc.e
   (``SATURATED``) skips the accelerometer; a repeated or backwards timestamp skips the sample, an
   interval longer than ``max_dt_factor`` periods is not integrated (``VQF.updateAcc`` only), lost
   samples (interval > 1.5 periods) are integrated with the rate held (``DROPPED`` in all three).
-- self-motion compensation: the base's known body acceleration is subtracted from the specific
-  force before VQF sees it (``estimator.self_motion_compensation``);
+- self-motion compensation: the base's known planar body acceleration (ax, ay; not its yaw
+  acceleration) is subtracted from the specific force before VQF sees it
+  (``estimator.self_motion_compensation``);
 - robot-aware rest (``estimator.robot_aware_rest``): VQF's rest bias estimation is switched off
   (``VQF.setRestBiasEstEnabled``) while odometry says the base moves: a steady torso on a moving
   base is not at rest, and VQF would take its slow rotation for gyro bias;
@@ -40,7 +41,13 @@ import vqf
 
 from dancempc.config import EstimatorConfig
 from dancempc.errors import DanceMpcError
-from dancempc.estimation import EstimateFlag, base_still, check_rates, run_batch
+from dancempc.estimation import (
+    EstimateFlag,
+    base_still,
+    check_rates,
+    planar_acceleration,
+    run_batch,
+)
 from dancempc.twist import TwistChannel
 from dancempc.types import ImuSample
 
@@ -135,7 +142,7 @@ class VqfEstimator:
         """Process one sample; return (roll, pitch, twist) [rad]."""
         acc = np.asarray(sample.acc_mps2, dtype=float)
         if self.config.self_motion_compensation:
-            acc = acc - np.asarray(sample.base_accel_body_mps2, dtype=float)
+            acc = acc - planar_acceleration(sample.base_accel_body_mps2)
         g = np.asarray(sample.gyro_radps, dtype=float)
         still = not self.config.robot_aware_rest or base_still(
             sample.base_yaw_rate_radps, sample.base_accel_body_mps2

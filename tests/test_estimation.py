@@ -7,6 +7,8 @@ import math
 import control
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dancempc.config import EstimatorConfig, ImuConfig
 from dancempc.errors import DanceMpcError
@@ -322,3 +324,53 @@ def test_estimator_runs_exactly_the_axis_filters() -> None:
         for axis, kf in enumerate(filters):
             measured = (roll_meas, pitch_meas)[axis][k]
             assert kf.update(gyro[k, axis], measured, dts[k]) == out[k, axis]
+
+
+_MIRROR_GYRO = np.array([-1.0, 1.0, -1.0])
+"""A reflection y -> -y flips the gyro's x and z (an axial vector)."""
+_MIRROR_ACC = np.array([1.0, -1.0, 1.0])
+"""... and the specific force's y."""
+_MIRROR_BASE = np.array([1.0, -1.0, -1.0])
+"""... and the base's (ax, ay, alpha): ay and the yaw acceleration alpha."""
+
+
+@pytest.mark.parametrize("kind", ["paper", "vqf"])
+@pytest.mark.parametrize("batch", [False, True])
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), alpha=st.floats(0.5, 20.0))
+def test_a_mirrored_stream_gives_mirrored_angles_with_self_motion_compensation(
+    kind: str, batch: bool, seed: int, alpha: float
+) -> None:
+    """Self-motion compensation subtracts the base's planar acceleration (ax, ay) only.
+
+    ``base_accel_body_mps2`` is (ax [m/s^2], ay [m/s^2], alpha [rad/s^2]) from every producer
+    (both plants, the robot's odometry), so its third entry is a yaw acceleration, not a
+    vertical one. Property: the mirror image of a stream (gyro x, z, specific force y, base ay
+    and alpha negated) gives roll and twist negated and the same pitch, to 1e-12 rad; and a yaw
+    acceleration alone changes no angle. Before, alpha was subtracted from the specific force's
+    z (rad/s^2 from m/s^2): a base turning up at 10 rad/s^2 read a level torso's small tilts
+    ~2x larger, and a left turn differently from a right one.
+    """
+    from dancempc.estimate import make_estimator
+
+    rng = np.random.default_rng(seed)
+    n, dt = 300, 0.005
+    t = np.arange(n) * dt
+    gyro = rng.normal(0.0, 0.2, (n, 3))
+    acc = rng.normal(0.0, 0.3, (n, 3)) + [0.4, -0.3, 9.8]
+    yaw = rng.normal(0.0, 0.5, n)
+    base = np.column_stack([rng.normal(0.0, 0.5, (n, 2)), alpha * rng.choice([-1.0, 1.0], n)])
+    config = EstimatorConfig(kind=kind, self_motion_compensation=True)  # type: ignore[arg-type]
+
+    def angles(g: np.ndarray, a: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+        est = make_estimator(kind, config, dt)  # type: ignore[arg-type]
+        if batch:
+            return est.estimate_flagged(t, g, a, w, b)[0]
+        return np.array([est.update(ImuSample(t[k], g[k], a[k], w[k], b[k])) for k in range(n)])
+
+    plain = angles(gyro, acc, yaw, base)
+    mirror = angles(gyro * _MIRROR_GYRO, acc * _MIRROR_ACC, -yaw, base * _MIRROR_BASE)
+    np.testing.assert_allclose(mirror, plain * [-1.0, 1.0, -1.0], rtol=0.0, atol=1e-12)
+    planar = base.copy()
+    planar[:, 2] = 0.0
+    np.testing.assert_allclose(angles(gyro, acc, yaw, planar), plain, rtol=0.0, atol=1e-12)

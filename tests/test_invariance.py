@@ -283,9 +283,13 @@ def test_the_mirror_of_a_population_mirrors_each_seeds_person(seed):
 
 @pytest.mark.parametrize("seed", [9901, 9902])
 def test_population_mirror_gives_the_same_metrics_per_seed(seed):
-    """A drawn person (push direction drawn) and the mirror image of that person:
-    the same metrics (noise off, symmetric drive, paper mode). Check-only seeds 9901, 9902."""
-    config = noise_free(_population(seed=seed), **_MIRROR, **{"corrector.mode": "paper"})
+    """A drawn person (push direction and torque drawn) and the mirror image of that person:
+    the same metrics (noise off, symmetric drive, paper mode). Check-only seeds 9901, 9902.
+    With a torque the base turns while pushed: before the estimator subtracted the base's yaw
+    acceleration from the specific force's z, this failed by ~4e-4 relative (effort_j)."""
+    config = noise_free(
+        _population(seed=seed, **_TWISTING), **_MIRROR, **{"corrector.mode": "paper"}
+    )
     a, b = _metrics(config), _metrics(mirrored(config))
     _assert_same_metrics(a, b, f"population seed {seed}")
     assert a["force_rms_n"] > 5.0  # the drawn push is really there

@@ -254,11 +254,11 @@ triple = st.lists(reading, min_size=3, max_size=3)
 def test_estimator_update_values_is_update_of_the_offset_sample(samples, offset, compensate, aware):
     """The controller's per-sample path (the gyro offset subtracted from the floats, then
     ``update_values``) leaves the estimator where the array form it replaced does (the offset
-    removed from the array, the base acceleration subtracted as an array): the same angles,
+    removed from the array, the base's planar acceleration subtracted as an array): the same angles,
     bias, flags and health, bit for bit (NaN, infinite, impossible readings, repeated, backwards
     and long intervals, with and without self-motion compensation)."""
     from dancempc.config import EstimatorConfig
-    from dancempc.estimation import AttitudeEstimator, base_still
+    from dancempc.estimation import AttitudeEstimator, base_still, planar_acceleration
     from dancempc.floats import three_floats
 
     cfg = EstimatorConfig.model_validate(
@@ -276,7 +276,7 @@ def test_estimator_update_values_is_update_of_the_offset_sample(samples, offset,
         with np.errstate(invalid="ignore", over="ignore"):
             # the array form (update before it took floats, after _GyroZero.apply)
             g_arr = g - offset_array
-            a_arr = a - b if compensate else a
+            a_arr = a - planar_acceleration(b) if compensate else a  # (ax, ay), not alpha
             by_arrays._base_still = not aware or base_still(yaw, b)
             expected_flags = by_arrays._step(t, *g_arr.tolist(), *a_arr.tolist(), float(yaw))
         gx, gy, gz = three_floats(g)
