@@ -35,7 +35,7 @@ def test_default_partner_is_followed_in_mpc_mode():
     """experiments/partners/default.yaml (the leading_partner partner, following on), MPC: the
     force goal (<= 23.6 N RMS, half of the 47.2 N with the defaults), no safety stop, no wheel
     limit violation, a passive port (>= -1 J) and the lag goal (<= 0.10 s; 0.525 s with the
-    defaults; 0.09 s measured, README)."""
+    defaults; 0.06 s measured, README)."""
     from dancempc import config as cfg
     from dancempc import metrics, simulate
 
