@@ -325,6 +325,36 @@ def test_replay_of_an_imu_log_falls_into_ticks_by_time(tmp_path):
         assert got == ([] if k == 0 else [4 * k, 4 * k + 1, 4 * k + 2, 4 * k + 3])
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    offset_s=st.one_of(st.just(0.0), st.floats(1.0, 4e9), st.integers(1, 4 * 10**9).map(float)),
+    per_tick=st.integers(1, 5),
+    rate_hz=st.sampled_from([50.0, 100.0, 200.0]),
+)
+def test_replay_of_an_imu_log_does_not_depend_on_where_its_clock_starts(
+    tmp_path_factory, offset_s, per_tick, rate_hz
+):
+    """Tick k gets the same samples whether the log's time starts at 0 or at a UNIX time.
+
+    Found by replaying a log stamped from 1.7e9 s (a UNIX time) at 100 Hz into 50 Hz ticks: 31
+    of 200 ticks got 1 or 3 samples instead of 2, as ``t - t_start`` at a tick boundary was off
+    by the timestamps' rounding (2.4e-7 s there), more than the fixed 1e-9 s allowed.
+    """
+    dt = 1.0 / rate_hz
+    period = dt / per_tick
+    path = tmp_path_factory.mktemp("offset") / "imu.csv"
+    rows = ["t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z"]
+    rows += [f"{offset_s + period * k!r},0,0,{k},0,0,9.81" for k in range(12 * per_tick)]
+    path.write_text("\n".join(rows) + "\n")
+    source = ReplaySource(path, dt)
+    source.start(None)
+    assert [x.gyro_radps[2] for x in source.read(0.0)] == list(range(per_tick))
+    for k in range(11):
+        source.start(k)
+        got = [x.gyro_radps[2] for x in source.read(0.0)]
+        assert got == ([] if k == 0 else list(range(per_tick * k, per_tick * (k + 1))))
+
+
 def test_replay_of_a_broad_hdf5_log(tmp_path):
     h5py = pytest.importorskip("h5py")
     path = tmp_path / "trial.hdf5"

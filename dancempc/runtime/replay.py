@@ -18,7 +18,8 @@ nothing is replayed to its end, not to its last packet.
   gives the controller the same inputs in the same ticks, whatever the wall-clock timing was.
 - any IMU log :func:`dancempc.logs.open_log` reads (CSV with ``t_s, gyr_*, acc_*``, BROAD HDF5):
   calibration reads return one control period of samples each; afterwards tick ``k`` returns the
-  samples with ``t - t_start <= k dt`` (``t_start``: the last calibration sample), like the
+  samples with ``t - t_start <= k dt`` (``t_start``: the last calibration sample; equal within
+  the timestamps' rounding, so the ticks do not depend on where the log's clock starts), like the
   simulation. There is no odometry: ``base_state()`` is None and ``serve`` dead-reckons the base
   from its own commands.
 
@@ -243,10 +244,12 @@ class ReplaySource(Uplink):
                 self._started_t = packet.t_s
             return out
         t0 = self._started_t if self._started_t is not None else 0.0
-        limit = self._tick * self.dt_s + 1e-9
+        limit = self._tick * self.dt_s
         while True:
             packet = self._take(peek=True)
-            if packet is None or packet.t_s - t0 > limit:
+            # a sample on the boundary belongs to the tick, within the rounding of t - t0: a few
+            # units in the last place of the timestamps (2.4e-7 s at a UNIX time of 1.7e9 s)
+            if packet is None or packet.t_s - t0 > limit + _tolerance(t0, packet.t_s):
                 return out
             out.append(packet)
             self._pending = None
@@ -263,6 +266,11 @@ class ReplaySource(Uplink):
 
     def close(self) -> None:
         """Nothing to release."""
+
+
+def _tolerance(t0: float, t: float) -> float:
+    """How far ``t - t0`` may exceed a tick boundary by rounding alone [s]."""
+    return 1e-9 + 4.0 * math.ulp(max(abs(t0), abs(t)))
 
 
 class _NoTransport:
