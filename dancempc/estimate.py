@@ -263,10 +263,16 @@ def _check_outputs(
 
 
 def _write_rows(handle: Any, t: np.ndarray, angles: np.ndarray, flags: np.ndarray) -> None:
-    if t.shape[0] == 0:
-        return
-    table = np.column_stack([t, angles, flags.astype(float)])
-    np.savetxt(handle, table, delimiter=",", fmt=["%.9g", "%.9g", "%.9g", "%.9g", "%d"])
+    """Write a chunk's rows: ``t_s`` exactly, the angles ``%.9g``, the flags as integers.
+
+    The timestamps are written with ``repr`` (at a UNIX time ``%.9g`` kept whole seconds).
+    """
+    handle.writelines(
+        f"{ti!r},{roll:.9g},{pitch:.9g},{twist:.9g},{flag}\n"
+        for ti, (roll, pitch, twist), flag in zip(
+            t.tolist(), angles.tolist(), flags.tolist(), strict=True
+        )
+    )
 
 
 class _Decimator:

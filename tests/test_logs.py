@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dancempc import cli
 from dancempc.config import EstimatorConfig
@@ -212,6 +214,39 @@ def test_run_estimate_streams_identically_to_a_batch(tmp_path: Path, kind: str) 
     angles, flags = est.estimate_flagged(t, gyro, acc)
     np.testing.assert_allclose(data[:, 1:4], angles, rtol=1e-8, atol=1e-10)
     np.testing.assert_array_equal(data[:, 4], flags)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    offset_s=st.one_of(st.just(0.0), st.floats(1.0, 4e9), st.integers(1, 4 * 10**9).map(float)),
+    unit=st.sampled_from(["s", "ms", "us"]),
+    chunk=st.integers(1, 400),
+    kind=st.sampled_from(["vqf", "paper"]),
+)
+def test_estimate_writes_the_logs_timestamps_whatever_the_offset_unit_and_chunk(
+    tmp_path_factory: pytest.TempPathFactory, offset_s: float, unit: str, chunk: int, kind: str
+) -> None:
+    """``t_s`` of the angles CSV is the log's timestamps (in s) bit for bit, from any clock start
+    and unit, and the file does not depend on the chunk size (byte for byte).
+
+    Found by estimating a log stamped from a UNIX time (1.7e9 s): every row's ``t_s`` was
+    ``1.7e+09`` (written ``%.9g``), so the angles could not be put back on the log's time.
+    """
+    folder = tmp_path_factory.mktemp("offset")
+    t, gyro, acc = _samples(300, seed=3)
+    scale = {"s": 1.0, "ms": 1e3, "us": 1e6}[unit]
+    log = _write_csv(folder / "log.csv", (offset_s + t) * scale, gyro, acc)
+    columns = CsvColumns(time_unit=unit)  # type: ignore[arg-type]
+    expected = read_log(log, columns).t_s
+    outs = []
+    for name, size in (("default.csv", 65536), ("chunked.csv", chunk)):
+        result = run_estimate(
+            log, kind, out_path=folder / name, columns=columns, figure=False, chunk_samples=size
+        )
+        outs.append(result.out_path.read_bytes())
+    assert outs[0] == outs[1]
+    written = np.loadtxt(folder / "default.csv", delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(written[:, 0], expected)
 
 
 def test_estimator_config_from_yaml(tmp_path: Path) -> None:
