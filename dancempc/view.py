@@ -9,8 +9,9 @@ that ships inside the ``imageio-ffmpeg`` wheel) for the MP4; the GIF is written 
 
 3D (:func:`write_meshcat_html`): ``models/dancer.urdf`` in MeshCat through Pinocchio's
 ``MeshcatVisualizer``, animated with the logged base pose (x, y, theta) and the torso's true waist
-angles; exported with MeshCat's ``static_html`` as one self-contained file (the viewer's JavaScript
-inlined) that plays offline in a browser.
+angles (a served run has no ground truth: the estimated angles, and no true force arrow in the
+top-down view); exported with MeshCat's ``static_html`` as one self-contained file (the viewer's
+JavaScript inlined) that plays offline in a browser.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ if TYPE_CHECKING:
 __all__ = [
     "MODE_COLOURS",
     "frame_ticks",
+    "torso_columns",
     "write_meshcat_html",
     "write_topdown",
 ]
@@ -67,6 +69,17 @@ def frame_ticks(n_ticks: int, dt_s: float, fps: float) -> np.ndarray:
     return ticks
 
 
+def torso_columns(data: Mapping[str, np.ndarray]) -> tuple[str, str, str]:
+    """The roll, pitch and twist columns [rad] the views draw the torso with.
+
+    The true waist angles of a simulated run; a served run (``dancempc serve``) has no ground
+    truth, so the estimator's angles.
+    """
+    if all(f"{a}_true_rad" in data for a in ("roll", "pitch", "twist")):
+        return "roll_true_rad", "pitch_true_rad", "twist_true_rad"
+    return "roll_rad", "pitch_rad", "twist_rad"
+
+
 def _rot(theta: float) -> np.ndarray:
     c, s = math.cos(theta), math.sin(theta)
     return np.array([[c, -s], [s, c]])
@@ -96,6 +109,9 @@ class _Panel:
         d = run.data
         self.d = d
         self.modes = [parse_state(s)[0] for s in d["safety_state"]]
+        self.roll, self.pitch, _ = torso_columns(d)
+        # the partner's true force: none in a served run (no ground truth on a robot)
+        self.true_force = "human_force_x_n" in d and "human_force_y_n" in d
         self.outline = _footprint(run)
         self.tempo = run.config.reference.tempo_bpm
         ax.plot(d["x_des_m"], d["y_des_m"], "k--", lw=1.0, label="music-timed path")
@@ -149,13 +165,14 @@ class _Panel:
         self.base.set_facecolor(MODE_COLOURS.get(self.modes[k], "white"))
         nose = np.array([x, y]) + rot @ [0.3, 0.0]
         self.heading.set_data([x, nose[0]], [y, nose[1]])
-        roll, pitch = float(d["roll_true_rad"][k]), float(d["pitch_true_rad"][k])
+        roll, pitch = float(d[self.roll][k]), float(d[self.pitch][k])
         top = np.array([x, y]) + rot @ (TORSO_TOP_M * np.array([math.sin(pitch), -math.sin(roll)]))
         self.torso.set_data([x, top[0]], [y, top[1]])
         for arrow in (self.arrow, self.arrow_est):
             if arrow is not None:
                 arrow.remove()
-        force = rot @ [d["human_force_x_n"][k], d["human_force_y_n"][k]]
+        true = [d["human_force_x_n"][k], d["human_force_y_n"][k]] if self.true_force else [0, 0]
+        force = rot @ np.asarray(true, dtype=float)
         est = rot @ [d["force_x_n"][k], d["force_y_n"][k]]
         self.arrow = self.arrow_est = None
         if np.hypot(*force) > 0.5:
@@ -169,10 +186,11 @@ class _Panel:
         t = float(d["t_s"][k])
         beat = t * self.tempo / 60.0
         bar, in_bar = divmod(int(beat), BEATS_PER_BAR)
+        shown = f"{np.hypot(*force):5.1f} N (est {np.hypot(*est):5.1f})"
+        if not self.true_force:
+            shown = f"est {np.hypot(*est):5.1f} N"
         self.text.set_text(
-            f"t {t:5.2f} s   bar {bar + 1} beat {in_bar + 1}\n"
-            f"|F| {np.hypot(*force):5.1f} N (est {np.hypot(*est):5.1f})\n"
-            f"safety {self.modes[k]}"
+            f"t {t:5.2f} s   bar {bar + 1} beat {in_bar + 1}\n|F| {shown}\nsafety {self.modes[k]}"
         )
 
 
@@ -280,8 +298,8 @@ def _configurations(run: Run, model: Any, ticks: np.ndarray) -> list[np.ndarray]
         q = np.zeros(model.nq)
         th = float(d["theta_rad"][k])
         q[:4] = [d["x_m"][k], d["y_m"][k], math.cos(th), math.sin(th)]
-        for name, column in (("waist_roll", "roll_true_rad"), ("waist_pitch", "pitch_true_rad"),
-                             ("waist_twist", "twist_true_rad")):  # fmt: skip
+        joints = ("waist_roll", "waist_pitch", "waist_twist")
+        for name, column in zip(joints, torso_columns(d), strict=True):
             if model.existJointName(name):
                 q[model.joints[model.getJointId(name)].idx_q] = float(d[column][k])
         qs.append(q)

@@ -132,3 +132,32 @@ def test_view_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert {p.name for p in (run_dir / "view").iterdir()} == {"topdown.mp4", "topdown.gif"}
     assert main(["view", str(tmp_path / "nothing")]) == 2
     assert "neither a run directory" in capsys.readouterr().err
+
+
+def test_view_of_a_served_run(tmp_path: Path) -> None:
+    """A served run (no ground truth: no true tilt or partner's force) is viewed from the
+    estimates: exit 0, the MP4, GIF and HTML written.
+
+    Found by viewing the run directory of ``dancempc serve --imu replay:LOG``: a KeyError on
+    ``roll_true_rad`` (a traceback, exit 1) and an empty output folder.
+    """
+    from dancempc.runtime.serve import serve
+
+    rng = np.random.default_rng(9901)
+    n = 1000  # 5 s at 200 Hz: the calibration, then 1 s of ticks
+    rows = ["t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z"]
+    for k in range(n):
+        g = 0.01 * rng.standard_normal(3)
+        a = np.array([0.0, 0.0, 9.81]) + 0.05 * rng.standard_normal(3)
+        rows.append(",".join(repr(float(v)) for v in [k / 200.0, *g, *a]))
+    log = tmp_path / "imu.csv"
+    log.write_text("\n".join(rows) + "\n")
+    data = yaml.safe_load((REPO / "experiments" / "ccl_push.yaml").read_text())
+    data.update(plant={"kind": "linear"})
+    config = cfg.load_dict(data, base_dir=str(REPO / "experiments"))
+    served = tmp_path / "served"
+    serve(config, f"replay:{log}", "null:", served, duration_s=1.0, speed=float("inf"))
+    assert "roll_true_rad" not in (served / "timeseries.csv").read_text().splitlines()[0]
+    assert main(["view", str(served), "--fps", "5", "--out", str(tmp_path / "view")]) == 0
+    written = {p.name for p in (tmp_path / "view").iterdir()}
+    assert written == {"topdown.mp4", "topdown.gif", "replay3d.html"}
