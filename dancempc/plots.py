@@ -219,8 +219,13 @@ def fig_trajectory(run: Run) -> Figure:
     return fig
 
 
-def _force_norms(d: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    true = np.hypot(d["human_force_x_n"], d["human_force_y_n"])
+def _force_norms(
+    d: Mapping[str, np.ndarray],
+) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+    """|F| applied (None in a served run: no ground truth on a robot), mapped and spring law."""
+    true = None
+    if "human_force_x_n" in d and "human_force_y_n" in d:
+        true = np.hypot(d["human_force_x_n"], d["human_force_y_n"])
     mapped = np.hypot(d["force_x_n"], d["force_y_n"])
     spring = np.hypot(d["spring_force_x_n"], d["spring_force_y_n"])
     return true, mapped, spring
@@ -236,7 +241,8 @@ def fig_timeline(run: Run) -> Figure:
         4, 1, sharex=True, gridspec_kw={"height_ratios": [3, 2, 2, 0.6]}, squeeze=True
     )
     true, mapped, spring = _force_norms(d)
-    axes[0].plot(t, true, color="k", lw=1.2, label="true |F| (applied by the person)")
+    if true is not None:
+        axes[0].plot(t, true, color="k", lw=1.2, label="true |F| (applied by the person)")
     axes[0].plot(t, mapped, color="tab:green", label="estimated |F|, eq. 12 (saturating)")
     axes[0].plot(t, spring, color="tab:purple", ls="--", label="estimated |F|, spring law")
     axes[0].set(ylabel="handle force [N]")
@@ -391,7 +397,8 @@ def _fig_force_pitch_solve(
     for mode, r in runs.items():
         style = _MODE_STYLE.get(mode, {})
         true, mapped, _ = _force_norms(r.data)
-        axes[0].plot(r.data["t_s"], true, label=f"{mode} true |F|", **style)
+        if true is not None:
+            axes[0].plot(r.data["t_s"], true, label=f"{mode} true |F|", **style)
         axes[0].plot(r.data["t_s"], mapped, ls="--", lw=0.9, label=f"{mode} estimated", **style)
         axes[1].plot(r.data["t_s"], 100.0 * tracking_error_m(r.data), label=mode, **style)
         axes[2].plot(r.data["t_s"], np.rad2deg(r.data["pitch_rel_rad"]), label=mode, **style)

@@ -134,12 +134,13 @@ def test_view_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert "neither a run directory" in capsys.readouterr().err
 
 
-def test_view_of_a_served_run(tmp_path: Path) -> None:
-    """A served run (no ground truth: no true tilt or partner's force) is viewed from the
-    estimates: exit 0, the MP4, GIF and HTML written.
+def test_view_and_plot_of_a_served_run(tmp_path: Path) -> None:
+    """A served run (no ground truth: no true tilt or partner's force) is viewed and plotted
+    from the estimates: exit 0, the MP4, GIF and HTML and the four figures written.
 
     Found by viewing the run directory of ``dancempc serve --imu replay:LOG``: a KeyError on
-    ``roll_true_rad`` (a traceback, exit 1) and an empty output folder.
+    ``roll_true_rad`` (a traceback, exit 1) and an empty output folder; ``plot`` raised a
+    KeyError on ``human_force_x_n``.
     """
     from dancempc.runtime.serve import serve
 
@@ -161,3 +162,7 @@ def test_view_of_a_served_run(tmp_path: Path) -> None:
     assert main(["view", str(served), "--fps", "5", "--out", str(tmp_path / "view")]) == 0
     written = {p.name for p in (tmp_path / "view").iterdir()}
     assert written == {"topdown.mp4", "topdown.gif", "replay3d.html"}
+    assert main(["plot", str(served)]) == 0
+    assert {p.name for p in served.glob("fig*.png")} == {
+        "fig2_attitude.png", "fig3_relative.png", "fig4_trajectory.png", "fig5_timeline.png"
+    }  # fmt: skip
