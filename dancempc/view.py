@@ -21,7 +21,6 @@ import io
 import logging
 import math
 import os
-import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -246,12 +245,12 @@ def write_topdown(
     import imageio_ffmpeg
     from PIL import Image
 
-    from dancempc.rundir import respect_umask
+    from dancempc.rundir import respect_umask, temporary_path
 
     out_dir = Path(out_dir)
     mp4, gif = out_dir / "topdown.mp4", out_dir / "topdown.gif"
-    tmp_mp4 = Path(tempfile.mkstemp(prefix=".topdown.", suffix=".mp4", dir=out_dir)[1])
-    tmp_gif = Path(tempfile.mkstemp(prefix=".topdown.", suffix=".gif", dir=out_dir)[1])
+    # named as every command's temporaries: one left by a killed view is removed by the next
+    tmp_mp4, tmp_gif = temporary_path(mp4), temporary_path(gif)
     try:
         writer = None
         gif_frames: list[Image.Image] = []
@@ -260,7 +259,7 @@ def write_topdown(
                 height, width = frame.shape[:2]
                 writer = imageio_ffmpeg.write_frames(
                     str(tmp_mp4), (width, height), fps=fps, macro_block_size=1,
-                    output_params=["-y"], ffmpeg_log_level="error",
+                    output_params=["-y", "-f", "mp4"], ffmpeg_log_level="error",
                 )  # fmt: skip
                 writer.send(None)
             writer.send(frame)
@@ -271,7 +270,7 @@ def write_topdown(
             writer.close()
         if gif_frames:
             gif_frames[0].save(
-                tmp_gif, save_all=True, append_images=gif_frames[1:],
+                tmp_gif, format="GIF", save_all=True, append_images=gif_frames[1:],
                 duration=int(round(1000.0 / fps)), loop=0,
             )  # fmt: skip
         for tmp, final in ((tmp_mp4, mp4), (tmp_gif, gif)):
@@ -318,7 +317,7 @@ def write_meshcat_html(run: Run, path: str | Path, fps: float = 25.0) -> Path:
     import pinocchio as pin
     from pinocchio.visualize import MeshcatVisualizer
 
-    from dancempc.rundir import respect_umask
+    from dancempc.rundir import respect_umask, temporary_path
 
     path = Path(path)
     urdf = run.config.resolve_path(run.config.plant.pinocchio.urdf)
@@ -356,9 +355,9 @@ def write_meshcat_html(run: Run, path: str | Path, fps: float = 25.0) -> Path:
         if process is not None:
             process.kill()
             process.wait()
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".html", dir=path.parent)
+    tmp = temporary_path(path)
     try:
-        with os.fdopen(fd, "w") as handle:
+        with tmp.open("x") as handle:
             handle.write(html)
         respect_umask(tmp)
         os.replace(tmp, path)

@@ -20,7 +20,7 @@ def _positive_float(text: str) -> float:
 
 
 def add_parser(subparsers: Any) -> None:
-    """Register ``dancempc view RUN_OR_COMPARE_DIR [--out DIR]``."""
+    """Register ``dancempc view RUN_OR_COMPARE_DIR [--out DIR] [--force]``."""
     p = subparsers.add_parser(
         "view",
         help="replay a run or compare directory: top-down MP4/GIF and a 3D MeshCat HTML",
@@ -33,6 +33,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--fps", type=_positive_float, default=10.0, help="top-down frames per s")
     p.add_argument("--no-video", action="store_true", help="skip the MP4 and GIF")
     p.add_argument("--no-3d", action="store_true", help="skip the MeshCat HTML")
+    p.add_argument("--force", action="store_true", help="replace existing replay files")
     p.set_defaults(func=cmd_view)
 
 
@@ -55,14 +56,23 @@ def cmd_view(args: argparse.Namespace) -> int:
             "a compare directory (one run directory per mode and comparison/)"
         )
     out = Path(args.out) if args.out else path / "view"
+    if out.exists() and not out.is_dir():
+        return _fail(f"output {out}: exists and is not a directory; give a folder")
+    htmls = {
+        name: out / ("replay3d.html" if len(runs) == 1 else f"replay3d_{name}.html")
+        for name in runs
+    }
+    planned = [] if args.no_video else [out / "topdown.mp4", out / "topdown.gif"]
+    planned += [] if args.no_3d else list(htmls.values())
+    for target in planned:  # before any work: nothing is overwritten without --force
+        rundir.check_output_file(target, (), args.force)
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     if not args.no_video:
         written += view.write_topdown(runs, out, fps=args.fps)
     if not args.no_3d:
         for name, run in runs.items():
-            html = out / ("replay3d.html" if len(runs) == 1 else f"replay3d_{name}.html")
-            written.append(view.write_meshcat_html(run, html))
+            written.append(view.write_meshcat_html(run, htmls[name]))
     for item in written:
         print(item)
     return 0

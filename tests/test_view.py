@@ -134,6 +134,40 @@ def test_view_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert "neither a run directory" in capsys.readouterr().err
 
 
+def test_view_overwrites_nothing_without_force(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """An existing replay file is kept (exit 2 naming it) unless --force; a file as --out is
+    refused; a temporary left by a killed view is removed by the next.
+
+    Found by running view twice: the second replaced topdown.mp4 and topdown.gif silently.
+    """
+    data = yaml.safe_load((REPO / "experiments" / "ccl_push.yaml").read_text())
+    data.update(duration_s=0.5, plant={"kind": "linear"})
+    (tmp_path / "exp.yaml").write_text(yaml.safe_dump(data))
+    run_dir = tmp_path / "run"
+    assert main(["run", str(tmp_path / "exp.yaml"), "--out", str(run_dir), "-q"]) == 0
+    out = tmp_path / "view"
+    out.mkdir()
+    mine = out / "topdown.gif"
+    mine.write_bytes(b"the user's own gif")
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    stale = out / f".topdown.mp4.tmp-dancempc-{dead.pid}-abcd1234"
+    stale.write_bytes(b"half an mp4")
+    capsys.readouterr()
+    assert main(["view", str(run_dir), "--no-3d", "--fps", "5", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "topdown.gif" in err and "--force" in err
+    assert mine.read_bytes() == b"the user's own gif" and not (out / "topdown.mp4").exists()
+    assert not stale.exists()
+    assert main(["view", str(run_dir), "--no-3d", "--fps", "5", "--out", str(out), "--force"]) == 0
+    assert mine.read_bytes()[:6] == b"GIF89a" and (out / "topdown.mp4").stat().st_size > 1000
+    assert sorted(p.name for p in out.iterdir()) == ["topdown.gif", "topdown.mp4"]
+    assert main(["view", str(run_dir), "--out", str(tmp_path / "exp.yaml")]) == 2
+    assert "not a directory" in capsys.readouterr().err
+
+
 def test_view_and_plot_of_a_served_run(tmp_path: Path) -> None:
     """A served run (no ground truth: no true tilt or partner's force) is viewed and plotted
     from the estimates: exit 0, the MP4, GIF and HTML and the four figures written.
