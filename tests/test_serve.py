@@ -282,3 +282,41 @@ def test_imu_timeout_brakes_and_the_loop_keeps_running(experiment, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert any(e["reason"] == "imu_timeout" for e in metrics["safety_events"])
     assert metrics["ticks_without_imu"] == len(empty)
+
+
+def test_a_run_interrupted_in_a_tick_replays_to_the_same_ticks(experiment, tmp_path, monkeypatch):
+    """Ctrl-C inside tick k (not in the sleep between ticks): the run directory holds ticks
+    0..k-1, and a replay of its uplink.csv runs exactly those ticks, with the same log.
+
+    Found by interrupting a served run inside the controller's tick: uplink.csv's ``end`` row
+    named tick k, the tick read but never finished, so the replay ran one tick more.
+    """
+    from dancempc import controller as ctl
+
+    log = tmp_path / "imu.csv"
+    _still_log(log, 100 + 400)
+    tick = ctl.Controller.tick
+
+    def interrupted(self, t_s, base):
+        if t_s >= 0.5 - 1e-9:
+            raise KeyboardInterrupt
+        return tick(self, t_s, base)
+
+    served = tmp_path / "served"
+    with monkeypatch.context() as patch:
+        patch.setattr(ctl.Controller, "tick", interrupted)
+        rc = main(["serve", str(experiment), "--imu", f"replay:{log}", "--drive", "null:",
+                   "--speed", "inf", "--duration", "2", "--out", str(served)])  # fmt: skip
+    assert rc == 0 and json.loads((served / "metrics.json").read_text())["interrupted"]
+    live = _rows(served / "timeseries.csv")
+    assert len(live) == 25  # ticks 0..24; tick 25 (t = 0.5 s) was interrupted
+    again = tmp_path / "again"
+    rc = main(["serve", str(experiment), "--imu", f"replay:{served / 'uplink.csv'}",
+               "--drive", "null:", "--speed", "inf", "--out", str(again)])  # fmt: skip
+    assert rc == 0
+    replayed = _rows(again / "timeseries.csv")
+    assert len(replayed) == len(live)
+    for a, b in zip(live, replayed, strict=True):
+        assert {k: v for k, v in a.items() if k != "solve_time_s"} == {
+            k: v for k, v in b.items() if k != "solve_time_s"
+        }

@@ -8,8 +8,9 @@ consumed in: ``tick`` is the control tick (0, 1, ...) or, for the calibration be
 :data:`UPLINK_COLUMNS`; an ``I`` row fills ``gyr_*``/``acc_*``, an ``O`` row the odometry columns
 (pose in ``odom``, twist and acceleration in the body frame); the others are empty. Numbers are
 written with ``repr``, so the file reproduces the stream bit for bit. The last row, of kind
-``end`` (its other cells empty), holds the last tick read: a run whose last ticks received
-nothing is replayed to its end, not to its last packet.
+``end`` (its other cells empty), holds the last tick the run finished: a run whose last ticks
+received nothing is replayed to its end, not to its last packet, and one interrupted inside a tick
+not to that tick.
 
 ``replay:PATH``
 ---------------
@@ -98,12 +99,17 @@ class UplinkRecorder:
         self._writer.writerow([tick, packet.kind, packet.seq, repr(float(packet.t_s)), *cells])
         self.rows += 1
 
-    def close(self) -> None:
-        """Flush any calibration batches still buffered, write the ``end`` row, close."""
+    def close(self, last_tick: int | None = None) -> None:
+        """Flush any calibration batches still buffered, write the ``end`` row, close.
+
+        ``last_tick``: the last tick the run finished (default: the last one read). A tick read
+        but interrupted before its command gives no row, so a replay must not run it.
+        """
         if self._calibration:
             self.start_read(0)
         if self._tick is not None:
-            self._writer.writerow([self._tick, _END, *[""] * (len(UPLINK_COLUMNS) - 2)])
+            end = self._tick if last_tick is None else min(self._tick, last_tick)
+            self._writer.writerow([end, _END, *[""] * (len(UPLINK_COLUMNS) - 2)])
         self._handle.close()
 
 

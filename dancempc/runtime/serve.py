@@ -208,7 +208,7 @@ def serve(
                         result=result,
                     )  # fmt: skip
             finally:
-                recorder.close()
+                recorder.close(last_tick=result.n_ticks - 1)
             data = _columns(columns, result.rows)
             rundir.write_timeseries(tmp / "timeseries.csv", data)
             loop = {
