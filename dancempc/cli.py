@@ -238,6 +238,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+MAX_CAMPAIGN_SEEDS = 100_000
+"""Most seeds one campaign runs (``--seeds``, ``--seed-list``): at ~1 s a seed, over a day."""
+
+
 def _seed_list(args: argparse.Namespace) -> list[int] | None:
     """The campaign's seeds from ``--seeds N`` / ``--seed-list``, or None for one compare."""
     if args.seeds is not None and args.seed_list is not None:
@@ -259,8 +263,10 @@ def _seed_list(args: argparse.Namespace) -> list[int] | None:
             f"--scheduler must be tcp://HOST:PORT or tls://HOST:PORT, got {args.scheduler!r}"
         )
     if args.seeds is not None:
-        if args.seeds < 1:
-            raise _BadArgumentsError(f"--seeds must be >= 1, got {args.seeds}")
+        if not 1 <= args.seeds <= MAX_CAMPAIGN_SEEDS:
+            raise _BadArgumentsError(
+                f"--seeds must be 1 to {MAX_CAMPAIGN_SEEDS:,}, got {args.seeds}"
+            )
         return list(range(args.seeds))
     try:
         seeds = [int(part) for part in args.seed_list.split(",") if part.strip()]
@@ -271,6 +277,10 @@ def _seed_list(args: argparse.Namespace) -> list[int] | None:
     if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
         raise _BadArgumentsError(
             f"--seed-list must be distinct comma-separated integers >= 0, got {args.seed_list!r}"
+        )
+    if len(seeds) > MAX_CAMPAIGN_SEEDS:
+        raise _BadArgumentsError(
+            f"--seed-list must have at most {MAX_CAMPAIGN_SEEDS:,} seeds, got {len(seeds):,}"
         )
     return seeds
 
@@ -666,7 +676,7 @@ def build_parser(with_modules: bool = True, command: str | None = None) -> argpa
         "figures (scripts)",
     )
     p.add_argument(
-        "--seeds", type=int, default=None, metavar="N", help="a campaign on seeds 0..N-1"
+        "--seeds", type=int, default=None, metavar="N", help="a campaign on seeds 0..N-1 (N at most 100,000)"
     )
     p.add_argument("--seed-list", default=None, metavar="S,S,...", help="a campaign on these seeds")
     p.add_argument(

@@ -175,6 +175,9 @@ def test_cli_campaign_writes_every_output(tmp_path, capsys):
     "extra",
     [
         ["--seeds", "0"],
+        ["--seeds", "99999999999999999999"],
+        ["--seeds", "100001"],
+        ["--seed-list", ",".join(str(i) for i in range(100_001))],
         ["--seed-list", "a,b"],
         ["--seed-list", "1,1"],
         ["--workers", "0"],
