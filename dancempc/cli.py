@@ -676,7 +676,11 @@ def build_parser(with_modules: bool = True, command: str | None = None) -> argpa
         "figures (scripts)",
     )
     p.add_argument(
-        "--seeds", type=int, default=None, metavar="N", help="a campaign on seeds 0..N-1 (N at most 100,000)"
+        "--seeds",
+        type=int,
+        default=None,
+        metavar="N",
+        help="a campaign on seeds 0..N-1 (N at most 100,000)",
     )
     p.add_argument("--seed-list", default=None, metavar="S,S,...", help="a campaign on these seeds")
     p.add_argument(
