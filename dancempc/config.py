@@ -640,6 +640,14 @@ class FollowingConfig(_Model):
         "estimate plus this many of its standard deviations (counted up to the estimator's "
         "prior stiffness) [-]",
     )
+    brake_impedance: Literal["kalman", "figure"] = Field(
+        "kalman",
+        description="brake_reserve: whose stiffness and damping (with their standard "
+        "deviations) the braking reserve is told: kalman: the impedance estimate's; figure "
+        "(with phase_force figure): the fit of the force on the known figure "
+        "(dancempc.following.FigurePhase; the Kalman estimate's until its first fit), which "
+        "the robot's own following does not bias",
+    )
     brake_stiffness_memory_s: NonNegFloat = Field(
         0.0,
         description="brake_reserve: the braking reserve's stiffness is at least the largest "
@@ -695,7 +703,7 @@ class FollowingConfig(_Model):
         15.0, description="force along the path that asks for phase_rate_max [N]"
     )
     phase_lead_max_s: NonNegFloat = Field(1.0, description="bound of |phase - music time| [s]")
-    phase_force: Literal["accepted", "predicted", "motion"] = Field(
+    phase_force: Literal["accepted", "predicted", "motion", "figure"] = Field(
         "accepted",
         description="the phase's force: accepted: the intent gate's accepted force (eq. 12), the "
         "phase returning to the music while the gate is released; predicted (kalman): the "
@@ -703,10 +711,21 @@ class FollowingConfig(_Model):
         "force holds the phase: the partner is followed in time); motion (kalman): no force, "
         "the partner's lead estimated from their motion (the time shift at which the "
         "reference's velocity best matches the partner's over phase_window_s, "
-        "dancempc.following.PartnerPhase), the phase moving toward it at phase_rate_max",
+        "dancempc.following.PartnerPhase), the phase moving toward it at phase_rate_max; "
+        "figure: the partner's lead, stiffness and damping fitted to the measured force on the "
+        "known figure (the partner's hand on the reference at their lead and scale, "
+        "dancempc.following.FigurePhase), the phase moving toward it at phase_rate_max",
     )
     phase_window_s: PosFloat = Field(
-        2.0, description="phase_force motion: how much of the partner's motion is compared [s]"
+        2.0,
+        description="phase_force motion or figure: how much of the partner's motion is "
+        "compared [s]",
+    )
+    phase_preview_s: NonNegFloat = Field(
+        0.0,
+        description="phase_force motion or figure: the reference is read this far ahead of "
+        "the partner's estimated phase [s], the loop's own delay (sensing, torso, motors) "
+        "made up by the known figure; the phase estimate itself is not changed",
     )
     damping_per_stiffness_s: NonNegFloat = Field(
         0.0,
@@ -761,6 +780,13 @@ class FollowingConfig(_Model):
                 self.phase_force,
                 "needs impedance_estimator 'kalman' (the partner's motion comes from its "
                 "estimate); allowed with 'ratio': accepted, predicted",
+            )
+        if self.brake_impedance == "figure" and self.phase_force != "figure":
+            raise _CrossFieldError(
+                "brake_impedance",
+                self.brake_impedance,
+                "needs phase_force 'figure' (the fit is the figure phase's); allowed otherwise: "
+                "kalman",
             )
         if self.brake_damping and not (self.brake_reserve and self.impedance_estimator == "kalman"):
             raise _CrossFieldError(

@@ -46,6 +46,7 @@ from dancempc.floats import FLOAT64, all_finite, peak_abs_list, three_floats
 from dancempc.following import (
     HAND_STIFFNESS_MIN_N_PER_M,
     BrakingStiffness,
+    FigurePhase,
     ForceErrorBound,
     ImpedanceEstimator,
     PartnerPhase,
@@ -488,8 +489,19 @@ class Controller:
             if follow.enabled and follow.yield_speed_mps > 0.0 and follow.yield_onset_n < qs_limit
             else None
         )
-        self._phase: PhaseFollower | PartnerPhase | None = None
-        if follow.enabled and follow.phase_force == "motion":
+        self._phase: PhaseFollower | PartnerPhase | FigurePhase | None = None
+        if follow.enabled and follow.phase_force == "figure":
+            self._phase = FigurePhase(
+                self.reference.pose,
+                self.reference.velocity,
+                self.reference.duration_s,
+                config.dt_s,
+                follow.impedance_delay_s,
+                follow.phase_rate_max,
+                follow.phase_lead_max_s,
+                follow.phase_window_s,
+            )
+        elif follow.enabled and follow.phase_force == "motion":
             self._phase = PartnerPhase(
                 self.reference.velocity,
                 self.reference.duration_s,
@@ -502,6 +514,9 @@ class Controller:
             self._phase = PhaseFollower(
                 follow.phase_rate_max, follow.phase_lead_force_n, follow.phase_lead_max_s
             )
+        self._phase_preview_s = (
+            follow.phase_preview_s if isinstance(self._phase, PartnerPhase | FigurePhase) else 0.0
+        )
         self._startup = (
             StartupGuard(
                 follow.startup_stiffness_n_per_m,
@@ -644,7 +659,7 @@ class Controller:
             t_ref = t
             pose_desired, v_ref = self.reference.pose_velocity(t)
         else:
-            t_ref = phase.phase_s
+            t_ref = phase.phase_s + self._phase_preview_s
             v_ref = self.reference.velocity(t_ref)
             pose_desired = self.reference.pose(t)
         vx_ref, vy_ref, _ = v_ref.tolist()
@@ -718,6 +733,10 @@ class Controller:
             if follow.passivity_flow == "measured":
                 # the flow of the last period as measured, then the next command bounded
                 self._passivity.observe(f_port, base.velocity, dt)
+                fit = phase.last_fit if isinstance(phase, FigurePhase) else None
+                if fit is not None and follow.brake_impedance == "figure":
+                    k_hat, k_std = fit.stiffness_n_per_m, fit.stiffness_std_n_per_m
+                    d_hat, d_std = fit.damping_ns_per_m, fit.damping_std_ns_per_m
                 k_brake = self._brake_stiffness.step(k_hat if k_hat is not None else 0.0, k_std)
                 d_brake = (
                     self._brake_damping.step(d_hat, d_std)
@@ -741,7 +760,10 @@ class Controller:
                 self._yield_limit_n,
                 follow.yield_speed_mps,
             )
-        if isinstance(phase, PartnerPhase):
+        if isinstance(phase, FigurePhase):
+            # the partner's lead from the measured force on the known figure
+            phase.step(t, observed_world, base.pose, base.velocity)
+        elif isinstance(phase, PartnerPhase):
             # the partner's hand: where their spring would rest, p + F_now / K (world frame)
             hand_now = None
             if force_now is not None and self._impedance is not None:

@@ -39,6 +39,8 @@ from dancempc.floats import parabolic_peak
 __all__ = [
     "HAND_STIFFNESS_MIN_N_PER_M",
     "BrakingStiffness",
+    "FigureFit",
+    "FigurePhase",
     "ForceErrorBound",
     "ImpedanceEstimate",
     "ImpedanceEstimator",
@@ -274,7 +276,8 @@ class PassivityController:
         the person's force (``brake_force_max_n``) ``B = F_max d``: the force against the motion
         never exceeds ``F_max`` and, for a stiffness without bound, reaches it at once, so this
         is the least bound that holds for every stiffness and damping (``stiffness_n_per_m``
-        and the force now are not used).
+        and the force now are not used). A stiffness or damping that is not a number bounds
+        nothing and counts as unbounded (``inf`` for any motion).
         """
         if not math.isfinite(self.brake_decel_mps2):
             return 0.0
@@ -285,9 +288,9 @@ class PassivityController:
             float(f[1]),
             float(v[0]),
             float(v[1]),
-            max(float(stiffness_n_per_m), 0.0),
+            max(float(stiffness_n_per_m), 0.0) if not math.isnan(stiffness_n_per_m) else math.inf,
             self._df_limit,
-            max(float(damping_ns_per_m), 0.0),
+            max(float(damping_ns_per_m), 0.0) if not math.isnan(damping_ns_per_m) else math.inf,
         )
 
     def _braking(
@@ -374,8 +377,11 @@ class PassivityController:
             # on Python floats (up to 31 evaluations in a tick): the same operations as
             # _lower_power and braking_energy_j on (alpha vx, alpha vy), without an array each
             fx, fy, vx, vy = float(f[0]), float(f[1]), float(v[0]), float(v[1])
-            k = max(float(stiffness_n_per_m), 0.0)
-            b = max(float(damping_ns_per_m), 0.0) if math.isfinite(damping_ns_per_m) else 0.0
+            # a stiffness or damping that is not a number bounds nothing: unbounded (inf), so
+            # only standing still keeps the reserve (conservative, not optimistic)
+            k, b = float(stiffness_n_per_m), float(damping_ns_per_m)
+            k = math.inf if math.isnan(k) else max(k, 0.0)
+            b = math.inf if math.isnan(b) else max(b, 0.0)
 
             def slack(alpha: float) -> float:
                 ux, uy = alpha * vx, alpha * vy
@@ -527,11 +533,14 @@ class BrakingStiffness:
     def step(self, stiffness_n_per_m: float, std_n_per_m: float = 0.0) -> float:
         """Add this tick's estimate (``K``, its standard deviation); return the bound [N/m].
 
-        Non-finite values count as 0 (the floor still holds).
+        A non-finite estimate or standard deviation is no bound: the result is ``inf`` (the
+        braking reserve then holds the robot still), and the memory does not keep it.
         """
-        k = float(stiffness_n_per_m) if math.isfinite(stiffness_n_per_m) else 0.0
-        sd = float(std_n_per_m) if math.isfinite(std_n_per_m) else 0.0
-        k = max(k, 0.0)
+        if not (math.isfinite(stiffness_n_per_m) and math.isfinite(std_n_per_m)):
+            self._tick += 1
+            return math.inf
+        k = max(float(stiffness_n_per_m), 0.0)
+        sd = float(std_n_per_m)
         tick = self._tick
         self._tick += 1
         out = max(self.floor_n_per_m, k + self.sigmas * min(max(sd, 0.0), self.std_max_n_per_m))
@@ -776,6 +785,308 @@ class PartnerPhase:
             self._lead = min(max(lead, -self.lead_max_s), self.lead_max_s)
         t_next = t_s + dt
         # toward t + lead, at most rate_max away from the music's rate
+        lo, hi = (1.0 - self.rate_max) * dt, (1.0 + self.rate_max) * dt
+        step = min(max(t_next + self._lead - self._s, lo), hi)
+        s = min(max(self._s + step, t_next - self.lead_max_s), t_next + self.lead_max_s)
+        self._s = max(s, 0.0)
+        return self._s
+
+
+@dataclass(frozen=True)
+class FigureFit:
+    """One fit of :class:`FigurePhase`: the partner's lead, impedance and figure scale."""
+
+    lead_s: float
+    """``L``: the partner's lead over the music [s] (> 0: ahead)."""
+    stiffness_n_per_m: float
+    """``K`` [N/m] (> 0)."""
+    damping_ns_per_m: float
+    """``D`` [N s/m] (>= 0)."""
+    scale: float
+    """``sigma``: the partner's figure over the music's [-]."""
+    stiffness_std_n_per_m: float
+    """Standard deviation of ``K`` from the fit's residual [N/m]."""
+    damping_std_ns_per_m: float
+    """Standard deviation of ``D`` [N s/m]."""
+
+
+class FigurePhase:
+    """The partner's lead in time, stiffness and damping, from the force on the known figure.
+
+    The partner dances the music's figure at their own timing and size: their hand is
+    ``p_h(t) = o + sigma (r(t + L) - o) + b`` (``r`` the reference's path, ``L`` their lead over
+    the music, ``sigma`` the figure's scale about ``o``, ``b`` an offset), and they hold the
+    handle through ``F = K (p_h - p) + D (v_h - v)``. Over the last ``window_s`` the measured
+    force (``delay_s`` late, matched with the base's motion of ``delay_s`` before, as the
+    impedance estimate does) is fitted, for every lead ``L`` in ``+-lead_max_s`` (one tick apart),
+    by least squares in ``(K, D, sigma, b)``, and the lead is the one of the smallest residual
+    (a parabola through it). The model is the figure, not a free drift: a drift as free as the
+    partner's motion can explain any stiffness (a robot that moves with its partner gives no
+    relative motion that a smooth drift could not absorb, so the Kalman estimate of
+    :class:`ImpedanceEstimator` is biased by how the robot moves: toward 0 when it walks the
+    figure in time, high when it runs ahead of a resisting partner), while the figure's shape
+    fixes where the hand is once ``L`` and ``sigma`` are known. For each ``L`` the fit is: the
+    offset ``b`` eliminated by centring over the window; ``sigma`` from the free linear fit
+    ``F = A r + B v_r - K p - D v`` (``sigma = A / K``); then ``K``, ``D`` linear given
+    ``sigma`` and ``sigma`` again given ``K``, ``D`` (two rounds), with a weak prior
+    (``force_noise_n`` against one prior sigma ``K0``, ``D0``). Leads whose fit has ``K <= 0``
+    are not physical and are skipped. The fit is invariant under a rigid motion of the world (the
+    reference moves with it) and under a mirror; it runs every ``fit_every`` ticks.
+
+    The phase moves toward ``t + L`` at most at ``rate_max`` (``|ds/dt - 1| <= rate_max``) and is
+    held while the window holds no motion (the partner's force varies by less than
+    ``min_force_n`` RMS, or the reference moves less than ``min_speed_mps`` RMS at every lead).
+
+    Parameters
+    ----------
+    reference_position, reference_velocity
+        ``f(t) -> (n, >=2)`` the reference's position [m] and velocity [m/s] at the times ``t``
+        (vectorised); sampled once on the tick grid up to ``duration_s + lead_max_s``.
+    duration_s, dt_s
+        The reference's duration and the control period [s].
+    delay_s
+        The force's lag behind the base's motion [s] (``impedance_delay_s``).
+    rate_max, lead_max_s, window_s
+        Largest ``|ds/dt - 1|`` [-]; bound of ``|s - t|`` and of the lead searched [s]; length
+        of the fit [s].
+    prior_stiffness_n_per_m, prior_damping_ns_per_m, force_noise_n
+        The weak prior: ``K0``, ``D0`` (also their standard deviations; None: the impedance
+        estimate's, 150 N/m and 20 N s/m) and the force's error per axis and sample [N].
+    fit_every
+        Ticks between two fits (the lead is held in between).
+    """
+
+    def __init__(
+        self,
+        reference_position: Callable[[np.ndarray], np.ndarray],
+        reference_velocity: Callable[[np.ndarray], np.ndarray],
+        duration_s: float,
+        dt_s: float,
+        delay_s: float = 0.12,
+        rate_max: float = 0.5,
+        lead_max_s: float = 1.0,
+        window_s: float = 2.0,
+        prior_stiffness_n_per_m: float | None = None,
+        prior_damping_ns_per_m: float | None = None,
+        force_noise_n: float = 0.5,
+        fit_every: int = 5,
+        min_force_n: float = 0.5,
+        min_speed_mps: float = 0.05,
+    ) -> None:
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0 [s], got {dt_s!r}")
+        if not 0.0 <= rate_max < 1.0:
+            raise ValueError(f"rate_max must be in [0, 1), got {rate_max!r}")
+        if not lead_max_s >= 0.0:
+            raise ValueError(f"lead_max_s must be >= 0 [s], got {lead_max_s!r}")
+        if not window_s >= 4.0 * dt_s:
+            raise ValueError(f"window_s must be >= 4 periods [s], got {window_s!r}")
+        if not (delay_s >= 0.0 and math.isfinite(delay_s)):
+            raise ValueError(f"delay_s must be a finite delay >= 0 [s], got {delay_s!r}")
+        if prior_stiffness_n_per_m is None:
+            prior_stiffness_n_per_m = ImpedanceEstimator.PRIOR_STIFFNESS_N_PER_M
+        if prior_damping_ns_per_m is None:
+            prior_damping_ns_per_m = ImpedanceEstimator.PRIOR_DAMPING_NS_PER_M
+        if not (prior_stiffness_n_per_m > 0.0 and prior_damping_ns_per_m > 0.0):
+            raise ValueError("the prior stiffness and damping must be > 0")
+        if not force_noise_n > 0.0:
+            raise ValueError(f"force_noise_n must be > 0 [N], got {force_noise_n!r}")
+        if not (isinstance(fit_every, int) and fit_every >= 1):
+            raise ValueError(f"fit_every must be an integer >= 1, got {fit_every!r}")
+        self.dt_s = float(dt_s)
+        self.rate_max = float(rate_max)
+        self.lead_max_s = float(lead_max_s)
+        self.fit_every = fit_every
+        self.min_force_n = float(min_force_n)
+        self.min_speed_mps = float(min_speed_mps)
+        self.prior = np.array([prior_stiffness_n_per_m, prior_damping_ns_per_m], dtype=float)
+        self._ridge = (force_noise_n / self.prior) ** 2
+        self._n_delay = int(round(delay_s / dt_s))
+        self._n_lag = int(math.floor(lead_max_s / dt_s + 1e-9))
+        self._n_win = int(round(window_s / dt_s))
+        n_ref = int(math.ceil(max(duration_s, 0.0) / dt_s)) + 2 * self._n_lag + self._n_win + 2
+        # grid tick k is time (k - n_lag) dt: leads down to -lead_max_s before t = 0
+        times = (np.arange(n_ref) - self._n_lag) * dt_s
+        self._r_ref = np.asarray(reference_position(times), dtype=float)[:, :2].copy()
+        self._v_ref = np.asarray(reference_velocity(times), dtype=float)[:, :2].copy()
+        self._lags = np.arange(-self._n_lag, self._n_lag + 1)
+        self.reset()
+
+    def reset(self, t0_s: float = 0.0) -> None:
+        """Phase equal to music time ``t0_s``, no history, lead 0, the prior impedance."""
+        self._s = float(t0_s)
+        self._lead = 0.0
+        self._fit: FigureFit | None = None
+        self._motion: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque(
+            maxlen=self._n_delay + 1
+        )
+        # (music tick of the motion, force, position, velocity): one row per matched sample
+        self._rows: collections.deque[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = (
+            collections.deque(maxlen=self._n_win)
+        )
+
+    @property
+    def phase_s(self) -> float:
+        """The phase time at which the reference is read [s]."""
+        return self._s
+
+    @property
+    def lead_s(self) -> float:
+        """The partner's estimated lead over the music [s] (> 0: ahead)."""
+        return self._lead
+
+    @property
+    def last_fit(self) -> FigureFit | None:
+        """The last fit (its lead unbounded); None before one."""
+        return self._fit
+
+    def fit(self) -> FigureFit | None:
+        """The window's best fit; None without motion in it (or before 4 samples)."""
+        n_rows = len(self._rows)
+        if n_rows < 4:
+            return None
+        ticks = np.fromiter((r[0] for r in self._rows), dtype=int, count=n_rows)
+        f = np.array([r[1] for r in self._rows])
+        p = np.array([r[2] for r in self._rows])
+        v = np.array([r[3] for r in self._rows])
+        f -= f.mean(axis=0)
+        ff = float(np.sum(f * f))
+        if ff < n_rows * self.min_force_n**2:
+            return None
+        p -= p.mean(axis=0)
+        v -= v.mean(axis=0)
+        # the window's ticks are consecutive: row i at lead j reads grid tick ticks[0] + i + j
+        n_l = len(self._lags)
+        seg = np.clip(ticks[0] + np.arange(n_rows + n_l - 1), 0, len(self._r_ref) - 1)
+        r, vr = self._r_ref[seg], self._v_ref[seg]
+
+        def sliding(x: np.ndarray) -> np.ndarray:
+            """Sums of ``x`` (rows) over the window at every lead."""
+            c = np.concatenate([np.zeros((1, *x.shape[1:])), np.cumsum(x, axis=0)])
+            out: np.ndarray = c[n_rows:] - c[:-n_rows]
+            return out
+
+        def corr(a: np.ndarray, x: np.ndarray) -> np.ndarray:
+            """``sum_i a[i + j] . x[i]`` at every lead ``j``."""
+            out: np.ndarray = np.correlate(a[:, 0], x[:, 0], "valid") + np.correlate(
+                a[:, 1], x[:, 1], "valid"
+            )
+            return out
+
+        r_sum, vr_sum = sliding(r), sliding(vr)  # (lags, 2)
+        vv_raw = sliding(np.einsum("ij,ij->i", vr, vr))
+        moving = vv_raw >= n_rows * self.min_speed_mps**2
+        if not np.any(moving):
+            return None
+        # every sum is over the window, per lead; r and v_r centred over the window
+        rr = sliding(np.einsum("ij,ij->i", r, r)) - np.einsum("jk,jk->j", r_sum, r_sum) / n_rows
+        rw = sliding(np.einsum("ij,ij->i", r, vr)) - np.einsum("jk,jk->j", r_sum, vr_sum) / n_rows
+        ww = vv_raw - np.einsum("jk,jk->j", vr_sum, vr_sum) / n_rows
+        # the centred p, v, f sum to zero: r's and v_r's means drop out of their products
+        rp, rv, rf = (corr(r, x) for x in (p, v, f))
+        wp, wv, wf = (corr(vr, x) for x in (p, v, f))
+        pp, pv, vv = float(np.sum(p * p)), float(np.sum(p * v)), float(np.sum(v * v))
+        pf, vf = float(np.sum(p * f)), float(np.sum(v * f))
+        k0, d0 = self.prior
+        lk, ld = self._ridge
+        # the free fit F = A r + B v_r - K p - D v (weak prior on all four): sigma = A / K
+        gram = np.empty((n_l, 4, 4))
+        gram[:, 0, 0], gram[:, 0, 1], gram[:, 1, 1] = rr + lk, rw, ww + ld
+        gram[:, 0, 2], gram[:, 0, 3], gram[:, 1, 2], gram[:, 1, 3] = -rp, -rv, -wp, -wv
+        gram[:, 2, 2], gram[:, 2, 3], gram[:, 3, 3] = pp + lk, pv, vv + ld
+        for i, j in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)):
+            gram[:, j, i] = gram[:, i, j]
+        rhs = np.empty((n_l, 4))
+        rhs[:, 0], rhs[:, 1] = rf + lk * k0, wf + ld * d0
+        rhs[:, 2], rhs[:, 3] = -pf + lk * k0, -vf + ld * d0
+        theta = np.linalg.solve(gram, rhs[..., None])[..., 0]
+        sigma = theta[:, 0] / np.where(np.abs(theta[:, 2]) > 1e-9, theta[:, 2], 1e-9)
+        sigma = np.clip(sigma, 0.2, 5.0)
+        for _ in range(2):
+            # K, D given sigma: F = K (sigma r - p) + D (sigma v_r - v)
+            x11 = sigma * sigma * rr - 2.0 * sigma * rp + pp
+            x12 = sigma * sigma * rw - sigma * (rv + wp) + pv
+            x22 = sigma * sigma * ww - 2.0 * sigma * wv + vv
+            x1f, x2f = sigma * rf - pf, sigma * wf - vf
+            a11, a22 = x11 + lk, x22 + ld
+            b1, b2 = x1f + lk * k0, x2f + ld * d0
+            det = a11 * a22 - x12 * x12
+            k = (a22 * b1 - x12 * b2) / det
+            d = (a11 * b2 - x12 * b1) / det
+            # sigma given K, D: F + K p + D v = sigma (K r + D v_r)
+            yz = k * rf + d * wf + k * k * rp + k * d * (rv + wp) + d * d * wv
+            yy = k * k * rr + 2.0 * k * d * rw + d * d * ww
+            sigma = np.clip(yz / np.maximum(yy, 1e-12), 0.2, 5.0)
+        x11 = sigma * sigma * rr - 2.0 * sigma * rp + pp
+        x12 = sigma * sigma * rw - sigma * (rv + wp) + pv
+        x22 = sigma * sigma * ww - 2.0 * sigma * wv + vv
+        x1f, x2f = sigma * rf - pf, sigma * wf - vf
+        cost = (
+            ff - 2.0 * (k * x1f + d * x2f) + k * k * x11 + 2.0 * k * d * x12 + d * d * x22
+            + lk * (k - k0) ** 2 + ld * (d - d0) ** 2
+        )  # fmt: skip
+        cost = np.where(moving & (k > 0.0) & np.isfinite(cost), cost, np.inf)
+        if not np.any(np.isfinite(cost)):
+            return None
+        j, shift = parabolic_peak(-cost)
+        # the standard deviations of K and D at the lead: the residual's variance times the
+        # inverse of the (K, D) normal matrix (sigma held)
+        # residuals correlated over ticks (AR(1), lag-one correlation rho) count as
+        # n (1 - rho) / (1 + rho) independent samples
+        s2 = float(cost[j]) / max(2 * n_rows - 4, 1)
+        sj_ = float(sigma[j])
+        e = f - float(k[j]) * (sj_ * (r[j : j + n_rows] - r_sum[j] / n_rows) - p)
+        e -= float(d[j]) * (sj_ * (vr[j : j + n_rows] - vr_sum[j] / n_rows) - v)
+        ee = float(np.sum(e * e))
+        rho = float(np.sum(e[1:] * e[:-1])) / ee if ee > 0.0 else 0.0
+        rho = min(max(rho, 0.0), 0.99)
+        s2 *= (1.0 + rho) / (1.0 - rho)
+        return FigureFit(
+            lead_s=float((self._lags[j] + shift) * self.dt_s),
+            stiffness_n_per_m=float(k[j]),
+            damping_ns_per_m=float(max(d[j], 0.0)),
+            scale=float(sigma[j]),
+            stiffness_std_n_per_m=math.sqrt(max(s2 * float(a22[j] / det[j]), 0.0)),
+            damping_std_ns_per_m=math.sqrt(max(s2 * float(a11[j] / det[j]), 0.0)),
+        )
+
+    def step(
+        self,
+        t_s: float,
+        force_world: np.ndarray,
+        position_world: np.ndarray,
+        velocity_world: np.ndarray,
+    ) -> float:
+        """Advance one tick; return the phase time for the next tick [s].
+
+        Parameters
+        ----------
+        t_s
+            Music time of this tick [s] (on the tick grid).
+        force_world
+            The measured handle force (fx [N], fy [N], ...), ``delay_s`` late, world frame.
+        position_world, velocity_world
+            The base's position (x [m], y [m], ...) and velocity (vx [m/s], vy [m/s], ...) now.
+            A non-finite sample is skipped.
+        """
+        dt = self.dt_s
+        tick = int(round(t_s / dt))
+        p = np.asarray(position_world, dtype=float)[:2]
+        v = np.asarray(velocity_world, dtype=float)[:2]
+        if np.all(np.isfinite(p)) and np.all(np.isfinite(v)):
+            self._motion.append((tick, p.copy(), v.copy()))
+        f = np.asarray(force_world, dtype=float)[:2]
+        old = self._motion[0] if self._motion else None
+        if old is not None and old[0] == tick - self._n_delay and np.all(np.isfinite(f)):
+            if self._rows and self._rows[-1][0] != old[0] - 1:
+                self._rows.clear()  # a gap: the window restarts (its ticks are consecutive)
+            self._rows.append((old[0], f.copy(), old[1], old[2]))
+        if tick % self.fit_every == 0:
+            out = self.fit()
+            if out is not None:
+                self._lead = min(max(out.lead_s, -self.lead_max_s), self.lead_max_s)
+                self._fit = out
+        t_next = t_s + dt
         lo, hi = (1.0 - self.rate_max) * dt, (1.0 + self.rate_max) * dt
         step = min(max(t_next + self._lead - self._s, lo), hi)
         s = min(max(self._s + step, t_next - self.lead_max_s), t_next + self.lead_max_s)

@@ -591,7 +591,7 @@ def test_braking_stiffness_does_not_collapse():
     for _ in range(4):  # collapsed: the peak held over the window (5 ticks)
         assert b.step(0.0, 0.0) == pytest.approx(1500.0)
     assert b.step(0.0, 0.0) == pytest.approx(100.0)  # forgotten after memory_s
-    assert b.step(math.nan, math.inf) == pytest.approx(100.0)  # non-finite: the floor
+    assert math.isinf(b.step(math.nan, math.inf))  # non-finite: no bound (was the floor)
     with pytest.raises(ValueError):
         BrakingStiffness(-1.0, 0.0, 0.0, DT)
 
@@ -1126,3 +1126,32 @@ def test_sure_credit_is_the_nominal_observer_while_the_bound_is_its_own():
     c.set_force_error(5.0)
     e = c.observe(np.array([10.0, 0.0, 0.0]), np.array([0.5, 0.0, 0.0]), DT)
     assert e == pytest.approx((10.0 - 5.0) * 0.5 * DT, rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("stiffness", "damping"),
+    [(math.nan, 10.0), (150.0, math.nan), (math.inf, 0.0), (150.0, math.inf)],
+)
+def test_a_braking_reserve_told_no_number_holds_the_robot_still(stiffness, damping):
+    """A stiffness or damping estimate that is not a finite number bounds nothing: the braking
+    reserve counts it as unbounded and only standing still keeps the floor (the planar command
+    scaled to 0, the twist left alone); with the same command and a finite estimate the robot
+    moves. Until session 10 a non-finite damping counted as 0 (optimistic)."""
+    pc = PassivityController(2.0, brake_decel_mps2=1.25, brake_lag_s=0.07)
+    pc.observe(np.array([5.0, 0.0, 0.0]), np.array([0.2, 0.0, 0.0]), DT)
+    cmd = np.array([0.3, 0.1, 0.2])
+    assert math.isinf(pc.braking_energy_j(np.array([5.0, 0.0]), cmd[:2], stiffness, damping))
+    out = pc.limit(np.array([5.0, 0.0, 0.0]), cmd, DT, stiffness, damping).cmd_world
+    assert out[0] == 0.0 and out[1] == 0.0 and out[2] == pytest.approx(0.2)
+    moving = pc.limit(np.array([5.0, 0.0, 0.0]), cmd, DT, 150.0, 10.0).cmd_world
+    assert np.hypot(*moving[:2]) > 0.05
+
+
+def test_the_braking_stiffness_of_a_non_finite_estimate_is_unbounded_and_not_remembered():
+    """BrakingStiffness: a NaN or infinite estimate (or standard deviation) gives inf, and the
+    memory of the last second keeps only the finite estimates around it."""
+    bs = BrakingStiffness(0.0, 1.5, 1.0, DT, std_max_n_per_m=150.0)
+    assert bs.step(200.0, 10.0) == pytest.approx(215.0)
+    assert math.isinf(bs.step(math.nan, 10.0))
+    assert math.isinf(bs.step(300.0, math.nan))
+    assert bs.step(100.0, 0.0) == pytest.approx(200.0)  # the memory: 200 N/m a tick ago

@@ -33,11 +33,13 @@ intent:
     force_error_bound: residual
     hand_error_fraction_max: 0.5
     storage_max_j: 2.0
-    phase_force: predicted
+    phase_force: figure
+    phase_preview_s: 0.3
     phase_rate_max: 0.5
     brake_reserve: true
     brake_stiffness_memory_s: 1.0
     brake_stiffness_sigmas: 1.5
+    brake_impedance: figure
     startup_stiffness_n_per_m: 2500.0
     admittance_about: reference
     yield_speed_mps: 0.15
