@@ -1723,15 +1723,13 @@ README_END = "<!-- config-reference:end -->"
 
 
 def update_readme(path: str | Path) -> bool:
-    """Rewrite the configuration reference between the README's markers; True if it changed."""
-    path = Path(path)
-    text = path.read_text()
-    head, rest = text.split(README_START, 1)
-    _, tail = rest.split(README_END, 1)
-    new = f"{head}{README_START}\n{config_reference()}\n{README_END}{tail}"
-    if new != text:
-        path.write_text(new)
-    return new != text
+    """Rewrite the configuration reference between the README's markers; True if it changed.
+
+    Written to a temporary file and renamed (:func:`dancempc.docblock.replace_block`).
+    """
+    from dancempc.docblock import replace_block
+
+    return replace_block(path, README_START, README_END, config_reference())
 
 
 if __name__ == "__main__":  # pragma: no cover - documentation helper

@@ -638,6 +638,16 @@ class PhaseFollower:
         return self._s
 
 
+def _check_phase_arguments(dt_s: float, rate_max: float, lead_max_s: float) -> None:
+    """The checks PartnerPhase and FigurePhase share (a ValueError naming the bad one)."""
+    if not dt_s > 0.0:
+        raise ValueError(f"dt_s must be > 0 [s], got {dt_s!r}")
+    if not 0.0 <= rate_max < 1.0:
+        raise ValueError(f"rate_max must be in [0, 1), got {rate_max!r}")
+    if not lead_max_s >= 0.0:
+        raise ValueError(f"lead_max_s must be >= 0 [s], got {lead_max_s!r}")
+
+
 class PartnerPhase:
     """The partner's lead in time, from their motion: the phase converges to it (no integrator).
 
@@ -690,12 +700,7 @@ class PartnerPhase:
         window_s: float = 2.0,
         min_speed_mps: float = 0.05,
     ) -> None:
-        if not dt_s > 0.0:
-            raise ValueError(f"dt_s must be > 0 [s], got {dt_s!r}")
-        if not 0.0 <= rate_max < 1.0:
-            raise ValueError(f"rate_max must be in [0, 1), got {rate_max!r}")
-        if not lead_max_s >= 0.0:
-            raise ValueError(f"lead_max_s must be >= 0 [s], got {lead_max_s!r}")
+        _check_phase_arguments(dt_s, rate_max, lead_max_s)
         if not window_s >= 2.0 * dt_s:
             raise ValueError(f"window_s must be >= 2 periods [s], got {window_s!r}")
         self.dt_s = float(dt_s)
@@ -873,12 +878,7 @@ class FigurePhase:
         min_force_n: float = 0.5,
         min_speed_mps: float = 0.05,
     ) -> None:
-        if not dt_s > 0.0:
-            raise ValueError(f"dt_s must be > 0 [s], got {dt_s!r}")
-        if not 0.0 <= rate_max < 1.0:
-            raise ValueError(f"rate_max must be in [0, 1), got {rate_max!r}")
-        if not lead_max_s >= 0.0:
-            raise ValueError(f"lead_max_s must be >= 0 [s], got {lead_max_s!r}")
+        _check_phase_arguments(dt_s, rate_max, lead_max_s)
         if not window_s >= 4.0 * dt_s:
             raise ValueError(f"window_s must be >= 4 periods [s], got {window_s!r}")
         if not (delay_s >= 0.0 and math.isfinite(delay_s)):

@@ -237,18 +237,11 @@ def metrics_reference() -> str:
 def update_readme(path: str | Path) -> bool:
     """Rewrite the metric table between the README's markers; True if it changed.
 
-    Written to a temporary file and renamed, so the README is never left half-written.
+    Written to a temporary file and renamed (:func:`dancempc.docblock.replace_block`).
     """
-    path = Path(path)
-    text = path.read_text()
-    head, rest = text.split(README_START, 1)
-    _, tail = rest.split(README_END, 1)
-    new = f"{head}{README_START}\n{metrics_reference()}\n{README_END}{tail}"
-    if new != text:
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(new)
-        tmp.replace(path)
-    return new != text
+    from dancempc.docblock import replace_block
+
+    return replace_block(path, README_START, README_END, metrics_reference())
 
 
 def _norm2(fx: np.ndarray, fy: np.ndarray) -> np.ndarray:

@@ -307,3 +307,30 @@ def test_in_closed_loop_the_phase_lags_a_partner_behind_and_leads_one_ahead(
     assert abs(median - tau) <= 0.12, (median, tau)
     m = metrics.compute(run)
     assert m["safety_stops"] == 0 and m["port_energy_min_j"] >= -1.0
+
+
+@pytest.mark.parametrize(
+    ("bad", "match"),
+    [
+        ({"dt_s": 0.0}, "dt_s must be > 0"),
+        ({"dt_s": float("nan")}, "dt_s must be > 0"),
+        ({"rate_max": 1.0}, r"rate_max must be in \[0, 1\)"),
+        ({"rate_max": -0.1}, r"rate_max must be in \[0, 1\)"),
+        ({"lead_max_s": -1.0}, "lead_max_s must be >= 0"),
+        ({"lead_max_s": float("nan")}, "lead_max_s must be >= 0"),
+    ],
+)
+@pytest.mark.parametrize("which", ["partner", "figure"])
+def test_both_phases_refuse_the_same_bad_arguments(bad, match, which):
+    """PartnerPhase and FigurePhase share their argument checks (one ValueError naming it)."""
+    from dancempc.following import PartnerPhase
+
+    def zeros(t):
+        return np.zeros((np.size(t), 3))
+
+    kwargs = {"duration_s": 10.0, "dt_s": 0.02, **bad}
+    with pytest.raises(ValueError, match=match):
+        if which == "partner":
+            PartnerPhase(zeros, **kwargs)
+        else:
+            FigurePhase(zeros, zeros, **kwargs)
