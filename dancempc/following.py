@@ -638,17 +638,69 @@ class PhaseFollower:
         return self._s
 
 
-def _check_phase_arguments(dt_s: float, rate_max: float, lead_max_s: float) -> None:
-    """The checks PartnerPhase and FigurePhase share (a ValueError naming the bad one)."""
-    if not dt_s > 0.0:
-        raise ValueError(f"dt_s must be > 0 [s], got {dt_s!r}")
-    if not 0.0 <= rate_max < 1.0:
-        raise ValueError(f"rate_max must be in [0, 1), got {rate_max!r}")
-    if not lead_max_s >= 0.0:
-        raise ValueError(f"lead_max_s must be >= 0 [s], got {lead_max_s!r}")
+class _LeadPhase:
+    """What :class:`PartnerPhase` and :class:`FigurePhase` share: the phase and its lead.
+
+    The phase moves toward ``t + lead`` at most ``rate_max`` away from the music's rate, within
+    ``+-lead_max_s``.
+
+    A subclass estimates the lead (:meth:`_take_lead`) and calls :meth:`_advance` once a tick.
+    """
+
+    def __init__(self, dt_s: float, rate_max: float, lead_max_s: float) -> None:
+        if not dt_s > 0.0:
+            raise ValueError(f"dt_s must be > 0 [s], got {dt_s!r}")
+        if not 0.0 <= rate_max < 1.0:
+            raise ValueError(f"rate_max must be in [0, 1), got {rate_max!r}")
+        if not lead_max_s >= 0.0:
+            raise ValueError(f"lead_max_s must be >= 0 [s], got {lead_max_s!r}")
+        self.dt_s = float(dt_s)
+        self.rate_max = float(rate_max)
+        self.lead_max_s = float(lead_max_s)
+        self._n_lag = int(math.floor(lead_max_s / dt_s + 1e-9))
+        self._s = 0.0
+        self._lead = 0.0
+
+    def _grid_times(self, duration_s: float, window_s: float) -> np.ndarray:
+        """The reference's sample times [s], up to ``duration_s`` plus a lead and a window.
+
+        Tick k of the grid is time (k - n_lag) dt: leads down to -lead_max_s before t = 0.
+        """
+        self._n_win = int(round(window_s / self.dt_s))
+        n_ref = int(math.ceil(max(duration_s, 0.0) / self.dt_s)) + 2 * self._n_lag + self._n_win + 2
+        return (np.arange(n_ref) - self._n_lag) * self.dt_s
+
+    def _reset_phase(self, t0_s: float) -> None:
+        self._s = float(t0_s)
+        self._lead = 0.0
+
+    @property
+    def phase_s(self) -> float:
+        """The phase time at which the reference is read [s]."""
+        return self._s
+
+    @property
+    def lead_s(self) -> float:
+        """The partner's estimated lead over the music [s] (> 0: ahead)."""
+        return self._lead
+
+    def _take_lead(self, lead_s: float) -> None:
+        """A new lead estimate [s], bounded to ``+-lead_max_s``."""
+        self._lead = min(max(lead_s, -self.lead_max_s), self.lead_max_s)
+
+    def _advance(self, t_s: float) -> float:
+        """The phase for the next tick after music time ``t_s`` [s]."""
+        dt = self.dt_s
+        t_next = t_s + dt
+        # toward t + lead, at most rate_max away from the music's rate
+        lo, hi = (1.0 - self.rate_max) * dt, (1.0 + self.rate_max) * dt
+        step = min(max(t_next + self._lead - self._s, lo), hi)
+        s = min(max(self._s + step, t_next - self.lead_max_s), t_next + self.lead_max_s)
+        self._s = max(s, 0.0)
+        return self._s
 
 
-class PartnerPhase:
+class PartnerPhase(_LeadPhase):
     """The partner's lead in time, from their motion: the phase converges to it (no integrator).
 
     :class:`PhaseFollower` integrates the force along the path, so its phase settles wherever
@@ -700,18 +752,11 @@ class PartnerPhase:
         window_s: float = 2.0,
         min_speed_mps: float = 0.05,
     ) -> None:
-        _check_phase_arguments(dt_s, rate_max, lead_max_s)
+        super().__init__(dt_s, rate_max, lead_max_s)
         if not window_s >= 2.0 * dt_s:
             raise ValueError(f"window_s must be >= 2 periods [s], got {window_s!r}")
-        self.dt_s = float(dt_s)
-        self.rate_max = float(rate_max)
-        self.lead_max_s = float(lead_max_s)
         self.min_speed_mps = float(min_speed_mps)
-        self._n_lag = int(math.floor(lead_max_s / dt_s + 1e-9))
-        self._n_win = int(round(window_s / dt_s))
-        n_ref = int(math.ceil(max(duration_s, 0.0) / dt_s)) + 2 * self._n_lag + self._n_win + 2
-        # tick k of the grid is time (k - n_lag) dt: leads down to -lead_max_s before t = 0
-        times = (np.arange(n_ref) - self._n_lag) * dt_s
+        times = self._grid_times(duration_s, window_s)
         self._v_ref = np.asarray(reference_velocity(times), dtype=float)[:, :2]
         self._lags = np.arange(-self._n_lag, self._n_lag + 1)
         self._ahead = float(np.sum(self._v_ref[:, 0] ** 2 + self._v_ref[:, 1] ** 2))  # > 0 moves
@@ -719,20 +764,9 @@ class PartnerPhase:
 
     def reset(self, t0_s: float = 0.0) -> None:
         """Phase equal to music time ``t0_s``, no history, lead 0."""
-        self._s = float(t0_s)
-        self._lead = 0.0
+        self._reset_phase(t0_s)
         self._last: tuple[int, np.ndarray] | None = None
         self._v: collections.deque[tuple[int, float, float]] = collections.deque(maxlen=self._n_win)
-
-    @property
-    def phase_s(self) -> float:
-        """The phase time at which the reference is read [s]."""
-        return self._s
-
-    @property
-    def lead_s(self) -> float:
-        """The partner's estimated lead over the music [s] (> 0: ahead)."""
-        return self._lead
 
     def estimate_lead(self) -> float | None:
         """The lead that best aligns the window's partner velocity with the reference's [s].
@@ -787,14 +821,8 @@ class PartnerPhase:
             self._last = None
         lead = self.estimate_lead()
         if lead is not None:
-            self._lead = min(max(lead, -self.lead_max_s), self.lead_max_s)
-        t_next = t_s + dt
-        # toward t + lead, at most rate_max away from the music's rate
-        lo, hi = (1.0 - self.rate_max) * dt, (1.0 + self.rate_max) * dt
-        step = min(max(t_next + self._lead - self._s, lo), hi)
-        s = min(max(self._s + step, t_next - self.lead_max_s), t_next + self.lead_max_s)
-        self._s = max(s, 0.0)
-        return self._s
+            self._take_lead(lead)
+        return self._advance(t_s)
 
 
 @dataclass(frozen=True)
@@ -815,7 +843,7 @@ class FigureFit:
     """Standard deviation of ``D`` [N s/m]."""
 
 
-class FigurePhase:
+class FigurePhase(_LeadPhase):
     """The partner's lead in time, stiffness and damping, from the force on the known figure.
 
     The partner dances the music's figure at their own timing and size: their hand is
@@ -878,7 +906,7 @@ class FigurePhase:
         min_force_n: float = 0.5,
         min_speed_mps: float = 0.05,
     ) -> None:
-        _check_phase_arguments(dt_s, rate_max, lead_max_s)
+        super().__init__(dt_s, rate_max, lead_max_s)
         if not window_s >= 4.0 * dt_s:
             raise ValueError(f"window_s must be >= 4 periods [s], got {window_s!r}")
         if not (delay_s >= 0.0 and math.isfinite(delay_s)):
@@ -893,20 +921,13 @@ class FigurePhase:
             raise ValueError(f"force_noise_n must be > 0 [N], got {force_noise_n!r}")
         if not (isinstance(fit_every, int) and fit_every >= 1):
             raise ValueError(f"fit_every must be an integer >= 1, got {fit_every!r}")
-        self.dt_s = float(dt_s)
-        self.rate_max = float(rate_max)
-        self.lead_max_s = float(lead_max_s)
         self.fit_every = fit_every
         self.min_force_n = float(min_force_n)
         self.min_speed_mps = float(min_speed_mps)
         self.prior = np.array([prior_stiffness_n_per_m, prior_damping_ns_per_m], dtype=float)
         self._ridge = (force_noise_n / self.prior) ** 2
         self._n_delay = int(round(delay_s / dt_s))
-        self._n_lag = int(math.floor(lead_max_s / dt_s + 1e-9))
-        self._n_win = int(round(window_s / dt_s))
-        n_ref = int(math.ceil(max(duration_s, 0.0) / dt_s)) + 2 * self._n_lag + self._n_win + 2
-        # grid tick k is time (k - n_lag) dt: leads down to -lead_max_s before t = 0
-        times = (np.arange(n_ref) - self._n_lag) * dt_s
+        times = self._grid_times(duration_s, window_s)
         self._r_ref = np.asarray(reference_position(times), dtype=float)[:, :2].copy()
         self._v_ref = np.asarray(reference_velocity(times), dtype=float)[:, :2].copy()
         self._lags = np.arange(-self._n_lag, self._n_lag + 1)
@@ -914,8 +935,7 @@ class FigurePhase:
 
     def reset(self, t0_s: float = 0.0) -> None:
         """Phase equal to music time ``t0_s``, no history, lead 0, the prior impedance."""
-        self._s = float(t0_s)
-        self._lead = 0.0
+        self._reset_phase(t0_s)
         self._fit: FigureFit | None = None
         self._motion: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque(
             maxlen=self._n_delay + 1
@@ -924,16 +944,6 @@ class FigurePhase:
         self._rows: collections.deque[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = (
             collections.deque(maxlen=self._n_win)
         )
-
-    @property
-    def phase_s(self) -> float:
-        """The phase time at which the reference is read [s]."""
-        return self._s
-
-    @property
-    def lead_s(self) -> float:
-        """The partner's estimated lead over the music [s] (> 0: ahead)."""
-        return self._lead
 
     @property
     def last_fit(self) -> FigureFit | None:
@@ -1084,14 +1094,9 @@ class FigurePhase:
         if tick % self.fit_every == 0:
             out = self.fit()
             if out is not None:
-                self._lead = min(max(out.lead_s, -self.lead_max_s), self.lead_max_s)
+                self._take_lead(out.lead_s)
                 self._fit = out
-        t_next = t_s + dt
-        lo, hi = (1.0 - self.rate_max) * dt, (1.0 + self.rate_max) * dt
-        step = min(max(t_next + self._lead - self._s, lo), hi)
-        s = min(max(self._s + step, t_next - self.lead_max_s), t_next + self.lead_max_s)
-        self._s = max(s, 0.0)
-        return self._s
+        return self._advance(t_s)
 
 
 class StartupGuard:
