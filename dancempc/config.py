@@ -13,7 +13,7 @@ import re
 import types
 import typing
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal, get_args
 
 import yaml
 from pydantic import (
@@ -916,6 +916,13 @@ class CorrectorConfig(_Model):
     mpc: MpcConfig = MpcConfig()
 
 
+PolishCall = Literal["auto", "python", "native"]
+"""``solver.osqp.polish_call``: how the OSQP backend runs its certified polish (see
+correctors.backends.polish_native)."""
+
+POLISH_CALLS: tuple[str, ...] = get_args(PolishCall)
+
+
 class OsqpSettings(_Model):
     """OSQP settings passed to ``osqp.OSQP.setup`` (unknown keys are rejected)."""
 
@@ -957,16 +964,23 @@ class OsqpSettings(_Model):
         description="active-set corrections of the certified polish before ADMM runs (the "
         "release of a push switches tens of rows at once: 13 rounds at N = 25)",
     )
+    polish_call: PolishCall = Field(
+        "auto",
+        description="how the certified polish runs: python (NumPy) or native (the same rounds "
+        "in one C call, compiled once and cached; constant A only, i.e. heading frozen and no "
+        "floor); auto: native where a compiler is found and A is constant, else python; see "
+        "dancempc.correctors.backends.polish_native",
+    )
 
 
 TickMapMode = Literal["numpy", "casadi", "compiled", "auto"]
 """``solver.tick_map``: how the MPC evaluates its per-tick arithmetic (see correctors.tickmap)."""
 
 DaqpCall = Literal["auto", "python", "native"]
+"""``solver.daqp_call``: how the daqp backend calls DAQP (see correctors.backends.daqp_native)."""
 
 BudgetClock = Literal["thread", "wall"]
 """What measures a solve against ``solver.time_budget_s`` (see :mod:`dancempc.clock`)."""
-"""``solver.daqp_call``: how the daqp backend calls DAQP (see correctors.backends.daqp_native)."""
 
 
 class SolverConfig(_Model):

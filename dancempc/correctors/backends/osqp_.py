@@ -19,6 +19,7 @@ switches of the active set.
 
 from __future__ import annotations
 
+import logging
 import time
 from types import SimpleNamespace
 
@@ -27,12 +28,15 @@ import osqp
 import scipy.sparse as sp
 from scipy.linalg.lapack import dposv
 
-from dancempc.config import OsqpSettings, SolverConfig
+from dancempc.config import POLISH_CALLS, OsqpSettings, PolishCall, SolverConfig
 from dancempc.correctors.backends.base import BIG, QpSolution
+from dancempc.correctors.backends.polish_native import NativePolish, native_polish_reason
 from dancempc.correctors.qp import MpcQp, _QpForm
 from dancempc.correctors.status import SolverStatus
 
 __all__ = ["OsqpBackend", "osqp_settings"]
+
+logger = logging.getLogger(__name__)
 
 _STATUS = {
     1: SolverStatus.SOLVED,
@@ -103,7 +107,10 @@ class _ActiveSetPolish:
         rounds: int,
         max_drops: int,
         tol: float = 1e-9,
+        call: PolishCall = "python",
     ) -> None:
+        if call not in POLISH_CALLS:
+            raise ValueError(f"polish call must be one of {list(POLISH_CALLS)}, got {call!r}")
         self._H_inv = np.linalg.inv(H)
         self.A = A
         self.fixed = not varies
@@ -120,6 +127,22 @@ class _ActiveSetPolish:
         self.rounds = rounds
         self.max_drops = max_drops
         self.tol = tol
+        self.native: NativePolish | None = None
+        """The same rounds in one C call (constant ``A`` only; ``solver.osqp.polish_call``)."""
+        if call != "python" and self.fixed:
+            reason = native_polish_reason()
+            if reason is None:
+                self.native = NativePolish(A, self._G, self._M, eq, soft, rounds, max_drops, tol)
+            elif call == "native":
+                raise RuntimeError(f"solver.osqp.polish_call 'native' is unavailable: {reason}")
+            else:
+                logger.info("certified polish in NumPy (polish_call auto): %s", reason)
+        elif call == "native":
+            raise RuntimeError(
+                "solver.osqp.polish_call 'native' needs a constant A (heading frozen, no floor)"
+            )
+        self.call = "native" if self.native is not None else "python"
+        """How :meth:`solve` runs: ``native`` (C) or ``python`` (NumPy)."""
 
     def solve(
         self,
@@ -134,6 +157,8 @@ class _ActiveSetPolish:
         The multipliers follow OSQP's sign convention (> 0 at an upper bound); None when no
         certified point was found.
         """
+        if self.native is not None:
+            return self.native.solve(q, l, u, x, y)
         A, tol, fixed = self.A, self.tol, self.fixed
         Ax = A @ x
         upper = u - Ax < y
@@ -340,6 +365,7 @@ class _Instance:
                 np.concatenate([f.soft, no]),
                 settings.polish_rounds,
                 DEPENDENT_ROWS_PER_STAGE * int(np.unique(f.row_stage[f.row_stage >= 0]).size),
+                call=settings.polish_call if not f.A_varies else "python",
             )
         self.z: np.ndarray | None = None
         self.y: np.ndarray | None = None
