@@ -616,7 +616,8 @@ class FollowingConfig(_Model):
     brake_force_max_n: PosFloat | None = Field(
         None,
         description="brake_reserve: the largest force the partner can put on the handle [N]; "
-        "set, the braking reserve is this x the stopping distance whatever the partner's "
+        "set, the braking reserve is this (plus the force errors dF_t and dF the observer "
+        "counts a flow out with) x the stopping distance whatever the partner's "
         "stiffness and damping (passive with any partner whose force stays below it; the "
         "stiffness estimate is not used); None: the estimated stiffness's reserve",
     )

@@ -139,7 +139,8 @@ class PassivityController:
             raise ValueError(f"brake_force_max_n must be > 0 [N], got {brake_force_max_n!r}")
         self.brake_force_max_n = float(brake_force_max_n)
         """The largest force the person can put on the handle [N] (inf: unknown). Finite, the
-        braking reserve is ``F_max d`` whatever the stiffness: passive with any partner whose
+        braking reserve is ``(F_max + dF_t + dF) d`` whatever the stiffness (the force errors
+        the observer counts a flow out with): passive with any partner whose
         force stays below it."""
         self.credit_sure = bool(credit_sure)
         """:meth:`observe` credits the planar port only with what is sure under the controller's
@@ -273,7 +274,9 @@ class PassivityController:
         ``int u^2 dt = s^2 lag + s^3 / (3 a)`` (``s`` for the lag, then ``s - a t`` for
         ``s / a``; ``max(0, x + y) <= max(0, x) + y`` for ``y >= 0``, so the sum bounds the
         work of the force ``f0 + K x + D u``). 0 without a deceleration bound. With a bound of
-        the person's force (``brake_force_max_n``) ``B = F_max d``: the force against the motion
+        the person's force (``brake_force_max_n``) ``B = (F_max + dF_t + dF) d``, in the
+        observer's currency (the estimate is off by up to ``dF_t``, the limit's bound, and
+        :meth:`observe` counts a flow out at ``dF`` more): the force against the motion
         never exceeds ``F_max`` and, for a stiffness without bound, reaches it at once, so this
         is the least bound that holds for every stiffness and damping (``stiffness_n_per_m``
         and the force now are not used). A stiffness or damping that is not a number bounds
@@ -303,7 +306,10 @@ class PassivityController:
         lag, a = self.brake_lag_s, self.brake_decel_mps2
         d = s * lag + s * s / (2.0 * a)
         if self.brake_force_max_n < math.inf:
-            return self.brake_force_max_n * d  # any stiffness: the whole force at once
+            # any stiffness: the whole force at once, in the observer's currency: the estimate
+            # is off by up to dF (d_f) and the observer counts a flow out at dF more
+            # (force_uncertainty_n), so it counts at most (F_max + d_f + dF) per metre
+            return (self.brake_force_max_n + d_f + self.force_uncertainty_n) * d
         # the damping's work against the braking base: D int u^2 dt
         damped = b * s * s * (lag + s / (3.0 * a)) if b > 0.0 else 0.0
         f0 = -(fx * vx + fy * vy) / s + d_f  # < 0: a pull along
@@ -373,7 +379,12 @@ class PassivityController:
             else:
                 room = (floor - self._twist_j) / dt_s
                 v[2] *= min(max(room / twist, 0.0), 1.0) if twist < 0.0 else 0.0
-        if math.isfinite(self.brake_decel_mps2) and self._planar_j >= floor:
+        if math.isfinite(self.brake_decel_mps2):
+            # after a measured deficit (E < floor) the command must not lower the worst case
+            # after braking below where standing still leaves it (E): a yield whose braking
+            # costs more than it brings in would otherwise pump energy into a damped partner
+            # tick after tick (issue 19: -2.2 J against a 0.5 J reserve)
+            floor_b = min(floor, self._planar_j)
             # on Python floats (up to 31 evaluations in a tick): the same operations as
             # _lower_power and braking_energy_j on (alpha vx, alpha vy), without an array each
             fx, fy, vx, vy = float(f[0]), float(f[1]), float(v[0]), float(v[1])
@@ -387,7 +398,7 @@ class PassivityController:
                 ux, uy = alpha * vx, alpha * vy
                 power = fx * ux + fy * uy - d_f * math.hypot(ux, uy)
                 brake = self._braking(fx, fy, ux, uy, k, d_f, b)
-                return self._planar_j + power * dt_s - brake - floor
+                return self._planar_j + power * dt_s - brake - floor_b
 
             if slack(1.0) < 0.0:
                 lo, hi = 0.0, 1.0  # slack(lo) >= 0 > slack(hi)

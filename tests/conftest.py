@@ -30,7 +30,35 @@ settings.register_profile("deterministic", derandomize=True, print_blob=True, de
 settings.register_profile(
     "explore", derandomize=False, max_examples=400, print_blob=True, deadline=None
 )
-settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
+HYPOTHESIS_PROFILE = os.environ.get("HYPOTHESIS_PROFILE", "deterministic")
+settings.load_profile(HYPOTHESIS_PROFILE)
+
+
+def _no_local_constants() -> None:
+    """Hypothesis (>= 6.131) also draws, now and then, constants it finds in the source of the
+    *local* modules (dancempc, benchmarks: not tests) that are in ``sys.modules`` at the time of
+    the draw. Which of them are imported depends on which tests ran before (a subset of files,
+    a lazy import inside a test), so the same derandomized test drew different examples alone
+    and in the full suite (issue 19: a braking-reserve property failed only in
+    ``pytest tests/test_figure_phase.py tests/test_following.py``). The deterministic profile
+    therefore draws no local constants: every test draws the same examples whatever ran before
+    (tests/test_hypothesis_profile.py). Hypothesis has no setting for it; the hook is
+    internal, so a release that renames it fails here, loudly, instead of silently drifting.
+    """
+    from hypothesis.internal.conjecture import providers
+    from hypothesis.internal.constants_ast import Constants
+
+    if not callable(getattr(providers, "_get_local_constants", None)):
+        raise RuntimeError(
+            "hypothesis.internal.conjecture.providers._get_local_constants is gone: the "
+            "deterministic profile cannot switch off local constants (tests/conftest.py)"
+        )
+    empty = Constants()
+    providers._get_local_constants = lambda: empty
+
+
+if HYPOTHESIS_PROFILE == "deterministic":
+    _no_local_constants()
 EXPERIMENTS = REPO / "experiments"
 SHARED_DATA_ENV = "DANCEMPC_SHARED_DATA"
 """Environment variable naming the shared data folder (the one holding ``imu/broad``)."""

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from dancempc.following import (
@@ -960,6 +960,17 @@ def test_partner_phase_rate_and_lead_are_bounded_and_it_holds_without_motion():
     k_est=st.floats(min_value=0.0, max_value=1e5),
     seed=st.integers(0, 2**16),
 )
+@example(  # issue 19: drawn only when local constants were in the pool; -0.530 J before
+    log_k=2.625,
+    log_d=3.0,
+    force_max=20.0,
+    lead_s=0.0,
+    scale=0.75,
+    stop_s=0.5,
+    admittance=0.0,
+    k_est=0.0,
+    seed=0,
+)
 def test_a_force_bounded_braking_reserve_is_passive_with_a_partner_of_any_stiffness(
     log_k, log_d, force_max, lead_s, scale, stop_s, admittance, k_est, seed
 ):
@@ -1016,9 +1027,10 @@ def _force_bounded_partner_run(
     seed,
     bounded,
     d_est=0.0,
+    ticks=300,
 ):
-    """The lowest true energy the person put in [J] (the closed loop of the test above; the
-    reserve is told the stiffness ``k_est`` and the damping ``d_est``)."""
+    """The lowest true energy the person put in [J] (the closed loop of the test above over
+    ``ticks`` periods; the reserve is told the stiffness ``k_est`` and the damping ``d_est``)."""
     rng = np.random.default_rng(seed)
     reserve, d_f, decel = 0.5, 3.0, 1.0
     pc = PassivityController(
@@ -1031,7 +1043,7 @@ def _force_bounded_partner_run(
     )
     omega = 2.0 * math.pi / 5.0
     p, v, cmd_prev, true_energy, lowest = np.zeros(2), np.zeros(2), np.zeros(2), 0.0, 0.0
-    for k in range(300):
+    for k in range(ticks):
         t = k * DT
         th = min(t, stop_s)  # the hand stops dead at stop_s
         hand = _circle(th + lead_s, scale, omega) - _circle(lead_s, scale, omega)
@@ -1054,6 +1066,100 @@ def _force_bounded_partner_run(
         lowest = min(lowest, true_energy)
         p, v = p + v_new * DT, v_new
     return lowest
+
+
+def test_a_force_bounded_reserve_stays_passive_long_after_the_partner_stops():
+    """The closed loop above, 20 s: a partner of 422 N/m and 1000 N s/m saturating at 20 N
+    stops dead at 0.5 s while the robot runs at 0.4 m/s. Until issue 19's fix the reserve
+    ``F_max d`` was short of what the observer counts while braking (``F_max + 2 dF`` per
+    metre), the observer ended below its floor, and the yields of the deficit, unchecked
+    against braking, chattered the base against the partner's damper: the person's energy fell
+    to -0.53 J in 6 s and -2.17 J in 20 s (reserve 0.5 J). Now it never goes below 0."""
+    args = (10.0**2.625, 1000.0, 20.0, 0.0, 0.75, 0.5, 0.0, 0.0, 0, True)
+    assert _force_bounded_partner_run(*args, ticks=1000) >= -1e-9
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    speed0=st.floats(min_value=0.0, max_value=1.0),
+    force_max=st.floats(min_value=1.0, max_value=250.0),
+    d_f=st.floats(min_value=0.0, max_value=10.0),
+    bound=st.floats(min_value=0.0, max_value=20.0),
+    decel=st.floats(min_value=0.5, max_value=3.0),
+    lag=st.floats(min_value=0.0, max_value=0.1),
+    angle=st.floats(-math.pi, math.pi),
+)
+def test_a_force_bounded_braking_reserve_covers_what_the_observer_counts_while_braking(
+    speed0, force_max, d_f, bound, decel, lag, angle
+):
+    """A robot at ``speed0`` (any direction) brakes after ``lag`` at ``decel`` against the
+    partner's whole force ``F_max``, the estimate a further ``dF_t`` (``set_force_error``)
+    against the motion: the observer's count of the braking (``F . v - dF |v|`` per tick,
+    integrated at 1 ms) never falls by more than ``braking_energy_j`` (+ one step). Before
+    issue 19's fix the reserve was ``F_max d`` and the observer counted up to
+    ``(F_max + dF_t + dF) d``."""
+    pc = PassivityController(
+        1.0,
+        force_uncertainty_n=d_f,
+        storage_max_j=math.inf,
+        brake_decel_mps2=decel,
+        brake_lag_s=lag,
+        brake_force_max_n=force_max,
+    )
+    pc.set_force_error(bound)
+    d_t = max(bound, d_f)
+    u = np.array([math.cos(angle), math.sin(angle)])
+    f_est = -(force_max + d_t) * u  # the whole force against the motion, the estimate worse
+    reserve = pc.braking_energy_j(np.array([*f_est, 0.0]), speed0 * u, 0.0)
+    h, v, t = 1e-3, speed0, 0.0
+    while v > 0.0:
+        pc.observe(np.array([*f_est, 0.0]), np.array([*(v * u), 0.0]), h)
+        t += h
+        if t >= lag:
+            v -= decel * h
+    step = (force_max + 2.0 * d_t) * speed0 * h  # one step of the left sum's excess
+    assert -pc.energy_j <= reserve + step + 1e-9
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    deficit=st.floats(min_value=0.0, max_value=3.0),
+    reserve=st.floats(min_value=0.0, max_value=2.0),
+    stiffness=st.floats(min_value=0.0, max_value=2000.0),
+    damping=st.one_of(st.just(0.0), st.floats(min_value=0.0, max_value=1000.0)),
+    force_max=st.one_of(st.just(math.inf), st.floats(min_value=5.0, max_value=250.0)),
+    f=st.tuples(finite, finite),
+    cmd=st.tuples(speed, speed),
+)
+def test_after_a_measured_deficit_no_command_lowers_the_worst_case_after_braking(
+    deficit, reserve, stiffness, damping, force_max, f, cmd
+):
+    """The base did not do what it was told and the observer is ``deficit`` below its floor:
+    the limited command never lowers the worst case after braking below where standing still
+    leaves it, ``E + g(v) dt - B(v) >= E`` (1e-6 J; ``g`` the power's lower bound, ``B`` the
+    braking reserve, stiffness-based or force-bounded). Standing still always does. Before
+    issue 19's fix a deficit skipped the braking check and yielded up to ``yield_max_mps``
+    along the force, whatever stopping that motion would cost."""
+    d_f = 3.0
+    pc = PassivityController(
+        reserve,
+        force_uncertainty_n=d_f,
+        storage_max_j=2.0,
+        brake_decel_mps2=1.0,
+        brake_lag_s=0.04,
+        brake_force_max_n=force_max,
+        split=True,
+    )
+    # a flow out the limit did not plan (the base's lag): the planar port below its floor
+    floor = -0.5 * reserve
+    pc.observe(np.array([1.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]), (deficit - floor) / 4.0)
+    energy = pc.channel_energies_j[0]
+    assert energy == pytest.approx(floor - deficit, abs=1e-9)
+    force = np.array([*f, 0.0])
+    u = pc.limit(force, np.array([*cmd, 0.0]), DT, stiffness, damping).cmd_world
+    g = f[0] * u[0] + f[1] * u[1] - d_f * math.hypot(u[0], u[1])
+    brake = pc.braking_energy_j(force, u, stiffness, damping)
+    assert energy + g * DT - brake >= energy - 1e-6
 
 
 def test_the_stiffness_based_reserve_without_the_damping_is_not_passive_with_any_partner():
