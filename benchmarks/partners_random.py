@@ -8,8 +8,8 @@ machine's late solve does not change the run). Printed per run: safety stops,
 ``port_energy_min_j`` (the passivity goal: >= -1 J), force RMS, ``partner_lag_s``, wheel-limit
 violation ticks; at the end the runs that miss the goals. Generator seeds looked at while
 designing (tune): 7, 101, 102, 31-34, 4242, 9002 and 9102 (after their check); check-only so
-far: 9001, 9003, 9101, 9103, 9201-9203, 9401-9403, 9501-9503, 9601-9603, 9701-9702, 9801-9805
-(docs/following.md). Deterministic (no timing); ``--workers`` processes
+far: 9001, 9003, 9101, 9103, 9201-9203, 9401-9403, 9501-9503, 9601-9603, 9701-9702, 9801-9805,
+9901-9911 (docs/following.md). Deterministic (no timing); ``--workers`` processes
 (:func:`dancempc.campaign.map_local`).
 
     .venv/bin/python benchmarks/partners_random.py --variants 6 --seed 4242 [--workers 2]
