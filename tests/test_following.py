@@ -1162,6 +1162,56 @@ def test_after_a_measured_deficit_no_command_lowers_the_worst_case_after_braking
     assert energy + g * DT - brake >= energy - 1e-6
 
 
+@settings(max_examples=60, deadline=None)
+@given(
+    deficit=st.floats(min_value=-1.0, max_value=3.0),
+    stiffness=st.floats(min_value=0.0, max_value=2000.0),
+    damping=st.floats(min_value=0.0, max_value=500.0),
+    force_max=st.one_of(st.just(math.inf), st.floats(min_value=5.0, max_value=250.0)),
+    f=st.tuples(finite, finite, st.floats(-20.0, 20.0)),
+    cmd=st.tuples(speed, speed, speed),
+    angle=st.floats(-math.pi, math.pi),
+    mirror=st.booleans(),
+)
+def test_the_limited_command_turns_and_mirrors_with_the_world(
+    deficit, stiffness, damping, force_max, f, cmd, angle, mirror
+):
+    """A rotation of the world (and a mirror, ``y -> -y``: the torque and the yaw rate change
+    sign) rotates and mirrors the limited command (1e-6), above or below the floor (``deficit``
+    < 0: above it): the braking check of the deficit has no preferred direction."""
+
+    def make():
+        pc = PassivityController(
+            1.0,
+            force_uncertainty_n=3.0,
+            storage_max_j=2.0,
+            brake_decel_mps2=1.25,
+            brake_lag_s=0.04,
+            brake_force_max_n=force_max,
+            split=True,
+        )
+        # the planar port at -0.5 - deficit (the same in every frame): a flow out (4 W) or in
+        energy = -0.5 - deficit
+        if energy < 0.0:
+            pc.observe(np.array([1.0, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]), -energy / 4.0)
+        else:
+            pc.observe(np.array([10.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), energy / 7.0)
+        assert pc.channel_energies_j[0] == pytest.approx(energy, abs=1e-12)
+        return pc
+
+    c, s_ = math.cos(angle), math.sin(angle)
+    m = -1.0 if mirror else 1.0
+
+    def world(x):  # mirror y, then rotate; the twist channel flips with the mirror
+        x = np.array([x[0], m * x[1], m * x[2]])
+        return np.array([c * x[0] - s_ * x[1], s_ * x[0] + c * x[1], x[2]])
+
+    force, command = np.array(f, dtype=float), np.array(cmd, dtype=float)
+    a = make().limit(force, command, DT, stiffness, damping).cmd_world
+    b = make().limit(world(force), world(command), DT, stiffness, damping).cmd_world
+    np.testing.assert_allclose(b, world(a), atol=1e-6)
+
+
 def test_the_stiffness_based_reserve_without_the_damping_is_not_passive_with_any_partner():
     """The same closed loop (seed 1), a partner of 202 N/m and 380 N s/m whose force saturates at
     184 N, 0.42 s behind, scale 0.77, the hand stopping dead at 1.03 s: the stiffness-based
