@@ -17,7 +17,9 @@ cache; solver set-up, warm-up solve; the tick map's compiled library already in 
 ``cached_build_s`` the same with the forms loaded from the cache (what every later process pays,
 :mod:`dancempc.correctors.formcache`), ``first_build_s`` the process's first one (which
 compiles the tick map when the cache does not have it: once per problem structure).
-``tick_map`` is how the corrector evaluated its per-tick arithmetic (``--tick-map``).
+``tick_map`` is how the corrector evaluated its per-tick arithmetic (``--tick-map``),
+``polish_call`` how the OSQP backend ran its certified polish (``native``: C, ``python``: NumPy;
+``solver.osqp.polish_call``).
 ``iter_*`` are the backend's iterations per tick (``QpSolution.iterations``: OSQP's ADMM
 iterations, 0 when the certified polish solved the tick from the last active set; DAQP's
 active-set iterations): median, p99, max, the first tick's and the most in the ticks around the
@@ -199,6 +201,7 @@ def measure(
         "cached_build_s": float(cached_build_s),
         "tick_map": "numpy" if corrector._tick_map is None else corrector._tick_map.mode,
         "daqp_call": getattr(recorder.backend, "call", ""),
+        "polish_call": _polish_call(recorder.backend),
         "fallbacks": float(corrector.n_fallbacks),
         "ticks": float(ticks),
         "heading": corrector.heading,
@@ -209,6 +212,12 @@ def measure(
         "iter_release_max": float(np.max(at_release)) if at_release.size else float("nan"),
         "ticks_iterating": float(np.count_nonzero(iters)),
     }
+
+
+def _polish_call(backend: Any) -> str:
+    """How the OSQP backend's certified polish ran (``solver.osqp.polish_call``; "" if none)."""
+    polish = getattr(getattr(backend, "_hard", None), "_polish", None)
+    return str(getattr(polish, "call", ""))
 
 
 def calibration_us(ticks: int = 300) -> float:
@@ -350,7 +359,8 @@ def run(args: argparse.Namespace, quiet: bool) -> dict[str, dict[str, dict[str, 
             if not quiet:
                 print(
                     f"{backend:15s} N={horizon:3d} [{res['heading']}, {res['tick_map']}"
-                    f"{', ' + res['daqp_call'] if res['daqp_call'] else ''}]"
+                    f"{', ' + res['daqp_call'] if res['daqp_call'] else ''}"
+                    f"{', polish ' + res['polish_call'] if res['polish_call'] else ''}]"
                     f" solve {res['median_us']:8.1f} / {res['p99_us']:8.1f} us"
                     f"  step {res['step_median_us']:8.1f} / {res['step_p99_us']:8.1f} us"
                     f"  build {res['build_s']:5.2f} s (first {res['first_build_s']:5.2f} s,"
