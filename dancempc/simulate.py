@@ -193,7 +193,8 @@ def preload(experiments: Iterable[ExperimentConfig]) -> list[str]:
     """Import the modules that :func:`run` of these experiments loads lazily; their names.
 
     The plant's module (Pinocchio's is 0.1-0.2 s to import), the MPC corrector and its QP
-    backend for the modes that build one, and the MCAP writer of the run directory. A process
+    backend for the modes that build one, the partner impedance's Kalman filter (filterpy) for
+    the experiments that follow a partner with it, and the MCAP writer of the run directory. A process
     that forks workers for several runs (``dancempc compare``) imports them once before the
     fork instead of once in every worker.
     """
@@ -213,6 +214,11 @@ def preload(experiments: Iterable[ExperimentConfig]) -> list[str]:
         if reads(config.corrector.mode, "corrector.mpc.horizon"):
             names += ["dancempc.correctors.mpc", "dancempc.correctors.formcache"]
             names.append(backend_spec(config.solver.backend).target.partition(":")[0])
+        following = config.intent.following
+        if following.enabled and following.impedance_estimator == "kalman":
+            # the partner impedance's Kalman filter (dancempc.following.ImpedanceEstimator):
+            # filterpy.kalman imports every filter of the package and scipy.stats (~0.6 s)
+            names += ["filterpy.kalman", "filterpy.common"]
     names = list(dict.fromkeys(names))
     for name in names:
         importlib.import_module(name)

@@ -1,6 +1,6 @@
 # A reactive partner who leads: they dance their own, larger figure slightly ahead of the music
 # and pull the robot toward it through an impedance at the handle (stiffness and damping). The
-# interaction force measures how well the robot follows a partner who leads.
+# interaction force measures how well the robot follows a partner who leads (intent.following).
 name: leading_partner
 description: A partner leading CCL + CCR on a 25% larger path, 0.3 s ahead of the music.
 seed: 5
@@ -18,4 +18,38 @@ human:
     time_shift_s: 0.3
 corrector:
   paper: {k1: 0.6}
-  mpc: {k1: 0.6}
+  mpc: {k1: 0.6, w_force: 0.008}
+# The following design of issue 19 (docs/following.md), as in experiments/partners/default.yaml
+# (the same partner; tests/test_partners.py keeps the two the same). Before it, the package's
+# defaults: --set intent.following.enabled=false intent.admittance.damping_ns_per_m=150
+# safety.quasi_static_yield_speed_mps=null corrector.mpc.w_force=0
+intent:
+  admittance: {damping_ns_per_m: 60.0}
+  following:
+    enabled: true
+    admittance_force: predicted
+    damping_per_stiffness_s: 0.5
+    impedance_estimator: kalman
+    passivity_ports: split
+    passivity_flow: measured
+    observer_force: predicted
+    observer_credit: sure
+    force_uncertainty_n: 3.0
+    force_error_bound: residual
+    hand_error_fraction_max: 0.5
+    storage_max_j: 2.0
+    phase_force: figure
+    phase_preview_s: 0.3
+    phase_rate_max: 0.5
+    brake_reserve: true
+    brake_stiffness_memory_s: 1.0
+    brake_stiffness_sigmas: 1.5
+    brake_impedance: figure
+    startup_stiffness_n_per_m: 2500.0
+    admittance_about: reference
+    yield_speed_mps: 0.15
+    stop_yield_speed_mps: 0.6
+    stop_yield_damping_ns_per_m: 100.0
+    stop_yield_accel_mps2: 1.0
+safety:
+  quasi_static_yield_speed_mps: 0.1

@@ -52,6 +52,22 @@ def test_default_partner_is_followed_in_mpc_mode():
     assert m["partner_lag_s"] <= 0.12
 
 
+def test_leading_partner_is_the_default_partner_scenario():
+    """experiments/leading_partner.yaml (the experiment the issue's goals name) runs the
+    following design of experiments/partners/default.yaml: the same partner, the same settings
+    (only the name and description differ), so the partner table's ``default`` row is its
+    result and neither file can drift from the other."""
+    from dancempc import config as cfg
+
+    lead = cfg.read_yaml(REPO / "experiments" / "leading_partner.yaml")
+    default = cfg.read_yaml(REPO / "experiments" / "partners" / "default.yaml")
+    for data in (lead, default):
+        data.pop("name")
+        data.pop("description")
+    assert lead == default
+    assert lead["intent"]["following"]["enabled"] is True
+
+
 SOFT_SEEDS = (5, 9901, 9902)
 """partners/soft's own seed and two check-only ones: one seed's lag is too noisy for the bound
 (seed 9902 alone measured 0.154 s before the estimator's self-motion fix, seed 5 0.165 s after)."""
