@@ -194,9 +194,9 @@ def preload(experiments: Iterable[ExperimentConfig]) -> list[str]:
 
     The plant's module (Pinocchio's is 0.1-0.2 s to import), the MPC corrector and its QP
     backend for the modes that build one, the partner impedance's Kalman filter (filterpy) for
-    the experiments that follow a partner with it, and the MCAP writer of the run directory. A process
-    that forks workers for several runs (``dancempc compare``) imports them once before the
-    fork instead of once in every worker.
+    the experiments that follow a partner with it, and the MCAP writer of the run directory.
+    A process that forks workers for several runs (``dancempc compare``) imports them once
+    before the fork instead of once in every worker.
     """
     import importlib
 
