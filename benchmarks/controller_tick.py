@@ -67,15 +67,19 @@ class _Timed:
 
 # (label, attribute path on the Controller, method): the pieces of a tick, timed in a separate run
 PARTS: tuple[tuple[str, str, str], ...] = (
-    ("estimator, samples", "estimator", "update_values"),
+    ("IMU samples, compiled (flush)", "_samples", "flush"),
+    ("estimator, samples (Python)", "_estimator", "update_values"),
     ("stuck-IMU detector, samples", "_stuck", "observe_values"),
     ("stuck-IMU detector, tick", "_stuck", "tick"),
     ("force map (12)", "_force_map", "force_body"),
     ("state judgement", "_gate", "update"),
     ("admittance (13)", "_admittance", "step"),
     ("MpcCorrector.step()", "corrector", "step"),
-    ("safety supervisor", "supervisor", "step"),
+    ("safety supervisor", "_supervisor", "step"),
 )
+"""With the compiled sample path (``estimator.sample_path``) the samples are buffered by
+``Controller.observe`` and run in C by one ``flush`` at the tick's start; the estimator's and the
+detector's per-sample Python then runs only for samples that need a flag."""
 
 
 # (label, attribute path on the MPC corrector, method): the pieces of MpcCorrector.step()
@@ -163,6 +167,9 @@ def parts(
             mpc_sinks[label] = []
             _wrap(owner, method, mpc_sinks[label])
     for label, attr, method in PARTS:
+        if getattr(ctl, attr, None) is None:  # (no compiled sample path)
+            del sinks[label]
+            continue
         _wrap(getattr(ctl, attr), method, sinks[label])
     per_tick: dict[str, list[float]] = {label: [] for label in sinks}
     per_tick["other"] = []

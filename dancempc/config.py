@@ -448,6 +448,10 @@ class VqfConfig(_Model):
         }
 
 
+SamplePathMode = Literal["auto", "compiled", "python"]
+"""``estimator.sample_path``: how the controller runs its IMU samples (see dancempc.sample_path)."""
+
+
 class EstimatorConfig(_Model):
     """The attitude estimator (paper filter, eqs. 1-7, or VQF), twist channel, (10), (11).
 
@@ -479,6 +483,14 @@ class EstimatorConfig(_Model):
     twist_rezero: StrictBool = Field(
         True,
         description="at rest (VQF's rest detection), a twist within the dead-band is set to zero",
+    )
+    sample_path: SamplePathMode = Field(
+        "auto",
+        description="how the controller runs the paper estimator, its rest detector and the "
+        "stuck-IMU detector on a tick's IMU samples: python (per sample); compiled (buffered, "
+        "one C call before the tick, built by the system compiler and cached; the Python code "
+        "for the samples that need a flag); auto: compiled if a compiler is found, else python; "
+        "see dancempc.sample_path",
     )
     calibration_samples: Annotated[int, Field(ge=1, le=MAX_CALIBRATION_SAMPLES)] = Field(
         200, description="N1 of eq. (10); at most 60 s of samples in an experiment"

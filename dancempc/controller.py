@@ -64,6 +64,7 @@ from dancempc.reference import Reference, build_reference
 from dancempc.robot.drive import Drive, rotation_world_to_body
 from dancempc.robot.plants import plant_model
 from dancempc.safety import SafetyEvent, SafetyInput, SafetySupervisor
+from dancempc.sample_path import make_sample_path
 from dancempc.selfmotion import SelfMotionModel
 from dancempc.types import BaseState, ImuSample
 
@@ -371,9 +372,9 @@ class Controller:
         self.reference = build_reference(config.reference)
         self.drive = Drive(config.drive)
         est = config.estimator
-        self.estimator = make_estimator(est.kind, est, 1.0 / config.imu.rate_hz)
+        self._estimator = make_estimator(est.kind, est, 1.0 / config.imu.rate_hz)
         self._paper_estimator = (
-            self.estimator if isinstance(self.estimator, AttitudeEstimator) else None
+            self._estimator if isinstance(self._estimator, AttitudeEstimator) else None
         )
         """The estimator when it is the paper's (its per-sample path takes floats), else None."""
         self._calibration = Calibration(est.calibration_samples)
@@ -397,8 +398,12 @@ class Controller:
             SelfMotionModel(a_c, b_accel, dt) if est.self_motion_compensation else None
         )
         self.corrector.reset(self.reference.start_pose)
-        self.supervisor = SafetySupervisor(config.safety, self.drive, dt)
+        self._supervisor = SafetySupervisor(config.safety, self.drive, dt)
         self._stuck = StuckImuDetector(config.safety.detectors, config.imu.rate_hz)
+        # the paper estimator's per-sample path in C, the samples buffered until read (issue 13)
+        self._samples = make_sample_path(
+            est.sample_path, self._estimator, self._supervisor, self._stuck
+        )
         self._spring_gain = _spring_gain(a_c, b_force)
         follow = self._follow = config.intent.following
         # the planar deceleration every direction is sure of (braking reserve, start-up guard)
@@ -542,6 +547,20 @@ class Controller:
 
     # ----------------------------------------------------------------------------- inputs
     @property
+    def estimator(self) -> Any:
+        """The attitude estimator (the IMU samples observed so far run through it first)."""
+        if self._samples is not None:
+            self._samples.flush()
+        return self._estimator
+
+    @property
+    def supervisor(self) -> SafetySupervisor:
+        """The safety supervisor (the IMU samples observed so far counted in it first)."""
+        if self._samples is not None:
+            self._samples.flush()
+        return self._supervisor
+
+    @property
     def calibrated(self) -> bool:
         """True once :meth:`calibrate` has seen enough still samples."""
         return self._calibration.done
@@ -559,7 +578,7 @@ class Controller:
         """
         if self._calibration.done:
             raise DanceMpcError("the controller is calibrated already; observe() the samples")
-        gyro_zero, estimator, calibration = self._gyro_zero, self.estimator, self._calibration
+        gyro_zero, estimator, calibration = self._gyro_zero, self._estimator, self._calibration
         for sample in samples:
             if not gyro_zero.done:
                 gyro_zero.add(sample)
@@ -586,10 +605,25 @@ class Controller:
         """One IMU sample after calibration: gyro offset removed, estimator, safety health."""
         paper = self._paper_estimator
         if paper is None:
-            self._angles = self.estimator.update(self._gyro_zero.apply(sample))
-            self.supervisor.observe_sample(self.estimator.last_flags)
+            self._angles = self._estimator.update(self._gyro_zero.apply(sample))
+            self._supervisor.observe_sample(self._estimator.last_flags)
             self._stuck.observe(sample)
             return
+        samples = self._samples
+        if samples is not None:
+            # buffered as the floats the Python path computes; run at the next read (tick)
+            try:
+                t_s = float(sample.t_s)
+                gx, gy, gz = three_floats(sample.gyro_radps)
+                ax, ay, az = three_floats(sample.acc_mps2)
+                yaw = float(sample.base_yaw_rate_radps)
+                base = three_floats(sample.base_accel_body_mps2)
+            except (TypeError, ValueError, IndexError):
+                samples.flush()  # an unreadable sample: the Python path (its own error)
+            else:
+                ox, oy, oz = self._gyro_zero.offset_values
+                samples.add(t_s, (gx - ox, gy - oy, gz - oz), (ax, ay, az), yaw, base, (gx, gy, gz))
+                return
         # The paper's estimator on the sample's floats: the offset subtracted axis by axis (what
         # the array subtraction of _GyroZero.apply does), no sample or array made per sample.
         gx, gy, gz = three_floats(sample.gyro_radps)
@@ -599,7 +633,7 @@ class Controller:
             sample.t_s, gx - ox, gy - oy, gz - oz, ax, ay, az,
             sample.base_yaw_rate_radps, sample.base_accel_body_mps2,
         )  # fmt: skip
-        self.supervisor.observe_sample(flags)
+        self._supervisor.observe_sample(flags)
         self._stuck.observe_values(ax, ay, az, gx, gy, gz)
 
     # ------------------------------------------------------------------------------- tick
@@ -613,6 +647,8 @@ class Controller:
         """
         if not self._calibration.done:
             raise DanceMpcError("tick() before calibrate() completed")
+        if self._samples is not None:  # this tick's IMU samples, observed so far
+            self._samples.flush()
         t, dt, drive = t_s, self.dt_s, self.drive
         theta = float(base.pose[2])
         if not math.isfinite(theta):  # bad odometry: rotate with the last good heading
@@ -777,8 +813,8 @@ class Controller:
                 phase.step(t, force_now, v_ref, dt, True)
             else:
                 phase.step(t, to_world @ accepted, v_ref, dt, bool(active[:2].any()))
-        estimator = self.estimator
-        safety = self.supervisor.step(
+        estimator = self._estimator
+        safety = self._supervisor.step(
             SafetyInput(
                 t_s=t,
                 theta_rad=theta,
@@ -815,7 +851,7 @@ class Controller:
                 dt,
             )
             wheel_speeds = jacobian @ cmd
-            self.supervisor.applied(wheel_speeds)
+            self._supervisor.applied(wheel_speeds)
         self._prev_cmd = cmd
         if self._applied is not None:
             self._applied(cmd)

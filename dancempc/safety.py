@@ -344,6 +344,12 @@ class SafetySupervisor:
         if not bits & _FLAG_UNUSABLE:
             h.n_usable += 1
 
+    def observe_usable(self, n: int) -> None:
+        """:meth:`observe_sample` of ``n`` samples without a flag (the compiled sample path)."""
+        h = self._health
+        h.n_samples += n
+        h.n_usable += n
+
     def step(self, inp: SafetyInput) -> SafetyDecision:
         """Bound one command: the rules of the module docstring, one method each, in order."""
         theta = float(inp.theta_rad) if math.isfinite(float(inp.theta_rad)) else 0.0

@@ -17,8 +17,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dancempc import jit
 from dancempc.config import DriveConfig, MpcConfig, OsqpSettings, SolverConfig
-from dancempc.correctors import tickmap
 from dancempc.correctors.backends.daqp_native import DAQP_SOURCES_ENV
 from dancempc.correctors.base import CorrectorInput
 from dancempc.correctors.formcache import cache_directory
@@ -170,7 +170,7 @@ def test_tick_map_equals_numpy_path(variant: str, offset_model: str, seed: int) 
 def test_compiled_tick_map_equals_numpy_path(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    if tickmap._compiler() is None:
+    if jit._compiler() is None:
         pytest.skip("no C compiler")
     monkeypatch.setenv("DANCEMPC_JIT_DIR", str(tmp_path))
     monkeypatch.setenv(DAQP_SOURCES_ENV, str(tmp_path / "none"))  # only the tick map builds
@@ -188,7 +188,7 @@ def test_compiled_library_is_cached_and_shared(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A second corrector of the same structure (other weights, period) loads the library."""
-    if tickmap._compiler() is None:
+    if jit._compiler() is None:
         pytest.skip("no C compiler")
     monkeypatch.setenv("DANCEMPC_JIT_DIR", str(tmp_path))
     monkeypatch.setenv(DAQP_SOURCES_ENV, str(tmp_path / "none"))  # only the tick map builds
@@ -197,7 +197,7 @@ def test_compiled_library_is_cached_and_shared(
     def no_compiler(*args: object, **kwargs: object) -> None:
         raise AssertionError("compiled again")
 
-    monkeypatch.setattr(tickmap.subprocess, "run", no_compiler)
+    monkeypatch.setattr(jit.subprocess, "run", no_compiler)
     config = MpcConfig(horizon=7, w_position=123.0, recovery_time_constant_s=0.9)
     solver = SolverConfig(backend="daqp", time_budget_s=10.0, tick_map="compiled")
     c = MpcCorrector(config, solver, Wave(), DRIVE, 0.01)
@@ -209,7 +209,7 @@ def test_compiled_library_is_cached_and_shared(
 def test_without_a_compiler(
     monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
-    monkeypatch.setattr(tickmap, "_compiler", lambda: None)
+    monkeypatch.setattr(jit, "_compiler", lambda: None)
     with pytest.raises(RuntimeError, match="no C compiler"):
         corrector("horizon_7", mode="compiled")
     with caplog.at_level(logging.INFO, logger="dancempc.correctors.mpc"):
@@ -235,7 +235,7 @@ def test_compile_failure_leaves_nothing(tmp_path: Path, monkeypatch: pytest.Monk
 def test_closed_loop_agrees(variant: str, backend: str) -> None:
     """Tick map vs NumPy in closed loop (a push on and off): commands within 1e-9 m/s. With
     OSQP the map ends at the parameter vector (OSQP updates its own forms)."""
-    mode = "compiled" if tickmap._compiler() is not None else "casadi"
+    mode = "compiled" if jit._compiler() is not None else "casadi"
     runs = []
     for m in ("numpy", mode):
         c = corrector(variant, mode=m, backend=backend)
@@ -272,7 +272,7 @@ def test_closed_loop_agrees(variant: str, backend: str) -> None:
 def test_auto_compiles_for_every_backend() -> None:
     """OSQP too: the map ends at the data of the hard form, which OSQP solves first every tick
     (the soft form updates itself from the parameters on the ticks that need it)."""
-    if tickmap._compiler() is None:
+    if jit._compiler() is None:
         pytest.skip("no C compiler")
     for mode in ("auto", "casadi"):
         c = corrector("horizon_7", mode=mode, backend="osqp")

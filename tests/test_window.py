@@ -9,12 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dancempc import jit
 from dancempc.config import ReferenceConfig
-from dancempc.correctors import tickmap
 from dancempc.correctors.window import CompiledWindow
 from dancempc.reference import build_reference
 
-pytestmark = pytest.mark.skipif(tickmap._compiler() is None, reason="no C compiler")
+pytestmark = pytest.mark.skipif(jit._compiler() is None, reason="no C compiler")
 
 ROUTINES = (
     [{"step": "CCL", "duration_s": 6.0}],

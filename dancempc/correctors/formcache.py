@@ -13,7 +13,7 @@ cost — together with the sources of the modules that do the build (``qp.py``, 
 module) and the versions of CasADi, NumPy and SciPy. A change to any of them is a new key; an old
 entry is never read again (delete the directory to reclaim the space).
 
-Where: ``<jit directory>/qp`` (:func:`~dancempc.correctors.tickmap.jit_directory`, i.e.
+Where: ``<jit directory>/qp`` (:func:`~dancempc.jit.jit_directory`, i.e.
 ``$DANCEMPC_JIT_DIR``, else ``$XDG_CACHE_HOME/dancempc/jit``, else ``~/.cache/dancempc/jit``).
 ``DANCEMPC_QP_CACHE=0`` turns the cache off. A cache that cannot be written (read-only home,
 a file in the way) or an entry that cannot be read (truncated, another format) is logged and the
@@ -55,7 +55,7 @@ _VIEW_BASE = "_aff_out"
 
 def cache_directory() -> Path:
     """Where the forms are kept (see the module docstring)."""
-    from dancempc.correctors.tickmap import jit_directory
+    from dancempc.jit import jit_directory
 
     return jit_directory() / "qp"
 

@@ -36,14 +36,8 @@ with a torso model: ``torso`` (n_torso).
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import logging
 import math
-import os
-import shutil
-import subprocess
-import tempfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, get_args
 
@@ -52,6 +46,7 @@ import numpy as np
 
 from dancempc.config import TickMapMode
 from dancempc.correctors.qp import NU, MpcQp, QpParams, _QpForm
+from dancempc.jit import compile_source, jit_directory
 
 __all__ = ["TICK_MAP_MODES", "TickMap", "compile_source", "jit_directory"]
 
@@ -59,20 +54,6 @@ logger = logging.getLogger(__name__)
 
 TICK_MAP_MODES: tuple[str, ...] = get_args(TickMapMode)
 """How the corrector evaluates its per-tick arithmetic (``solver.tick_map``)."""
-
-
-def jit_directory() -> Path:
-    """Where compiled tick maps are cached (see the module docstring)."""
-    env = os.environ.get("DANCEMPC_JIT_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "dancempc" / "jit"
-
-
-def _compiler() -> str | None:
-    cc = os.environ.get("CC") or "cc"
-    return shutil.which(cc)
 
 
 def compile_function(fun: ca.Function, directory: Path | None = None) -> ca.Function:
@@ -137,64 +118,6 @@ def c_call(
     fn = ctypes.cast(getattr(dll, name), ctypes.c_void_p).value
     call = CCall(fn, ctypes.addressof(arg), ctypes.addressof(res), iw.ctypes.data, w.ctypes.data)
     return call, (dll, arg, res, iw, w, *args, *results)
-
-
-def compile_source(
-    name: str, source: str, flags: tuple[str, ...], directory: Path | None = None
-) -> Path:
-    """The path of a C ``source``'s shared library, built once into ``directory``.
-
-    Cached by a hash of the source, the compiler and ``flags``. Raises RuntimeError if no C
-    compiler is found, the compiler fails or the cache cannot be written.
-    """
-    cc = _compiler()
-    if cc is None:
-        raise RuntimeError(f"no C compiler: set $CC or install cc (building {name})")
-    digest = hashlib.sha256((source + cc + " ".join(flags)).encode()).hexdigest()[:20]
-
-    def arguments(tmp: Path) -> list[str]:
-        src = tmp / f"{name}.c"
-        src.write_text(source)
-        return [*flags, "-fPIC", "-shared", str(src), "-lm"]
-
-    return build_library(f"{name}_{digest}", arguments, name, directory)
-
-
-def build_library(
-    stem: str,
-    arguments: Callable[[Path], list[str]],
-    what: str,
-    directory: Path | None = None,
-) -> Path:
-    """``<directory>/<stem>.so``, built once by the C compiler; the caller's ``stem`` holds a hash.
-
-    The hash must cover everything the build reads. ``arguments(tmp)`` gives the compiler's
-    arguments (sources, flags, libraries; not ``-o``) and may write sources into ``tmp``.
-
-    The library is compiled in a temporary directory beside it and renamed into place, so a
-    concurrent or interrupted build never leaves a half-written one. Raises RuntimeError
-    (naming ``what``) if there is no compiler, the compiler fails or the cache is not writable.
-    """
-    cc = _compiler()
-    if cc is None:
-        raise RuntimeError(f"no C compiler: set $CC or install cc (building {what})")
-    directory = jit_directory() if directory is None else directory
-    lib = directory / f"{stem}.so"
-    if lib.exists():
-        return lib
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=directory) as tmp:
-            out = Path(tmp) / lib.name
-            cmd = [cc, *arguments(Path(tmp)), "-o", str(out)]
-            proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-            if proc.returncode != 0:
-                raise RuntimeError(f"compiling {what} failed: {proc.stderr.strip()[:2000]}")
-            os.replace(out, lib)  # atomic: a concurrent build of the same inputs is identical
-    except OSError as error:  # e.g. a read-only cache: the caller may fall back
-        raise RuntimeError(f"cannot build {what} in {directory}: {error}") from error
-    logger.info("compiled %s into %s", what, lib)
-    return lib
 
 
 def _check_mode(owner: str, mode: str) -> None:

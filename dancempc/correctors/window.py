@@ -10,7 +10,7 @@ tests/test_window.py checks that at tolerance 0, also outside the routine (clipp
 velocity) and for NaN times.
 
 The kernel is compiled once with the system C compiler and cached like the tick map
-(:func:`dancempc.correctors.tickmap.compile_source`); without a compiler the corrector uses
+(:func:`dancempc.jit.compile_source`); without a compiler the corrector uses
 :meth:`Reference.window` (the same numbers).
 """
 
@@ -20,7 +20,7 @@ import ctypes
 
 import numpy as np
 
-from dancempc.correctors.tickmap import compile_source
+from dancempc.jit import compile_source
 from dancempc.reference import Reference
 
 __all__ = ["CompiledWindow"]

@@ -9,7 +9,7 @@ buffers, through one :mod:`ctypes` call per tick.
 
 The shim is compiled with DAQP's released C sources -- the ``daqp`` source distribution of the
 installed version, with the compiler flags of DAQP's own ``setup.py`` -- into one shared library,
-cached like the tick map (:func:`~dancempc.correctors.tickmap.jit_directory`, keyed by a hash of
+cached like the tick map (:func:`~dancempc.jit.jit_directory`, keyed by a hash of
 every source and the compiler). The sources are found at ``$DANCEMPC_DAQP_SRC`` (a directory
 with ``include/api.h`` and ``src/``), else ``<sys.prefix>/share/dancempc/daqp-<version>/csrc``,
 where ``make`` puts them (``dancempc daqp-sources fetch``, :mod:`dancempc.daqp_cli`: pip
@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dancempc.correctors.tickmap import CCall, _compiler, build_library
+from dancempc.correctors.tickmap import CCall
+from dancempc.jit import _compiler, build_library
 
 __all__ = [
     "DAQP_SOURCES_ENV",
