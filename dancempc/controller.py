@@ -308,6 +308,11 @@ def _float_copy(value: Any) -> np.ndarray:
     return np.array(value, dtype=float)
 
 
+def _vec3(value: Any) -> bool:
+    """A float64 (3,) array (whose ``tolist`` is its three floats)."""
+    return type(value) is np.ndarray and value.dtype is FLOAT64 and value.shape == (3,)
+
+
 class _GyroZero:
     """Gyro offset from the mean of the first ``n`` finite still samples, then subtracted."""
 
@@ -551,6 +556,7 @@ class Controller:
         """The attitude estimator (the IMU samples observed so far run through it first)."""
         if self._samples is not None:
             self._samples.flush()
+            self._samples.sync()  # its whole state in its objects
         return self._estimator
 
     @property
@@ -582,6 +588,8 @@ class Controller:
         for sample in samples:
             if not gyro_zero.done:
                 gyro_zero.add(sample)
+                if gyro_zero.done and self._samples is not None:
+                    self._samples.set_gyro_offset(gyro_zero.offset_values)
                 continue
             self._angles = estimator.update(gyro_zero.apply(sample))
             calibration.add(self._angles)
@@ -611,19 +619,19 @@ class Controller:
             return
         samples = self._samples
         if samples is not None:
-            # buffered as the floats the Python path computes; run at the next read (tick)
-            try:
-                t_s = float(sample.t_s)
-                gx, gy, gz = three_floats(sample.gyro_radps)
-                ax, ay, az = three_floats(sample.acc_mps2)
-                yaw = float(sample.base_yaw_rate_radps)
-                base = three_floats(sample.base_accel_body_mps2)
-            except (TypeError, ValueError, IndexError):
-                samples.flush()  # an unreadable sample: the Python path (its own error)
-            else:
-                ox, oy, oz = self._gyro_zero.offset_values
-                samples.add(t_s, (gx - ox, gy - oy, gz - oz), (ax, ay, az), yaw, base, (gx, gy, gz))
+            # buffered as floats, run at the next read (the tick); else the Python path
+            g, a, b = sample.gyro_radps, sample.acc_mps2, sample.base_accel_body_mps2
+            if _vec3(g) and _vec3(a) and _vec3(b):
+                samples.add(
+                    float(sample.t_s),
+                    g.tolist(),
+                    a.tolist(),
+                    float(sample.base_yaw_rate_radps),
+                    b.tolist(),
+                )
                 return
+            samples.flush()  # then this one through the Python code, on the objects' state
+            samples.sync()
         # The paper's estimator on the sample's floats: the offset subtracted axis by axis (what
         # the array subtraction of _GyroZero.apply does), no sample or array made per sample.
         gx, gy, gz = three_floats(sample.gyro_radps)

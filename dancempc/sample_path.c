@@ -27,10 +27,13 @@ enum {
 enum {
     K_DT, K_MAX_DT, K_LIM_G, K_LIM_A, K_REJ_G, K_Q_ANGLE, K_Q_BIAS, K_R_ANGLE, K_EULER,
     K_SELF_MOTION, K_ROBOT_AWARE, K_ALPHA, K_TH_G2, K_TH_A2, K_CLIP, K_MIN_T, K_TAU, K_HAS_TAU,
-    K_REZERO, K_HAS_REZERO, K_STUCK, K_ACC_SPAN, K_GYR_SPAN, K_STILL_EPS, K_SIZE
+    K_REZERO, K_HAS_REZERO, K_STUCK, K_ACC_SPAN, K_GYR_SPAN, K_STILL_EPS, K_OX, K_OY, K_OZ,
+    K_SIZE
 };
 
-enum { X_T, X_GX, X_GY, X_GZ, X_AX, X_AY, X_AZ, X_YAW, X_BX, X_BY, X_BZ, X_RX, X_RY, X_RZ, X_SIZE };
+/* a sample: its timestamp, gyro as read (the offset K_O* is subtracted), specific force, the
+   base's yaw rate and body acceleration */
+enum { X_T, X_GX, X_GY, X_GZ, X_AX, X_AY, X_AZ, X_YAW, X_BX, X_BY, X_BZ, X_SIZE };
 
 int dmpc_samples_layout(int which) {
     return which == 0 ? S_SIZE : which == 1 ? K_SIZE : X_SIZE;
@@ -64,7 +67,8 @@ int dmpc_samples_run(double *s, const double *k, const double *x, int n) {
     int i;
     for (i = 0; i < n; ++i) {
         const double *r = x + (long)i * X_SIZE;
-        double t = r[X_T], dt, gx = r[X_GX], gy = r[X_GY], gz = r[X_GZ];
+        double t = r[X_T], dt, gx = r[X_GX] - k[K_OX], gy = r[X_GY] - k[K_OY];
+        double gz = r[X_GZ] - k[K_OZ];
         double ax = r[X_AX], ay = r[X_AY], az = r[X_AZ], yaw = r[X_YAW];
         double eps = k[K_STILL_EPS], lim_g = k[K_LIM_G], lim_a = k[K_LIM_A];
         double roll_meas, pitch_meas, u_roll, u_pitch, ra, rb, pa, pb, p00, p01, p11, scale;
@@ -195,9 +199,9 @@ int dmpc_samples_run(double *s, const double *k, const double *x, int n) {
                 frozen_add(s + S_ACC_REF0, s + S_ACC_COUNT, s + S_ACC_HAS_REF, k[K_ACC_SPAN], x0,
                            x1, x2))
                 s[S_ACC_RESET] = 1.0;
-            x0 = r[X_RX];
-            x1 = r[X_RY];
-            x2 = r[X_RZ];
+            x0 = r[X_GX];
+            x1 = r[X_GY];
+            x2 = r[X_GZ];
             if (isfinite(x0) && isfinite(x1) && isfinite(x2) &&
                 frozen_add(s + S_GYR_REF0, s + S_GYR_COUNT, s + S_GYR_HAS_REF, k[K_GYR_SPAN], x0,
                            x1, x2))

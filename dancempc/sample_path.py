@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+from array import array
 from pathlib import Path
 from typing import Any, get_args
 
@@ -59,8 +60,9 @@ _S_NAMES = (
     "acc_ref0 acc_ref1 acc_ref2 acc_count acc_has_ref gyr_ref0 gyr_ref1 gyr_ref2 gyr_count "
     "gyr_has_ref acc_reset gyr_reset"
 ).split()
-_N_STATE, _N_CONST, _N_ROW = len(_S_NAMES), 24, 14
+_N_STATE, _N_CONST, _N_ROW = len(_S_NAMES), 27, 11
 _ACC_RESET, _GYR_RESET = _S_NAMES.index("acc_reset"), _S_NAMES.index("gyr_reset")
+_K0, _TWIST, _ACC_REF = _S_NAMES.index("k0"), _S_NAMES.index("twist"), _S_NAMES.index("acc_ref0")
 
 _LOADED: dict[Path, Any] = {}
 
@@ -106,18 +108,25 @@ class SamplePath:
         dll = _library()
         self._estimator, self._supervisor, self._stuck = estimator, supervisor, stuck
         self._capacity = max(int(capacity), 1)
-        self._rows = np.zeros((self._capacity, _N_ROW))
+        self._rows = array("d")
+        """The buffered samples' numbers, row after row (:meth:`add`'s arguments, in order)."""
+        self._n = 0
         self._state = np.zeros(_N_STATE)
         self._consts = self._constants()
-        self._n = 0
-        self._objects: list[tuple[float, Any, Any, Any, Any]] = []
-        """Per buffered sample, what the Python path needs of it: the timestamp, the gyro with
-        the offset removed, the specific force and the base's yaw rate and acceleration."""
         self._run = dll.dmpc_samples_run
         self._addresses = (self._state.ctypes.data, self._consts.ctypes.data)
-        self._row_address = self._rows.ctypes.data
+        self._owned = False
+        """The state vector holds the state (:meth:`sync` copies the rest back)."""
+        self._done = 0
+        """Samples the C code ran since the state vector was filled (:meth:`_pack`)."""
         self.n_compiled = 0
         """Samples the C code ran so far (the others ran through the Python code)."""
+
+    def set_gyro_offset(self, offset: tuple[float, float, float]) -> None:
+        """The gyro offset the samples' gyro is corrected by (``Controller``'s calibration)."""
+        self.flush()
+        self._consts[_N_CONST - 3 :] = offset
+        self._offset = offset
 
     def _constants(self) -> np.ndarray:
         est, stuck = self._estimator, self._stuck
@@ -132,9 +141,10 @@ class SamplePath:
             1.0 if tau is None else tau, float(tau is not None),
             0.0 if rezero is None else rezero, float(rezero is not None),
             float(stuck._enabled), det.stuck_acc_span_mps2, det.stuck_gyro_span_radps,
-            BASE_STILL_EPS,
+            BASE_STILL_EPS, 0.0, 0.0, 0.0,
         ]  # fmt: skip
         assert len(values) == _N_CONST
+        self._offset = (0.0, 0.0, 0.0)
         return np.array(values, dtype=float)
 
     @property
@@ -145,46 +155,61 @@ class SamplePath:
     def add(
         self,
         t_s: float,
-        g: tuple[float, float, float],
-        a: tuple[float, float, float],
+        gyro: list[float],
+        acc: list[float],
         yaw_rate: float,
-        base_accel: tuple[float, float, float],
-        raw_gyro: tuple[float, float, float],
+        base_accel: list[float],
     ) -> None:
-        """Buffer one sample.
+        """Buffer one sample, as floats.
 
-        Its timestamp [s], gyro without its offset [rad/s], specific force [m/s^2], the base's
-        yaw rate [rad/s] and body acceleration, and the gyro as read.
+        Its timestamp [s], gyro as read [rad/s] (:meth:`set_gyro_offset` is subtracted),
+        specific force [m/s^2], the base's yaw rate [rad/s] and body acceleration (3).
         """
         if self._n == self._capacity:
             self.flush()
-        i = self._n
-        self._rows[i] = (t_s, *g, *a, yaw_rate, *base_accel, *raw_gyro)
-        self._objects.append((t_s, g, a, yaw_rate, base_accel))
-        self._n = i + 1
+        self._rows.extend((t_s, *gyro, *acc, yaw_rate, *base_accel))
+        self._n += 1
 
     def flush(self) -> None:
         """Run the buffered samples (C for the usual ones, Python for the others), in order."""
         n = self._n
         if not n:
             return
+        rows = self._rows
+        address = rows.buffer_info()[0]
         i = 0
         try:
             while i < n:
-                if self._ready():
+                if not self._owned:
+                    if not self._ready():  # (the first samples)
+                        self._python(rows, i)
+                        i += 1
+                        continue
                     self._pack()
-                    row = self._row_address + i * 8 * _N_ROW
-                    done = int(self._run(*self._addresses, row, n - i))
-                    if done:
-                        self._unpack(done)
-                        i += done
-                    if i >= n:
-                        break
-                self._python(i)
-                i += 1
+                    self._owned = True
+                done = int(self._run(*self._addresses, address + i * 8 * _N_ROW, n - i))
+                if done:
+                    self._publish(done)
+                    i += done
+                if i < n:  # a sample that needs a flag: the Python code's, on its objects
+                    self.sync()
+                    self._python(rows, i)
+                    i += 1
         finally:
             self._n = 0
-            self._objects.clear()
+            del rows[:]
+
+    def sync(self) -> None:
+        """Copy the whole state back into the Python objects (they own it again).
+
+        After a :meth:`flush` the objects hold what a tick reads (the angles, biases and
+        covariances, the twist, the stuck detector's runs); the rest (the rest detector, the
+        twist channel's flags, the timestamp, ...) stays in the state vector until this.
+        ``Controller.estimator`` calls it: read the estimator through it.
+        """
+        if self._owned:
+            self._unpack()
+            self._owned = False
 
     # -------------------------------------------------------------------------- pieces
     def _ready(self) -> bool:
@@ -200,13 +225,15 @@ class SamplePath:
             and roll._p11 == pitch._p11
         )
 
-    def _python(self, i: int) -> None:
+    def _python(self, rows: array, i: int) -> None:
         """Sample ``i`` through the Python code (``Controller.observe``'s calls)."""
-        t_s, (gx, gy, gz), (ax, ay, az), yaw, base_accel = self._objects[i]
-        flags = self._estimator.update_values(t_s, gx, gy, gz, ax, ay, az, yaw, base_accel)
+        t_s, gx, gy, gz, ax, ay, az, yaw, bx, by, bz = rows[i * _N_ROW : (i + 1) * _N_ROW]
+        ox, oy, oz = self._offset
+        flags = self._estimator.update_values(
+            t_s, gx - ox, gy - oy, gz - oz, ax, ay, az, yaw, (bx, by, bz)
+        )
         self._supervisor.observe_sample(flags)
-        rx, ry, rz = self._rows[i, 11:14].tolist()
-        self._stuck.observe_values(ax, ay, az, rx, ry, rz)
+        self._stuck.observe_values(ax, ay, az, gx, gy, gz)
 
     def _pack(self) -> None:
         est, stuck = self._estimator, self._stuck
@@ -226,27 +253,59 @@ class SamplePath:
             *gyr_ref, gyr.count, float(gyr.ref is not None),
             0.0, 0.0,
         )  # fmt: skip
+        self._done = 0
 
-    def _unpack(self, done: int) -> None:
+    def _publish(self, done: int) -> None:
+        """After ``done`` samples in C: what a tick reads, into the objects."""
         est, stuck = self._estimator, self._stuck
-        roll, pitch, rest, channel = est._roll, est._pitch, est._rest, est._twist_channel
-        (
-            ra, rb, pa, pb, p00, p01, p11, k0, k1, t_last, twist, r0, r1, r2, still,
-            g0, g1, g2, a0, a1, a2, rest_t, at_rest, b0, b1, b2, ch_twist, prev_rest, zeroing,
-            ar0, ar1, ar2, acc_count, acc_has, gr0, gr1, gr2, gyr_count, gyr_has,
-            acc_reset, gyr_reset,
-        ) = self._state.tolist()  # fmt: skip
+        roll, pitch = est._roll, est._pitch
+        state = self._state
+        ra, rb, pa, pb, p00, p01, p11 = state[:7].tolist()
         roll._angle, roll._bias, pitch._angle, pitch._bias = ra, rb, pa, pb
         roll._p00 = pitch._p00 = p00
         roll._p01 = pitch._p01 = p01
         roll._p11 = pitch._p11 = p11
-        roll._k0 = pitch._k0 = k0
-        roll._k1 = pitch._k1 = k1
-        est._t_last, est._twist = t_last, twist
+        est._twist = float(state[_TWIST])
+        if stuck._enabled:
+            self._publish_runs()
+        self._supervisor.observe_usable(done)
+        self.n_compiled += done
+        self._done += done
+
+    def _publish_runs(self) -> None:
+        """The stuck detector's runs (its tick reads them), their motion reset if one began."""
+        stuck, state = self._stuck, self._state
+        acc, gyr = stuck._acc_run, stuck._gyro_run
+        (
+            ar0, ar1, ar2, acc_count, acc_has, gr0, gr1, gr2, gyr_count, gyr_has,
+            acc_reset, gyr_reset,
+        ) = state[_ACC_REF:].tolist()  # fmt: skip
+        if acc_has > 0.0:
+            acc.ref, acc.count = (ar0, ar1, ar2), int(acc_count)
+        if gyr_has > 0.0:
+            gyr.ref, gyr.count = (gr0, gr1, gr2), int(gyr_count)
+        if acc_reset > 0.0:
+            stuck._acc_motion.reset()
+        if gyr_reset > 0.0:
+            stuck._gyro_motion.reset()
+        state[_ACC_RESET] = state[_GYR_RESET] = 0.0
+
+    def _unpack(self) -> None:
+        """The rest of the state (:meth:`_publish` wrote what a tick reads)."""
+        est = self._estimator
+        rest, channel = est._rest, est._twist_channel
+        (
+            k0, k1, t_last, _, r0, r1, r2, still,
+            g0, g1, g2, a0, a1, a2, rest_t, at_rest, b0, b1, b2, ch_twist, prev_rest, zeroing,
+        ) = self._state[_K0:_ACC_REF].tolist()  # fmt: skip
+        est._roll._k0 = est._pitch._k0 = k0
+        est._roll._k1 = est._pitch._k1 = k1
+        est._t_last = t_last
         est._last_rate = [r0, r1, r2]
         est._base_still = still > 0.0
-        est._flags = EstimateFlag.NONE
-        est._count += done
+        if self._done:
+            est._flags = EstimateFlag.NONE
+            est._count += self._done
         rest._gyr_lp = [g0, g1, g2]
         rest._acc_lp = [a0, a1, a2]
         rest._rest_t = rest_t
@@ -255,18 +314,6 @@ class SamplePath:
         channel.twist_rad = ch_twist
         channel._prev_rest = prev_rest > 0.0
         channel._zeroing = zeroing > 0.0
-        if stuck._enabled:
-            acc, gyr = stuck._acc_run, stuck._gyro_run
-            if acc_has > 0.0:
-                acc.ref, acc.count = (ar0, ar1, ar2), int(acc_count)
-            if gyr_has > 0.0:
-                gyr.ref, gyr.count = (gr0, gr1, gr2), int(gyr_count)
-            if acc_reset > 0.0:
-                stuck._acc_motion.reset()
-            if gyr_reset > 0.0:
-                stuck._gyro_motion.reset()
-        self._supervisor.observe_usable(done)
-        self.n_compiled += done
 
 
 def make_sample_path(

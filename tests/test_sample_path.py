@@ -61,6 +61,17 @@ def _state(est: AttitudeEstimator, sup: SafetySupervisor, stuck: StuckImuDetecto
     return out
 
 
+def _read(est: AttitudeEstimator, sup: SafetySupervisor, stuck: StuckImuDetector) -> list[Any]:
+    """What a controller tick reads of them."""
+    h = sup._health
+    out = [*est.angles_rad.tolist(), *est.bias_radps.tolist(), est.healthy]
+    motion = np.full(3, 1e-3 * h.n_samples)  # a base that moves: the ranges grow
+    out += [h.n_samples, h.n_usable, h.flags, stuck.tick(motion, -motion)]
+    for run, motion in ((stuck._acc_run, stuck._acc_motion), (stuck._gyro_run, stuck._gyro_motion)):
+        out += [run.ref, run.count, motion.lo, motion.hi]
+    return out
+
+
 def _close(a: Any, b: Any) -> bool:
     if isinstance(a, tuple | list) and isinstance(b, tuple | list):
         return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b, strict=True))
@@ -124,13 +135,16 @@ FAULTS = [
 ]  # fmt: skip
 
 
-def _python_observe(parts: tuple[Any, Any, Any], sample: tuple[Any, ...]) -> None:
-    """``Controller.observe``'s Python path (the gyro offset is zero here)."""
+def _python_observe(
+    parts: tuple[Any, Any, Any], sample: tuple[Any, ...], offset: tuple[float, ...] = (0, 0, 0)
+) -> None:
+    """``Controller.observe``'s Python path, the gyro ``offset`` subtracted."""
     est, sup, stuck = parts
     t, g, a, yaw, base = sample
     gx, gy, gz = g.tolist()
     ax, ay, az = a.tolist()
-    flags = est.update_values(t, gx, gy, gz, ax, ay, az, yaw, base)
+    ox, oy, oz = offset
+    flags = est.update_values(t, gx - ox, gy - oy, gz - oz, ax, ay, az, yaw, base)
     sup.observe_sample(flags)
     stuck.observe_values(ax, ay, az, gx, gy, gz)
 
@@ -171,18 +185,28 @@ def test_compiled_path_is_the_python_path(
     det_cfg = DetectorsConfig(enabled=detectors)
     reference, compiled = _parts(est_cfg, det_cfg), _parts(est_cfg, det_cfg)
     path = SamplePath(*compiled, capacity=7)  # also a flush forced by a full buffer
+    offset = (0.003, -0.002, 0.001) if seed % 2 else (0.0, 0.0, 0.0)
+    path.set_gyro_offset(offset)
     logging.disable(logging.WARNING)  # the resets' warnings, from both paths
     try:
         for i, sample in enumerate(_sequence(seed, n, faults)):
-            _python_observe(reference, sample)
+            _python_observe(reference, sample, offset)
             t, g, a, yaw, base = sample
-            path.add(float(t), tuple(g.tolist()), tuple(a.tolist()), yaw, tuple(base.tolist()),
-                     tuple(g.tolist()))  # fmt: skip
+            path.add(float(t), g.tolist(), a.tolist(), yaw, base.tolist())
             if (i + 1) % flush_every == 0:
                 path.flush()
                 assert path.pending == 0
-                assert _close(_state(*reference), _state(*compiled)), i
+                # what a tick reads is in the objects after every flush
+                assert _close(_read(*reference), _read(*compiled)), i
+                if i % 3 == 0:  # the whole state, then the Python code changes it
+                    path.sync()
+                    assert _close(_state(*reference), _state(*compiled)), i
+                    sample = _sequence(seed + 1, 1, [])[0]
+                    sample = (sample[0] + (reference[0]._t_last or 0.0), *sample[1:])
+                    _python_observe(reference, sample, offset)
+                    _python_observe(compiled, sample, offset)
         path.flush()
+        path.sync()
     finally:
         logging.disable(logging.NOTSET)
     assert _close(_state(*reference), _state(*compiled))
@@ -197,8 +221,7 @@ def test_the_usual_samples_run_in_c() -> None:
     parts = _parts(EstimatorConfig(), DetectorsConfig())
     path = SamplePath(*parts)
     for t, g, a, yaw, base in _sequence(3, 50, []):
-        path.add(t, tuple(g.tolist()), tuple(a.tolist()), yaw, tuple(base.tolist()),
-                 tuple(g.tolist()))  # fmt: skip
+        path.add(t, g.tolist(), a.tolist(), yaw, base.tolist())
     path.flush()
     assert path.n_compiled == 49
     n = 3000
@@ -211,11 +234,11 @@ def test_the_usual_samples_run_in_c() -> None:
         for i, sample in enumerate(_sequence(4, n, faults)):
             _python_observe(reference, sample)
             t, g, a, yaw, base = sample
-            path.add(t, tuple(g.tolist()), tuple(a.tolist()), yaw, tuple(base.tolist()),
-                     tuple(g.tolist()))  # fmt: skip
+            path.add(t, g.tolist(), a.tolist(), yaw, base.tolist())
             if i % 4 == 3:
                 path.flush()
         path.flush()
+        path.sync()
     finally:
         logging.disable(logging.NOTSET)
     assert _close(_state(*reference), _state(*compiled))
