@@ -71,15 +71,17 @@ PARTS: tuple[tuple[str, str, str], ...] = (
     ("estimator, samples (Python)", "_estimator", "update_values"),
     ("stuck-IMU detector, samples", "_stuck", "observe_values"),
     ("stuck-IMU detector, tick", "_stuck", "tick"),
+    ("tick front (C): dead-band to admittance", "_front", "step"),
     ("force map (12)", "_force_map", "force_body"),
     ("state judgement", "_gate", "update"),
     ("admittance (13)", "_admittance", "step"),
     ("MpcCorrector.step()", "corrector", "step"),
     ("safety supervisor", "_supervisor", "step"),
 )
-"""With the compiled sample path (``estimator.sample_path``) the samples are buffered by
-``Controller.observe`` and run in C by one ``flush`` at the tick's start; the estimator's and the
-detector's per-sample Python then runs only for samples that need a flag."""
+"""With ``control.compiled`` the samples are buffered by ``Controller.observe`` and run in C by
+one ``flush`` at the tick's start (the estimator's and the detector's per-sample Python then runs
+only for samples that need a flag), and the tick front (relative angles to the human velocity)
+is one C call: the force map, the state judgement and the admittance then do not run."""
 
 
 # (label, attribute path on the MPC corrector, method): the pieces of MpcCorrector.step()
@@ -116,6 +118,7 @@ def _calibrated(
     wrap: Any = None,
     tick_map: str = "auto",
     budget_clock: str | None = None,
+    compiled: str = "auto",
 ) -> tuple[Any, Any, Any, Any]:
     """``(config, plant, controller, human)``, the controller calibrated on the still plant;
     ``wrap(controller)`` runs before calibration (to put timers on its parts)."""
@@ -128,6 +131,7 @@ def _calibrated(
             "solver.time_budget_s": 1.0,
             "corrector.mpc.horizon": horizon,
             "solver.tick_map": tick_map,
+            "control.compiled": compiled,
         }
         | ({"solver.budget_clock": budget_clock} if budget_clock else {})
     )
@@ -149,6 +153,7 @@ def parts(
     horizon: int,
     tick_map: str = "auto",
     budget_clock: str | None = None,
+    compiled: str = "auto",
 ) -> tuple[dict[str, float], dict[str, float]]:
     """Where a tick's time goes: per-tick median of each piece [us] (a run of its own, since
     the timers add ~0.3 us per call); ``other`` is the rest of the tick (the tick's own
@@ -156,8 +161,9 @@ def parts(
     Second, the same for the pieces of ``MpcCorrector.step()`` (:data:`MPC_PARTS`; ``step's own
     Python`` is the rest of the step, their timers included)."""
     config, plant, ctl, human = _calibrated(
-        experiment, backend, horizon, tick_map=tick_map, budget_clock=budget_clock
-    )
+        experiment, backend, horizon, tick_map=tick_map, budget_clock=budget_clock,
+        compiled=compiled,
+    )  # fmt: skip
     dt, reference = config.dt_s, ctl.reference
     sinks: dict[str, list[float]] = {label: [] for label, _, _ in PARTS}
     mpc_sinks: dict[str, list[float]] = {}
@@ -211,6 +217,7 @@ def measure(
     horizon: int,
     tick_map: str = "auto",
     budget_clock: str | None = None,
+    compiled: str = "auto",
 ) -> dict[str, Any]:
     """One closed-loop run; per-tick controller times [us] and the MPC step's share."""
     timers: list[_Timed] = []
@@ -220,7 +227,7 @@ def measure(
         ctl.corrector = timers[0]
 
     config, plant, ctl, human = _calibrated(
-        experiment, backend, horizon, wrap, tick_map, budget_clock
+        experiment, backend, horizon, wrap, tick_map, budget_clock, compiled
     )
     timed, dt, reference = timers[0], config.dt_s, ctl.reference
     n_ticks = int(round(reference.duration_s / dt))
@@ -256,6 +263,10 @@ def measure(
         "horizon": horizon,
         "tick_map": tick_map,
         "budget_clock": config.solver.budget_clock,
+        "compiled": compiled,
+        "compiled_paths": [
+            name for name in ("_samples", "_front") if getattr(ctl, name, None) is not None
+        ],
         "experiment": config.name,
     }
 
@@ -278,11 +289,24 @@ def main() -> None:
         choices=["thread", "wall"],
         help="solver.budget_clock (default: the experiment's)",
     )
+    parser.add_argument(
+        "--compiled",
+        default="auto",
+        choices=["auto", "compiled", "python"],
+        help="control.compiled (the sample path and the tick front in C)",
+    )
     parser.add_argument("--json", action="store_true", help="print JSON only")
     parser.add_argument("--json-out", default=None, help="also write the JSON to this file")
     args = parser.parse_args()
     runs = [
-        measure(args.experiment, args.backend, args.horizon, args.tick_map, args.budget_clock)
+        measure(
+            args.experiment,
+            args.backend,
+            args.horizon,
+            args.tick_map,
+            args.budget_clock,
+            args.compiled,
+        )
         for _ in range(args.repeats)
     ]
     runs.sort(key=lambda r: r["median_us"])
@@ -292,14 +316,16 @@ def main() -> None:
     result["build"] = "compiled" if compiled else "pure Python"
     result["compiled_modules"] = compiled
     result["parts_median_us"], result["mpc_parts_median_us"] = parts(
-        args.experiment, args.backend, args.horizon, args.tick_map, args.budget_clock
-    )
+        args.experiment, args.backend, args.horizon, args.tick_map, args.budget_clock,
+        args.compiled,
+    )  # fmt: skip
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         print(
             f"controller tick ({result['experiment']}, {args.backend}, N = {args.horizon},"
-            f" tick map {args.tick_map}, {result['build']}, budget clock"
+            f" tick map {args.tick_map}, {result['build']}, control.compiled {args.compiled}"
+            f" ({', '.join(result['compiled_paths']) or 'none'}), budget clock"
             f" {result['budget_clock']}):"
             f" median {result['median_us']:.1f} us, p99 {result['p99_us']:.1f} us"
             f" (max {result['max_us']:.0f} us) over {result['ticks']} ticks"
@@ -311,7 +337,7 @@ def main() -> None:
         )
         print("where a tick's time goes (per-tick medians, a separate run with timers):")
         for label, us in result["parts_median_us"].items():
-            print(f"  {label:32s} {us:8.1f} us")
+            print(f"  {label:40s} {us:8.1f} us")
         print("where MpcCorrector.step()'s time goes (same run):")
         for label, us in result["mpc_parts_median_us"].items():
             print(f"  {label:36s} {us:8.1f} us")

@@ -448,10 +448,6 @@ class VqfConfig(_Model):
         }
 
 
-SamplePathMode = Literal["auto", "compiled", "python"]
-"""``estimator.sample_path``: how the controller runs its IMU samples (see dancempc.sample_path)."""
-
-
 class EstimatorConfig(_Model):
     """The attitude estimator (paper filter, eqs. 1-7, or VQF), twist channel, (10), (11).
 
@@ -483,14 +479,6 @@ class EstimatorConfig(_Model):
     twist_rezero: StrictBool = Field(
         True,
         description="at rest (VQF's rest detection), a twist within the dead-band is set to zero",
-    )
-    sample_path: SamplePathMode = Field(
-        "auto",
-        description="how the controller runs the paper estimator, its rest detector and the "
-        "stuck-IMU detector on a tick's IMU samples: python (per sample); compiled (buffered, "
-        "one C call before the tick, built by the system compiler and cached; the Python code "
-        "for the samples that need a flag); auto: compiled if a compiler is found, else python; "
-        "see dancempc.sample_path",
     )
     calibration_samples: Annotated[int, Field(ge=1, le=MAX_CALIBRATION_SAMPLES)] = Field(
         200, description="N1 of eq. (10); at most 60 s of samples in an experiment"
@@ -1185,11 +1173,24 @@ class SafetyConfig(_Model):
         return self
 
 
+CompiledMode = Literal["auto", "compiled", "python"]
+"""``control.compiled``: how the controller runs its arithmetic outside the MPC (issue 13)."""
+
+
 class ControlConfig(_Model):
-    """Control loop rate."""
+    """Control loop rate; how the controller's own arithmetic runs."""
 
     rate_hz: Annotated[float, Field(gt=0.0, le=10_000.0)] = Field(
         50.0, description="control rate, at most 10 kHz [Hz]"
+    )
+    compiled: CompiledMode = Field(
+        "auto",
+        description="the controller's arithmetic outside the MPC: python; or compiled, C built "
+        "by the system compiler and cached: a tick's IMU samples (the paper estimator, its rest "
+        "detector, the stuck-IMU detector; dancempc.sample_path) and, without partner following, "
+        "the angles to the human velocity (dead-band, force map, state judgement, admittance; "
+        "dancempc.tick_front), the Python code for what they do not cover; auto: compiled if a "
+        "compiler is found, else python",
     )
 
 

@@ -60,12 +60,14 @@ from dancempc.following import (
     yield_to_force,
 )
 from dancempc.intent import Admittance, ForceMap, IntentGate
+from dancempc.jit import built
 from dancempc.reference import Reference, build_reference
 from dancempc.robot.drive import Drive, rotation_world_to_body
 from dancempc.robot.plants import plant_model
 from dancempc.safety import SafetyEvent, SafetyInput, SafetySupervisor
 from dancempc.sample_path import make_sample_path
 from dancempc.selfmotion import SelfMotionModel
+from dancempc.tick_front import TickFront
 from dancempc.types import BaseState, ImuSample
 
 __all__ = [
@@ -407,10 +409,27 @@ class Controller:
         self._stuck = StuckImuDetector(config.safety.detectors, config.imu.rate_hz)
         # the paper estimator's per-sample path in C, the samples buffered until read (issue 13)
         self._samples = make_sample_path(
-            est.sample_path, self._estimator, self._supervisor, self._stuck
+            config.control.compiled, self._estimator, self._supervisor, self._stuck
         )
         self._spring_gain = _spring_gain(a_c, b_force)
         follow = self._follow = config.intent.following
+        # the angles -> human velocity in C (issue 13); partner following: the Python code
+        self._front: TickFront | None = None
+        if not follow.enabled:
+            self._front = built(
+                config.control.compiled,
+                lambda: TickFront(
+                    self._threshold_list,
+                    self._deadband_mode,
+                    self._force_map,
+                    self._spring_gain,
+                    self._gate,
+                    self._admittance,
+                    self._self_motion is not None,
+                    dt,
+                ),
+                "the tick front",
+            )
         # the planar deceleration every direction is sure of (braking reserve, start-up guard)
         sure_decel = (
             sure_deceleration_mps2(self.drive.jacobian_body, self.drive.wheel_accel_limit_radps2)
@@ -593,6 +612,8 @@ class Controller:
                 continue
             self._angles = estimator.update(gyro_zero.apply(sample))
             calibration.add(self._angles)
+        if calibration.done and self._front is not None:
+            self._front.set_baseline(calibration.baseline)
         return calibration.done
 
     def _hand_sure(self, base: BaseState) -> bool:
@@ -675,85 +696,97 @@ class Controller:
                 self._self_motion.step(rot @ accel)
         if self._paper_estimator is not None:  # observe() leaves the estimate in the estimator
             self._angles = self._paper_estimator.angles_rad
-        relative = self._calibration.relative(self._angles)
-        if self._self_motion is not None:
-            relative = relative - self._self_motion.tilt_rad
-        relative_raw = relative
-        relative = deadband_vector(relative, self._threshold_list, self._deadband_mode)
-        force_est = self._force_map.force_body(relative)
-        # The supervisor needs the physical force, which eq. (12) saturates by design (at
-        # force_max_n, far below the ISO limits): the spring law of the linearised torso instead.
-        force_spring = self._spring_gain @ relative
-        follow = self._follow
-        # the passivity observer's and the impedance estimate's force (observer_force)
-        force_observed = (
-            self._spring_gain @ relative_raw
-            if follow.enabled and follow.observer_force == "raw"
-            else force_spring
-        )
-        # both in the world frame, once a tick: only the following design reads them
-        spring_world = observed_world = _NO_FORCE
-        if follow.enabled:
-            spring_world = to_world @ force_spring
-            observed_world = (
-                spring_world if force_observed is force_spring else to_world @ force_observed
-            )
-        phase = self._phase
-        if phase is None:  # the music's time: the record's pose from the same interval search
-            t_ref = t
+        front = self._front
+        if front is not None:  # partner following off: the front in one C call
+            follow, phase, t_ref = self._follow, None, t
+            spring_world = observed_world = _NO_FORCE
+            k_hat, k_std, d_hat, d_std, force_now = None, 0.0, 0.0, 0.0, None
             pose_desired, v_ref = self.reference.pose_velocity(t)
+            vx_ref, vy_ref, _ = v_ref.tolist()
+            tilt = self._self_motion.tilt_rad if self._self_motion is not None else None
+            (
+                relative, force_est, force_spring, accepted, active, qh_body, qh_world, _speed
+            ) = front.step(self._angles, tilt, vx_ref, vy_ref, theta)  # fmt: skip
         else:
-            t_ref = phase.phase_s + self._phase_preview_s
-            v_ref = self.reference.velocity(t_ref)
-            pose_desired = self.reference.pose(t)
-        vx_ref, vy_ref, _ = v_ref.tolist()
-        desired_speed = float(np.hypot(vx_ref, vy_ref))
-        accepted, active = self._gate.update(force_est, desired_speed, dt)
-        k_hat = None
-        k_std = 0.0
-        d_hat, d_std = 0.0, 0.0
-        if self._stiffness is not None:
-            k_hat = self._stiffness.step(spring_world, base.velocity, dt)
-        elif self._impedance is not None:
-            impedance = self._impedance.step(observed_world, base.pose, base.velocity, dt)
-            k_hat = impedance.stiffness_n_per_m
-            k_std = impedance.stiffness_std_n_per_m
-            d_hat, d_std = impedance.damping_ns_per_m, impedance.damping_std_ns_per_m
-            if self._set_partner is not None:
-                hand = self._impedance.partner_hand(base.pose, base.velocity)
-                if hand is not None and bool(active[:2].any()) and self._hand_sure(base):
-                    self._set_partner(*hand, k_hat)
-                else:
-                    self._set_partner(None)
-        if k_hat is not None and follow.damping_per_stiffness_s > 0.0:
-            self._admittance.set_planar_damping(
-                min(
-                    max(self._damping0, follow.damping_per_stiffness_s * k_hat),
-                    follow.damping_max_ns_per_m,
+            relative = self._calibration.relative(self._angles)
+            if self._self_motion is not None:
+                relative = relative - self._self_motion.tilt_rad
+            relative_raw = relative
+            relative = deadband_vector(relative, self._threshold_list, self._deadband_mode)
+            force_est = self._force_map.force_body(relative)
+            # The supervisor needs the physical force, which eq. (12) saturates by design (at
+            # force_max_n, far below the ISO limits): the spring law of the linearised torso.
+            force_spring = self._spring_gain @ relative
+            follow = self._follow
+            # the passivity observer's and the impedance estimate's force (observer_force)
+            force_observed = (
+                self._spring_gain @ relative_raw
+                if follow.enabled and follow.observer_force == "raw"
+                else force_spring
+            )
+            # both in the world frame, once a tick: only the following design reads them
+            spring_world = observed_world = _NO_FORCE
+            if follow.enabled:
+                spring_world = to_world @ force_spring
+                observed_world = (
+                    spring_world if force_observed is force_spring else to_world @ force_observed
                 )
+            phase = self._phase
+            if phase is None:  # the music's time: the record's pose from the same interval search
+                t_ref = t
+                pose_desired, v_ref = self.reference.pose_velocity(t)
+            else:
+                t_ref = phase.phase_s + self._phase_preview_s
+                v_ref = self.reference.velocity(t_ref)
+                pose_desired = self.reference.pose(t)
+            vx_ref, vy_ref, _ = v_ref.tolist()
+            desired_speed = float(np.hypot(vx_ref, vy_ref))
+            accepted, active = self._gate.update(force_est, desired_speed, dt)
+            k_hat = None
+            k_std = 0.0
+            d_hat, d_std = 0.0, 0.0
+            if self._stiffness is not None:
+                k_hat = self._stiffness.step(spring_world, base.velocity, dt)
+            elif self._impedance is not None:
+                impedance = self._impedance.step(observed_world, base.pose, base.velocity, dt)
+                k_hat = impedance.stiffness_n_per_m
+                k_std = impedance.stiffness_std_n_per_m
+                d_hat, d_std = impedance.damping_ns_per_m, impedance.damping_std_ns_per_m
+                if self._set_partner is not None:
+                    hand = self._impedance.partner_hand(base.pose, base.velocity)
+                    if hand is not None and bool(active[:2].any()) and self._hand_sure(base):
+                        self._set_partner(*hand, k_hat)
+                    else:
+                        self._set_partner(None)
+            if k_hat is not None and follow.damping_per_stiffness_s > 0.0:
+                self._admittance.set_planar_damping(
+                    min(
+                        max(self._damping0, follow.damping_per_stiffness_s * k_hat),
+                        follow.damping_max_ns_per_m,
+                    )
+                )
+            # the planar force now, the impedance estimate's sensor lag compensated (world frame)
+            force_now = (
+                self._impedance.force_now(base.pose, base.velocity)
+                if self._impedance is not None
+                and (
+                    follow.phase_force in ("predicted", "motion")
+                    or "predicted" in (follow.admittance_force, follow.observer_force)
+                )
+                else None
             )
-        # the planar force now, the impedance estimate's sensor lag compensated (world frame)
-        force_now = (
-            self._impedance.force_now(base.pose, base.velocity)
-            if self._impedance is not None
-            and (
-                follow.phase_force in ("predicted", "motion")
-                or "predicted" in (follow.admittance_force, follow.observer_force)
-            )
-            else None
-        )
-        if follow.enabled and follow.admittance_force == "predicted" and force_now is not None:
-            f_in = np.array([*(rot[:2, :2] @ force_now), force_spring[2]])  # twist: spring law
-            qh_body = self._admittance.step(np.where(active, f_in, 0.0))
-        elif follow.enabled and follow.admittance_force in ("spring", "predicted"):
-            qh_body = self._admittance.step(np.where(active, force_spring, 0.0))
-        else:
-            qh_body = self._admittance.step(accepted)
-        qh_world = to_world @ qh_body
-        if follow.enabled and follow.admittance_about == "reference":
-            # the force explains the deviation from the music's velocity, not the whole motion
-            qh_world = qh_world + v_ref
-            qh_body = rot @ qh_world
+            if follow.enabled and follow.admittance_force == "predicted" and force_now is not None:
+                f_in = np.array([*(rot[:2, :2] @ force_now), force_spring[2]])  # twist: spring law
+                qh_body = self._admittance.step(np.where(active, f_in, 0.0))
+            elif follow.enabled and follow.admittance_force in ("spring", "predicted"):
+                qh_body = self._admittance.step(np.where(active, force_spring, 0.0))
+            else:
+                qh_body = self._admittance.step(accepted)
+            qh_world = to_world @ qh_body
+            if follow.enabled and follow.admittance_about == "reference":
+                # the force explains the deviation from the music's velocity, not the whole motion
+                qh_world = qh_world + v_ref
+                qh_body = rot @ qh_world
         out = self.corrector.step(
             CorrectorInput(
                 t_s=t_ref,

@@ -18,8 +18,11 @@ import subprocess
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
-__all__ = ["build_library", "compile_source", "jit_directory"]
+T = TypeVar("T")
+
+__all__ = ["build_library", "built", "compile_source", "jit_directory"]
 
 logger = logging.getLogger(__name__)
 
@@ -94,3 +97,22 @@ def build_library(
         raise RuntimeError(f"cannot build {what} in {directory}: {error}") from error
     logger.info("compiled %s into %s", what, lib)
     return lib
+
+
+def built(mode: str, build: Callable[[], T], what: str) -> T | None:
+    """``build()`` as ``control.compiled`` says (None: the Python code).
+
+    ``python``: None; ``compiled``: its result (its RuntimeError without a compiler); ``auto``:
+    its result, or None if it raises RuntimeError (logged).
+    """
+    if mode not in ("auto", "compiled", "python"):
+        raise ValueError(f"compiled must be 'auto', 'compiled' or 'python', got {mode!r}")
+    if mode == "python":
+        return None
+    if mode == "compiled":
+        return build()
+    try:
+        return build()
+    except RuntimeError as error:
+        logger.info("%s not compiled (%s): the Python code", what, error)
+        return None

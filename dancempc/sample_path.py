@@ -7,7 +7,7 @@ The paper estimator, its rest detector and twist channel, and the stuck-IMU dete
 the supervisor's sample count and
 :meth:`StuckImuDetector.observe_values <dancempc.detectors.StuckImuDetector.observe_values>`:
 ~12 us of Python per sample, four samples a tick at 200 Hz / 50 Hz. With
-``estimator.sample_path: compiled`` (or ``auto`` where a C compiler is found) the controller
+``control.compiled: compiled`` (or ``auto`` where a C compiler is found) the controller
 keeps each sample's numbers in a buffer (:meth:`SamplePath.add`) and :meth:`SamplePath.flush`
 runs them before anything reads the estimate (the tick, or a read of ``Controller.estimator``
 or ``Controller.supervisor``): the Python objects' state is copied into one float vector,
@@ -32,22 +32,18 @@ import ctypes
 import logging
 from array import array
 from pathlib import Path
-from typing import Any, get_args
+from typing import Any
 
 import numpy as np
 
-from dancempc.config import SamplePathMode
 from dancempc.detectors import StuckImuDetector
 from dancempc.estimation import BASE_STILL_EPS, AttitudeEstimator, EstimateFlag
-from dancempc.jit import compile_source
+from dancempc.jit import built, compile_source
 from dancempc.safety import SafetySupervisor
 
-__all__ = ["SAMPLE_PATH_MODES", "SamplePath", "make_sample_path"]
+__all__ = ["SamplePath", "make_sample_path"]
 
 logger = logging.getLogger(__name__)
-
-SAMPLE_PATH_MODES: tuple[str, ...] = get_args(SamplePathMode)
-"""``estimator.sample_path``: how the controller runs its IMU samples."""
 
 _SOURCE = Path(__file__).with_name("sample_path.c")
 _FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math")
@@ -322,19 +318,12 @@ def make_sample_path(
     supervisor: SafetySupervisor,
     stuck: StuckImuDetector,
 ) -> SamplePath | None:
-    """The compiled sample path of ``estimator.sample_path`` (None: the Python path).
+    """The compiled sample path of ``control.compiled`` (None: the Python path).
 
     ``python``, or an estimator other than the paper's: None. ``auto``: compiled where a C
     compiler is found, else None (logged). ``compiled``: RuntimeError without a compiler.
     """
-    if mode not in SAMPLE_PATH_MODES:
-        raise ValueError(f"sample_path must be one of {SAMPLE_PATH_MODES}, got {mode!r}")
-    if mode == "python" or not isinstance(estimator, AttitudeEstimator):
+    if not isinstance(estimator, AttitudeEstimator):
+        built(mode, lambda: None, "the sample path")  # (checks the mode)
         return None
-    if mode == "compiled":
-        return SamplePath(estimator, supervisor, stuck)
-    try:
-        return SamplePath(estimator, supervisor, stuck)
-    except RuntimeError as error:
-        logger.info("sample path not compiled (%s): Python per sample", error)
-        return None
+    return built(mode, lambda: SamplePath(estimator, supervisor, stuck), "the sample path")

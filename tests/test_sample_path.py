@@ -33,6 +33,7 @@ pytestmark = pytest.mark.skipif(jit._compiler() is None, reason="no C compiler")
 RATE_HZ = 200.0
 DT = 1.0 / RATE_HZ
 EXPERIMENT = "experiments/ccl_push.yaml"
+PARTNER = "experiments/partners/default.yaml"  # partner following
 
 
 def _parts(est_cfg: EstimatorConfig, det_cfg: DetectorsConfig) -> tuple[Any, Any, Any]:
@@ -251,7 +252,7 @@ def _controller(mode: str) -> Any:
     from dancempc.simulate import make_plant
 
     config = cfg.load(EXPERIMENT).with_updates(
-        {"corrector.mode": "paper", "estimator.sample_path": mode}
+        {"corrector.mode": "paper", "control.compiled": mode}
     )
     plant = make_plant(config, np.random.default_rng(config.seed))
     ctl = Controller(config, plant)
@@ -284,16 +285,16 @@ def test_controller_reads_flush_the_buffer() -> None:
 
 
 def test_closed_loop_paper_and_mpc_agree() -> None:
-    """A whole run's log, compiled sample path against Python (paper and MPC mode)."""
+    """A whole run's log, ``control.compiled`` against Python (the sample path and the tick
+    front; paper and MPC mode, and partner following: the sample path only)."""
     from dancempc.simulate import run
 
-    for mode in ("paper", "mpc"):
-        base = cfg.load(EXPERIMENT).with_updates(
+    for path, mode in ((EXPERIMENT, "paper"), (EXPERIMENT, "mpc"), (PARTNER, "mpc")):
+        base = cfg.load(path).with_updates(
             {"corrector.mode": mode, "imu.dropout_probability": 0.05}
         )
         runs = [
-            run(base.with_updates({"estimator.sample_path": path}))
-            for path in ("python", "compiled")
+            run(base.with_updates({"control.compiled": path})) for path in ("python", "compiled")
         ]
         for key, a in runs[0].data.items():
             b = runs[1].data[key]
@@ -307,7 +308,7 @@ def test_modes_and_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
     parts = _parts(EstimatorConfig(), DetectorsConfig())
     assert make_sample_path("python", *parts) is None
     assert isinstance(make_sample_path("auto", *parts), SamplePath)
-    with pytest.raises(ValueError, match="sample_path must be one of"):
+    with pytest.raises(ValueError, match="compiled must be"):
         make_sample_path("fast", *parts)
     monkeypatch.setattr(jit, "_compiler", lambda: None)
     monkeypatch.setenv("DANCEMPC_JIT_DIR", "/nonexistent/dancempc-jit")  # not the cached one

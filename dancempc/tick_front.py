@@ -1,0 +1,138 @@
+"""A tick's torso angles to the human's velocity in one C call (issue 13).
+
+``Controller.tick`` turns the estimated angles into the velocity the human asks for: relative
+angles (eq. 10) less the self-motion tilt, the dead-band (11), the force map (12), the
+spring-law force, the state judgement (:class:`~dancempc.intent.IntentGate`), the admittance
+(13, :class:`~dancempc.intent.Admittance`) and the world frame: ~25 small NumPy and Python
+steps. :class:`TickFront` does the same operations in ``tick_front.c``, on the gate's and the
+admittance's state (copied in and out each tick, so the Python objects stay the state).
+
+The Python code is the reference and runs whenever this does not apply: with partner following
+(``intent.following.enabled``: its forces, phase and variable damping), without a compiler
+(``control.compiled: auto``) or with ``control.compiled: python``. The 3x3 products are the
+sums of their rows in order; NumPy's may differ in the last bit (tests/test_tick_front.py pins
+the two at 1e-12, every gate branch, NaN and infinite angles).
+"""
+
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dancempc.intent import Admittance, ForceMap, IntentGate
+from dancempc.jit import compile_source
+
+__all__ = ["TickFront"]
+
+_SOURCE = Path(__file__).with_name("tick_front.c")
+_FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math")
+_N_IO, _N_CONST = 40, 47
+_OUT = slice(18, 40)
+_LOADED: dict[Path, Any] = {}
+
+
+def _library() -> Any:
+    lib = compile_source("dancempc_tick_front", _SOURCE.read_text(), _FLAGS)
+    if lib not in _LOADED:
+        dll = ctypes.CDLL(str(lib))
+        dll.dmpc_front_layout.restype = ctypes.c_int
+        dll.dmpc_front_layout.argtypes = [ctypes.c_int]
+        sizes = (dll.dmpc_front_layout(0), dll.dmpc_front_layout(1))
+        if sizes != (_N_IO, _N_CONST):  # (cannot happen: the two files together)
+            raise RuntimeError(f"tick_front.c's layout {sizes} is not tick_front.py's")
+        dll.dmpc_front_run.restype = None
+        dll.dmpc_front_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+        _LOADED[lib] = dll
+    return _LOADED[lib]
+
+
+class TickFront:
+    """The controller's angles -> human velocity, one C call a tick.
+
+    Parameters
+    ----------
+    thresholds, mode
+        The dead-band's thresholds (3) [rad] and mode (``zero`` or ``shrink``).
+    force_map, spring_gain
+        Eq. (12)'s map and the 3x3 spring law (relative angles -> handle force).
+    gate, admittance
+        The state judgement and the admittance whose state this advances.
+    self_motion
+        The self-motion tilt is subtracted (the caller passes it each tick).
+    dt_s
+        Control period [s].
+
+    Raises RuntimeError if the C code cannot be built (no compiler).
+    """
+
+    def __init__(
+        self,
+        thresholds: list[float],
+        mode: str,
+        force_map: ForceMap,
+        spring_gain: np.ndarray,
+        gate: IntentGate,
+        admittance: Admittance,
+        self_motion: bool,
+        dt_s: float,
+    ) -> None:
+        self._run = _library().dmpc_front_run
+        self._gate, self._admittance = gate, admittance
+        self.io = np.zeros(_N_IO)
+        gcfg = gate.config
+        self._consts = np.array(
+            [
+                0.0, 0.0, 0.0, float(self_motion), *thresholds, float(mode == "zero"),
+                force_map._theta_max, *force_map._f_max.tolist(), *force_map._theta_c.tolist(),
+                *np.asarray(spring_gain, dtype=float).ravel().tolist(),
+                *gate._on, *gate._off, *gate._dwell_static, *gate._dwell_moving,
+                float(gcfg.static_speed_mps), float(dt_s),
+                *([0.0] * 9),
+            ],
+            dtype=float,
+        )  # fmt: skip
+        assert self._consts.size == _N_CONST
+        self._axes: Any = None
+        self._addresses = (self.io.ctypes.data, self._consts.ctypes.data)
+
+    def set_baseline(self, baseline: np.ndarray) -> None:
+        """The calibration's baseline angles (3) [rad]."""
+        self._consts[0:3] = baseline
+
+    def step(
+        self,
+        angles: np.ndarray,
+        tilt: np.ndarray | None,
+        vx_ref: float,
+        vy_ref: float,
+        theta: float,
+    ) -> tuple[Any, ...]:
+        """One tick; the gate and the admittance advanced.
+
+        Returns ``(relative, force_est, force_spring, accepted, active, qh_body, qh_world,
+        desired_speed)`` as ``Controller.tick``'s Python code makes them: fresh (3,) arrays,
+        ``active`` of bools, the speed a float.
+        """
+        io, gate, adm = self.io, self._gate, self._admittance
+        axes = adm._axes
+        if axes is not self._axes:  # (the damping changed, or the first tick)
+            a, one_minus_a, d = zip(*axes, strict=True)
+            self._consts[38:47] = (*a, *one_minus_a, *d)
+            self._axes = axes
+        io[0:3] = angles
+        if tilt is not None:
+            io[3:6] = tilt
+        io[6:18] = (vx_ref, vy_ref, theta, *gate._state, *gate._dwell_s, *adm._velocity)
+        self._run(*self._addresses)
+        s0, s1, s2, d0, d1, d2, v0, v1, v2 = io[9:18].tolist()
+        gate._state = [int(s0), int(s1), int(s2)]
+        gate._dwell_s = [d0, d1, d2]
+        adm._velocity = [v0, v1, v2]
+        out = io[_OUT].copy()
+        return (
+            out[0:3], out[3:6], out[6:9], out[9:12], out[12:15] > 0.0, out[15:18],
+            out[18:21], float(out[21]),
+        )  # fmt: skip
