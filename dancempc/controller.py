@@ -612,8 +612,6 @@ class Controller:
                 continue
             self._angles = estimator.update(gyro_zero.apply(sample))
             calibration.add(self._angles)
-        if calibration.done and self._front is not None:
-            self._front.set_baseline(calibration.baseline)
         return calibration.done
 
     def _hand_sure(self, base: BaseState) -> bool:
@@ -704,6 +702,7 @@ class Controller:
             pose_desired, v_ref = self.reference.pose_velocity(t)
             vx_ref, vy_ref, _ = v_ref.tolist()
             tilt = self._self_motion.tilt_rad if self._self_motion is not None else None
+            front.use_baseline(self._calibration._baseline)
             (
                 relative, force_est, force_spring, accepted, active, qh_body, qh_world, _speed
             ) = front.step(self._angles, tilt, vx_ref, vy_ref, theta)  # fmt: skip

@@ -96,11 +96,16 @@ class TickFront:
         )  # fmt: skip
         assert self._consts.size == _N_CONST
         self._axes: Any = None
+        self._baseline: np.ndarray | None = None
         self._addresses = (self.io.ctypes.data, self._consts.ctypes.data)
 
-    def set_baseline(self, baseline: np.ndarray) -> None:
-        """The calibration's baseline angles (3) [rad]."""
-        self._consts[0:3] = baseline
+    def use_baseline(self, baseline: np.ndarray | None) -> None:
+        """The calibration's baseline angles (3) [rad] (copied when it is a new array)."""
+        if baseline is not self._baseline:
+            if baseline is None:
+                raise ValueError("the tick front needs the calibration's baseline")
+            self._consts[0:3] = baseline
+            self._baseline = baseline
 
     def step(
         self,

@@ -88,7 +88,7 @@ def _pair(mode: str, tilt: bool, dwell: float) -> tuple[tuple[Any, ...], tuple[A
         )
     ref, cmp_ = out
     front = TickFront(thresholds, mode, cmp_[3], spring, cmp_[5], cmp_[6], tilt, DT)
-    front.set_baseline(cmp_[0])
+    front.use_baseline(cmp_[0])
     return ref, cmp_, front
 
 
