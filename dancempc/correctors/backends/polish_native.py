@@ -16,7 +16,7 @@ matrix-vector products' summation order differs (last-bit differences; tests/tes
 checks the two agree on random QPs and on the MPC's own ticks).
 
 The C source is compiled once by the system compiler and cached like the tick map
-(:func:`~dancempc.correctors.tickmap.compile_source`). :func:`native_polish_reason` says why it
+(:func:`~dancempc.jit.compile_source`). :func:`native_polish_reason` says why it
 cannot be used (no compiler, no SciPy LAPACK capsule); ``polish_call: auto`` then keeps NumPy.
 """
 
@@ -269,7 +269,7 @@ def _library() -> Any:
     """The compiled polish (built once a process; the build itself is cached on disk)."""
     global _LIBRARY
     if _LIBRARY is None:
-        from dancempc.correctors.tickmap import compile_source
+        from dancempc.jit import compile_source
 
         path = compile_source("dmpc_polish", _SOURCE, ("-O3",))
         lib = ctypes.CDLL(str(path))
