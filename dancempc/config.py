@@ -69,6 +69,7 @@ __all__ = [
     "dump",
     "load",
     "load_dict",
+    "ticks_covering",
     "REPO_ROOT",
 ]
 
@@ -79,6 +80,20 @@ GRAVITY_MPS2 = 9.80665
 """Standard gravity [m/s^2], as the plants use it."""
 MAX_DURATION_S = 3600.0
 """Longest experiment [s]: one hour of music."""
+TICK_ROUNDING = 1e-9
+"""Relative slack when a time is counted in control ticks (``6.0 / 0.02`` is 300.00000000000006)."""
+
+
+def ticks_covering(duration_s: float, dt_s: float) -> int:
+    """Control ticks of a run ``duration_s`` long: every tick ``k dt_s < duration_s``.
+
+    The run covers its whole duration (the last tick's command holds until ``n dt_s >=
+    duration_s``) and has no tick that starts at or after its end; a duration that is a whole
+    number of ticks (within :data:`TICK_ROUNDING`) gives exactly that number. At least one.
+    """
+    return max(1, math.ceil(duration_s / dt_s * (1.0 - TICK_ROUNDING)))
+
+
 MAX_CALIBRATION_SAMPLES = 100_000
 """Most calibration samples (N1 of eq. 10) of an estimator."""
 MAX_CALIBRATION_S = 60.0

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from dancempc import clock, faults, variability
-from dancempc.config import ExperimentConfig
+from dancempc.config import ExperimentConfig, ticks_covering
 from dancempc.controller import (
     STRING_FIELDS,
     Column,
@@ -263,7 +263,7 @@ def _run(
     controller = Controller(config, plant, corrector)
     reference = controller.reference
     duration = config.duration_s if config.duration_s is not None else reference.duration_s
-    n_ticks = int(round(duration / dt))
+    n_ticks = ticks_covering(duration, dt)
     human = make_human(config.human, reference)
     plant.reset(reference.start_pose)
 

@@ -1,9 +1,14 @@
 """Paper mode end to end on the linear plant (the paper's qualitative results)."""
 
+import math
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dancempc import metrics, simulate
+from dancempc.config import ticks_covering
 from tests.conftest import cached_run, experiment
 
 LINEAR = (("plant.kind", "linear"),)
@@ -135,3 +140,33 @@ def test_the_closed_loop_runs_blas_on_one_thread_and_restores_it_after():
         simulate.run(experiment("ccl_push", duration_s=0.2), corrector=corrector)
         assert corrector.seen == {1}
         assert blas_threads() == before
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    ticks=st.integers(1, 200_000),
+    fraction=st.floats(0.0, 1.0, exclude_max=True),
+    rate_hz=st.sampled_from([7.0, 30.0, 50.0, 100.0, 200.0, 1000.0]),
+)
+def test_a_run_covers_its_duration_and_no_more(ticks, fraction, rate_hz):
+    """Ticks ``k dt < T``, for any duration ``T``: the last tick starts before the end and its
+    command holds to or past it (the routine runs to its end). A whole number of ticks (within
+    the float rounding of ``T / dt``) is exactly that number; ``round`` gave 2 ticks for 2.5
+    (half to even) and 4 for 3.5."""
+    dt = 1.0 / rate_hz
+    duration = (ticks + fraction) * dt
+    n = ticks_covering(duration, dt)
+    if fraction < 1e-6:
+        assert n == ticks
+    else:
+        assert (n - 1) * dt < duration <= n * dt * (1.0 + 1e-9)
+    assert ticks_covering(ticks * dt, dt) == ticks
+
+
+@pytest.mark.parametrize("ticks", [2.5, 3.5, 4.25])
+def test_a_run_of_a_fraction_of_ticks_records_every_tick_before_its_end(ticks):
+    """simulate.run: a duration of 2.5 ticks records 3 ticks (0, dt, 2 dt), not 2."""
+    config = experiment("ccl_push", **dict(LINEAR), duration_s=ticks * 0.02)
+    t = simulate.run(config)["t_s"]
+    assert len(t) == math.ceil(ticks)
+    np.testing.assert_allclose(t, 0.02 * np.arange(len(t)), atol=1e-12)

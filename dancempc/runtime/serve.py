@@ -30,7 +30,7 @@ import numpy as np
 
 from dancempc import rundir
 from dancempc.clock import one_blas_thread
-from dancempc.config import ExperimentConfig, dump
+from dancempc.config import ExperimentConfig, dump, ticks_covering
 from dancempc.metrics import MetricSpec, limit_violation_ticks, solve_time_stats, track_rms
 from dancempc.runtime.links import Uplink, open_controller_links
 from dancempc.runtime.loop import LoopResult, run_loop
@@ -185,7 +185,7 @@ def serve(
         duration_s = (
             config.duration_s if config.duration_s is not None else controller.reference.duration_s
         )
-    n_ticks = int(round(duration_s / dt))
+    n_ticks = ticks_covering(duration_s, dt)
     source, sink = open_controller_links(imu_uri, drive_uri, dt)
     try:
         if on_ready is not None:
