@@ -13,7 +13,7 @@ import re
 import types
 import typing
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal, get_args
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, get_args
 
 import yaml
 from pydantic import (
@@ -70,6 +70,7 @@ __all__ = [
     "load",
     "load_dict",
     "ticks_covering",
+    "whole_ticks",
     "REPO_ROOT",
 ]
 
@@ -92,6 +93,15 @@ def ticks_covering(duration_s: float, dt_s: float) -> int:
     number of ticks (within :data:`TICK_ROUNDING`) gives exactly that number. At least one.
     """
     return max(1, math.ceil(duration_s / dt_s * (1.0 - TICK_ROUNDING)))
+
+
+def whole_ticks(span_s: float, dt_s: float) -> int:
+    """Whole control ticks in ``span_s`` (rounded down, within :data:`TICK_ROUNDING`).
+
+    For a limit in seconds on a count of ticks ("more than ``span_s`` of failures"): a count
+    above this has lasted longer than ``span_s``.
+    """
+    return math.floor(span_s / dt_s * (1.0 + TICK_ROUNDING))
 
 
 MAX_CALIBRATION_SAMPLES = 100_000
@@ -156,12 +166,23 @@ class _CrossFieldError(ValueError):
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
+    _renamed: ClassVar[dict[str, str]] = {}
+    """Old key -> its replacement (a key given in control ticks is now in seconds)."""
+
     @model_validator(mode="before")
     @classmethod
     def _units(cls, data: Any) -> Any:
         """Values with a unit (``"90 deg/s"``) on keys with a unit suffix become SI (units.py)."""
         if not isinstance(data, dict):
             return data
+        for old, new in cls._renamed.items():
+            if old in data:
+                raise _CrossFieldError(
+                    old,
+                    data[old],
+                    f"replaced by {new} [s] (the same behaviour at every control rate): "
+                    f"{new} = {old} / control.rate_hz",
+                )
         return {k: units.convert(k, v) if k in cls.model_fields else v for k, v in data.items()}
 
 
@@ -835,6 +856,8 @@ class PaperConfig(_Model):
 class MpcConfig(_Model):
     """Receding-horizon tracker weights, limits and recovery."""
 
+    _renamed: ClassVar[dict[str, str]] = {"max_fallback_ticks": "max_fallback_s"}
+
     k1: Annotated[float, Field(ge=0.0, le=1.0)] = 0.6
     horizon: Annotated[int, Field(ge=2, le=200)] = 25
     w_position: NonNegFloat = 40.0
@@ -876,8 +899,10 @@ class MpcConfig(_Model):
     )
     recovery_time_constant_s: NonNegFloat = Field(0.6, description="0 = keep offset for ever")
     torso_model: StrictBool = False
-    max_fallback_ticks: Annotated[int, Field(ge=0)] = Field(
-        3, description="ticks on the shifted previous plan before braking"
+    max_fallback_s: NonNegFloat = Field(
+        0.06,
+        description="longest run of failed solves driven on the shifted previous plan before "
+        "braking (3 ticks at 50 Hz; whole ticks, rounded down) [s]",
     )
     heading_linearisation: Literal["auto", "plan", "reference", "frozen"] = Field(
         "auto",
@@ -1088,6 +1113,11 @@ class SafetyConfig(_Model):
     (reduced speed: at most 250 mm/s). The other values are design choices of dancempc, stated so.
     """
 
+    _renamed: ClassVar[dict[str, str]] = {
+        "watchdog_ticks": "watchdog_s",
+        "solver_fault_ticks": "solver_fault_s",
+    }
+
     enabled: StrictBool = Field(
         True, description="False: commands pass unchanged (measurements only)"
     )
@@ -1139,11 +1169,15 @@ class SafetyConfig(_Model):
     reduced_after_stop_s: NonNegFloat = Field(
         2.0, description="reduced speed after a stop is released [s]"
     )
-    watchdog_ticks: Annotated[int, Field(ge=1)] = Field(
-        5, description="no fresh finite command for this many ticks (100 ms at 50 Hz) -> brake"
+    watchdog_s: PosFloat = Field(
+        0.1,
+        description="no fresh finite command for longer than this -> brake (5 ticks at 50 Hz; "
+        "whole ticks, rounded down) [s]",
     )
-    solver_fault_ticks: Annotated[int, Field(ge=0)] = Field(
-        3, description="ticks a failed solve's fallback may drive before the brake"
+    solver_fault_s: NonNegFloat = Field(
+        0.06,
+        description="longest run of failed solves whose fallback may drive before the brake "
+        "(3 ticks at 50 Hz; whole ticks, rounded down) [s]",
     )
     sample_timeout_s: PosFloat = Field(
         0.1, description="no usable IMU sample (finite, unsaturated) this long -> fault [s]"

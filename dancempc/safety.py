@@ -8,9 +8,10 @@ with their sources there and in ``docs/safety.md``):
    the corrector did not fall back. A stale tick drives the corrector's own finite fallback
    command (e.g. the MPC's shifted previous plan after a late solve), or else holds the last
    wheel speeds sent. A *solver failure* is a failure status, a non-finite result or a fallback
-   of the corrector (its solve failed or was late). After ``solver_fault_ticks`` consecutive
-   ticks of solver failure, or ``watchdog_ticks`` consecutive stale ticks for any reason (the
-   backstop for a command that is merely missing), the base brakes to a stop at the maximum
+   of the corrector (its solve failed or was late). After more than ``solver_fault_s`` of
+   consecutive ticks of solver failure, or more than ``watchdog_s`` of consecutive stale ticks
+   for any reason (the backstop for a command that is merely missing; both in seconds, counted
+   in whole ticks: the same time at every control rate), the base brakes to a stop at the maximum
    deceleration. A non-finite value never reaches the drive.
 2. **Force limits** (ISO/TS 15066 Annex A) on the *estimated* planar human force
    ``hypot(fx, fy)``: above ``transient_force_n`` at any tick (or about to be: the estimate
@@ -54,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from dancempc.config import SafetyConfig
+from dancempc.config import SafetyConfig, whole_ticks
 from dancempc.correctors.status import SolverStatus
 from dancempc.floats import FLOAT64
 from dancempc.robot.drive import Drive, rotation_world_to_body
@@ -281,6 +282,9 @@ class SafetySupervisor:
         self._w_max = drive.wheel_speed_limit_radps * _MARGIN
         self._a_step = drive.wheel_accel_limit_radps2 * self.dt_s * _MARGIN
         self._qs_ticks = int(math.floor(config.quasi_static_time_s / self.dt_s + 1e-9))
+        # limits in seconds, counted in ticks: the same time at every control rate
+        self._watchdog_limit = whole_ticks(config.watchdog_s, self.dt_s)
+        self._solver_fault_limit = whole_ticks(config.solver_fault_s, self.dt_s)
         # the force's rate over a fixed time, not over one tick (rule 2)
         self._rate_ticks = max(1, int(round(config.transient_rate_window_s / self.dt_s)))
         self._rate_window_s = self._rate_ticks * self.dt_s
@@ -376,7 +380,6 @@ class SafetySupervisor:
     # ----------------------------------------------------------------------------- rules
     def _rule_command(self, inp: SafetyInput, tick: _Tick) -> None:
         """Rule 1, the command watchdog: fresh, stale or non-finite; solver faults."""
-        cfg = self.config
         cmd = _as_vec3(inp.cmd_world)
         tick.cmd = cmd
         tick.finite = finite = cmd is not None and _finite(cmd)
@@ -393,13 +396,13 @@ class SafetySupervisor:
         # a failure status, a non-finite result, or the corrector's own fallback (failed or late)
         solver_failed = not (status_ok and finite) or fallback
         self._solver_fault_ticks = self._solver_fault_ticks + 1 if solver_failed else 0
-        if solver_failed and self._solver_fault_ticks > cfg.solver_fault_ticks:
+        if solver_failed and self._solver_fault_ticks > self._solver_fault_limit:
             tick.brake_reason = "solver_fault"
             tick.details["solver_fault"] = (
                 f"{self._solver_fault_ticks} ticks of solver failure (status {str(inp.status)!r}, "
                 f"fallback {inp.fallback!r})"
             )
-        elif self._stale_ticks > cfg.watchdog_ticks:
+        elif self._stale_ticks > self._watchdog_limit:
             tick.brake_reason = "watchdog"
             tick.details["watchdog"] = f"no fresh finite command for {self._stale_ticks} ticks"
 

@@ -118,8 +118,8 @@ def experiments(draw: Any) -> cfg.ExperimentConfig:
             "yaw_rate_limit_radps": yaw,
             "reduced_speed_mps": draw(floats(0.05, 1.0)) * speed,
             "reduced_yaw_rate_radps": draw(floats(0.05, 1.0)) * yaw,
-            "watchdog_ticks": draw(st.integers(1, 10)),
-            "solver_fault_ticks": draw(st.integers(0, 6)),
+            "watchdog_s": draw(st.integers(1, 10)) / control,  # 1-10 ticks
+            "solver_fault_s": draw(st.integers(0, 6)) / control,
             "transient_lookahead_s": draw(floats(0.0, 0.2)),
             "sample_timeout_s": draw(floats(0.02, 0.5)),
             "fault_hold_s": draw(floats(0.0, 1.0)),

@@ -172,7 +172,7 @@ def test_the_corrector_fallback_command_is_used_while_it_lasts():
 
 def test_watchdog_brakes_after_five_ticks_without_a_fresh_command():
     """With the solver rule relaxed, the watchdog brakes after 5 stale ticks (100 ms)."""
-    sup, _ = make(solver_fault_ticks=50)
+    sup, _ = make(solver_fault_s=1.0)
     t = ramp_to(sup, np.array([0.2, 0.0, 0.0]), 0.0, 40)
     modes = [tick(sup, t + k * DT, 0.0, np.full(3, np.nan)).mode for k in range(8)]
     assert modes[:5] == ["normal"] * 5

@@ -29,9 +29,9 @@ Fallback
 --------
 A tick whose solve is not ``solved`` (or ``solved_inaccurate`` with a finite result that passes
 the stage-0 feasibility check), or is over ``solver.time_budget_s``, uses the previous plan
-shifted by the ticks since it was made, for at most ``max_fallback_ticks`` ticks; after that the
-commanded wheel speeds are scaled down at the maximum deceleration to a stop. A command is never
-non-finite. ``fallback_counts`` counts the ticks of each kind. The solve time is read on the
+shifted by the ticks since it was made, for at most ``max_fallback_s`` (whole ticks); after that
+the commanded wheel speeds are scaled down at the maximum deceleration to a stop. A command is
+never non-finite. ``fallback_counts`` counts the ticks of each kind. The solve time is read on the
 corrector's ``clock`` (default: the clock ``solver.budget_clock`` names, the solving thread's CPU
 time, so a simulation on a busy machine is not late where a quiet one is not; ``wall`` for real
 time); tests pass a :class:`~dancempc.clock.StepClock` so "late" never depends on the machine.
@@ -60,7 +60,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dancempc import clock as clocks
-from dancempc.config import MpcConfig, SolverConfig
+from dancempc.config import MpcConfig, SolverConfig, whole_ticks
 from dancempc.correctors.backends import QpSolution, make_backend
 from dancempc.correctors.base import CorrectorInput, CorrectorOutput
 from dancempc.correctors.qp import NX, MpcQp, QpParams
@@ -361,6 +361,7 @@ class MpcCorrector:
         self._J_pinv = np.linalg.pinv(self._J)
         self._w_max = float(drive.wheel_speed_limit_radps)
         self._a_step = float(drive.wheel_accel_limit_radps2) * self.dt_s  # [rad/s per tick]
+        self._max_fallback_ticks = whole_ticks(config.max_fallback_s, self.dt_s)
         tau = config.recovery_time_constant_s
         self._offset_decay = math.exp(-self.dt_s / tau) if tau > 0.0 else 1.0
         N = config.horizon
@@ -666,7 +667,7 @@ class MpcCorrector:
             self._plan_age += 1
             if (
                 self.last_plan is not None
-                and self.consecutive_failures <= cfg.max_fallback_ticks
+                and self.consecutive_failures <= self._max_fallback_ticks
                 and self._plan_age < cfg.horizon
                 and measured_ok
             ):
