@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from dancempc.config import CorrectorFaultConfig, ExperimentConfig, ImuConfig
+from dancempc.config import CorrectorFaultConfig, ExperimentConfig, ImuConfig, ticks_covering
 from dancempc.correctors.base import Corrector, CorrectorInput, CorrectorOutput
 from dancempc.correctors.status import SolverStatus
 from dancempc.types import ImuSample
@@ -44,6 +44,7 @@ __all__ = [
     "install_sensor_faults",
     "sensor_faults_configured",
     "solver_fault_injector",
+    "window_ticks",
 ]
 
 log = logging.getLogger(__name__)
@@ -178,9 +179,16 @@ def install_sensor_faults(plant: Any, config: ExperimentConfig, t0_s: float) -> 
     return wrapper
 
 
-def _window_ticks(fault: CorrectorFaultConfig, dt_s: float) -> range:
-    first = int(round(fault.start_s / dt_s))
-    return range(first, first + max(1, int(round(fault.duration_s / dt_s))))
+def window_ticks(fault: CorrectorFaultConfig, dt_s: float) -> range:
+    """The ticks ``k`` whose music time ``k dt_s`` is in ``[start_s, start_s + duration_s)``.
+
+    At least one (a window shorter than a tick fails the first tick at or after its start).
+    Rounding to the nearest tick (half to even) failed a tick before a window starting at half
+    a tick (1.01 s at 50 Hz: the tick at 1.00 s).
+    """
+    first = ticks_covering(fault.start_s, dt_s) if fault.start_s > 0.0 else 0
+    end = ticks_covering(fault.start_s + fault.duration_s, dt_s)
+    return range(first, max(end, first + 1))
 
 
 def solver_fault_injector(fault: CorrectorFaultConfig, dt_s: float, time_budget_s: float) -> Any:
@@ -193,7 +201,7 @@ def solver_fault_injector(fault: CorrectorFaultConfig, dt_s: float, time_budget_
     """
     from dancempc.correctors.mpc import nan_solution  # lazily: CasADi only for MPC runs
 
-    ticks = _window_ticks(fault, dt_s)
+    ticks = window_ticks(fault, dt_s)
 
     def inject(tick: int, solution: Any) -> Any:
         if tick not in ticks:
@@ -229,7 +237,7 @@ class FaultyCorrector:
         self.fault = fault
         self.dt_s = float(dt_s)
         self.time_budget_s = float(time_budget_s)
-        self._ticks = _window_ticks(fault, dt_s)
+        self._ticks = window_ticks(fault, dt_s)
         self.tick = 0
         self._last_cmd = np.zeros(3)
 

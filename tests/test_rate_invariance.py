@@ -17,10 +17,14 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dancempc import config as cfg
 from dancempc import simulate
+from dancempc.config import CorrectorFaultConfig
 from dancempc.errors import ConfigError
+from dancempc.faults import window_ticks
 from tests.conftest import EXPERIMENTS
 
 TIME_ATOL_S = 1e-9
@@ -90,3 +94,33 @@ def test_a_limit_in_ticks_is_a_clear_error_naming_its_new_key(key, new):
         cfg.load_dict(raw)
     text = str(info.value)
     assert key in text and new in text and "control.rate_hz" in text
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    start_ticks=st.integers(0, 5000),
+    start_fraction=st.floats(0.0, 1.0, exclude_max=True),
+    duration_ticks=st.floats(0.01, 500.0),
+    rate_hz=st.sampled_from([30.0, 50.0, 200.0, 1000.0]),
+)
+def test_a_fault_window_fails_the_ticks_inside_it(
+    start_ticks, start_fraction, duration_ticks, rate_hz
+):
+    """``safety.inject``: the failed ticks are those with ``start <= k dt < start + duration``
+    (the first one at or after the start if the window holds none), whatever the rate. Rounding
+    to the nearest tick failed the tick at 1.00 s for a window from 1.01 s at 50 Hz."""
+    dt = 1.0 / rate_hz
+    start = (start_ticks + start_fraction) * dt
+    fault = CorrectorFaultConfig(status="max_iter", start_s=start, duration_s=duration_ticks * dt)
+    ticks = window_ticks(fault, dt)
+    slack = 1e-9 * (start + fault.duration_s)
+    assert ticks[0] * dt >= start - slack
+    assert (ticks[0] - 1) * dt < start + slack
+    if len(ticks) > 1:
+        assert ticks[-1] * dt < start + fault.duration_s + slack
+    assert ticks[-1] * dt + dt >= start + fault.duration_s - slack
+
+
+def test_a_fault_window_at_half_a_tick():
+    fault = CorrectorFaultConfig(status="max_iter", start_s=1.01, duration_s=0.04)
+    assert list(window_ticks(fault, 0.02)) == [51, 52]
