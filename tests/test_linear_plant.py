@@ -8,7 +8,8 @@ out from the config's parameters, not from the plant's matrices:
 - wheels ``dw/dt = (w_cmd - w) / tau``, scaled as a vector to ``|dw/dt| <= wheel_accel_limit``,
   ``w_cmd`` the tick's world command turned into the body frame at the tick's start heading,
   through the drive's Jacobian, saturated to the speed limit;
-- body twist ``v = pinv(J) w``, body acceleration ``pinv(J) dw/dt`` (continuous);
+- body twist ``v = pinv(J) w``, body acceleration ``pinv(J) dw/dt`` plus the centripetal term
+  ``(-omega vy, omega vx)`` of a turning base (continuous);
 - torso per axis ``I th'' + D th' + (K - m g l) th = u``, roll ``u = -h fy + m l ay``, pitch
   ``u = h fx - m l ax``, twist ``u = tz - I alpha``;
 - pose ``d(x, y)/dt = R(theta) (vx, vy)``, ``d theta/dt = omega``.
@@ -107,6 +108,7 @@ class Reference:
             wdot = self._wheel_accel(w, w_cmd)
             v = self.pinv @ w
             ax, ay, alpha = self.pinv @ wdot
+            ax, ay = ax - v[2] * v[1], ay + v[2] * v[0]  # the turning base's centripetal term
             u = np.array([-self.h * fy + self.ml * ay, self.h * fx - self.ml * ax,
                           tz - self.inertia[2] * alpha])  # fmt: skip
             acc = (u - self.damping * rate - self.k_eff * ang) / self.inertia
@@ -255,3 +257,32 @@ def test_imu_sees_the_torso_and_the_base():
     assert state.torso_rad[1] > 0.0
     assert last.acc_mps2[0] == pytest.approx(-math.sin(state.torso_rad[1]) * GRAVITY_MPS2,
                                              rel=0.05)  # fmt: skip
+
+
+@pytest.mark.parametrize("turn", [1.0, -1.0])
+def test_a_turning_base_leans_the_torso_as_the_pinocchio_plant_does(turn):
+    """Independent check against the Pinocchio plant (RNEA of the URDF): driving a circle at
+    0.3 m/s and +-1.2 rad/s (centripetal 0.36 m/s^2 toward the centre; no wheel at its limit)
+    leans the torso out of the turn by the same roll (within 2 %: the linear plant is linear
+    about upright, Pinocchio is not) and the IMU feels the same mean lateral specific force
+    (within 0.02 m/s^2). The linear plant had no centripetal term: roll 0 and no lateral
+    specific force."""
+    from dancempc.robot.plants import make_plant
+
+    out = {}
+    for kind in ("linear", "pinocchio"):
+        plant = make_plant(_config(plant={"kind": kind}), np.random.default_rng(0))
+        plant.reset(np.zeros(3))
+        lateral = []
+        for k in range(150):
+            th = plant.state.pose[2]
+            cmd = np.array([0.3 * math.cos(th), 0.3 * math.sin(th), 1.2 * turn])
+            samples = plant.step(cmd, np.zeros(3), TICK_S)
+            if k >= 100:
+                lateral += [s.acc_mps2[1] for s in samples]
+        out[kind] = (float(plant.state.torso_rad[0]), float(np.mean(lateral)))
+    (roll_lin, acc_lin), (roll_pin, acc_pin) = out["linear"], out["pinocchio"]
+    assert turn * roll_pin > 2e-3  # a left turn (+omega): the top leans right (+roll)
+    assert roll_lin == pytest.approx(roll_pin, rel=0.02)
+    assert turn * acc_pin > 0.33
+    assert acc_lin == pytest.approx(acc_pin, abs=0.02)

@@ -6,6 +6,10 @@ Per torso axis (roll, pitch, twist), with the waist joint as pivot::
     roll:  the same with F = -fy, a = -ay (a force to the left tilts the top to the left)
     twist: I psi'' + D psi' + K psi = tz - I alpha_base       (no gravity term)
 
+``a_base`` is the waist's acceleration in the base frame: the change of the body twist plus the
+centripetal term of a turning base, ``(dvx/dt - omega vy, dvy/dt + omega vx)`` (as the Pinocchio
+plant's RNEA has it); the IMU's specific force and ``base_accel_body_mps2`` include it too.
+
 How one :meth:`LinearPlant.step` (one control tick of ``n`` plant steps) is computed, with no
 Python loop over the plant steps:
 
@@ -19,8 +23,10 @@ Python loop over the plant steps:
   from its start to the command, first at the acceleration limit (a ramp) while that binds, then
   exponentially. No wheel exceeds either limit;
 - the torso is discretised exactly (zero-order hold, :func:`dancempc.discretize.zoh`) at the
-  plant rate with the base's mean acceleration over each plant step held as its input; the ``n``
-  steps are one product with the stacked transition matrices (precomputed once per ``n``);
+  plant rate with the base's mean acceleration over each plant step held as its input (the
+  centripetal term ``omega v`` is bilinear in the twist's start and change: its mean over a
+  step is exact for the ramp and to O(dt^2 / tau^2) on the motor lag); the ``n`` steps are one
+  product with the stacked transition matrices (precomputed once per ``n``);
 - the base pose is integrated per plant step with the step's mean body twist at its mid heading.
 
 The IMU sits at ``imu_height_m`` above the waist on the torso; its specific force includes
@@ -52,8 +58,10 @@ _TOEPLITZ_MAX = 100
 """Plant steps per tick up to which the acceleration response is one tensor product."""
 
 # Layout of the vector z the fused matrix multiplies: torso state x_0 (6), torso input of the
-# held force (3), change of body twist from start to command dv (3), start yaw rate omega_0 (1).
-_X, _UF, _DV, _W0, _NZ = 0, 6, 9, 12, 13
+# held force (3), change of body twist from start to command dv (3), start yaw rate omega_0 (1),
+# the products of the centripetal term omega v (6): omega_0 v0x, omega_0 v0y, omega_0 dvx +
+# d_omega v0x, omega_0 dvy + d_omega v0y, d_omega dvx, d_omega dvy (v0: start body velocity).
+_X, _UF, _DV, _W0, _C, _NZ = 0, 6, 9, 12, 13, 19
 _SAMPLE_ROWS = 11
 """Per IMU sample: roll, pitch, level specific force x, y, gyro x, y, z, base accel x, y, alpha,
 base yaw rate."""
@@ -111,6 +119,10 @@ class _Profile:
         self.rate = np.diff(fraction) / dt  # mean d(fraction)/dt per plant step [1/s]
         self.rate_end = float(self.rate[-1])
         mid = np.diff(integral) / dt  # mean fraction over each plant step (exact)
+        f0, f1 = fraction[:-1], fraction[1:]
+        # mean fraction squared over each step: exact where the fraction is linear (the ramp)
+        self.mid = mid
+        self.mid_sq = (f0 * f0 + f0 * f1 + f1 * f1) / 3.0
         # Mid heading of step k (1-based) = theta0 + heading_a[k] omega0 + heading_b[k] d_omega.
         cum = integral / dt
         self.heading_a = dt * (np.arange(n) + 0.5)
@@ -124,6 +136,11 @@ class _Profile:
         rows[:, :, _X:_UF] = powers.p
         rows[:, :, _UF:_DV] = powers.f
         rows[:, :, _DV:_W0] = accel
+        # centripetal (cx, cy) = (-omega vy, omega vx): each product's profile over the steps
+        for col, profile in ((_C, np.ones(n)), (_C + 2, mid), (_C + 4, self.mid_sq)):
+            resp = powers.accel_response(profile) @ plant._accel_input  # (n + 1, 6, 3)
+            rows[:, :, col] = resp[:, :, 1]  # omega vx -> cy
+            rows[:, :, col + 1] = -resp[:, :, 0]  # omega vy -> -cx
         self.torso_rows = rows  # x_k = torso_rows[k] @ z
         self._fused: dict[int, tuple[np.ndarray, list[int], list[float]]] = {}
 
@@ -148,7 +165,10 @@ class _Profile:
             rate = float(self.rate[i - 1])
             roll_acc = (rows[i, 1] - rows[i - 1, 1]) / dt
             pitch_acc = (rows[i, 3] - rows[i - 1, 3]) / dt
-            ax, ay, alpha = rate * unit[_DV], rate * unit[_DV + 1], rate * unit[_DV + 2]
+            m, q = float(self.mid[i - 1]), float(self.mid_sq[i - 1])
+            ax = rate * unit[_DV] - (unit[_C + 1] + m * unit[_C + 3] + q * unit[_C + 5])
+            ay = rate * unit[_DV + 1] + unit[_C] + m * unit[_C + 2] + q * unit[_C + 4]
+            alpha = rate * unit[_DV + 2]
             yaw = unit[_W0] + float(self.fraction[i]) * unit[_DV + 2]
             fused[6 + n + _SAMPLE_ROWS * j : 6 + n + _SAMPLE_ROWS * (j + 1)] = [
                 rows[i, 0],  # roll
@@ -336,7 +356,13 @@ class LinearPlant:
         every = self._imu_every
         k0 = self._k
         fused, idx, t_in_tick = prof.fused(every - k0 % every, every)
-        y = fused @ np.array(self._x + [gf[0] * fy, gf[1] * fx, gf[2] * tz] + dv + [v0[2]])
+        w0r, dw = v0[2], dv[2]
+        centripetal = [
+            w0r * v0[0], w0r * v0[1], w0r * dv[0] + dw * v0[0], w0r * dv[1] + dw * v0[1],
+            dw * dv[0], dw * dv[1],
+        ]  # fmt: skip
+        z = self._x + [gf[0] * fy, gf[1] * fx, gf[2] * tz] + dv + [w0r] + centripetal
+        y = fused @ np.array(z)
         # Base pose: mean body twist of each step at its mid heading (sums of e^{i heading}).
         s0, s1 = (np.exp(1j * y[6 : 6 + n]) @ prof.basis).tolist()
         rot0 = cmath.exp(1j * theta0)
