@@ -175,14 +175,9 @@ class _Model(BaseModel):
         """Values with a unit (``"90 deg/s"``) on keys with a unit suffix become SI (units.py)."""
         if not isinstance(data, dict):
             return data
-        for old, new in cls._renamed.items():
+        for old in cls._renamed:
             if old in data:
-                raise _CrossFieldError(
-                    old,
-                    data[old],
-                    f"replaced by {new} [s] (the same behaviour at every control rate): "
-                    f"{new} = {old} / control.rate_hz",
-                )
+                raise _CrossFieldError(old, data[old], unknown_key_reason(old))
         return {k: units.convert(k, v) if k in cls.model_fields else v for k, v in data.items()}
 
 
@@ -1408,7 +1403,30 @@ def set_path(data: dict[str, Any], key: str, value: Any) -> None:
     elif isinstance(node, dict) and last in node:
         node[last] = value
     else:
-        raise ConfigError([(key, value, "no such key in the experiment configuration")])
+        raise ConfigError([(key, value, unknown_key_reason(key))])
+
+
+def unknown_key_reason(key: str) -> str:
+    """Why a dotted key is not in the configuration: it was replaced (naming by what), or none."""
+    head, _, last = key.rpartition(".")
+    for model in _all_models():
+        new = model._renamed.get(last)
+        if new is not None:
+            prefix = f"{head}." if head else ""
+            return (
+                f"replaced by {prefix}{new} [s] (the same behaviour at every control rate): "
+                f"{new} = {last} / control.rate_hz"
+            )
+    return "no such key in the experiment configuration"
+
+
+def _all_models() -> list[type[_Model]]:
+    found, todo = [], list(_Model.__subclasses__())
+    while todo:
+        model = todo.pop()
+        found.append(model)
+        todo += model.__subclasses__()
+    return found
 
 
 def get_path(data: dict[str, Any], key: str) -> Any:
@@ -1428,7 +1446,7 @@ def _child(node: Any, part: str, so_far: str) -> Any:
         if child is None:
             raise ConfigError([(so_far, None, "section is not set in this experiment")])
         return child
-    raise ConfigError([(so_far, None, "no such key in the experiment configuration")])
+    raise ConfigError([(so_far, None, unknown_key_reason(so_far))])
 
 
 def _index(node: list[Any], part: str, key: str) -> int:

@@ -124,3 +124,23 @@ def test_a_fault_window_fails_the_ticks_inside_it(
 def test_a_fault_window_at_half_a_tick():
     fault = CorrectorFaultConfig(status="max_iter", start_s=1.01, duration_s=0.04)
     assert list(window_ticks(fault, 0.02)) == [51, 52]
+
+
+@pytest.mark.parametrize(
+    ("item", "named"),
+    [
+        ("safety.watchdog_ticks=5", "safety.watchdog_s"),
+        ("safety.solver_fault_ticks=3", "safety.solver_fault_s"),
+        ("corrector.mpc.max_fallback_ticks=3", "corrector.mpc.max_fallback_s"),
+    ],
+)
+def test_set_of_a_limit_in_ticks_exits_2_naming_its_new_key(tmp_path, capsys, item, named):
+    """``--set safety.watchdog_ticks=5`` said "no such key"; it names the key in seconds."""
+    from dancempc.cli import main
+
+    out = tmp_path / "out"
+    exp = str(EXPERIMENTS / "ccl_push.yaml")
+    assert main(["run", exp, "--out", str(out), "-q", "--set", item]) == 2
+    err = capsys.readouterr().err
+    assert named in err and "control.rate_hz" in err
+    assert not out.exists()

@@ -179,7 +179,7 @@ def _value_at(data: dict[str, Any], key: str) -> Any:
         return cfg.get_path(data, key)
     if isinstance(parent, dict) and last in parent:
         return parent[last]
-    raise ConfigError([(key, None, "no such key in the experiment configuration")])
+    raise ConfigError([(key, None, cfg.unknown_key_reason(key))])
 
 
 def _missing(error: ConfigError, name: str, path: Any) -> str:
