@@ -292,3 +292,47 @@ def test_udp_drive_sink_sends_from_the_imu_socket_and_null_discards():
         open_controller_links("replay:x.csv", "reply:", 0.02)
     with pytest.raises(LinkError, match="IMU source"):
         open_controller_links("null:", "null:", 0.02)
+
+
+def _imu(seq: int, t_s: float = 0.0) -> wire.ImuPacket:
+    return wire.ImuPacket(seq, t_s, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+
+def test_a_robot_restart_is_counted_and_its_new_packets_never_taken():
+    """The robot ran 1000 packets, rebooted and counts from 0 again: every new packet is
+    dropped, also once its sequence passes the old one (before: accepted again from 1000 on,
+    and the run resumed on a rebooted robot); one restart counted; old packets stay dropped."""
+    stats = LinkStats(drop_after_restart=True)  # as the controller's Uplink has it
+    assert all(stats.accept(_imu(k)) for k in range(1000))
+    assert not any(stats.accept(_imu(k)) for k in range(1500))  # the new boot
+    assert stats.restarts == 1
+    assert stats.received["I"] == 1000 and stats.out_of_order == 1500
+    assert not stats.accept(_imu(999)) and not stats.accept(_imu(5000))
+    assert stats.as_dict()["restarts"] == 1
+    robot_end = LinkStats()  # the robot's end: a new controller session is only counted
+    assert all(robot_end.accept(_imu(k)) for k in range(1000))
+    assert not any(robot_end.accept(_imu(k)) for k in range(1000))
+    assert robot_end.restarts == 1 and robot_end.accept(_imu(1000))
+
+
+def test_the_controller_uplink_drops_a_restarted_robot():
+    from dancempc.runtime.links import Uplink
+
+    assert Uplink(None, "").stats.drop_after_restart  # type: ignore[arg-type]
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    start=st.integers(0, 2**32 - 1),
+    delays=st.lists(st.integers(0, 30), min_size=10, max_size=400),
+)
+def test_reordering_by_less_than_the_restart_gap_is_never_a_restart(start, delays):
+    """Each packet delayed by up to 30 places (so at most 31 behind the newest: fewer than
+    RESTART_MIN_GAP), sequence numbers wrapping too: no restart, every packet taken or counted
+    out of order."""
+    order = sorted(range(len(delays)), key=lambda k: (k + delays[k], k))
+    stats = LinkStats(drop_after_restart=True)
+    taken = [stats.accept(_imu((start + k) % 2**32)) for k in order]
+    assert stats.restarts == 0
+    assert sum(taken) + stats.out_of_order == len(delays)
+    assert taken[0] and stats.received["I"] == sum(taken)

@@ -16,6 +16,15 @@ URIs (docs/hardware.md):
 A malformed packet is counted (:class:`LinkStats`) and dropped; a packet older than the last one of
 its kind (by sequence number) is counted as out of order and dropped; a gap in the sequence numbers
 is counted as lost packets.
+
+A robot that restarts (reboots) mid-run starts its sequence numbers and its clock again near 0.
+Its new packets are all older than the last one: they are dropped, so the base stops on
+``safety.imu_timeout_s``. Once :data:`RESTART_RUN` consecutive sequence numbers arrive at least
+:data:`RESTART_MIN_GAP` behind the expected one (no reordering does that), the link counts a
+restart, logs it, and from then on drops every packet of that sender for the rest of the run:
+before, the rebooted robot's packets were taken again once its sequence passed the old one, and
+the run resumed on a robot with a new clock, reset odometry and an uncalibrated IMU. Restart
+``serve`` to calibrate again. No old sequence number is ever accepted again (no replay).
 """
 
 from __future__ import annotations
@@ -36,6 +45,11 @@ from dancempc.errors import DanceMpcError
 from dancempc.robot.drive import rotation_world_to_body
 from dancempc.runtime import wire
 from dancempc.types import BaseState, ImuSample
+
+RESTART_RUN = 3
+"""Consecutive sequence numbers behind the expected one that show the robot restarted."""
+RESTART_MIN_GAP = 64
+"""... at least this many behind (a reordered packet is a few behind; 0.3 s at 200 Hz)."""
 
 __all__ = [
     "DEFAULT_BAUD",
@@ -369,13 +383,23 @@ class LinkStats:
         Packets missing from the sequence numbers.
     out_of_order
         Packets older than one already received (dropped).
+    restarts
+        Restarts of the sender seen (module docstring).
+    drop_after_restart
+        After a restart, drop every packet (the controller's uplink from the robot); False (the
+        robot's end, a new controller session): only counted, the old rule stays (dropped until
+        the sequence passes the old one).
     """
 
     received: dict[str, int] = field(default_factory=lambda: {"I": 0, "O": 0, "C": 0})
     malformed: dict[str, int] = field(default_factory=dict)
     lost: int = 0
     out_of_order: int = 0
+    restarts: int = 0
+    drop_after_restart: bool = False
     _next_seq: dict[str, int] = field(default_factory=dict)
+    _behind: dict[str, tuple[int, int]] = field(default_factory=dict)
+    """Per kind: the last sequence number of the current run of old packets, and its length."""
 
     @property
     def malformed_total(self) -> int:
@@ -388,16 +412,45 @@ class LinkStats:
 
     def accept(self, packet: wire.Packet) -> bool:
         """Check ``packet``'s sequence number; True if it is new (count it), False if stale."""
+        if self.restarts and self.drop_after_restart:
+            self.out_of_order += 1
+            return False
         expected = self._next_seq.get(packet.kind)
         if expected is not None:
             delta = (packet.seq - expected) % 2**32
             if delta >= 2**31:
                 self.out_of_order += 1
+                self._old(packet, expected)
                 return False
             self.lost += delta
+        self._behind.pop(packet.kind, None)
         self._next_seq[packet.kind] = (packet.seq + 1) % 2**32
         self.received[packet.kind] += 1
         return True
+
+    def _old(self, packet: wire.Packet, expected: int) -> None:
+        """An old packet: the robot restarted if it continues a long enough run far behind."""
+        if (expected - packet.seq) % 2**32 < RESTART_MIN_GAP:
+            self._behind.pop(packet.kind, None)
+            return
+        last, length = self._behind.get(packet.kind, (-2, 0))
+        length = length + 1 if packet.seq == (last + 1) % 2**32 else 1
+        self._behind[packet.kind] = (packet.seq, length)
+        if length == RESTART_RUN:
+            self.restarts += 1
+            first = (packet.seq - length + 1) % 2**32
+            if self.drop_after_restart:
+                log.error(
+                    "the robot restarted: %s packets went back from sequence %d to %d; its "
+                    "packets are dropped for the rest of the run (the base stops on the IMU "
+                    "timeout): restart serve to calibrate again",
+                    packet.kind, (expected - 1) % 2**32, first,
+                )  # fmt: skip
+            else:
+                log.warning(
+                    "the sender restarted: %s packets went back from sequence %d to %d",
+                    packet.kind, (expected - 1) % 2**32, first,
+                )  # fmt: skip
 
     def as_dict(self) -> dict[str, Any]:
         """For ``metrics.json``."""
@@ -407,6 +460,7 @@ class LinkStats:
             "malformed_total": self.malformed_total,
             "lost": self.lost,
             "out_of_order": self.out_of_order,
+            "restarts": self.restarts,
         }
 
 
@@ -468,7 +522,7 @@ class Uplink:
     def __init__(self, transport: Transport, uri: str = "") -> None:
         self.transport = transport
         self.uri = uri
-        self.stats = LinkStats()
+        self.stats = LinkStats(drop_after_restart=True)
         self.recorder: Recorder | None = None
         self._odom: wire.OdomPacket | None = None
         self._last_imu_t = -math.inf
