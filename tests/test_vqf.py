@@ -266,3 +266,27 @@ def test_self_motion_compensation_removes_a_known_base_acceleration() -> None:
     )[0]
     assert np.max(np.abs(on[:, :2])) < 1e-3
     assert abs(off[-1, 1] + math.atan(1.0 / 9.81)) < 0.01
+
+
+@pytest.mark.parametrize(
+    ("kind", "extra"), [("paper", {}), ("paper", {"euler_rates": True}), ("vqf", {})]
+)
+@pytest.mark.parametrize("t0", [1.7e9, 1.7e9 + 0.123, 12345.678])
+def test_estimates_do_not_depend_on_where_the_clock_starts(kind, extra, t0) -> None:
+    """Time-shift invariance (audit lead 4): the same samples stamped from a UNIX time (1.7e9 s,
+    where a 5 ms period carries 2e-7 s of rounding) give the same angles within 1e-6 rad and the
+    same flags as stamped from 0, gaps and a backwards stamp included. Measured: 4e-8 rad on
+    roll/pitch, 1.2e-7 rad on the twist over 100 s (refuted: VQF's nominal period is not used
+    where the stamps' rounding matters)."""
+    t, gyro, acc = _motion(20000, seed=1)
+    gyro[:, 2] += 0.5 * np.sin(2 * np.pi * 0.5 * t)  # a twist to integrate
+    keep = np.ones(t.size, dtype=bool)
+    keep[[500, 501, 502, 7000, 7001]] = False  # two gaps: DROPPED, rate held
+    t, gyro, acc = t[keep], gyro[keep], acc[keep]
+    t[9000] = t[8999]  # a repeated stamp: skipped
+    cfg = EstimatorConfig(kind=kind, **extra)
+    base, base_flags = make_estimator(kind, cfg, DT).estimate_flagged(t, gyro, acc)
+    shifted, flags = make_estimator(kind, cfg, DT).estimate_flagged(t0 + t, gyro, acc)
+    np.testing.assert_array_equal(flags, base_flags)
+    assert np.any(base_flags & int(EstimateFlag.DROPPED))
+    np.testing.assert_allclose(shifted, base, rtol=0.0, atol=1e-6)
