@@ -113,3 +113,28 @@ def test_non_finite_partner_is_cleared():
     c.set_partner(np.array([np.nan, 0.0]), np.zeros(2), 100.0)
     _step(c)
     np.testing.assert_allclose(c.last_params.pose_ref[:, 1], 0.0, atol=1e-12)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known (audit lead 6, left to issue 19): the force objective turns the base ~19 deg "
+    "off the routine's heading without any torque; the fix measured in the audit report trades "
+    "the partner lag goals tuned in issue 19",
+)
+def test_a_partner_without_torque_does_not_turn_the_dancer():
+    """partners/default (a TUNE scenario), MPC: the partner's hand carries no torque, so the
+    base should keep the routine's heading: RMS heading error below 0.1 rad. It is 0.33 rad
+    (19 deg; 0.32-0.37 on soft, stiff and early; 0.036 with w_force 0): the force objective
+    makes the QP's position weight 13.5x its heading weight (540 : 10), and a turned omni base
+    is faster along some directions. Scaling w_heading by the same 13.5 gives 0.03-0.06 rad but
+    moves the partner goals of issue 19 (default lag 0.109 -> 0.132 s)."""
+    from dancempc import simulate
+    from tests.conftest import experiment
+
+    config = experiment(
+        "partners/default", **{"corrector.mode": "mpc", "solver.time_budget_s": 10.0}
+    )
+    run = simulate.run(config)
+    assert np.max(np.abs(run["human_torque_z_nm"])) == 0.0
+    error = np.angle(np.exp(1j * (run["theta_rad"] - run["theta_ref_rad"])))
+    assert np.sqrt(np.mean(error**2)) < 0.1
