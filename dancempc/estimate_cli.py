@@ -6,6 +6,7 @@ This module prints; :mod:`dancempc.estimate` only logs and raises.
 from __future__ import annotations
 
 import argparse
+import math
 from typing import Any
 
 from dancempc.errors import DanceMpcError
@@ -86,8 +87,17 @@ def cmd_estimate(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    if args.chunk_samples < 1 or (args.dt is not None and not args.dt > 0.0):
-        print("dancempc: error: --chunk-samples must be >= 1 and --dt > 0.", file=sys.stderr)
+    if args.chunk_samples < 1:
+        print(
+            f"dancempc: error: --chunk-samples must be >= 1, got {args.chunk_samples}.",
+            file=sys.stderr,
+        )
+        return 2
+    if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0.0):
+        print(
+            f"dancempc: error: --dt must be a finite sample period > 0 [s], got {args.dt!r}.",
+            file=sys.stderr,
+        )
         return 2
     columns = CsvColumns(
         t=args.time_column,

@@ -252,3 +252,22 @@ def test_the_command_line_freezes_its_heap_before_exit_and_a_caller_keeps_its_ow
     before = gc.get_freeze_count()
     assert main(["plot", str(tmp_path)]) == 2
     assert gc.get_freeze_count() == before
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["--dt", "0"], "--dt must be a finite sample period > 0 [s], got 0.0"),
+        (["--dt", "nan"], "--dt must be a finite sample period > 0 [s], got nan"),
+        (["--dt", "inf"], "--dt must be a finite sample period > 0 [s], got inf"),
+        (["--chunk-samples", "0"], "--chunk-samples must be >= 1, got 0"),
+    ],
+)
+def test_estimate_bad_number_names_the_option_and_its_value(tmp_path, capsys, args, named):
+    """Exit 2 naming the one bad option and its value (was one message for both options)."""
+    log = tmp_path / "imu.csv"
+    log.write_text("t_s,gyr_x,gyr_y,gyr_z,acc_x,acc_y,acc_z\n0,0,0,0,0,0,9.8\n")
+    out = tmp_path / "angles.csv"
+    assert main(["estimate", str(log), "--out", str(out), "--no-figure", *args]) == 2
+    assert named in capsys.readouterr().err
+    assert not out.exists()
