@@ -7,7 +7,11 @@
     accelerometer and gyro cannot read the same values sample after sample. When either sensor's
     three axes stay within ``stuck_*_span`` (0: exact repeats) for ``stuck_window_s`` while the
     base velocity changes by more than ``stuck_excitation_mps`` (or the yaw rate by more than
-    ``stuck_excitation_radps``), the detector reports a fault sign. The supervisor treats it as
+    ``stuck_excitation_radps``), the detector reports a fault sign. The change is the largest
+    distance of the measured or the commanded planar velocity from its value when the sensor's
+    run began (and of the yaw rate): a turn of the world changes none of it. (The per-axis
+    ranges used before were the diagonal of a world-aligned box: the same motion in a turned
+    world was detected at another tick.) The supervisor treats it as
     an estimator fault: reduced speed at once, and a latched stop (``estimator_stop``) if it
     lasts ``safety.fault_stop_s``, because the person's force cannot be observed through a frozen
     sensor. A frozen reading while the base stands still is not distinguishable from a still
@@ -74,39 +78,34 @@ class _FrozenRun:
         return True
 
 
-class _Range:
-    """Running min and max of a vector since the last reset (Python floats)."""
+class _Excursion:
+    """Largest change of a (vx, vy, omega, cmd vx, cmd vy, cmd omega) since the last reset.
 
-    def __init__(self, n: int) -> None:
-        self.n = n
-        self._empty_lo = (math.inf,) * n
-        self._empty_hi = (-math.inf,) * n
+    ``dv``: the planar distance of the measured or the commanded velocity from its first value
+    after the reset [m/s]; ``dw``: the yaw rate's, measured or commanded [rad/s]. Distances,
+    not per-axis ranges: invariant under a rotation of the world.
+    """
+
+    def __init__(self) -> None:
         self.reset()
 
     def reset(self) -> None:
-        # shared tuples, never changed: add() makes new ones (reset runs for most IMU samples)
-        self.lo: tuple[float, ...] = self._empty_lo
-        self.hi: tuple[float, ...] = self._empty_hi
+        self.first: list[float] | None = None
+        self.dv = 0.0
+        self.dw = 0.0
 
-    def add(self, values: list[float]) -> None:
-        if all(map(math.isfinite, values)):
-            self.add_finite(values)
-
-    def add_finite(self, values: list[float]) -> None:
-        """:meth:`add` of values known to be finite."""
-        if self.lo is self._empty_lo:
-            # the first values since the reset are both bounds (min(inf, v) and max(-inf, v)
-            # are v): a working IMU's reading changes every sample, so this is the usual case
-            self.lo = self.hi = tuple(values)
+    def add_finite(self, v: list[float]) -> None:
+        """One tick's finite values."""
+        f = self.first
+        if f is None:
+            self.first = v
             return
-        # min(lo, v) is ``v if v < lo else lo`` (the bound kept on ties), max(hi, v) alike
-        self.lo = tuple(map(min, self.lo, values))
-        self.hi = tuple(map(max, self.hi, values))
-
-    def span(self) -> list[float]:
-        if self.lo is self.hi:  # one set of finite values: hi - lo is 0.0 for each
-            return [0.0] * self.n
-        return [hi - lo if hi >= lo else 0.0 for lo, hi in zip(self.lo, self.hi, strict=True)]
+        dv = max(math.hypot(v[0] - f[0], v[1] - f[1]), math.hypot(v[3] - f[3], v[4] - f[4]))
+        dw = max(abs(v[2] - f[2]), abs(v[5] - f[5]))
+        if dv > self.dv:
+            self.dv = dv
+        if dw > self.dw:
+            self.dw = dw
 
 
 class StuckImuDetector:
@@ -130,8 +129,8 @@ class StuckImuDetector:
             "accelerometer": _FrozenRun(config.stuck_acc_span_mps2),
             "gyro": _FrozenRun(config.stuck_gyro_span_radps),
         }
-        # Excitation (velocity and command ranges) since each sensor's run began.
-        self._motion = {name: _Range(6) for name in self.SENSORS}
+        # Excitation (velocity and command changes) since each sensor's run began.
+        self._motion = {name: _Excursion() for name in self.SENSORS}
         # the same objects by attribute: observe() runs for every IMU sample
         self._enabled = bool(config.enabled)
         self._acc_run, self._gyro_run = self._runs["accelerometer"], self._runs["gyro"]
@@ -185,7 +184,6 @@ class StuckImuDetector:
         cfg = self.config
         motion = _floats(velocity_world) + _floats(cmd_world)
         finite = all(map(math.isfinite, motion))
-        hypot = math.hypot
         signs = []
         window = self._window
         for name, run, motion_range in self._sensors:
@@ -194,9 +192,7 @@ class StuckImuDetector:
             if run.count < window:  # not frozen whatever the motion (a working IMU's case)
                 self.stuck[name] = False
                 continue
-            span = motion_range.span()
-            dv = max(hypot(span[0], span[1]), hypot(span[3], span[4]))
-            dw = max(span[2], span[5])
+            dv, dw = motion_range.dv, motion_range.dw
             excited = dv > cfg.stuck_excitation_mps or dw > cfg.stuck_excitation_radps
             frozen = excited  # (run.count >= window)
             if frozen and not self.stuck[name]:

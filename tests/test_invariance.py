@@ -342,3 +342,14 @@ def test_partner_scenario_metrics_invariant_under_a_rigid_motion(heading, dx, dy
     _assert_same_metrics(
         _partner_base(mode), _metrics(moved(config, dx, dy, heading)), f"stiff {mode}"
     )
+
+
+@pytest.mark.parametrize("mode", ["paper", "mpc"])
+def test_frozen_imu_scenario_invariant_under_a_rigid_motion(mode):
+    """faults/stuck_imu moved and turned by 2.2 rad: the same metrics. The frozen-IMU detector
+    measured the base's velocity change as the diagonal of its per-axis world ranges, so the
+    turned run detected the freeze at another tick (paper: effort 4.40 vs 3.94 J)."""
+    config = experiment("faults/stuck_imu", **{"corrector.mode": mode})
+    _assert_same_metrics(
+        _metrics(config), _metrics(moved(config, 3.0, -2.0, 2.2)), f"stuck_imu {mode}"
+    )

@@ -58,7 +58,7 @@ def _state(est: AttitudeEstimator, sup: SafetySupervisor, stuck: StuckImuDetecto
         h.n_samples, h.n_usable, h.flags,
     ]  # fmt: skip
     for run, motion in ((stuck._acc_run, stuck._acc_motion), (stuck._gyro_run, stuck._gyro_motion)):
-        out += [run.ref, run.count, motion.lo is motion._empty_lo, motion.lo, motion.hi]
+        out += [run.ref, run.count, motion.first, motion.dv, motion.dw]
     return out
 
 
@@ -66,10 +66,10 @@ def _read(est: AttitudeEstimator, sup: SafetySupervisor, stuck: StuckImuDetector
     """What a controller tick reads of them."""
     h = sup._health
     out = [*est.angles_rad.tolist(), *est.bias_radps.tolist(), est.healthy]
-    motion = np.full(3, 1e-3 * h.n_samples)  # a base that moves: the ranges grow
+    motion = np.full(3, 1e-3 * h.n_samples)  # a base that moves: the excursions grow
     out += [h.n_samples, h.n_usable, h.flags, stuck.tick(motion, -motion)]
     for run, motion in ((stuck._acc_run, stuck._acc_motion), (stuck._gyro_run, stuck._gyro_motion)):
-        out += [run.ref, run.count, motion.lo, motion.hi]
+        out += [run.ref, run.count, motion.first, motion.dv, motion.dw]
     return out
 
 

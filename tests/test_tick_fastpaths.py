@@ -118,26 +118,28 @@ def test_rotation_is_the_nested_list_matrix(theta, x):
         max_size=8,
     )
 )
-def test_range_is_the_comprehension(rows):
-    """The stuck-IMU detector's running min/max (``map(min/max)``, and the first values after
-    a reset taken as both bounds) keeps the bounds and spans of the comparison form it
-    replaced, ties (and so the signs of zeros) included, across resets."""
-    rng = detectors._Range(6)
-    lo, hi = [math.inf] * 6, [-math.inf] * 6
+def test_excursion_is_the_brute_force_distance(rows):
+    """The stuck-IMU detector's excitation (the largest planar distance and yaw-rate change,
+    measured or commanded, from the first finite values after a reset) equals the brute-force
+    maximum over the rows, across resets."""
+    exc = detectors._Excursion()
+    seen: list[list[float]] = []
     for row, reset in rows:
         if reset:
-            rng.reset()
-            lo, hi = [math.inf] * 6, [-math.inf] * 6
-        rng.add(row)
+            exc.reset()
+            seen = []
         if all(map(math.isfinite, row)):
-            lo = [v if v < b else b for v, b in zip(row, lo, strict=True)]
-            hi = [v if v > b else b for v, b in zip(row, hi, strict=True)]
-        assert _same_bits(np.array(rng.lo), np.array(lo))
-        assert _same_bits(np.array(rng.hi), np.array(hi))
-        assert _same_bits(
-            np.array(rng.span()),
-            np.array([h - m if h >= m else 0.0 for m, h in zip(lo, hi, strict=True)]),
-        )
+            exc.add_finite(list(row))
+            seen.append(list(row))
+        f = seen[0] if seen else None
+        dv = max(
+            (max(math.hypot(r[0] - f[0], r[1] - f[1]), math.hypot(r[3] - f[3], r[4] - f[4]))
+             for r in seen), default=0.0,
+        ) if f else 0.0  # fmt: skip
+        dw = max(
+            (max(abs(r[2] - f[2]), abs(r[5] - f[5])) for r in seen), default=0.0
+        ) if f else 0.0  # fmt: skip
+        assert exc.dv == dv and exc.dw == dw
 
 
 class _LoopRest:
@@ -315,8 +317,7 @@ def test_stuck_detector_observe_values_is_observe(samples, repeat):
             assert a.count == b.count
             assert _same_bits(np.array(a.ref or ()), np.array(b.ref or ()))
         for a, b in ((by_sample._acc_motion, by_values._acc_motion),):
-            assert _same_bits(np.array(a.lo), np.array(b.lo))
-            assert _same_bits(np.array(a.hi), np.array(b.hi))
+            assert (a.first, a.dv, a.dw) == (b.first, b.dv, b.dw)
 
 
 @settings(max_examples=200, deadline=None)
