@@ -110,6 +110,10 @@ def mirror_defined(config: ExperimentConfig) -> str | None:
         return (
             f"no mirror image in the step library for {missing} (mirrored: {sorted(MIRROR_STEPS)})"
         )
+    if config.imu.fault_saturation_start_s is not None:
+        # its full-scale readings take one drawn sign per axis: the mirror's would flip gyro x,
+        # gyro z and acc y, which no configuration says
+        return "imu.fault_saturation_start_s: the saturation's signs are drawn, not mirrored"
     return None
 
 

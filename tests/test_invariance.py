@@ -353,3 +353,28 @@ def test_frozen_imu_scenario_invariant_under_a_rigid_motion(mode):
     _assert_same_metrics(
         _metrics(config), _metrics(moved(config, 3.0, -2.0, 2.2)), f"stuck_imu {mode}"
     )
+
+
+def _faults_library() -> list[str]:
+    return [
+        f"faults/{path.stem}"
+        for path in sorted((EXPERIMENTS / "faults").glob("*.yaml"))
+        if mirror_defined(experiment(f"faults/{path.stem}")) is None
+    ]
+
+
+def test_a_saturation_fault_has_no_mirror():
+    """Full-scale readings with one drawn sign per axis: mirroring the config would keep the
+    signs (the mirror of faults/saturating_shove read roll, the human's y velocity and the
+    accepted y force with the original's signs). mirror_defined says so."""
+    why = mirror_defined(experiment("faults/saturating_shove"))
+    assert why is not None and "fault_saturation_start_s" in why
+    assert len(_faults_library()) == 11
+
+
+@pytest.mark.parametrize("name", _faults_library())
+@pytest.mark.parametrize("mode", ["paper", "mpc"])
+def test_fault_scenario_mirror_gives_the_same_metrics(name, mode):
+    """Every fault scenario with a mirror, and its mirror image (noise off, symmetric drive)."""
+    config = noise_free(experiment(name), **_MIRROR, **{"corrector.mode": mode})
+    _assert_same_metrics(_metrics(config), _metrics(mirrored(config)), f"{name} {mode}")
