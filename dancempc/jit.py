@@ -10,6 +10,7 @@ without importing them.
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import logging
 import os
@@ -22,7 +23,7 @@ from typing import TypeVar
 
 T = TypeVar("T")
 
-__all__ = ["build_library", "built", "compile_source", "jit_directory"]
+__all__ = ["build_library", "built", "compile_source", "jit_directory", "load_checked"]
 
 logger = logging.getLogger(__name__)
 
@@ -116,3 +117,28 @@ def built(mode: str, build: Callable[[], T], what: str) -> T | None:
     except RuntimeError as error:
         logger.info("%s not compiled (%s): the Python code", what, error)
         return None
+
+
+_LOADED: dict[Path, ctypes.CDLL] = {}
+
+
+def load_checked(
+    name: str, source: Path, flags: tuple[str, ...], layout: str, expected: tuple[int, ...]
+) -> ctypes.CDLL:
+    """The library of the C ``source`` (compiled once, cached), loaded once a process.
+
+    ``layout(i)`` (a C function ``int layout(int)``) must return ``expected[i]`` for every ``i``:
+    the sizes the C file and its Python module share. RuntimeError if there is no compiler, the
+    build fails, or the two disagree (which only an edit of one file without the other can do).
+    """
+    lib = compile_source(name, source.read_text(), flags)
+    if lib not in _LOADED:
+        dll = ctypes.CDLL(str(lib))
+        function = getattr(dll, layout)
+        function.restype = ctypes.c_int
+        function.argtypes = [ctypes.c_int]
+        sizes = tuple(function(i) for i in range(len(expected)))
+        if sizes != expected:
+            raise RuntimeError(f"{source.name}'s layout {sizes} is not its module's {expected}")
+        _LOADED[lib] = dll
+    return _LOADED[lib]

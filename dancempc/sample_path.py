@@ -38,7 +38,7 @@ import numpy as np
 
 from dancempc.detectors import StuckImuDetector
 from dancempc.estimation import BASE_STILL_EPS, AttitudeEstimator, EstimateFlag
-from dancempc.jit import built, compile_source
+from dancempc.jit import built, load_checked
 from dancempc.safety import SafetySupervisor
 
 __all__ = ["SamplePath", "make_sample_path"]
@@ -60,24 +60,16 @@ _N_STATE, _N_CONST, _N_ROW = len(_S_NAMES), 27, 11
 _ACC_RESET, _GYR_RESET = _S_NAMES.index("acc_reset"), _S_NAMES.index("gyr_reset")
 _K0, _TWIST, _ACC_REF = _S_NAMES.index("k0"), _S_NAMES.index("twist"), _S_NAMES.index("acc_ref0")
 
-_LOADED: dict[Path, Any] = {}
-
 
 def _library() -> Any:
     """The compiled sample path (built once, cached like the tick map); RuntimeError if not."""
-    lib = compile_source("dancempc_sample_path", _SOURCE.read_text(), _FLAGS)
-    if lib not in _LOADED:
-        dll = ctypes.CDLL(str(lib))
-        dll.dmpc_samples_layout.restype = ctypes.c_int
-        dll.dmpc_samples_layout.argtypes = [ctypes.c_int]
-        sizes = tuple(dll.dmpc_samples_layout(i) for i in range(3))
-        if sizes != (_N_STATE, _N_CONST, _N_ROW):  # (cannot happen: the two files together)
-            raise RuntimeError(f"sample_path.c's layout {sizes} is not sample_path.py's")
-        run = dll.dmpc_samples_run
-        run.restype = ctypes.c_int
-        run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
-        _LOADED[lib] = dll
-    return _LOADED[lib]
+    dll = load_checked(
+        "dancempc_sample_path", _SOURCE, _FLAGS, "dmpc_samples_layout", (_N_STATE, _N_CONST, _N_ROW)
+    )
+    run = dll.dmpc_samples_run
+    run.restype = ctypes.c_int
+    run.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
+    return dll
 
 
 class SamplePath:

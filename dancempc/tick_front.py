@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from dancempc.intent import Admittance, ForceMap, IntentGate
-from dancempc.jit import compile_source
+from dancempc.jit import load_checked
 
 __all__ = ["TickFront"]
 
@@ -31,22 +31,15 @@ _SOURCE = Path(__file__).with_name("tick_front.c")
 _FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math")
 _N_IO, _N_CONST = 40, 47
 _OUT = slice(18, 40)
-_LOADED: dict[Path, Any] = {}
 
 
 def _library() -> Any:
-    lib = compile_source("dancempc_tick_front", _SOURCE.read_text(), _FLAGS)
-    if lib not in _LOADED:
-        dll = ctypes.CDLL(str(lib))
-        dll.dmpc_front_layout.restype = ctypes.c_int
-        dll.dmpc_front_layout.argtypes = [ctypes.c_int]
-        sizes = (dll.dmpc_front_layout(0), dll.dmpc_front_layout(1))
-        if sizes != (_N_IO, _N_CONST):  # (cannot happen: the two files together)
-            raise RuntimeError(f"tick_front.c's layout {sizes} is not tick_front.py's")
-        dll.dmpc_front_run.restype = None
-        dll.dmpc_front_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
-        _LOADED[lib] = dll
-    return _LOADED[lib]
+    dll = load_checked(
+        "dancempc_tick_front", _SOURCE, _FLAGS, "dmpc_front_layout", (_N_IO, _N_CONST)
+    )
+    dll.dmpc_front_run.restype = None
+    dll.dmpc_front_run.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+    return dll
 
 
 class TickFront:

@@ -51,10 +51,13 @@ class _Recorder:
         return sol
 
 
-def _push_and_release(rounds: int, ticks: int = 140):
-    """``benchmarks/mpc_step.py``'s loop at N = 25: a push on every axis from 1 s to 2.5 s."""
+def _push_and_release(rounds: int, ticks: int = 140, call: str = "auto"):
+    """``benchmarks/mpc_step.py``'s loop at N = 25: a push on every axis from 1 s to 2.5 s
+    (``call``: ``solver.osqp.polish_call``)."""
     solver = SolverConfig(
-        backend="osqp", osqp=OsqpSettings(polish_rounds=rounds), time_budget_s=1.0
+        backend="osqp",
+        osqp=OsqpSettings(polish_rounds=rounds, polish_call=call),  # type: ignore[arg-type]
+        time_budget_s=1.0,
     )
     c = MpcCorrector(MpcConfig(horizon=25), solver, Circle(), DRIVE, DT)
     rec = _Recorder(c.backend)
@@ -120,17 +123,20 @@ def _rate_limited_qp(n: int, target: np.ndarray, limit: float, bounds: bool, dup
     return H, q, A, -u, u
 
 
+RATE_QPS = {
+    "n": st.integers(3, 30),
+    "level": st.floats(-3.0, 3.0),
+    "noise": st.lists(st.floats(-1.0, 1.0), min_size=30, max_size=30),
+    "limit": st.floats(0.05, 1.0),
+    "bounds": st.booleans(),
+    "dup": st.booleans(),
+    "warm": st.booleans(),
+}
+"""Draws of :func:`_rate_limited_qp`'s problems and a warm start (also test_polish_native.py)."""
+
+
 @settings(max_examples=60, deadline=None)
-@given(
-    n=st.integers(3, 30),
-    level=st.floats(-3.0, 3.0),
-    noise=st.lists(st.floats(-1.0, 1.0), min_size=30, max_size=30),
-    limit=st.floats(0.05, 1.0),
-    bounds=st.booleans(),
-    dup=st.booleans(),
-    warm=st.booleans(),
-    varies=st.booleans(),
-)
+@given(**RATE_QPS, varies=st.booleans())
 def test_polish_is_none_or_the_exact_solution(n, level, noise, limit, bounds, dup, warm, varies):
     """From any guess (the unconstrained start or a random one) the polish returns nothing or a
     point satisfying the KKT conditions: DAQP's solution, to 1e-6. On a ramp of rate limits

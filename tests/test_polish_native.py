@@ -18,14 +18,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dancempc.config import MpcConfig, OsqpSettings, SolverConfig
+from dancempc.config import OsqpSettings
 from dancempc.correctors.backends import osqp_
 from dancempc.correctors.backends.osqp_ import _ActiveSetPolish
 from dancempc.correctors.backends.polish_native import native_polish_reason
-from dancempc.correctors.base import CorrectorInput
-from dancempc.correctors.mpc import MpcCorrector
-from tests.test_mpc import Circle
-from tests.test_osqp_polish import DRIVE, DT, _rate_limited_qp
+from tests.test_osqp_polish import RATE_QPS, _push_and_release, _rate_limited_qp
 
 REASON = native_polish_reason()
 needs_native = pytest.mark.skipif(REASON is not None, reason=f"no native polish: {REASON}")
@@ -85,13 +82,7 @@ def _assert_kkt(H, q, A, lo, up, got) -> None:
 @needs_native
 @settings(max_examples=300, deadline=None)
 @given(
-    n=st.integers(3, 30),
-    level=st.floats(-3.0, 3.0),
-    noise=st.lists(st.floats(-1.0, 1.0), min_size=30, max_size=30),
-    limit=st.floats(0.05, 1.0),
-    bounds=st.booleans(),
-    dup=st.booleans(),
-    warm=st.booleans(),
+    **RATE_QPS,
     n_eq=st.integers(0, 2),
     rounds=st.integers(0, 25),
     soft_seed=st.integers(0, 2**16),
@@ -184,44 +175,20 @@ def test_non_finite_inputs_give_the_same_verdict(where: str) -> None:
         np.testing.assert_allclose(b[0], a[0], rtol=0, atol=ATOL, equal_nan=True)
 
 
-def _closed_loop(call: str, ticks: int = 180):
-    """tests/test_osqp_polish.py's push from 1 s to 2.5 s and its release, at N = 25."""
-    solver = SolverConfig(backend="osqp", osqp=OsqpSettings(polish_call=call), time_budget_s=1.0)
-    c = MpcCorrector(MpcConfig(horizon=25), solver, Circle(), DRIVE, DT)
-    pose, vel = np.zeros(3), np.zeros(3)
-    c.reset(pose)
-    gain = -math.expm1(-DT / 0.03)
-    cmds, statuses = [], []
-    for k in range(ticks):
-        push = 1.0 <= k * DT < 2.5
-        out = c.step(
-            CorrectorInput(
-                t_s=k * DT,
-                pose=pose.copy(),
-                velocity=vel.copy(),
-                q_human=np.array([0.5, 0.3, 0.4]) if push else np.zeros(3),
-                human_active=np.array([push] * 3),
-            )
-        )
-        cmds.append(out.cmd)
-        statuses.append((out.iterations, out.status))
-        vel = vel + gain * (out.cmd - vel)
-        pose = pose + DT * vel
-    return c, np.array(cmds), statuses
-
-
 @needs_native
 def test_the_mpc_closed_loop_is_the_same_with_either_polish() -> None:
     """Push, release and the return to the music (where tens of rows switch for tens of ticks):
-    every command within 1e-9 of the NumPy polish's, every tick certified without ADMM."""
-    c_native, native, st_native = _closed_loop("native")
-    c_python, python, st_python = _closed_loop("python")
-    hard = c_native.backend._hard  # type: ignore[attr-defined]
-    assert hard._polish.call == "native"
-    assert c_python.backend._hard._polish.call == "python"  # type: ignore[attr-defined]
-    np.testing.assert_allclose(native, python, rtol=0, atol=ATOL)
-    assert st_native == st_python
-    assert all(iterations == 0 for iterations, _ in st_native)
+    every tick's inputs within 1e-9 of the NumPy polish's, every tick certified without ADMM."""
+    rounds = OsqpSettings().polish_rounds
+    c_native, native = _push_and_release(rounds, 180, "native")
+    c_python, python = _push_and_release(rounds, 180, "python")
+    assert c_native.backend.backend._hard._polish.call == "native"
+    assert c_python.backend.backend._hard._polish.call == "python"
+    assert len(native) == len(python) == 180
+    for (_, a), (_, b) in zip(python, native, strict=True):
+        np.testing.assert_allclose(b.inputs, a.inputs, rtol=0, atol=ATOL)
+        assert (b.iterations, b.status, b.raw_status) == (a.iterations, a.status, a.raw_status)
+    assert all(sol.iterations == 0 for _, sol in native)
 
 
 def test_polish_call_native_needs_a_constant_a() -> None:
