@@ -201,7 +201,7 @@ def measure(
         "cached_build_s": float(cached_build_s),
         "tick_map": "numpy" if corrector._tick_map is None else corrector._tick_map.mode,
         "daqp_call": getattr(recorder.backend, "call", ""),
-        "polish_call": _polish_call(recorder.backend),
+        "polish_call": str(getattr(recorder.backend, "polish_call", "")),
         "fallbacks": float(corrector.n_fallbacks),
         "ticks": float(ticks),
         "heading": corrector.heading,
@@ -212,12 +212,6 @@ def measure(
         "iter_release_max": float(np.max(at_release)) if at_release.size else float("nan"),
         "ticks_iterating": float(np.count_nonzero(iters)),
     }
-
-
-def _polish_call(backend: Any) -> str:
-    """How the OSQP backend's certified polish ran (``solver.osqp.polish_call``; "" if none)."""
-    polish = getattr(getattr(backend, "_hard", None), "_polish", None)
-    return str(getattr(polish, "call", ""))
 
 
 def calibration_us(ticks: int = 300) -> float:

@@ -1515,6 +1515,12 @@ class ImpedanceEstimate:
         return out
 
 
+KALMAN_IMPORTS = ("filterpy.kalman", "filterpy.common")
+"""What :class:`ImpedanceEstimator` imports when it is built (lazily: filterpy.kalman imports
+every filter of the package and scipy.stats, ~0.6 s); :func:`dancempc.simulate.preload` imports
+them before a fork."""
+
+
 class ImpedanceEstimator:
     """Online estimate of the partner's stiffness and damping: a Kalman filter.
 

@@ -123,22 +123,29 @@ _LOADED: dict[Path, ctypes.CDLL] = {}
 
 
 def load_checked(
-    name: str, source: Path, flags: tuple[str, ...], layout: str, expected: tuple[int, ...]
+    name: str,
+    source: str | Path,
+    flags: tuple[str, ...],
+    layout: str | None = None,
+    expected: tuple[int, ...] = (),
 ) -> ctypes.CDLL:
-    """The library of the C ``source`` (compiled once, cached), loaded once a process.
+    """The library of the C ``source`` (text or file), compiled once (cached), loaded once.
 
-    ``layout(i)`` (a C function ``int layout(int)``) must return ``expected[i]`` for every ``i``:
-    the sizes the C file and its Python module share. RuntimeError if there is no compiler, the
-    build fails, or the two disagree (which only an edit of one file without the other can do).
+    With ``layout``, ``layout(i)`` (a C function ``int layout(int)``) must return
+    ``expected[i]`` for every ``i``: the sizes the C file and its Python module share.
+    RuntimeError if there is no compiler, the build fails, or the two disagree (which only an
+    edit of one file without the other can do).
     """
-    lib = compile_source(name, source.read_text(), flags)
+    text = source.read_text() if isinstance(source, Path) else source
+    lib = compile_source(name, text, flags)
     if lib not in _LOADED:
         dll = ctypes.CDLL(str(lib))
-        function = getattr(dll, layout)
-        function.restype = ctypes.c_int
-        function.argtypes = [ctypes.c_int]
-        sizes = tuple(function(i) for i in range(len(expected)))
-        if sizes != expected:
-            raise RuntimeError(f"{source.name}'s layout {sizes} is not its module's {expected}")
+        if layout is not None:
+            function = getattr(dll, layout)
+            function.restype = ctypes.c_int
+            function.argtypes = [ctypes.c_int]
+            sizes = tuple(function(i) for i in range(len(expected)))
+            if sizes != expected:
+                raise RuntimeError(f"{name}'s layout {sizes} is not its module's {expected}")
         _LOADED[lib] = dll
     return _LOADED[lib]

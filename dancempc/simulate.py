@@ -216,9 +216,9 @@ def preload(experiments: Iterable[ExperimentConfig]) -> list[str]:
             names.append(backend_spec(config.solver.backend).target.partition(":")[0])
         following = config.intent.following
         if following.enabled and following.impedance_estimator == "kalman":
-            # the partner impedance's Kalman filter (dancempc.following.ImpedanceEstimator):
-            # filterpy.kalman imports every filter of the package and scipy.stats (~0.6 s)
-            names += ["filterpy.kalman", "filterpy.common"]
+            from dancempc.following import KALMAN_IMPORTS
+
+            names += KALMAN_IMPORTS
     names = list(dict.fromkeys(names))
     for name in names:
         importlib.import_module(name)

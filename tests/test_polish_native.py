@@ -182,8 +182,8 @@ def test_the_mpc_closed_loop_is_the_same_with_either_polish() -> None:
     rounds = OsqpSettings().polish_rounds
     c_native, native = _push_and_release(rounds, 180, "native")
     c_python, python = _push_and_release(rounds, 180, "python")
-    assert c_native.backend.backend._hard._polish.call == "native"
-    assert c_python.backend.backend._hard._polish.call == "python"
+    assert c_native.backend.backend.polish_call == "native"
+    assert c_python.backend.backend.polish_call == "python"
     assert len(native) == len(python) == 180
     for (_, a), (_, b) in zip(python, native, strict=True):
         np.testing.assert_allclose(b.inputs, a.inputs, rtol=0, atol=ATOL)

@@ -520,6 +520,15 @@ class OsqpBackend:
         which every tick solves first; the soft one updates itself from ``p`` when it runs."""
         self.takes_evaluated = self._hard is not None
 
+    @property
+    def polish_call(self) -> str:
+        """How the certified polish runs: ``native``, ``python`` or "" (none).
+
+        "" when ``polish`` or ``hard_first`` is off (no hard-first solve to polish).
+        """
+        polish = self._hard._polish if self._hard is not None else None
+        return polish.call if polish is not None else ""
+
     def reset(self) -> None:
         """Forget the warm start."""
         self._soft.reset()

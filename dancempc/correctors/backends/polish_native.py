@@ -262,21 +262,14 @@ def _dposv_address() -> int:
     return int(address)
 
 
-_LIBRARY: Any = None
-
-
 def _library() -> Any:
-    """The compiled polish (built once a process; the build itself is cached on disk)."""
-    global _LIBRARY
-    if _LIBRARY is None:
-        from dancempc.jit import compile_source
+    """The compiled polish (loaded once a process; the build itself is cached on disk)."""
+    from dancempc.jit import load_checked
 
-        path = compile_source("dmpc_polish", _SOURCE, ("-O3",))
-        lib = ctypes.CDLL(str(path))
-        lib.dmpc_polish_solve.restype = ctypes.c_int
-        lib.dmpc_polish_solve.argtypes = [ctypes.c_void_p]
-        _LIBRARY = lib
-    return _LIBRARY
+    lib = load_checked("dmpc_polish", _SOURCE, ("-O3",))
+    lib.dmpc_polish_solve.restype = ctypes.c_int
+    lib.dmpc_polish_solve.argtypes = [ctypes.c_void_p]
+    return lib
 
 
 def native_polish_reason() -> str | None:
