@@ -727,7 +727,7 @@ class PartnerPhase(_LeadPhase):
     peak (refined by a parabola). ``C`` is invariant under a rotation of the world and under a
     scale of the partner's velocity (a larger or smaller figure, an unknown stiffness), so a
     larger figure does not read as a lead. The partner's velocity is the difference over a tick
-    of their estimated hand, ``p + F / K`` (the force now and the impedance estimate's
+    of their estimated hand, ``p + F / K`` (centred half a tick back; the force now and the impedance estimate's
     stiffness: where the partner's spring would be at rest; its error ``(D / K) (v_h - v)`` is
     small while the robot follows). The phase
     moves toward ``t + L`` at most at ``rate_max``: ``|ds/dt - 1| <= rate_max``.
@@ -801,7 +801,9 @@ class PartnerPhase(_LeadPhase):
             return None
         corr = np.where(den > 1e-9, num / np.maximum(den, 1e-12), -np.inf)
         j, shift = parabolic_peak(corr)  # the partner-lag metric's refinement
-        return float((self._lags[j] + shift) * self.dt_s)
+        # the difference over the tick before t_i is the hand's velocity at t_i - dt/2, compared
+        # with the reference's at t_i + L: the peak sits half a tick short of the lead
+        return float((self._lags[j] + shift + 0.5) * self.dt_s)
 
     def step(
         self,

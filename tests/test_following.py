@@ -518,6 +518,50 @@ def _circle_v(t, s, omega):
     return s * 0.5 * omega * np.array([math.cos(omega * t), math.sin(omega * t)])
 
 
+def _damped_partner_stops_dead(
+    stiffness, damping, lead_s, scale, stop_s, admittance, collapse, seed, damping_term=True
+):
+    """The person's lowest true energy [J] and the bound it must keep (see the next test)."""
+    rng = np.random.default_rng(seed)
+    reserve, d_f, decel, lag = 0.5, 3.0, 1.0, DT
+    pc = PassivityController(
+        reserve,
+        force_uncertainty_n=d_f,
+        storage_max_j=1.0,
+        brake_decel_mps2=decel,
+        brake_lag_s=lag,
+    )
+    k_est, d_est = collapse * stiffness, collapse * damping
+    bound = BrakingStiffness(0.0, 1.0, 1.0, DT)  # K + 1 sigma, sigma = |K_true - K_est|
+    bound_d = BrakingStiffness(0.0, 1.0, 1.0, DT)  # D + 1 sigma, sigma = |D_true - D_est|
+    omega = 2.0 * math.pi / 5.0
+    p, v, cmd_prev, true_energy, lowest = np.zeros(2), np.zeros(2), np.zeros(2), 0.0, 0.0
+    for k in range(300):
+        t = k * DT
+        th = min(t, stop_s)  # the hand stops dead at stop_s
+        hand = _circle(th + lead_s, scale, omega) - _circle(lead_s, scale, omega)
+        hand_v = _circle_v(th + lead_s, scale, omega) if t < stop_s else np.zeros(2)
+        f_true = stiffness * (hand - p) + damping * (hand_v - v)
+        error = rng.normal(size=2)
+        f_est = f_true + d_f * rng.uniform() * error / np.linalg.norm(error)
+        f3 = np.array([f_est[0], f_est[1], 0.0])
+        pc.observe(f3, np.array([*v, 0.0]), DT)
+        k_brake = bound.step(k_est, stiffness - k_est)
+        d_brake = bound_d.step(d_est, damping - d_est) if damping_term else 0.0
+        cmd = np.array([*(_circle_v(t, 1.0, omega) + admittance * f_est), 0.0])
+        cmd = pc.limit(f3, cmd, DT, k_brake, d_brake).cmd_world[:2]
+        # the base: last period's command (the lag), reached within the acceleration bound
+        dv = cmd_prev - v
+        n = float(np.linalg.norm(dv))
+        v_new = v + (dv if n <= decel * DT else dv * (decel * DT / n))
+        cmd_prev = cmd
+        true_energy += float(f_true @ v_new) * DT
+        lowest = min(lowest, true_energy)
+        p, v = p + v_new * DT, v_new
+    spring = 1.0 + reserve  # the tank's cap plus the reserve
+    return lowest, -reserve - 0.02 * spring - 1e-3
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     stiffness=st.one_of(
@@ -543,43 +587,29 @@ def test_a_collapsed_stiffness_estimate_cannot_drive_the_robot_past_a_stiff_part
     being the truth's distance from the estimate) the person's true energy stays >= -E0
     (tolerance 2 % of the largest spring energy the tank may hold + 1e-3 J: the discrete
     braking against the continuous bound). Partners 30-2500 N/m, 2-80 N s/m, lead +-0.6 s,
-    scale 0.7-1.35, force estimate within dF in a random direction."""
-    rng = np.random.default_rng(seed)
-    reserve, d_f, decel, lag = 0.5, 3.0, 1.0, DT
-    pc = PassivityController(
-        reserve,
-        force_uncertainty_n=d_f,
-        storage_max_j=1.0,
-        brake_decel_mps2=decel,
-        brake_lag_s=lag,
+    scale 0.7-1.35, force estimate within dF in a random direction. The damping's bound is
+    passed as ``brake_damping`` passes it (its estimate collapsed the same way, bounded the same
+    way): without it a damped partner whose hand stops dead takes the work of their damping
+    against the braking base, which no reserve held (``make fuzz`` found -0.535 J for a soft
+    30 N/m, 48 N s/m partner; see the next test)."""
+    lowest, floor = _damped_partner_stops_dead(
+        stiffness, damping, lead_s, scale, stop_s, admittance, collapse, seed
     )
-    k_est = collapse * stiffness
-    bound = BrakingStiffness(0.0, 1.0, 1.0, DT)  # K + 1 sigma, sigma = |K_true - K_est|
-    omega = 2.0 * math.pi / 5.0
-    p, v, cmd_prev, true_energy, lowest = np.zeros(2), np.zeros(2), np.zeros(2), 0.0, 0.0
-    for k in range(300):
-        t = k * DT
-        th = min(t, stop_s)  # the hand stops dead at stop_s
-        hand = _circle(th + lead_s, scale, omega) - _circle(lead_s, scale, omega)
-        hand_v = _circle_v(th + lead_s, scale, omega) if t < stop_s else np.zeros(2)
-        f_true = stiffness * (hand - p) + damping * (hand_v - v)
-        error = rng.normal(size=2)
-        f_est = f_true + d_f * rng.uniform() * error / np.linalg.norm(error)
-        f3 = np.array([f_est[0], f_est[1], 0.0])
-        pc.observe(f3, np.array([*v, 0.0]), DT)
-        k_brake = bound.step(k_est, stiffness - k_est)
-        cmd = np.array([*(_circle_v(t, 1.0, omega) + admittance * f_est), 0.0])
-        cmd = pc.limit(f3, cmd, DT, k_brake).cmd_world[:2]
-        # the base: last period's command (the lag), reached within the acceleration bound
-        dv = cmd_prev - v
-        n = float(np.linalg.norm(dv))
-        v_new = v + (dv if n <= decel * DT else dv * (decel * DT / n))
-        cmd_prev = cmd
-        true_energy += float(f_true @ v_new) * DT
-        lowest = min(lowest, true_energy)
-        p, v = p + v_new * DT, v_new
-    spring = 1.0 + reserve  # the tank's cap plus the reserve
-    assert lowest >= -reserve - 0.02 * spring - 1e-3
+    assert lowest >= floor
+
+
+def test_without_its_damping_term_the_braking_reserve_misses_a_damped_partner_who_stops():
+    """Why the previous test passes the damping's bound (``brake_damping``): a soft, well damped
+    partner (30 N/m, 48 N s/m) whose hand stops dead at 1 s while the robot leads at 0.47 m/s
+    meets it with ``D v`` = 23 N at once; braking at 1 m/s^2 the robot then gives them
+    ``D int u^2 dt`` (about 1.8 J) that the stiffness-only reserve (the spring's work over the
+    stopping distance, a few mJ at 30 N/m) never held: their energy ends below -E0 (-0.535 J,
+    found by ``make fuzz``). With the damping term it stays at 0."""
+    args = (30.0, 48.0, 0.0, 0.75, 1.0, 0.0, 0.0, 0)
+    lowest, floor = _damped_partner_stops_dead(*args, damping_term=False)
+    assert lowest < floor
+    lowest, floor = _damped_partner_stops_dead(*args)
+    assert lowest >= 0.0
 
 
 def test_braking_stiffness_does_not_collapse():
@@ -895,16 +925,38 @@ def _run_partner_phase(ref, lead, scale, phi, offset, noise_m, seed, lead_max=1.
 def test_partner_phase_converges_to_the_true_lead(lead, scale, phi, offset, noise_m, seed):
     """Any lead in +-0.6 s, a figure 0.7-1.35 times the music's, any rigid motion of the world,
     a hand seen with up to 2 mm of white noise: once the 2 s window is full and the phase had
-    time to slew (|lead| / 0.5 s), while the reference moves (t in [3, 8.5] s), the lead
-    estimate is within 0.05 s of the truth and the phase within 0.06 s of t + lead; the phase
-    never comes within 0.3 s of its 1 s bound (the force-integrating PhaseFollower sat there
-    for a partner 0.3 s ahead)."""
+    time to slew (|lead| / 0.5 s), while the reference moves (t in [3, 8.5] s), each tick's
+    lead estimate is within ``0.005 s + 45 s/m x noise`` of the truth (0.095 s at 2 mm: a
+    tick's estimate is one correlation peak, and a circle's peak is flat; the worst of 70 drawn
+    partners was 0.076 s at 2 mm, 0.036 s at 1 mm, 0 without noise), its mean over the window
+    within ``0.002 s + 2.5 s/m x noise`` (no bias: the hand's velocity, a difference over the
+    last tick, is the one half a tick back; read at the tick it put every lead 10 ms short,
+    found by ``make fuzz``), and the phase within 0.06 s of t + lead; the phase never comes
+    within 0.3 s of its 1 s bound (the force-integrating PhaseFollower sat there for a partner
+    0.3 s ahead)."""
     ref = _routine_reference()
     r = _run_partner_phase(ref, lead, scale, phi, np.array(offset), noise_m, seed)
     settled = (r[:, 0] >= 3.0) & (r[:, 0] <= 8.5)
-    assert np.max(np.abs(r[settled, 2] - lead)) <= 0.05
+    assert np.max(np.abs(r[settled, 2] - lead)) <= 0.005 + 45.0 * noise_m
+    assert abs(np.mean(r[settled, 2] - lead)) <= 0.002 + 2.5 * noise_m
     assert np.max(np.abs(r[settled, 1] - lead)) <= 0.06
     assert np.max(np.abs(r[:, 1])) <= 1.0 - 0.3
+
+
+@settings(max_examples=10, deadline=None)
+@given(
+    lead=st.floats(min_value=-0.6, max_value=0.6),
+    scale=st.floats(min_value=0.7, max_value=1.35),
+    phi=st.floats(min_value=-math.pi, max_value=math.pi),
+)
+def test_a_noise_free_partner_phase_reads_the_lead_without_a_half_tick_bias(lead, scale, phi):
+    """Without noise every settled tick's lead is the truth within 1 ms (the parabola's
+    refinement of the correlation peak; 0.33 ms seen): read at the tick instead of half a tick
+    back, the hand's velocity made every lead 10 ms (dt / 2) short."""
+    ref = _routine_reference()
+    r = _run_partner_phase(ref, lead, scale, phi, np.zeros(2), 0.0, 0)
+    settled = (r[:, 0] >= 3.0) & (r[:, 0] <= 8.5)
+    assert np.max(np.abs(r[settled, 2] - lead)) <= 1e-3
 
 
 def test_partner_phase_is_invariant_under_scale_and_rigid_motion():
