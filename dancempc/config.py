@@ -606,6 +606,15 @@ class FollowingConfig(_Model):
         description="measured: dF, the bound of the observer force's error the port stays passive "
         "for [N] (dead-band, noise, the estimate's lag)",
     )
+    torque_uncertainty_nm: NonNegFloat | None = Field(
+        None,
+        description="measured: the twist port's bound of the torque estimate's error [N m]; "
+        "None: force_uncertainty_n x the 0.25 m torque arm. Only a torque credits the twist "
+        "port, so without one every radian the robot turns costs this many joules of its "
+        "reserve_j / 2 (0.75 N m: 0.33 rad per run, after which the robot stops turning); 0: "
+        "the torque estimate itself (below the twist dead-band the command does not depend on "
+        "the torque, so a torque the dead-band hides gets no feedback to pump energy with)",
+    )
     force_error_bound: Literal["fixed", "residual"] = Field(
         "fixed",
         description="measured, kalman: fixed: the passivity controller takes the force estimate "

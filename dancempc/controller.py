@@ -449,6 +449,7 @@ class Controller:
                     math.inf if follow.brake_force_max_n is None else follow.brake_force_max_n
                 ),
                 credit_sure=follow.observer_credit == "sure",
+                torque_uncertainty_nm=follow.torque_uncertainty_nm,
             )
             if follow.enabled
             else None

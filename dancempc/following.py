@@ -105,6 +105,7 @@ class PassivityController:
         brake_lag_s: float = 0.0,
         brake_force_max_n: float = math.inf,
         credit_sure: bool = False,
+        torque_uncertainty_nm: float | None = None,
     ) -> None:
         if not reserve_j >= 0.0 or not math.isfinite(reserve_j):
             raise ValueError(f"reserve_j must be a finite energy >= 0 [J], got {reserve_j!r}")
@@ -151,8 +152,24 @@ class PassivityController:
         command is slowed down instead."""
         self.force_uncertainty_n = float(force_uncertainty_n)
         """``dF``: the bound of the force estimate's error [N] of :meth:`observe` and
-        :meth:`limit` (the torque's is ``dF * torque_arm_m``); :meth:`set_force_error` may raise
-        it tick by tick (never below this)."""
+        :meth:`limit` (the torque's is ``dF * torque_arm_m`` unless ``torque_uncertainty_nm``
+        says it); :meth:`set_force_error` may raise it tick by tick (never below this)."""
+        if torque_uncertainty_nm is not None and not (
+            torque_uncertainty_nm >= 0.0 and math.isfinite(torque_uncertainty_nm)
+        ):
+            raise ValueError(
+                f"torque_uncertainty_nm must be None or a finite torque >= 0 [N m], got "
+                f"{torque_uncertainty_nm!r}"
+            )
+        self.torque_uncertainty_nm = (
+            None if torque_uncertainty_nm is None else float(torque_uncertainty_nm)
+        )
+        """``dtau``: the twist port's bound of the torque estimate's error [N m], in
+        :meth:`observe` and :meth:`limit` alike (None: ``dF * torque_arm_m`` with the planar
+        port's ``dF`` of each). The twist port is credited only by a torque, so with ``dtau > 0``
+        and no torque every radian the robot turns costs ``dtau`` joules: its whole run may turn
+        ``E0 / (2 dtau)`` radians (0.33 rad at 3 N x 0.25 m), and a routine with turns stops
+        turning once the port is spent."""
         self.reset()
 
     def set_force_error(self, bound_n: float) -> None:
@@ -227,8 +244,13 @@ class PassivityController:
         ``F_true . v >= F . v - dF |v|`` for any ``|F_true - F| <= dF`` (Cauchy-Schwarz).
         """
         planar = f[0] * v[0] + f[1] * v[1] - d_f * math.hypot(v[0], v[1])
-        twist = f[2] * v[2] - d_f * self.torque_arm_m * abs(v[2])
+        twist = f[2] * v[2] - self._torque_error(d_f) * abs(v[2])
         return planar, twist
+
+    def _torque_error(self, d_f: float) -> float:
+        """The twist port's torque error bound [N m] beside the planar force bound ``d_f``."""
+        d_tau = self.torque_uncertainty_nm
+        return d_f * self.torque_arm_m if d_tau is None else d_tau
 
     def observe(self, force_world: np.ndarray, velocity_world: np.ndarray, dt_s: float) -> float:
         """Count one tick of the *measured* port flow; return the observed energy [J].
@@ -373,9 +395,9 @@ class PassivityController:
                 beta_out = beta / mag
         need_t = (floor - self._twist_j) / dt_s - twist
         if need_t > 0.0:
-            arm = self.torque_arm_m
-            if abs(f[2]) >= 2.0 * d_f * arm and f[2] != 0.0:
-                v[2] += math.copysign(need_t / (abs(f[2]) - d_f * arm), f[2])
+            d_tau = self._torque_error(d_f)
+            if abs(f[2]) >= 2.0 * d_tau and f[2] != 0.0:
+                v[2] += math.copysign(need_t / (abs(f[2]) - d_tau), f[2])
             else:
                 room = (floor - self._twist_j) / dt_s
                 v[2] *= min(max(room / twist, 0.0), 1.0) if twist < 0.0 else 0.0
@@ -727,9 +749,9 @@ class PartnerPhase(_LeadPhase):
     peak (refined by a parabola). ``C`` is invariant under a rotation of the world and under a
     scale of the partner's velocity (a larger or smaller figure, an unknown stiffness), so a
     larger figure does not read as a lead. The partner's velocity is the difference over a tick
-    of their estimated hand, ``p + F / K`` (centred half a tick back; the force now and the impedance estimate's
-    stiffness: where the partner's spring would be at rest; its error ``(D / K) (v_h - v)`` is
-    small while the robot follows). The phase
+    of their estimated hand, ``p + F / K`` (centred half a tick back; the force now and the
+    impedance estimate's stiffness: where the partner's spring would be at rest; its error
+    ``(D / K) (v_h - v)`` is small while the robot follows). The phase
     moves toward ``t + L`` at most at ``rate_max``: ``|ds/dt - 1| <= rate_max``.
 
     Parameters

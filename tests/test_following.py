@@ -252,6 +252,73 @@ def test_robust_port_is_passive_for_any_partner(
     assert true_energy >= -reserve - 1e-9
 
 
+def _turn_alone(pc: PassivityController, ticks: int, omega: float = 1.0) -> np.ndarray:
+    """The twist commands :meth:`PassivityController.limit` lets through for a robot that turns
+    at ``omega`` [rad/s] on its own (no force, no torque), the base doing what it is told."""
+    out = []
+    for _ in range(ticks):
+        cmd = pc.limit(np.zeros(3), np.array([0.0, 0.0, omega]), DT).cmd_world
+        pc.observe(np.zeros(3), cmd, DT)
+        out.append(cmd[2])
+    return np.array(out)
+
+
+def test_the_twist_port_pays_for_every_radian_turned_alone_unless_told_its_torque_error():
+    """With the torque error bound ``dF x arm`` (0.75 N m) and no torque the twist port's reserve
+    (E0 / 2 = 0.25 J) buys ``0.25 / 0.75`` = 1/3 rad of turning, then every yaw command is
+    zeroed for the rest of the run (found by helper H19: ``leading_partner`` stayed 0.34 rad off
+    its heading, a routine with turns 0.44-0.52 rad RMS); with ``torque_uncertainty_nm`` 0 the
+    robot turns freely, and any bound gives ``E0 / (2 dtau)`` rad (1e-9)."""
+    default = _turn_alone(PassivityController(0.5, force_uncertainty_n=3.0), 200)
+    turned = float(np.sum(default) * DT)
+    assert turned == pytest.approx(0.25 / 0.75, abs=1e-9)
+    assert np.all(default[-100:] == 0.0)
+    free = _turn_alone(
+        PassivityController(0.5, force_uncertainty_n=3.0, torque_uncertainty_nm=0.0), 2000
+    )
+    assert np.all(free == 1.0)
+    small = _turn_alone(
+        PassivityController(0.5, force_uncertainty_n=3.0, torque_uncertainty_nm=0.05), 400
+    )
+    assert float(np.sum(small) * DT) == pytest.approx(0.25 / 0.05, abs=1e-9)
+    with pytest.raises(ValueError, match="torque_uncertainty_nm"):
+        PassivityController(0.5, torque_uncertainty_nm=-1.0)
+    with pytest.raises(ValueError, match="torque_uncertainty_nm"):
+        PassivityController(0.5, torque_uncertainty_nm=math.inf)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    reserve=st.floats(min_value=0.0, max_value=2.0),
+    d_tau=st.floats(min_value=0.0, max_value=2.0),
+    ticks=st.lists(
+        st.tuples(
+            st.floats(-20.0, 20.0),  # the torque estimate [N m]
+            st.floats(-1.0, 1.0),  # the true torque's offset from it, x d_tau
+            st.floats(-2.0, 2.0),  # the commanded yaw rate [rad/s]
+        ),
+        min_size=1,
+        max_size=120,
+    ),
+)
+def test_the_twist_port_is_passive_for_any_torque_within_its_bound(reserve, d_tau, ticks):
+    """Any torque estimates, true torques within ``torque_uncertainty_nm`` of them and yaw
+    commands: the twist port's observed energy is a lower bound of the true ``int tau omega
+    dt``, which stays >= -E0 / 2 (1e-9 J), the base doing what it is told."""
+    pc = PassivityController(reserve, force_uncertainty_n=3.0, torque_uncertainty_nm=d_tau)
+    true_energy = 0.0
+    for tau_est, off, omega in ticks:
+        f = np.array([0.0, 0.0, tau_est])
+        cmd = pc.limit(f, np.array([0.0, 0.0, omega]), DT).cmd_world
+        pc.observe(f, cmd, DT)
+        true_energy += (tau_est + off * d_tau) * cmd[2] * DT
+        twist = pc.channel_energies_j[1]
+        scale = 1e-9 * (1.0 + abs(tau_est))
+        assert true_energy >= twist - scale * len(ticks)
+        assert twist >= -reserve / 2 - scale
+    assert true_energy >= -reserve / 2 - 1e-9 * len(ticks) * 21.0
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     reserve=st.floats(min_value=0.0, max_value=5.0),

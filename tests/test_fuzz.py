@@ -18,13 +18,14 @@ from hypothesis import strategies as st
 from dancempc import config as cfg
 from dancempc import simulate
 from dancempc.config import DriveConfig, SafetyConfig
+from dancempc.errors import DivergenceError
 from dancempc.robot.drive import Drive
 from dancempc.safety import SafetyInput, SafetySupervisor
 
 TOL = 1e-9
 TICKS_PER_EXAMPLE = 250
-LOOP_EXAMPLES = 41
-"""41 x 250 = 10,250 closed-loop ticks."""
+LOOP_EXAMPLES = 45
+"""45 x 250 = 11,250 closed-loop ticks, less what the pushes the springs cannot hold diverge."""
 TICKS: list[int] = []
 """Closed-loop ticks run by :func:`test_whole_loop_fuzz` (summed by the next test)."""
 
@@ -150,6 +151,71 @@ def drive_commands_ok(run: Any) -> None:
     assert np.max(run["wheel_accel_ratio_max"]) <= 1 + TOL
 
 
+def springs_hold(config: cfg.ExperimentConfig) -> bool:
+    """Whether the linear plant's torso springs are sure to hold the drawn pushes.
+
+    Per tilt axis the linear plant is ``I th'' + c th' + k_eff th = tau`` (``k_eff = k - m g l``)
+    with ``|tau| <= h |F| + m l |a|``: the handle height ``h`` times the person's push (the
+    largest norm of the summed windows at any moment) plus the base's inertial torque, ``a``
+    bounded by twice the wheels' acceleration limit times their radius plus the centripetal
+    ``v_max omega_max`` of the supervisor's limits. For any input bounded by ``tau_max`` the tilt
+    stays within ``tau_max`` times the L1 norm of the impulse response, ``coth(pi zeta / (2
+    sqrt(1 - zeta^2))) / k_eff`` (underdamped; ``1 / k_eff`` otherwise). Within the divergence
+    detector's tilt the plant cannot diverge; beyond it (two 600 N pushes at once) the springs
+    may give way, and a :class:`DivergenceError` is the physics, not a bug (found by ``make
+    fuzz``: 2 x 600 N at t = 0 tilted the torso past 1 rad).
+    """
+    lin = config.plant.linear
+    windows = config.human.windows
+    times = [w.start_s for w in windows]
+    peak = 0.0
+    for t in times:
+        total = np.zeros(2)
+        for w in windows:
+            if w.start_s <= t < w.start_s + w.duration_s:
+                total += w.magnitude_n * np.asarray(w.direction, dtype=float)
+        peak = max(peak, float(np.linalg.norm(total)))
+    ml = lin.torso_mass_kg * lin.com_height_m
+    drive, safety = config.drive, config.safety
+    accel = 2.0 * drive.wheel_accel_limit_radps2 * drive.wheel_radius_m
+    accel += safety.speed_limit_mps * safety.yaw_rate_limit_radps
+    tau_max = lin.handle_height_m * peak + ml * accel
+    for axis in (0, 1):
+        k_eff = lin.stiffness_nm_per_rad[axis] - ml * 9.80665
+        zeta = lin.damping_nms_per_rad[axis] / (2.0 * math.sqrt(k_eff * lin.inertia_kgm2[axis]))
+        gain = 1.0 / k_eff
+        if zeta < 1.0:
+            gain /= math.tanh(math.pi * zeta / (2.0 * math.sqrt(1.0 - zeta * zeta)))
+        if tau_max * gain >= safety.detectors.divergence_max_tilt_rad:
+            return False
+    return True
+
+
+def test_springs_hold_is_a_true_bound_and_flags_the_push_that_diverged():
+    """The push ``make fuzz`` found (2 x 600 N at once) is beyond what the springs hold; one
+    300 N push on a slow drive is within it. And the bound is a bound: a static push at the
+    bound's force tilts the linear plant's torso by less than the detector's tilt (the static
+    tilt ``h F / k_eff`` is below the L1 bound)."""
+    base = {
+        "name": "hold",
+        "duration_s": 1.0,
+        "reference": {"routine": [{"step": "CCL", "duration_s": 2.0}]},
+        "plant": {"kind": "linear"},
+        "drive": {"wheel_accel_limit_radps2": 2.0, "wheel_radius_m": 0.05},
+        "safety": {"speed_limit_mps": 0.5, "yaw_rate_limit_radps": 1.0},
+    }
+    push = {"start_s": 0.0, "duration_s": 1.0, "magnitude_n": 600.0, "direction": [1.0, 0.0]}
+    two = cfg.load_dict({**base, "human": {"windows": [push, push]}}, source="t")
+    one = cfg.load_dict(
+        {**base, "human": {"windows": [{**push, "magnitude_n": 300.0}]}}, source="t"
+    )
+    assert not springs_hold(two)
+    assert springs_hold(one)
+    lin = one.plant.linear
+    k_eff = lin.stiffness_nm_per_rad[1] - lin.torso_mass_kg * lin.com_height_m * 9.80665
+    assert lin.handle_height_m * 600.0 / k_eff < 1.0  # static: a single push never tips it
+
+
 @settings(
     max_examples=LOOP_EXAMPLES,
     deadline=None,
@@ -160,8 +226,16 @@ def drive_commands_ok(run: Any) -> None:
 @given(experiments())
 def test_whole_loop_fuzz(config):
     """Random config, sensor faults, forces and solver faults: every drive command is finite
-    and within the wheel speed and acceleration limits."""
-    run = simulate.run(config)
+    and within the wheel speed and acceleration limits. The plant diverges only under pushes
+    its springs are not sure to hold (:func:`springs_hold`)."""
+    if springs_hold(config):
+        run = simulate.run(config)
+    else:
+        try:
+            run = simulate.run(config)
+        except DivergenceError as diverged:  # the ticks before it ran
+            TICKS.append(int(round(diverged.t_s * config.control.rate_hz)))
+            return
     assert len(run["t_s"]) == TICKS_PER_EXAMPLE
     drive_commands_ok(run)
     TICKS.append(len(run["t_s"]))
