@@ -97,6 +97,7 @@ def _everything_set() -> cfg.ExperimentConfig:
             "safety.quasi_static_yield_speed_mps": 0.1,
             "intent.following.startup_stiffness_n_per_m": 2500.0,
             "intent.following.brake_force_max_n": 250.0,
+            "intent.following.torque_uncertainty_nm": 0.1,
             "safety.inject": {"status": "max_iter", "start_s": 1.0, "duration_s": 0.5},
         },
     )
