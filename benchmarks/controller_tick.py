@@ -71,12 +71,13 @@ PARTS: tuple[tuple[str, str, str], ...] = (
     ("estimator, samples (Python)", "_estimator", "update_values"),
     ("stuck-IMU detector, samples", "_stuck", "observe_values"),
     ("stuck-IMU detector, tick", "_stuck", "tick"),
-    ("tick front (C): dead-band to admittance", "_front", "step"),
+    ("tick front (C): dead-band to admittance", "_front", "step_views"),
     ("force map (12)", "_force_map", "force_body"),
     ("state judgement", "_gate", "update"),
     ("admittance (13)", "_admittance", "step"),
     ("MpcCorrector.step()", "corrector", "step"),
-    ("safety supervisor", "_supervisor", "step"),
+    ("safety supervisor", "_supervisor", "step_values"),
+    ("safety supervisor (reference)", "_supervisor", "step"),
 )
 """With ``control.compiled`` the samples are buffered by ``Controller.observe`` and run in C by
 one ``flush`` at the tick's start (the estimator's and the detector's per-sample Python then runs

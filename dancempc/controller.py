@@ -64,7 +64,7 @@ from dancempc.jit import built
 from dancempc.reference import Reference, build_reference
 from dancempc.robot.drive import Drive, rotation_world_to_body
 from dancempc.robot.plants import plant_model
-from dancempc.safety import SafetyEvent, SafetyInput, SafetySupervisor
+from dancempc.safety import SafetyEvent, SafetyInput, SafetySupervisor, world_jacobian_rows
 from dancempc.sample_path import make_sample_path
 from dancempc.selfmotion import SelfMotionModel
 from dancempc.tick_front import TickFront
@@ -565,7 +565,10 @@ class Controller:
         self._angles = np.zeros(3)
         self._theta_last = float(self.reference.start_pose[2])
         self._prev_wheel_cmd = np.zeros(self.drive.n_wheels)
+        self._prev_wheels = [0.0] * self.drive.n_wheels
+        """:attr:`_prev_wheel_cmd` as floats (the compiled tick's, :meth:`_tick_front`)."""
         self._w_max = self.drive.wheel_speed_limit_radps
+        self._jacobian_rows = [tuple(row) for row in self.drive.jacobian_body.tolist()]
         self._a_max = self.drive.wheel_accel_limit_radps2
         self.n_ticks = 0
         """Ticks run so far."""
@@ -675,6 +678,8 @@ class Controller:
         """
         if not self._calibration.done:
             raise DanceMpcError("tick() before calibrate() completed")
+        if self._front is not None:  # partner following off, compiled: the same tick, leaner
+            return self._tick_front(t_s, base)
         if self._samples is not None:  # this tick's IMU samples, observed so far
             self._samples.flush()
         t, dt, drive = t_s, self.dt_s, self.drive
@@ -941,6 +946,100 @@ class Controller:
             mode=safety.mode,
             record=record,
         )
+
+    def _tick_front(self, t: float, base: BaseState) -> Command:
+        """:meth:`tick` with the tick front in C (partner following off, ``control.compiled``).
+
+        The reference code's operations in its order on the same state, without what following
+        off does not need: the front's outputs are used as they come (fresh arrays), the
+        supervisor judges the tick's values (:meth:`SafetySupervisor.step_values`) and the
+        wheel ratios are one loop on floats (tests/test_tick_fastpaths.py pins the two).
+        """
+        if self._samples is not None:  # this tick's IMU samples, observed so far
+            self._samples.flush()
+        front = self._front
+        assert front is not None
+        dt = self.dt_s
+        theta = float(base.pose[2])
+        if not math.isfinite(theta):  # bad odometry: rotate with the last good heading
+            theta = self._theta_last
+        self._theta_last = theta
+        c, s = math.cos(theta), math.sin(theta)  # world -> body at this tick's heading
+        jac_rows = world_jacobian_rows(self._jacobian_rows, c, s)
+        n_ticks = self.n_ticks
+        stuck_signs = self._stuck.tick(base.velocity, self._prev_cmd) if n_ticks else []
+        self_motion = self._self_motion
+        tilt = None
+        if self_motion is not None:
+            if n_ticks:
+                accel = base.accel
+                if _vec3(accel):
+                    ax, ay, az = accel.tolist()
+                else:
+                    ax, ay, az = np.asarray(accel, dtype=float).reshape(3).tolist()
+                if math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az):  # rot @ accel
+                    self_motion.step(np.array([c * ax + s * ay, c * ay - s * ax, az]))
+            tilt = self_motion._x[:3]  # (read, not kept: the front copies it)
+        if self._paper_estimator is not None:  # observe() leaves the estimate in the estimator
+            self._angles = self._paper_estimator.angles_rad
+        pose_desired, v_ref = self.reference.pose_velocity(t)
+        vx_ref, vy_ref, _ = v_ref.tolist()
+        front.use_baseline(self._calibration._baseline)
+        (
+            relative, force_est, force_spring, accepted, active, active_f, qh_body, qh_world
+        ) = front.step_views(self._angles, tilt, vx_ref, vy_ref, theta)  # fmt: skip
+        out = self.corrector.step(
+            CorrectorInput(t, base.pose, base.velocity, qh_world, active, accepted, relative)
+        )
+        estimator = self._estimator
+        cmd, wheel_speeds, mode, state = self._supervisor.step_values(
+            t, theta, out.cmd, out.status, out.fallback, force_spring, estimator.healthy,
+            estimator.bias_radps, relative, tuple(stuck_signs), jac_rows,
+        )  # fmt: skip
+        self._prev_cmd = cmd
+        # the wheel speeds of the command and of the corrector's demand (a non-finite entry as
+        # 0), their peaks and their changes' peaks [1/s] on floats, in one loop
+        vx, vy, om = cmd.tolist()
+        dx, dy, dz = three_floats(out.cmd)
+        isfinite = math.isfinite
+        dx, dy, dz = (
+            (dx if isfinite(dx) else 0.0),
+            (dy if isfinite(dy) else 0.0),
+            (dz if isfinite(dz) else 0.0),
+        )
+        wheels = [jx * vx + jy * vy + jz * om for jx, jy, jz in jac_rows]
+        demands = [jx * dx + jy * dy + jz * dz for jx, jy, jz in jac_rows]
+        prev = self._prev_wheels
+        w_peak, d_peak = peak_abs_list(wheels), peak_abs_list(demands)
+        w_acc = peak_abs_list([(w - p) / dt for w, p in zip(wheels, prev, strict=True)])
+        d_acc = peak_abs_list([(w - p) / dt for w, p in zip(demands, prev, strict=True)])
+        self._prev_wheels = wheels
+        record = TickRecord(
+            t,
+            _float_copy(base.pose),
+            _float_copy(base.velocity),
+            pose_desired,
+            _float_copy(out.pose_ref),
+            cmd,
+            _float_copy(self._angles),
+            relative,
+            force_est,
+            force_spring,
+            accepted,
+            qh_body,
+            active_f,
+            w_peak / self._w_max,
+            w_acc / self._a_max,
+            d_peak / self._w_max,
+            d_acc / self._a_max,
+            out.solve_time_s,
+            out.status,
+            out.iterations,
+            out.fallback,
+            state,
+        )
+        self.n_ticks = n_ticks + 1
+        return Command(t, cmd, wheel_speeds, theta, mode, record)
 
     @property
     def events(self) -> list[SafetyEvent]:

@@ -71,6 +71,7 @@ __all__ = [
     "intervention_count",
     "parse_state",
     "stop_count",
+    "world_jacobian_rows",
 ]
 
 log = logging.getLogger(__name__)
@@ -117,6 +118,18 @@ _FLAG_NAN = 2
 _FLAG_REJECTED = 32  # EstimateFlag.REJECTED: an impossible value, not used (like NaN)
 _FLAG_RESET = 16
 _FLAG_UNUSABLE = _FLAG_NAN | _FLAG_SATURATED | _FLAG_REJECTED
+_OK_STATUSES = frozenset(s for s in SolverStatus if s.ok)
+_QUIET = ("startup", "after_stop", "body_speed", "yaw_rate", "wheel_speed", "wheel_accel")
+"""The reasons a quiet tick may have (:meth:`SafetySupervisor.step_values`), one bit each."""
+(
+    _BIT_STARTUP,
+    _BIT_AFTER_STOP,
+    _BIT_BODY_SPEED,
+    _BIT_YAW_RATE,
+    _BIT_WHEEL_SPEED,
+    _BIT_WHEEL_ACCEL,
+) = (1 << i for i in range(len(_QUIET)))
+_NO_DETAILS: dict[str, str] = {}
 _MARGIN = 1.0 - 1e-9
 """Limits are applied with this factor, so rounding never lands a value above its limit."""
 _MATERIAL = 1.0 + 1e-6
@@ -279,6 +292,9 @@ class SafetySupervisor:
         self.dt_s = float(dt_s)
         self._jac = drive.jacobian_body
         self._pinv = np.linalg.pinv(self._jac)
+        self._pinv_columns = [tuple(col) for col in self._pinv.T.tolist()]
+        """The pseudo-inverse's columns (one per wheel), for :meth:`step_values`."""
+        self._jac_rows = [tuple(row) for row in self._jac.tolist()]
         self._w_max = drive.wheel_speed_limit_radps * _MARGIN
         self._a_step = drive.wheel_accel_limit_radps2 * self.dt_s * _MARGIN
         self._qs_ticks = int(math.floor(config.quasi_static_time_s / self.dt_s + 1e-9))
@@ -376,6 +392,149 @@ class SafetySupervisor:
                 jac_world = self._jac @ rot
             wheel = self._rule_wheels(jac_world @ target, tick)
         return self._decide(tick, wheel)
+
+    def step_values(
+        self,
+        t: float,
+        theta: float,
+        cmd: np.ndarray,
+        status: SolverStatus,
+        fallback: str,
+        force: np.ndarray,
+        healthy: bool,
+        bias: np.ndarray | None,
+        torso: np.ndarray | None,
+        fault_signs: tuple[str, ...],
+        jac_rows: list[tuple[float, float, float]],
+    ) -> tuple[np.ndarray, np.ndarray, str, str]:
+        """:meth:`step` of ``SafetyInput(t, theta, cmd, ...)`` without its objects (issue 13).
+
+        Returns ``(cmd_world, wheel_cmd_radps, mode, state)`` (the controller's compiled tick).
+
+        ``theta`` must be finite and ``jac_rows`` the rows of ``drive.jacobian_body @
+        rotation_world_to_body(theta)`` (:func:`world_jacobian_rows`). A quiet tick (the
+        supervisor on, no latch, a fresh finite command, a finite force no limit is near, no sign
+        of an estimator fault nor one held) runs here on floats: the same rules on the same state,
+        the 3-vector products as sums in order (NumPy's may differ in the last bit); any other
+        tick runs :meth:`step` itself, decided before anything changes.
+        """
+        cfg = self.config
+        quiet = (
+            cfg.enabled
+            and self._latch is None
+            and not fault_signs
+            and not fallback
+            and status in _OK_STATUSES
+            and healthy
+            and type(cmd) is np.ndarray
+            and cmd.dtype is FLOAT64
+            and cmd.shape == (3,)
+            and type(force) is np.ndarray
+            and force.dtype is FLOAT64
+            and force.shape == (3,)
+        )
+        if quiet:
+            cx, cy, cz = cmd.tolist()
+            fx, fy, fz = force.tolist()
+            h = self._health
+            since = 0.0 if h.n_usable else self._since_usable_s + self.dt_s
+            f_planar = math.hypot(fx, fy)
+            history = self._f_history
+            rate = (f_planar - history[0]) / self._rate_window_s
+            t_last = self._fault_last_sign_s
+            quiet = (
+                math.isfinite(cx + cy + cz)
+                and math.isfinite(fx + fy + fz)
+                and not f_planar > self._qs_limit_n
+                and not f_planar > cfg.transient_force_n
+                and not f_planar + max(rate, 0.0) * cfg.transient_lookahead_s
+                > cfg.transient_force_n
+                and not h.flags & (_FLAG_RESET | _FLAG_SATURATED)
+                and not since > cfg.sample_timeout_s + 1e-12
+                and not since > cfg.imu_timeout_s + 1e-12
+                and (bias is None or _peak_abs(bias) <= cfg.max_gyro_bias_radps)
+                and (torso is None or _peak_abs(torso) <= cfg.max_tilt_rad)
+                and (t_last is None or not t - t_last <= cfg.fault_hold_s)
+            )
+        if not quiet:
+            rot = rotation_world_to_body(theta)
+            decision = self.step(
+                SafetyInput(
+                    t, theta, cmd, status, fallback, force, healthy, bias, torso, fault_signs,
+                    rot, self._jac @ rot,
+                )
+            )  # fmt: skip
+            return decision.cmd_world, decision.wheel_cmd_radps, decision.mode, decision.state
+        # rule 1: fresh; rule 2: no limit near (the quasi-static timer at zero)
+        self._stale_ticks = 0
+        self._solver_fault_ticks = 0
+        self._over_ticks = 0
+        history.append(f_planar)
+        # rule 3: no sign, no fault held
+        h.n_samples = h.n_usable = h.flags = 0
+        self._since_usable_s = since
+        self._fault_since_s = None
+        # rule 4: the speed limits (_rule_speed, _limit_body)
+        mask = 0
+        if self._previous_mode == "stop":
+            self._reduced_until_s = t + cfg.reduced_after_stop_s
+        reduced = False
+        if t < cfg.startup_reduced_s:
+            mask |= _BIT_STARTUP
+            reduced = True
+        if t < self._reduced_until_s:
+            mask |= _BIT_AFTER_STOP
+            reduced = True
+        v_lim = cfg.reduced_speed_mps if reduced else cfg.speed_limit_mps
+        w_lim = cfg.reduced_yaw_rate_radps if reduced else cfg.yaw_rate_limit_radps
+        mode = "reduced" if reduced else "normal"
+        speed = math.hypot(cx, cy)
+        scale = 1.0
+        if speed > v_lim:
+            scale = v_lim / speed
+            if speed > v_lim * _MATERIAL:
+                mask |= _BIT_BODY_SPEED
+        yaw = abs(cz)
+        if yaw > w_lim:
+            scale = min(scale, w_lim / yaw)
+            if yaw > w_lim * _MATERIAL:
+                mask |= _BIT_YAW_RATE
+        if scale < 1.0:
+            cx, cy, cz = cx * scale, cy * scale, cz * scale
+        # rule 5: the wheel limits (_limit_wheels)
+        wheel = [jx * cx + jy * cy + jz * cz for jx, jy, jz in jac_rows]
+        peak = _peak_abs_items(wheel)
+        if peak > self._w_max:
+            ratio = self._w_max / peak
+            wheel = [w * ratio for w in wheel]
+            if peak > self._w_max * _MATERIAL:
+                mask |= _BIT_WHEEL_SPEED
+        prev = self._wheel_prev.tolist()
+        delta = [w - p for w, p in zip(wheel, prev, strict=True)]
+        peak = _peak_abs_items(delta)
+        if peak > self._a_step:
+            ratio = self._a_step / peak
+            wheel = [p + d * ratio for p, d in zip(prev, delta, strict=True)]
+            if peak > self._a_step * _MATERIAL:
+                mask |= _BIT_WHEEL_ACCEL
+        # the decision (_decide): the world twist of the wheel speeds
+        b0 = b1 = b2 = 0.0
+        for (p0, p1, p2), w in zip(self._pinv_columns, wheel, strict=True):
+            b0, b1, b2 = b0 + p0 * w, b1 + p1 * w, b2 + p2 * w
+        c, s = math.cos(theta), math.sin(theta)
+        out = [c * b0 - s * b1, s * b0 + c * b1, b2]
+        if not math.isfinite(out[0] + out[1] + out[2]):  # cannot happen: every input was checked
+            wheel_a = self._brake()
+            cmd_a = rotation_world_to_body(theta).T @ (self._pinv @ wheel_a)
+        else:
+            wheel_a, cmd_a = np.array(wheel), np.array(out)
+        self._wheel_prev = wheel_a
+        self._previous_mode = mode
+        reasons, ordered = _QUIET_REASONS[mask]
+        if reasons != self._previous_reasons:
+            self._log_episodes(t, reasons, _NO_DETAILS)
+        self._previous_reasons = reasons
+        return cmd_a, wheel_a, mode, f"{mode}:{'+'.join(ordered)}" if ordered else mode
 
     # ----------------------------------------------------------------------------- rules
     def _rule_command(self, inp: SafetyInput, tick: _Tick) -> None:
@@ -655,7 +814,7 @@ class SafetySupervisor:
                 reasons.add("wheel_accel")
         return wheel
 
-    def _log_episodes(self, t: float, reasons: set[str], details: dict[str, str]) -> None:
+    def _log_episodes(self, t: float, reasons: AbstractSet[str], details: dict[str, str]) -> None:
         new = reasons - self._previous_reasons if reasons else reasons
         for reason in _ordered(new) if new else ():
             detail = details.get(reason, "")
@@ -667,6 +826,16 @@ class SafetySupervisor:
             )
             log.log(level, "safety: %s at t=%.2f s%s", reason, t, f": {detail}" if detail else "")
         self._previous_reasons = reasons  # the tick's own set, not changed after its decision
+
+
+def world_jacobian_rows(
+    jac_body_rows: list[tuple[float, float, float]], c: float, s: float
+) -> list[tuple[float, float, float]]:
+    """The rows of ``jacobian_body @ rotation_world_to_body(theta)``, ``c, s = cos, sin(theta)``.
+
+    Row ``(j0, j1, j2)`` is ``(j0 c - j1 s, j0 s + j1 c, j2)``: NumPy's product's values.
+    """
+    return [(j0 * c - j1 * s, j0 * s + j1 * c, j2) for j0, j1, j2 in jac_body_rows]
 
 
 def _rot(tick: _Tick) -> np.ndarray:
@@ -715,6 +884,16 @@ def _ordered(reasons: Iterable[str]) -> tuple[str, ...]:
         return ()
     present = set(reasons)
     return tuple(r for r in REASONS if r in present)
+
+
+_QUIET_REASONS: tuple[tuple[frozenset[str], tuple[str, ...]], ...] = tuple(
+    (
+        frozenset(r for i, r in enumerate(_QUIET) if mask >> i & 1),
+        _ordered(r for i, r in enumerate(_QUIET) if mask >> i & 1),
+    )
+    for mask in range(1 << len(_QUIET))
+)
+"""Per bit mask of :data:`_QUIET`: the reasons as a set and in :data:`REASONS`' order."""
 
 
 # ------------------------------------------------------------------ reading safety_state

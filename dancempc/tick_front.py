@@ -134,3 +134,38 @@ class TickFront:
             out[0:3], out[3:6], out[6:9], out[9:12], out[12:15] > 0.0, out[15:18],
             out[18:21], float(out[21]),
         )  # fmt: skip
+
+    def step_views(
+        self,
+        angles: np.ndarray,
+        tilt: np.ndarray | None,
+        vx_ref: float,
+        vy_ref: float,
+        theta: float,
+    ) -> tuple[Any, ...]:
+        """:meth:`step` as views of one fresh copy of its outputs.
+
+        ``(relative, force_est, force_spring, accepted, active, active as floats (1, 0),
+        qh_body, qh_world)``.
+        """
+        io, gate, adm = self.io, self._gate, self._admittance
+        axes = adm._axes
+        if axes is not self._axes:  # (the damping changed, or the first tick)
+            a, one_minus_a, d = zip(*axes, strict=True)
+            self._consts[38:47] = (*a, *one_minus_a, *d)
+            self._axes = axes
+        io[0:3] = angles
+        if tilt is not None:
+            io[3:6] = tilt
+        io[6:18] = (vx_ref, vy_ref, theta, *gate._state, *gate._dwell_s, *adm._velocity)
+        self._run(*self._addresses)
+        s0, s1, s2, d0, d1, d2, v0, v1, v2 = io[9:18].tolist()
+        gate._state = [int(s0), int(s1), int(s2)]
+        gate._dwell_s = [d0, d1, d2]
+        adm._velocity = [v0, v1, v2]
+        out = io[_OUT].copy()
+        active_f = out[12:15]
+        return (
+            out[0:3], out[3:6], out[6:9], out[9:12], active_f > 0.0, active_f, out[15:18],
+            out[18:21],
+        )  # fmt: skip
