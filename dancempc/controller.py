@@ -427,6 +427,7 @@ class Controller:
                     self._admittance,
                     self._self_motion is not None,
                     dt,
+                    self._self_motion,
                 ),
                 "the tick front",
             )
@@ -968,18 +969,12 @@ class Controller:
         jac_rows = world_jacobian_rows(self._jacobian_rows, c, s)
         n_ticks = self.n_ticks
         stuck_signs = self._stuck.tick(base.velocity, self._prev_cmd) if n_ticks else []
-        self_motion = self._self_motion
-        tilt = None
-        if self_motion is not None:
-            if n_ticks:
-                accel = base.accel
-                if _vec3(accel):
-                    ax, ay, az = accel.tolist()
-                else:
-                    ax, ay, az = np.asarray(accel, dtype=float).reshape(3).tolist()
-                if math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az):  # rot @ accel
-                    self_motion.step(np.array([c * ax + s * ay, c * ay - s * ax, az]))
-            tilt = self_motion._x[:3]  # (read, not kept: the front copies it)
+        accel = None  # the base's world-frame acceleration the front's self-motion model takes
+        if self._self_motion is not None and n_ticks:
+            a = base.accel
+            ax, ay, az = a.tolist() if _vec3(a) else np.asarray(a, dtype=float).reshape(3).tolist()
+            if math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az):
+                accel = (ax, ay, az)
         if self._paper_estimator is not None:  # observe() leaves the estimate in the estimator
             self._angles = self._paper_estimator.angles_rad
         pose_desired, v_ref = self.reference.pose_velocity(t)
@@ -987,7 +982,7 @@ class Controller:
         front.use_baseline(self._calibration._baseline)
         (
             relative, force_est, force_spring, accepted, active, active_f, qh_body, qh_world
-        ) = front.step_views(self._angles, tilt, vx_ref, vy_ref, theta)  # fmt: skip
+        ) = front.step_views(self._angles, None, vx_ref, vy_ref, theta, accel)  # fmt: skip
         out = self.corrector.step(
             CorrectorInput(t, base.pose, base.velocity, qh_world, active, accepted, relative)
         )

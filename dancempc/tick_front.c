@@ -14,14 +14,15 @@
 enum {
     F_ANGLES = 0, F_TILT = 3, F_VX_REF = 6, F_VY_REF = 7, F_THETA = 8, F_GATE = 9, F_DWELL = 12,
     F_VEL = 15, F_RELATIVE = 18, F_FORCE = 21, F_SPRING = 24, F_ACCEPTED = 27, F_ACTIVE = 30,
-    F_QH_BODY = 33, F_QH_WORLD = 36, F_SPEED = 39, F_SIZE = 40
+    F_QH_BODY = 33, F_QH_WORLD = 36, F_SPEED = 39, F_ACCEL = 40, F_ADVANCE = 43, F_X = 44,
+    F_SIZE = 50
 };
 
 enum {
     K_BASELINE = 0, K_HAS_TILT = 3, K_THRESHOLD = 4, K_ZERO = 7, K_THETA_MAX = 8, K_F_MAX = 9,
     K_THETA_C = 12, K_SPRING = 15, K_ON = 24, K_OFF = 27, K_DWELL_STATIC = 30,
     K_DWELL_MOVING = 33, K_STATIC_SPEED = 36, K_DT = 37, K_A = 38, K_ONE_MINUS_A = 41,
-    K_DAMPING = 44, K_SIZE = 47
+    K_DAMPING = 44, K_OWN_MOTION = 47, K_AD = 48, K_BD = 84, K_SIZE = 102
 };
 
 enum { IDLE = 0, DWELL = 1, ACTIVE = 2 };
@@ -30,13 +31,36 @@ int dmpc_front_layout(int which) { return which == 0 ? F_SIZE : K_SIZE; }
 
 void dmpc_front_run(double *io, const double *k) {
     double rel[3], f[3], mag[3], c, s;
-    const double *dwell;
+    const double *dwell, *tilt = io + F_TILT;
     int axis, static_, any_active;
+    /* SelfMotionModel.step (the front owns its state x): x = Ad x + Bd (rot @ accel), then its
+     * tilt; rot @ accel and the products as sums in order */
+    if (k[K_OWN_MOTION] != 0.0) {
+        double *x = io + F_X;
+        if (io[F_ADVANCE] != 0.0) {
+            double a[3], next[6];
+            const double *w = io + F_ACCEL;
+            int i, j;
+            c = cos(io[F_THETA]);
+            s = sin(io[F_THETA]);
+            a[0] = c * w[0] + s * w[1];
+            a[1] = c * w[1] - s * w[0];
+            a[2] = w[2];
+            for (i = 0; i < 6; ++i) {
+                double ax = 0.0, bu = 0.0;
+                for (j = 0; j < 6; ++j) ax += k[K_AD + 6 * i + j] * x[j];
+                for (j = 0; j < 3; ++j) bu += k[K_BD + 3 * i + j] * a[j];
+                next[i] = ax + bu;
+            }
+            for (i = 0; i < 6; ++i) x[i] = next[i];
+        }
+        tilt = x;
+    }
     /* relative angles (Calibration.relative), the self-motion tilt, the dead-band */
     for (axis = 0; axis < 3; ++axis) {
         double x = io[F_ANGLES + axis] - k[K_BASELINE + axis];
         double p = k[K_THRESHOLD + axis];
-        if (k[K_HAS_TILT] != 0.0) x = x - io[F_TILT + axis];
+        if (k[K_HAS_TILT] != 0.0) x = x - tilt[axis];
         if (fabs(x) > p)
             rel[axis] = k[K_ZERO] != 0.0 ? x : copysign(fabs(x) - p, x);
         else

@@ -5,7 +5,9 @@ angles (eq. 10) less the self-motion tilt, the dead-band (11), the force map (12
 spring-law force, the state judgement (:class:`~dancempc.intent.IntentGate`), the admittance
 (13, :class:`~dancempc.intent.Admittance`) and the world frame: ~25 small NumPy and Python
 steps. :class:`TickFront` does the same operations in ``tick_front.c``, on the gate's and the
-admittance's state (copied in and out each tick, so the Python objects stay the state).
+admittance's state (copied in and out each tick, so the Python objects stay the state). Given
+the controller's self-motion model (``motion``) it also advances that model by the base's
+acceleration first (``SelfMotionModel.step``): the model's state is then a view of the front's.
 
 The Python code is the reference and runs whenever this does not apply: with partner following
 (``intent.following.enabled``: its forces, phase and variable damping), without a compiler
@@ -24,13 +26,15 @@ import numpy as np
 
 from dancempc.intent import Admittance, ForceMap, IntentGate
 from dancempc.jit import load_checked
+from dancempc.selfmotion import SelfMotionModel
 
 __all__ = ["TickFront"]
 
 _SOURCE = Path(__file__).with_name("tick_front.c")
 _FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math")
-_N_IO, _N_CONST = 40, 47
+_N_IO, _N_CONST = 50, 102
 _OUT = slice(18, 40)
+_ACCEL, _ADVANCE, _X = slice(40, 43), 43, slice(44, 50)
 
 
 def _library() -> Any:
@@ -57,6 +61,9 @@ class TickFront:
         The self-motion tilt is subtracted (the caller passes it each tick).
     dt_s
         Control period [s].
+    motion
+        The self-motion model whose state this front keeps and advances (:meth:`step_motion`):
+        its ``_x`` becomes a view of the front's state vector (``self_motion`` must be True).
 
     Raises RuntimeError if the C code cannot be built (no compiler).
     """
@@ -71,6 +78,7 @@ class TickFront:
         admittance: Admittance,
         self_motion: bool,
         dt_s: float,
+        motion: SelfMotionModel | None = None,
     ) -> None:
         self._run = _library().dmpc_front_run
         self._gate, self._admittance = gate, admittance
@@ -84,10 +92,19 @@ class TickFront:
                 *gate._on, *gate._off, *gate._dwell_static, *gate._dwell_moving,
                 float(gcfg.static_speed_mps), float(dt_s),
                 *([0.0] * 9),
+                float(motion is not None),
+                *(motion._ad.ravel().tolist() if motion is not None else [0.0] * 36),
+                *(motion._bd.ravel().tolist() if motion is not None else [0.0] * 18),
             ],
             dtype=float,
         )  # fmt: skip
         assert self._consts.size == _N_CONST
+        if motion is not None:
+            if not self_motion or motion._ad.shape != (6, 6) or motion._bd.shape != (6, 3):
+                raise ValueError("the front keeps a (6, 6), (6, 3) self-motion model's state")
+            self.io[_X] = motion._x
+            motion._x = self.io[_X]  # (its reset() and tilt_rad read and write it in place)
+        self._motion = motion
         self._axes: Any = None
         self._baseline: np.ndarray | None = None
         self._addresses = (self.io.ctypes.data, self._consts.ctypes.data)
@@ -142,11 +159,15 @@ class TickFront:
         vx_ref: float,
         vy_ref: float,
         theta: float,
+        accel: tuple[float, float, float] | None = None,
     ) -> tuple[Any, ...]:
         """:meth:`step` as views of one fresh copy of its outputs.
 
         ``(relative, force_est, force_spring, accepted, active, active as floats (1, 0),
-        qh_body, qh_world)``.
+        qh_body, qh_world)``. With the front's own self-motion model (``motion``) ``tilt`` is
+        not read: the model is advanced first by the base's world-frame acceleration ``accel``
+        (``SelfMotionModel.step(rotation_world_to_body(theta) @ accel)``; None: not advanced)
+        and its tilt subtracted.
         """
         io, gate, adm = self.io, self._gate, self._admittance
         axes = adm._axes
@@ -155,7 +176,13 @@ class TickFront:
             self._consts[38:47] = (*a, *one_minus_a, *d)
             self._axes = axes
         io[0:3] = angles
-        if tilt is not None:
+        if self._motion is not None:
+            if accel is None:
+                io[_ADVANCE] = 0.0
+            else:
+                io[_ADVANCE] = 1.0
+                io[_ACCEL] = accel
+        elif tilt is not None:
             io[3:6] = tilt
         io[6:18] = (vx_ref, vy_ref, theta, *gate._state, *gate._dwell_s, *adm._velocity)
         self._run(*self._addresses)

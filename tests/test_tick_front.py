@@ -150,3 +150,55 @@ def test_following_keeps_the_python_code() -> None:
         config = cfg.load(path).with_updates({"control.compiled": "compiled"})
         ctl = Controller(config, make_plant(config, np.random.default_rng(0)))
         assert (ctl._front is not None) is front, path
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    ticks=st.lists(
+        st.tuples(
+            st.lists(st.sampled_from(LEVELS[:9]), min_size=3, max_size=3),
+            st.one_of(st.none(), st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3)),
+            st.floats(-4.0, 4.0),
+        ),
+        min_size=1,
+        max_size=25,
+    ),
+    mode=st.sampled_from(["zero", "shrink"]),
+)
+def test_front_with_its_self_motion_is_the_python_code(
+    ticks: list[tuple[list[float], list[float] | None, float]], mode: str
+) -> None:
+    """A front that keeps the self-motion model (``motion``): the model advanced by the world
+    acceleration at the heading (``SelfMotionModel.step(rot @ accel)``; None: not advanced),
+    then its tilt subtracted, as the Python code does; the model's state is the front's."""
+    from dancempc.selfmotion import SelfMotionModel
+
+    rng = np.random.default_rng(2)
+    a_c = np.zeros((6, 6))
+    a_c[:3, 3:] = np.eye(3)
+    a_c[3:, :3] = -np.diag([40.0, 35.0, 20.0])
+    a_c[3:, 3:] = -np.diag([2.0, 2.5, 1.0]) + 0.1 * rng.normal(size=(3, 3))
+    b_c = np.zeros((6, 3))
+    b_c[3:, :] = rng.normal(size=(3, 3))
+    ref, cmp_, _ = _pair(mode, True, 0.02)
+    model_ref, model_cmp = SelfMotionModel(a_c, b_c, DT), SelfMotionModel(a_c, b_c, DT)
+    front = TickFront(cmp_[1], mode, cmp_[3], cmp_[4], cmp_[5], cmp_[6], True, DT, motion=model_cmp)
+    front.use_baseline(cmp_[0])
+    for level, accel, theta in ticks:
+        angles = np.array(level) + ref[0]
+        if accel is not None:
+            model_ref.step(rotation_world_to_body(theta) @ np.array(accel))
+        expected = _python(ref, angles, model_ref.tilt_rad, 0.1, 0.0, theta)
+        got = front.step_views(
+            angles, None, 0.1, 0.0, theta, None if accel is None else tuple(accel)
+        )
+        got_as_step = (*got[:5], *got[6:])
+        for e, g in zip(expected[:7], got_as_step, strict=True):
+            assert _close(e, g), (expected, got)
+        assert _close(got[5], got[4].astype(float))
+        assert _close(model_cmp.tilt_rad, model_ref.tilt_rad)
+        assert _close(model_cmp._x, model_ref._x)
+        assert ref[5]._state == cmp_[5]._state
+        assert _close(ref[6]._velocity, cmp_[6]._velocity)
+    model_cmp.reset()
+    assert not front.io[44:50].any()  # the model's state is the front's
