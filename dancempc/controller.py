@@ -644,15 +644,7 @@ class Controller:
         samples = self._samples
         if samples is not None:
             # buffered as floats, run at the next read (the tick); else the Python path
-            g, a, b = sample.gyro_radps, sample.acc_mps2, sample.base_accel_body_mps2
-            if _vec3(g) and _vec3(a) and _vec3(b):
-                samples.add(
-                    float(sample.t_s),
-                    g.tolist(),
-                    a.tolist(),
-                    float(sample.base_yaw_rate_radps),
-                    b.tolist(),
-                )
+            if samples.add_sample(sample):
                 return
             samples.flush()  # then this one through the Python code, on the objects' state
             samples.sync()

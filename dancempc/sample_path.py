@@ -38,6 +38,7 @@ import numpy as np
 
 from dancempc.detectors import StuckImuDetector
 from dancempc.estimation import BASE_STILL_EPS, AttitudeEstimator, EstimateFlag
+from dancempc.floats import FLOAT64
 from dancempc.jit import built, load_checked
 from dancempc.safety import SafetySupervisor
 
@@ -96,8 +97,9 @@ class SamplePath:
         dll = _library()
         self._estimator, self._supervisor, self._stuck = estimator, supervisor, stuck
         self._capacity = max(int(capacity), 1)
-        self._rows = array("d")
-        """The buffered samples' numbers, row after row (:meth:`add`'s arguments, in order)."""
+        self._rows: list[float] = []
+        """The buffered samples' numbers, row after row (:meth:`add`'s arguments, in order): a
+        list (its ``extend`` costs a quarter of an ``array``'s), an array at :meth:`flush`."""
         self._n = 0
         self._state = np.zeros(_N_STATE)
         self._consts = self._constants()
@@ -158,12 +160,37 @@ class SamplePath:
         self._rows.extend((t_s, *gyro, *acc, yaw_rate, *base_accel))
         self._n += 1
 
+    def add_sample(self, sample: Any) -> bool:
+        """:meth:`add` of an ``ImuSample`` whose vectors are float64 (3,) arrays; else False.
+
+        (``Controller.observe``'s one call per sample: the checks and the floats here.)
+        """
+        g, a, b = sample.gyro_radps, sample.acc_mps2, sample.base_accel_body_mps2
+        if not (
+            type(g) is np.ndarray
+            and type(a) is np.ndarray
+            and type(b) is np.ndarray
+            and g.dtype is FLOAT64
+            and a.dtype is FLOAT64
+            and b.dtype is FLOAT64
+            and g.shape == (3,)
+            and a.shape == (3,)
+            and b.shape == (3,)
+        ):
+            return False
+        t_s, yaw = float(sample.t_s), float(sample.base_yaw_rate_radps)
+        if self._n == self._capacity:
+            self.flush()
+        self._rows.extend((t_s, *g.tolist(), *a.tolist(), yaw, *b.tolist()))
+        self._n += 1
+        return True
+
     def flush(self) -> None:
         """Run the buffered samples (C for the usual ones, Python for the others), in order."""
         n = self._n
         if not n:
             return
-        rows = self._rows
+        rows = array("d", self._rows)
         address = rows.buffer_info()[0]
         i = 0
         try:
@@ -185,7 +212,7 @@ class SamplePath:
                     i += 1
         finally:
             self._n = 0
-            del rows[:]
+            del self._rows[:]
 
     def sync(self) -> None:
         """Copy the whole state back into the Python objects (they own it again).

@@ -315,3 +315,35 @@ def test_modes_and_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
     assert make_sample_path("auto", *parts) is None  # the Python path, logged
     with pytest.raises(RuntimeError, match="no C compiler"):
         make_sample_path("compiled", *parts)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    kinds=st.lists(
+        st.sampled_from(["array", "array", "list", "float32", "shape4", "int_t"]),
+        min_size=1,
+        max_size=12,
+    )
+)
+def test_add_sample_is_add_of_its_floats(kinds: list[str]) -> None:
+    """``add_sample`` buffers what ``add`` of the sample's floats buffers, and refuses (False,
+    nothing buffered) a sample whose vectors are not float64 (3,) arrays."""
+    from dancempc.types import ImuSample
+
+    by_add, by_sample = (SamplePath(*_parts(EstimatorConfig(), DetectorsConfig())) for _ in "ab")
+    for k, kind in enumerate(kinds):
+        g, a, b = np.array([0.01, -0.02, 0.03]) * k, np.array([0.1, 0.2, 9.8]), np.zeros(3)
+        t: Any = 0.002 * k if kind != "int_t" else k
+        vectors: list[Any] = [g, a, b]
+        if kind == "list":
+            vectors[k % 3] = vectors[k % 3].tolist()
+        elif kind == "float32":
+            vectors[k % 3] = vectors[k % 3].astype(np.float32)
+        elif kind == "shape4":
+            vectors[k % 3] = np.append(vectors[k % 3], 0.0)
+        sample = ImuSample(t, vectors[0], vectors[1], 0.5 * k, vectors[2])
+        fits = kind in ("array", "int_t")
+        assert by_sample.add_sample(sample) is fits
+        if fits:
+            by_add.add(float(t), g.tolist(), a.tolist(), 0.5 * k, b.tolist())
+        assert list(by_sample._rows) == list(by_add._rows) and by_sample._n == by_add._n
