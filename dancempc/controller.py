@@ -64,7 +64,7 @@ from dancempc.jit import built
 from dancempc.reference import Reference, build_reference
 from dancempc.robot.drive import Drive, rotation_world_to_body
 from dancempc.robot.plants import plant_model
-from dancempc.safety import SafetyEvent, SafetyInput, SafetySupervisor, world_jacobian_rows
+from dancempc.safety import SafetyEvent, SafetyInput, SafetySupervisor
 from dancempc.sample_path import make_sample_path
 from dancempc.selfmotion import SelfMotionModel
 from dancempc.tick_front import TickFront
@@ -569,7 +569,7 @@ class Controller:
         self._prev_wheels = [0.0] * self.drive.n_wheels
         """:attr:`_prev_wheel_cmd` as floats (the compiled tick's, :meth:`_tick_front`)."""
         self._w_max = self.drive.wheel_speed_limit_radps
-        self._jacobian_rows = [tuple(row) for row in self.drive.jacobian_body.tolist()]
+        self._jacobian_body = self.drive.jacobian_body
         self._a_max = self.drive.wheel_accel_limit_radps2
         self.n_ticks = 0
         """Ticks run so far."""
@@ -957,8 +957,8 @@ class Controller:
         if not math.isfinite(theta):  # bad odometry: rotate with the last good heading
             theta = self._theta_last
         self._theta_last = theta
-        c, s = math.cos(theta), math.sin(theta)  # world -> body at this tick's heading
-        jac_rows = world_jacobian_rows(self._jacobian_rows, c, s)
+        rot = rotation_world_to_body(theta)  # world -> body at this tick's heading, once
+        jacobian = self._jacobian_body @ rot  # (NumPy's: the supervisor's rules compare exactly)
         n_ticks = self.n_ticks
         stuck_signs = self._stuck.tick(base.velocity, self._prev_cmd) if n_ticks else []
         accel = None  # the base's world-frame acceleration the front's self-motion model takes
@@ -981,7 +981,7 @@ class Controller:
         estimator = self._estimator
         cmd, wheel_speeds, mode, state = self._supervisor.step_values(
             t, theta, out.cmd, out.status, out.fallback, force_spring, estimator.healthy,
-            estimator.bias_radps, relative, tuple(stuck_signs), jac_rows,
+            estimator.bias_radps, relative, tuple(stuck_signs), rot, jacobian,
         )  # fmt: skip
         self._prev_cmd = cmd
         # the wheel speeds of the command and of the corrector's demand (a non-finite entry as
@@ -994,8 +994,8 @@ class Controller:
             (dy if isfinite(dy) else 0.0),
             (dz if isfinite(dz) else 0.0),
         )
-        wheels = [jx * vx + jy * vy + jz * om for jx, jy, jz in jac_rows]
-        demands = [jx * dx + jy * dy + jz * dz for jx, jy, jz in jac_rows]
+        wheels = [jx * vx + jy * vy + jz * om for jx, jy, jz in jacobian.tolist()]
+        demands = [jx * dx + jy * dy + jz * dz for jx, jy, jz in jacobian.tolist()]
         prev = self._prev_wheels
         w_peak, d_peak = peak_abs_list(wheels), peak_abs_list(demands)
         w_acc = peak_abs_list([(w - p) / dt for w, p in zip(wheels, prev, strict=True)])

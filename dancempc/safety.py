@@ -71,7 +71,6 @@ __all__ = [
     "intervention_count",
     "parse_state",
     "stop_count",
-    "world_jacobian_rows",
 ]
 
 log = logging.getLogger(__name__)
@@ -292,9 +291,6 @@ class SafetySupervisor:
         self.dt_s = float(dt_s)
         self._jac = drive.jacobian_body
         self._pinv = np.linalg.pinv(self._jac)
-        self._pinv_columns = [tuple(col) for col in self._pinv.T.tolist()]
-        """The pseudo-inverse's columns (one per wheel), for :meth:`step_values`."""
-        self._jac_rows = [tuple(row) for row in self._jac.tolist()]
         self._w_max = drive.wheel_speed_limit_radps * _MARGIN
         self._a_step = drive.wheel_accel_limit_radps2 * self.dt_s * _MARGIN
         self._qs_ticks = int(math.floor(config.quasi_static_time_s / self.dt_s + 1e-9))
@@ -405,18 +401,20 @@ class SafetySupervisor:
         bias: np.ndarray | None,
         torso: np.ndarray | None,
         fault_signs: tuple[str, ...],
-        jac_rows: list[tuple[float, float, float]],
+        rot: np.ndarray,
+        jac_world: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray, str, str]:
         """:meth:`step` of ``SafetyInput(t, theta, cmd, ...)`` without its objects (issue 13).
 
         Returns ``(cmd_world, wheel_cmd_radps, mode, state)`` (the controller's compiled tick).
 
-        ``theta`` must be finite and ``jac_rows`` the rows of ``drive.jacobian_body @
-        rotation_world_to_body(theta)`` (:func:`world_jacobian_rows`). A quiet tick (the
-        supervisor on, no latch, a fresh finite command, a finite force no limit is near, no sign
-        of an estimator fault nor one held) runs here on floats: the same rules on the same state,
-        the 3-vector products as sums in order (NumPy's may differ in the last bit); any other
-        tick runs :meth:`step` itself, decided before anything changes.
+        ``theta`` must be finite, ``rot`` and ``jac_world`` this tick's at it
+        (:func:`~dancempc.robot.drive.rotation_world_to_body`, ``drive.jacobian_body @ rot``). A
+        quiet tick (the supervisor on, no latch, a fresh finite command, a finite force no limit
+        is near, no sign of an estimator fault nor one held) runs here, its logic on floats and
+        its products NumPy's: the same rules on the same state, the same numbers bit for bit
+        (the rules compare wheel speeds exactly: a brake's last step, an acceleration clip); any
+        other tick runs :meth:`step` itself, decided before anything changes.
         """
         cfg = self.config
         quiet = (
@@ -457,11 +455,10 @@ class SafetySupervisor:
                 and (t_last is None or not t - t_last <= cfg.fault_hold_s)
             )
         if not quiet:
-            rot = rotation_world_to_body(theta)
             decision = self.step(
                 SafetyInput(
                     t, theta, cmd, status, fallback, force, healthy, bias, torso, fault_signs,
-                    rot, self._jac @ rot,
+                    rot, jac_world,
                 )
             )  # fmt: skip
             return decision.cmd_world, decision.wheel_cmd_radps, decision.mode, decision.state
@@ -499,35 +496,27 @@ class SafetySupervisor:
             scale = min(scale, w_lim / yaw)
             if yaw > w_lim * _MATERIAL:
                 mask |= _BIT_YAW_RATE
-        if scale < 1.0:
-            cx, cy, cz = cx * scale, cy * scale, cz * scale
-        # rule 5: the wheel limits (_limit_wheels)
-        wheel = [jx * cx + jy * cy + jz * cz for jx, jy, jz in jac_rows]
-        peak = _peak_abs_items(wheel)
+        target = cmd * scale if scale < 1.0 else cmd
+        # rule 5: the wheel limits (_limit_wheels); NumPy's products, as the rules make them
+        wheel = jac_world @ target
+        peak = _peak_abs_items(wheel.tolist())
         if peak > self._w_max:
-            ratio = self._w_max / peak
-            wheel = [w * ratio for w in wheel]
+            wheel = wheel * (self._w_max / peak)
             if peak > self._w_max * _MATERIAL:
                 mask |= _BIT_WHEEL_SPEED
-        prev = self._wheel_prev.tolist()
-        delta = [w - p for w, p in zip(wheel, prev, strict=True)]
-        peak = _peak_abs_items(delta)
+        prev = self._wheel_prev
+        peak = _peak_abs_items([w - p for w, p in zip(wheel.tolist(), prev.tolist(), strict=True)])
         if peak > self._a_step:
-            ratio = self._a_step / peak
-            wheel = [p + d * ratio for p, d in zip(prev, delta, strict=True)]
+            wheel = prev + (wheel - prev) * (self._a_step / peak)
             if peak > self._a_step * _MATERIAL:
                 mask |= _BIT_WHEEL_ACCEL
         # the decision (_decide): the world twist of the wheel speeds
-        b0 = b1 = b2 = 0.0
-        for (p0, p1, p2), w in zip(self._pinv_columns, wheel, strict=True):
-            b0, b1, b2 = b0 + p0 * w, b1 + p1 * w, b2 + p2 * w
-        c, s = math.cos(theta), math.sin(theta)
-        out = [c * b0 - s * b1, s * b0 + c * b1, b2]
-        if not math.isfinite(out[0] + out[1] + out[2]):  # cannot happen: every input was checked
-            wheel_a = self._brake()
-            cmd_a = rotation_world_to_body(theta).T @ (self._pinv @ wheel_a)
-        else:
-            wheel_a, cmd_a = np.array(wheel), np.array(out)
+        rot_t = rot.T
+        cmd_a = rot_t @ (self._pinv @ wheel)
+        if not _finite(cmd_a):  # cannot happen: every input was checked
+            wheel = self._brake()
+            cmd_a = rot_t @ (self._pinv @ wheel)
+        wheel_a = wheel
         self._wheel_prev = wheel_a
         self._previous_mode = mode
         reasons, ordered = _QUIET_REASONS[mask]
@@ -826,16 +815,6 @@ class SafetySupervisor:
             )
             log.log(level, "safety: %s at t=%.2f s%s", reason, t, f": {detail}" if detail else "")
         self._previous_reasons = reasons  # the tick's own set, not changed after its decision
-
-
-def world_jacobian_rows(
-    jac_body_rows: list[tuple[float, float, float]], c: float, s: float
-) -> list[tuple[float, float, float]]:
-    """The rows of ``jacobian_body @ rotation_world_to_body(theta)``, ``c, s = cos, sin(theta)``.
-
-    Row ``(j0, j1, j2)`` is ``(j0 c - j1 s, j0 s + j1 c, j2)``: NumPy's product's values.
-    """
-    return [(j0 * c - j1 * s, j0 * s + j1 * c, j2) for j0, j1, j2 in jac_body_rows]
 
 
 def _rot(tick: _Tick) -> np.ndarray:

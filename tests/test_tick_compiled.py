@@ -2,14 +2,15 @@
 reference tick (issue 13).
 
 With ``control.compiled`` and partner following off the controller runs a leaner tick: the
-supervisor judges the tick's values on floats when the tick is quiet and runs its own
-:meth:`~dancempc.safety.SafetySupervisor.step` otherwise; the wheel speeds, the ratios and the
-self-motion input are sums in order (NumPy's products may differ in the last bit). Pinned here:
+supervisor judges a quiet tick's values (its logic on floats, its products NumPy's) and runs its
+own :meth:`~dancempc.safety.SafetySupervisor.step` otherwise; the front advances the self-motion
+model in C and the wheel ratios are sums in order (NumPy's products may differ in the last bit).
+Pinned here:
 
 - the supervisor, tick sequences that cross every rule's edge (stale and non-finite commands,
   failing statuses, forces near and over the limits, estimator signs, IMU silence, latches and
-  their release), against its own ``step``: the same commands and wheels (1e-12), the same
-  modes, states, events and stop counts, the same state after every tick;
+  their release), against its own ``step``: the same commands and wheels bit for bit, the
+  same modes, states, events and stop counts, the same state after every tick;
 - whole closed-loop runs (paper and MPC, faults that trip the supervisor), ``control.compiled``
   against ``python``: every logged column at 1e-12, every text column equal.
 """
@@ -118,8 +119,9 @@ def _state(sup: safety.SafetySupervisor) -> tuple[Any, ...]:
 
 
 def _close(a: Any, b: Any) -> bool:
+    """The same numbers, bit for bit (the quiet tick's products are NumPy's, as the rules')."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-12, atol=1e-12))
+    return a.shape == b.shape and a.tobytes() == b.tobytes()
 
 
 def _run_pair(
@@ -128,7 +130,6 @@ def _run_pair(
     """Both supervisors through the sequence, checked after each tick; the quiet ticks' count."""
     drive = Drive(DriveConfig())
     ref, fast = (safety.SafetySupervisor(_config(variant), drive, DT) for _ in range(2))
-    jac_body_rows = [tuple(row) for row in drive.jacobian_body.tolist()]
     k, quiet, magnitude = 0, 0, 0.0
     calls, inner = [0], fast.step
 
@@ -162,8 +163,7 @@ def _run_pair(
             before = calls[0]
             got = fast.step_values(
                 t, theta, cmd.copy(), spec["status"], spec["fallback"], f.copy(),
-                spec["healthy"], bias, torso, spec["signs"],
-                safety.world_jacobian_rows(jac_body_rows, math.cos(theta), math.sin(theta)),
+                spec["healthy"], bias, torso, spec["signs"], rot, drive.jacobian_body @ rot,
             )  # fmt: skip
             quiet += calls[0] == before
             assert _close(got[0], expected.cmd_world), (k, got, expected)
