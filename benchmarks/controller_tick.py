@@ -81,8 +81,11 @@ PARTS: tuple[tuple[str, str, str], ...] = (
 )
 """With ``control.compiled`` the samples are buffered by ``Controller.observe`` and run in C by
 one ``flush`` at the tick's start (the estimator's and the detector's per-sample Python then runs
-only for samples that need a flag), and the tick front (relative angles to the human velocity)
-is one C call: the force map, the state judgement and the admittance then do not run."""
+only for samples that need a flag), and the tick front (the self-motion model, relative angles
+to the human velocity) is one C call: the force map, the state judgement and the admittance then
+do not run. With following off the tick is ``Controller._tick_front``: the supervisor judges a
+quiet tick by ``step_values`` (``safety supervisor``), any other by ``step`` (``(reference)``,
+inside the first's time)."""
 
 
 # (label, attribute path on the MPC corrector, method): the pieces of MpcCorrector.step()
