@@ -198,6 +198,24 @@ def test_set_reaches_subcommands_of_other_modules():
             assert any("--set" in a.option_strings for a in sub.choices[name]._actions), name
 
 
+def test_every_mode_option_offers_every_mode():
+    """Each subcommand with ``--mode`` offers the modes of dancempc.modes.MODES, no fewer
+    (``serve`` offered paper and mpc only: the paper_feedback ablation could not run on a
+    robot except through --set)."""
+    from dancempc.cli import build_parser
+    from dancempc.modes import MODES
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, type(parser._subparsers._actions[-1])))
+    seen = []
+    for name, command in sub.choices.items():
+        for action in command._actions:
+            if "--mode" in action.option_strings:
+                assert tuple(action.choices) == MODES, name
+                seen.append(name)
+    assert {"run", "serve"} <= set(seen), seen
+
+
 def test_each_command_imports_only_its_own_module():
     """SUBCOMMAND_MODULES is the truth (each module registers exactly the commands it lists),
     and a command imports its own module only: ``serve`` neither the tuner (Optuna) nor the

@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from dancempc.modes import MODES
+
 __all__ = ["add_parser", "cmd_serve", "cmd_sim_robot"]
 
 
@@ -124,7 +126,7 @@ def add_parser(sub: Any) -> None:
         "(IMU only), reply: and null: (drive only).",
     )
     p.add_argument("experiment", help="experiment YAML (rates, routine, controller)")
-    p.add_argument("--mode", choices=["paper", "mpc"], default=None, help="override the mode")
+    p.add_argument("--mode", choices=list(MODES), default=None, help="override the mode")
     p.add_argument("--imu", required=True, help="IMU source URI")
     p.add_argument("--drive", required=True, help="drive sink URI")
     p.add_argument(
