@@ -176,32 +176,45 @@ def test_polish_is_none_or_the_exact_solution(n, level, noise, limit, bounds, du
 def test_dependent_rows_cost_at_most_max_drops_factorisations(n, copies, max_drops, level, varies):
     """Every rate row repeated ``copies`` more times (dependent), all of them guessed active: the
     polish factors at most ``max_drops`` + its rounds + 1 times, and returns nothing or the exact
-    solution (DAQP's, 1e-6); with ``max_drops`` at least the dependent rows it certifies as an
-    unbounded polish does. (Unbounded, a stiff partner's infeasible hard QP took ~300
-    factorisations, ~20 ms, per tick at N = 25.)"""
+    solution (DAQP's, 1e-6); it certifies exactly when an unbounded polish certifies with at most
+    ``max_drops`` drops (a row left out because it depends on the active rows), and then gives
+    the same point. The drops needed are more than the dependent rows where a row and its copy
+    leave the active set and come back together (``make fuzz``: 15 rows, one copy each, needed
+    17 drops). (Unbounded, a stiff partner's infeasible hard QP took ~300 factorisations,
+    ~20 ms, per tick at N = 25.)"""
     D = np.eye(n) - np.eye(n, k=-1)
     H = 2.0 * (np.eye(n) + 0.01 * D.T @ D)
     q = -2.0 * np.full(n, level)  # far beyond what the rate limit lets the ramp reach: all active
     A = np.vstack([D] * (copies + 1))
     m = A.shape[0]
     up = np.full(m, 0.1)
-    calls = []
+    rounds = 25
     real = osqp_.dposv
 
-    def counting(S, b):
-        calls.append(S.shape[0])
-        return real(S, b)
+    def solve(budget):
+        calls, drops = [], []
 
-    rounds = 25
-    polish = _ActiveSetPolish(
-        H, A.copy(), varies, np.zeros(m, bool), np.ones(m, bool), rounds, max_drops
-    )
-    with mock.patch.object(osqp_, "dposv", counting):
-        got = polish.solve(q, -up, up, np.zeros(n), np.full(m, 1.0))  # every row guessed active
-    assert len(calls) <= max_drops + rounds + 2
-    dependent = copies * n
-    if max_drops >= dependent:
+        def counting(S, b):
+            out = real(S, b)
+            calls.append(S.shape[0])
+            drops.append(out[2] > 0)
+            return out
+
+        polish = _ActiveSetPolish(
+            H, A.copy(), varies, np.zeros(m, bool), np.ones(m, bool), rounds, budget
+        )
+        with mock.patch.object(osqp_, "dposv", counting):
+            got = polish.solve(q, -up, up, np.zeros(n), np.full(m, 1.0))  # all guessed active
+        return got, len(calls), int(np.sum(drops))
+
+    got, calls, _ = solve(max_drops)
+    assert calls <= max_drops + rounds + 2
+    free, _, needed = solve(10**6)
+    if free is not None and needed <= max_drops:
         assert got is not None
+        np.testing.assert_array_equal(got[0], free[0])
+    elif free is None or needed > max_drops:
+        assert got is None
     if got is not None:
         x_ref, _, flag, _ = daqp.solve(
             H, q, A, up.copy(), -up.copy(), np.zeros(m, dtype=np.int32), primal_tol=1e-9
