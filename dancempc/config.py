@@ -630,6 +630,19 @@ class FollowingConfig(_Model):
         "the controller's force-error bound (residual), so the tank keeps no energy an estimate "
         "known to be that far off made up (flows out still at force_uncertainty_n)",
     )
+    hand_source: Literal["kalman", "figure"] = Field(
+        "kalman",
+        description="the partner's hand the MPC's interaction-force objective pulls toward: "
+        "kalman: the impedance estimate's (p + (F_now + D (v - v_h)) / K, gated by "
+        "hand_error_fraction_max); figure (with phase_force figure): the figure fit's, "
+        "sigma r(t + L) + b at the fit's lead, scale and offset with its stiffness, once the "
+        "fit saw hand_window_min_s of motion (the impedance estimate's before)",
+    )
+    hand_window_min_s: NonNegFloat = Field(
+        1.0,
+        description="hand_source figure: the figure fit's hand only once its window held this "
+        "much motion [s]",
+    )
     hand_error_fraction_max: PosFloat | None = Field(
         None,
         description="residual: the MPC's interaction-force objective (the partner's estimated "
@@ -828,6 +841,16 @@ class FollowingConfig(_Model):
                 self.brake_impedance,
                 "needs phase_force 'figure' (the fit is the figure phase's); allowed otherwise: "
                 "kalman",
+            )
+        if self.hand_source == "figure" and (
+            self.phase_force != "figure" or self.impedance_estimator != "kalman"
+        ):
+            raise _CrossFieldError(
+                "hand_source",
+                self.hand_source,
+                "needs phase_force 'figure' and impedance_estimator 'kalman' (the hand is the "
+                "figure phase's fit, told the MPC where the kalman hand would be); allowed "
+                "otherwise: kalman",
             )
         if self.brake_damping and not (self.brake_reserve and self.impedance_estimator == "kalman"):
             raise _CrossFieldError(

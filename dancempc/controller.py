@@ -750,7 +750,17 @@ class Controller:
                 k_hat = impedance.stiffness_n_per_m
                 k_std = impedance.stiffness_std_n_per_m
                 d_hat, d_std = impedance.damping_ns_per_m, impedance.damping_std_ns_per_m
-                if self._set_partner is not None:
+                figure = (
+                    phase.hand(t, follow.hand_window_min_s)
+                    if follow.hand_source == "figure" and isinstance(phase, FigurePhase)
+                    else None
+                )
+                if self._set_partner is not None and figure is not None:
+                    # the partner's own figure at their lead, scale and offset (the fit's K)
+                    fit = phase.last_fit if isinstance(phase, FigurePhase) else None
+                    k_fit = fit.stiffness_n_per_m if fit is not None else 0.0
+                    self._set_partner(figure[0] - base.pose[:2], figure[1], k_fit)
+                elif self._set_partner is not None:
                     hand = self._impedance.partner_hand(base.pose, base.velocity)
                     if hand is not None and bool(active[:2].any()) and self._hand_sure(base):
                         self._set_partner(*hand, k_hat)

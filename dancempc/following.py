@@ -876,6 +876,10 @@ class FigureFit:
     """Standard deviation of ``K`` from the fit's residual [N/m]."""
     damping_std_ns_per_m: float
     """Standard deviation of ``D`` [N s/m]."""
+    offset_m: tuple[float, float] = (0.0, 0.0)
+    """``b`` [m] (x, y, world): the partner's hand is ``sigma r(t + L) + b``."""
+    window_s: float = 0.0
+    """How much of the partner's motion the fit saw [s] (the window's first to last sample)."""
 
 
 class FigurePhase(_LeadPhase):
@@ -963,6 +967,8 @@ class FigurePhase(_LeadPhase):
         self._ridge = (force_noise_n / self.prior) ** 2
         self._n_delay = int(round(delay_s / dt_s))
         times = self._grid_times(duration_s, window_s)
+        self._position = reference_position
+        self._velocity = reference_velocity
         self._r_ref = np.asarray(reference_position(times), dtype=float)[:, :2].copy()
         self._v_ref = np.asarray(reference_velocity(times), dtype=float)[:, :2].copy()
         self._lags = np.arange(-self._n_lag, self._n_lag + 1)
@@ -994,7 +1000,8 @@ class FigurePhase(_LeadPhase):
         f = np.array([r[1] for r in self._rows])
         p = np.array([r[2] for r in self._rows])
         v = np.array([r[3] for r in self._rows])
-        f -= f.mean(axis=0)
+        f_mean, p_mean, v_mean = f.mean(axis=0), p.mean(axis=0), v.mean(axis=0)
+        f -= f_mean
         ff = float(np.sum(f * f))
         if ff < n_rows * self.min_force_n**2:
             return None
@@ -1086,14 +1093,41 @@ class FigurePhase(_LeadPhase):
         rho = float(np.sum(e[1:] * e[:-1])) / ee if ee > 0.0 else 0.0
         rho = min(max(rho, 0.0), 0.99)
         s2 *= (1.0 + rho) / (1.0 - rho)
+        # the offset the centring eliminated, at the lead's grid tick (the window's means):
+        # mean F = K (sigma mean r + b - mean p) + D (sigma mean v_r - mean v)
+        k_j, d_j = float(k[j]), float(d[j])
+        offset = (
+            (f_mean - d_j * (sj_ * vr_sum[j] / n_rows - v_mean)) / k_j
+            - sj_ * r_sum[j] / n_rows
+            + p_mean
+        )
         return FigureFit(
             lead_s=float((self._lags[j] + shift) * self.dt_s),
-            stiffness_n_per_m=float(k[j]),
-            damping_ns_per_m=float(max(d[j], 0.0)),
-            scale=float(sigma[j]),
+            stiffness_n_per_m=k_j,
+            damping_ns_per_m=float(max(d_j, 0.0)),
+            scale=sj_,
             stiffness_std_n_per_m=math.sqrt(max(s2 * float(a22[j] / det[j]), 0.0)),
             damping_std_ns_per_m=math.sqrt(max(s2 * float(a11[j] / det[j]), 0.0)),
+            offset_m=(float(offset[0]), float(offset[1])),
+            window_s=float(ticks[-1] - ticks[0]) * self.dt_s,
         )
+
+    def hand(self, t_s: float, min_window_s: float = 0.0) -> tuple[np.ndarray, np.ndarray] | None:
+        """The partner's hand by the last fit at music time ``t_s``: position and velocity.
+
+        ``(sigma r(t + L) + b, sigma v_r(t + L))`` (x, y [m], vx, vy [m/s], world), the
+        partner's own figure at their lead, scale and offset (the fit's ``L``, not the rate-
+        limited phase); None before a fit, or while the last fit saw less than
+        ``min_window_s`` of motion (a fit on a fraction of a second is not the partner's).
+        """
+        fit = self._fit
+        if fit is None or fit.window_s < min_window_s:
+            return None
+        tau = t_s + fit.lead_s
+        position = np.asarray(self._position(np.array([tau])), dtype=float).reshape(-1)[:2]
+        velocity = np.asarray(self._velocity(np.array([tau])), dtype=float).reshape(-1)[:2]
+        hand = fit.scale * position + np.asarray(fit.offset_m)
+        return hand, fit.scale * velocity
 
     def step(
         self,
