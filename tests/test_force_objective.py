@@ -5,6 +5,8 @@
 it is inert where it should be are checked here.
 """
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -115,19 +117,17 @@ def test_non_finite_partner_is_cleared():
     np.testing.assert_allclose(c.last_params.pose_ref[:, 1], 0.0, atol=1e-12)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known (audit lead 6, left to issue 19): the force objective turns the base ~19 deg "
-    "off the routine's heading without any torque; the fix measured in the audit report trades "
-    "the partner lag goals tuned in issue 19",
-)
 def test_a_partner_without_torque_does_not_turn_the_dancer():
     """partners/default (a TUNE scenario), MPC: the partner's hand carries no torque, so the
-    base should keep the routine's heading: RMS heading error below 0.1 rad. It is 0.33 rad
-    (19 deg; 0.32-0.37 on soft, stiff and early; 0.036 with w_force 0): the force objective
-    makes the QP's position weight 13.5x its heading weight (540 : 10), and a turned omni base
-    is faster along some directions. Scaling w_heading by the same 13.5 gives 0.03-0.06 rad but
-    moves the partner goals of issue 19 (default lag 0.109 -> 0.132 s)."""
+    base should keep the routine's heading: RMS heading error below 0.1 rad (0.048 measured).
+    It was 0.33 rad (19 deg) until session 12, for two reasons: the force objective makes the
+    QP's position weight 13.5x the default (540 : 10 against 40 : 10) and a turned omni base is
+    faster along some directions, so the MPC turned the base 0.34 rad in the first second; and
+    the twist port's robust bound (0.75 N m) paid for every radian turned without a torque, so
+    after 1/3 rad the heading could never come back. The scenarios now keep the default's
+    heading-to-position ratio (``w_heading`` 135) and count the twist port at the torque
+    estimate (``torque_uncertainty_nm`` 0); with ``hand_source: figure`` this costs no lag
+    (`default` 0.109 s either way; scaling ``w_heading`` with the Kalman hand: 0.132 s)."""
     from dancempc import simulate
     from tests.conftest import experiment
 
@@ -138,3 +138,23 @@ def test_a_partner_without_torque_does_not_turn_the_dancer():
     assert np.max(np.abs(run["human_torque_z_nm"])) == 0.0
     error = np.angle(np.exp(1j * (run["theta_rad"] - run["theta_ref_rad"])))
     assert np.sqrt(np.mean(error**2)) < 0.1
+
+
+def test_the_partner_scenarios_keep_the_defaults_heading_to_position_ratio():
+    """Every scenario with the force objective (``w_force`` > 0) carries ``w_position +
+    w_force_position_max`` on the QP's position error; its ``w_heading`` is the default's times
+    the same factor (one source: the defaults), so the heading keeps the weight it has against
+    the position without a partner."""
+    from dancempc import config as cfg
+    from tests.conftest import REPO
+
+    default = MpcConfig()
+    files = sorted((REPO / "experiments" / "partners").glob("*.yaml"))
+    files += [REPO / "experiments" / "leading_partner.yaml"]
+    files += sorted((REPO / "benchmarks" / "partners_tune").glob("*.yaml"))
+    assert len(files) == 11
+    for path in files:
+        mpc = cfg.load(path).corrector.mpc
+        assert mpc.w_force > 0.0, path
+        factor = (mpc.w_position + mpc.w_force_position_max) / mpc.w_position
+        assert math.isclose(mpc.w_heading, default.w_heading * factor, rel_tol=1e-12), path

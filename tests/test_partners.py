@@ -81,7 +81,13 @@ def test_a_soft_partner_is_followed_in_time_by_the_predicted_force():
     gave: mean lag over :data:`SOFT_SEEDS` <= 0.15 s (0.141 s measured) and no safety stop, a
     passive port. With the gate's accepted force (``accepted``, the earlier design) the phase
     falls back to the music at every release: mean lag > 0.15 s (0.252 s measured)."""
-    law = (("intent.following.brake_impedance", "kalman"),)  # the integrating law's scenario
+    law = (  # the integrating law's scenario as measured (sessions 7-11: the Kalman hand,
+        # the default heading weight, the twist port at 3 N x 0.25 m)
+        ("intent.following.brake_impedance", "kalman"),
+        ("intent.following.hand_source", "kalman"),
+        ("corrector.mpc.w_heading", 10.0),
+        ("intent.following.torque_uncertainty_nm", None),
+    )
     predicted = [
         _m("partners/soft", "mpc", ("seed", s), *law, ("intent.following.phase_force", "predicted"))
         for s in SOFT_SEEDS
@@ -298,6 +304,9 @@ def test_the_partner_phase_follows_the_partners_lead_in_closed_loop(monkeypatch)
                     "solver.time_budget_s": 10.0,
                     "intent.following.phase_force": phase_force,
                     "intent.following.brake_impedance": "kalman",
+                    "intent.following.hand_source": "kalman",
+                    "corrector.mpc.w_heading": 10.0,  # as measured (sessions 8-11)
+                    "intent.following.torque_uncertainty_nm": None,
                     "intent.following.phase_preview_s": 0.0,
                     "human.leading.time_shift_s": shift,
                 }
@@ -372,6 +381,9 @@ def test_a_partner_behind_the_music_is_not_paid_with_made_up_energy():
     law = (  # the phase of sessions 7-9, which read the reference ahead of this partner
         ("intent.following.phase_force", "predicted"),
         ("intent.following.brake_impedance", "kalman"),
+        ("intent.following.hand_source", "kalman"),
+        ("corrector.mpc.w_heading", 10.0),  # as measured (sessions 8-11)
+        ("intent.following.torque_uncertainty_nm", None),
     )
     for scale in (1.0, 0.9):
         behind = (
@@ -383,7 +395,7 @@ def test_a_partner_behind_the_music_is_not_paid_with_made_up_energy():
         m = _m("partners/default", "mpc", *behind)
         assert m["port_energy_min_j"] >= -1.0 and m["safety_stops"] == 0
     nominal = _m(
-        "partners/default", "mpc", *behind[:4], ("intent.following.observer_credit", "nominal")
+        "partners/default", "mpc", *behind[:7], ("intent.following.observer_credit", "nominal")
     )
     assert nominal["port_energy_min_j"] < -1.0
     # the figure phase (the scenarios since session 10) does not run ahead of this partner

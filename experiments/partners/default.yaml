@@ -17,7 +17,9 @@ human:
     time_shift_s: 0.3
 corrector:
   paper: {k1: 0.6}
-  mpc: {k1: 0.6, w_force: 0.008}
+  # w_heading: the force objective's QP carries w_position + w_force_position_max = 540 on the
+  # position (13.5x the default 40); the heading keeps the default's ratio, 10 x 13.5
+  mpc: {k1: 0.6, w_force: 0.008, w_heading: 135.0}
 intent:
   admittance: {damping_ns_per_m: 60.0}
   following:
@@ -32,6 +34,8 @@ intent:
     force_uncertainty_n: 3.0
     force_error_bound: residual
     hand_error_fraction_max: 0.5
+    hand_source: figure
+    torque_uncertainty_nm: 0.0
     storage_max_j: 2.0
     phase_force: figure
     phase_preview_s: 0.3
