@@ -1,12 +1,14 @@
 """``MpcCorrector.step()`` of several evaluation paths on the same ticks, interleaved (A/B).
 
 This machine's speed drifts by up to 2x within minutes, so two separate runs cannot compare two
-ways of running the same tick. Here the variants (``tick_map/daqp_call``, e.g. ``numpy/python``:
-the NumPy tick map and ``daqp.Model``; ``compiled/native``: the compiled tick map and DAQP's C
-API) are built side by side and every tick steps each of them on the same input, in turn; the
-closed loop follows the first one. Timed: the thread's CPU time of each step (preemption is not
-in it). ``cmd_max_diff`` is the largest difference of a variant's command to the first's
-[m/s, rad/s] (they solve the same QP; the paths round differently in the last bits).
+ways of running the same tick. Here the variants (``tick_map/daqp_call[/map]``, e.g.
+``numpy/python``: the NumPy tick map and ``daqp.Model``; ``compiled/native``: the compiled tick
+map and DAQP's C API; ``compiled/native/map``: the same with the form's affine map inside the
+compiled tick map, as before session 12, instead of ``dancempc.correctors.affine``) are built
+side by side and every tick steps each of them on the same input, in turn; the closed loop
+follows the first one. Timed: the thread's CPU time of each step (preemption is not in it).
+``cmd_max_diff`` is the largest difference of a variant's command to the first's [m/s, rad/s]
+(they solve the same QP; the paths round differently in the last bits).
 
     .venv/bin/python benchmarks/step_ab.py                       # daqp, N = 25, the table
     .venv/bin/python benchmarks/step_ab.py --horizon 100 --json-out FILE
@@ -21,6 +23,7 @@ import os
 import sys
 import time
 from typing import Any
+from unittest import mock
 
 import numpy as np
 
@@ -32,6 +35,7 @@ from mpc_step import circle_reference  # noqa: E402
 from dancempc.config import DriveConfig, MpcConfig, SolverConfig  # noqa: E402
 from dancempc.correctors.base import CorrectorInput  # noqa: E402
 from dancempc.correctors.mpc import MpcCorrector  # noqa: E402
+from dancempc.correctors.tickmap import TickMap  # noqa: E402
 from dancempc.robot.drive import Drive  # noqa: E402
 
 DEFAULT_VARIANTS = "numpy/python,compiled/python,compiled/native"
@@ -46,13 +50,16 @@ def measure(
     correctors = []
     for variant in variants:
         tick_map, _, call = variant.partition("/")
+        call, _, product = call.partition("/")
         solver = SolverConfig(
             backend=backend,  # type: ignore[arg-type]
             time_budget_s=1.0,
             tick_map=tick_map,  # type: ignore[arg-type]
             daqp_call=call or "auto",  # type: ignore[arg-type]
         )
-        correctors.append(MpcCorrector(MpcConfig(horizon=horizon), solver, ref, drive, dt))
+        # ``.../map``: the form's affine map inside the compiled tick map (TickMap.affine_in_c)
+        with mock.patch.object(TickMap, "affine_in_c", product != "map"):
+            correctors.append(MpcCorrector(MpcConfig(horizon=horizon), solver, ref, drive, dt))
     pose, vel = np.zeros(3), np.zeros(3)
     for c in correctors:
         c.reset(pose)

@@ -179,7 +179,9 @@ def test_compiled_tick_map_equals_numpy_path(
     for seed in range(20):
         _compare(c, c._tick_map, seed)
     libs = sorted(p.name.split("_")[1] for p in tmp_path.glob("*.so"))
-    assert libs == ["step", "tick"]  # the tick map and the step's tail, nothing half-written
+    # the form's affine map (correctors/affine.c), the tick map and the step's tail, nothing
+    # half-written
+    assert libs == ["affine", "step", "tick"]
     # no compiler's temporary directory left (qp/ is the form cache's, tests/test_formcache.py)
     assert not [p for p in tmp_path.iterdir() if p.is_dir() and p != cache_directory()]
 

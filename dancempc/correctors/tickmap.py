@@ -45,6 +45,7 @@ import casadi as ca
 import numpy as np
 
 from dancempc.config import TickMapMode
+from dancempc.correctors.affine import CompiledAffine
 from dancempc.correctors.qp import NU, MpcQp, QpParams, _QpForm
 from dancempc.jit import compile_source, jit_directory
 
@@ -182,6 +183,11 @@ class TickMap(_CompiledCall):
         ``"compiled"`` or ``"casadi"`` (see the module docstring).
     """
 
+    affine_in_c = True
+    """Compiled mode: the form's affine map by :class:`CompiledAffine` (False: inside the
+    generated function, as before session 12; the same bits; ``benchmarks/step_ab.py``'s
+    ``/map`` variants compare the two)."""
+
     def __init__(
         self,
         qp: MpcQp,
@@ -248,8 +254,13 @@ class TickMap(_CompiledCall):
         raw_mx = ca.MX.sym("raw", self.n_raw)
         k_mx = ca.MX.sym("consts", consts.size)
         P_mx, R_mx, offset_mx = params(raw_mx, k_mx)
+        # compiled: the form's affine map J R + c by CompiledAffine after the map (the same
+        # bits, a third of the time at N = 100); the SX machine keeps it in the function
+        self.affine: CompiledAffine | None = None
+        """The form's affine map, evaluated after the function (compiled mode), or None."""
+        external = mode == "compiled" and self.affine_in_c
         if form is not None:
-            outputs, self._targets, data, data_mx = self._form_outputs(R_mx)
+            outputs, self._targets, data, data_mx = self._form_outputs(R_mx, external)
         else:  # the backend updates its own forms from R
             outputs, self._targets, data, data_mx = [], [], [], []
         self._data = data
@@ -268,6 +279,9 @@ class TickMap(_CompiledCall):
         self.function, self._buf, self._eval, self.library = bind(
             fun, mode, self._args, self._results
         )
+        if external and form is not None and form._aff_J is not None:
+            assert form._aff_c is not None
+            self.affine = CompiledAffine(form._aff_J, form._aff_c, self.R, form._aff_out)
 
     # --------------------------------------------------------------------------- symbols
     def _symbolic(
@@ -362,12 +376,13 @@ class TickMap(_CompiledCall):
         return P, R, offset_out
 
     def _form_outputs(
-        self, R: ca.MX
+        self, R: ca.MX, external: bool = False
     ) -> tuple[list[ca.MX], list[np.ndarray], list[np.ndarray], list[ca.MX]]:
         """The form's varying data as expressions of ``R``, and where they go.
 
         Also the arrays they are written to and the numeric inputs they need (the affine map's
-        nonzeros and constant) with their symbols.
+        nonzeros and constant) with their symbols. ``external``: without the affine map (a
+        :class:`~dancempc.correctors.affine.CompiledAffine` evaluates it).
         """
         form = self.form
         assert form is not None
@@ -375,7 +390,7 @@ class TickMap(_CompiledCall):
         targets: list[np.ndarray] = []
         data: list[np.ndarray] = []
         data_mx: list[ca.MX] = []
-        if form._aff_J is not None and form._aff_c is not None:
+        if form._aff_J is not None and form._aff_c is not None and not external:
             J = form._aff_J.tocsc()
             J.sort_indices()
             sparsity = ca.Sparsity(J.shape[0], J.shape[1], J.indptr.tolist(), J.indices.tolist())
@@ -397,6 +412,8 @@ class TickMap(_CompiledCall):
     def evaluate(self) -> None:
         """Evaluate the raw buffer into ``P``, the form's ``r`` and its varying data."""
         self._eval()
+        if self.affine is not None:
+            self.affine()
 
     def params(self) -> QpParams:
         """The last evaluation's parameters, as :meth:`MpcCorrector._params` makes them."""

@@ -220,6 +220,7 @@ class DaqpBackend:
                 tick_map.P,
                 tail.raw,
                 keep=(map_call[1], tail_call[1]),
+                affine=tick_map.affine,
             )
         except (OSError, RuntimeError, ValueError, AttributeError) as error:
             # e.g. arrays the C code cannot read in place, a library without the entry point

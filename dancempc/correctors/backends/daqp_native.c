@@ -161,7 +161,7 @@ static int dmpc_casadi_eval(const dmpc_casadi_call *c) {
 
 /*
  * One MPC tick's compiled part in one call (NativeStep): the tick map (raw -> the QP's data,
- * the parameters P), DAQP's update and solve (dmpc_daqp_run), and, if DAQP solved (exit flag
+ * the parameters P; then the form's affine map if given), DAQP's update and solve (dmpc_daqp_run), and, if DAQP solved (exit flag
  * 1 or 2) to a finite x, the step tail on u0 = x[0:3] (the inputs lead x), v0 = P[3:6] (the
  * state's velocity, heading frame) and theta = raw[2] (the pose's heading), whose other inputs
  * the caller wrote. The same compiled functions on the same arrays, in the same order, as the
@@ -176,6 +176,10 @@ typedef struct {
     double *tail_raw;   /* the tail's input */
     int *done;          /* out: 1 if the tail was evaluated on this solve's x, -1 if the
                            tick map failed (nothing evaluated or solved), else 0 */
+    /* the form's affine map after the tick map (dancempc.correctors.affine: CompiledAffine),
+       or NULL: affine_fn(affine) */
+    void (*affine_fn)(const void *);
+    const void *affine;
 } dmpc_step;
 
 /* DAQP's exit flag, or -200 if the tick map failed (nothing solved). */
@@ -187,6 +191,7 @@ int dmpc_step_run(const dmpc_step *s) {
         *s->done = -1;
         return -200;
     }
+    if (s->affine_fn != NULL) s->affine_fn(s->affine);
     flag = dmpc_daqp_run(h, 0);
     if (flag != 1 && flag != 2) return flag;
     for (i = 0; i < n; ++i)

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dancempc.correctors.affine import CompiledAffine
 from dancempc.correctors.tickmap import CCall
 from dancempc.jit import _compiler, build_library
 
@@ -293,6 +294,8 @@ class _StepArgs(ctypes.Structure):
         ("P", ctypes.c_void_p),
         ("tail_raw", ctypes.c_void_p),
         ("done", ctypes.c_void_p),
+        ("affine_fn", ctypes.c_void_p),  # CompiledAffine.function, or None
+        ("affine", ctypes.c_void_p),  # CompiledAffine.address
     ]
 
 
@@ -307,8 +310,9 @@ class NativeStep:
     ``u0 = x[0:3]``, ``v0 = P[3:6]``, ``theta = raw[2]`` and the rest of ``tail_raw`` as the
     caller wrote it. The same compiled code on the same arrays as the separate calls, so the
     same numbers (tests/test_daqp_native.py); one call instead of a dozen lines of Python.
-    ``keep`` holds what the calls need alive. The map must not vary ``A`` (DAQP is told only
-    ``f`` and the bounds changed).
+    ``keep`` holds what the calls need alive. ``affine``: the form's affine map, evaluated
+    after the map and before DAQP (:attr:`TickMap.affine`, compiled mode). The map must not
+    vary ``A`` (DAQP is told only ``f`` and the bounds changed).
     """
 
     def __init__(
@@ -320,6 +324,7 @@ class NativeStep:
         P: np.ndarray,
         tail_raw: np.ndarray,
         keep: tuple[object, ...] = (),
+        affine: CompiledAffine | None = None,
     ) -> None:
         for name, arr, size in (("raw", raw, 3), ("P", P, 6), ("tail_raw", tail_raw, 7)):
             if arr.dtype != np.float64 or not arr.flags.c_contiguous or arr.size < size:
@@ -330,7 +335,7 @@ class NativeStep:
         self._done = np.zeros(1, dtype=np.intc)
         self.map_failed = False
         """The last :meth:`run`'s tick map failed."""
-        self._keep = (keep, raw, P, tail_raw)
+        self._keep = (keep, raw, P, tail_raw, affine)
         self._struct = _StepArgs(
             ctypes.addressof(daqp._box),
             tick_map,
@@ -339,6 +344,8 @@ class NativeStep:
             P.ctypes.data,
             tail_raw.ctypes.data,
             self._done.ctypes.data,
+            affine.function if affine is not None else None,
+            affine.address if affine is not None else None,
         )
         self._address = ctypes.addressof(self._struct)
         self._run = daqp._dll.dmpc_step_run
