@@ -201,6 +201,8 @@ def measure(
         "cached_build_s": float(cached_build_s),
         "tick_map": "numpy" if corrector._tick_map is None else corrector._tick_map.mode,
         "daqp_call": getattr(recorder.backend, "call", ""),
+        # solver.daqp_shift: DAQP on the QP moved to its unconstrained minimum (docs/mpc.md)
+        "daqp_shifted": bool(getattr(getattr(recorder.backend, "_native", None), "shift", None)),
         "polish_call": str(getattr(recorder.backend, "polish_call", "")),
         "fallbacks": float(corrector.n_fallbacks),
         "ticks": float(ticks),
@@ -354,6 +356,7 @@ def run(args: argparse.Namespace, quiet: bool) -> dict[str, dict[str, dict[str, 
                 print(
                     f"{backend:15s} N={horizon:3d} [{res['heading']}, {res['tick_map']}"
                     f"{', ' + res['daqp_call'] if res['daqp_call'] else ''}"
+                    f"{', shifted' if res['daqp_shifted'] else ''}"
                     f"{', polish ' + res['polish_call'] if res['polish_call'] else ''}]"
                     f" solve {res['median_us']:8.1f} / {res['p99_us']:8.1f} us"
                     f"  step {res['step_median_us']:8.1f} / {res['step_p99_us']:8.1f} us"

@@ -270,6 +270,8 @@ def render(work: Path) -> str:
                 mode = (
                     f", tick map {r['tick_map']}" if backend == "daqp" and "tick_map" in r else ""
                 )
+                if r.get("daqp_shifted"):  # solver.daqp_shift (docs/mpc.md, Long horizons)
+                    mode += ", shifted"
                 first = r.get("first_build_s", r["build_s"])
                 parts.append(
                     f"| {backend} ({r['heading']}{mode}) | {n} | {r['median_us']:.1f}"

@@ -1,10 +1,11 @@
 """``MpcCorrector.step()`` of several evaluation paths on the same ticks, interleaved (A/B).
 
 This machine's speed drifts by up to 2x within minutes, so two separate runs cannot compare two
-ways of running the same tick. Here the variants (``tick_map/daqp_call[/map]``, e.g.
+ways of running the same tick. Here the variants (``tick_map/daqp_call[/option...]``, e.g.
 ``numpy/python``: the NumPy tick map and ``daqp.Model``; ``compiled/native``: the compiled tick
-map and DAQP's C API; ``compiled/native/map``: the same with the form's affine map inside the
-compiled tick map, as before session 12, instead of ``dancempc.correctors.affine``) are built
+map and DAQP's C API; options ``map``: the form's affine map inside the compiled tick map, as
+before session 12, instead of ``dancempc.correctors.affine``; ``shift`` / ``noshift``:
+``solver.daqp_shift`` on / off instead of auto) are built
 side by side and every tick steps each of them on the same input, in turn; the closed loop
 follows the first one. Timed: the thread's CPU time of each step (preemption is not in it).
 ``cmd_max_diff`` is the largest difference of a variant's command to the first's [m/s, rad/s]
@@ -50,15 +51,17 @@ def measure(
     correctors = []
     for variant in variants:
         tick_map, _, call = variant.partition("/")
-        call, _, product = call.partition("/")
+        call, *options = call.split("/")
+        shift = "on" if "shift" in options else "off" if "noshift" in options else "auto"
         solver = SolverConfig(
+            daqp_shift=shift,  # type: ignore[arg-type]
             backend=backend,  # type: ignore[arg-type]
             time_budget_s=1.0,
             tick_map=tick_map,  # type: ignore[arg-type]
             daqp_call=call or "auto",  # type: ignore[arg-type]
         )
         # ``.../map``: the form's affine map inside the compiled tick map (TickMap.affine_in_c)
-        with mock.patch.object(TickMap, "affine_in_c", product != "map"):
+        with mock.patch.object(TickMap, "affine_in_c", "map" not in options):
             correctors.append(MpcCorrector(MpcConfig(horizon=horizon), solver, ref, drive, dt))
     pose, vel = np.zeros(3), np.zeros(3)
     for c in correctors:

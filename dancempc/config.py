@@ -1047,6 +1047,10 @@ TickMapMode = Literal["numpy", "casadi", "compiled", "auto"]
 DaqpCall = Literal["auto", "python", "native"]
 """``solver.daqp_call``: how the daqp backend calls DAQP (see correctors.backends.daqp_native)."""
 
+DaqpShift = Literal["auto", "on", "off"]
+"""``solver.daqp_shift``: DAQP on the QP moved to its unconstrained minimum (see
+correctors.backends.daqp_native.Shift)."""
+
 BudgetClock = Literal["thread", "wall"]
 """What measures a solve against ``solver.time_budget_s`` (see :mod:`dancempc.clock`)."""
 
@@ -1079,6 +1083,14 @@ class SolverConfig(_Model):
         "API from its released sources, compiled once and cached: the same solutions without "
         "the Python layer); auto: native if the sources and a compiler are found (make installs "
         "the sources), else python; see dancempc.correctors.backends.daqp_native",
+    )
+    daqp_shift: DaqpShift = Field(
+        "auto",
+        description="with DAQP called natively and a constant A (heading frozen, no floor): "
+        "on: DAQP solves the QP moved to its unconstrained minimum (x = y - H^-1 f; the bounds "
+        "moved by a sparse product), which spares it two dense products per tick (the same "
+        "QP, rounded differently); off: the QP as it is; auto: on from a horizon of 50; see "
+        "docs/mpc.md, Long horizons",
     )
     native_step: StrictBool = Field(
         True,

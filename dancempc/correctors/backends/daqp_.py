@@ -10,8 +10,13 @@ import numpy as np
 
 from dancempc.config import SolverConfig
 from dancempc.correctors.backends.base import QpSolution
-from dancempc.correctors.backends.daqp_native import NativeDaqp, NativeStep, native_unavailable
-from dancempc.correctors.qp import MpcQp
+from dancempc.correctors.backends.daqp_native import (
+    NativeDaqp,
+    NativeStep,
+    Shift,
+    native_unavailable,
+)
+from dancempc.correctors.qp import NU, MpcQp
 from dancempc.correctors.status import SolverStatus
 from dancempc.correctors.tickmap import StepTail, TickMap
 from dancempc.floats import all_finite
@@ -45,6 +50,9 @@ def _raw_status(exitflag: int) -> str:
 
 _SOFT = 8
 """DAQP's sense flag of a soft constraint."""
+
+SHIFT_MIN_HORIZON = 50
+"""``solver.daqp_shift: auto`` moves the QP from this horizon on (docs/mpc.md, Long horizons)."""
 
 
 class DaqpBackend:
@@ -83,6 +91,7 @@ class DaqpBackend:
         # the data of the first set-up, which DAQP accepted: a reset starts from them (the
         # data of a failed tick may be ones it refuses, e.g. l > u)
         self._nominal = (f.q.copy(), f.u.copy(), f.l.copy())
+        self.shift_mode = solver.daqp_shift
         self.call = self._resolve_call(solver.daqp_call)
         self._native: NativeDaqp | None = None
         if self.call == "native":
@@ -104,8 +113,28 @@ class DaqpBackend:
             if arr.dtype != np.float64 or not arr.flags.c_contiguous:
                 raise RuntimeError(f"the form's {name} is not a contiguous float64 array")
         return NativeDaqp(
-            self._H, f.q, self._A, f.u, f.l, self._sense.copy(), self._rho, self._w, self.iter_limit
-        )
+            self._H, f.q, self._A, f.u, f.l, self._sense.copy(), self._rho, self._w,
+            self.iter_limit, shift=self._make_shift(),
+        )  # fmt: skip
+
+    def _make_shift(self) -> Shift | None:
+        """The QP moved to its unconstrained minimum (``solver.daqp_shift``), or None.
+
+        ``on``: wherever ``A`` is constant and the solution is the inputs, stage by stage (the
+        running sum over the stages); ``auto``: also only from :data:`SHIFT_MIN_HORIZON` and
+        where ``A S^-1`` has at most ``2 NU`` nonzeros a row (rows that see the velocities of
+        one or two stages); ``off``: never.
+        """
+        f, mode = self.form, self.shift_mode
+        if mode == "off" or f.A_varies or f._in_z is not None or not f._u_leading:
+            return None
+        if f.n != NU * self.qp.N or (mode == "auto" and self.qp.N < SHIFT_MIN_HORIZON):
+            return None
+        shift = Shift(self._H, self._A, f.q, f.u, f.l, NU)
+        if mode == "auto" and shift.nnz_per_row > 2 * NU:
+            logger.info("DAQP without the shift: A S^-1 has %.1f nonzeros a row", shift.nnz_per_row)
+            return None
+        return shift
 
     @staticmethod
     def _resolve_call(call: str) -> str:

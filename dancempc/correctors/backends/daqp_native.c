@@ -15,9 +15,48 @@
 #include "constants.h"
 #include "types.h"
 
+/*
+ * The QP moved to its unconstrained minimum (DaqpBackend, solver.daqp_shift): x = y + xu with
+ * xu = -H^-1 f, so DAQP solves min 1/2 y'Hy s.t. b - A xu (set up without f: no v = R^-T f and
+ * no M v, O(m n) each, at every update). A xu = Av s with s = S xu, S the inputs' running sum
+ * (s_k = the sum of the stages' inputs up to k, nu inputs a stage) and Av = A S^-1 sparse (a
+ * row sees the velocities of one or two stages): O(n^2) for H^-1 f, O(m + n) for the rest.
+ */
+typedef struct {
+    int n, m, nu;
+    const double *Hinv;                /* n x n, row-major */
+    const double *f, *bu, *bl;         /* the form's q and bounds (read) */
+    const int *rowptr, *col;           /* Av, CSR */
+    const double *val;
+    double *xu, *s;                    /* n each */
+    double *bu_s, *bl_s;               /* m each: the bounds DAQP reads */
+} dmpc_shift;
+
+static void dmpc_shift_apply(const dmpc_shift *sh) {
+    int i, j, k, n = sh->n, nu = sh->nu;
+    for (i = 0; i < n; ++i) {
+        const double *row = sh->Hinv + (size_t)i * (size_t)n;
+        double sum = 0.0;
+        for (j = 0; j < n; ++j) sum += row[j] * sh->f[j];
+        sh->xu[i] = -sum;
+    }
+    for (i = 0; i < nu && i < n; ++i) sh->s[i] = sh->xu[i];
+    for (; i < n; ++i) sh->s[i] = sh->s[i - nu] + sh->xu[i];
+    for (i = 0; i < sh->m; ++i) {
+        double t = 0.0;
+        for (k = sh->rowptr[i]; k < sh->rowptr[i + 1]; ++k) t += sh->val[k] * sh->s[sh->col[k]];
+        /* an infinite bound (DAQP's 1e30) stays infinite */
+        sh->bu_s[i] = sh->bu[i] >= DAQP_INF ? sh->bu[i] : sh->bu[i] - t;
+        sh->bl_s[i] = sh->bl[i] <= -DAQP_INF ? sh->bl[i] : sh->bl[i] - t;
+    }
+}
+
+int dmpc_shift_size(void) { return (int)sizeof(dmpc_shift); }
+
 typedef struct {
     DAQPWorkspace work;
     DAQPProblem qp;
+    const dmpc_shift *shift; /* or NULL: the QP as it is */
     int *sense;        /* the caller's sense flags (setup copies them into the workspace) */
     int *sense_copy;   /* setup's own copy, as daqp.Model keeps one */
     int has_solved;
@@ -57,7 +96,7 @@ void dmpc_daqp_free(void *handle) {
  */
 void *dmpc_daqp_new(int n, int m, double *H, double *f, double *A, double *bupper,
                     double *blower, int *sense, double *rho, double *w, int iter_limit,
-                    int *flag_out) {
+                    const void *shift, int *flag_out) {
     dmpc_daqp *h = (dmpc_daqp *)calloc(1, sizeof(dmpc_daqp));
     int flag;
     if (h == NULL) {
@@ -71,6 +110,7 @@ void *dmpc_daqp_new(int n, int m, double *H, double *f, double *A, double *buppe
         return NULL;
     }
     h->sense = sense;
+    h->shift = (const dmpc_shift *)shift;
     h->qp.n = n;
     h->qp.m = m;
     h->qp.ms = 0;
@@ -79,6 +119,12 @@ void *dmpc_daqp_new(int n, int m, double *H, double *f, double *A, double *buppe
     h->qp.A = A;
     h->qp.bupper = bupper;
     h->qp.blower = blower;
+    if (h->shift != NULL) { /* DAQP sees the shifted QP: no f, the shifted bounds */
+        dmpc_shift_apply(h->shift);
+        h->qp.f = NULL;
+        h->qp.bupper = h->shift->bu_s;
+        h->qp.blower = h->shift->bl_s;
+    }
     h->qp.break_points = NULL;
     h->qp.nh = 0;
     h->qp.problem_type = 0;
@@ -102,7 +148,12 @@ int dmpc_daqp_solve(void *handle, int update_A, double *x, double *lam, double *
     dmpc_daqp *h = (dmpc_daqp *)handle;
     DAQPResult res;
     int mask = DAQP_UPDATE_v | DAQP_UPDATE_d;
-    int flag;
+    int flag, i;
+    if (h->shift != NULL) {
+        if (update_A) return -102; /* the shift's Av is A's: a constant A only */
+        dmpc_shift_apply(h->shift);
+        mask = DAQP_UPDATE_d;
+    }
     if (update_A) {
         mask |= DAQP_UPDATE_M | DAQP_UPDATE_sense;
         h->qp.sense = h->has_solved ? h->work.sense : h->sense_copy;
@@ -117,6 +168,8 @@ int dmpc_daqp_solve(void *handle, int update_A, double *x, double *lam, double *
     res.lam = lam;
     daqp_solve(&res, &h->work);
     h->has_solved = 1;
+    if (h->shift != NULL && res.exitflag > 0)
+        for (i = 0; i < h->qp.n; ++i) x[i] += h->shift->xu[i];
     info_out[0] = res.fval;
     info_out[1] = res.solve_time;
     *iter_out = res.iter;

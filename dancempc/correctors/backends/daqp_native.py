@@ -32,6 +32,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 
 from dancempc.correctors.affine import CompiledAffine
 from dancempc.correctors.tickmap import CCall
@@ -159,15 +160,20 @@ def _load(lib: Path) -> ctypes.CDLL:
     if lib not in _LOADED:
         dll = ctypes.CDLL(str(lib))
         dll.dmpc_daqp_new.restype = ctypes.c_void_p
-        # n, m, H, f, A, bupper, blower, sense, rho, w, iter_limit, flag
+        # n, m, H, f, A, bupper, blower, sense, rho, w, iter_limit, shift, flag
         dll.dmpc_daqp_new.argtypes = [
             *[ctypes.c_int] * 2,
             *[_DOUBLE_P] * 5,
             _INT_P,
             *[_DOUBLE_P] * 2,
             ctypes.c_int,
+            ctypes.c_void_p,
             _INT_P,
         ]
+        dll.dmpc_shift_size.restype = ctypes.c_int
+        dll.dmpc_shift_size.argtypes = []
+        if dll.dmpc_shift_size() != ctypes.sizeof(_Shift):
+            raise RuntimeError("daqp_native.c's dmpc_shift is not its module's _Shift")
         dll.dmpc_daqp_solve.restype = ctypes.c_int
         # handle, update_A, x, lam, info, iterations
         dll.dmpc_daqp_solve.argtypes = [ctypes.c_void_p, ctypes.c_int, *[_DOUBLE_P] * 3, _INT_P]
@@ -181,6 +187,74 @@ def _load(lib: Path) -> ctypes.CDLL:
         dll.dmpc_daqp_free.argtypes = [ctypes.c_void_p]
         _LOADED[lib] = dll
     return _LOADED[lib]
+
+
+class _Shift(ctypes.Structure):
+    """``dmpc_shift`` (daqp_native.c)."""
+
+    _fields_ = [
+        ("n", ctypes.c_int),
+        ("m", ctypes.c_int),
+        ("nu", ctypes.c_int),
+        *((name, ctypes.c_void_p) for name in ("Hinv", "f", "bu", "bl", "rowptr", "col", "val")),
+        *((name, ctypes.c_void_p) for name in ("xu", "s", "bu_s", "bl_s")),
+    ]
+
+
+class Shift:
+    """The QP moved to its unconstrained minimum for DAQP (``solver.daqp_shift``).
+
+    ``x = y + xu``, ``xu = -H^-1 f``: DAQP, set up without a linear term, solves
+    ``min 1/2 y'Hy`` subject to the bounds less ``A xu`` -- the same LDP (DAQP's ``u = R x + v``
+    is ``R y``), without the two ``O(m n)`` products of every update (``v = R^-T f`` and
+    ``d = b + M v``). ``A xu`` is ``Av s``: ``s`` the running sum of ``xu`` over the stages
+    (``nu`` entries a stage) and ``Av = A S^-1`` (column block ``k``: ``A_k - A_(k+1)``), sparse
+    when every row sees the inputs only through the velocities they add up to. Only for a
+    constant ``A``.
+
+    Parameters
+    ----------
+    H, A
+        (n, n), (m, n) the QP's Hessian and constraint matrix (``A`` constant).
+    f, bupper, blower
+        The form's arrays, read at every solve (C-contiguous float64).
+    nu
+        Inputs per stage (``n`` a multiple of it).
+
+    ``nnz_per_row`` is ``Av``'s density (the backend uses the shift when it is small).
+    """
+
+    def __init__(
+        self,
+        H: np.ndarray,
+        A: np.ndarray,
+        f: np.ndarray,
+        bupper: np.ndarray,
+        blower: np.ndarray,
+        nu: int,
+    ) -> None:
+        n, m = H.shape[0], A.shape[0]
+        if n % nu or A.shape[1] != n or f.shape != (n,):
+            raise ValueError(f"inconsistent shapes: H {H.shape}, A {A.shape}, nu {nu}")
+        np.linalg.cholesky(H)  # positive definite (LinAlgError otherwise)
+        Hinv = np.linalg.inv(H)
+        self.Hinv = np.ascontiguousarray(0.5 * (Hinv + Hinv.T))
+        Av = A.copy()
+        Av[:, : n - nu] -= A[:, nu:]  # column block k: A_k - A_(k+1)
+        csr = sp.csr_matrix(Av)
+        self.nnz_per_row = csr.nnz / max(m, 1)
+        self.rowptr = np.ascontiguousarray(csr.indptr, dtype=np.intc)
+        self.col = np.ascontiguousarray(csr.indices, dtype=np.intc)
+        self.val = np.ascontiguousarray(csr.data, dtype=np.float64)
+        self.xu, self.s = np.zeros(n), np.zeros(n)
+        self.bu_s, self.bl_s = np.zeros(m), np.zeros(m)
+        self._inputs = (f, bupper, blower)
+        self._struct = _Shift(
+            n, m, nu,
+            *(a.ctypes.data for a in (self.Hinv, f, bupper, blower, self.rowptr, self.col)),
+            *(a.ctypes.data for a in (self.val, self.xu, self.s, self.bu_s, self.bl_s)),
+        )  # fmt: skip
+        self.address = ctypes.addressof(self._struct)
 
 
 def _ptr(arr: np.ndarray, kind: type) -> object:
@@ -210,6 +284,7 @@ class NativeDaqp:
         w: np.ndarray,
         iter_limit: int,
         library: Path | None = None,
+        shift: Shift | None = None,
     ) -> None:
         # the workspace's address, in a box a NativeStep reads it from (a reset makes a new one)
         self._box = ctypes.c_void_p(None)
@@ -224,6 +299,8 @@ class NativeDaqp:
             raise ValueError(f"inconsistent shapes: H {H.shape}, A {A.shape}, n {n}, m {m}")
         self._dll = _load(library if library is not None else native_library())
         self._arrays = (H, f, A, bupper, blower, sense, rho, w)  # alive as long as the handle
+        self.shift = shift
+        """The QP moved to its unconstrained minimum (:class:`Shift`), or None."""
         self.iter_limit = int(iter_limit)
         self.x = np.zeros(n)
         self.lam = np.zeros(m)
@@ -253,6 +330,7 @@ class NativeDaqp:
             _ptr(rho, _DOUBLE_P),
             _ptr(w, _DOUBLE_P),
             self.iter_limit,
+            self.shift.address if self.shift is not None else None,
             ctypes.byref(flag),
         )
         if not handle:
@@ -268,7 +346,8 @@ class NativeDaqp:
     def solve(self, update_A: bool = False) -> tuple[int, int, float]:
         """Solve with the arrays' current data: (exit flag, iterations, solve time [s]).
 
-        ``update_A``: ``A`` changed too (DAQP refactors its LDP form).
+        ``update_A``: ``A`` changed too (DAQP refactors its LDP form; not with a shift: exit
+        flag -102).
         """
         exitflag = self._run(self._box, 1 if update_A else 0)
         return int(exitflag), self._iter.value, float(self._info[1])
