@@ -223,6 +223,9 @@ def _print_table(columns: dict[str, dict[str, Any]]) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     """``dancempc run EXPERIMENT.yaml [--mode paper|mpc] [--out DIR] [--seed N]``."""
+    from dancempc.lazy_imports import defer_numpy_extras
+
+    defer_numpy_extras()  # before SciPy: NumPy's f2py and testing stay unloaded (~60 ms)
     from dancempc import rundir
 
     experiment = _load_config(args.experiment, args.mode, args.seed, args.overrides)
@@ -453,9 +456,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
     # this one imports anything heavy: it imports matplotlib on another core while this one
     # imports the simulation's modules (one core), instead of alongside the runs later.
     drawer = None
-    if seeds is None and args.figures != "none" and workers > 1:
-        import numpy  # noqa: F401  (both processes need it: imported once, before the fork)
+    from dancempc.lazy_imports import defer_numpy_extras
 
+    # NumPy (both processes need it: imported once, before the fork), its f2py and testing
+    # left unloaded before SciPy's import would load them (~60 ms)
+    defer_numpy_extras()
+    if seeds is None and args.figures != "none" and workers > 1:
         drawer = FigureProcess(lanes)
     try:
         return _compare(args, seeds, workers, lanes, drawer)
