@@ -78,6 +78,8 @@ class MetricSpec:
     deterministic, not frame-invariant)."""
     summary: bool = False
     """Shown in the comparison table (``dancempc run|compare``)."""
+    leading_only: bool = False
+    """Defined only with a leading partner (``human.kind: leading``); null in other runs."""
 
 
 METRICS: tuple[MetricSpec, ...] = (
@@ -154,6 +156,7 @@ METRICS: tuple[MetricSpec, ...] = (
         " with the partner's intended velocity (peak of their cross-correlation; > 0: behind)",
         "closer_to_zero",
         summary=True,
+        leading_only=True,
     ),
     MetricSpec(
         "solve_time_median_s",

@@ -359,3 +359,57 @@ def test_a_tune_on_safety_interventions_runs_end_to_end(tmp_path):
     assert summary["counts"]["COMPLETE"] == 2
     assert summary["constraints"] == ["safety_stops <= 0"]
     assert "safety_interventions" in summary["best_metrics"]["ccl_push"]
+
+
+@pytest.mark.parametrize(
+    ("changes", "key"),
+    [
+        (
+            {"objective": {"minimize": {"force_rms_n": 1.0, "partner_lag_s": 1.0}}},
+            "objective.minimize.partner_lag_s",
+        ),
+        (
+            {"objective": {"pareto": {"force_rms_n": "minimize", "partner_lag_s": "minimize"}}},
+            "objective.pareto.partner_lag_s",
+        ),
+        ({"constraints": ["partner_lag_s <= 0.2"]}, "constraints.0"),
+    ],
+)
+def test_a_partner_metric_on_an_experiment_without_a_leading_partner_fails_before_any_trial(
+    tmp_path, capsys, changes, key
+):
+    """partner_lag_s is null without a leading partner: exit 2 naming the metric, the experiment
+    and what it needs, and no study (it was a KeyError in the first trial, exit 3)."""
+    out = tmp_path / "tune"
+    spec_path = _spec(tmp_path, **changes)
+    assert main(["tune", str(spec_path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert key in err and "partner_lag_s" in err and "ccl_push" in err and "leading" in err
+    assert not out.exists()
+    with pytest.raises(tune.TuneSpecError) as info:
+        tune.prepare(tune.load_spec(spec_path))
+    assert info.value.keys == [key]
+
+
+def test_a_metric_a_run_left_null_fails_the_trial_with_its_name():
+    """A leading partner's run whose lag is undefined (the robot never moved: null) is a
+    DanceMpcError naming the metric and the experiment (the worker prunes the trial), not a
+    KeyError that stops the study."""
+    from dancempc.errors import DanceMpcError
+
+    spec = tune.TuneSpec.model_validate(
+        {
+            "name": "x",
+            "experiments": ["a.yaml", "b.yaml"],
+            "search": {"corrector.paper.k1": {"type": "float", "low": 0, "high": 1}},
+            "objective": {"minimize": {"track_rms_m": 1.0}},
+            "constraints": ["partner_lag_s <= 0.3"],
+            "n_trials": 3,
+        }
+    )
+    problem = tune.TuneProblem(spec, "x", ["a", "b"], [1.0, 1.0], [], {})
+    results = {"a": {"track_rms_m": 0.1, "partner_lag_s": 0.1}, "b": {"track_rms_m": 0.2}}
+    with pytest.raises(DanceMpcError, match=r"partner_lag_s.* b\b"):
+        tune.score(problem, results)
+    results["b"]["partner_lag_s"] = 0.5
+    assert tune.score(problem, results).constraints == pytest.approx([0.2])

@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dancempc import config as cfg
-from dancempc.errors import ConfigError
+from dancempc.errors import ConfigError, DanceMpcError
+from dancempc.metrics import spec as metric_spec
 from dancempc.tune.spec import TuneSpec, TuneSpecError
 
 if TYPE_CHECKING:
@@ -69,7 +70,9 @@ def prepare(spec: TuneSpec, source: str = "tuning spec") -> TuneProblem:
     ------
     TuneSpecError
         If an experiment cannot be loaded, an update is invalid, a search key does not exist in
-        an experiment, or a search range's end or a choice is not a valid value of its key.
+        an experiment, a search range's end or a choice is not a valid value of its key, or the
+        objective or a constraint reads a metric an experiment never defines (partner_lag_s
+        without a leading partner).
     """
     base = Path(spec.base_dir) if spec.base_dir else Path.cwd()
     experiments: list[ExperimentConfig] = []
@@ -116,7 +119,7 @@ def prepare(spec: TuneSpec, source: str = "tuning spec") -> TuneProblem:
         experiments.append(experiment)
 
     base_params: dict[str, Any] = {}
-    problems: list[tuple[str, Any, str]] = []
+    problems: list[tuple[str, Any, str]] = _undefined_metrics(spec, experiments)
     for key, param in spec.search.items():
         for experiment, ref in zip(experiments, spec.experiments, strict=True):
             data = experiment.model_dump(mode="python")
@@ -163,6 +166,32 @@ def prepare(spec: TuneSpec, source: str = "tuning spec") -> TuneProblem:
         base_params=base_params,
         sources=sources,
     )
+
+
+def _undefined_metrics(
+    spec: TuneSpec, experiments: list[ExperimentConfig]
+) -> list[tuple[str, Any, str]]:
+    """The objective's and constraints' metrics that some experiment never defines.
+
+    A leading-partner metric (:attr:`dancempc.metrics.MetricSpec.leading_only`) is null in a run
+    without a leading partner: a study could not score its first trial.
+    """
+    lonely = [e.name for e in experiments if e.human.kind != "leading"]
+    if not lonely:
+        return []
+    part = "minimize" if spec.objective.minimize is not None else "pareto"
+    used = [(f"objective.{part}.{m}", m) for m in spec.objective.metrics]
+    used += [(f"constraints.{i}", c.metric) for i, c in enumerate(spec.constraints)]
+    return [
+        (
+            key,
+            metric,
+            f"a metric of every experiment; {metric} needs a leading partner (human.kind: "
+            f"leading), which {', '.join(lonely)} has not",
+        )
+        for key, metric in used
+        if metric_spec(metric).leading_only
+    ]
 
 
 def _value_at(data: dict[str, Any], key: str) -> Any:
@@ -221,9 +250,29 @@ def evaluate(problem: TuneProblem, params: dict[str, Any]) -> Evaluation:
     return score(problem, results)
 
 
+def _used_metrics(spec: TuneSpec) -> list[str]:
+    """The metrics the objective and the constraints read."""
+    return list(dict.fromkeys([*spec.objective.metrics, *(c.metric for c in spec.constraints)]))
+
+
 def score(problem: TuneProblem, results: dict[str, dict[str, float]]) -> Evaluation:
-    """Objective and constraint values from per-experiment metrics."""
+    """Objective and constraint values from per-experiment metrics.
+
+    Raises
+    ------
+    DanceMpcError
+        If a metric the spec reads is missing from an experiment's results (null in its run):
+        the worker prunes the trial.
+    """
     spec = problem.spec
+
+    for name in problem.names:
+        missing = [m for m in _used_metrics(spec) if m not in results[name]]
+        if missing:
+            raise DanceMpcError(
+                f"metric(s) {', '.join(missing)} undefined (null) on experiment {name}: "
+                "partner_lag_s is null where the robot or the partner never moved"
+            )
 
     def mean(metric: str) -> float:
         total = sum(
