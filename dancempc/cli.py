@@ -586,16 +586,17 @@ def cmd_plot(args: argparse.Namespace) -> int:
     path = Path(args.run_dir)
     if rundir.is_run_dir(path):
         run = rundir.read_run(path)
+        summary = _read_summary(path)  # a malformed metrics.json fails before any figure
         figures = plots.save_figures(plots.run_figures(run), path)
-        _print_table({run.mode: _read_summary(path)})
+        _print_table({run.mode: summary})
     elif path.is_dir() and rundir.is_compare_dir(path):
         modes = sorted(p for p in path.iterdir() if rundir.is_run_dir(p))
         runs = {p.name: rundir.read_run(p) for p in modes}
+        values = {p.name: _read_summary(p) for p in modes}
         figures = []
         for p in modes:
             figures += plots.save_figures(plots.run_figures(runs[p.name]), p)
         figures += plots.save_figures(plots.comparison_figures(runs), path / "comparison")
-        values = {p.name: _read_summary(p) for p in modes}
         (path / "comparison" / "table.txt").write_text(_table_text(values))
         _print_table(values)
     else:
@@ -612,7 +613,15 @@ def cmd_plot(args: argparse.Namespace) -> int:
 def _read_summary(path: Path) -> dict[str, Any]:
     from dancempc import rundir
 
-    values: dict[str, Any] = json.loads((path / "metrics.json").read_text())
+    try:
+        values = json.loads((path / "metrics.json").read_text())
+    except (ValueError, UnicodeDecodeError) as error:
+        raise DanceMpcError(f"{path / 'metrics.json'} is malformed: {error}") from None
+    if not isinstance(values, dict):
+        raise DanceMpcError(
+            f"{path / 'metrics.json'} is malformed: a JSON object of metrics, got "
+            f"{type(values).__name__}"
+        )
     if "outcome" not in values:  # written before outcomes were recorded
         run = rundir.read_run(path)
         from dancempc.outcome import judge

@@ -262,3 +262,20 @@ def test_warming_up_loads_the_first_figures_costs_and_changes_no_pixel(tmp_path:
     }  # fmt: skip
     assert out["warm"][0] == "True True"
     assert out["warm"][1:] == out["cold"] and len(out["cold"]) == len(plots.COMPARISON_FIGURES)
+
+
+@pytest.mark.parametrize("text", ["{", "[1, 2]", ""])
+def test_plot_of_a_run_with_a_malformed_metrics_json_fails_naming_it(
+    tmp_path: Path, capsys, text: str
+) -> None:
+    """A broken metrics.json: exit 2 naming the file, before any figure is redrawn (it was a
+    JSONDecodeError traceback, exit 1, after the figures)."""
+    out = tmp_path / "run"
+    assert main(["run", str(_stopped_config(tmp_path)), "--out", str(out), "-q"]) == 0
+    (out / "metrics.json").write_text(text)
+    (out / "fig2_attitude.png").unlink()
+    capsys.readouterr()
+    assert main(["plot", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "metrics.json" in err and "malformed" in err
+    assert not (out / "fig2_attitude.png").exists()
