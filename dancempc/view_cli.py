@@ -42,6 +42,8 @@ def cmd_view(args: argparse.Namespace) -> int:
     from dancempc import rundir, view
     from dancempc.cli import _fail
 
+    if args.no_video and args.no_3d:
+        return _fail("--no-video and --no-3d together leave nothing to write; give at most one")
     path = Path(args.run_dir)
     if rundir.is_run_dir(path):
         runs = {"run": rundir.read_run(path)}

@@ -132,6 +132,10 @@ def test_view_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert {p.name for p in (run_dir / "view").iterdir()} == {"topdown.mp4", "topdown.gif"}
     assert main(["view", str(tmp_path / "nothing")]) == 2
     assert "neither a run directory" in capsys.readouterr().err
+    # both outputs skipped: exit 2 and no folder (audit: it made an empty view/, exit 0)
+    empty = tmp_path / "none"
+    assert main(["view", str(run_dir), "--no-video", "--no-3d", "--out", str(empty)]) == 2
+    assert "nothing to write" in capsys.readouterr().err and not empty.exists()
 
 
 def test_view_overwrites_nothing_without_force(
