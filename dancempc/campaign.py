@@ -476,14 +476,20 @@ def format_statistics(
 
 
 def write_per_seed(result: CampaignResult, path: Path) -> None:
-    """``per_seed.csv``: one row per (seed, mode): every registry metric, the draws, any error."""
+    """``per_seed.csv``: one row per (seed, mode): every metric, the draws, any error.
+
+    A metric the run left null (partner_lag_s without a leading partner) or a failed run's is an
+    empty cell.
+    """
     draw_keys = sorted({k for r in result.results for k in r.draws})
     with path.open("w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["seed", "mode", *METRIC_NAMES, *(f"draw:{k}" for k in draw_keys), "error"])
         for r in result.results:
             values = [
-                "" if r.metrics is None else repr(_plain(r.metrics.get(name)))
+                ""
+                if r.metrics is None or r.metrics.get(name) is None  # failed, or null
+                else repr(_plain(r.metrics[name]))
                 for name in METRIC_NAMES
             ]
             draws = [repr(r.draws[k]) if k in r.draws else "" for k in draw_keys]

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 import os
 import subprocess
 import sys
@@ -158,6 +159,12 @@ def test_cli_campaign_writes_every_output(tmp_path, capsys):
         (s, m) for s in range(3) for m in ("paper", "mpc")
     ]
     assert set(METRIC_NAMES) <= set(rows[0])
+    # every cell a number; a metric the run leaves null (partner_lag_s: no leading partner) is
+    # empty, as a failed run's are (audit: it was the text None)
+    assert all(r["partner_lag_s"] == "" for r in rows)
+    assert all(
+        math.isfinite(float(r[n])) for r in rows for n in METRIC_NAMES if n != "partner_lag_s"
+    )
     draws = [float(r["draw:human.windows.0.magnitude_n"]) for r in rows]
     assert draws[0] == draws[1] and draws[0] != draws[2]  # paired within a seed, varies by seed
     stats = json.loads((out / "statistics.json").read_text())
