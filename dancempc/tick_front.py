@@ -117,6 +117,29 @@ class TickFront:
             self._consts[0:3] = baseline
             self._baseline = baseline
 
+    def _load(self, angles: np.ndarray) -> None:
+        """The admittance's axis constants (when they changed) and this tick's angles."""
+        axes = self._admittance._axes
+        if axes is not self._axes:  # (the damping changed, or the first tick)
+            a, one_minus_a, d = zip(*axes, strict=True)
+            self._consts[38:47] = (*a, *one_minus_a, *d)
+            self._axes = axes
+        self.io[0:3] = angles
+
+    def _run_tick(self, vx_ref: float, vy_ref: float, theta: float) -> np.ndarray:
+        """The C call on the loaded inputs; a fresh copy of its outputs.
+
+        The gate's and the admittance's state go in before the call and are written back after.
+        """
+        io, gate, adm = self.io, self._gate, self._admittance
+        io[6:18] = (vx_ref, vy_ref, theta, *gate._state, *gate._dwell_s, *adm._velocity)
+        self._run(*self._addresses)
+        s0, s1, s2, d0, d1, d2, v0, v1, v2 = io[9:18].tolist()
+        gate._state = [int(s0), int(s1), int(s2)]
+        gate._dwell_s = [d0, d1, d2]
+        adm._velocity = [v0, v1, v2]
+        return io[_OUT].copy()
+
     def step(
         self,
         angles: np.ndarray,
@@ -131,22 +154,11 @@ class TickFront:
         desired_speed)`` as ``Controller.tick``'s Python code makes them: fresh (3,) arrays,
         ``active`` of bools, the speed a float.
         """
-        io, gate, adm = self.io, self._gate, self._admittance
-        axes = adm._axes
-        if axes is not self._axes:  # (the damping changed, or the first tick)
-            a, one_minus_a, d = zip(*axes, strict=True)
-            self._consts[38:47] = (*a, *one_minus_a, *d)
-            self._axes = axes
-        io[0:3] = angles
+        io = self.io
+        self._load(angles)
         if tilt is not None:
             io[3:6] = tilt
-        io[6:18] = (vx_ref, vy_ref, theta, *gate._state, *gate._dwell_s, *adm._velocity)
-        self._run(*self._addresses)
-        s0, s1, s2, d0, d1, d2, v0, v1, v2 = io[9:18].tolist()
-        gate._state = [int(s0), int(s1), int(s2)]
-        gate._dwell_s = [d0, d1, d2]
-        adm._velocity = [v0, v1, v2]
-        out = io[_OUT].copy()
+        out = self._run_tick(vx_ref, vy_ref, theta)
         return (
             out[0:3], out[3:6], out[6:9], out[9:12], out[12:15] > 0.0, out[15:18],
             out[18:21], float(out[21]),
@@ -169,13 +181,8 @@ class TickFront:
         (``SelfMotionModel.step(rotation_world_to_body(theta) @ accel)``; None: not advanced)
         and its tilt subtracted.
         """
-        io, gate, adm = self.io, self._gate, self._admittance
-        axes = adm._axes
-        if axes is not self._axes:  # (the damping changed, or the first tick)
-            a, one_minus_a, d = zip(*axes, strict=True)
-            self._consts[38:47] = (*a, *one_minus_a, *d)
-            self._axes = axes
-        io[0:3] = angles
+        io = self.io
+        self._load(angles)
         if self._motion is not None:
             if accel is None:
                 io[_ADVANCE] = 0.0
@@ -184,13 +191,7 @@ class TickFront:
                 io[_ACCEL] = accel
         elif tilt is not None:
             io[3:6] = tilt
-        io[6:18] = (vx_ref, vy_ref, theta, *gate._state, *gate._dwell_s, *adm._velocity)
-        self._run(*self._addresses)
-        s0, s1, s2, d0, d1, d2, v0, v1, v2 = io[9:18].tolist()
-        gate._state = [int(s0), int(s1), int(s2)]
-        gate._dwell_s = [d0, d1, d2]
-        adm._velocity = [v0, v1, v2]
-        out = io[_OUT].copy()
+        out = self._run_tick(vx_ref, vy_ref, theta)
         active_f = out[12:15]
         return (
             out[0:3], out[3:6], out[6:9], out[9:12], active_f > 0.0, active_f, out[15:18],

@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from dancempc import config as cfg
 from dancempc.following import FigurePhase
 from tests.conftest import REPO
-from tests.test_figure_phase import DELAY_S, DT, FIGURES, _reference, _world
+from tests.test_figure_phase import DELAY_S, DT, FIGURES, _reference, _world, moved_phase
 
 
 def _hands(ref, tau, gap, k, d, scale, phi=0.0, offset=(0.0, 0.0), mirror=False, seed=0,
@@ -31,13 +31,7 @@ def _hands(ref, tau, gap, k, d, scale, phi=0.0, offset=(0.0, 0.0), mirror=False,
     hand x, hand y) once the fit has a 1 s window; NaN before."""
     m, b = _world(phi, offset, mirror)
     o = ref.start_pose[:2]
-    ph = FigurePhase(
-        lambda t: ref.pose(t)[:, :2] @ m.T + b,
-        lambda t: ref.velocity(t)[:, :2] @ m.T,
-        ref.duration_s,
-        DT,
-        DELAY_S,
-    )
+    ph = moved_phase(ref, m, b)
     rng = np.random.default_rng(seed)
     n_delay = round(DELAY_S / DT)
     admittance = max(60.0, 0.5 * k)

@@ -40,6 +40,18 @@ def _world(phi, offset, mirror):
     return m, np.asarray(offset, dtype=float)
 
 
+def moved_phase(ref, m, b):
+    """A :class:`FigurePhase` on the reference ``ref`` in the world moved by ``(m, b)``
+    (:func:`_world`), sensed ``DELAY_S`` late."""
+    return FigurePhase(
+        lambda t: ref.pose(t)[:, :2] @ m.T + b,
+        lambda t: ref.velocity(t)[:, :2] @ m.T,
+        ref.duration_s,
+        DT,
+        DELAY_S,
+    )
+
+
 def _run(
     ref,
     tau,
@@ -64,13 +76,7 @@ def _run(
     Kalman estimate's K if ``estimator``)."""
     m, b = _world(phi, offset, mirror)
     o = ref.start_pose[:2]
-    ph = FigurePhase(
-        lambda t: ref.pose(t)[:, :2] @ m.T + b,
-        lambda t: ref.velocity(t)[:, :2] @ m.T,
-        ref.duration_s,
-        DT,
-        DELAY_S,
-    )
+    ph = moved_phase(ref, m, b)
     rng = np.random.default_rng(seed)
     n_delay = round(DELAY_S / DT)
     forces = []
