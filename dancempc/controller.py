@@ -910,11 +910,9 @@ class Controller:
         demand = jacobian @ (
             cmd_out if all_finite(cmd_out) else np.where(np.isfinite(cmd_out), cmd_out, 0.0)
         )
-        # the ratios' speeds and accelerations (w - w_prev) / dt on floats (numpy's operations)
-        wheels, demands = wheel_cmd.tolist(), demand.tolist()
-        prev = self._prev_wheel_cmd.tolist()
-        wheel_acc = [(w - p) / dt for w, p in zip(wheels, prev, strict=True)]
-        demand_acc = [(w - p) / dt for w, p in zip(demands, prev, strict=True)]
+        ratios = self._wheel_ratios(
+            wheel_cmd.tolist(), demand.tolist(), self._prev_wheel_cmd.tolist()
+        )
         self._prev_wheel_cmd = wheel_cmd
         record = TickRecord(
             t_s=t,
@@ -930,10 +928,10 @@ class Controller:
             force_accepted=_float_copy(accepted),
             q_human_body=qh_body,
             active=active.astype(float),
-            wheel_speed_ratio_max=peak_abs_list(wheels) / self._w_max,
-            wheel_accel_ratio_max=peak_abs_list(wheel_acc) / self._a_max,
-            demand_speed_ratio_max=peak_abs_list(demands) / self._w_max,
-            demand_accel_ratio_max=peak_abs_list(demand_acc) / self._a_max,
+            wheel_speed_ratio_max=ratios[0],
+            wheel_accel_ratio_max=ratios[1],
+            demand_speed_ratio_max=ratios[2],
+            demand_accel_ratio_max=ratios[3],
             solve_time_s=out.solve_time_s,
             solver_status=out.status,
             iterations=out.iterations,
@@ -950,6 +948,22 @@ class Controller:
             record=record,
         )
 
+    def _wheel_ratios(
+        self, wheels: list[float], demands: list[float], prev: list[float]
+    ) -> tuple[float, float, float, float]:
+        """The record's wheel speed, wheel acceleration, demand speed and demand accel ratios.
+
+        On floats: the peaks of the command's and the demand's wheel speeds [1/s] and of their
+        changes from ``prev`` over a tick, over the drive's limits.
+        """
+        dt = self.dt_s
+        return (
+            peak_abs_list(wheels) / self._w_max,
+            peak_abs_list([(w - p) / dt for w, p in zip(wheels, prev, strict=True)]) / self._a_max,
+            peak_abs_list(demands) / self._w_max,
+            peak_abs_list([(w - p) / dt for w, p in zip(demands, prev, strict=True)]) / self._a_max,
+        )
+
     def _tick_front(self, t: float, base: BaseState) -> Command:
         """:meth:`tick` with the tick front in C (partner following off, ``control.compiled``).
 
@@ -962,7 +976,6 @@ class Controller:
             self._samples.flush()
         front = self._front
         assert front is not None
-        dt = self.dt_s
         theta = float(base.pose[2])
         if not math.isfinite(theta):  # bad odometry: rotate with the last good heading
             theta = self._theta_last
@@ -1004,12 +1017,10 @@ class Controller:
             (dy if isfinite(dy) else 0.0),
             (dz if isfinite(dz) else 0.0),
         )
-        wheels = [jx * vx + jy * vy + jz * om for jx, jy, jz in jacobian.tolist()]
-        demands = [jx * dx + jy * dy + jz * dz for jx, jy, jz in jacobian.tolist()]
-        prev = self._prev_wheels
-        w_peak, d_peak = peak_abs_list(wheels), peak_abs_list(demands)
-        w_acc = peak_abs_list([(w - p) / dt for w, p in zip(wheels, prev, strict=True)])
-        d_acc = peak_abs_list([(w - p) / dt for w, p in zip(demands, prev, strict=True)])
+        rows = jacobian.tolist()
+        wheels = [jx * vx + jy * vy + jz * om for jx, jy, jz in rows]
+        demands = [jx * dx + jy * dy + jz * dz for jx, jy, jz in rows]
+        ratios = self._wheel_ratios(wheels, demands, self._prev_wheels)
         self._prev_wheels = wheels
         record = TickRecord(
             t,
@@ -1025,10 +1036,7 @@ class Controller:
             accepted,
             qh_body,
             active_f,
-            w_peak / self._w_max,
-            w_acc / self._a_max,
-            d_peak / self._w_max,
-            d_acc / self._a_max,
+            *ratios,
             out.solve_time_s,
             out.status,
             out.iterations,

@@ -13,6 +13,7 @@ from functools import cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import settings
 
@@ -105,6 +106,18 @@ def cached_run(name: str, items: tuple[tuple[str, Any], ...] = ()) -> Any:
     from dancempc import simulate
 
     return simulate.run(experiment(name, **dict(items)))
+
+
+def assert_same_log(a: Any, b: Any, tol: float = 1e-12) -> None:
+    """Two runs' logs (:class:`dancempc.simulate.Run`) agree: the same columns, every float column
+    within ``tol`` (relative and absolute), every other column equal."""
+    for key, col in a.data.items():
+        other = b.data[key]
+        if col.dtype.kind in "fc":
+            np.testing.assert_allclose(other, col, rtol=tol, atol=tol, err_msg=key)
+        else:
+            assert list(col) == list(other), key
+    assert a.data.keys() == b.data.keys()
 
 
 @pytest.fixture

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import platform
+from collections.abc import Callable
 
 import daqp
 import numpy as np
@@ -146,27 +147,44 @@ def test_closed_loop_native_equals_python(heading: str) -> None:
     a = _corrector("python", heading_linearisation=heading)
     b = _corrector("native", heading_linearisation=heading)
     assert (a.backend.call, b.backend.call) == ("python", "native")  # type: ignore[attr-defined]
-    pose = np.array([0.0, 0.0, 1.0])
-    vel = np.zeros(3)
+    lockstep(a, b, (0.0, 0.0, 1.0), 150, (0.6, 1.6), (0.5, -0.3, 0.4), 1e-10)
+
+
+def lockstep(
+    a: MpcCorrector,
+    b: MpcCorrector,
+    pose0: tuple[float, float, float],
+    ticks: int,
+    push_s: tuple[float, float],
+    q_push: tuple[float, float, float],
+    atol: float,
+    each: Callable[[int], None] | None = None,
+) -> None:
+    """Two correctors on the same closed loop (a base reaching ``a``'s command with a 30 ms
+    lag, a human velocity ``q_push`` over ``push_s``): every tick the same status and
+    iterations and commands within ``atol``; no fallback. ``each(k)`` runs after tick ``k``."""
+    pose, vel = np.array(pose0, dtype=float), np.zeros(3)
     a.reset(pose)
     b.reset(pose)
     gain = -math.expm1(-DT / 0.03)
-    for k in range(150):
+    for k in range(ticks):
         t = k * DT
-        push = 0.6 <= t < 1.6
+        push = push_s[0] <= t < push_s[1]
         inp = CorrectorInput(
             t_s=t,
             pose=pose.copy(),
             velocity=vel.copy(),
-            q_human=np.array([0.5, -0.3, 0.4]) if push else np.zeros(3),
+            q_human=np.array(q_push) if push else np.zeros(3),
             human_active=np.array([push] * 3),
         )
         out_a, out_b = a.step(inp), b.step(inp)
         assert out_a.status == out_b.status
         assert out_a.iterations == out_b.iterations
-        np.testing.assert_allclose(out_b.cmd, out_a.cmd, rtol=0.0, atol=1e-10)
+        np.testing.assert_allclose(out_b.cmd, out_a.cmd, rtol=0.0, atol=atol)
         vel = vel + gain * (out_a.cmd - vel)
         pose = pose + DT * vel
+        if each is not None:
+            each(k)
     assert a.n_fallbacks == b.n_fallbacks == 0
 
 

@@ -9,8 +9,6 @@ same statuses and iterations) and CasADi + IPOPT on a pushed tick at N = 50 (inp
 
 from __future__ import annotations
 
-import math
-
 import daqp
 import numpy as np
 import pytest
@@ -20,9 +18,9 @@ from hypothesis import strategies as st
 from dancempc.config import DriveConfig, MpcConfig, SolverConfig
 from dancempc.correctors.backends.daqp_ import SHIFT_MIN_HORIZON
 from dancempc.correctors.backends.daqp_native import NativeDaqp, Shift, native_unavailable
-from dancempc.correctors.base import CorrectorInput
 from dancempc.correctors.mpc import MpcCorrector
 from dancempc.robot.drive import Drive
+from tests.test_daqp_native import lockstep
 
 pytestmark = pytest.mark.skipif(
     native_unavailable() is not None, reason=f"DAQP native path: {native_unavailable()}"
@@ -163,27 +161,8 @@ def test_closed_loop_shifted_equals_unshifted_and_ipopt(tick_map: str) -> None:
         return solutions[-1]
 
     b.backend.solve = recorded  # type: ignore[method-assign]
-    pose = np.array([0.0, 0.0, 0.3])
-    vel = np.zeros(3)
-    a.reset(pose)
-    b.reset(pose)
-    gain = -math.expm1(-DT / 0.03)
-    for k in range(110):
-        t = k * DT
-        push = 0.4 <= t < 1.6
-        inp = CorrectorInput(
-            t_s=t,
-            pose=pose.copy(),
-            velocity=vel.copy(),
-            q_human=np.array([0.6, 0.4, 0.8]) if push else np.zeros(3),
-            human_active=np.array([push] * 3),
-        )
-        out_a, out_b = a.step(inp), b.step(inp)
-        assert out_a.status == out_b.status
-        assert out_a.iterations == out_b.iterations
-        np.testing.assert_allclose(out_b.cmd, out_a.cmd, rtol=0.0, atol=1e-9)
-        vel = vel + gain * (out_a.cmd - vel)
-        pose = pose + DT * vel
+
+    def against_ipopt(k: int) -> None:
         if k == 60 and tick_map == "numpy":  # mid-push: CasADi + IPOPT on this tick's QP
             prm = b.last_params
             assert prm is not None
@@ -191,4 +170,5 @@ def test_closed_loop_shifted_equals_unshifted_and_ipopt(tick_map: str) -> None:
             u, ok = qp.ipopt_inputs(qp.ipopt_solver(), qp.pack_full(prm))
             assert ok
             np.testing.assert_allclose(solutions[-1].inputs, u, rtol=0.0, atol=1e-6)
-    assert a.n_fallbacks == b.n_fallbacks == 0
+
+    lockstep(a, b, (0.0, 0.0, 0.3), 110, (0.4, 1.6), (0.6, 0.4, 0.8), 1e-9, against_ipopt)

@@ -20,6 +20,7 @@ from dancempc import simulate
 from dancempc.config import DriveConfig, SafetyConfig
 from dancempc.errors import DivergenceError
 from dancempc.robot.drive import Drive
+from dancempc.robot.linear import GRAVITY_MPS2
 from dancempc.safety import SafetyInput, SafetySupervisor
 
 TOL = 1e-9
@@ -181,7 +182,7 @@ def springs_hold(config: cfg.ExperimentConfig) -> bool:
     accel += safety.speed_limit_mps * safety.yaw_rate_limit_radps
     tau_max = lin.handle_height_m * peak + ml * accel
     for axis in (0, 1):
-        k_eff = lin.stiffness_nm_per_rad[axis] - ml * 9.80665
+        k_eff = lin.stiffness_nm_per_rad[axis] - ml * GRAVITY_MPS2
         zeta = lin.damping_nms_per_rad[axis] / (2.0 * math.sqrt(k_eff * lin.inertia_kgm2[axis]))
         gain = 1.0 / k_eff
         if zeta < 1.0:
@@ -212,7 +213,7 @@ def test_springs_hold_is_a_true_bound_and_flags_the_push_that_diverged():
     assert not springs_hold(two)
     assert springs_hold(one)
     lin = one.plant.linear
-    k_eff = lin.stiffness_nm_per_rad[1] - lin.torso_mass_kg * lin.com_height_m * 9.80665
+    k_eff = lin.stiffness_nm_per_rad[1] - lin.torso_mass_kg * lin.com_height_m * GRAVITY_MPS2
     assert lin.handle_height_m * 600.0 / k_eff < 1.0  # static: a single push never tips it
 
 

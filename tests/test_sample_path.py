@@ -27,6 +27,7 @@ from dancempc.estimation import AttitudeEstimator
 from dancempc.robot.drive import Drive
 from dancempc.safety import SafetySupervisor
 from dancempc.sample_path import SamplePath, make_sample_path
+from tests.conftest import assert_same_log
 
 pytestmark = pytest.mark.skipif(jit._compiler() is None, reason="no C compiler")
 
@@ -296,12 +297,7 @@ def test_closed_loop_paper_and_mpc_agree() -> None:
         runs = [
             run(base.with_updates({"control.compiled": path})) for path in ("python", "compiled")
         ]
-        for key, a in runs[0].data.items():
-            b = runs[1].data[key]
-            if a.dtype.kind in "fc":
-                np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12, err_msg=key)
-            else:
-                assert list(a) == list(b), key
+        assert_same_log(*runs)
 
 
 def test_modes_and_fallback(monkeypatch: pytest.MonkeyPatch) -> None:

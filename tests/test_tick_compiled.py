@@ -30,6 +30,7 @@ from dancempc import jit, safety
 from dancempc.config import DriveConfig, SafetyConfig
 from dancempc.correctors.status import SolverStatus
 from dancempc.robot.drive import Drive, rotation_world_to_body
+from tests.conftest import assert_same_log
 
 DT = 0.02
 SPECIAL = [math.nan, math.inf, -math.inf, 0.0, -0.0]
@@ -260,10 +261,4 @@ def test_closed_loop_compiled_tick_is_the_reference(path: str, mode: str) -> Non
 
     base = cfg.load(path).with_updates({"corrector.mode": mode})
     runs = [run(base.with_updates({"control.compiled": c})) for c in ("python", "compiled")]
-    for key, a in runs[0].data.items():
-        b = runs[1].data[key]
-        if a.dtype.kind in "fc":
-            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-12, err_msg=key)
-        else:
-            assert list(a) == list(b), key
-    assert runs[0].data.keys() == runs[1].data.keys()
+    assert_same_log(*runs)
